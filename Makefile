@@ -1,0 +1,29 @@
+# make demo  - install into .venv and run the seed's examples
+# make test  - install into .venv (with test extras) and run the whole suite
+# make bench - run the benchmarks (benchmarks/README.md)
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test bench clean
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+
+$(STAMP): $(BIN)/python pyproject.toml
+	$(BIN)/python -m pip install -q -e '.[test]'
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/circlepose demo
+
+test: $(STAMP)
+	$(BIN)/python -m pytest
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/bench_circle_pose.py
+
+clean:
+	rm -rf $(VENV) .pytest_cache .hypothesis

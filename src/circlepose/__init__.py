@@ -1,0 +1,14 @@
+"""circlepose: 3-D location of circular features and spheres from camera images.
+
+The system of Safaee-Rad, Tchoukanov, Smith and Benhabib, "Three-dimensional
+location estimation of circular features for machine vision", IEEE Trans.
+Robotics and Automation 8(5), 1992. Conventions: ``docs/conventions.md``.
+"""
+
+from . import conics, forward
+from .pose import CirclePose, PoseStatus, TwoViewPose, circle_pose, sphere_center, two_view_pose
+
+__version__ = "0.1.0"
+
+__all__ = ["CirclePose", "PoseStatus", "TwoViewPose", "circle_pose", "conics", "forward", "sphere_center",
+           "two_view_pose"]

@@ -1,0 +1,221 @@
+"""The ``circlepose`` command line (contract: DESIGN.md, "Command line").
+
+JSON on stdout (or ``--out FILE``); bad input or usage gives one line on
+stderr and exit code 2, never a traceback. Heavy imports wait until a
+command runs, so ``--help`` is fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+
+EXIT_BAD_INPUT = 2
+
+
+class UsageError(Exception):
+    """Bad input or usage: reported as one line, exit 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line instead of usage + message
+        raise UsageError(f"{message} (see '{self.prog} --help')")
+
+
+def _positive(name):
+    def parse(text):
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
+        if not (math.isfinite(v) and v > 0):
+            raise argparse.ArgumentTypeError(f"{name} must be a finite number > 0, got {text!r}")
+        return v
+
+    return parse
+
+
+def _number(text):
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"not a finite number: {text!r}")
+    return v
+
+
+def _vec(a) -> list[float]:
+    return [float(x) for x in a]
+
+
+def _solutions(pose, k=None) -> list[dict]:
+    c = pose.center if k is None else pose.center[k]
+    n = pose.normal if k is None else pose.normal[k]
+    v = pose.valid if k is None else pose.valid[k]
+    return [{"center": _vec(c[j]), "normal": _vec(n[j])} for j in range(2) if v[j]]
+
+
+def _read_conics_csv(path: str):
+    """Rows of a ``A,B,C,D,E,F`` CSV: a list of 6-lists or error strings."""
+    try:
+        with open(path, newline="") as fh:
+            rows = list(csv.reader(fh))
+    except OSError as e:
+        raise UsageError(f"cannot read {path}: {e.strerror}") from None
+    except (UnicodeDecodeError, csv.Error) as e:
+        raise UsageError(f"{path} is not a readable CSV file: {e}") from None
+    if not rows or [h.strip().upper() for h in rows[0]] != list("ABCDEF"):
+        raise UsageError(f"{path}: the first line must be the header A,B,C,D,E,F")
+    out = []
+    for line_no, row in enumerate(rows[1:], start=2):
+        if not row or all(not x.strip() for x in row):
+            continue
+        if len(row) != 6:
+            out.append(f"line {line_no}: expected 6 values, got {len(row)}")
+            continue
+        try:
+            out.append([float(x) for x in row])
+        except ValueError:
+            out.append(f"line {line_no}: not a number in {','.join(row)!r}")
+    return out
+
+
+def cmd_pose(args) -> dict:
+    import numpy as np
+
+    from .pose import circle_pose, status_message
+
+    if args.conics is None:
+        if args.conic is None:
+            raise UsageError("give --conic A B C D E F or --conics FILE.csv")
+        try:
+            pose = circle_pose(np.array(args.conic), args.focal, args.radius)
+        except ValueError as e:
+            raise UsageError(str(e)) from None
+        return {"solutions": _solutions(pose)}
+    if args.conic is not None:
+        raise UsageError("give --conic or --conics, not both")
+    rows = _read_conics_csv(args.conics)
+    numeric = [r for r in rows if not isinstance(r, str)]
+    pose = circle_pose(np.array(numeric).reshape(-1, 6), args.focal, args.radius)
+    results, k = [], 0
+    for r in rows:
+        if isinstance(r, str):
+            results.append({"error": r})
+            continue
+        if pose.status[k] == 0:
+            results.append({"solutions": _solutions(pose, k)})
+        else:
+            results.append({"error": status_message(pose.status[k])})
+        k += 1
+    return {"results": results}
+
+
+def cmd_sphere(args) -> dict:
+    from .pose import sphere_center
+
+    try:
+        center = sphere_center(args.conic, args.focal, args.radius)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    return {"center": _vec(center)}
+
+
+def cmd_pose2(args) -> dict:
+    from .pose import two_view_pose
+
+    try:
+        p = two_view_pose(args.conic1, args.conic2, args.focal, shift=args.shift)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    return {
+        "radius": float(p.radius),
+        "center": _vec(p.center),
+        "normal": _vec(p.normal),
+        "normal_angle_deg": float(p.normal_angle_deg),
+        "center_residual": float(p.center_residual),
+    }
+
+
+def cmd_demo(args):
+    from .demo import run_demo
+
+    return run_demo(as_json=args.json)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="circlepose", description="3-D location of circular features and spheres "
+                "(Safaee-Rad et al., IEEE T-RA 1992). Conventions: docs/conventions.md.")
+    p.add_argument("--version", action="store_true", help="print the version and exit")
+    sub = p.add_subparsers(dest="command", parser_class=_Parser, metavar="COMMAND")
+
+    def common(sp, conic_name="--conic", required=True):
+        sp.add_argument(conic_name, nargs=6, type=_number, metavar=("A", "B", "C", "D", "E", "F"),
+                        required=required, help="image-plane conic A x^2 + B xy + C y^2 + D x + E y + F = 0")
+        sp.add_argument("--out", metavar="FILE", help="write the JSON here instead of stdout")
+
+    sp = sub.add_parser("pose", help="circle pose from its image conic and known radius (seed Sec. III)")
+    common(sp, required=False)
+    sp.add_argument("--conics", metavar="FILE.csv", help="batch: CSV with header A,B,C,D,E,F, one conic a row")
+    sp.add_argument("--focal", type=_positive("focal"), required=True, help="effective focal length (image plane z = f)")
+    sp.add_argument("--radius", type=_positive("radius"), required=True, help="circle radius")
+    sp.set_defaults(func=cmd_pose)
+
+    sp = sub.add_parser("sphere", help="sphere centre from its image conic and known radius (seed Sec. IV)")
+    common(sp)
+    sp.add_argument("--focal", type=_positive("focal"), required=True)
+    sp.add_argument("--radius", type=_positive("radius"), required=True)
+    sp.set_defaults(func=cmd_sphere)
+
+    sp = sub.add_parser("pose2", help="unknown radius from two views, camera moved H along +z (seed Sec. III-B-2)")
+    common(sp, "--conic1")
+    sp.add_argument("--conic2", nargs=6, type=_number, metavar=("A", "B", "C", "D", "E", "F"), required=True)
+    sp.add_argument("--focal", type=_positive("focal"), required=True)
+    sp.add_argument("--shift", type=_number, required=True, help="camera displacement along its +z between the views")
+    sp.set_defaults(func=cmd_pose2)
+
+    sp = sub.add_parser("demo", help="the seed's examples computed live beside its printed values")
+    sp.add_argument("--json", action="store_true", help="print JSON instead of tables")
+    sp.add_argument("--out", metavar="FILE", help="write the output here instead of stdout")
+    sp.set_defaults(func=cmd_demo)
+    return p
+
+
+def _emit(result, out_path):
+    text = result if isinstance(result, str) else json.dumps(result, indent=2)
+    if out_path:
+        try:
+            with open(out_path, "w") as fh:
+                fh.write(text + "\n")
+        except OSError as e:
+            raise UsageError(f"cannot write {out_path}: {e.strerror}") from None
+    else:
+        sys.stdout.write(text + "\n")
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+        if args.version:
+            from . import __version__
+
+            print(__version__)
+            return 0
+        if args.command is None:
+            raise UsageError("no command given (see 'circlepose --help')")
+        _emit(args.func(args), getattr(args, "out", None))
+        return 0
+    except UsageError as e:
+        print(f"circlepose: error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

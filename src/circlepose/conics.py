@@ -1,0 +1,197 @@
+"""Conics: coefficients, symmetric matrices and geometric ellipses.
+
+A conic is ``A x^2 + B xy + C y^2 + D x + E y + F = 0``, stored as the
+coefficient vector ``[A, B, C, D, E, F]`` or as the symmetric matrix
+``[[A, B/2, D/2], [B/2, C, E/2], [D/2, E/2, F]]`` (``docs/conventions.md``).
+The seed writes ``a'x^2 + 2h'xy + b'y^2 + 2g'x + 2f'y + d' = 0`` (its eq. 1),
+so ``A=a', B=2h', C=b', D=2g', E=2f', F=d'``.
+
+Every function takes a leading batch axis (``(..., 6)`` coefficients or
+``(..., 3, 3)`` matrices) and never raises for one bad row: rows that are not
+real ellipses come back as NaN geometry and are named by `classify_conic`.
+"""
+
+from __future__ import annotations
+
+import enum
+from typing import NamedTuple
+
+import numpy as np
+
+__all__ = [
+    "ConicKind",
+    "Ellipse",
+    "as_conic_coefficients",
+    "classify_conic",
+    "conic_to_ellipse",
+    "conic_to_matrix",
+    "ellipse_to_conic",
+    "matrix_to_conic",
+    "normalize_conic",
+    "transform_conic",
+]
+
+# Rank and sign tests are relative to the largest eigenvalue of the
+# unit-norm matrix; below this a conic has no trustworthy digit left in its
+# smallest invariant, so we call it degenerate rather than guess.
+DEGENERATE_RTOL = 1e-12
+
+
+class ConicKind(enum.IntEnum):
+    """What a conic is; `classify_conic` returns these codes."""
+
+    REAL_ELLIPSE = 0
+    IMAGINARY_ELLIPSE = 1
+    HYPERBOLA = 2
+    PARABOLA = 3
+    DEGENERATE = 4  # rank < 3: a line pair, a double line or a point
+    NOT_FINITE = 5
+
+
+class Ellipse(NamedTuple):
+    """Geometric ellipse; the angle is the major axis from +x toward +y."""
+
+    center: np.ndarray  # (..., 2)
+    semi_axes: np.ndarray  # (..., 2), a >= b
+    angle_deg: np.ndarray  # (...,), in [0, 180)
+
+
+def conic_to_matrix(coeffs) -> np.ndarray:
+    """``(..., 6)`` coefficients to ``(..., 3, 3)`` symmetric matrices."""
+    c = np.asarray(coeffs, dtype=float)
+    if c.shape[-1:] != (6,):
+        raise ValueError(f"conic coefficients must have shape (..., 6), got {c.shape}")
+    A, B, C, D, E, F = np.moveaxis(c, -1, 0)
+    rows = [[A, B / 2, D / 2], [B / 2, C, E / 2], [D / 2, E / 2, F]]
+    return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
+
+
+def matrix_to_conic(M) -> np.ndarray:
+    """``(..., 3, 3)`` matrices (symmetrised) to ``(..., 6)`` coefficients."""
+    M = np.asarray(M, dtype=float)
+    if M.shape[-2:] != (3, 3):
+        raise ValueError(f"conic matrices must have shape (..., 3, 3), got {M.shape}")
+    S = 0.5 * (M + np.swapaxes(M, -1, -2))
+    return np.stack(
+        [S[..., 0, 0], 2 * S[..., 0, 1], S[..., 1, 1], 2 * S[..., 0, 2], 2 * S[..., 1, 2], S[..., 2, 2]],
+        axis=-1,
+    )
+
+
+def as_conic_coefficients(conics) -> np.ndarray:
+    """Accept ``(..., 6)`` coefficients or ``(..., 3, 3)`` matrices; return coefficients."""
+    c = np.asarray(conics, dtype=float)
+    if c.shape[-1:] == (6,):
+        return c
+    if c.shape[-2:] == (3, 3):
+        return matrix_to_conic(c)
+    raise ValueError(f"conics must have shape (..., 6) or (..., 3, 3), got {c.shape}")
+
+
+def normalize_conic(coeffs) -> np.ndarray:
+    """Scale each conic to unit Euclidean norm with ``A + C >= 0``.
+
+    The conic's point set does not change. All-zero or non-finite rows come
+    back unchanged.
+    """
+    c = np.asarray(coeffs, dtype=float)
+    norm = np.linalg.norm(c, axis=-1, keepdims=True)
+    sign = np.where(c[..., :1] + c[..., 2:3] < 0, -1.0, 1.0)
+    ok = np.isfinite(norm) & (norm > 0)
+    return np.where(ok, c * sign / np.where(ok, norm, 1.0), c)
+
+
+def classify_conic(coeffs, rtol: float = DEGENERATE_RTOL) -> np.ndarray:
+    """Classify conics; returns ``(...,)`` int codes of `ConicKind`.
+
+    The tests are on the eigenvalues of the unit-norm matrix and of its
+    upper-left 2x2 block, relative to their largest magnitude.
+    """
+    c = np.asarray(coeffs, dtype=float)
+    finite = np.isfinite(c).all(axis=-1)
+    c = np.where(finite[..., None], normalize_conic(c), 0.0)
+    lam = np.linalg.eigvalsh(conic_to_matrix(c))
+    scale = np.max(np.abs(lam), axis=-1)
+    safe = np.where(scale > 0, scale, 1.0)
+    degenerate = (np.min(np.abs(lam), axis=-1) <= rtol * safe) | (scale == 0)
+    A, B, C = c[..., 0], c[..., 1], c[..., 2]
+    mu = np.hypot(0.5 * (A - C), 0.5 * B)
+    mean = 0.5 * (A + C)
+    # det of the 2x2 block = (mean - mu)(mean + mu), formed without A*C - B^2/4.
+    det2 = (mean - mu) * (mean + mu)
+    det3 = np.prod(lam, axis=-1)
+    kind = np.full(c.shape[:-1], ConicKind.DEGENERATE, dtype=np.int8)
+    parabola = np.abs(det2) <= rtol * np.maximum(mean + mu, 1e-300) ** 2
+    kind = np.where(det2 < 0, ConicKind.HYPERBOLA, kind)
+    kind = np.where(det2 > 0, np.where(mean * det3 < 0, ConicKind.REAL_ELLIPSE, ConicKind.IMAGINARY_ELLIPSE), kind)
+    kind = np.where(parabola, ConicKind.PARABOLA, kind)
+    kind = np.where(degenerate, ConicKind.DEGENERATE, kind)
+    kind = np.where(finite, kind, ConicKind.NOT_FINITE)
+    return kind.astype(np.int8)
+
+
+def conic_to_ellipse(coeffs) -> Ellipse:
+    """Centre, semi-axes (a >= b) and major-axis angle of real ellipses.
+
+    Rows that are not real ellipses (see `classify_conic`) give NaN.
+    A circle has angle 0.
+    """
+    c = np.asarray(coeffs, dtype=float)
+    kind = classify_conic(c)
+    c = normalize_conic(np.where((kind == ConicKind.REAL_ELLIPSE)[..., None], c, np.array([1, 0, 1, 0, 0, -1.0])))
+    A, B, C, D, E, F = np.moveaxis(c, -1, 0)
+    mean = 0.5 * (A + C)
+    mu = np.hypot(0.5 * (A - C), 0.5 * B)
+    lam_big = mean + mu
+    lam_small = (A * C - 0.25 * B * B) / lam_big  # product formula: no mean - mu cancellation
+    det2 = lam_big * lam_small
+    # Centre: the gradient of the conic vanishes there.
+    x0 = (B * E - 2 * C * D) / (4 * det2)
+    y0 = (B * D - 2 * A * E) / (4 * det2)
+    k = F + 0.5 * (D * x0 + E * y0)  # conic value at the centre (< 0)
+    a = np.sqrt(-k / lam_small)
+    b = np.sqrt(-k / lam_big)
+    # The eigenvector of the larger eigenvalue is at 0.5 atan2(B, A - C);
+    # the major axis is perpendicular to it.
+    angle = np.degrees(0.5 * np.arctan2(B, A - C)) + 90.0
+    angle = np.where(mu == 0, 0.0, np.mod(angle, 180.0))
+    bad = kind != ConicKind.REAL_ELLIPSE
+    nan = np.nan
+    center = np.where(bad[..., None], nan, np.stack([x0, y0], axis=-1))
+    semi = np.where(bad[..., None], nan, np.stack([a, b], axis=-1))
+    return Ellipse(center, semi, np.where(bad, nan, angle))
+
+
+def ellipse_to_conic(center, semi_axes, angle_deg) -> np.ndarray:
+    """Unit-norm conic coefficients ``(..., 6)`` of geometric ellipses."""
+    center = np.asarray(center, dtype=float)
+    semi_axes = np.asarray(semi_axes, dtype=float)
+    if center.shape[-1:] != (2,) or semi_axes.shape[-1:] != (2,):
+        raise ValueError("center and semi_axes must have shape (..., 2)")
+    x0, y0 = center[..., 0], center[..., 1]
+    a, b = semi_axes[..., 0], semi_axes[..., 1]
+    t = np.radians(np.asarray(angle_deg, dtype=float))
+    ct, st = np.cos(t), np.sin(t)
+    # (u/a)^2 + (v/b)^2 = 1 with u, v along the axes, scaled by a^2 b^2.
+    A = b * b * ct * ct + a * a * st * st
+    C = b * b * st * st + a * a * ct * ct
+    B = 2 * ct * st * (b * b - a * a)
+    D = -2 * A * x0 - B * y0
+    E = -B * x0 - 2 * C * y0
+    F = A * x0 * x0 + B * x0 * y0 + C * y0 * y0 - a * a * b * b
+    return normalize_conic(np.stack([A, B, C, D, E, F], axis=-1))
+
+
+def transform_conic(coeffs, H_new_from_old) -> np.ndarray:
+    """The conic in new coordinates, where points map as ``p_new ~ H p_old``.
+
+    ``M_new = H^-T M_old H^-1``; `H_new_from_old` is ``(3, 3)`` or
+    ``(..., 3, 3)`` and broadcasts against the conics. Returns unit-norm
+    coefficients.
+    """
+    M = conic_to_matrix(coeffs)
+    H = np.asarray(H_new_from_old, dtype=float)
+    if H.shape[-2:] != (3, 3):
+        raise ValueError(f"H must have shape (..., 3, 3), got {H.shape}")
+    Hinv = np.linalg.inv(H)
+    return normalize_conic(matrix_to_conic(np.swapaxes(Hinv, -1, -2) @ M @ Hinv))

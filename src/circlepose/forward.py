@@ -1,0 +1,59 @@
+"""Forward models: the image-plane conic of a 3-D circle and of a sphere.
+
+Both build the cone ``X^T Q X = 0`` of camera-frame rays (`pose.cone`) and
+cut it with the image plane ``z = f``: ``A = Q00, B = 2 Q01, C = Q11,
+D = 2 f Q02, E = 2 f Q12, F = f^2 Q22``. Inputs are camera-frame and
+batched over a leading axis; outputs are unit-norm coefficients ``(N, 6)``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .conics import normalize_conic
+
+__all__ = ["circle_conic", "cone_to_conic", "sphere_conic"]
+
+
+def cone_to_conic(Q, focal) -> np.ndarray:
+    """Image-plane conic ``(N, 6)`` of cones ``(N, 3, 3)`` with vertex at the lens centre."""
+    Q = np.asarray(Q, dtype=float)
+    f = np.asarray(focal, dtype=float)[..., None] if np.ndim(focal) else float(focal)
+    return normalize_conic(
+        np.stack(
+            [Q[..., 0, 0], 2 * Q[..., 0, 1], Q[..., 1, 1], 2 * f * Q[..., 0, 2], 2 * f * Q[..., 1, 2],
+             f * f * Q[..., 2, 2]],
+            axis=-1,
+        )
+    )
+
+
+def circle_conic(center_cam, normal_cam, radius, focal) -> np.ndarray:
+    """Image-plane conics of circles (centre, unit normal, radius), camera frame.
+
+    A ray ``X`` meets the circle's plane ``n . P = d`` (``d = n . c``) at
+    ``P = d X / (n . X)``; ``|P - c| = r`` gives
+    ``Q = d^2 I - d (c n^T + n c^T) + (|c|^2 - r^2) n n^T``.
+    """
+    c = np.asarray(center_cam, dtype=float)
+    n = np.asarray(normal_cam, dtype=float)
+    n = n / np.linalg.norm(n, axis=-1, keepdims=True)
+    r = np.asarray(radius, dtype=float)[..., None, None]
+    d = np.einsum("...a,...a->...", n, c)[..., None, None]
+    cn = c[..., :, None] * n[..., None, :]
+    nn = n[..., :, None] * n[..., None, :]
+    cc = np.einsum("...a,...a->...", c, c)[..., None, None]
+    Q = d * d * np.eye(3) - d * (cn + np.swapaxes(cn, -1, -2)) + (cc - r * r) * nn
+    return cone_to_conic(Q, focal)
+
+
+def sphere_conic(center_cam, radius, focal) -> np.ndarray:
+    """Image-plane conics of spheres' occluding contours, camera frame.
+
+    The tangent cone (seed eq. 54): ``Q = (|c|^2 - r^2) I - c c^T``.
+    """
+    c = np.asarray(center_cam, dtype=float)
+    r = np.asarray(radius, dtype=float)[..., None, None]
+    cc = np.einsum("...a,...a->...", c, c)[..., None, None]
+    Q = (cc - r * r) * np.eye(3) - c[..., :, None] * c[..., None, :]
+    return cone_to_conic(Q, focal)

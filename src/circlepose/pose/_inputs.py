@@ -1,0 +1,29 @@
+"""Shape checks shared by the batched solvers."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..conics import as_conic_coefficients
+
+
+def conic_rows(conics):
+    """``(N, 6)`` contiguous coefficients and whether the input was a single conic."""
+    c = np.asarray(conics)
+    if c.dtype.kind not in "fiub":
+        raise ValueError(f"conics must be numeric, got dtype {c.dtype}")
+    single = c.shape in ((6,), (3, 3))
+    if not single and c.ndim not in (2, 3):
+        raise ValueError(f"conics must have shape (N, 6) or (N, 3, 3), got {c.shape}")
+    coeffs = as_conic_coefficients(c.astype(float, copy=False))
+    return np.ascontiguousarray(coeffs.reshape(-1, 6)), single
+
+
+def per_row(value, n: int, name: str) -> np.ndarray:
+    """A scalar or ``(N,)`` parameter as a float array of length 1 or N."""
+    v = np.asarray(value, dtype=float)
+    if v.ndim == 0:
+        return v.reshape(1)
+    if v.shape != (n,):
+        raise ValueError(f"{name} must be a scalar or have shape ({n},), got {v.shape}")
+    return np.ascontiguousarray(v)
