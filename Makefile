@@ -19,7 +19,10 @@ $(STAMP): $(BIN)/python pyproject.toml
 demo: $(STAMP)
 	$(BIN)/circlepose demo
 
+# numba's on-disk cache does not see edits to functions inlined from other
+# files, so tests always start from a fresh compile.
 test: $(STAMP)
+	find src -name '*.nbi' -delete -o -name '*.nbc' -delete
 	$(BIN)/python -m pytest
 
 bench: $(STAMP)

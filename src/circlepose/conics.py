@@ -32,9 +32,10 @@ __all__ = [
 ]
 
 # Rank and sign tests are relative to the largest eigenvalue of the
-# unit-norm matrix; below this a conic has no trustworthy digit left in its
-# smallest invariant, so we call it degenerate rather than guess.
-DEGENERATE_RTOL = 1e-12
+# unit-norm matrix: rounding alone moves eigenvalues by a few eps, so below
+# 16 eps the smallest has no trustworthy digit left and the conic is called
+# degenerate rather than guessed at.
+DEGENERATE_RTOL = 16 * np.finfo(float).eps
 
 
 class ConicKind(enum.IntEnum):

@@ -8,14 +8,15 @@ head-on view with only ``sqrt(eps)`` accuracy, so the tilt would have a
 quarter of the digits. Instead (after D. Eberly, "A robust eigensolver for
 3x3 symmetric matrices", 2014):
 
-1. the smallest eigenvalue by the trigonometric formula: for the cone of a
-   real ellipse it is the only negative one, so it is well separated in
-   every case but the cone of a plane through the lens centre;
+1. the eigenvalue farthest from the other two (the largest or the
+   smallest, by the sign of ``det(Q - tr(Q)/3 I)``) by the trigonometric
+   formula, which is accurate for that one;
 2. its eigenvector from the best-conditioned cross product of two rows of
-   ``Q - lambda3 I``, then ``lambda3`` again as the Rayleigh quotient;
+   ``Q - lambda I``, polished by the Rayleigh quotient;
 3. the other two from the 2x2 problem on the plane orthogonal to it, by a
    Jacobi rotation, whose eigenvalue gap ``2 hypot((a - c)/2, b)`` is exact
-   to rounding even when it is zero.
+   to rounding even when it is zero (a head-on view, or the edge-on view
+   where the two smallest meet).
 
 Errors are a few ulps of ``max |lambda|`` in eigenvalues and
 ``eps max|lambda| / gap`` in eigenvectors, as for LAPACK.
@@ -97,45 +98,47 @@ def _rayleigh(q00, q01, q02, q11, q12, q22, x, y, z):
 def sym3_eig(q00, q01, q02, q11, q12, q22):
     """Eigen-decomposition of ``[[q00, q01, q02], [q01, q11, q12], [q02, q12, q22]]``.
 
-    Returns ``(l1, l2, l3, e1, e2, e3, ok)`` with ``l1 >= l2`` and ``l3`` the
-    smallest (``l2 >= l3`` up to rounding when the two are nearly equal), ``e_i``
+    Returns ``(l1, l2, l3, e1, e2, e3, ok)`` with ``l1 >= l2 >= l3``, ``e_i``
     unit eigenvectors as 3-tuples forming a right-handed frame with
-    ``e3[2] >= 0``, and ``ok`` False for a zero (or non-finite) matrix or
-    one whose smallest eigenvalue is not simple. The input should be scaled
-    to ``max |q| ~ 1``. Branch-free, so that loops calling it vectorise.
+    ``e3[2] >= 0``, and ``ok`` False for a zero or non-finite matrix.
+    The input should be scaled to ``max |q| ~ 1``. Branch-free, so that
+    loops calling it vectorise.
     """
-    # 1. Smallest eigenvalue: l3 = m + 2 p cos(acos(r)/3 + 2 pi/3), the
-    # trigonometric root of the characteristic cubic, with the cosine of the
-    # trisected angle from a polynomial in s (no acos/cos: those do not vectorise).
+    # 1. The isolated eigenvalue: the largest if det(Q - m I) > 0, else the
+    # smallest, l = m + sg p (1 + 2 tau(s)), s = sqrt((1 + |r|) / 2) >= 0.7:
+    # the trigonometric root of the characteristic cubic, with the trisected
+    # cosine from a polynomial (no acos/cos: they do not vectorise), always
+    # away from the double-root end where it would lose half its digits.
     m = (q00 + q11 + q22) * (1.0 / 3.0)
     a00, a11, a22 = q00 - m, q11 - m, q22 - m
     p2 = (a00 * a00 + a11 * a11 + a22 * a22 + 2.0 * (q01 * q01 + q02 * q02 + q12 * q12)) * (1.0 / 6.0)
-    nonzero = p2 > 0.0
+    ok = p2 > 0.0
     p = math.sqrt(p2)
     detA = a00 * (a11 * a22 - q12 * q12) - q01 * (q01 * a22 - q12 * q02) + q02 * (q01 * q12 - a11 * q02)
-    r = 0.5 * detA / (p2 * p if nonzero else 1.0)
-    s = math.sqrt(min(max(0.5 * (1.0 - r), 0.0), 1.0))
-    l3 = m - p - 2.0 * p * _tau(s)
+    r = 0.5 * detA / (p2 * p if ok else 1.0)
+    top = r > 0.0
+    sg = 1.0 if top else -1.0
+    s = math.sqrt(min(max(0.5 * (1.0 + abs(r)), 0.0), 1.0))
+    lf = m + sg * p * (1.0 + 2.0 * _tau(s))
 
     # 2. Its eigenvector, then the Rayleigh quotient (error quadratic in the
-    # eigenvector's), twice: the second pass recovers the digits step 1 loses
-    # when l2 is near l3.
-    e3x, e3y, e3z, ok = _best_cross(q00 - l3, q01, q02, q01, q11 - l3, q12, q02, q12, q22 - l3)
-    l3 = _rayleigh(q00, q01, q02, q11, q12, q22, e3x, e3y, e3z)
-    e3x, e3y, e3z, ok = _best_cross(q00 - l3, q01, q02, q01, q11 - l3, q12, q02, q12, q22 - l3)
-    l3 = _rayleigh(q00, q01, q02, q11, q12, q22, e3x, e3y, e3z)
-    flip = -1.0 if e3z < 0.0 else 1.0
-    e3x, e3y, e3z = flip * e3x, flip * e3y, flip * e3z
-    ok = ok and nonzero
+    # eigenvector's) and the eigenvector again.
+    fx, fy, fz, ok2 = _best_cross(q00 - lf, q01, q02, q01, q11 - lf, q12, q02, q12, q22 - lf)
+    lf = _rayleigh(q00, q01, q02, q11, q12, q22, fx, fy, fz)
+    fx, fy, fz, ok2 = _best_cross(q00 - lf, q01, q02, q01, q11 - lf, q12, q02, q12, q22 - lf)
+    lf = _rayleigh(q00, q01, q02, q11, q12, q22, fx, fy, fz)
+    # A multiple of the identity (p = 0) has no cross product but any frame
+    # is an eigenframe, and the fallback (0, 0, 1) with its (u, v) is one.
+    ok = (ok and ok2) or (not ok and m != 0.0)
 
-    # 3. Orthonormal basis (u, v) of the plane orthogonal to e3.
-    use_x = abs(e3x) > abs(e3y)
-    w0 = e3x if use_x else e3y
-    sn = 1.0 / math.sqrt(w0 * w0 + e3z * e3z)
-    ux = -e3z * sn if use_x else 0.0
-    uy = 0.0 if use_x else e3z * sn
-    uz = e3x * sn if use_x else -e3y * sn
-    vx, vy, vz = e3y * uz - e3z * uy, e3z * ux - e3x * uz, e3x * uy - e3y * ux
+    # 3. Orthonormal basis (u, v) of the plane orthogonal to it.
+    use_x = abs(fx) > abs(fy)
+    w0 = fx if use_x else fy
+    sn = 1.0 / math.sqrt(w0 * w0 + fz * fz)
+    ux = -fz * sn if use_x else 0.0
+    uy = 0.0 if use_x else fz * sn
+    uz = fx * sn if use_x else -fy * sn
+    vx, vy, vz = fy * uz - fz * uy, fz * ux - fx * uz, fx * uy - fy * ux
 
     # The 2x2 block [[a, b], [b, c]] of Q on (u, v) and its Jacobi rotation:
     # the gap 2 hypot((a - c)/2, b) is exact to rounding, even when zero.
@@ -148,9 +151,7 @@ def sym3_eig(q00, q01, q02, q11, q12, q22):
     hd = 0.5 * (a - c)
     rad = math.sqrt(hd * hd + b * b)  # no overflow: |q| <= 1
     mean = 0.5 * (a + c)
-    l1 = mean + rad
-    l2 = mean - rad
-    # Eigenvector of l1 in (u, v), in the form without cancellation.
+    # Eigenvector of the larger in (u, v), in the form without cancellation.
     pos = hd >= 0.0
     wx = hd + rad if pos else b
     wy = b if pos else rad - hd
@@ -159,7 +160,16 @@ def sym3_eig(q00, q01, q02, q11, q12, q22):
     w = 1.0 / math.sqrt(1.0 if iso else wn2)
     cs = 1.0 if iso else wx * w
     sn = 0.0 if iso else wy * w
-    e1x, e1y, e1z = cs * ux + sn * vx, cs * uy + sn * vy, cs * uz + sn * vz
+    bx, by, bz = cs * ux + sn * vx, cs * uy + sn * vy, cs * uz + sn * vz  # larger of the pair
+    sx, sy, sz = cs * vx - sn * ux, cs * vy - sn * uy, cs * vz - sn * uz  # smaller
+
+    l1 = lf if top else mean + rad
+    l2 = mean + rad if top else mean - rad
+    l3 = mean - rad if top else lf
+    e1x, e1y, e1z = (fx, fy, fz) if top else (bx, by, bz)
+    e3x, e3y, e3z = (sx, sy, sz) if top else (fx, fy, fz)
+    flip = -1.0 if e3z < 0.0 else 1.0
+    e3x, e3y, e3z = flip * e3x, flip * e3y, flip * e3z
     # e2 = e3 x e1 keeps the frame right-handed.
     e2 = (e3y * e1z - e3z * e1y, e3z * e1x - e3x * e1z, e3x * e1y - e3y * e1x)
     return l1, l2, l3, (e1x, e1y, e1z), e2, (e3x, e3y, e3z), ok

@@ -113,15 +113,16 @@ def circle_from_cone(q00, q01, q02, q11, q12, q22, r):
     nx = math.sqrt(max(d12 * ig, 0.0))
     nx = 0.0 if head_on else nx
     count = (1 if head_on else 2) if good else 0
-    w0 = 1.0 if good else 0.0
-    w1 = 1.0 if count == 2 else 0.0
-    # Eq. (41) in the central frame, rotated to the camera frame.
+    # Eq. (41) in the central frame, rotated to the camera frame; the second
+    # solution mirrors n_x. Slots that are not solutions are zero (selects).
     cx, cz = k * l3 * nx, k * l1 * nz
-    c0 = (w0 * (cx * e1[0] + cz * e3[0]), w0 * (cx * e1[1] + cz * e3[1]), w0 * (cx * e1[2] + cz * e3[2]))
-    c1 = (w1 * (cz * e3[0] - cx * e1[0]), w1 * (cz * e3[1] - cx * e1[1]), w1 * (cz * e3[2] - cx * e1[2]))
-    n0 = (-w0 * (nx * e1[0] + nz * e3[0]), -w0 * (nx * e1[1] + nz * e3[1]), -w0 * (nx * e1[2] + nz * e3[2]))
-    n1 = (w1 * (nx * e1[0] - nz * e3[0]), w1 * (nx * e1[1] - nz * e3[1]), w1 * (nx * e1[2] - nz * e3[2]))
-    return st, count, c0, n0, c1, n1
+    s0, s1 = good, count == 2
+    c0 = (cx * e1[0] + cz * e3[0], cx * e1[1] + cz * e3[1], cx * e1[2] + cz * e3[2])
+    c1 = (cz * e3[0] - cx * e1[0], cz * e3[1] - cx * e1[1], cz * e3[2] - cx * e1[2])
+    n0 = (-(nx * e1[0] + nz * e3[0]), -(nx * e1[1] + nz * e3[1]), -(nx * e1[2] + nz * e3[2]))
+    n1 = (nx * e1[0] - nz * e3[0], nx * e1[1] - nz * e3[1], nx * e1[2] - nz * e3[2])
+    z = (0.0, 0.0, 0.0)
+    return st, count, c0 if s0 else z, n0 if s0 else z, c1 if s1 else z, n1 if s1 else z
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
@@ -132,12 +133,12 @@ def _solve_row(conics, i, f, r, center, normal, valid, status):
     good_r = math.isfinite(r) and r > 0.0
     st2, count, c0, n0, c1, n1 = circle_from_cone(q00, q01, q02, q11, q12, q22, r if good_r else 1.0)
     st = st if st != 0 else (st2 if good_r else 3)  # BAD_RADIUS
-    keep = 1.0 if st == 0 else 0.0
+    keep = st == 0  # a select, not a product: garbage lanes may hold NaN
     for a in range(3):
-        center[i, 0, a] = keep * c0[a]
-        normal[i, 0, a] = keep * n0[a]
-        center[i, 1, a] = keep * c1[a]
-        normal[i, 1, a] = keep * n1[a]
+        center[i, 0, a] = c0[a] if keep else 0.0
+        normal[i, 0, a] = n0[a] if keep else 0.0
+        center[i, 1, a] = c1[a] if keep else 0.0
+        normal[i, 1, a] = n1[a] if keep else 0.0
     valid[i, 0] = st == 0
     valid[i, 1] = st == 0 and count == 2
     status[i] = st
