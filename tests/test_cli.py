@@ -1,0 +1,102 @@
+"""The command line: DESIGN.md's contract, and one error line with exit 2 for bad input."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from circlepose import seed
+from circlepose.cli import main
+
+
+def run(*args, stdin=None):
+    p = subprocess.run([sys.executable, "-m", "circlepose", *args], capture_output=True, text=True, timeout=120)
+    return p.returncode, p.stdout, p.stderr
+
+
+def conic_args(c):
+    return [repr(float(x)) for x in c]
+
+
+def test_pose(capsys):
+    assert main(["pose", "--conic", *conic_args(seed.PRINTED_CONIC1), "--focal", "1", "--radius", "4"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert len(out["solutions"]) == 2
+    centers = np.array([s["center"] for s in out["solutions"]])
+    assert np.min(np.linalg.norm(centers - seed.PRINTED_CENTER1, axis=1)) < 2e-3
+    assert set(out["solutions"][0]) == {"center", "normal"}
+
+
+def test_pose_batch_csv(tmp_path, capsys):
+    f = tmp_path / "c.csv"
+    f.write_text("A,B,C,D,E,F\n" + ",".join(map(str, seed.PRINTED_CONIC1)) + "\n1,0,-1,0,0,-1\n1,2,x,4,5,6\n1,2\n"
+                 + "1,0,1,0,0,-0.01\n")
+    assert main(["pose", "--conics", str(f), "--focal", "1", "--radius", "4"]) == 0
+    res = json.loads(capsys.readouterr().out)["results"]
+    assert len(res) == 5
+    assert len(res[0]["solutions"]) == 2
+    assert "not an ellipse" in res[1]["error"]
+    assert "line 4" in res[2]["error"] and "line 5" in res[3]["error"]
+    assert len(res[4]["solutions"]) == 1  # head-on
+
+
+def test_sphere(capsys):
+    assert main(["sphere", "--conic", *conic_args(seed.PRINTED_SPHERE_CONIC), "--focal", "3", "--radius", "5"]) == 0
+    np.testing.assert_allclose(json.loads(capsys.readouterr().out)["center"], [20, 25, 30], atol=1e-9)
+
+
+def test_pose2(capsys, tmp_path):
+    out = tmp_path / "o.json"
+    assert main(["pose2", "--conic1", *conic_args(seed.PRINTED_CONIC1), "--conic2", *conic_args(seed.PRINTED_CONIC2),
+                 "--focal", "1", "--shift", "20", "--out", str(out)]) == 0
+    assert capsys.readouterr().out == ""
+    r = json.loads(out.read_text())
+    assert round(r["radius"], 3) == 4.0
+    np.testing.assert_allclose(r["center"], seed.PRINTED_CENTER2, atol=1.5e-3)
+    assert {"radius", "center", "normal"} <= set(r)
+
+
+def test_demo_runs():
+    code, out, err = run("demo")
+    assert code == 0, err
+    assert "274.281" in out and "43.875" in out and "(20.000, 25.000, 30.000)" in out
+
+
+BAD = [
+    ["pose", "--conic", "1", "0", "-1", "0", "0", "-1", "--focal", "1", "--radius", "1"],  # hyperbola
+    ["pose", "--conic", "1", "0", "1", "0", "0", "1", "--focal", "1", "--radius", "1"],  # imaginary
+    ["pose", "--conic", "1", "0", "1", "nan", "0", "-1", "--focal", "1", "--radius", "1"],
+    ["pose", "--conic", "1", "0", "1", "0", "0", "-1", "--focal", "0", "--radius", "1"],
+    ["pose", "--conic", "1", "0", "1", "0", "0", "-1", "--focal", "1", "--radius", "-1"],
+    ["pose", "--conic", "1", "0", "1", "0", "0", "--focal", "1", "--radius", "1"],  # 5 numbers
+    ["pose", "--focal", "1", "--radius", "1"],
+    ["pose", "--conics", "/nonexistent.csv", "--focal", "1", "--radius", "1"],
+    ["sphere", "--conic", "1", "0", "-1", "0", "0", "-1", "--focal", "1", "--radius", "1"],
+    ["pose2", "--conic1", "1", "0", "1", "0", "0", "-1", "--conic2", "1", "0", "1", "0", "0", "-1",
+     "--focal", "1", "--shift", "0"],
+    ["nosuchcommand"],
+    [],
+]
+
+
+@pytest.mark.parametrize("args", BAD, ids=[" ".join(a[:1] + a[-4:]) for a in BAD])
+def test_bad_input_one_line_exit_2(args, capsys):
+    assert main(args) == 2
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("circlepose: error:"), captured.err
+
+
+def test_bad_csv_header(tmp_path, capsys):
+    f = tmp_path / "c.csv"
+    f.write_text("a,b\n1,2\n")
+    assert main(["pose", "--conics", str(f), "--focal", "1", "--radius", "1"]) == 2
+    assert "header" in capsys.readouterr().err
+
+
+def test_console_script_subprocess_error():
+    code, out, err = run("pose", "--conic", "1", "0", "-1", "0", "0", "-1", "--focal", "1", "--radius", "1")
+    assert code == 2 and out == "" and len(err.strip().splitlines()) == 1 and "Traceback" not in err

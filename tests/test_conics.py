@@ -1,0 +1,96 @@
+"""conics: conversions, classification, transformation."""
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from circlepose.conics import (ConicKind, classify_conic, conic_to_ellipse, conic_to_matrix, ellipse_to_conic,
+                               matrix_to_conic, normalize_conic, transform_conic)
+
+
+@given(st.floats(-100, 100), st.floats(-100, 100), st.floats(0.1, 50), st.floats(0.01, 1.0), st.floats(0, 179.99))
+def test_ellipse_round_trip(x0, y0, a, ratio, angle):
+    b = a * ratio
+    conic = ellipse_to_conic([x0, y0], [a, b], angle)
+    e = conic_to_ellipse(conic)
+    # Coefficients of an uncentred conic hold the small axis only to about
+    # eps (extent / b)^2 (a / b) relative: the representation's own condition
+    # (F cancels to a^2 b^2 from a^2 y0^2; A C - B^2/4 to a^2 b^2 from a^4).
+    cond = ((1 + abs(x0) + abs(y0) + a) / b) ** 2 * (a / b)
+    rtol = 1e-10 + 64 * np.finfo(float).eps * cond
+    np.testing.assert_allclose(e.center, [x0, y0], atol=rtol * (1 + abs(x0) + abs(y0) + a))
+    np.testing.assert_allclose(e.semi_axes, [a, b], rtol=rtol)
+    if ratio < 0.999:
+        d = abs((e.angle_deg - angle + 90) % 180 - 90)
+        assert d < 1e-6 / (1 - ratio) + np.degrees(rtol) / (1 - ratio)
+    # Points on the ellipse satisfy the conic.
+    t = np.linspace(0, 2 * np.pi, 7)
+    c, s = np.cos(np.radians(angle)), np.sin(np.radians(angle))
+    x = x0 + a * np.cos(t) * c - b * np.sin(t) * s
+    y = y0 + a * np.cos(t) * s + b * np.sin(t) * c
+    A, B, C, D, E, F = conic
+    scale = np.abs(conic).max() * (1 + abs(x0) + abs(y0) + a) ** 2
+    assert np.abs(A * x * x + B * x * y + C * y * y + D * x + E * y + F).max() < 1e-10 * scale
+
+
+def test_matrix_round_trip_and_batch():
+    rng = np.random.default_rng(0)
+    c = rng.normal(size=(4, 3, 6))
+    M = conic_to_matrix(c)
+    assert M.shape == (4, 3, 3, 3)
+    np.testing.assert_allclose(M, np.swapaxes(M, -1, -2))
+    np.testing.assert_allclose(matrix_to_conic(M), c, rtol=1e-15)
+
+
+def test_normalize():
+    c = np.array([[-2.0, 0, -2, 0, 0, 2], [0, 0, 0, 0, 0, 0]])
+    n = normalize_conic(c)
+    np.testing.assert_allclose(np.linalg.norm(n[0]), 1)
+    assert n[0, 0] > 0
+    np.testing.assert_array_equal(n[1], 0)
+
+
+@pytest.mark.parametrize("coeffs,kind", [
+    ([1, 0, 1, 0, 0, -1], ConicKind.REAL_ELLIPSE),
+    ([-1, 0, -2, 0, 0, 1], ConicKind.REAL_ELLIPSE),
+    ([1, 0, 1, 0, 0, 1], ConicKind.IMAGINARY_ELLIPSE),
+    ([1, 0, -1, 0, 0, -1], ConicKind.HYPERBOLA),
+    ([1, 0, 0, 0, -1, 0], ConicKind.PARABOLA),
+    ([1, 0, -1, 0, 0, 0], ConicKind.DEGENERATE),  # line pair
+    ([1, 0, 0, 0, 0, 0], ConicKind.DEGENERATE),  # double line
+    ([1, 0, 1, 0, 0, 0], ConicKind.DEGENERATE),  # point
+    ([1, 0, 1, np.nan, 0, -1], ConicKind.NOT_FINITE),
+])
+def test_classify(coeffs, kind):
+    assert classify_conic(coeffs) == kind
+    assert classify_conic(np.array([coeffs] * 2)).tolist() == [kind] * 2
+
+
+def test_non_ellipse_geometry_is_nan():
+    e = conic_to_ellipse([[1, 0, -1, 0, 0, -1], [1, 0, 1, 0, 0, -4]])
+    assert np.isnan(e.center[0]).all()
+    np.testing.assert_allclose(e.semi_axes[1], [2, 2])
+    assert e.angle_deg[1] == 0
+
+
+def test_transform_keeps_points_on_conic():
+    rng = np.random.default_rng(3)
+    conic = ellipse_to_conic([3.0, -2.0], [5.0, 2.0], 30.0)
+    H = np.array([[2.0, 0.1, 5.0], [0.0, 1.5, -3.0], [0.001, 0.002, 1.0]])
+    new = transform_conic(conic, H)
+    t = rng.uniform(0, 2 * np.pi, 20)
+    c, s = np.cos(np.radians(30)), np.sin(np.radians(30))
+    p = np.stack([3 + 5 * np.cos(t) * c - 2 * np.sin(t) * s, -2 + 5 * np.cos(t) * s + 2 * np.sin(t) * c, np.ones(20)])
+    q = H @ p
+    q = q[:2] / q[2]
+    M = conic_to_matrix(new)
+    qh = np.vstack([q, np.ones(20)])
+    assert np.abs(np.einsum("in,ij,jn->n", qh, M, qh)).max() < 1e-12
+
+
+def test_bad_shape():
+    with pytest.raises(ValueError):
+        conic_to_matrix(np.zeros(5))
+    with pytest.raises(ValueError):
+        matrix_to_conic(np.zeros((2, 2)))
