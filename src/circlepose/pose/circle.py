@@ -64,9 +64,10 @@ from ..eig3 import sym3_eig
 from ._inputs import conic_rows, per_row
 from .cone import PoseStatus, classify_cone_eigenvalues, cone_from_conic, status_message
 
-# Below this relative eigenvalue gap the two solutions agree to about
-# sqrt(HEAD_ON_RTOL) ~ 1e-7 rad, under the rounding noise of the gap itself.
-HEAD_ON_RTOL = 1e-14
+# Below this relative eigenvalue gap (rounding noise: the gap itself is exact
+# to a few eps) the two solutions differ by under 2 sqrt(HEAD_ON_RTOL) ~ 4e-8
+# rad, the head-on resolution of float64 coefficients: report one.
+HEAD_ON_RTOL = 8 * np.finfo(float).eps
 
 
 @dataclass(frozen=True)
@@ -125,36 +126,53 @@ def circle_from_cone(q00, q01, q02, q11, q12, q22, r):
     return st, count, c0 if s0 else z, n0 if s0 else z, c1 if s1 else z, n1 if s1 else z
 
 
+# Rows per block. The compiled loop vectorises only over unit-stride arrays,
+# so each block is gathered into (8, BLOCK) columns, solved, and scattered.
+_BLOCK = 256
+
+
 @numba.njit(cache=True, error_model="numpy", inline="always")
-def _solve_row(conics, i, f, r, center, normal, valid, status):
-    q00, q01, q02, q11, q12, q22, st = cone_from_conic(
-        conics[i, 0], conics[i, 1], conics[i, 2], conics[i, 3], conics[i, 4], conics[i, 5], f
-    )
-    good_r = math.isfinite(r) and r > 0.0
-    st2, count, c0, n0, c1, n1 = circle_from_cone(q00, q01, q02, q11, q12, q22, r if good_r else 1.0)
-    st = st if st != 0 else (st2 if good_r else 3)  # BAD_RADIUS
-    keep = st == 0  # a select, not a product: garbage lanes may hold NaN
-    for a in range(3):
-        center[i, 0, a] = c0[a] if keep else 0.0
-        normal[i, 0, a] = n0[a] if keep else 0.0
-        center[i, 1, a] = c1[a] if keep else 0.0
-        normal[i, 1, a] = n1[a] if keep else 0.0
-    valid[i, 0] = st == 0
-    valid[i, 1] = st == 0 and count == 2
-    status[i] = st
+def _solve_block(a, m, o):
+    """Rows ``a[0:6]`` conic, ``a[6]`` focal, ``a[7]`` radius; results into ``o`` (13, m)."""
+    for j in range(m):
+        q00, q01, q02, q11, q12, q22, st = cone_from_conic(a[0, j], a[1, j], a[2, j], a[3, j], a[4, j], a[5, j], a[6, j])
+        r = a[7, j]
+        good_r = math.isfinite(r) and r > 0.0
+        st2, count, c0, n0, c1, n1 = circle_from_cone(q00, q01, q02, q11, q12, q22, r if good_r else 1.0)
+        st = st if st != 0 else (st2 if good_r else 3)  # BAD_RADIUS
+        keep = st == 0  # a select, not a product: garbage lanes may hold NaN
+        for k in range(3):
+            o[k, j] = c0[k] if keep else 0.0
+            o[3 + k, j] = n0[k] if keep else 0.0
+            o[6 + k, j] = c1[k] if keep else 0.0
+            o[9 + k, j] = n1[k] if keep else 0.0
+        o[12, j] = 4 * st + (count if keep else 0)
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _kernel_scalar(conics, f, r, center, normal, valid, status):
-    for i in range(conics.shape[0]):
-        _solve_row(conics, i, f, r, center, normal, valid, status)
-
-
-@numba.njit(cache=True, error_model="numpy")
-def _kernel_rows(conics, f, r, center, normal, valid, status):
-    nf, nr = f.shape[0], r.shape[0]
-    for i in range(conics.shape[0]):
-        _solve_row(conics, i, f[i if nf > 1 else 0], r[i if nr > 1 else 0], center, normal, valid, status)
+def _circle_pose_kernel(conics, focal, radius, center, normal, valid, status):
+    n, nf, nr = conics.shape[0], focal.shape[0], radius.shape[0]
+    a = np.empty((8, _BLOCK))
+    o = np.empty((13, _BLOCK))
+    for s in range(0, n, _BLOCK):
+        m = min(_BLOCK, n - s)
+        for j in range(m):
+            for k in range(6):
+                a[k, j] = conics[s + j, k]
+            a[6, j] = focal[s + j if nf > 1 else 0]
+            a[7, j] = radius[s + j if nr > 1 else 0]
+        _solve_block(a, m, o)
+        for j in range(m):
+            i = s + j
+            for k in range(3):
+                center[i, 0, k] = o[k, j]
+                normal[i, 0, k] = o[3 + k, j]
+                center[i, 1, k] = o[6 + k, j]
+                normal[i, 1, k] = o[9 + k, j]
+            code = int(o[12, j])
+            status[i] = code // 4
+            valid[i, 0] = code % 4 >= 1
+            valid[i, 1] = code % 4 == 2
 
 
 def circle_pose(conics, focal, radius) -> CirclePose:
@@ -202,10 +220,7 @@ def circle_pose(conics, focal, radius) -> CirclePose:
     normal = np.empty((n, 2, 3))
     valid = np.empty((n, 2), dtype=np.bool_)
     status = np.empty(n, dtype=np.int8)
-    if f.shape == r.shape == (1,):
-        _kernel_scalar(coeffs, f[0], r[0], center, normal, valid, status)
-    else:
-        _kernel_rows(coeffs, f, r, center, normal, valid, status)
+    _circle_pose_kernel(coeffs, f, r, center, normal, valid, status)
     if single:
         if status[0] != PoseStatus.OK:
             raise ValueError(status_message(status[0]))
