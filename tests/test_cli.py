@@ -100,3 +100,41 @@ def test_bad_csv_header(tmp_path, capsys):
 def test_console_script_subprocess_error():
     code, out, err = run("pose", "--conic", "1", "0", "-1", "0", "0", "-1", "--focal", "1", "--radius", "1")
     assert code == 2 and out == "" and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+
+
+def test_calibrate_tsai_reference(tmp_path, capsys):
+    from tests.shared_data import shared_path
+
+    sensor = tmp_path / "sensor.json"
+    sensor.write_text(json.dumps({"width": 576, "height": 576, "dx": 0.023, "dy": 0.023, "Ncx": 576, "Nfx": 576,
+                                  "Cx": 258, "Cy": 204}))
+    out = tmp_path / "cam.json"
+    pts = str(shared_path("tsai-noncoplanar-reference/data.txt"))
+    assert main(["calibrate", "tsai", pts, "--sensor", str(sensor), "--out", str(out)]) == 0
+    cam = json.loads(out.read_text())
+    assert cam["model"] == "tsai" and cam["rms_px"] < 0.1 and abs(cam["f"] - 70) < 1
+    from circlepose.camera_file import load_camera
+
+    assert abs(load_camera(out).kappa1 + 6e-4) < 1e-4  # the output is a valid camera file
+
+
+@pytest.mark.parametrize("sensor_text,msg", [("{", "not valid JSON"), ('{"width": 576}', "missing key"),
+                                             ('{"width": 576, "height": 576, "dx": -1, "dy": 0.023, "Ncx": 576, '
+                                              '"Nfx": 576}', "'dx' must be > 0")])
+def test_calibrate_tsai_bad_sensor(tmp_path, capsys, sensor_text, msg):
+    sensor = tmp_path / "sensor.json"
+    sensor.write_text(sensor_text)
+    pts = tmp_path / "pts.txt"
+    pts.write_text("0 0 0 1 1\n" * 10)
+    assert main(["calibrate", "tsai", str(pts), "--sensor", str(sensor)]) == 2
+    err = capsys.readouterr().err
+    assert msg in err and len(err.strip().splitlines()) == 1
+
+
+def test_calibrate_tsai_bad_points(tmp_path, capsys):
+    sensor = tmp_path / "sensor.json"
+    sensor.write_text('{"width": 576, "height": 576, "dx": 0.023, "dy": 0.023, "Ncx": 576, "Nfx": 576}')
+    pts = tmp_path / "pts.txt"
+    pts.write_text("0 0 0 1 1\n" * 4)
+    assert main(["calibrate", "tsai", str(pts), "--sensor", str(sensor)]) == 2
+    assert "at least 8" in capsys.readouterr().err

@@ -141,6 +141,27 @@ def cmd_pose2(args) -> dict:
     }
 
 
+def cmd_calibrate_tsai(args) -> dict:
+    from .calibration.tsai import CalibrationError, Sensor, calibrate_tsai, read_willson_points
+
+    try:
+        with open(args.sensor, encoding="utf-8") as fh:
+            sensor_dict = json.load(fh)
+    except OSError as e:
+        raise UsageError(f"cannot read sensor file {args.sensor}: {e.strerror}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise UsageError(f"sensor file {args.sensor} is not valid JSON: {e}") from None
+    if not isinstance(sensor_dict, dict):
+        raise UsageError(f"sensor file {args.sensor} must hold a JSON object")
+    try:
+        sensor = Sensor.from_dict(sensor_dict)
+        world, pixels = read_willson_points(args.points)
+        cal = calibrate_tsai(world, pixels, sensor, method=args.method)
+    except CalibrationError as e:
+        raise UsageError(str(e)) from None
+    return cal.to_dict()
+
+
 def cmd_demo(args):
     from .demo import run_demo
 
@@ -177,6 +198,17 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--focal", type=_positive("focal"), required=True)
     sp.add_argument("--shift", type=_number, required=True, help="camera displacement along its +z between the views")
     sp.set_defaults(func=cmd_pose2)
+
+    sp = sub.add_parser("calibrate", help="camera calibration")
+    csub = sp.add_subparsers(dest="calibration", parser_class=_Parser, metavar="METHOD", required=True)
+    cp = csub.add_parser("tsai", help="Tsai's mono-view calibration from 'xw yw zw Xf Yf' points (Willson's format)")
+    cp.add_argument("points", metavar="POINTS.txt")
+    cp.add_argument("--sensor", metavar="SENSOR.json", required=True,
+                    help="width, height, dx, dy, Ncx, Nfx (optional Cx, Cy nominal centre; sx for coplanar)")
+    cp.add_argument("--method", choices=("auto", "noncoplanar", "coplanar"), default="auto",
+                    help="auto: coplanar when the points are on a plane (default)")
+    cp.add_argument("--out", metavar="FILE", help="write the camera file here instead of stdout")
+    cp.set_defaults(func=cmd_calibrate_tsai)
 
     sp = sub.add_parser("demo", help="the seed's examples computed live beside its printed values")
     sp.add_argument("--json", action="store_true", help="print JSON instead of tables")

@@ -1,0 +1,1 @@
+"""Camera calibration: Tsai's mono-view method."""

@@ -1,0 +1,285 @@
+"""Camera models: pixels <-> undistorted image plane, world <-> camera, projection.
+
+Two models, both with a pose ``X_cam = R X_world + T`` (``docs/conventions.md``):
+
+- `TsaiCamera`: Tsai's model with R. Willson's names (DESIGN.md). Pixels
+  ``(u, v)`` to undistorted sensor millimetres on the image plane ``z = f``::
+
+      dpx = dx Ncx / Nfx
+      Xd = dpx (u - Cx) / sx,   Yd = dy (v - Cy),   r2 = Xd^2 + Yd^2
+      Xu = Xd (1 + kappa1 r2),  Yu = Yd (1 + kappa1 r2)
+      Xu = f xc / zc,           Yu = f yc / zc
+
+  The inverse needs the distorted radius ``rd`` from the undistorted ``ru``:
+  ``kappa1 rd^3 + rd - ru = 0``, solved by Newton's method, which is
+  monotone from ``rd = ru`` for either sign of ``kappa1`` (the cubic is
+  convex or concave on ``rd > 0``) and exact to rounding. Beyond the fold of
+  a barrel lens (``kappa1 < 0``, ``ru > 2 / (3 sqrt(-3 kappa1))``) no pixel
+  maps there: NaN.
+- `OpenCVCamera`: OpenCV's pinhole with ``k1, k2, p1, p2, k3``; the image
+  plane is normalised (``z = 1``, ``focal == 1``). Undistortion is a 2-D
+  Newton solve with the analytic Jacobian to rounding (OpenCV's own
+  ``undistortPoints`` stops after a few fixed-point steps); points that do
+  not converge (beyond the model's fold) are NaN.
+
+Arrays are batched over a leading axis: ``(N, 2)`` image points, ``(N, 3)``
+3-D points.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import math
+
+import numba
+import numpy as np
+
+__all__ = ["CameraError", "OpenCVCamera", "TsaiCamera", "check_rotation"]
+
+
+class CameraError(ValueError):
+    """An invalid camera (bad parameter, not a rotation, ...)."""
+
+
+def check_rotation(R, name: str = "R") -> np.ndarray:
+    R = np.asarray(R, dtype=float)
+    if R.shape != (3, 3):
+        raise CameraError(f"{name} must be a 3x3 matrix, got shape {R.shape}")
+    if not np.isfinite(R).all():
+        raise CameraError(f"{name} has non-finite entries")
+    err = np.abs(R.T @ R - np.eye(3)).max()
+    if err > 1e-6 or np.linalg.det(R) < 0:
+        raise CameraError(f"{name} is not a rotation matrix (|R^T R - I| = {err:.2g}, det = {np.linalg.det(R):.3g})")
+    return R
+
+
+def _points(p, dim: int, name: str) -> np.ndarray:
+    a = np.asarray(p, dtype=float)
+    if a.shape[-1:] != (dim,):
+        raise ValueError(f"{name} must have shape (..., {dim}), got {a.shape}")
+    return a
+
+
+# The inverse distortions are per-point Newton loops: compiled, each point
+# stops when it has converged (numpy would iterate all points as long as the
+# slowest, with dozens of temporaries per step).
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _tsai_undistorted_to_distorted_radius(ru, k, out):
+    fold = 2.0 / (3.0 * math.sqrt(-3.0 * k)) if k < 0 else math.inf
+    for i in range(ru.shape[0]):
+        r = ru[i]
+        if not (r <= fold):  # beyond the fold of a barrel lens (or NaN): no pixel maps there
+            out[i] = math.nan
+            continue
+        rd = r
+        for _ in range(60):  # monotone from rd = ru for either sign of k; quadratic near the root
+            step = (k * rd * rd * rd + rd - r) / (3.0 * k * rd * rd + 1.0)
+            rd -= step
+            if abs(step) <= 1e-15 * rd:
+                break
+        out[i] = rd
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _opencv_undistort(xyd, k1, k2, p1, p2, k3, out):
+    for i in range(xyd.shape[0]):
+        xd, yd = xyd[i, 0], xyd[i, 1]
+        x, y = xd, yd
+        for _ in range(60):
+            r2 = x * x + y * y
+            radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            dradial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)  # d radial / d r2
+            fx = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x) - xd
+            fy = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y - yd
+            jxx = radial + 2.0 * x * x * dradial + 2.0 * p1 * y + 6.0 * p2 * x
+            jxy = 2.0 * x * y * dradial + 2.0 * p1 * x + 2.0 * p2 * y  # = jyx
+            jyy = radial + 2.0 * y * y * dradial + 6.0 * p1 * y + 2.0 * p2 * x
+            det = jxx * jyy - jxy * jxy
+            sx = (jyy * fx - jxy * fy) / det
+            sy = (jxx * fy - jxy * fx) / det
+            x -= sx
+            y -= sy
+            if max(abs(sx), abs(sy)) <= 1e-15 * (1.0 + abs(x) + abs(y)):
+                break
+        # Accept only a true root (not a fold's stationary point, not divergence).
+        r2 = x * x + y * y
+        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        fx = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x) - xd
+        fy = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y - yd
+        good = max(abs(fx), abs(fy)) <= 1e-12 * (1.0 + abs(xd) + abs(yd))
+        out[i, 0] = x if good else math.nan
+        out[i, 1] = y if good else math.nan
+
+
+@dataclass(frozen=True, eq=False)  # arrays inside: compare to_dict() instead
+class _Posed:
+    R: np.ndarray = field(default_factory=lambda: np.eye(3))
+    T: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def _check_pose(self):
+        object.__setattr__(self, "R", check_rotation(self.R))
+        T = np.asarray(self.T, dtype=float)
+        if T.shape != (3,) or not np.isfinite(T).all():
+            raise CameraError(f"T must be 3 finite numbers, got {self.T!r}")
+        object.__setattr__(self, "T", T)
+
+    def world_to_camera(self, X_world) -> np.ndarray:
+        return _points(X_world, 3, "X_world") @ self.R.T + self.T
+
+    def camera_to_world(self, X_cam) -> np.ndarray:
+        return (_points(X_cam, 3, "X_cam") - self.T) @ self.R
+
+    def project(self, X_world) -> np.ndarray:
+        """Pixels ``(N, 2)`` of world points; NaN for points not in front of the camera."""
+        Xc = self.world_to_camera(X_world)
+        z = Xc[..., 2:3]
+        front = z > 0
+        xy = self.focal * Xc[..., :2] / np.where(front, z, 1.0)
+        return np.where(front, self.image_to_pixel(xy), np.nan)
+
+    # Subclasses define ``focal`` (the image plane's z), pixel_to_image, image_to_pixel.
+
+
+@dataclass(frozen=True, eq=False)  # arrays inside: compare to_dict() instead
+class TsaiCamera(_Posed):
+    """Tsai's camera model (DESIGN.md's camera file, ``"model": "tsai"``)."""
+
+    width: int = 640
+    height: int = 480
+    f: float = 1.0
+    kappa1: float = 0.0
+    sx: float = 1.0
+    Cx: float = 320.0
+    Cy: float = 240.0
+    dx: float = 1.0
+    dy: float = 1.0
+    Ncx: float = 640.0
+    Nfx: float = 640.0
+
+    def __post_init__(self):
+        for name in ("f", "kappa1", "sx", "Cx", "Cy", "dx", "dy", "Ncx", "Nfx"):
+            v = getattr(self, name)
+            try:
+                v = float(v)
+            except (TypeError, ValueError):
+                raise CameraError(f"{name} must be a number, got {v!r}") from None
+            if not np.isfinite(v):
+                raise CameraError(f"{name} must be finite, got {v!r}")
+            object.__setattr__(self, name, v)
+        for name in ("f", "sx", "dx", "dy", "Ncx", "Nfx"):
+            if getattr(self, name) <= 0:
+                raise CameraError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        for name in ("width", "height"):
+            if int(getattr(self, name)) != getattr(self, name) or getattr(self, name) <= 0:
+                raise CameraError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
+        self._check_pose()
+
+    @property
+    def focal(self) -> float:
+        return self.f
+
+    @property
+    def dpx(self) -> float:
+        return self.dx * self.Ncx / self.Nfx
+
+    def pixel_to_distorted(self, uv) -> np.ndarray:
+        """Distorted sensor coordinates ``(Xd, Yd)`` in mm."""
+        uv = _points(uv, 2, "pixels")
+        return np.stack([self.dpx * (uv[..., 0] - self.Cx) / self.sx, self.dy * (uv[..., 1] - self.Cy)], axis=-1)
+
+    def distorted_to_pixel(self, XYd) -> np.ndarray:
+        XYd = _points(XYd, 2, "sensor points")
+        return np.stack([XYd[..., 0] * self.sx / self.dpx + self.Cx, XYd[..., 1] / self.dy + self.Cy], axis=-1)
+
+    def pixel_to_image(self, uv) -> np.ndarray:
+        """Undistorted image-plane coordinates (mm, plane ``z = f``) of pixels."""
+        d = self.pixel_to_distorted(uv)
+        return d * (1.0 + self.kappa1 * np.sum(d * d, axis=-1, keepdims=True))
+
+    def image_to_distorted(self, XYu) -> np.ndarray:
+        XYu = _points(XYu, 2, "image points")
+        if self.kappa1 == 0.0:
+            return XYu.copy()
+        ru = np.linalg.norm(XYu, axis=-1)
+        rd = np.empty(ru.size)
+        _tsai_undistorted_to_distorted_radius(np.ascontiguousarray(ru.ravel()), self.kappa1, rd)
+        rd = rd.reshape(ru.shape)
+        scale = np.where(ru > 0, rd / np.where(ru > 0, ru, 1.0), 1.0)
+        return XYu * scale[..., None]
+
+    def image_to_pixel(self, XYu) -> np.ndarray:
+        """Pixels of undistorted image-plane points (the inverse of `pixel_to_image`)."""
+        return self.distorted_to_pixel(self.image_to_distorted(XYu))
+
+    def to_dict(self) -> dict:
+        return {"model": "tsai", "width": int(self.width), "height": int(self.height), "f": self.f,
+                "kappa1": self.kappa1, "sx": self.sx, "Cx": self.Cx, "Cy": self.Cy, "dx": self.dx, "dy": self.dy,
+                "Ncx": self.Ncx, "Nfx": self.Nfx, "R": self.R.tolist(), "T": self.T.tolist()}
+
+
+@dataclass(frozen=True, eq=False)  # arrays inside: compare to_dict() instead
+class OpenCVCamera(_Posed):
+    """OpenCV's pinhole camera with ``dist = [k1, k2, p1, p2, k3]`` (``"model": "opencv"``)."""
+
+    width: int = 640
+    height: int = 480
+    K: np.ndarray = field(default_factory=lambda: np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]]))
+    dist: np.ndarray = field(default_factory=lambda: np.zeros(5))
+
+    def __post_init__(self):
+        K = np.asarray(self.K, dtype=float)
+        if K.shape != (3, 3) or not np.isfinite(K).all():
+            raise CameraError(f"K must be a finite 3x3 matrix, got {self.K!r}")
+        if K[0, 0] <= 0 or K[1, 1] <= 0 or K[1, 0] != 0 or np.any(K[2] != [0, 0, 1]):
+            raise CameraError("K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0")
+        d = np.asarray(self.dist, dtype=float).ravel()
+        if d.size not in (4, 5) or not np.isfinite(d).all():
+            raise CameraError(f"dist must be 4 or 5 finite numbers [k1, k2, p1, p2(, k3)], got {self.dist!r}")
+        object.__setattr__(self, "K", K)
+        object.__setattr__(self, "dist", np.pad(d, (0, 5 - d.size)))
+        for name in ("width", "height"):
+            if int(getattr(self, name)) != getattr(self, name) or getattr(self, name) <= 0:
+                raise CameraError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
+        self._check_pose()
+
+    focal = 1.0
+
+    def distort(self, xy) -> np.ndarray:
+        """Distorted normalised coordinates of undistorted ones."""
+        xy = _points(xy, 2, "image points")
+        k1, k2, p1, p2, k3 = self.dist
+        x, y = xy[..., 0], xy[..., 1]
+        r2 = x * x + y * y
+        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        return np.stack([x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x),
+                         y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y], axis=-1)
+
+    def undistort(self, xyd) -> np.ndarray:
+        """Undistorted normalised coordinates: 2-D Newton on `distort`, NaN where it fails."""
+        xyd = _points(xyd, 2, "image points")
+        if not np.any(self.dist):
+            return xyd.copy()
+        flat = np.ascontiguousarray(xyd.reshape(-1, 2))
+        out = np.empty_like(flat)
+        _opencv_undistort(flat, *map(float, self.dist), out)
+        return out.reshape(xyd.shape)
+
+    def pixel_to_image(self, uv) -> np.ndarray:
+        """Undistorted normalised image-plane coordinates (plane ``z = 1``) of pixels."""
+        uv = _points(uv, 2, "pixels")
+        fx, s, cx, fy, cy = self.K[0, 0], self.K[0, 1], self.K[0, 2], self.K[1, 1], self.K[1, 2]
+        yd = (uv[..., 1] - cy) / fy
+        xd = (uv[..., 0] - cx - s * yd) / fx
+        return self.undistort(np.stack([xd, yd], axis=-1))
+
+    def image_to_pixel(self, xy) -> np.ndarray:
+        d = self.distort(xy)
+        K = self.K
+        return np.stack([K[0, 0] * d[..., 0] + K[0, 1] * d[..., 1] + K[0, 2], K[1, 1] * d[..., 1] + K[1, 2]], axis=-1)
+
+    def to_dict(self) -> dict:
+        return {"model": "opencv", "width": int(self.width), "height": int(self.height), "K": self.K.tolist(),
+                "dist": self.dist.tolist(), "R": self.R.tolist(), "T": self.T.tolist()}

@@ -1,0 +1,164 @@
+"""Camera files: DESIGN.md's JSON (read and write), OpenCV FileStorage and ROS camera_info (read).
+
+- circlepose JSON: ``{"model": "tsai", "f": ..., "kappa1": ..., ...}`` or
+  ``{"model": "opencv", "K": 3x3, "dist": [k1, k2, p1, p2, k3], ...}``, with
+  optional ``R``, ``T`` (absent: the world frame is the camera frame).
+- OpenCV FileStorage, YAML (``%YAML:1.0``, ``!!opencv-matrix``) or JSON, as
+  written by ``cv::FileStorage`` after ``calibrateCamera``: ``camera_matrix``
+  and ``distortion_coefficients`` (also ``image_width``, ``image_height``).
+- ROS ``camera_info`` YAML (``camera_calibration``'s output): ``camera_matrix``
+  and ``distortion_coefficients`` as ``{rows, cols, data}``, ``image_width``,
+  ``image_height``, ``distortion_model: plumb_bob``.
+
+Every problem is a `CameraFileError` (a ``ValueError``) naming the file and
+the key.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+
+from .camera import CameraError, OpenCVCamera, TsaiCamera
+
+__all__ = ["CameraFileError", "camera_from_dict", "load_camera", "save_camera"]
+
+_TSAI_KEYS = ("f", "kappa1", "sx", "Cx", "Cy", "dx", "dy", "Ncx", "Nfx")
+
+
+class CameraFileError(ValueError):
+    pass
+
+
+def _matrix(value, shape, key):
+    """A matrix from a nested list, a flat list, or an OpenCV/ROS ``{rows, cols, data}`` mapping."""
+    if isinstance(value, dict):
+        if "data" not in value:
+            raise CameraFileError(f"'{key}' has no 'data'")
+        value = value["data"]
+    try:
+        a = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise CameraFileError(f"'{key}' must be numbers, got {value!r}") from None
+    n = int(np.prod(shape))
+    if a.size != n:
+        raise CameraFileError(f"'{key}' must have {n} numbers (shape {shape}), got {a.size}")
+    if not np.isfinite(a).all():
+        raise CameraFileError(f"'{key}' has non-finite numbers")
+    return a.reshape(shape)
+
+
+def _pose(d):
+    R = _matrix(d["R"], (3, 3), "R") if "R" in d else np.eye(3)
+    T = _matrix(d["T"], (3,), "T") if "T" in d else np.zeros(3)
+    return R, T
+
+
+def _size(d, default=None):
+    out = []
+    for key in ("width", "height"):
+        v = d.get(key, d.get(f"image_{key}", default))
+        if v is None:
+            raise CameraFileError(f"missing key '{key}'")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or v != int(v) or v <= 0:
+            raise CameraFileError(f"'{key}' must be a positive integer, got {v!r}")
+        out.append(int(v))
+    return out
+
+
+def camera_from_dict(d: dict):
+    """A `TsaiCamera` or `OpenCVCamera` from a parsed camera file (any supported layout)."""
+    if not isinstance(d, dict):
+        raise CameraFileError("a camera file must hold a JSON/YAML mapping")
+    try:
+        model = d.get("model")
+        if model is None and "camera_matrix" in d:
+            model = "opencv"
+        if model == "tsai":
+            missing = [k for k in _TSAI_KEYS if k not in d]
+            if missing:
+                raise CameraFileError(f"missing key{'s' if len(missing) > 1 else ''} {', '.join(map(repr, missing))}")
+            vals = {}
+            for k in _TSAI_KEYS:
+                v = d[k]
+                if isinstance(v, bool) or not isinstance(v, (int, float)):
+                    raise CameraFileError(f"'{k}' must be a number, got {v!r}")
+                vals[k] = float(v)
+            width, height = _size(d)
+            R, T = _pose(d)
+            return TsaiCamera(width=width, height=height, R=R, T=T, **vals)
+        if model == "opencv":
+            Kkey = "K" if "K" in d else "camera_matrix"
+            Dkey = "dist" if "dist" in d else "distortion_coefficients"
+            if Kkey not in d:
+                raise CameraFileError("missing key 'K' (or 'camera_matrix')")
+            if Dkey not in d:
+                raise CameraFileError("missing key 'dist' (or 'distortion_coefficients')")
+            dm = d.get("distortion_model", "plumb_bob")
+            if dm not in ("plumb_bob", "rational_polynomial") and Kkey == "camera_matrix":
+                raise CameraFileError(f"distortion_model {dm!r} is not supported (plumb_bob is)")
+            K = _matrix(d[Kkey], (3, 3), Kkey)
+            dist = np.asarray(d[Dkey]["data"] if isinstance(d[Dkey], dict) else d[Dkey], dtype=float).ravel()
+            if dist.size > 5 and np.any(dist[5:] != 0):
+                raise CameraFileError(f"'{Dkey}' has {dist.size} terms; only k1, k2, p1, p2, k3 are supported")
+            dist = _matrix(dist[:5], (min(dist.size, 5),), Dkey)
+            width, height = _size(d)
+            R, T = _pose(d)
+            return OpenCVCamera(width=width, height=height, K=K, dist=dist, R=R, T=T)
+    except CameraError as e:
+        raise CameraFileError(str(e)) from None
+    except (TypeError, ValueError) as e:
+        if isinstance(e, CameraFileError):
+            raise
+        raise CameraFileError(str(e)) from None
+    raise CameraFileError(f"unknown camera model {d.get('model')!r} (expected 'tsai' or 'opencv', "
+                          "or an OpenCV/ROS file with 'camera_matrix')")
+
+
+def _opencv_yaml(text: str):
+    """Parse OpenCV FileStorage YAML: drop the ``%YAML:1.0`` line, accept ``!!opencv-matrix``."""
+    import yaml
+
+    class Loader(yaml.SafeLoader):
+        pass
+
+    def matrix(loader, node):
+        return loader.construct_mapping(node, deep=True)
+
+    Loader.add_constructor("tag:yaml.org,2002:opencv-matrix", matrix)
+    Loader.add_constructor("!opencv-matrix", matrix)
+    lines = [ln for ln in text.splitlines() if not ln.startswith("%YAML")]
+    return yaml.load("\n".join(lines), Loader=Loader)
+
+
+def load_camera(path):
+    """Read a camera file (JSON or YAML, any supported layout)."""
+    path = os.fspath(path)
+    try:
+        with open(path, encoding="utf-8") as fh:
+            text = fh.read()
+    except OSError as e:
+        raise CameraFileError(f"cannot read camera file {path}: {e.strerror}") from None
+    except UnicodeDecodeError:
+        raise CameraFileError(f"camera file {path} is not text") from None
+    try:
+        if text.lstrip().startswith("{"):
+            d = json.loads(text)
+            d = d.get("opencv_storage", d) if isinstance(d, dict) else d
+        else:
+            d = _opencv_yaml(text)
+    except Exception as e:  # json and yaml raise several unrelated types
+        raise CameraFileError(f"camera file {path} is not valid JSON or YAML: {str(e).splitlines()[0]}") from None
+    try:
+        return camera_from_dict(d)
+    except CameraFileError as e:
+        raise CameraFileError(f"camera file {path}: {e}") from None
+
+
+def save_camera(camera, path, **extra) -> None:
+    """Write DESIGN.md's JSON, with any `extra` keys (e.g. ``rms_px``) added."""
+    with open(os.fspath(path), "w", encoding="utf-8") as fh:
+        json.dump({**camera.to_dict(), **extra}, fh, indent=2)
+        fh.write("\n")

@@ -1,0 +1,137 @@
+"""Camera files: DESIGN.md JSON both ways, OpenCV FileStorage YAML/JSON, ROS camera_info, errors."""
+
+import json
+
+import numpy as np
+import pytest
+
+from circlepose.camera import OpenCVCamera, TsaiCamera
+from circlepose.camera_file import CameraFileError, load_camera, save_camera
+
+DESIGN_EXAMPLE = {"model": "tsai", "width": 640, "height": 480, "f": 25.0, "kappa1": 4e-4, "sx": 1.02, "Cx": 320.0,
+                  "Cy": 240.0, "dx": 0.017255, "dy": 0.013415, "Ncx": 510, "Nfx": 640,
+                  "R": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "T": [0, 0, 0]}
+
+OPENCV_YAML = """%YAML:1.0
+---
+image_width: 640
+image_height: 480
+camera_matrix: !!opencv-matrix
+   rows: 3
+   cols: 3
+   dt: d
+   data: [ 6.0e+02, 0., 3.2e+02, 0., 6.1e+02, 2.4e+02, 0., 0., 1. ]
+distortion_coefficients: !!opencv-matrix
+   rows: 1
+   cols: 5
+   dt: d
+   data: [ -0.3, 0.12, 1.0e-03, -5.0e-04, -0.02 ]
+avg_reprojection_error: 0.2
+"""
+
+ROS_YAML = """image_width: 1280
+image_height: 720
+camera_name: narrow_stereo
+camera_matrix:
+  rows: 3
+  cols: 3
+  data: [900.1, 0, 640.2, 0, 901.3, 360.4, 0, 0, 1]
+distortion_model: plumb_bob
+distortion_coefficients:
+  rows: 1
+  cols: 5
+  data: [0.01, -0.02, 0.001, 0.002, 0]
+rectification_matrix:
+  rows: 3
+  cols: 3
+  data: [1, 0, 0, 0, 1, 0, 0, 0, 1]
+"""
+
+
+def test_design_json_round_trip(tmp_path):
+    p = tmp_path / "cam.json"
+    p.write_text(json.dumps(DESIGN_EXAMPLE))
+    cam = load_camera(p)
+    assert isinstance(cam, TsaiCamera) and cam.f == 25.0 and cam.Ncx == 510
+    q = tmp_path / "out.json"
+    save_camera(cam, q, rms_px=0.1)
+    again = json.loads(q.read_text())
+    assert again["rms_px"] == 0.1
+    assert load_camera(q).to_dict() == cam.to_dict()
+
+
+def test_opencv_json_round_trip(tmp_path):
+    cam = OpenCVCamera(K=[[500, 0, 300], [0, 505, 200], [0, 0, 1]], dist=[0.1, 0, 0, 0, 0], T=[1, 2, 3])
+    p = tmp_path / "c.json"
+    save_camera(cam, p)
+    back = load_camera(p)
+    np.testing.assert_array_equal(back.K, cam.K)
+    np.testing.assert_array_equal(back.T, [1, 2, 3])
+
+
+def test_pose_optional(tmp_path):
+    d = {k: v for k, v in DESIGN_EXAMPLE.items() if k not in ("R", "T")}
+    p = tmp_path / "c.json"
+    p.write_text(json.dumps(d))
+    cam = load_camera(p)
+    np.testing.assert_array_equal(cam.R, np.eye(3))
+
+
+def test_opencv_filestorage_yaml(tmp_path):
+    p = tmp_path / "c.yml"
+    p.write_text(OPENCV_YAML)
+    cam = load_camera(p)
+    assert isinstance(cam, OpenCVCamera) and cam.K[0, 0] == 600 and cam.dist[0] == -0.3
+    assert (cam.width, cam.height) == (640, 480)
+
+
+def test_opencv_filestorage_json(tmp_path):
+    p = tmp_path / "c.json"
+    p.write_text(json.dumps({"opencv_storage": {
+        "image_width": 640, "image_height": 480,
+        "camera_matrix": {"type_id": "opencv-matrix", "rows": 3, "cols": 3, "dt": "d",
+                          "data": [600, 0, 320, 0, 610, 240, 0, 0, 1]},
+        "distortion_coefficients": {"type_id": "opencv-matrix", "rows": 5, "cols": 1, "dt": "d",
+                                    "data": [0.1, 0, 0, 0, 0]}}}))
+    assert load_camera(p).dist[0] == 0.1
+
+
+def test_ros_camera_info(tmp_path):
+    p = tmp_path / "ost.yaml"
+    p.write_text(ROS_YAML)
+    cam = load_camera(p)
+    assert cam.width == 1280 and cam.K[1, 2] == 360.4 and cam.dist[3] == 0.002
+
+
+BAD = [
+    ({**DESIGN_EXAMPLE, "f": -1}, "f must be > 0"),
+    ({**DESIGN_EXAMPLE, "f": "25"}, "'f' must be a number"),
+    ({k: v for k, v in DESIGN_EXAMPLE.items() if k != "kappa1"}, "missing key 'kappa1'"),
+    ({**DESIGN_EXAMPLE, "R": [[1, 0], [0, 1]]}, "'R' must have 9 numbers"),
+    ({**DESIGN_EXAMPLE, "R": [[1, 0, 0], [0, 1, 0], [0, 0, -1]]}, "not a rotation"),
+    ({**DESIGN_EXAMPLE, "T": [0, 0, "x"]}, "'T' must be numbers"),
+    ({**DESIGN_EXAMPLE, "width": 0}, "width"),
+    ({**DESIGN_EXAMPLE, "model": "fisheye"}, "unknown camera model"),
+    ({"model": "opencv", "width": 640, "height": 480, "K": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]}, "missing key 'dist'"),
+    ([1, 2, 3], "mapping"),
+]
+
+
+@pytest.mark.parametrize("d,msg", BAD)
+def test_bad_files(tmp_path, d, msg):
+    p = tmp_path / "c.json"
+    p.write_text(json.dumps(d))
+    with pytest.raises(CameraFileError, match=msg):
+        load_camera(p)
+
+
+def test_nan_and_unreadable(tmp_path):
+    p = tmp_path / "c.json"
+    p.write_text(json.dumps(DESIGN_EXAMPLE).replace('"f": 25.0', '"f": NaN'))
+    with pytest.raises(CameraFileError, match="finite"):
+        load_camera(p)
+    p.write_text("{not json")
+    with pytest.raises(CameraFileError, match="not valid JSON"):
+        load_camera(p)
+    with pytest.raises(CameraFileError, match="cannot read"):
+        load_camera(tmp_path / "missing.json")
