@@ -7,7 +7,8 @@ from hypothesis import strategies as st
 
 from circlepose import seed, two_view_pose
 from circlepose.forward import circle_conic
-from tests.geometry import circle_scene, rotate_about, unit
+from tests.geometry import circle_scene, rotate_about, tilts, unit
+from tests.pose.test_circle import error_bound
 
 
 def test_seed_example_printed_conics():
@@ -32,7 +33,7 @@ def test_seed_example_exact():
     np.testing.assert_allclose(q.center, p.center, rtol=1e-14)
 
 
-@given(st.floats(0, 40), st.floats(0, 360), st.floats(5, 200), st.floats(5, 80), st.floats(0, 360),
+@given(st.floats(0, 40), st.floats(0, 360), st.floats(5, 200), tilts, st.floats(0, 360),
        st.floats(0.1, 10), st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1), st.floats(0, 15))
 def test_round_trip_any_motion(field, az, dist, tilt, tdir, radius, tx, ty, tz, rot_deg):
     center1, normal1 = circle_scene(field, az, dist * radius, tilt, tdir)
@@ -45,9 +46,14 @@ def test_round_trip_any_motion(field, az, dist, tilt, tdir, radius, tx, ty, tz, 
     k1 = circle_conic(center1, normal1, radius, 1.0)
     k2 = circle_conic(center2, normal2, radius, 1.0)
     p = two_view_pose(k1, k2, 1.0, R_cam2_from_cam1=R, t_cam2_from_cam1=t)
-    np.testing.assert_allclose(p.radius, radius, rtol=1e-7)
-    np.testing.assert_allclose(p.center, center1, rtol=1e-7, atol=1e-7 * dist * radius)
-    np.testing.assert_allclose(p.normal, normal1, atol=1e-7)
+    # Each view's own condition (see test_circle.error_bound), amplified by the
+    # baseline: r comes from a difference of the two unit-radius centres.
+    (c1, n1), (c2, n2) = error_bound(k1, 1.0), error_bound(k2, 1.0)
+    amp = dist * radius / np.linalg.norm(t)
+    tol_c, tol_n = 1e-9 + 4 * amp * max(c1, c2), 1e-9 + 4 * max(n1, n2)
+    assert abs(p.radius - radius) <= tol_c * radius
+    assert np.linalg.norm(p.center - center1) <= tol_c * dist * radius
+    assert np.linalg.norm(p.normal - normal1) <= tol_n
 
 
 def test_batch_and_bad_rows():
