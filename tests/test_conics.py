@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import assume, given
 from hypothesis import strategies as st
 
 from circlepose.conics import (ConicKind, classify_conic, conic_to_ellipse, conic_to_matrix, ellipse_to_conic,
@@ -19,6 +19,7 @@ def test_ellipse_round_trip(x0, y0, a, ratio, angle):
     # (F cancels to a^2 b^2 from a^2 y0^2; A C - B^2/4 to a^2 b^2 from a^4).
     cond = ((1 + abs(x0) + abs(y0) + a) / b) ** 2 * (a / b)
     rtol = 1e-10 + 64 * np.finfo(float).eps * cond
+    assume(rtol < 1e-4)  # past that the coefficients no longer hold an ellipse (classified degenerate)
     np.testing.assert_allclose(e.center, [x0, y0], atol=rtol * (1 + abs(x0) + abs(y0) + a))
     np.testing.assert_allclose(e.semi_axes, [a, b], rtol=rtol)
     if ratio < 0.999:
