@@ -138,3 +138,44 @@ def test_calibrate_tsai_bad_points(tmp_path, capsys):
     pts.write_text("0 0 0 1 1\n" * 4)
     assert main(["calibrate", "tsai", str(pts), "--sensor", str(sensor)]) == 2
     assert "at least 8" in capsys.readouterr().err
+
+
+def test_simulate_then_ellipses(tmp_path, capsys):
+    scene = tmp_path / "scene.json"
+    scene.write_text(json.dumps({"camera": {"model": "opencv", "width": 160, "height": 120,
+                                            "K": [[300, 0, 79.5], [0, 300, 59.5], [0, 0, 1]], "dist": [0] * 5},
+                                 "target": {"circles": [{"center": [0, 0, 100], "radius": 10}]}}))
+    img = tmp_path / "img.png"
+    assert main(["simulate", str(scene), "--out", str(img)]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["circles"] == 1 and img.exists()
+    assert main(["ellipses", str(img)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    (e,) = out["ellipses"]
+    assert {"center", "semi_axes", "angle_deg", "conic_px", "edge_points", "fit_rms_px"} <= set(e)
+    np.testing.assert_allclose(e["center"], [79.5, 59.5], atol=0.02)
+    np.testing.assert_allclose(e["semi_axes"], [30, 30], atol=0.05)
+    cam = tmp_path / "cam.json"
+    cam.write_text(json.dumps({"model": "opencv", "width": 160, "height": 120,
+                               "K": [[300, 0, 79.5], [0, 300, 59.5], [0, 0, 1]], "dist": [0] * 5}))
+    assert main(["ellipses", str(img), "--camera", str(cam)]) == 0
+    (e,) = json.loads(capsys.readouterr().out)["ellipses"]
+    assert "conic_image" in e
+
+
+@pytest.mark.parametrize("setup,msg", [("missing", "no such file"), ("corrupt", "corrupt"), ("badcam", "camera file")])
+def test_ellipses_bad_input(tmp_path, capsys, setup, msg):
+    img = tmp_path / "x.png"
+    args = ["ellipses", str(img)]
+    if setup == "corrupt":
+        img.write_bytes(b"not a png")
+    if setup == "badcam":
+        import cv2
+
+        cv2.imwrite(str(img), (np.arange(100 * 100) % 255).reshape(100, 100).astype(np.uint8))
+        cam = tmp_path / "cam.json"
+        cam.write_text('{"model": "tsai"}')
+        args += ["--camera", str(cam)]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert msg in err and len(err.strip().splitlines()) == 1

@@ -84,7 +84,7 @@ def _tsai_undistorted_to_distorted_radius(ru, k, out):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _opencv_undistort(xyd, k1, k2, p1, p2, k3, out):
+def _opencv_undistort(xyd, k1, k2, p1, p2, k3, r2_fold, out):
     for i in range(xyd.shape[0]):
         xd, yd = xyd[i, 0], xyd[i, 1]
         x, y = xd, yd
@@ -104,12 +104,18 @@ def _opencv_undistort(xyd, k1, k2, p1, p2, k3, out):
             y -= sy
             if max(abs(sx), abs(sy)) <= 1e-15 * (1.0 + abs(x) + abs(y)):
                 break
-        # Accept only a true root (not a fold's stationary point, not divergence).
+        # Accept only a true root on the model's own sheet, inside the first fold
+        # of the radial map (strong coefficients have far roots on outer branches).
         r2 = x * x + y * y
         radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        dradial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
         fx = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x) - xd
         fy = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y - yd
-        good = max(abs(fx), abs(fy)) <= 1e-12 * (1.0 + abs(xd) + abs(yd))
+        jxx = radial + 2.0 * x * x * dradial + 2.0 * p1 * y + 6.0 * p2 * x
+        jxy = 2.0 * x * y * dradial + 2.0 * p1 * x + 2.0 * p2 * y
+        jyy = radial + 2.0 * y * y * dradial + 6.0 * p1 * y + 2.0 * p2 * x
+        good = (max(abs(fx), abs(fy)) <= 1e-12 * (1.0 + abs(xd) + abs(yd)) and r2 < r2_fold
+                and jxx * jyy - jxy * jxy > 0.0)
         out[i, 0] = x if good else math.nan
         out[i, 1] = y if good else math.nan
 
@@ -194,6 +200,11 @@ class TsaiCamera(_Posed):
         XYd = _points(XYd, 2, "sensor points")
         return np.stack([XYd[..., 0] * self.sx / self.dpx + self.Cx, XYd[..., 1] / self.dy + self.Cy], axis=-1)
 
+    @property
+    def H_px_from_image(self) -> np.ndarray:
+        """The distortion-free part of the pixel map: ``[u, v, 1] ~ H [Xu, Yu, 1]``."""
+        return np.array([[self.sx / self.dpx, 0.0, self.Cx], [0.0, 1.0 / self.dy, self.Cy], [0.0, 0.0, 1.0]])
+
     def pixel_to_image(self, uv) -> np.ndarray:
         """Undistorted image-plane coordinates (mm, plane ``z = f``) of pixels."""
         d = self.pixel_to_distorted(uv)
@@ -247,6 +258,22 @@ class OpenCVCamera(_Posed):
 
     focal = 1.0
 
+    @property
+    def r2_fold(self) -> float:
+        """Squared radius of the radial model's first fold: d(r radial(r))/dr = 0 (inf if none).
+
+        ``1 + 3 k1 s + 5 k2 s^2 + 7 k3 s^3 = 0`` in ``s = r^2``: its smallest positive root.
+        """
+        k1, k2, _, _, k3 = self.dist
+        c = [7 * k3, 5 * k2, 3 * k1, 1.0]
+        # Leading terms too small to matter at any radius the model is used at (r^2 < 1e3)
+        # only make the companion matrix ill-conditioned: drop them.
+        while len(c) > 1 and abs(c[0]) * 1e3 ** (len(c) - 1) < 1e-9:
+            c = c[1:]
+        roots = np.roots(c) if len(c) > 1 else []
+        real = [r.real for r in roots if abs(r.imag) <= 1e-12 * abs(r) and r.real > 0]
+        return float(min(real)) if real else float("inf")
+
     def distort(self, xy) -> np.ndarray:
         """Distorted normalised coordinates of undistorted ones."""
         xy = _points(xy, 2, "image points")
@@ -264,8 +291,13 @@ class OpenCVCamera(_Posed):
             return xyd.copy()
         flat = np.ascontiguousarray(xyd.reshape(-1, 2))
         out = np.empty_like(flat)
-        _opencv_undistort(flat, *map(float, self.dist), out)
+        _opencv_undistort(flat, *map(float, self.dist), self.r2_fold, out)
         return out.reshape(xyd.shape)
+
+    @property
+    def H_px_from_image(self) -> np.ndarray:
+        """The distortion-free part of the pixel map: ``[u, v, 1] ~ K [x, y, 1]``."""
+        return self.K.copy()
 
     def pixel_to_image(self, uv) -> np.ndarray:
         """Undistorted normalised image-plane coordinates (plane ``z = 1``) of pixels."""

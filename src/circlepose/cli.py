@@ -162,6 +162,39 @@ def cmd_calibrate_tsai(args) -> dict:
     return cal.to_dict()
 
 
+def _load_camera_arg(path):
+    from .camera_file import CameraFileError, load_camera
+
+    try:
+        return load_camera(path)
+    except CameraFileError as e:
+        raise UsageError(str(e)) from None
+
+
+def cmd_ellipses(args) -> dict:
+    from .ellipses import ImageError, find_ellipses, read_image
+
+    camera = _load_camera_arg(args.camera) if args.camera else None
+    try:
+        img = read_image(args.image)
+        found = find_ellipses(img, camera=camera, polarity=args.polarity)
+    except ImageError as e:
+        raise UsageError(str(e)) from None
+    if camera is not None and (camera.width, camera.height) != (img.shape[1], img.shape[0]):
+        raise UsageError(f"image is {img.shape[1]} x {img.shape[0]} but the camera file says "
+                         f"{camera.width} x {camera.height}")
+    return {"image": args.image, "ellipses": found}
+
+
+def cmd_simulate(args) -> dict:
+    from .simulate import SceneError, simulate
+
+    try:
+        return simulate(args.scene, args.out)
+    except SceneError as e:
+        raise UsageError(str(e)) from None
+
+
 def cmd_demo(args):
     from .demo import run_demo
 
@@ -198,6 +231,20 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--focal", type=_positive("focal"), required=True)
     sp.add_argument("--shift", type=_number, required=True, help="camera displacement along its +z between the views")
     sp.set_defaults(func=cmd_pose2)
+
+    sp = sub.add_parser("ellipses", help="the image stage: subpixel ellipses of circular features in an image")
+    sp.add_argument("image", metavar="IMAGE")
+    sp.add_argument("--camera", metavar="CAM.json", help="undistort edge points and add conic_image (image plane)")
+    sp.add_argument("--polarity", choices=("auto", "dark", "bright"), default="auto",
+                    help="dark blobs on light, bright on dark, or both (default)")
+    sp.add_argument("--out", metavar="FILE", help="write the JSON here instead of stdout")
+    sp.set_defaults(func=cmd_ellipses)
+
+    sp = sub.add_parser("simulate", help="render a synthetic image of circles and spheres, with its ground truth")
+    sp.add_argument("scene", metavar="SCENE.json")
+    sp.add_argument("--out", metavar="IMAGE.png", required=True,
+                    help="the image; the truth goes to IMAGE.truth.json beside it")
+    sp.set_defaults(func=cmd_simulate, _out_is_image=True)
 
     sp = sub.add_parser("calibrate", help="camera calibration")
     csub = sp.add_subparsers(dest="calibration", parser_class=_Parser, metavar="METHOD", required=True)
@@ -240,7 +287,9 @@ def main(argv=None) -> int:
             return 0
         if args.command is None:
             raise UsageError("no command given (see 'circlepose --help')")
-        _emit(args.func(args), getattr(args, "out", None))
+        result = args.func(args)
+        # simulate's --out names the image it wrote; its summary goes to stdout.
+        _emit(result, None if getattr(args, "_out_is_image", False) else getattr(args, "out", None))
         return 0
     except UsageError as e:
         print(f"circlepose: error: {e}", file=sys.stderr)

@@ -1,0 +1,95 @@
+"""The image stage: from a grey-level image to fitted ellipses (DESIGN.md, `circlepose ellipses`).
+
+In the seed's order (its Section V-B-1): candidate blobs (`detect`),
+subpixel edge points (`edges`), pixels to the undistorted image plane when
+a camera is given (`camera`), ellipse fitting (`fit`), with the blur and
+curvature bias of the edge points removed once a first fit gives the
+curvature. One failed fit never stops the others; an image with no circles
+gives an empty list.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .detect import DetectParams, detect_blobs
+from .edges import curvature_correction, gradient_edges
+from .fit import fit_ellipse
+
+__all__ = ["ImageError", "as_grey_image", "find_ellipses", "read_image"]
+
+
+class ImageError(ValueError):
+    pass
+
+
+def as_grey_image(image) -> np.ndarray:
+    a = np.asarray(image)
+    if a.dtype.kind not in "uif" or a.dtype == np.bool_:
+        raise ImageError(f"image must be numeric, got dtype {a.dtype}")
+    if a.ndim != 2:
+        raise ImageError(f"image must be 2-D (grey levels), got shape {a.shape}")
+    if a.size == 0:
+        raise ImageError("image is empty")
+    a = a.astype(np.float32)
+    if not np.isfinite(a).all():
+        raise ImageError("image has non-finite values")
+    if a.max() == a.min():
+        raise ImageError("image is constant: nothing to detect")
+    return a
+
+
+def read_image(path) -> np.ndarray:
+    """Read an image file as grey levels (colour is converted); raises `ImageError`."""
+    import os
+
+    import cv2
+
+    if not os.path.isfile(path):
+        raise ImageError(f"cannot read image {path}: no such file")
+    img = cv2.imread(os.fspath(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise ImageError(f"cannot read image {path}: not an image file or corrupt")
+    if img.ndim == 3:
+        img = cv2.cvtColor(img[..., :3], cv2.COLOR_BGR2GRAY)
+    return img
+
+
+def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectParams | None = None,
+                  correct_bias: bool = True) -> list[dict]:
+    """Detect and fit the ellipses of circular features in a grey-level image.
+
+    Returns a list of dicts: ``center`` (u, v), ``semi_axes`` (a >= b),
+    ``angle_deg``, ``conic_px``, ``edge_points``, ``fit_rms_px``,
+    ``center_std_px``, ``polarity``, ``contrast``, ``blur_px``, and with a
+    camera ``conic_image`` (fitted to the undistorted image-plane points);
+    a candidate whose fit failed has ``error`` instead of the geometry.
+    """
+    img = as_grey_image(image)
+    if params is None:
+        params = DetectParams(polarity=polarity)
+    out = []
+    for cand in detect_blobs(img, params):
+        v0, v1, u0, u1 = cand.roi
+        e = gradient_edges(img[v0:v1, u0:u1], cand.label_mask, cand.polarity, cand.inside_level, cand.outside_level)
+        pts = e.points + [u0, v0]
+        fit = fit_ellipse(pts)
+        if fit and correct_bias and np.isfinite(e.sigma_px):
+            pts = curvature_correction(pts, fit, e.sigma_px)
+            fit = fit_ellipse(pts)
+        rec = {"polarity": cand.polarity, "contrast": cand.contrast, "edge_points": int(len(pts))}
+        if not fit:
+            rec["error"] = fit.reason
+            out.append(rec)
+            continue
+        rec.update({"center": fit.center.tolist(), "semi_axes": fit.semi_axes.tolist(), "angle_deg": fit.angle_deg,
+                    "conic_px": fit.conic.tolist(), "fit_rms_px": fit.rms,
+                    "center_std_px": np.sqrt(np.diag(fit.cov)[:2]).tolist(), "blur_px": e.sigma_px})
+        if camera is not None:
+            fit_img = fit_ellipse(camera.pixel_to_image(pts))
+            if fit_img:
+                rec["conic_image"] = fit_img.conic.tolist()
+            else:
+                rec["error_image"] = fit_img.reason
+        out.append(rec)
+    return out

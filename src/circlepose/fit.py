@@ -1,0 +1,212 @@
+"""Ellipse fitting to edge points: Taubin's algebraic fit, then orthogonal-distance least squares.
+
+Contract
+--------
+Input: points ``(N, 2)`` on (part of) an ellipse, in pixels or on the image
+plane, ``N >= 6``. Output: an `EllipseFit`: the conic, the geometric ellipse
+(centre, semi-axes ``a >= b``, major-axis angle), the covariance of
+``(xc, yc, a, b, angle_rad)``, the RMS orthogonal residual, the number of
+points used, and ``reason`` (empty when the fit succeeded; a failed fit is
+falsy and says why).
+
+Method
+------
+1. Taubin's fit (G. Taubin, IEEE PAMI 13(11), 1991) on centred and scaled
+   points: minimise ``sum (z_i . theta)^2 / sum |grad z_i . theta|^2``, the
+   generalised eigenproblem ``M theta = lambda N theta`` with the constant
+   term eliminated. Unlike Fitzgibbon's ellipse-specific fit it has no
+   shrinking bias on arcs, so it starts the next step close.
+2. Orthogonal-distance (geometric) least squares over ``(xc, yc, a, b,
+   angle)`` by Gauss-Newton/Levenberg-Marquardt with variable projection:
+   each point's foot on the ellipse by Newton's method in its parameter
+   ``t``; the residual is the signed distance ``d_i = n_i . (p_i - x(t_i))``
+   and, since ``t_i`` is optimal, ``dd_i/dparam = -n_i . dx/dparam`` (the
+   envelope theorem). This is the maximum-likelihood fit for isotropic point
+   noise: accurate on arcs of 90 degrees and more.
+3. ``robust=True``: iteratively reweighted with Huber weights (scale from the
+   median absolute residual), which discounts outlying edge points.
+
+The covariance is ``s^2 (J^T W J)^-1`` at the solution, ``s^2`` the weighted
+residual variance with ``N - 5`` degrees of freedom.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg
+
+from .conics import ellipse_to_conic
+
+__all__ = ["EllipseFit", "fit_ellipse", "taubin_conic"]
+
+MIN_POINTS = 6
+
+
+@dataclass(frozen=True, eq=False)
+class EllipseFit:
+    conic: np.ndarray = field(default_factory=lambda: np.full(6, np.nan))
+    center: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
+    semi_axes: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
+    angle_deg: float = float("nan")
+    cov: np.ndarray = field(default_factory=lambda: np.full((5, 5), np.nan))  # (xc, yc, a, b, angle_rad)
+    rms: float = float("nan")
+    n_points: int = 0
+    residuals: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    weights: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    reason: str = ""
+
+    def __bool__(self):
+        return not self.reason
+
+
+def taubin_conic(points) -> np.ndarray:
+    """Taubin's algebraic fit: unit-norm conic coefficients in the points' coordinates."""
+    p = np.asarray(points, dtype=float)
+    mean = p.mean(axis=0)
+    scale = np.sqrt(np.mean(np.sum((p - mean) ** 2, axis=1)) / 2.0)
+    if not scale > 0:
+        raise np.linalg.LinAlgError("all points coincide")
+    x, y = ((p - mean) / scale).T
+    Z = np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], axis=1)
+    M = Z.T @ Z / len(x)
+    # Taubin's N: mean of the gradients' outer products (the constant term has none).
+    Nm = np.zeros((6, 6))
+    gx = np.stack([2 * x, y, np.zeros_like(x), np.ones_like(x), np.zeros_like(x)], axis=1)
+    gy = np.stack([np.zeros_like(x), x, 2 * y, np.zeros_like(x), np.ones_like(x)], axis=1)
+    Nm[:5, :5] = (gx.T @ gx + gy.T @ gy) / len(x)
+    # Eliminate the constant term F = -m12 . theta1 / m22, then a symmetric-definite problem.
+    m22 = M[5, 5]
+    Mr = M[:5, :5] - np.outer(M[:5, 5], M[5, :5]) / m22
+    w, V = scipy.linalg.eigh(Mr, Nm[:5, :5])
+    t1 = V[:, 0]
+    theta = np.append(t1, -M[5, :5] @ t1 / m22)
+    # Undo the normalisation: x_n = (x - mx)/s.
+    A, B, C, D, E, F = theta
+    mx, my = mean
+    s = scale
+    A2, B2, C2 = A / s**2, B / s**2, C / s**2
+    D2 = D / s - 2 * A2 * mx - B2 * my
+    E2 = E / s - 2 * C2 * my - B2 * mx
+    F2 = F + A2 * mx * mx + B2 * mx * my + C2 * my * my - D / s * mx - E / s * my
+    c = np.array([A2, B2, C2, D2, E2, F2])
+    return c / np.linalg.norm(c)
+
+
+def _foot_points(p, xc, yc, a, b, th, iters=8):
+    """Parameters t of the feet of p on the ellipse (Newton on (x(t) - p) . x'(t) = 0)."""
+    ct, st = np.cos(th), np.sin(th)
+    u = ct * (p[:, 0] - xc) + st * (p[:, 1] - yc)  # point in the ellipse's frame
+    v = -st * (p[:, 0] - xc) + ct * (p[:, 1] - yc)
+    t = np.arctan2(a * v, b * u)
+    for _ in range(iters):
+        c, s = np.cos(t), np.sin(t)
+        g = (a * a - b * b) * s * c - u * a * s + v * b * c  # derivative of half the squared distance
+        h = (a * a - b * b) * (c * c - s * s) - u * a * c - v * b * s
+        t = t - g / np.where(np.abs(h) > 1e-12, h, np.copysign(1e-12, h))
+    return t, u, v
+
+
+def _residuals_jacobian(p, q):
+    xc, yc, a, b, th = q
+    t, u, v = _foot_points(p, xc, yc, a, b, th)
+    c, s = np.cos(t), np.sin(t)
+    ex, ey = a * c, b * s  # foot in the ellipse frame
+    # Outward normal in the ellipse frame: gradient of (x/a)^2 + (y/b)^2.
+    nx, ny = ex / (a * a), ey / (b * b)
+    nn = np.hypot(nx, ny)
+    nx, ny = nx / nn, ny / nn
+    d = nx * (u - ex) + ny * (v - ey)  # signed distance, > 0 outside
+    ct, st = np.cos(th), np.sin(th)
+    Nx, Ny = ct * nx - st * ny, st * nx + ct * ny  # normal in the image frame
+    # dx(t)/dparam in the image frame; dd/dparam = -N . dx/dparam.
+    J = np.empty((len(p), 5))
+    J[:, 0] = -Nx
+    J[:, 1] = -Ny
+    J[:, 2] = -(nx * c)  # d/da of (a c, b s) in the ellipse frame, rotated: N . R dx = n . dx
+    J[:, 3] = -(ny * s)
+    # d/dth of R(th) (ex, ey) = R(th) (-ey, ex): n . (-ey, ex)
+    J[:, 4] = -(nx * -ey + ny * ex)
+    return d, J
+
+
+def _from_conic(conic):
+    from .conics import conic_to_ellipse
+
+    e = conic_to_ellipse(conic)
+    return np.array([e.center[0], e.center[1], e.semi_axes[0], e.semi_axes[1], np.radians(e.angle_deg)])
+
+
+def fit_ellipse(points, robust: bool = False, max_iter: int = 50) -> EllipseFit:
+    """Fit an ellipse to edge points (see the module's contract).
+
+    Examples
+    --------
+    >>> t = np.linspace(0, np.pi, 40)                      # a half ellipse
+    >>> pts = np.stack([3 + 5 * np.cos(t), -1 + 2 * np.sin(t)], axis=1)
+    >>> fit = fit_ellipse(pts)
+    >>> fit.center.round(6), fit.semi_axes.round(6)
+    (array([ 3., -1.]), array([5., 2.]))
+    >>> fit_ellipse(pts[:4]).reason
+    'need at least 6 points, got 4'
+    """
+    p = np.asarray(points, dtype=float)
+    if p.ndim != 2 or p.shape[1] != 2:
+        raise ValueError(f"points must have shape (N, 2), got {p.shape}")
+    p = p[np.isfinite(p).all(axis=1)]
+    if len(p) < MIN_POINTS:
+        return EllipseFit(n_points=len(p), reason=f"need at least {MIN_POINTS} points, got {len(p)}")
+    try:
+        q = _from_conic(taubin_conic(p))
+    except (np.linalg.LinAlgError, ValueError):
+        return EllipseFit(n_points=len(p), reason="the points do not determine a conic (collinear or coincident)")
+    if not np.isfinite(q).all():
+        return EllipseFit(n_points=len(p), reason="the points do not lie on an ellipse (algebraic fit is not one)")
+    w = np.ones(len(p))
+    lam = 1e-3
+    d, J = _residuals_jacobian(p, q)
+    cost = np.sum(w * d * d)
+    for it in range(max_iter):
+        if robust and it > 0:
+            sigma = 1.4826 * np.median(np.abs(d)) + 1e-12
+            k = 1.345 * sigma
+            w = np.where(np.abs(d) <= k, 1.0, k / np.abs(d))
+            cost = np.sum(w * d * d)
+        JW = J * w[:, None]
+        H = J.T @ JW
+        g = JW.T @ d
+        improved = False
+        for _ in range(10):  # Levenberg-Marquardt damping
+            step = np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-18), -g)
+            q_new = q + step
+            if q_new[2] <= 0 or q_new[3] <= 0:
+                lam *= 10
+                continue
+            d_new, J_new = _residuals_jacobian(p, q_new)
+            cost_new = np.sum(w * d_new * d_new)
+            if cost_new <= cost:
+                q, d, J, cost = q_new, d_new, J_new, cost_new
+                lam = max(lam / 10, 1e-12)
+                improved = True
+                break
+            lam *= 10
+        if not improved or np.all(np.abs(step) <= 1e-12 * (1 + np.abs(q))):
+            break
+    xc, yc, a, b, th = q
+    if b > a:  # canonical: a >= b, angle of the major axis
+        a, b, th = b, a, th + np.pi / 2
+    th = np.mod(th, np.pi)
+    q = np.array([xc, yc, a, b, th])
+    d, J = _residuals_jacobian(p, q)
+    dof = max(len(p) - 5, 1)
+    s2 = np.sum(w * d * d) / dof
+    try:
+        cov = s2 * np.linalg.inv(J.T @ (J * w[:, None]))
+    except np.linalg.LinAlgError:
+        cov = np.full((5, 5), np.inf)
+    if not (np.isfinite(q).all() and a > 0 and b > 0):
+        return EllipseFit(n_points=len(p), reason="the fit diverged")
+    return EllipseFit(conic=ellipse_to_conic(q[:2], q[2:4], np.degrees(th)), center=q[:2], semi_axes=q[2:4],
+                      angle_deg=float(np.degrees(th)), cov=cov, rms=float(np.sqrt(np.mean(d * d))), n_points=len(p),
+                      residuals=d, weights=w)

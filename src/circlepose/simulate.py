@@ -1,0 +1,230 @@
+"""Renderer: synthetic images of circle targets and spheres with exact ground truth.
+
+The test bed of the image stage. A pixel's value is the area of it that each
+shape covers, computed through the camera's full model (distortion
+included): every sample point is back-projected (`pixel_to_image`) to a ray
+and the ray is tested against the 3-D circle (inside its disc) or sphere (it
+hits it). Pixels whose corners and neighbours all agree are whole; the rest,
+those the boundary crosses, are supersampled ``S x S`` (default 16). Then a
+Gaussian blur (the optics), Gaussian and Poisson noise, and quantisation to
+8 or 16 bits.
+
+Scene (JSON or dict)::
+
+    {"camera": {...camera file...} | "cam.json",
+     "target": {"grid": {...}} | {"circles": [...]} | "target.json",   # DESIGN.md target file
+     "target_pose": {"R": 3x3, "T": [3]},   # X_world = R X_target + T (default identity)
+     "spheres": [{"center": [x, y, z], "radius": r}],                  # world frame
+     "polarity": "dark" | "bright",        # dark dots on light (default), or back-lit holes
+     "background": 200, "foreground": 20,  # grey levels (defaults from polarity)
+     "blur_px": 0.7, "noise": 1.0, "poisson_gain": null, "bit_depth": 8,
+     "supersample": 16, "seed": 0}
+
+Ground truth: per circle its id, centre and normal (facing the camera) in
+camera and world frames, radius, ``conic_image`` (exact, on the image plane
+``z = focal``) and ``conic_px`` (the distortion-free camera's pixel conic,
+``H_px_from_image`` applied: the ellipse that undistorted edge points lie
+on); per sphere its centre and ``conic_image``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+from scipy.ndimage import gaussian_filter
+
+from .camera_file import CameraFileError, camera_from_dict, load_camera
+from .conics import conic_to_ellipse, transform_conic
+from .forward import circle_conic, sphere_conic
+from .target import TargetError, load_target, target_from_dict
+
+__all__ = ["SceneError", "render", "simulate"]
+
+
+class SceneError(ValueError):
+    pass
+
+
+def _rays(camera, uv):
+    xy = camera.pixel_to_image(uv)
+    return np.concatenate([xy, np.full(xy.shape[:-1] + (1,), camera.focal)], axis=-1)
+
+
+def _inside_circle(rays, center, normal, radius):
+    denom = rays @ normal
+    t = (center @ normal) / np.where(denom != 0, denom, np.nan)
+    P = rays * t[..., None]
+    with np.errstate(invalid="ignore"):
+        return (t > 0) & (np.sum((P - center) ** 2, axis=-1) <= radius * radius)
+
+
+def _inside_sphere(rays, center, radius):
+    d = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
+    along = d @ center
+    with np.errstate(invalid="ignore"):
+        return (along > 0) & (center @ center - along * along <= radius * radius)
+
+
+def _boundary_cam(center, normal, radius, n=720):
+    u = np.cross(normal, [1.0, 0, 0] if abs(normal[0]) < 0.9 else [0, 1.0, 0])
+    u /= np.linalg.norm(u)
+    v = np.cross(normal, u)
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False)[:, None]
+    return center + radius * (np.cos(t) * u + np.sin(t) * v)
+
+
+def _coverage(camera, inside, boundary_cam, S, shape):
+    """Area coverage (H, W) of one shape; only its bounding box is evaluated."""
+    H, W = shape
+    uv = camera.image_to_pixel(camera.focal * boundary_cam[:, :2] / boundary_cam[:, 2:])
+    cov = np.zeros(shape)
+    uv = uv[np.isfinite(uv).all(axis=1)]
+    if not len(uv):
+        return cov
+    u0, v0 = np.maximum(np.floor(uv.min(axis=0)).astype(int) - 3, 0)
+    u1, v1 = np.minimum(np.ceil(uv.max(axis=0)).astype(int) + 3, [W - 1, H - 1])
+    if u0 > u1 or v0 > v1:
+        return cov
+    # Inside test at pixel corners (pixel centres are integers, corners at +-0.5).
+    cu, cv = np.meshgrid(np.arange(u0, u1 + 2) - 0.5, np.arange(v0, v1 + 2) - 0.5)
+    corner = inside(_rays(camera, np.stack([cu, cv], axis=-1)))
+    n_in = corner[:-1, :-1].astype(int) + corner[1:, :-1] + corner[:-1, 1:] + corner[1:, 1:]
+    mixed = (n_in > 0) & (n_in < 4)
+    # A boundary can cross a pixel between two corners of the same side: take the neighbours too.
+    grown = mixed.copy()
+    grown[1:] |= mixed[:-1]
+    grown[:-1] |= mixed[1:]
+    grown[:, 1:] |= mixed[:, :-1]
+    grown[:, :-1] |= mixed[:, 1:]
+    block = (n_in == 4).astype(float)
+    rows, cols = np.nonzero(grown)
+    if len(rows):
+        offs = (np.arange(S) + 0.5) / S - 0.5
+        ou, ov = np.meshgrid(offs, offs)
+        su = (cols + u0)[:, None] + ou.ravel()[None, :]
+        sv = (rows + v0)[:, None] + ov.ravel()[None, :]
+        block[rows, cols] = inside(_rays(camera, np.stack([su, sv], axis=-1))).mean(axis=1)
+    cov[v0:v1 + 1, u0:u1 + 1] = block
+    return cov
+
+
+def _load(value, loader, from_dict, base, what):
+    if isinstance(value, str):
+        return loader(value if os.path.isabs(value) else os.path.join(base, value))
+    if isinstance(value, dict):
+        return from_dict(value)
+    raise SceneError(f"scene: '{what}' must be an object or a file name")
+
+
+def render(scene: dict, base_dir: str = "."):
+    """Render a scene; returns ``(image, truth)`` (image uint8 or uint16, truth a dict)."""
+    if not isinstance(scene, dict):
+        raise SceneError("a scene must be a JSON object")
+    if "camera" not in scene:
+        raise SceneError("scene: missing key 'camera'")
+    try:
+        camera = _load(scene["camera"], load_camera, camera_from_dict, base_dir, "camera")
+        target = _load(scene["target"], load_target, target_from_dict, base_dir, "target") if "target" in scene else None
+    except (CameraFileError, TargetError) as e:
+        raise SceneError(f"scene: {e}") from None
+    polarity = scene.get("polarity", "dark")
+    if polarity not in ("dark", "bright"):
+        raise SceneError("scene: 'polarity' must be 'dark' or 'bright'")
+    bits = scene.get("bit_depth", 8)
+    if bits not in (8, 16):
+        raise SceneError("scene: 'bit_depth' must be 8 or 16")
+    full = 2**bits - 1
+    scale = full / 255.0
+    bg = float(scene.get("background", (200 if polarity == "dark" else 15) * scale))
+    fg = float(scene.get("foreground", (15 if polarity == "dark" else 200) * scale))
+    blur = float(scene.get("blur_px", 0.7))
+    noise = float(scene.get("noise", 1.0 * scale))
+    gain = scene.get("poisson_gain")
+    S = int(scene.get("supersample", 16))
+    if S < 1 or blur < 0 or noise < 0 or (gain is not None and gain <= 0):
+        raise SceneError("scene: supersample >= 1, blur_px >= 0, noise >= 0 and poisson_gain > 0 please")
+    rng = np.random.default_rng(scene.get("seed", 0))
+    shape = (camera.height, camera.width)
+    H_px = camera.H_px_from_image
+    coverage = np.zeros(shape)
+    truth = {"camera": camera.to_dict(), "image_size": [camera.width, camera.height], "circles": [], "spheres": [],
+             "background": bg, "foreground": fg, "blur_px": blur, "noise": noise}
+
+    if target is not None:
+        pose = scene.get("target_pose", {})
+        R_w_t = np.asarray(pose.get("R", np.eye(3)), dtype=float)
+        T_w_t = np.asarray(pose.get("T", np.zeros(3)), dtype=float)
+        for i in range(len(target)):
+            c_w = R_w_t @ target.center[i] + T_w_t
+            n_w = R_w_t @ target.normal[i]
+            c_c = camera.world_to_camera(c_w)
+            n_c = camera.R @ n_w
+            if n_c @ c_c > 0:  # face the camera
+                n_c, n_w = -n_c, -n_w
+            r = float(target.radius[i])
+            if c_c[2] <= 0:
+                continue
+            cov = _coverage(camera, lambda rays: _inside_circle(rays, c_c, n_c, r), _boundary_cam(c_c, n_c, r), S, shape)
+            if not cov.any():
+                continue
+            coverage = np.maximum(coverage, cov)
+            k_img = circle_conic(c_c, n_c, r, camera.focal)
+            k_px = transform_conic(k_img, H_px)
+            e = conic_to_ellipse(k_px)
+            truth["circles"].append({
+                "id": int(target.ids[i]), "radius": r, "center_cam": c_c.tolist(), "normal_cam": n_c.tolist(),
+                "center_world": c_w.tolist(), "normal_world": n_w.tolist(), "conic_image": k_img.tolist(),
+                "conic_px": k_px.tolist(), "ellipse_px": {"center": e.center.tolist(), "semi_axes": e.semi_axes.tolist(),
+                                                          "angle_deg": float(e.angle_deg)},
+                "projected_center_px": camera.project(c_w).tolist(),
+                "touches_border": bool(cov[0].any() or cov[-1].any() or cov[:, 0].any() or cov[:, -1].any()),
+            })
+    for k, s in enumerate(scene.get("spheres", [])):
+        c_w = np.asarray(s["center"], dtype=float)
+        r = float(s["radius"])
+        c_c = camera.world_to_camera(c_w)
+        d = np.linalg.norm(c_c)
+        if c_c[2] <= 0 or d <= r:
+            continue
+        axis = c_c / d
+        rim_center, rim_radius = c_c * (1 - r * r / (d * d)), r * np.sqrt(d * d - r * r) / d
+        cov = _coverage(camera, lambda rays: _inside_sphere(rays, c_c, r), _boundary_cam(rim_center, axis, rim_radius),
+                        S, shape)
+        coverage = np.maximum(coverage, cov)
+        k_img = sphere_conic(c_c, r, camera.focal)
+        truth["spheres"].append({"id": k, "radius": r, "center_cam": c_c.tolist(), "center_world": c_w.tolist(),
+                                 "conic_image": k_img.tolist(), "conic_px": transform_conic(k_img, H_px).tolist()})
+
+    image = bg + (fg - bg) * coverage
+    if blur > 0:
+        image = gaussian_filter(image, blur, mode="nearest", truncate=5.0)
+    if gain is not None:
+        image = rng.poisson(np.clip(image, 0, None) * gain) / gain
+    if noise > 0:
+        image = image + rng.normal(0.0, noise, shape)
+    image = np.clip(np.rint(image), 0, full).astype(np.uint8 if bits == 8 else np.uint16)
+    return image, truth
+
+
+def simulate(scene_path, out_path) -> dict:
+    """Render ``SCENE.json`` to ``out_path`` (PNG) and the truth to ``<out_path stem>.truth.json``."""
+    import cv2
+
+    try:
+        with open(scene_path, encoding="utf-8") as fh:
+            scene = json.load(fh)
+    except OSError as e:
+        raise SceneError(f"cannot read scene {scene_path}: {e.strerror}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise SceneError(f"scene {scene_path} is not valid JSON: {e}") from None
+    image, truth = render(scene, os.path.dirname(os.path.abspath(scene_path)))
+    if not cv2.imwrite(os.fspath(out_path), image):
+        raise SceneError(f"cannot write image {out_path}")
+    truth_path = os.path.splitext(os.fspath(out_path))[0] + ".truth.json"
+    truth["image"] = os.fspath(out_path)
+    with open(truth_path, "w", encoding="utf-8") as fh:
+        json.dump(truth, fh, indent=1)
+    return {"image": os.fspath(out_path), "truth": truth_path, "circles": len(truth["circles"]),
+            "spheres": len(truth["spheres"])}

@@ -1,0 +1,101 @@
+"""Target files: circles of a known layout in the target's own frame (DESIGN.md, "Target file").
+
+``{"circles": [{"id": 0, "center": [x, y, z], "radius": r, "normal": [..]}, ...]}``
+(normal +z unless given) or ``{"grid": {"rows", "cols", "pitch", "radius",
+"origin"}}`` (ids row by row, x along columns, y along rows).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["Target", "TargetError", "load_target", "target_from_dict"]
+
+
+class TargetError(ValueError):
+    pass
+
+
+@dataclass(frozen=True, eq=False)
+class Target:
+    ids: np.ndarray  # (M,) int
+    center: np.ndarray  # (M, 3), target frame
+    normal: np.ndarray  # (M, 3), unit
+    radius: np.ndarray  # (M,)
+
+    def __len__(self):
+        return len(self.ids)
+
+
+def _vector(v, n, what):
+    try:
+        a = np.asarray(v, dtype=float)
+    except (TypeError, ValueError):
+        raise TargetError(f"{what} must be numbers, got {v!r}") from None
+    if a.shape != (n,) or not np.isfinite(a).all():
+        raise TargetError(f"{what} must be {n} finite numbers, got {v!r}")
+    return a
+
+
+def _positive(v, what):
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v <= 0:
+        raise TargetError(f"{what} must be a number > 0, got {v!r}")
+    return float(v)
+
+
+def target_from_dict(d) -> Target:
+    if not isinstance(d, dict) or ("grid" in d) == ("circles" in d):
+        raise TargetError("a target holds either 'grid' or 'circles'")
+    if "grid" in d:
+        g = d["grid"]
+        if not isinstance(g, dict):
+            raise TargetError("'grid' must be an object")
+        for k in ("rows", "cols", "pitch", "radius"):
+            if k not in g:
+                raise TargetError(f"grid: missing key '{k}'")
+        rows, cols = g["rows"], g["cols"]
+        if not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in (rows, cols)):
+            raise TargetError("grid: 'rows' and 'cols' must be positive integers")
+        pitch, radius = _positive(g["pitch"], "grid: 'pitch'"), _positive(g["radius"], "grid: 'radius'")
+        if 2 * radius >= pitch:
+            raise TargetError("grid: circles overlap (2 radius >= pitch)")
+        origin = _vector(g.get("origin", [0, 0, 0]), 3, "grid: 'origin'")
+        r, c = np.divmod(np.arange(rows * cols), cols)
+        center = origin + np.stack([c * pitch, r * pitch, np.zeros(rows * cols)], axis=1)
+        return Target(np.arange(rows * cols), center, np.tile([0.0, 0.0, 1.0], (rows * cols, 1)),
+                      np.full(rows * cols, radius))
+    circles = d["circles"]
+    if not isinstance(circles, list) or not circles:
+        raise TargetError("'circles' must be a non-empty list")
+    ids, centers, normals, radii = [], [], [], []
+    for k, c in enumerate(circles):
+        if not isinstance(c, dict) or "center" not in c or "radius" not in c:
+            raise TargetError(f"circle {k}: needs 'center' and 'radius'")
+        ids.append(int(c.get("id", k)))
+        centers.append(_vector(c["center"], 3, f"circle {k}: 'center'"))
+        n = _vector(c.get("normal", [0, 0, 1]), 3, f"circle {k}: 'normal'")
+        if np.linalg.norm(n) == 0:
+            raise TargetError(f"circle {k}: 'normal' must not be zero")
+        normals.append(n / np.linalg.norm(n))
+        radii.append(_positive(c["radius"], f"circle {k}: 'radius'"))
+    if len(set(ids)) != len(ids):
+        raise TargetError("circle ids must be unique")
+    return Target(np.array(ids), np.array(centers), np.array(normals), np.array(radii))
+
+
+def load_target(path) -> Target:
+    try:
+        with open(os.fspath(path), encoding="utf-8") as fh:
+            d = json.load(fh)
+    except OSError as e:
+        raise TargetError(f"cannot read target file {path}: {e.strerror}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise TargetError(f"target file {path} is not valid JSON: {e}") from None
+    try:
+        return target_from_dict(d)
+    except TargetError as e:
+        raise TargetError(f"target file {path}: {e}") from None

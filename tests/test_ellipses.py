@@ -1,0 +1,71 @@
+"""The image stage end to end on rendered images with known ellipses, and bad input."""
+
+import numpy as np
+import pytest
+
+from circlepose.camera_file import camera_from_dict
+from circlepose.conics import conic_to_ellipse
+from circlepose.ellipses import ImageError, find_ellipses
+from tests.scenes import match, seed_plate
+
+
+def errors(found, truth):
+    tc = np.array([c["ellipse_px"]["center"] for c in truth["circles"]])
+    ta = np.array([c["ellipse_px"]["semi_axes"] for c in truth["circles"]])
+    fc = np.array([f["center"] for f in found])
+    fa = np.array([f["semi_axes"] for f in found])
+    k = match(fc, tc)
+    return np.linalg.norm(fc - tc[k], axis=1), fa - ta[k], k
+
+
+@pytest.mark.parametrize("polarity", ["bright", "dark"])
+@pytest.mark.parametrize("tilt", [0.0, 13.0, 40.0])
+def test_accuracy_on_the_seed_plate(polarity, tilt):
+    img, truth = seed_plate(tilt_deg=tilt, polarity=polarity, noise=1.0, blur=0.7)
+    found = find_ellipses(img)
+    assert len(found) == 30 and all("error" not in f for f in found)
+    dc, da, k = errors(found, truth)
+    assert len(set(k)) == 30
+    # Measured: mean centre error ~0.003 px, semi-axes ~ -0.004 px (benchmarks/bench_ellipses.py).
+    assert dc.mean() < 0.01 and np.abs(da).mean() < 0.01
+    assert all(f["polarity"] == polarity for f in found)
+
+
+def test_distortion_and_camera_give_the_image_plane_conic():
+    img, truth = seed_plate(kappa1=4e-4, sx=1.02)
+    cam = camera_from_dict(truth["camera"])
+    found = find_ellipses(img, camera=cam)
+    assert len(found) == 30
+    for f in found:
+        e = conic_to_ellipse(np.array(f["conic_image"]))
+        best = min(truth["circles"], key=lambda c: np.linalg.norm(
+            conic_to_ellipse(np.array(c["conic_image"])).center - e.center))
+        et = conic_to_ellipse(np.array(best["conic_image"]))
+        # Image-plane mm: 0.01 px is ~1.5e-4 mm here.
+        assert np.linalg.norm(e.center - et.center) < 3e-4
+        assert np.abs(e.semi_axes - et.semi_axes).max() < 3e-4
+
+
+def test_border_blobs_left_out_unless_asked():
+    from circlepose.detect import DetectParams
+
+    img, truth = seed_plate(T=[-140.0, -74.0, 864.0])  # the plate runs off the left edge
+    cut = [c for c in truth["circles"] if c["touches_border"]]
+    assert cut
+    found = find_ellipses(img)
+    assert len(found) == 30 - len(cut)
+    more = find_ellipses(img, params=DetectParams(include_border=True))
+    assert len(more) > len(found)
+
+
+def test_no_circles_gives_an_empty_list():
+    rng = np.random.default_rng(0)
+    img = (100 + rng.normal(0, 1, (120, 160))).astype(np.uint8)
+    assert find_ellipses(img) == []
+
+
+@pytest.mark.parametrize("image,msg", [(np.zeros((0, 5)), "empty"), (np.full((20, 20), 7, np.uint8), "constant"),
+                                       (np.zeros((4, 4, 3)), "2-D"), (np.array([["a", "b"]]), "numeric")])
+def test_bad_images(image, msg):
+    with pytest.raises(ImageError, match=msg):
+        find_ellipses(image)

@@ -1,0 +1,70 @@
+"""Ellipse fitting: exact on exact points, arcs, statistics against the KCR bound, outliers, failures."""
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from circlepose.fit import _residuals_jacobian, fit_ellipse, taubin_conic
+from circlepose.conics import conic_to_ellipse
+
+
+def ellipse_points(xc, yc, a, b, th, t):
+    R = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    return np.stack([a * np.cos(t), b * np.sin(t)], axis=1) @ R.T + [xc, yc]
+
+
+@given(st.floats(-500, 500), st.floats(-500, 500), st.floats(3, 200), st.floats(0.2, 1.0), st.floats(0, np.pi),
+       st.floats(np.pi / 2, 2 * np.pi), st.floats(0, 2 * np.pi))
+def test_exact_points_exact_fit(xc, yc, a, ratio, th, arc, t0):
+    b = a * ratio
+    p = ellipse_points(xc, yc, a, b, th, t0 + np.linspace(0, arc, 50))
+    fit = fit_ellipse(p)
+    assert fit
+    np.testing.assert_allclose(fit.center, [xc, yc], atol=1e-6 * a)
+    np.testing.assert_allclose(fit.semi_axes, [a, b], rtol=1e-6)
+    assert fit.rms < 1e-6 * a
+
+
+def test_taubin_is_close_and_centred():
+    p = ellipse_points(1000.0, 2000.0, 30, 20, 0.4, np.linspace(0, 2 * np.pi, 30, endpoint=False))
+    e = conic_to_ellipse(taubin_conic(p))
+    np.testing.assert_allclose(e.center, [1000, 2000], atol=1e-8)
+
+
+@pytest.mark.parametrize("arc_deg", [180, 360])
+def test_noisy_fit_reaches_the_kcr_bound(arc_deg):
+    rng = np.random.default_rng(0)
+    a, b, th, sigma, n = 40.0, 25.0, 0.3, 0.2, 100
+    t = np.linspace(0, np.radians(arc_deg), n)
+    truth = ellipse_points(100, 50, a, b, th, t)
+    _, J = _residuals_jacobian(truth, np.array([100, 50, a, b, th]))
+    kcr = np.sqrt(np.diag(sigma**2 * np.linalg.inv(J.T @ J)))
+    errs, sds = [], []
+    for _ in range(300):
+        fit = fit_ellipse(truth + rng.normal(0, sigma, truth.shape))
+        errs.append(np.r_[fit.center - [100, 50], fit.semi_axes - [a, b]])
+        sds.append(np.sqrt(np.diag(fit.cov))[:4])
+    rms = np.sqrt(np.mean(np.square(errs), axis=0))
+    # Within 15% of the bound (300 trials: the RMS itself is known to ~4%), and the reported sds agree.
+    assert np.all(rms <= 1.15 * kcr[:4]), (rms, kcr)
+    np.testing.assert_allclose(np.mean(sds, axis=0), kcr[:4], rtol=0.1)
+
+
+def test_robust_fit_ignores_outliers():
+    rng = np.random.default_rng(1)
+    p = ellipse_points(0, 0, 30, 20, 0.2, np.linspace(0, 2 * np.pi, 120, endpoint=False)) + rng.normal(0, 0.05, (120, 2))
+    p[::10] += rng.normal(0, 5, (12, 2))
+    plain, robust = fit_ellipse(p), fit_ellipse(p, robust=True)
+    assert np.linalg.norm(robust.center) < 0.05 < np.linalg.norm(plain.center) + 0.05
+    assert np.abs(robust.semi_axes - [30, 20]).max() < 0.05
+    assert robust.weights.min() < 0.5
+
+
+def test_failures_are_falsy_with_a_reason():
+    assert not fit_ellipse(np.zeros((3, 2)))
+    line = np.stack([np.arange(10.0), 2 * np.arange(10.0)], axis=1)
+    f = fit_ellipse(line)
+    assert not f and f.reason
+    with pytest.raises(ValueError):
+        fit_ellipse(np.zeros((5, 3)))

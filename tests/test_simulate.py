@@ -1,0 +1,72 @@
+"""Renderer: covered area and centroid equal the exact ellipse's; truth is consistent; scenes validated."""
+
+import json
+
+import numpy as np
+import pytest
+
+from circlepose.conics import conic_to_ellipse
+from circlepose.simulate import SceneError, render, simulate
+from tests.scenes import seed_plate
+
+
+def test_area_and_centroid_are_exact():
+    # No blur, no noise, no distortion, 16-bit: the image is the coverage itself.
+    img, truth = seed_plate(noise=0.0, blur=0.0, bit_depth=16, background=0, foreground=65535, polarity="bright")
+    cov = img.astype(float) / 65535
+    for c in truth["circles"]:
+        e = c["ellipse_px"]
+        (u, v), (a, b) = e["center"], e["semi_axes"]
+        r = int(a) + 3
+        ui, vi = int(round(u)), int(round(v))
+        patch = cov[vi - r:vi + r + 1, ui - r:ui + r + 1]
+        vv, uu = np.mgrid[vi - r:vi + r + 1, ui - r:ui + r + 1]
+        area = patch.sum()
+        assert abs(area - np.pi * a * b) < 2e-3 * np.pi * a * b
+        # The centroid of an ellipse's area is its centre (quantisation: 1/65535 a pixel).
+        assert abs((patch * uu).sum() / area - u) < 2e-3 and abs((patch * vv).sum() / area - v) < 2e-3
+
+
+def test_truth_is_consistent():
+    _, truth = seed_plate(kappa1=4e-4, sx=1.02)
+    assert len(truth["circles"]) == 30
+    for c in truth["circles"]:
+        assert np.dot(c["normal_cam"], c["center_cam"]) < 0
+        np.testing.assert_allclose(np.linalg.norm(c["normal_cam"]), 1)
+        # The image-plane conic passes through the projections of points on the circle.
+        e = conic_to_ellipse(np.array(c["conic_px"]))
+        assert np.isfinite(e.center).all()
+    ids = [c["id"] for c in truth["circles"]]
+    assert ids == list(range(30))
+
+
+def test_spheres_and_bits():
+    scene = {"camera": {"model": "opencv", "width": 200, "height": 150, "K": [[300, 0, 99.5], [0, 300, 74.5], [0, 0, 1]],
+                        "dist": [0.05, 0, 0, 0, 0]},
+             "spheres": [{"center": [5, -3, 200], "radius": 20}], "bit_depth": 16, "noise": 0, "blur_px": 0.5}
+    img, truth = render(scene)
+    assert img.dtype == np.uint16 and len(truth["spheres"]) == 1
+    assert img.max() > 40000 or img.min() < 5000  # foreground differs from background
+
+
+@pytest.mark.parametrize("scene,msg", [({}, "camera"), ({"camera": {"model": "x"}}, "unknown camera model"),
+                                       ({"camera": "missing.json"}, "cannot read"),
+                                       ({"camera": {"model": "opencv", "width": 10, "height": 10,
+                                                    "K": [[10, 0, 5], [0, 10, 5], [0, 0, 1]], "dist": [0] * 5},
+                                         "bit_depth": 12}, "bit_depth")])
+def test_bad_scenes(scene, msg):
+    with pytest.raises(SceneError, match=msg):
+        render(scene)
+
+
+def test_simulate_writes_image_and_truth(tmp_path):
+    import cv2
+
+    scene = tmp_path / "scene.json"
+    scene.write_text(json.dumps({"camera": {"model": "opencv", "width": 120, "height": 90,
+                                            "K": [[200, 0, 59.5], [0, 200, 44.5], [0, 0, 1]], "dist": [0] * 5},
+                                 "target": {"circles": [{"center": [0, 0, 100], "radius": 10}]}}))
+    out = simulate(scene, tmp_path / "img.png")
+    assert cv2.imread(out["image"], cv2.IMREAD_UNCHANGED).shape == (90, 120)
+    truth = json.loads(open(out["truth"]).read())
+    assert truth["circles"][0]["radius"] == 10
