@@ -28,6 +28,7 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_circle_pose.py
 	$(BIN)/python benchmarks/bench_camera.py
+	$(BIN)/python benchmarks/bench_ellipses.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis

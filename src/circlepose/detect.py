@@ -48,6 +48,7 @@ class Candidate:
     area: float
     centroid: np.ndarray  # (u, v)
     axes: np.ndarray  # moments ellipse semi-axes (a, b)
+    angle_rad: float  # moments ellipse major-axis angle
     polarity: str  # "dark" or "bright"
     inside_level: float
     outside_level: float
@@ -58,13 +59,22 @@ class Candidate:
 
 
 def _local_threshold(img, window):
-    k = cv2.getStructuringElement(cv2.MORPH_RECT, (window, window))
-    hi = cv2.dilate(img, k)
-    lo = cv2.erode(img, k)
-    # Smooth the envelopes so the threshold does not follow single pixels.
-    s = window / 4
-    hi = cv2.GaussianBlur(hi, (0, 0), s)
-    lo = cv2.GaussianBlur(lo, (0, 0), s)
+    """Mid-level and spread of the local grey envelopes (dilation, erosion) over ``window``.
+
+    The envelopes are smooth at the window's scale, so they are formed on a
+    4x coarser image (max/min pooling keeps them envelopes) and brought back
+    by linear interpolation: 20x cheaper than at full resolution.
+    """
+    H, W = img.shape
+    f = 4
+    pool = np.ones((f, f), np.uint8)
+    k = cv2.getStructuringElement(cv2.MORPH_RECT, (max(3, window // f) | 1,) * 2)
+    hi = cv2.dilate(np.ascontiguousarray(cv2.dilate(img, pool)[::f, ::f]), k)
+    lo = cv2.erode(np.ascontiguousarray(cv2.erode(img, pool)[::f, ::f]), k)
+    # Smooth the envelopes so the threshold does not follow single blobs.
+    s = max(window / (4 * f), 1.0)
+    hi = cv2.resize(cv2.GaussianBlur(hi, (0, 0), s), (W, H), interpolation=cv2.INTER_LINEAR)
+    lo = cv2.resize(cv2.GaussianBlur(lo, (0, 0), s), (W, H), interpolation=cv2.INTER_LINEAR)
     return 0.5 * (hi + lo), hi - lo
 
 
@@ -90,8 +100,9 @@ def detect_blobs(image, params: DetectParams = DetectParams()) -> list[Candidate
             vv, uu = np.nonzero(lab)
             cu, cv = uu.mean(), vv.mean()
             cov = np.cov(np.stack([uu - cu, vv - cv]), bias=True) + np.eye(2) / 12.0  # pixel extent
-            ev = np.linalg.eigvalsh(cov)
+            ev, evec = np.linalg.eigh(cov)
             a, b = 2 * np.sqrt(ev[1]), 2 * np.sqrt(max(ev[0], 1e-12))
+            angle = float(np.arctan2(evec[1, 1], evec[0, 1]))
             if b / a < params.min_axis_ratio or abs(area / (np.pi * a * b) - 1) > params.fill_tolerance:
                 continue
             roi_img = img[V0:V1, U0:U1]
@@ -104,6 +115,6 @@ def detect_blobs(image, params: DetectParams = DetectParams()) -> list[Candidate
             if abs(outside - inside) < params.min_contrast:
                 continue
             out.append(Candidate(lab, (V0, V1, U0, U1), float(area), np.array([cu + U0, cv + V0]), np.array([a, b]),
-                                 pol, inside, outside))
+                                 angle, pol, inside, outside))
     out.sort(key=lambda c: (round(c.centroid[1]), c.centroid[0]))
     return out

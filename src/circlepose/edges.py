@@ -37,7 +37,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.ndimage import gaussian_filter, map_coordinates, spline_filter
+from scipy.ndimage import map_coordinates, spline_filter
 
 __all__ = ["EdgePoints", "curvature_correction", "gradient_edges"]
 
@@ -50,11 +50,22 @@ class EdgePoints:
     sigma_px: float  # total blur of the edge (optics, pixel, gradient filter)
 
 
+def _gaussian_kernels(sigma, truncate=4.0):
+    """Sampled Gaussian and its derivative (as scipy's ``gaussian_filter`` uses), for OpenCV's separable filter."""
+    r = int(truncate * sigma + 0.5)
+    x = np.arange(-r, r + 1, dtype=np.float64)
+    g = np.exp(-0.5 * (x / sigma) ** 2)
+    g /= g.sum()
+    # cv2 correlates: the derivative kernel is flipped relative to convolution.
+    return g, (x / sigma**2 * g)
+
+
 def gradient_edges(roi, mask, polarity, inside_level, outside_level, sigma_grad=1.0, band=3,
                    min_fraction=0.25) -> EdgePoints:
     I = np.asarray(roi, dtype=np.float64)
-    gx = gaussian_filter(I, sigma_grad, order=(0, 1), mode="nearest")
-    gy = gaussian_filter(I, sigma_grad, order=(1, 0), mode="nearest")
+    g0, g1 = _gaussian_kernels(sigma_grad)
+    gx = cv2.sepFilter2D(I, cv2.CV_64F, g1, g0, borderType=cv2.BORDER_REPLICATE)
+    gy = cv2.sepFilter2D(I, cv2.CV_64F, g0, g1, borderType=cv2.BORDER_REPLICATE)
     mag = np.hypot(gx, gy)
     m8 = mask.astype(np.uint8)
     k = np.ones((2 * band + 1, 2 * band + 1), np.uint8)

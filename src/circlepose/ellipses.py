@@ -73,10 +73,11 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
         v0, v1, u0, u1 = cand.roi
         e = gradient_edges(img[v0:v1, u0:u1], cand.label_mask, cand.polarity, cand.inside_level, cand.outside_level)
         pts = e.points + [u0, v0]
-        fit = fit_ellipse(pts)
+        start = np.r_[cand.centroid, cand.axes, cand.angle_rad]  # the blob's moments ellipse
+        fit = fit_ellipse(pts, initial=start)
         if fit and correct_bias and np.isfinite(e.sigma_px):
             pts = curvature_correction(pts, fit, e.sigma_px)
-            fit = fit_ellipse(pts)
+            fit = fit_ellipse(pts, initial=np.r_[fit.center, fit.semi_axes, np.radians(fit.angle_deg)])
         rec = {"polarity": cand.polarity, "contrast": cand.contrast, "edge_points": int(len(pts))}
         if not fit:
             rec["error"] = fit.reason

@@ -34,6 +34,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import math
+
+import numba
 import numpy as np
 import scipy.linalg
 
@@ -94,41 +97,105 @@ def taubin_conic(points) -> np.ndarray:
     return c / np.linalg.norm(c)
 
 
-def _foot_points(p, xc, yc, a, b, th, iters=8):
-    """Parameters t of the feet of p on the ellipse (Newton on (x(t) - p) . x'(t) = 0)."""
-    ct, st = np.cos(th), np.sin(th)
-    u = ct * (p[:, 0] - xc) + st * (p[:, 1] - yc)  # point in the ellipse's frame
-    v = -st * (p[:, 0] - xc) + ct * (p[:, 1] - yc)
-    t = np.arctan2(a * v, b * u)
-    for _ in range(iters):
-        c, s = np.cos(t), np.sin(t)
-        g = (a * a - b * b) * s * c - u * a * s + v * b * c  # derivative of half the squared distance
-        h = (a * a - b * b) * (c * c - s * s) - u * a * c - v * b * s
-        t = t - g / np.where(np.abs(h) > 1e-12, h, np.copysign(1e-12, h))
-    return t, u, v
+@numba.njit(cache=True, error_model="numpy")
+def _resid_jac(px, py, q, d, J, t_foot):
+    """Signed orthogonal distances ``d`` (> 0 outside) and their Jacobian ``J`` (N, 5) at ``q``.
+
+    Each foot point by Newton's method on ``t`` (the derivative of half the
+    squared distance), from the scaled polar angle; compiled because it is
+    the inner loop of every fit. ``t_foot`` holds each point's foot
+    parameter: NaN to start from the polar angle, else the last iteration's
+    (then one or two Newton steps suffice); it is updated.
+    """
+    xc, yc, a, b, th = q[0], q[1], q[2], q[3], q[4]
+    ct, st = math.cos(th), math.sin(th)
+    ab2 = a * a - b * b
+    for i in range(px.shape[0]):
+        u = ct * (px[i] - xc) + st * (py[i] - yc)  # the point in the ellipse's frame
+        v = -st * (px[i] - xc) + ct * (py[i] - yc)
+        t = t_foot[i] if math.isfinite(t_foot[i]) else math.atan2(a * v, b * u)
+        for _ in range(12):
+            c, s = math.cos(t), math.sin(t)
+            g = ab2 * s * c - u * a * s + v * b * c
+            h = ab2 * (c * c - s * s) - u * a * c - v * b * s
+            if abs(h) < 1e-12:
+                h = 1e-12 if h >= 0 else -1e-12
+            step = g / h
+            t -= step
+            if abs(step) < 1e-12:
+                break
+        t_foot[i] = t
+        c, s = math.cos(t), math.sin(t)
+        ex, ey = a * c, b * s
+        nx, ny = ex / (a * a), ey / (b * b)  # outward normal: gradient of (x/a)^2 + (y/b)^2
+        nn = math.sqrt(nx * nx + ny * ny)
+        nx, ny = nx / nn, ny / nn
+        d[i] = nx * (u - ex) + ny * (v - ey)
+        # dd/dparam = -N . dx/dparam (the foot is optimal: the envelope theorem).
+        J[i, 0] = -(ct * nx - st * ny)
+        J[i, 1] = -(st * nx + ct * ny)
+        J[i, 2] = -nx * c
+        J[i, 3] = -ny * s
+        J[i, 4] = -(ny * ex - nx * ey)
 
 
 def _residuals_jacobian(p, q):
-    xc, yc, a, b, th = q
-    t, u, v = _foot_points(p, xc, yc, a, b, th)
-    c, s = np.cos(t), np.sin(t)
-    ex, ey = a * c, b * s  # foot in the ellipse frame
-    # Outward normal in the ellipse frame: gradient of (x/a)^2 + (y/b)^2.
-    nx, ny = ex / (a * a), ey / (b * b)
-    nn = np.hypot(nx, ny)
-    nx, ny = nx / nn, ny / nn
-    d = nx * (u - ex) + ny * (v - ey)  # signed distance, > 0 outside
-    ct, st = np.cos(th), np.sin(th)
-    Nx, Ny = ct * nx - st * ny, st * nx + ct * ny  # normal in the image frame
-    # dx(t)/dparam in the image frame; dd/dparam = -N . dx/dparam.
+    """`_resid_jac` for an (N, 2) array: ``(d, J)``."""
+    p = np.ascontiguousarray(p, dtype=float)
+    d = np.empty(len(p))
     J = np.empty((len(p), 5))
-    J[:, 0] = -Nx
-    J[:, 1] = -Ny
-    J[:, 2] = -(nx * c)  # d/da of (a c, b s) in the ellipse frame, rotated: N . R dx = n . dx
-    J[:, 3] = -(ny * s)
-    # d/dth of R(th) (ex, ey) = R(th) (-ey, ex): n . (-ey, ex)
-    J[:, 4] = -(nx * -ey + ny * ex)
+    _resid_jac(p[:, 0].copy(), p[:, 1].copy(), np.asarray(q, dtype=float), d, J, np.full(len(p), np.nan))
     return d, J
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _lm(px, py, q, robust, max_iter):
+    """Levenberg-Marquardt on the orthogonal distances (IRLS Huber weights if robust)."""
+    n = px.shape[0]
+    d = np.empty(n)
+    J = np.empty((n, 5))
+    d_new = np.empty(n)
+    J_new = np.empty((n, 5))
+    w = np.ones(n)
+    t = np.full(n, np.nan)
+    t_new = np.empty(n)
+    _resid_jac(px, py, q, d, J, t)
+    lam = 1e-3
+    for it in range(max_iter):
+        if robust and it > 0:
+            sigma = 1.4826 * np.median(np.abs(d)) + 1e-12
+            k = 1.345 * sigma
+            for i in range(n):
+                w[i] = 1.0 if abs(d[i]) <= k else k / abs(d[i])
+        cost = np.sum(w * d * d)
+        JW = J * w.reshape(-1, 1)
+        H = J.T @ JW
+        g = JW.T @ d
+        improved = False
+        step = np.zeros(5)
+        for _ in range(10):
+            A = H.copy()
+            for j in range(5):
+                A[j, j] += lam * (H[j, j] + 1e-18)
+            step = np.linalg.solve(A, -g)
+            q_new = q + step
+            if q_new[2] <= 0 or q_new[3] <= 0:
+                lam *= 10
+                continue
+            t_new[:] = t
+            _resid_jac(px, py, q_new, d_new, J_new, t_new)
+            if np.sum(w * d_new * d_new) <= cost:
+                q = q_new
+                d[:] = d_new
+                J[:, :] = J_new
+                t[:] = t_new
+                lam = max(lam / 10, 1e-12)
+                improved = True
+                break
+            lam *= 10
+        if not improved or np.all(np.abs(step) <= 1e-12 * (1 + np.abs(q))):
+            break
+    return q, w
 
 
 def _from_conic(conic):
@@ -138,8 +205,11 @@ def _from_conic(conic):
     return np.array([e.center[0], e.center[1], e.semi_axes[0], e.semi_axes[1], np.radians(e.angle_deg)])
 
 
-def fit_ellipse(points, robust: bool = False, max_iter: int = 50) -> EllipseFit:
+def fit_ellipse(points, robust: bool = False, max_iter: int = 50, initial=None) -> EllipseFit:
     """Fit an ellipse to edge points (see the module's contract).
+
+    ``initial`` ``(xc, yc, a, b, angle_rad)`` replaces Taubin's start when a
+    good one is known (a blob's moments, a previous fit).
 
     Examples
     --------
@@ -157,42 +227,16 @@ def fit_ellipse(points, robust: bool = False, max_iter: int = 50) -> EllipseFit:
     p = p[np.isfinite(p).all(axis=1)]
     if len(p) < MIN_POINTS:
         return EllipseFit(n_points=len(p), reason=f"need at least {MIN_POINTS} points, got {len(p)}")
-    try:
-        q = _from_conic(taubin_conic(p))
-    except (np.linalg.LinAlgError, ValueError):
-        return EllipseFit(n_points=len(p), reason="the points do not determine a conic (collinear or coincident)")
+    if initial is not None:
+        q = np.asarray(initial, dtype=float).copy()
+    else:
+        try:
+            q = _from_conic(taubin_conic(p))
+        except (np.linalg.LinAlgError, ValueError):
+            return EllipseFit(n_points=len(p), reason="the points do not determine a conic (collinear or coincident)")
     if not np.isfinite(q).all():
         return EllipseFit(n_points=len(p), reason="the points do not lie on an ellipse (algebraic fit is not one)")
-    w = np.ones(len(p))
-    lam = 1e-3
-    d, J = _residuals_jacobian(p, q)
-    cost = np.sum(w * d * d)
-    for it in range(max_iter):
-        if robust and it > 0:
-            sigma = 1.4826 * np.median(np.abs(d)) + 1e-12
-            k = 1.345 * sigma
-            w = np.where(np.abs(d) <= k, 1.0, k / np.abs(d))
-            cost = np.sum(w * d * d)
-        JW = J * w[:, None]
-        H = J.T @ JW
-        g = JW.T @ d
-        improved = False
-        for _ in range(10):  # Levenberg-Marquardt damping
-            step = np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-18), -g)
-            q_new = q + step
-            if q_new[2] <= 0 or q_new[3] <= 0:
-                lam *= 10
-                continue
-            d_new, J_new = _residuals_jacobian(p, q_new)
-            cost_new = np.sum(w * d_new * d_new)
-            if cost_new <= cost:
-                q, d, J, cost = q_new, d_new, J_new, cost_new
-                lam = max(lam / 10, 1e-12)
-                improved = True
-                break
-            lam *= 10
-        if not improved or np.all(np.abs(step) <= 1e-12 * (1 + np.abs(q))):
-            break
+    q, w = _lm(np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1]), q, robust, max_iter)
     xc, yc, a, b, th = q
     if b > a:  # canonical: a >= b, angle of the major axis
         a, b, th = b, a, th + np.pi / 2

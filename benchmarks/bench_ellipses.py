@@ -1,0 +1,122 @@
+"""Accuracy and speed of the image stage against OpenCV and scikit-image on rendered images.
+
+    make bench        # or: .venv/bin/python benchmarks/bench_ellipses.py [--frames N]
+
+Rendered 640 x 480 frames of the seed's plate (30 circles, 25-60 px across,
+both polarities, tilts 0-50 degrees) with PSF sigma 0.6-0.8 px, contrast
+150-190 grey levels and noise sigma 1, no lens distortion so that the true
+pixel ellipses are exact. For each method: mean |centre error|, mean
+|semi-axis error| and mean signed semi-axis error (bias), in pixels, and the
+median time per frame on one thread. Methods:
+- circlepose.find_ellipses (detection + subpixel edges + fit);
+- OpenCV: Otsu threshold, findContours, fitEllipse (pixel-level contours);
+- scikit-image (if installed): find_contours at the mid grey level, EllipseModel.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+from circlepose.ellipses import find_ellipses  # noqa: E402
+from tests.scenes import match, seed_plate  # noqa: E402
+
+cv2.setNumThreads(1)
+
+
+def opencv_pipeline(img, polarity):
+    _, bw = cv2.threshold(img, 0, 255, (cv2.THRESH_BINARY if polarity == "bright" else cv2.THRESH_BINARY_INV)
+                          + cv2.THRESH_OTSU)
+    contours, _ = cv2.findContours(bw, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    out = []
+    for c in contours:
+        if len(c) >= 20:
+            (u, v), (w, h), ang = cv2.fitEllipse(c)
+            out.append(((u, v), sorted((w / 2, h / 2), reverse=True)))
+    return out
+
+
+def skimage_pipeline(img, level):
+    from skimage.measure import EllipseModel, find_contours
+
+    out = []
+    for c in find_contours(img.astype(float), level):
+        if len(c) < 20 or np.linalg.norm(c[0] - c[-1]) > 1:
+            continue
+        if hasattr(EllipseModel, "from_estimate"):  # scikit-image >= 0.26
+            m = EllipseModel.from_estimate(c[:, ::-1])
+            if m:
+                out.append((tuple(m.center), sorted(m.axis_lengths, reverse=True)))
+        else:
+            m = EllipseModel()
+            if m.estimate(c[:, ::-1]):
+                xc, yc, a, b, _ = m.params
+                out.append(((xc, yc), sorted((a, b), reverse=True)))
+    return out
+
+
+def errors(found, truth):
+    if not found:
+        return None
+    tc = np.array([c["ellipse_px"]["center"] for c in truth["circles"]])
+    ta = np.array([c["ellipse_px"]["semi_axes"] for c in truth["circles"]])
+    fc = np.array([f[0] for f in found])
+    fa = np.array([f[1] for f in found])
+    k = match(fc, tc)
+    near = np.linalg.norm(fc - tc[k], axis=1) < 2.0
+    return np.linalg.norm(fc - tc[k], axis=1)[near], (fa - ta[k])[near].ravel()
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=12)
+    args = ap.parse_args()
+    rng = np.random.default_rng(0)
+    methods = {"circlepose": [], "opencv": [], "skimage": []}
+    times = {k: [] for k in methods}
+    try:
+        import skimage  # noqa: F401
+    except ImportError:
+        del methods["skimage"], times["skimage"]
+    for i in range(args.frames):
+        pol = "bright" if i % 2 else "dark"
+        contrast = rng.uniform(150, 190)
+        bg, fg = (20, 20 + contrast) if pol == "bright" else (20 + contrast, 20)
+        img, truth = seed_plate(tilt_deg=rng.uniform(0, 50), polarity=pol, blur=rng.uniform(0.6, 0.8), noise=1.0,
+                                seed=i, background=bg, foreground=fg, T=(-92.5, -74.0, rng.uniform(500, 1000)))
+        runs = {"circlepose": lambda: [(f["center"], f["semi_axes"]) for f in find_ellipses(img, polarity=pol)],
+                "opencv": lambda: opencv_pipeline(img, pol),
+                "skimage": lambda: skimage_pipeline(img, 0.5 * (bg + fg))}
+        for name in methods:
+            ts = []
+            for _ in range(3):
+                t = time.perf_counter()
+                found = runs[name]()
+                ts.append(time.perf_counter() - t)
+            times[name].append(min(ts))
+            methods[name].append(errors(found, truth))
+    print(f"{args.frames} frames, 30 circles each, 640 x 480")
+    print(f"{'method':<12} {'circles':>8} {'mean |dc| px':>13} {'mean |da| px':>13} {'mean da px':>11} {'ms/frame':>9} "
+          f"{'vs opencv':>10}")
+    t_cv = statistics.median(times["opencv"])
+    for name, errs in methods.items():
+        errs = [e for e in errs if e is not None]
+        dc = np.concatenate([e[0] for e in errs])
+        da = np.concatenate([e[1] for e in errs])
+        t = statistics.median(times[name])
+        print(f"{name:<12} {len(dc):>8} {dc.mean():>13.4f} {np.abs(da).mean():>13.4f} {da.mean():>11.4f} "
+              f"{1e3 * t:>9.2f} {t / t_cv:>9.1f}x")
+
+
+if __name__ == "__main__":
+    main()
