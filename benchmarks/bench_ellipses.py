@@ -82,7 +82,7 @@ def main():
     ap.add_argument("--frames", type=int, default=12)
     args = ap.parse_args()
     rng = np.random.default_rng(0)
-    methods = {"circlepose": [], "opencv": [], "skimage": []}
+    methods = {"circlepose": [], "circlepose-edges": [], "opencv": [], "skimage": []}
     times = {k: [] for k in methods}
     try:
         import skimage  # noqa: F401
@@ -95,6 +95,7 @@ def main():
         img, truth = seed_plate(tilt_deg=rng.uniform(0, 50), polarity=pol, blur=rng.uniform(0.6, 0.8), noise=1.0,
                                 seed=i, background=bg, foreground=fg, T=(-92.5, -74.0, rng.uniform(500, 1000)))
         runs = {"circlepose": lambda: [(f["center"], f["semi_axes"]) for f in find_ellipses(img, polarity=pol)],
+                "circlepose-edges": lambda: [(f["center"], f["semi_axes"]) for f in find_ellipses(img, polarity=pol, refine="none")],
                 "opencv": lambda: opencv_pipeline(img, pol),
                 "skimage": lambda: skimage_pipeline(img, 0.5 * (bg + fg))}
         for name in methods:

@@ -26,9 +26,18 @@ def test_accuracy_on_the_seed_plate(polarity, tilt):
     assert len(found) == 30 and all("error" not in f for f in found)
     dc, da, k = errors(found, truth)
     assert len(set(k)) == 30
-    # Measured: mean centre error ~0.003 px, semi-axes ~ -0.004 px (benchmarks/bench_ellipses.py).
-    assert dc.mean() < 0.01 and np.abs(da).mean() < 0.01
+    # Measured (grey-level refinement, the default): mean centre and semi-axis errors
+    # ~0.0018 px, bias ~1e-4 px (benchmarks/bench_ellipses.py).
+    assert dc.mean() < 0.004 and np.abs(da).mean() < 0.004 and abs(da.mean()) < 0.002
     assert all(f["polarity"] == polarity for f in found)
+
+
+def test_edge_fit_alone_is_close_and_refinement_is_closer():
+    img, truth = seed_plate(tilt_deg=20.0, noise=1.0)
+    dc_e, da_e, _ = errors(find_ellipses(img, refine="none"), truth)
+    dc_g, da_g, _ = errors(find_ellipses(img), truth)
+    assert dc_e.mean() < 0.01 and np.abs(da_e).mean() < 0.01
+    assert np.abs(da_g).mean() < np.abs(da_e).mean()
 
 
 def test_distortion_and_camera_give_the_image_plane_conic():

@@ -15,6 +15,7 @@ import numpy as np
 from .detect import DetectParams, detect_blobs
 from .edges import curvature_correction, gradient_edges
 from .fit import fit_ellipse
+from .refine import refine_grey
 
 __all__ = ["ImageError", "as_grey_image", "find_ellipses", "read_image"]
 
@@ -56,7 +57,7 @@ def read_image(path) -> np.ndarray:
 
 
 def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectParams | None = None,
-                  correct_bias: bool = True) -> list[dict]:
+                  correct_bias: bool = True, refine: str = "grey") -> list[dict]:
     """Detect and fit the ellipses of circular features in a grey-level image.
 
     Returns a list of dicts: ``center`` (u, v), ``semi_axes`` (a >= b),
@@ -78,6 +79,10 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
         if fit and correct_bias and np.isfinite(e.sigma_px):
             pts = curvature_correction(pts, fit, e.sigma_px)
             fit = fit_ellipse(pts, initial=np.r_[fit.center, fit.semi_axes, np.radians(fit.angle_deg)])
+        if fit and refine == "grey":
+            grey, extra = refine_grey(img, fit, cand.inside_level, cand.outside_level, e.sigma_px)
+            if grey:
+                fit = grey
         rec = {"polarity": cand.polarity, "contrast": cand.contrast, "edge_points": int(len(pts))}
         if not fit:
             rec["error"] = fit.reason
