@@ -22,31 +22,91 @@ curvature shift of a Gaussian-blurred disc's edge (its half-level contour
 lies ``s^2 / (2 R)`` inside); ``s^2`` absorbs the PSF and the pixel's own
 extent (variance 1/12 per axis). The parameters ``(xc, yc, a, b, angle, B,
 C, s)`` are found by Levenberg-Marquardt with the analytic Jacobian
-(``dd/dparam`` from `fit._resid_jac`). Unlike edge points, nothing here is
+(``dd/dparam`` from `fit._resid_jac`), compiled. Unlike edge points, nothing here is
 interpolated, so there is no sampling-phase bias; every pixel of the band
 weighs in, so the estimate is the maximum-likelihood one under white noise.
 """
 
 from __future__ import annotations
 
+import math
+
+import numba
 import numpy as np
-from scipy.optimize import least_squares
-from scipy.special import ndtr
 
 from .conics import ellipse_to_conic
 from .fit import EllipseFit, _resid_jac
 
 __all__ = ["refine_grey"]
 
-_INV_SQRT_2PI = 1.0 / np.sqrt(2.0 * np.pi)
+_INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
+_SQRT_HALF = math.sqrt(0.5)
 
 
-def _curvature_radius(a, b, t):
-    c, s = np.cos(t), np.sin(t)
-    return (a * a * s * s + b * b * c * c) ** 1.5 / (a * b)
+@numba.njit(cache=True, error_model="numpy")
+def _grey_model(px, py, vals, q, r, J, d, Jd, t):
+    """Residuals ``r = model - vals`` and their Jacobian ``J`` (n, 8) at ``q``."""
+    _resid_jac(px, py, q[:5], d, Jd, t)
+    a, b, B, C, s = q[2], q[3], q[5], q[6], q[7]
+    for i in range(px.shape[0]):
+        c, sn = math.cos(t[i]), math.sin(t[i])
+        rho = (a * a * sn * sn + b * b * c * c) ** 1.5 / (a * b)  # radius of curvature at the foot
+        z = -(d[i] + s * s / (2.0 * rho)) / s
+        cdf = 0.5 * math.erfc(-z * _SQRT_HALF)
+        phi = _INV_SQRT_2PI * math.exp(-0.5 * z * z)
+        r[i] = B + C * cdf - vals[i]
+        g = -C * phi / s  # dz/dd = -1/s (the curvature term's own dependence is second order)
+        for k in range(5):
+            J[i, k] = g * Jd[i, k]
+        J[i, 5] = 1.0
+        J[i, 6] = cdf
+        J[i, 7] = C * phi * (-z / s - 1.0 / rho)
 
 
-def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=4.0):
+@numba.njit(cache=True, error_model="numpy")
+def _grey_lm(px, py, vals, q, max_iter):
+    """Levenberg-Marquardt on the grey-level model; returns ``(q, residuals, J^T J, ok)``."""
+    n = px.shape[0]
+    r, J = np.empty(n), np.empty((n, 8))
+    r2, J2 = np.empty(n), np.empty((n, 8))
+    d, Jd, t = np.empty(n), np.empty((n, 5)), np.full(n, np.nan)
+    _grey_model(px, py, vals, q, r, J, d, Jd, t)
+    cost = r @ r
+    lam = 1e-3
+    t2 = t.copy()
+    for _ in range(max_iter):
+        H = J.T @ J
+        g = J.T @ r
+        improved = False
+        step = np.zeros(8)
+        for _ in range(12):
+            A = H.copy()
+            for j in range(8):
+                A[j, j] += lam * (H[j, j] + 1e-18)
+            step = np.linalg.solve(A, -g)
+            q2 = q + step
+            if q2[2] <= 0 or q2[3] <= 0 or q2[7] <= 0.05:
+                lam *= 10
+                continue
+            t2[:] = t
+            _grey_model(px, py, vals, q2, r2, J2, d, Jd, t2)
+            c2 = r2 @ r2
+            if c2 <= cost:
+                q, cost = q2, c2
+                r[:] = r2
+                J[:, :] = J2
+                t[:] = t2
+                lam = max(lam / 10, 1e-12)
+                improved = True
+                break
+            lam *= 10
+        # Converged when the step moves nothing by more than 1e-7 (px, grey levels).
+        if not improved or np.all(np.abs(step) <= 1e-7 * (1 + np.abs(q))):
+            break
+    return q, r, J.T @ J, np.all(np.isfinite(q))
+
+
+def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=3.0):
     """Refine an edge fit on the grey levels; returns ``(EllipseFit, {"background", "contrast", "blur_px"})``."""
     img = np.asarray(image, dtype=np.float64)
     H, W = img.shape
@@ -54,7 +114,7 @@ def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=4.
     a, b = fit.semi_axes
     th = np.radians(fit.angle_deg)
     s0 = max(float(blur_px) if np.isfinite(blur_px) else 1.0, 0.3)
-    half = band_sigmas * s0 + 1.0
+    half = band_sigmas * s0 + 0.5
     u0, u1 = int(max(np.floor(xc - a - half), 0)), int(min(np.ceil(xc + a + half), W - 1))
     v0, v1 = int(max(np.floor(yc - a - half), 0)), int(min(np.ceil(yc + a + half), H - 1))
     vv, uu = np.mgrid[v0:v1 + 1, u0:u1 + 1]
@@ -70,46 +130,17 @@ def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=4.
         return EllipseFit(reason="too few pixels around the ellipse for the grey-level fit"), {}
     px, py, vals = px[sel], py[sel], vals[sel]
     n = len(px)
-    d, Jd, t = np.empty(n), np.empty((n, 5)), np.full(n, np.nan)
-    # Outside minus inside in the model's sign: C > 0 means the inside is brighter.
     q0 = np.array([xc, yc, a, b, th, outside_level, inside_level - outside_level, s0])
-
-    def model(q):
-        _resid_jac(px, py, q[:5], d, Jd, t)
-        rho = _curvature_radius(q[2], q[3], t)
-        s = q[7]
-        z = -(d + s * s / (2 * rho)) / s
-        return q[5] + q[6] * ndtr(z), z, rho
-
-    def fun(q):
-        return model(q)[0] - vals
-
-    def jac(q):
-        _, z, rho = model(q)
-        s = q[7]
-        phi = _INV_SQRT_2PI * np.exp(-0.5 * z * z)
-        J = np.empty((n, 8))
-        # d/dq (geometry): dz = -dd / s (the curvature term's own dependence is second order).
-        J[:, :5] = (q[6] * phi / -s)[:, None] * Jd
-        J[:, 5] = 1.0
-        J[:, 6] = ndtr(z)
-        # dz/ds = (d + s^2/(2 rho))/s^2 - 1/rho  ... = -z/s - 1/rho
-        J[:, 7] = q[6] * phi * (-z / s - 1.0 / rho)
-        return J
-
-    try:
-        res = least_squares(fun, q0, jac=jac, method="lm", xtol=1e-10, ftol=1e-10, max_nfev=200)
-    except (ValueError, FloatingPointError) as e:
-        return EllipseFit(reason=f"grey-level fit failed: {e}"), {}
-    q = res.x
-    xc, yc, a, b, th, B, C, s = q
-    if not (res.success and np.all(np.isfinite(q)) and a > 0 and b > 0 and s > 0):
+    q, r, JtJ, ok = _grey_lm(px, py, vals, q0, 100)
+    if not ok:
         return EllipseFit(reason="grey-level fit did not converge"), {}
-    r = res.fun
+    xc, yc, a, b, th, B, C, s = q
+    if not (np.all(np.isfinite(q)) and a > 0 and b > 0 and s > 0):
+        return EllipseFit(reason="grey-level fit did not converge"), {}
     dof = max(n - 8, 1)
     s2 = float(r @ r) / dof
     try:
-        cov8 = s2 * np.linalg.inv(res.jac.T @ res.jac)
+        cov8 = s2 * np.linalg.inv(JtJ)
     except np.linalg.LinAlgError:
         cov8 = np.full((8, 8), np.inf)
     if b > a:  # canonical a >= b: swap the axes and their covariance rows
