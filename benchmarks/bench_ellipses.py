@@ -82,7 +82,7 @@ def main():
     ap.add_argument("--frames", type=int, default=12)
     args = ap.parse_args()
     rng = np.random.default_rng(0)
-    methods = {"circlepose": [], "circlepose-edges": [], "opencv": [], "skimage": []}
+    methods = {"circlepose": [], "circlepose-edges": [], "circlepose-moment": [], "opencv": [], "skimage": []}
     times = {k: [] for k in methods}
     try:
         import skimage  # noqa: F401
@@ -96,6 +96,8 @@ def main():
                                 seed=i, background=bg, foreground=fg, T=(-92.5, -74.0, rng.uniform(500, 1000)))
         runs = {"circlepose": lambda: [(f["center"], f["semi_axes"]) for f in find_ellipses(img, polarity=pol)],
                 "circlepose-edges": lambda: [(f["center"], f["semi_axes"]) for f in find_ellipses(img, polarity=pol, refine="none")],
+                "circlepose-moment": lambda: [(f["center"], f["semi_axes"]) for f in
+                                              find_ellipses(img, polarity=pol, refine="none", edges="moment")],
                 "opencv": lambda: opencv_pipeline(img, pol),
                 "skimage": lambda: skimage_pipeline(img, 0.5 * (bg + fg))}
         for name in methods:

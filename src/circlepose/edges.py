@@ -25,10 +25,16 @@ ellipse gives ``rho`` (`curvature_correction`). ``sigma`` comes from the
 data: a step of contrast ``C`` blurred to ``sigma`` has a gradient peak
 ``C / (sqrt(2 pi) sigma)``.
 
-Why this is the default: measured on rendered images (``benchmarks/``), the
-moment-preserving detector of the seed (Tabatabai-Mitchell) is not yet in
-the project; this one's residual bias after the corrections is below
-0.005 px at the test bed's blur and contrast.
+Two detectors, and why the gradient one is the default (measured by
+``benchmarks/bench_ellipses.py``: 246 circles on 10 rendered frames, PSF
+0.6-0.8 px, contrast 150-190, noise 1, edge fit then ellipse fit, no
+grey-level refinement): gradient maxima with the curvature correction give
+mean centre / semi-axis errors of 0.0032 / 0.0041 px (bias -0.003 px);
+the seed's kind, `moment_edges` (Tabatabai-Mitchell moments in a
+3.5 px circular window) with its circular-arc correction, 0.0025 / 0.0079
+px (bias -0.008 px: the two-level step model ignores the blur), at 1.5x
+the time. The grey-level fit (`refine`), seeded by the gradient edges,
+reaches 0.0020 / 0.0018 px with no bias and is the image stage's default.
 """
 
 from __future__ import annotations
@@ -39,7 +45,7 @@ import cv2
 import numpy as np
 from scipy.ndimage import map_coordinates, spline_filter
 
-__all__ = ["EdgePoints", "curvature_correction", "gradient_edges"]
+__all__ = ["EdgePoints", "curvature_correction", "gradient_edges", "moment_edges", "moment_arc_correction"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -119,3 +125,85 @@ def curvature_correction(points, fit, sigma_px):
     nx, ny = nx / nn, ny / nn
     shift = sigma_px**2 / (2 * rho)
     return points + shift[:, None] * np.stack([ct * nx - st * ny, st * nx + ct * ny], axis=1)
+
+
+def _window(radius, S=32):
+    """Offsets and exact-area weights (S x S supersampled) of the pixels a disc of `radius` covers."""
+    r = int(np.ceil(radius + 0.5))
+    oy, ox = np.mgrid[-r:r + 1, -r:r + 1]
+    sub = (np.arange(S) + 0.5) / S - 0.5
+    sy, sx = np.meshgrid(sub, sub, indexing="ij")
+    w = ((ox[..., None, None] + sx) ** 2 + (oy[..., None, None] + sy) ** 2 <= radius * radius).mean(axis=(2, 3))
+    keep = w > 0
+    return ox[keep].astype(float), oy[keep].astype(float), w[keep] / w[keep].sum()
+
+
+_MOMENT_RADIUS = 3.5
+_WX, _WY, _WW = _window(_MOMENT_RADIUS)
+
+
+def moment_edges(roi, at_uv) -> EdgePoints:
+    """Tabatabai-Mitchell moment-preserving edges in a circular window around pixels ``at_uv`` (N, 2).
+
+    A. J. Tabatabai and O. R. Mitchell, IEEE PAMI 6(2), 1984: the first three
+    grey-level moments of the window fix a two-level step (levels ``h1 < h2``
+    and the dark fraction ``p1``); the window's intensity centroid gives the
+    edge's normal; the straight edge that leaves ``p1`` of the disc's area on
+    the dark side gives its position. The seed's detector (its ref. [46])
+    replaces the line by a circular arc: `moment_arc_correction` does that
+    once an ellipse gives the curvature. Returns the points, the unit normal
+    (dark to bright) and the contrast ``h2 - h1`` as the magnitude.
+    """
+    I = np.asarray(roi, dtype=np.float64)
+    uv = np.asarray(at_uv, dtype=int)
+    H, W = I.shape
+    cols = np.clip(uv[:, :1] + _WX.astype(int), 0, W - 1)
+    rows = np.clip(uv[:, 1:] + _WY.astype(int), 0, H - 1)
+    v = I[rows, cols]  # (N, K) window values
+    m1 = v @ _WW
+    m2 = (v * v) @ _WW
+    m3 = (v * v * v) @ _WW
+    sd = np.sqrt(np.maximum(m2 - m1 * m1, 1e-30))
+    skew = (m3 + 2 * m1**3 - 3 * m1 * m2) / sd**3
+    p1 = 0.5 * (1 + skew * np.sqrt(1.0 / (4.0 + skew * skew)))  # dark fraction
+    contrast = sd / np.sqrt(np.maximum(p1 * (1 - p1), 1e-12))
+    mx = (v - m1[:, None]) @ (_WW * _WX)
+    my = (v - m1[:, None]) @ (_WW * _WY)
+    nn = np.hypot(mx, my)
+    n = np.stack([mx, my], axis=1) / np.where(nn > 0, nn, 1.0)[:, None]
+    # Line at signed distance rho along n with dark area p1 pi R^2:
+    # the segment beyond it, R^2 acos(rho/R) - rho sqrt(R^2 - rho^2), is (1 - p1) pi R^2.
+    R = _MOMENT_RADIUS
+    target = (1 - p1) * np.pi * R * R
+    rho = np.zeros(len(p1))
+    for _ in range(30):
+        root = np.sqrt(np.maximum(R * R - rho * rho, 1e-12))
+        f = R * R * np.arccos(np.clip(rho / R, -1, 1)) - rho * root - target
+        rho = np.clip(rho + f / (2 * root), -0.999 * R, 0.999 * R)
+    pts = uv + rho[:, None] * n
+    return EdgePoints(pts, n, contrast, float("nan"))
+
+
+def moment_arc_correction(points, fit, at_uv):
+    """The seed's circular-arc boundary: shift each moment edge by ``L^2 / (6 rho_c)`` outward.
+
+    A convex arc of radius ``rho_c`` leaves, over the window's chord of
+    half-length ``L = sqrt(R^2 - d^2)``, the area ``L^3 / (3 rho_c)`` (between
+    the arc and its tangent at the apex) less on its inside than the tangent
+    line would: the equal-area line lies ``L^2 / (6 rho_c)`` inside the arc.
+    """
+    xc, yc = fit.center
+    a, b = fit.semi_axes
+    th = np.radians(fit.angle_deg)
+    ct, st = np.cos(th), np.sin(th)
+    u = ct * (points[:, 0] - xc) + st * (points[:, 1] - yc)
+    v = -st * (points[:, 0] - xc) + ct * (points[:, 1] - yc)
+    t = np.arctan2(a * v, b * u)
+    c, s = np.cos(t), np.sin(t)
+    rho_c = (a * a * s * s + b * b * c * c) ** 1.5 / (a * b)
+    nx, ny = b * c, a * s
+    nn = np.hypot(nx, ny)
+    n = np.stack([ct * nx / nn - st * ny / nn, st * nx / nn + ct * ny / nn], axis=1)
+    d = np.sum((points - np.asarray(at_uv, dtype=float)) * n, axis=1)
+    L2 = np.maximum(_MOMENT_RADIUS**2 - d * d, 0.0)
+    return points + (L2 / (6 * rho_c))[:, None] * n

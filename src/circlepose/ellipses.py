@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from .detect import DetectParams, detect_blobs
-from .edges import curvature_correction, gradient_edges
+from .edges import curvature_correction, gradient_edges, moment_arc_correction, moment_edges
 from .fit import fit_ellipse
 from .refine import refine_grey
 
@@ -57,7 +57,7 @@ def read_image(path) -> np.ndarray:
 
 
 def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectParams | None = None,
-                  correct_bias: bool = True, refine: str = "grey") -> list[dict]:
+                  correct_bias: bool = True, refine: str = "grey", edges: str = "gradient") -> list[dict]:
     """Detect and fit the ellipses of circular features in a grey-level image.
 
     Returns a list of dicts: ``center`` (u, v), ``semi_axes`` (a >= b),
@@ -73,12 +73,22 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
     for cand in detect_blobs(img, params):
         v0, v1, u0, u1 = cand.roi
         e = gradient_edges(img[v0:v1, u0:u1], cand.label_mask, cand.polarity, cand.inside_level, cand.outside_level)
-        pts = e.points + [u0, v0]
         start = np.r_[cand.centroid, cand.axes, cand.angle_rad]  # the blob's moments ellipse
-        fit = fit_ellipse(pts, initial=start)
-        if fit and correct_bias and np.isfinite(e.sigma_px):
-            pts = curvature_correction(pts, fit, e.sigma_px)
-            fit = fit_ellipse(pts, initial=np.r_[fit.center, fit.semi_axes, np.radians(fit.angle_deg)])
+        if edges == "moment":  # the seed's kind, at the gradient maxima's pixels
+            at = np.rint(e.points).astype(int)
+            at = np.unique(at, axis=0)
+            m = moment_edges(img[v0:v1, u0:u1], at)
+            pts = m.points + [u0, v0]
+            fit = fit_ellipse(pts, initial=start)
+            if fit and correct_bias:
+                pts = moment_arc_correction(pts, fit, at + [u0, v0])
+                fit = fit_ellipse(pts, initial=np.r_[fit.center, fit.semi_axes, np.radians(fit.angle_deg)])
+        else:
+            pts = e.points + [u0, v0]
+            fit = fit_ellipse(pts, initial=start)
+            if fit and correct_bias and np.isfinite(e.sigma_px):
+                pts = curvature_correction(pts, fit, e.sigma_px)
+                fit = fit_ellipse(pts, initial=np.r_[fit.center, fit.semi_axes, np.radians(fit.angle_deg)])
         if fit and refine == "grey":
             grey, extra = refine_grey(img, fit, cand.inside_level, cand.outside_level, e.sigma_px)
             if grey:
