@@ -78,3 +78,25 @@ def test_no_circles_gives_an_empty_list():
 def test_bad_images(image, msg):
     with pytest.raises(ImageError, match=msg):
         find_ellipses(image)
+
+
+def test_moment_edges_the_seeds_detector():
+    img, truth = seed_plate(tilt_deg=13.0, noise=1.0)
+    dc, da, _ = errors(find_ellipses(img, refine="none", edges="moment"), truth)
+    # Measured: 0.0025 px centres, semi-axes biased -0.008 px (the step model ignores the blur).
+    assert dc.mean() < 0.006 and np.abs(da).mean() < 0.02
+
+
+def test_real_photographs_dot_counts():
+    """rct-10x10 (robot_cal_tools, Apache-2.0): 100 dark dots per photograph, 8-20 px across."""
+    import cv2
+
+    from tests.shared_data import shared_path
+
+    for k in range(15):
+        img = cv2.imread(str(shared_path(f"rct-10x10/images/{k}.png")), cv2.IMREAD_GRAYSCALE)
+        found = [f for f in find_ellipses(img, polarity="dark", refine="none") if "error" not in f]
+        # The card's text and the carpet add a few blobs; grid finding (issue 6) sorts them out.
+        assert 90 <= len(found) <= 110, (k, len(found))
+        small = np.median([f["semi_axes"][0] for f in found])
+        assert 3 < small < 10

@@ -177,7 +177,7 @@ def cmd_ellipses(args) -> dict:
     camera = _load_camera_arg(args.camera) if args.camera else None
     try:
         img = read_image(args.image)
-        found = find_ellipses(img, camera=camera, polarity=args.polarity)
+        found = find_ellipses(img, camera=camera, polarity=args.polarity, edges=args.edges, refine=args.refine)
     except ImageError as e:
         raise UsageError(str(e)) from None
     if camera is not None and (camera.width, camera.height) != (img.shape[1], img.shape[0]):
@@ -237,6 +237,10 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--camera", metavar="CAM.json", help="undistort edge points and add conic_image (image plane)")
     sp.add_argument("--polarity", choices=("auto", "dark", "bright"), default="auto",
                     help="dark blobs on light, bright on dark, or both (default)")
+    sp.add_argument("--edges", choices=("gradient", "moment"), default="gradient",
+                    help="subpixel edge detector: gradient maxima (default) or the seed's moment-preserving one")
+    sp.add_argument("--refine", choices=("grey", "none"), default="grey",
+                    help="fit the ellipse to the grey levels (default; most accurate) or stop at the edge fit")
     sp.add_argument("--out", metavar="FILE", help="write the JSON here instead of stdout")
     sp.set_defaults(func=cmd_ellipses)
 

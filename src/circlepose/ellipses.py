@@ -56,6 +56,15 @@ def read_image(path) -> np.ndarray:
     return img
 
 
+def _finite_or_none(x):
+    return float(x) if np.isfinite(x) else None
+
+
+def _std_or_none(variances):
+    """Standard deviations for JSON: None where the covariance is singular (never NaN)."""
+    return [float(np.sqrt(v)) if np.isfinite(v) and v >= 0 else None for v in variances]
+
+
 def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectParams | None = None,
                   correct_bias: bool = True, refine: str = "grey", edges: str = "gradient") -> list[dict]:
     """Detect and fit the ellipses of circular features in a grey-level image.
@@ -100,7 +109,7 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
             continue
         rec.update({"center": fit.center.tolist(), "semi_axes": fit.semi_axes.tolist(), "angle_deg": fit.angle_deg,
                     "conic_px": fit.conic.tolist(), "fit_rms_px": fit.rms,
-                    "center_std_px": np.sqrt(np.diag(fit.cov)[:2]).tolist(), "blur_px": e.sigma_px})
+                    "center_std_px": _std_or_none(np.diag(fit.cov)[:2]), "blur_px": _finite_or_none(e.sigma_px)})
         if camera is not None:
             fit_img = fit_ellipse(camera.pixel_to_image(pts))
             if fit_img:
