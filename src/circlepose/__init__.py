@@ -3,15 +3,35 @@
 The system of Safaee-Rad, Tchoukanov, Smith and Benhabib, "Three-dimensional
 location estimation of circular features for machine vision", IEEE Trans.
 Robotics and Automation 8(5), 1992. Conventions: ``docs/conventions.md``.
+
+Names are imported on first use (PEP 562), so the command line's ``--help``
+does not wait for numba and OpenCV.
 """
 
-from . import conics, forward
-from .camera import OpenCVCamera, TsaiCamera
-from .camera_file import load_camera, save_camera
-from .ellipses import find_ellipses
-from .pose import CirclePose, PoseStatus, TwoViewPose, circle_pose, sphere_center, two_view_pose
+import importlib
 
 __version__ = "0.1.0"
 
-__all__ = ["CirclePose", "OpenCVCamera", "PoseStatus", "TsaiCamera", "TwoViewPose", "circle_pose", "conics",
-           "find_ellipses", "forward", "load_camera", "save_camera", "sphere_center", "two_view_pose"]
+_NAMES = {
+    "CirclePose": ".pose", "PoseStatus": ".pose", "TwoViewPose": ".pose", "circle_pose": ".pose",
+    "sphere_center": ".pose", "two_view_pose": ".pose",
+    "OpenCVCamera": ".camera", "TsaiCamera": ".camera",
+    "load_camera": ".camera_file", "save_camera": ".camera_file",
+    "find_ellipses": ".ellipses",
+}
+_MODULES = {"conics", "forward", "camera", "camera_file", "ellipses", "simulate", "seed", "pose", "calibration",
+            "fit", "edges", "detect", "refine", "target", "eig3"}
+
+__all__ = sorted(_NAMES) + ["conics", "forward"]
+
+
+def __getattr__(name):
+    if name in _NAMES:
+        return getattr(importlib.import_module(_NAMES[name], __name__), name)
+    if name in _MODULES:
+        return importlib.import_module("." + name, __name__)
+    raise AttributeError(f"module 'circlepose' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_NAMES) | _MODULES)
