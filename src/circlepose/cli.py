@@ -186,6 +186,42 @@ def cmd_ellipses(args) -> dict:
     return {"image": args.image, "ellipses": found}
 
 
+def cmd_locate(args):
+    from .ellipses import ImageError, read_image
+    from .locate import locate, overlay, to_csv
+
+    camera = _load_camera_arg(args.camera)
+    if args.second is not None and args.shift is None:
+        raise UsageError("--second needs --shift H (the camera's move along its +z)")
+    if args.shift is not None and args.second is None:
+        raise UsageError("--shift goes with --second IMAGE2")
+    if args.radius is None and args.second is None:
+        raise UsageError("give --radius R (or --second IMAGE2 --shift H for an unknown radius)")
+    if args.sphere and (args.second is not None or args.coplanar):
+        raise UsageError("--sphere does not combine with --second or --coplanar")
+    try:
+        img = read_image(args.image)
+        img2 = read_image(args.second) if args.second is not None else None
+    except ImageError as e:
+        raise UsageError(str(e)) from None
+    for name, im in (("image", img), ("second image", img2)):
+        if im is not None and (camera.width, camera.height) != (im.shape[1], im.shape[0]):
+            raise UsageError(f"{name} is {im.shape[1]} x {im.shape[0]} but the camera file says "
+                             f"{camera.width} x {camera.height}")
+    try:
+        result = locate(img, camera, args.radius, coplanar=args.coplanar, second=img2, shift=args.shift,
+                        sphere=args.sphere, polarity=args.polarity)
+    except ImageError as e:
+        raise UsageError(str(e)) from None
+    result = {"image": args.image, **result}
+    if args.overlay:
+        try:
+            overlay(img, camera, result, args.overlay)
+        except OSError as e:
+            raise UsageError(str(e)) from None
+    return to_csv(result) if args.format == "csv" else result
+
+
 def cmd_simulate(args) -> dict:
     from .simulate import SceneError, simulate
 
@@ -243,6 +279,20 @@ def build_parser() -> argparse.ArgumentParser:
                     help="fit the ellipse to the grey levels (default; most accurate) or stop at the edge fit")
     sp.add_argument("--out", metavar="FILE", help="write the JSON here instead of stdout")
     sp.set_defaults(func=cmd_ellipses)
+
+    sp = sub.add_parser("locate", help="every circle's (or sphere's) 3-D pose in an image (the seed's whole system)")
+    sp.add_argument("image", metavar="IMAGE")
+    sp.add_argument("--camera", metavar="CAM.json", required=True)
+    sp.add_argument("--radius", type=_positive("radius"), help="circle (or sphere) radius, in the world's unit")
+    sp.add_argument("--coplanar", action="store_true", help="all circles on one plane: resolves the two-fold ambiguity")
+    sp.add_argument("--second", metavar="IMAGE2", help="a second image, camera moved --shift along its +z")
+    sp.add_argument("--shift", type=_number, metavar="H")
+    sp.add_argument("--sphere", action="store_true", help="locate spheres of --radius instead of circles")
+    sp.add_argument("--polarity", choices=("auto", "dark", "bright"), default="auto")
+    sp.add_argument("--overlay", metavar="OUT.png", help="draw what was found")
+    sp.add_argument("--format", choices=("json", "csv"), default="json")
+    sp.add_argument("--out", metavar="FILE", help="write the result here instead of stdout")
+    sp.set_defaults(func=cmd_locate)
 
     sp = sub.add_parser("simulate", help="render a synthetic image of circles and spheres, with its ground truth")
     sp.add_argument("scene", metavar="SCENE.json")

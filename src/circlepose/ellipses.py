@@ -16,6 +16,7 @@ from .detect import DetectParams, detect_blobs
 from .edges import curvature_correction, gradient_edges, moment_arc_correction, moment_edges
 from .fit import fit_ellipse
 from .refine import refine_grey
+from .conics import transform_conic
 
 __all__ = ["ImageError", "as_grey_image", "find_ellipses", "read_image"]
 
@@ -65,12 +66,39 @@ def _std_or_none(variances):
     return [float(np.sqrt(v)) if np.isfinite(v) and v >= 0 else None for v in variances]
 
 
+def _image_plane_fit(img, camera, pts, fit_px, cand, e, refine):
+    """The conic on the image plane, in the seed's order: undistort, then fit.
+
+    The fit happens in "ideal pixels", ``H_px_from_image`` applied to the
+    undistorted image plane, where the image of a circle is an exact ellipse
+    and the pixel-sized noise and blur of the grey-level model still hold;
+    ``H^-1`` carries the result to the image plane.
+    """
+    H = camera.H_px_from_image
+    Hinv = np.linalg.inv(H)
+
+    def ideal(uv):
+        xy = camera.pixel_to_image(uv)
+        return xy @ H[:2, :2].T + H[:2, 2]
+
+    fit = fit_ellipse(ideal(pts), initial=np.r_[fit_px.center, fit_px.semi_axes, np.radians(fit_px.angle_deg)])
+    if fit and refine == "grey":
+        grey, _ = refine_grey(img, fit, cand.inside_level, cand.outside_level, e.sigma_px, coords=ideal,
+                              box_fit=fit_px)
+        if grey:
+            fit = grey
+    if not fit:
+        return {"error_image": fit.reason}
+    return {"conic_image": transform_conic(fit.conic, Hinv).tolist()}
+
+
 def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectParams | None = None,
                   correct_bias: bool = True, refine: str = "grey", edges: str = "gradient") -> list[dict]:
     """Detect and fit the ellipses of circular features in a grey-level image.
 
     Returns a list of dicts: ``center`` (u, v), ``semi_axes`` (a >= b),
-    ``angle_deg``, ``conic_px``, ``edge_points``, ``fit_rms_px``,
+    ``angle_deg``, ``conic_px``, ``edge_points``, ``fit_rms_px`` (the edge
+    points' RMS distance to the edge fit), ``grey_rms`` (grey levels, when refined),
     ``center_std_px``, ``polarity``, ``contrast``, ``blur_px``, and with a
     camera ``conic_image`` (fitted to the undistorted image-plane points);
     a candidate whose fit failed has ``error`` instead of the geometry.
@@ -98,23 +126,21 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
             if fit and correct_bias and np.isfinite(e.sigma_px):
                 pts = curvature_correction(pts, fit, e.sigma_px)
                 fit = fit_ellipse(pts, initial=np.r_[fit.center, fit.semi_axes, np.radians(fit.angle_deg)])
+        edge_rms = fit.rms if fit else None
+        grey_rms = None
         if fit and refine == "grey":
             grey, extra = refine_grey(img, fit, cand.inside_level, cand.outside_level, e.sigma_px)
             if grey:
-                fit = grey
+                fit, grey_rms = grey, grey.rms
         rec = {"polarity": cand.polarity, "contrast": cand.contrast, "edge_points": int(len(pts))}
         if not fit:
             rec["error"] = fit.reason
             out.append(rec)
             continue
         rec.update({"center": fit.center.tolist(), "semi_axes": fit.semi_axes.tolist(), "angle_deg": fit.angle_deg,
-                    "conic_px": fit.conic.tolist(), "fit_rms_px": fit.rms,
+                    "conic_px": fit.conic.tolist(), "fit_rms_px": edge_rms, "grey_rms": grey_rms,
                     "center_std_px": _std_or_none(np.diag(fit.cov)[:2]), "blur_px": _finite_or_none(e.sigma_px)})
         if camera is not None:
-            fit_img = fit_ellipse(camera.pixel_to_image(pts))
-            if fit_img:
-                rec["conic_image"] = fit_img.conic.tolist()
-            else:
-                rec["error_image"] = fit_img.reason
+            rec.update(_image_plane_fit(img, camera, pts, fit, cand, e, refine))
         out.append(rec)
     return out

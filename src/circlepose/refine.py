@@ -106,8 +106,14 @@ def _grey_lm(px, py, vals, q, max_iter):
     return q, r, J.T @ J, np.all(np.isfinite(q))
 
 
-def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=3.0):
-    """Refine an edge fit on the grey levels; returns ``(EllipseFit, {"background", "contrast", "blur_px"})``."""
+def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=3.0, coords=None, box_fit=None):
+    """Refine an edge fit on the grey levels; returns ``(EllipseFit, {"background", "contrast", "blur_px"})``.
+
+    ``coords``, if given, maps pixel centres ``(N, 2)`` to the coordinates the
+    ellipse ``fit`` lives in (e.g. undistorted "ideal" pixels, where a circle's
+    image is an exact ellipse); then ``box_fit``, the ellipse in pixels, says
+    which pixels to look at.
+    """
     img = np.asarray(image, dtype=np.float64)
     H, W = img.shape
     xc, yc = fit.center
@@ -115,10 +121,15 @@ def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=3.
     th = np.radians(fit.angle_deg)
     s0 = max(float(blur_px) if np.isfinite(blur_px) else 1.0, 0.3)
     half = band_sigmas * s0 + 0.5
-    u0, u1 = int(max(np.floor(xc - a - half), 0)), int(min(np.ceil(xc + a + half), W - 1))
-    v0, v1 = int(max(np.floor(yc - a - half), 0)), int(min(np.ceil(yc + a + half), H - 1))
+    bx, by = (box_fit or fit).center
+    ba = (box_fit or fit).semi_axes[0]
+    u0, u1 = int(max(np.floor(bx - ba - half - 1), 0)), int(min(np.ceil(bx + ba + half + 1), W - 1))
+    v0, v1 = int(max(np.floor(by - ba - half - 1), 0)), int(min(np.ceil(by + ba + half + 1), H - 1))
     vv, uu = np.mgrid[v0:v1 + 1, u0:u1 + 1]
     px, py = uu.ravel().astype(np.float64), vv.ravel().astype(np.float64)
+    if coords is not None:
+        mapped = coords(np.stack([px, py], axis=1))
+        px, py = np.ascontiguousarray(mapped[:, 0]), np.ascontiguousarray(mapped[:, 1])
     vals = img[v0:v1 + 1, u0:u1 + 1].ravel()
     n = len(px)
     d = np.empty(n)

@@ -1,0 +1,242 @@
+"""The whole system (seed Section V-B): image + camera -> every circle's 3-D pose, camera and world frames.
+
+Steps: the image stage (`ellipses.find_ellipses`: edge points undistorted to
+the image plane before the fit, the seed's order), circle pose from each
+image-plane conic (`pose.circle_pose`, both solutions), then the two-fold
+ambiguity resolved when there is information to resolve it:
+
+- ``coplanar``: all circles lie on one plane. Each solution's normal votes;
+  the normal with most circles within ``COPLANAR_TOL_DEG`` of it wins, its
+  mean over those circles is the plane's normal, and each circle takes its
+  solution nearest to it. A circle with no solution within the tolerance,
+  or whose centre lies off the common plane by more than ``PLANE_TOL`` of
+  its radius, is reported as an outlier (``chosen: null``), not forced.
+- ``second`` image with ``shift``: the seed's two views (camera moved
+  ``shift`` along its +z), which also gives each circle's radius
+  (`pose.two_view_pose`); circles are matched between the views by their
+  image centres, which move radially from the principal point.
+- nothing: both solutions, ``chosen: null``.
+
+``sphere=True`` locates spheres instead (`pose.sphere_center`).
+World-frame poses use the camera file's ``R``, ``T`` (``X_cam = R X_world + T``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .ellipses import find_ellipses
+from .pose import circle_pose, sphere_center, two_view_pose
+
+__all__ = ["COPLANAR_TOL_DEG", "locate"]
+
+COPLANAR_TOL_DEG = 3.0
+PLANE_TOL = 0.5  # of the radius
+
+
+def _vec(a):
+    return None if a is None else [float(x) for x in a]
+
+
+def _choose_coplanar(normals, valid, centers, radius):
+    """Common normal by voting; returns (chosen index or None per circle, plane normal, plane offset)."""
+    cands = normals[valid]
+    if not len(cands):
+        return [None] * len(normals), None, None
+    cos_tol = np.cos(np.radians(COPLANAR_TOL_DEG))
+    best, best_votes = None, -1
+    for c in cands:
+        votes = np.sum(np.any((normals @ c > cos_tol) & valid, axis=1))
+        if votes > best_votes:
+            best, best_votes = c, votes
+    chosen = []
+    for _ in range(2):  # vote, then refine the common normal on its inliers
+        dots = np.where(valid, normals @ best, -2.0)
+        k = np.argmax(dots, axis=1)
+        ok = dots[np.arange(len(k)), k] > cos_tol
+        if not ok.any():
+            return [None] * len(normals), None, None
+        m = normals[np.arange(len(k)), k][ok].mean(axis=0)
+        best = m / np.linalg.norm(m)
+    chosen = [int(k[i]) if ok[i] else None for i in range(len(k))]
+    pts = np.array([centers[i, c] for i, c in enumerate(chosen) if c is not None])
+    offset = float(np.median(pts @ best))
+    for i, c in enumerate(chosen):
+        if c is not None and abs(centers[i, c] @ best - offset) > PLANE_TOL * radius:
+            chosen[i] = None
+    return chosen, best, offset
+
+
+def locate(image, camera, radius=None, *, coplanar=False, second=None, shift=None, sphere=False,
+           polarity="auto") -> dict:
+    """Locate every circle (or sphere) in an image; the `circlepose locate` result as a dict."""
+    found = [f for f in find_ellipses(image, camera=camera, polarity=polarity) if "conic_image" in f]
+    out = []
+    if sphere:
+        if not found:
+            return {"spheres": []}
+        centers, status = sphere_center(np.array([f["conic_image"] for f in found]), camera.focal, radius,
+                                        return_status=True)
+        for f, c, s in zip(found, centers, status):
+            rec = _ellipse_part(f)
+            ok = s == 0
+            rec["center"] = _vec(c) if ok else None
+            rec["center_world"] = _vec(camera.camera_to_world(c)) if ok else None
+            out.append(rec)
+        return {"spheres": out}
+    if not found:
+        return {"circles": []}
+    conics = np.array([f["conic_image"] for f in found])
+    if second is not None:
+        return {"circles": _two_view(found, conics, camera, second, shift, polarity)}
+    pose = circle_pose(conics, camera.focal, radius)
+    chosen = [None] * len(found)
+    plane = None
+    if coplanar:
+        chosen, n_plane, d_plane = _choose_coplanar(pose.normal, pose.valid, pose.center, radius)
+        if n_plane is not None:
+            plane = {"normal": _vec(n_plane), "offset": d_plane,
+                     "normal_world": _vec(camera.R.T @ n_plane)}
+    for i, f in enumerate(found):
+        rec = _ellipse_part(f)
+        sols = [{"center": _vec(pose.center[i, j]), "normal": _vec(pose.normal[i, j])}
+                for j in range(2) if pose.valid[i, j]]
+        rec["solutions"] = sols
+        k = chosen[i]
+        if len(sols) == 1 and not coplanar:
+            k = 0  # head-on: nothing to choose
+        rec["chosen"] = k
+        if coplanar and k is None:
+            rec["outlier"] = True
+        if k is not None and pose.valid[i, k]:
+            rec["center_world"] = _vec(camera.camera_to_world(pose.center[i, k]))
+            rec["normal_world"] = _vec(camera.R.T @ pose.normal[i, k])
+        else:
+            rec["center_world"] = rec["normal_world"] = None
+        if pose.status[i] != 0:
+            rec["error"] = pose.reasons[i]
+        out.append(rec)
+    result = {"circles": out}
+    if plane is not None:
+        result["plane"] = plane
+    return result
+
+
+def _ellipse_part(f):
+    return {"ellipse": {"center": f["center"], "semi_axes": f["semi_axes"], "angle_deg": f["angle_deg"]},
+            "conic_px": f["conic_px"], "edge_points": f["edge_points"], "fit_rms_px": f["fit_rms_px"]}
+
+
+def _two_view(found, conics, camera, second, shift, polarity):
+    found2 = [f for f in find_ellipses(second, camera=camera, polarity=polarity) if "conic_image" in f]
+    out = []
+    if not found2:
+        for f in found:
+            rec = _ellipse_part(f)
+            rec.update({"solutions": [], "chosen": None, "center_world": None, "normal_world": None,
+                        "radius": None, "error": "not found in the second image"})
+            out.append(rec)
+        return out
+    # Image centres move radially from the principal point when the camera moves along z:
+    # match by direction from the principal point (and then distance).
+    from .conics import conic_to_ellipse
+
+    c1 = conic_to_ellipse(conics).center
+    c2 = conic_to_ellipse(np.array([f["conic_image"] for f in found2])).center
+    ang1, ang2 = np.arctan2(c1[:, 1], c1[:, 0]), np.arctan2(c2[:, 1], c2[:, 0])
+    r1, r2 = np.linalg.norm(c1, axis=1), np.linalg.norm(c2, axis=1)
+    pairs = []
+    for i in range(len(c1)):
+        dang = np.abs(np.angle(np.exp(1j * (ang2 - ang1[i])))) * np.maximum(r1[i], 1e-9)
+        cost = dang + 0.1 * np.abs(r2 - r1[i])
+        pairs.append(int(np.argmin(cost)))
+    k2 = np.array([found2[j]["conic_image"] for j in pairs])
+    p = two_view_pose(conics, k2, camera.focal, shift=shift)
+    single = circle_pose(conics, camera.focal, np.where(p.valid, p.radius, 1.0))
+    for i, f in enumerate(found):
+        rec = _ellipse_part(f)
+        sols = [{"center": _vec(single.center[i, j]), "normal": _vec(single.normal[i, j])}
+                for j in range(2) if single.valid[i, j]]
+        rec["solutions"] = sols
+        if p.valid[i]:
+            dots = [abs(np.dot(single.normal[i, j], p.normal[i])) if single.valid[i, j] else -1 for j in range(2)]
+            k = int(np.argmax(dots))
+            rec["chosen"] = k if len(sols) > 1 else 0
+            rec["radius"] = float(p.radius[i])
+            rec["center_world"] = _vec(camera.camera_to_world(p.center[i]))
+            rec["normal_world"] = _vec(camera.R.T @ p.normal[i])
+            rec["two_view"] = {"center": _vec(p.center[i]), "normal": _vec(p.normal[i]),
+                               "normal_angle_deg": float(p.normal_angle_deg[i]),
+                               "center_residual": float(p.center_residual[i])}
+        else:
+            rec.update({"chosen": None, "radius": None, "center_world": None, "normal_world": None,
+                        "error": "the two views do not agree on this circle"})
+        out.append(rec)
+    return out
+
+
+def overlay(image, camera, result, path) -> None:
+    """Draw what `locate` found: ellipses, centres, chosen normals as arrows, ids."""
+    import cv2
+
+    img = np.asarray(image)
+    if img.dtype != np.uint8:
+        img = cv2.normalize(img.astype(np.float64), None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    canvas = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR) if img.ndim == 2 else img.copy()
+    S = 16  # subpixel drawing: coordinates in 1/16 px
+
+    def px(p_cam):
+        uv = camera.image_to_pixel(camera.focal * np.asarray(p_cam[:2]) / p_cam[2])
+        return tuple(int(round(x * S)) for x in uv)
+
+    items = result.get("circles", result.get("spheres", []))
+    for k, c in enumerate(items):
+        e = c["ellipse"]
+        center = tuple(int(round(x * S)) for x in e["center"])
+        axes = tuple(int(round(x * S)) for x in e["semi_axes"])
+        cv2.ellipse(canvas, center, axes, e["angle_deg"], 0, 360, (0, 200, 0), 1, cv2.LINE_AA, 4)
+        cv2.drawMarker(canvas, tuple(int(round(x)) for x in e["center"]), (0, 0, 255), cv2.MARKER_CROSS, 6, 1)
+        sols = c.get("solutions", [])
+        for j, sol in enumerate(sols):
+            chosen = c.get("chosen") == j
+            colour = (0, 140, 255) if chosen else (160, 160, 160)
+            if c.get("chosen") is not None and not chosen:
+                continue
+            ctr = np.array(sol["center"])
+            tip = ctr + 2.0 * np.linalg.norm(ctr) * 0.02 * np.array(sol["normal"])
+            if tip[2] > 0:
+                cv2.arrowedLine(canvas, px(ctr), px(tip), colour, 1, cv2.LINE_AA, 4, 0.2)
+        label = str(c.get("id", k))
+        cv2.putText(canvas, label, (int(e["center"][0] + e["semi_axes"][0] * 0.8), int(e["center"][1] - e["semi_axes"][0] * 0.8)),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 0), 1, cv2.LINE_AA)
+    if not cv2.imwrite(str(path), canvas):
+        raise OSError(f"cannot write {path}")
+
+
+CSV_COLUMNS = ["id", "u", "v", "a", "b", "angle_deg", "solution", "chosen", "x", "y", "z", "nx", "ny", "nz",
+               "xw", "yw", "zw", "nxw", "nyw", "nzw", "radius"]
+
+
+def to_csv(result) -> str:
+    """One row per solution (and one empty row for a circle without any)."""
+    import csv
+    import io
+
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(CSV_COLUMNS)
+    items = result.get("circles", result.get("spheres", []))
+    for k, c in enumerate(items):
+        e = c["ellipse"]
+        head = [k, *e["center"], *e["semi_axes"], e["angle_deg"]]
+        if "solutions" not in c:  # a sphere
+            w.writerow(head + [0, 1] + (c["center"] or [""] * 3) + [""] * 3 + (c["center_world"] or [""] * 3)
+                       + [""] * 3 + [""])
+            continue
+        if not c["solutions"]:
+            w.writerow(head + [""] * (len(CSV_COLUMNS) - len(head)))
+        for j, sol in enumerate(c["solutions"]):
+            chosen = c["chosen"] == j
+            world = (c["center_world"] or [""] * 3) + (c["normal_world"] or [""] * 3) if chosen else [""] * 6
+            w.writerow(head + [j, int(chosen)] + sol["center"] + sol["normal"] + world + [c.get("radius", "")])
+    return buf.getvalue().rstrip("\n")

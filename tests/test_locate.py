@@ -1,0 +1,175 @@
+"""`locate` end to end on rendered images with known poses; the command line's contract and errors."""
+
+import json
+
+import numpy as np
+import pytest
+
+from circlepose.camera_file import camera_from_dict
+from circlepose.cli import main
+from circlepose.locate import locate
+from circlepose.simulate import render
+from tests.scenes import seed_plate
+
+
+def world_errors(res, truth, key="circles"):
+    tc = np.array([c["center_world"] for c in truth[key]])
+    fc = np.array([c["center_world"] for c in res[key]])
+    k = np.argmin(np.linalg.norm(fc[:, None] - tc[None], axis=2), axis=1)
+    return np.linalg.norm(fc - tc[k], axis=1), k
+
+
+@pytest.mark.parametrize("polarity", ["bright", "dark"])
+def test_coplanar_plate_with_distortion_and_sx(polarity):
+    img, truth = seed_plate(kappa1=4e-4, sx=1.02, polarity=polarity, noise=1.0, blur=0.6)
+    cam = camera_from_dict(truth["camera"])
+    res = locate(img, cam, 12.5, coplanar=True)
+    assert len(res["circles"]) == 30 and all(c["chosen"] is not None for c in res["circles"])
+    dc, k = world_errors(res, truth)
+    tn = np.array([truth["circles"][i]["normal_world"] for i in k])
+    nw = np.array([c["normal_world"] for c in res["circles"]])
+    ang = np.degrees(np.arccos(np.clip(np.sum(nw * tn, axis=1), -1, 1)))
+    # Measured: 0.05 mm and 0.036 degrees on average at 864 mm.
+    assert dc.mean() < 0.1 and ang.mean() < 0.06
+    np.testing.assert_allclose(res["plane"]["normal_world"], [0, 0, -1], atol=1e-3)
+
+
+def test_without_constraint_both_solutions_and_none_chosen():
+    img, truth = seed_plate(tilt_deg=30.0)
+    cam = camera_from_dict(truth["camera"])
+    res = locate(img, cam, 12.5)
+    for c in res["circles"]:
+        assert c["chosen"] is None and c["center_world"] is None and len(c["solutions"]) == 2
+    # One of each circle's two solutions is the truth.
+    tn = np.array([c["normal_cam"] for c in truth["circles"]])
+    for c in res["circles"]:
+        best = max(np.max(np.array([s["normal"] for s in c["solutions"]]) @ tn.T, axis=1))
+        assert best > np.cos(np.radians(0.2))
+
+
+def test_partly_occluded_plate():
+    img, truth = seed_plate(T=[-140.0, -74.0, 864.0])
+    cam = camera_from_dict(truth["camera"])
+    res = locate(img, cam, 12.5, coplanar=True)
+    cut = sum(c["touches_border"] for c in truth["circles"])
+    assert len(res["circles"]) == 30 - cut and all(c["chosen"] is not None for c in res["circles"])
+    dc, _ = world_errors(res, truth)
+    assert dc.mean() < 0.15
+
+
+def test_coplanar_outliers_are_reported_not_forced():
+    circles = [{"id": i, "center": [37.0 * (i % 6), 37.0 * (i // 6), 0.0], "radius": 12.5} for i in range(30)]
+    circles[7]["center"][2] = 15.0  # off the plane
+    a = np.radians(35)
+    circles[20]["normal"] = [np.sin(a), 0.0, np.cos(a)]  # tilted
+    img, truth = seed_plate(target={"circles": circles})
+    cam = camera_from_dict(truth["camera"])
+    res = locate(img, cam, 12.5, coplanar=True)
+    assert len(res["circles"]) == 30
+    flagged = [c for c in res["circles"] if c.get("outlier")]
+    assert len(flagged) == 2
+    # The flagged ones are the two odd circles (by their image position).
+    odd = [np.array(truth["circles"][i]["ellipse_px"]["center"]) for i in (7, 20)]
+    for c in flagged:
+        assert min(np.linalg.norm(np.array(c["ellipse"]["center"]) - o) for o in odd) < 1.0
+        assert c["chosen"] is None and c["center_world"] is None
+
+
+def test_spheres():
+    cam = {"model": "tsai", "width": 640, "height": 480, "f": 25.0, "kappa1": 3e-4, "sx": 1.02, "Cx": 321.0,
+           "Cy": 238.0, "dx": 0.017255, "dy": 0.013415, "Ncx": 510, "Nfx": 640}
+    spheres = [{"center": [x, y, z], "radius": 20.0} for x, y, z in
+               [(-100, -40, 800), (80, 50, 700), (120, -80, 900), (-60, 50, 800), (0, 0, 600)]]
+    img, truth = render({"camera": cam, "spheres": spheres, "polarity": "bright", "noise": 1.0, "blur_px": 0.6})
+    res = locate(img, camera_from_dict(cam), 20.0, sphere=True)
+    assert len(res["spheres"]) == 5
+    dc, _ = world_errors(res, truth, "spheres")
+    assert dc.max() < 0.3  # measured: about 0.05 mm
+
+
+def test_two_views_unknown_radius():
+    H = 50.0
+    img1, truth = seed_plate(noise=1.0, T=[-92.5, -74.0, 864.0])
+    img2, _ = seed_plate(noise=1.0, seed=7, T=[-92.5, -74.0, 864.0 - H])
+    cam = camera_from_dict(truth["camera"])
+    res = locate(img1, cam, None, second=img2, shift=H)
+    radii = np.array([c["radius"] for c in res["circles"]])
+    assert len(radii) == 30
+    # Measured: about 0.02 mm mean error (0.04 max) on 12.5 mm.
+    assert np.abs(radii - 12.5).mean() < 0.05
+    # The scale of the whole solution is the radius's: depth errs by dr / r of the distance.
+    dc, k = world_errors(res, truth)
+    dist = np.array([np.linalg.norm(truth["circles"][i]["center_cam"]) for i in k])
+    assert np.all(dc <= np.abs(radii / 12.5 - 1) * dist * 1.2 + 0.3)
+
+
+def _files(tmp_path, img, truth):
+    import cv2
+
+    p = tmp_path / "img.png"
+    cv2.imwrite(str(p), img)
+    cam = tmp_path / "cam.json"
+    cam.write_text(json.dumps(truth["camera"]))
+    return str(p), str(cam)
+
+
+def test_cli_locate_json_csv_overlay(tmp_path, capsys):
+    img, truth = seed_plate(kappa1=4e-4, sx=1.02)
+    p, cam = _files(tmp_path, img, truth)
+    ov = tmp_path / "overlay.png"
+    assert main(["locate", p, "--camera", cam, "--radius", "12.5", "--coplanar", "--overlay", str(ov)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    c = out["circles"][0]
+    assert {"ellipse", "conic_px", "edge_points", "fit_rms_px", "solutions", "chosen", "center_world",
+            "normal_world"} <= set(c)
+    assert ov.exists() and ov.stat().st_size > 1000
+    assert main(["locate", p, "--camera", cam, "--radius", "12.5", "--format", "csv"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[0].startswith("id,u,v,a,b") and len(lines) == 1 + 60
+
+
+def test_cli_no_circles(tmp_path, capsys):
+    import cv2
+
+    rng = np.random.default_rng(0)
+    p = tmp_path / "flat.png"
+    cv2.imwrite(str(p), (100 + rng.normal(0, 1, (480, 640))).astype(np.uint8))
+    _, truth = seed_plate()
+    cam = tmp_path / "cam.json"
+    cam.write_text(json.dumps(truth["camera"]))
+    assert main(["locate", str(p), "--camera", str(cam), "--radius", "5"]) == 0
+    assert json.loads(capsys.readouterr().out)["circles"] == []
+
+
+@pytest.mark.parametrize("case,msg", [
+    ("radius0", "radius must be"), ("no_radius", "give --radius"), ("missing_image", "no such file"),
+    ("corrupt_image", "corrupt"), ("missing_camera", "cannot read camera file"), ("bad_camera", "camera file"),
+    ("shift_alone", "--shift goes with"), ("wrong_size", "camera file says"),
+])
+def test_cli_locate_errors(tmp_path, capsys, case, msg):
+    img, truth = seed_plate()
+    p, cam = _files(tmp_path, img, truth)
+    args = ["locate", p, "--camera", cam, "--radius", "12.5"]
+    if case == "radius0":
+        args[-1] = "0"
+    elif case == "no_radius":
+        args = args[:-2]
+    elif case == "missing_image":
+        args[1] = str(tmp_path / "nope.png")
+    elif case == "corrupt_image":
+        (tmp_path / "bad.png").write_bytes(b"\x89PNG garbage")
+        args[1] = str(tmp_path / "bad.png")
+    elif case == "missing_camera":
+        args[3] = str(tmp_path / "nope.json")
+    elif case == "bad_camera":
+        (tmp_path / "c.json").write_text('{"model": "opencv", "K": [1, 2]}')
+        args[3] = str(tmp_path / "c.json")
+    elif case == "shift_alone":
+        args += ["--shift", "10"]
+    elif case == "wrong_size":
+        d = dict(truth["camera"], width=320)
+        (tmp_path / "c.json").write_text(json.dumps(d))
+        args[3] = str(tmp_path / "c.json")
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert msg in err and len(err.strip().splitlines()) == 1, err
