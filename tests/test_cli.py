@@ -58,10 +58,12 @@ def test_pose2(capsys, tmp_path):
     assert {"radius", "center", "normal"} <= set(r)
 
 
-def test_demo_runs():
-    code, out, err = run("demo")
+def test_demo_runs(tmp_path):
+    ov = tmp_path / "ov.png"
+    code, out, err = run("demo", "--overlay", str(ov))
     assert code == 0, err
     assert "274.281" in out and "43.875" in out and "(20.000, 25.000, 30.000)" in out
+    assert "TABLE I" in out and "TABLE II" in out and ov.exists()
 
 
 BAD = [

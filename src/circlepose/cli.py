@@ -234,7 +234,8 @@ def cmd_simulate(args) -> dict:
 def cmd_demo(args):
     from .demo import run_demo
 
-    return run_demo(as_json=args.json)
+    return run_demo(as_json=args.json, overlay_path=None if args.no_overlay else args.overlay,
+                    experiment=not args.quick)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -313,6 +314,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     sp = sub.add_parser("demo", help="the seed's examples computed live beside its printed values")
     sp.add_argument("--json", action="store_true", help="print JSON instead of tables")
+    sp.add_argument("--overlay", metavar="OUT.png", default="demo-out/overlay.png",
+                    help="where to save the picture of the located holes (default demo-out/overlay.png)")
+    sp.add_argument("--no-overlay", action="store_true", help="save no picture")
+    sp.add_argument("--quick", action="store_true", help="only the Section V-A examples (skip the V-B replica)")
     sp.add_argument("--out", metavar="FILE", help="write the output here instead of stdout")
     sp.set_defaults(func=cmd_demo)
     return p

@@ -83,10 +83,23 @@ def compute() -> dict:
                       "'from exact setup' from the conics of its exact transforms"]}
 
 
-def run_demo(as_json: bool = False):
+def run_demo(as_json: bool = False, overlay_path: str | None = "demo-out/overlay.png", experiment: bool = True):
+    import os
+    import sys
+
     result = compute()
+    replica = None
+    if experiment:
+        from .experiment import format_tables, run
+
+        if overlay_path:
+            os.makedirs(os.path.dirname(overlay_path) or ".", exist_ok=True)
+        log = (lambda *a: None) if as_json else (lambda msg: print(msg, file=sys.stderr, flush=True))
+        if not as_json:
+            log("Section V-B replica: rendering the seed's plate at 5 stage heights, calibrating (Tsai), locating ...")
+        replica = run(overlay_path, log=log)
     if as_json:
-        return result
+        return {**result, "replica_V_B": replica, "overlay": overlay_path if experiment else None}
     lines = ["circlepose demo: Safaee-Rad et al. (1992), Section V-A, computed live", ""]
     head = f"{'quantity':<28} {'seed prints':<34} {'from printed conic':<34} {'from exact set-up':<34}"
     example = None
@@ -99,4 +112,9 @@ def run_demo(as_json: bool = False):
         lines.append(f"{r['quantity']:<28} {_fmt(r['seed'], nd):<34} {_fmt(r['from_printed_conic'], nd):<34} "
                      f"{_fmt(r['from_exact_setup'], nd):<34}")
     lines += [""] + [f"note: {n}" for n in result["notes"]]
+    if replica is not None:
+        lines += ["", "", "circlepose demo: a replica of the seed's Section V-B experiment (rendered images, "
+                  "calibrated camera)", "", format_tables(replica)]
+        if overlay_path:
+            lines.append(f"overlay of the located holes: {overlay_path}")
     return "\n".join(lines)
