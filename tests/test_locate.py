@@ -75,6 +75,25 @@ def test_coplanar_outliers_are_reported_not_forced():
         assert c["chosen"] is None and c["center_world"] is None
 
 
+@pytest.mark.parametrize("tilt", [0.0, 25.0])
+def test_known_target_layout_ids_and_pose(tmp_path, capsys, tilt):
+    img, truth = seed_plate(kappa1=4e-4, sx=1.02, tilt_deg=tilt)
+    p, cam = _files(tmp_path, img, truth)
+    tfile = tmp_path / "target.json"
+    tfile.write_text(json.dumps({"grid": {"rows": 5, "cols": 6, "pitch": 37.0, "radius": 12.5}}))
+    assert main(["locate", p, "--camera", cam, "--target", str(tfile)]) == 0
+    res = json.loads(capsys.readouterr().out)
+    by_id = {c["id"]: c for c in res["circles"]}
+    assert sorted(by_id) == list(range(30))
+    for c in truth["circles"]:
+        assert np.linalg.norm(np.array(by_id[c["id"]]["center_world"]) - c["center_world"]) < 0.5
+    tp = res["target_pose"]
+    assert tp["matched"] == 30
+    # The world frame is the target's here: its pose in the world is the identity.
+    np.testing.assert_allclose(tp["R_world_from_target"], np.eye(3), atol=1e-3)
+    np.testing.assert_allclose(tp["t_world_from_target"], 0, atol=0.1)
+
+
 def test_spheres():
     cam = {"model": "tsai", "width": 640, "height": 480, "f": 25.0, "kappa1": 3e-4, "sx": 1.02, "Cx": 321.0,
            "Cy": 238.0, "dx": 0.017255, "dy": 0.013415, "Ncx": 510, "Nfx": 640}

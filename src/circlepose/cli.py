@@ -195,8 +195,18 @@ def cmd_locate(args):
         raise UsageError("--second needs --shift H (the camera's move along its +z)")
     if args.shift is not None and args.second is None:
         raise UsageError("--shift goes with --second IMAGE2")
-    if args.radius is None and args.second is None:
-        raise UsageError("give --radius R (or --second IMAGE2 --shift H for an unknown radius)")
+    if args.radius is None and args.second is None and args.target is None:
+        raise UsageError("give --radius R (or --target T.json, or --second IMAGE2 --shift H for an unknown radius)")
+    if args.target is not None and (args.second is not None or args.sphere):
+        raise UsageError("--target does not combine with --second or --sphere")
+    target = None
+    if args.target is not None:
+        from .target import TargetError, load_target
+
+        try:
+            target = load_target(args.target)
+        except TargetError as e:
+            raise UsageError(str(e)) from None
     if args.sphere and (args.second is not None or args.coplanar):
         raise UsageError("--sphere does not combine with --second or --coplanar")
     try:
@@ -210,7 +220,7 @@ def cmd_locate(args):
                              f"{camera.width} x {camera.height}")
     try:
         result = locate(img, camera, args.radius, coplanar=args.coplanar, second=img2, shift=args.shift,
-                        sphere=args.sphere, polarity=args.polarity)
+                        sphere=args.sphere, polarity=args.polarity, target=target)
     except ImageError as e:
         raise UsageError(str(e)) from None
     result = {"image": args.image, **result}
@@ -286,6 +296,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--camera", metavar="CAM.json", required=True)
     sp.add_argument("--radius", type=_positive("radius"), help="circle (or sphere) radius, in the world's unit")
     sp.add_argument("--coplanar", action="store_true", help="all circles on one plane: resolves the two-fold ambiguity")
+    sp.add_argument("--target", metavar="T.json", help="the circles' known layout: ids, solutions and the target's pose")
     sp.add_argument("--second", metavar="IMAGE2", help="a second image, camera moved --shift along its +z")
     sp.add_argument("--shift", type=_number, metavar="H")
     sp.add_argument("--sphere", action="store_true", help="locate spheres of --radius instead of circles")

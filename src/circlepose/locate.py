@@ -67,9 +67,85 @@ def _choose_coplanar(normals, valid, centers, radius):
     return chosen, best, offset
 
 
+def _kabsch(src, dst):
+    """R, t minimising |R src + t - dst| (rows are points)."""
+    cs, cd = src.mean(axis=0), dst.mean(axis=0)
+    U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return R, cd - R @ cs
+
+
+def _match_target(target, centers, normals, valid, radius_ok, prefer=None):
+    """Ids of the detected circles from the target's layout, with no pose known.
+
+    Every pair (detected circle, its nearest detected neighbour) against every
+    target pair at the same distance gives, with each of the two solutions of
+    the first circle, a hypothesis for the target's pose; the one that puts
+    the most target circles on detected ones wins (ties, e.g. a symmetric
+    grid's 180-degree turn, go to the smallest ``prefer(R, t)``, e.g. the
+    distance to the pose that the camera file's world frame implies). Returns
+    ``(ids per detected circle or -1, chosen solution per circle, R, t)``.
+    """
+    n = len(centers)
+    tc, tn = target.center, target.normal
+    best = (-1, None)
+    if n < 3:
+        return [-1] * n, [None] * n, None, None
+    for i in range(n):
+        for si in range(2):
+            if not valid[i, si]:
+                continue
+            ci, ni = centers[i, si], normals[i, si]
+            # Its nearest neighbour on the plane of this solution.
+            cand = [(np.linalg.norm(centers[j, sj] - ci), j, sj) for j in range(n) if j != i for sj in range(2)
+                    if valid[j, sj] and abs(normals[j, sj] @ ni) > np.cos(np.radians(5))]
+            if not cand:
+                continue
+            dist, j, sj = min(cand)
+            for a in range(len(tc)):
+                for b in range(len(tc)):
+                    if a == b or abs(np.linalg.norm(tc[b] - tc[a]) - dist) > 0.1 * dist:
+                        continue
+                    # Pose from the two centres and the normal.
+                    src = np.array([tc[a], tc[b], tc[a] + tn[a] * dist])
+                    dst = np.array([ci, centers[j, sj], ci - ni * dist])  # target normals face away
+                    R, t = _kabsch(src, dst)
+                    pred = tc @ R.T + t
+                    dd = np.linalg.norm(pred[:, None, :] - centers[None, :, :, :].reshape(1, -1, 3), axis=2)
+                    score = int(np.sum(dd.min(axis=1) < 0.25 * dist))
+                    if score > best[0] or (score == best[0] and prefer is not None
+                                           and prefer(R, t) < prefer(*best[1]) - 1e-9):
+                        best = (score, (R, t))
+            if best[0] == len(tc) and prefer is None:
+                break
+        if best[0] == len(tc) and prefer is None:
+            break
+    if best[1] is None:
+        return [-1] * n, [None] * n, None, None
+    R, t = best[1]
+    pred = tc @ R.T + t
+    ids, chosen = [-1] * n, [None] * n
+    for i in range(n):
+        for s in range(2):
+            if valid[i, s]:
+                d = np.linalg.norm(pred - centers[i, s], axis=1)
+                k = int(np.argmin(d))
+                if d[k] < 0.25 * max(radius_ok, 1e-9) * 4 and (chosen[i] is None or d[k] < best_d):
+                    ids[i], chosen[i], best_d = int(target.ids[k]), s, d[k]
+    return ids, chosen, R, t
+
+
 def locate(image, camera, radius=None, *, coplanar=False, second=None, shift=None, sphere=False,
-           polarity="auto") -> dict:
-    """Locate every circle (or sphere) in an image; the `circlepose locate` result as a dict."""
+           polarity="auto", target=None) -> dict:
+    """Locate every circle (or sphere) in an image; the `circlepose locate` result as a dict.
+
+    ``target`` (a `target.Target`) matches the circles to its ids, chooses each
+    one's solution from the layout, and adds the target's pose
+    (``R_cam_from_target``, ``t_cam_from_target``; with the camera's pose also
+    ``R_world_from_target``, ``t_world_from_target``). Each circle's own radius
+    from the target is used (``radius`` may be None).
+    """
     found = [f for f in find_ellipses(image, camera=camera, polarity=polarity) if "conic_image" in f]
     out = []
     if sphere:
@@ -87,6 +163,8 @@ def locate(image, camera, radius=None, *, coplanar=False, second=None, shift=Non
     if not found:
         return {"circles": []}
     conics = np.array([f["conic_image"] for f in found])
+    if target is not None:
+        return _with_target(found, conics, camera, target, radius)
     if second is not None:
         return {"circles": _two_view(found, conics, camera, second, shift, polarity)}
     pose = circle_pose(conics, camera.focal, radius)
@@ -240,3 +318,46 @@ def to_csv(result) -> str:
             world = (c["center_world"] or [""] * 3) + (c["normal_world"] or [""] * 3) if chosen else [""] * 6
             w.writerow(head + [j, int(chosen)] + sol["center"] + sol["normal"] + world + [c.get("radius", "")])
     return buf.getvalue().rstrip("\n")
+
+
+def _with_target(found, conics, camera, target, radius):
+    r = float(np.median(target.radius)) if radius is None else radius
+    pose = circle_pose(conics, camera.focal, r)
+    has_pose = not (np.allclose(camera.R, np.eye(3)) and np.allclose(camera.T, 0))
+
+    def prefer(R, t):  # the camera file's world frame is the target's: target pose ~ camera pose
+        return np.linalg.norm(R - camera.R) + np.linalg.norm(t - camera.T) / max(np.linalg.norm(camera.T), 1.0)
+
+    ids, chosen, R, t = _match_target(target, pose.center, pose.normal, pose.valid, r,
+                                      prefer=prefer if has_pose else None)
+    out = []
+    for i, f in enumerate(found):
+        rec = _ellipse_part(f)
+        rec["id"] = ids[i] if ids[i] >= 0 else None
+        k = chosen[i]
+        if k is not None and ids[i] >= 0:
+            # The circle's own radius from the layout (poses scale with it).
+            ri = float(target.radius[list(target.ids).index(ids[i])])
+            pose_i = circle_pose(conics[i], camera.focal, ri)
+            sols = [{"center": _vec(pose_i.center[j]), "normal": _vec(pose_i.normal[j])}
+                    for j in range(2) if pose_i.valid[j]]
+            rec["solutions"], rec["chosen"] = sols, min(k, len(sols) - 1)
+            rec["center_world"] = _vec(camera.camera_to_world(pose_i.center[rec["chosen"]]))
+            rec["normal_world"] = _vec(camera.R.T @ pose_i.normal[rec["chosen"]])
+        else:
+            rec["solutions"] = [{"center": _vec(pose.center[i, j]), "normal": _vec(pose.normal[i, j])}
+                                for j in range(2) if pose.valid[i, j]]
+            rec.update({"chosen": None, "center_world": None, "normal_world": None, "outlier": True})
+        out.append(rec)
+    result = {"circles": out}
+    if R is not None:
+        # Refit the target's pose on every matched circle's chosen centre.
+        m = [(list(target.ids).index(c["id"]), np.array(c["solutions"][c["chosen"]]["center"]))
+             for c in out if c["chosen"] is not None]
+        if len(m) >= 3:
+            R, t = _kabsch(target.center[[a for a, _ in m]], np.array([b for _, b in m]))
+        result["target_pose"] = {"R_cam_from_target": R.tolist(), "t_cam_from_target": _vec(t),
+                                 "R_world_from_target": (camera.R.T @ R).tolist(),
+                                 "t_world_from_target": _vec(camera.R.T @ (t - camera.T)),
+                                 "matched": int(sum(c["id"] is not None for c in out))}
+    return result
