@@ -27,8 +27,8 @@ def test_accuracy_on_the_seed_plate(polarity, tilt):
     dc, da, k = errors(found, truth)
     assert len(set(k)) == 30
     # Measured (grey-level refinement, the default): mean centre and semi-axis errors
-    # ~0.0018 px, bias ~1e-4 px (benchmarks/bench_ellipses.py).
-    assert dc.mean() < 0.004 and np.abs(da).mean() < 0.004 and abs(da.mean()) < 0.002
+    # 0.0014 and 0.0011 px, no bias (benchmarks/bench_ellipses.py).
+    assert dc.mean() < 0.003 and np.abs(da).mean() < 0.003 and abs(da.mean()) < 0.001
     assert all(f["polarity"] == polarity for f in found)
 
 
@@ -58,7 +58,7 @@ def test_distortion_and_camera_give_the_image_plane_conic():
 def test_border_blobs_left_out_unless_asked():
     from circlepose.detect import DetectParams
 
-    img, truth = seed_plate(T=[-140.0, -74.0, 864.0])  # the plate runs off the left edge
+    img, truth = seed_plate(T=[-152.0, -74.0, 864.0])  # the plate runs off the left edge
     cut = [c for c in truth["circles"] if c["touches_border"]]
     assert cut
     found = find_ellipses(img)

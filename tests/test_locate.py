@@ -29,8 +29,8 @@ def test_coplanar_plate_with_distortion_and_sx(polarity):
     tn = np.array([truth["circles"][i]["normal_world"] for i in k])
     nw = np.array([c["normal_world"] for c in res["circles"]])
     ang = np.degrees(np.arccos(np.clip(np.sum(nw * tn, axis=1), -1, 1)))
-    # Measured: 0.05 mm and 0.036 degrees on average at 864 mm.
-    assert dc.mean() < 0.1 and ang.mean() < 0.06
+    # Measured: 0.03 mm and 0.023 degrees on average at 864 mm.
+    assert dc.mean() < 0.06 and ang.mean() < 0.04
     np.testing.assert_allclose(res["plane"]["normal_world"], [0, 0, -1], atol=1e-3)
 
 
@@ -48,7 +48,7 @@ def test_without_constraint_both_solutions_and_none_chosen():
 
 
 def test_partly_occluded_plate():
-    img, truth = seed_plate(T=[-140.0, -74.0, 864.0])
+    img, truth = seed_plate(T=[-152.0, -74.0, 864.0])
     cam = camera_from_dict(truth["camera"])
     res = locate(img, cam, 12.5, coplanar=True)
     cut = sum(c["touches_border"] for c in truth["circles"])
@@ -103,7 +103,7 @@ def test_spheres():
     res = locate(img, camera_from_dict(cam), 20.0, sphere=True)
     assert len(res["spheres"]) == 5
     dc, _ = world_errors(res, truth, "spheres")
-    assert dc.max() < 0.3  # measured: about 0.05 mm
+    assert dc.max() < 0.2  # measured: 0.02 mm mean, 0.05 mm max at 600-900 mm
 
 
 def test_two_views_unknown_radius():

@@ -29,12 +29,12 @@ Two detectors, and why the gradient one is the default (measured by
 ``benchmarks/bench_ellipses.py``: 246 circles on 10 rendered frames, PSF
 0.6-0.8 px, contrast 150-190, noise 1, edge fit then ellipse fit, no
 grey-level refinement): gradient maxima with the curvature correction give
-mean centre / semi-axis errors of 0.0032 / 0.0041 px (bias -0.003 px);
+mean centre / semi-axis errors of 0.0019 / 0.0033 px (bias -0.003 px);
 the seed's kind, `moment_edges` (Tabatabai-Mitchell moments in a
-3.5 px circular window) with its circular-arc correction, 0.0025 / 0.0079
+3.5 px circular window) with its circular-arc correction, 0.0027 / 0.0081
 px (bias -0.008 px: the two-level step model ignores the blur), at 1.5x
 the time. The grey-level fit (`refine`), seeded by the gradient edges,
-reaches 0.0020 / 0.0018 px with no bias and is the image stage's default.
+reaches 0.0014 / 0.0011 px with no bias and is the image stage's default.
 """
 
 from __future__ import annotations

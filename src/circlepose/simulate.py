@@ -5,9 +5,11 @@ shape covers, computed through the camera's full model (distortion
 included): every sample point is back-projected (`pixel_to_image`) to a ray
 and the ray is tested against the 3-D circle (inside its disc) or sphere (it
 hits it). Pixels whose corners and neighbours all agree are whole; the rest,
-those the boundary crosses, are supersampled ``S x S`` (default 16). Then a
-Gaussian blur (the optics), Gaussian and Poisson noise, and quantisation to
-8 or 16 bits.
+those the boundary crosses, are supersampled ``S x S`` (default 16). The
+optics' Gaussian blur acts on the light before the pixels integrate it: the
+coverage is formed on a grid ``psf_oversample`` (default 4) times finer,
+blurred there and averaged into pixels. Then Gaussian and Poisson noise, and
+quantisation to 8 or 16 bits.
 
 Scene (JSON or dict)::
 
@@ -18,7 +20,7 @@ Scene (JSON or dict)::
      "polarity": "dark" | "bright",        # dark dots on light (default), or back-lit holes
      "background": 200, "foreground": 20,  # grey levels (defaults from polarity)
      "blur_px": 0.7, "noise": 1.0, "poisson_gain": null, "bit_depth": 8,
-     "supersample": 16, "seed": 0}
+     "supersample": 16, "psf_oversample": 4, "seed": 0}
 
 Ground truth: per circle its id, centre and normal (facing the camera) in
 camera and world frames, radius, ``conic_image`` (exact, on the image plane
@@ -75,24 +77,39 @@ def _boundary_cam(center, normal, radius, n=720):
     return center + radius * (np.cos(t) * u + np.sin(t) * v)
 
 
-def _coverage(camera, inside, boundary_cam, S, shape):
-    """Area coverage (H, W) of one shape; only its bounding box is evaluated."""
+def _coverage(camera, inside, boundary_cam, S, shape, k=1):
+    """Area coverage of one shape on a grid ``k`` times finer than the pixels (shape is the fine grid's).
+
+    Returns ``(slices, block)``, the shape's box on the fine grid and its
+    coverage there, or None when it is not in view.
+
+    Fine cell ``(i, j)`` has its centre at pixel ``((j + 0.5)/k - 0.5, (i + 0.5)/k - 0.5)``;
+    only the shape's bounding box is evaluated.
+    """
     H, W = shape
-    uv = camera.image_to_pixel(camera.focal * boundary_cam[:, :2] / boundary_cam[:, 2:])
-    cov = np.zeros(shape)
+
+    def to_px(f):  # fine-grid coordinates -> pixel coordinates
+        return (f + 0.5) / k - 0.5
+
+    front = boundary_cam[:, 2] > 0
+    if not front.any():
+        return None
+    with np.errstate(invalid="ignore"):
+        uv = camera.image_to_pixel(camera.focal * boundary_cam[front, :2] / boundary_cam[front, 2:])
     uv = uv[np.isfinite(uv).all(axis=1)]
     if not len(uv):
-        return cov
-    u0, v0 = np.maximum(np.floor(uv.min(axis=0)).astype(int) - 3, 0)
-    u1, v1 = np.minimum(np.ceil(uv.max(axis=0)).astype(int) + 3, [W - 1, H - 1])
+        return None
+    fuv = (uv + 0.5) * k - 0.5
+    u0, v0 = np.maximum(np.floor(fuv.min(axis=0)).astype(int) - 3 * k, 0)
+    u1, v1 = np.minimum(np.ceil(fuv.max(axis=0)).astype(int) + 3 * k, [W - 1, H - 1])
     if u0 > u1 or v0 > v1:
-        return cov
-    # Inside test at pixel corners (pixel centres are integers, corners at +-0.5).
-    cu, cv = np.meshgrid(np.arange(u0, u1 + 2) - 0.5, np.arange(v0, v1 + 2) - 0.5)
+        return None
+    # Inside test at cell corners (cell centres are integers, corners at +-0.5).
+    cu, cv = np.meshgrid(to_px(np.arange(u0, u1 + 2) - 0.5), to_px(np.arange(v0, v1 + 2) - 0.5))
     corner = inside(_rays(camera, np.stack([cu, cv], axis=-1)))
     n_in = corner[:-1, :-1].astype(int) + corner[1:, :-1] + corner[:-1, 1:] + corner[1:, 1:]
     mixed = (n_in > 0) & (n_in < 4)
-    # A boundary can cross a pixel between two corners of the same side: take the neighbours too.
+    # A boundary can cross a cell between two corners of the same side: take the neighbours too.
     grown = mixed.copy()
     grown[1:] |= mixed[:-1]
     grown[:-1] |= mixed[1:]
@@ -103,11 +120,10 @@ def _coverage(camera, inside, boundary_cam, S, shape):
     if len(rows):
         offs = (np.arange(S) + 0.5) / S - 0.5
         ou, ov = np.meshgrid(offs, offs)
-        su = (cols + u0)[:, None] + ou.ravel()[None, :]
-        sv = (rows + v0)[:, None] + ov.ravel()[None, :]
+        su = to_px((cols + u0)[:, None] + ou.ravel()[None, :])
+        sv = to_px((rows + v0)[:, None] + ov.ravel()[None, :])
         block[rows, cols] = inside(_rays(camera, np.stack([su, sv], axis=-1))).mean(axis=1)
-    cov[v0:v1 + 1, u0:u1 + 1] = block
-    return cov
+    return (slice(v0, v1 + 1), slice(u0, u1 + 1)), block
 
 
 def _load(value, loader, from_dict, base, what):
@@ -143,12 +159,17 @@ def render(scene: dict, base_dir: str = "."):
     noise = float(scene.get("noise", 1.0 * scale))
     gain = scene.get("poisson_gain")
     S = int(scene.get("supersample", 16))
-    if S < 1 or blur < 0 or noise < 0 or (gain is not None and gain <= 0):
+    # The optics blur the light before the pixels integrate it: blur on a grid
+    # k times finer, then average k x k cells into each pixel (k = 1 blurs the
+    # pixel values themselves, a cruder model that is faster).
+    k = int(scene.get("psf_oversample", 4))
+    if S < 1 or k < 1 or blur < 0 or noise < 0 or (gain is not None and gain <= 0):
         raise SceneError("scene: supersample >= 1, blur_px >= 0, noise >= 0 and poisson_gain > 0 please")
     rng = np.random.default_rng(scene.get("seed", 0))
     shape = (camera.height, camera.width)
+    fine = (camera.height * k, camera.width * k)
     H_px = camera.H_px_from_image
-    coverage = np.zeros(shape)
+    coverage = np.zeros(fine)
     truth = {"camera": camera.to_dict(), "image_size": [camera.width, camera.height], "circles": [], "spheres": [],
              "background": bg, "foreground": fg, "blur_px": blur, "noise": noise}
 
@@ -166,10 +187,14 @@ def render(scene: dict, base_dir: str = "."):
             r = float(target.radius[i])
             if c_c[2] <= 0:
                 continue
-            cov = _coverage(camera, lambda rays: _inside_circle(rays, c_c, n_c, r), _boundary_cam(c_c, n_c, r), S, shape)
-            if not cov.any():
+            box = _coverage(camera, lambda rays: _inside_circle(rays, c_c, n_c, r), _boundary_cam(c_c, n_c, r), S,
+                            fine, k)
+            if box is None or not box[1].any():
                 continue
-            coverage = np.maximum(coverage, cov)
+            (sv, su), block = box
+            coverage[sv, su] = np.maximum(coverage[sv, su], block)
+            touches = sv.start < k and block[:k].any() or sv.stop > fine[0] - k and block[-k:].any() or \
+                su.start < k and block[:, :k].any() or su.stop > fine[1] - k and block[:, -k:].any()
             k_img = circle_conic(c_c, n_c, r, camera.focal)
             k_px = transform_conic(k_img, H_px)
             e = conic_to_ellipse(k_px)
@@ -179,9 +204,9 @@ def render(scene: dict, base_dir: str = "."):
                 "conic_px": k_px.tolist(), "ellipse_px": {"center": e.center.tolist(), "semi_axes": e.semi_axes.tolist(),
                                                           "angle_deg": float(e.angle_deg)},
                 "projected_center_px": camera.project(c_w).tolist(),
-                "touches_border": bool(cov[0].any() or cov[-1].any() or cov[:, 0].any() or cov[:, -1].any()),
+                "touches_border": bool(touches),
             })
-    for k, s in enumerate(scene.get("spheres", [])):
+    for sphere_id, s in enumerate(scene.get("spheres", [])):
         c_w = np.asarray(s["center"], dtype=float)
         r = float(s["radius"])
         c_c = camera.world_to_camera(c_w)
@@ -190,16 +215,21 @@ def render(scene: dict, base_dir: str = "."):
             continue
         axis = c_c / d
         rim_center, rim_radius = c_c * (1 - r * r / (d * d)), r * np.sqrt(d * d - r * r) / d
-        cov = _coverage(camera, lambda rays: _inside_sphere(rays, c_c, r), _boundary_cam(rim_center, axis, rim_radius),
-                        S, shape)
-        coverage = np.maximum(coverage, cov)
+        box = _coverage(camera, lambda rays: _inside_sphere(rays, c_c, r), _boundary_cam(rim_center, axis, rim_radius),
+                        S, fine, k)
+        if box is None:
+            continue
+        (sv, su), block = box
+        coverage[sv, su] = np.maximum(coverage[sv, su], block)
         k_img = sphere_conic(c_c, r, camera.focal)
-        truth["spheres"].append({"id": k, "radius": r, "center_cam": c_c.tolist(), "center_world": c_w.tolist(),
+        truth["spheres"].append({"id": sphere_id, "radius": r, "center_cam": c_c.tolist(), "center_world": c_w.tolist(),
                                  "conic_image": k_img.tolist(), "conic_px": transform_conic(k_img, H_px).tolist()})
 
-    image = bg + (fg - bg) * coverage
     if blur > 0:
-        image = gaussian_filter(image, blur, mode="nearest", truncate=5.0)
+        coverage = gaussian_filter(coverage, blur * k, mode="nearest", truncate=5.0)
+    if k > 1:
+        coverage = coverage.reshape(camera.height, k, camera.width, k).mean(axis=(1, 3))
+    image = bg + (fg - bg) * coverage
     if gain is not None:
         image = rng.poisson(np.clip(image, 0, None) * gain) / gain
     if noise > 0:
