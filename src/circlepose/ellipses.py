@@ -99,11 +99,14 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
     Returns a list of dicts: ``center`` (u, v), ``semi_axes`` (a >= b),
     ``angle_deg``, ``conic_px``, ``edge_points``, ``fit_rms_px`` (the edge
     points' RMS distance to the edge fit), ``grey_rms`` (grey levels, when refined),
-    ``center_std_px``, ``polarity``, ``contrast``, ``blur_px``, and with a
+    ``center_std_px``, ``polarity``, ``contrast``, ``blur_px`` (the edge's
+    total blur, optics and pixel), and with a
     camera ``conic_image`` (fitted to the undistorted image-plane points);
     a candidate whose fit failed has ``error`` instead of the geometry.
     """
     img = as_grey_image(image)
+    if refine not in ("grey", "none") or edges not in ("gradient", "moment"):
+        raise ValueError(f"refine must be 'grey' or 'none' and edges 'gradient' or 'moment', got {refine!r}, {edges!r}")
     if params is None:
         params = DetectParams(polarity=polarity)
     out = []
@@ -127,19 +130,19 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
                 pts = curvature_correction(pts, fit, e.sigma_px)
                 fit = fit_ellipse(pts, initial=np.r_[fit.center, fit.semi_axes, np.radians(fit.angle_deg)])
         edge_rms = fit.rms if fit else None
-        grey_rms = None
+        grey_rms, blur, contrast = None, e.sigma_px, cand.contrast
         if fit and refine == "grey":
             grey, extra = refine_grey(img, fit, cand.inside_level, cand.outside_level, e.sigma_px)
             if grey:
-                fit, grey_rms = grey, grey.rms
-        rec = {"polarity": cand.polarity, "contrast": cand.contrast, "edge_points": int(len(pts))}
+                fit, grey_rms, blur, contrast = grey, grey.rms, extra["blur_px"], abs(extra["contrast"])
+        rec = {"polarity": cand.polarity, "contrast": contrast, "edge_points": int(len(pts))}
         if not fit:
             rec["error"] = fit.reason
             out.append(rec)
             continue
         rec.update({"center": fit.center.tolist(), "semi_axes": fit.semi_axes.tolist(), "angle_deg": fit.angle_deg,
                     "conic_px": fit.conic.tolist(), "fit_rms_px": edge_rms, "grey_rms": grey_rms,
-                    "center_std_px": _std_or_none(np.diag(fit.cov)[:2]), "blur_px": _finite_or_none(e.sigma_px)})
+                    "center_std_px": _std_or_none(np.diag(fit.cov)[:2]), "blur_px": _finite_or_none(blur)})
         if camera is not None:
             rec.update(_image_plane_fit(img, camera, pts, fit, cand, e, refine))
         out.append(rec)
