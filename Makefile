@@ -29,6 +29,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_circle_pose.py
 	$(BIN)/python benchmarks/bench_camera.py
 	$(BIN)/python benchmarks/bench_ellipses.py
+	$(BIN)/python benchmarks/bench_edges.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis
