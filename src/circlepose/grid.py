@@ -1,0 +1,167 @@
+"""Dot-grid detection and ordering in real photographs (the first step of issue 6's calibration).
+
+Contract
+--------
+Input: the ellipses of an image (`ellipses.find_ellipses`) and the grid's
+``rows`` x ``cols`` (ids row by row, x along columns, y along rows, as the
+target file says). Output: a `Grid`: for each id the index of its ellipse,
+or a `GridError` saying why the grid was not found.
+
+Method
+------
+Text, clutter and the card's edges make blobs too, so the grid is grown as
+a lattice rather than sorted: a seed dot whose four nearest neighbours pair
+up into two opposite directions starts it; each dot's neighbours are
+looked for where its own neighbours' steps predict them (the steps follow
+the perspective as the lattice grows), within a third of a step. Blobs the
+lattice does not reach are not dots of the target. The lattice's extent
+must be ``rows`` x ``cols`` (either way round).
+
+Which corner is the origin, and which edge from it is x: x has ``cols``
+dots; a marked origin (a dot at least twice the median area, the rct
+target's big dot) is (0, 0); else the corner nearest ``origin_hint``
+(pixels; default the image's bottom-left). A marked origin cut by the
+image border leaves one corner of the lattice empty: that corner is the
+origin, and its id has no ellipse (index -1). For a square grid the
+handedness decides x from y: ``"front"`` makes the target's +z
+(x cross y) point toward the camera, ``"back"`` away; for a rectangle it is
+fixed by the counts and only the origin is chosen.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+__all__ = ["Grid", "GridError", "find_grid"]
+
+
+class GridError(ValueError):
+    pass
+
+
+@dataclass(frozen=True, eq=False)
+class Grid:
+    index: np.ndarray  # (rows * cols,) index into the ellipses, by id; -1 for a marked origin out of reach
+    centers: np.ndarray  # (rows * cols, 2) their centres, by id (NaN where index is -1)
+    marked_origin: bool
+
+
+def _seed(centres, tree):
+    """A dot whose four nearest neighbours form two opposite pairs of similar steps."""
+    d, nn = tree.query(centres, k=5)
+    best, best_score = None, np.inf
+    for i in range(len(centres)):
+        vecs = centres[nn[i, 1:]] - centres[i]
+        dd = d[i, 1:]
+        cos = vecs @ vecs.T / np.outer(dd, dd)
+        pairs = [(a, b) for a in range(4) for b in range(a + 1, 4) if cos[a, b] < -0.9]
+        used = {k for p in pairs for k in p}
+        if len(pairs) != 2 or len(used) != 4:
+            continue
+        # Within a pair the steps agree (perspective changes them slowly); across pairs they may not
+        # (interlaced sensors have pixels twice as tall as wide).
+        score = max(max(dd[a], dd[b]) / min(dd[a], dd[b]) for a, b in pairs)
+        if score < best_score:
+            best, best_score = i, score
+    return best if best_score < 1.3 else None
+
+
+def find_grid(ellipses, rows: int, cols: int, image_shape=None, origin_hint=None, handedness="front") -> Grid:
+    good = [k for k, e in enumerate(ellipses) if "center" in e]
+    if len(good) < rows * cols:
+        raise GridError(f"found {len(good)} blobs, fewer than the grid's {rows * cols} dots")
+    c = np.array([ellipses[k]["center"] for k in good])
+    area = np.array([np.pi * ellipses[k]["semi_axes"][0] * ellipses[k]["semi_axes"][1] for k in good])
+    tree = cKDTree(c)
+    s = _seed(c, tree)
+    if s is None:
+        raise GridError("no dot has four neighbours in a lattice: is the grid in view?")
+    d, nn = tree.query(c[s], k=5)
+    vecs = c[nn[1:]] - c[s]
+    e1 = vecs[0]
+    e2 = vecs[np.argmin(np.abs(vecs[1:] @ e1) / (np.linalg.norm(vecs[1:], axis=1) * np.linalg.norm(e1))) + 1]
+    coord = {s: (0, 0)}
+    taken = {(0, 0): s}
+    steps = {s: (e1, e2)}
+    queue = [s]
+    while queue:
+        i = queue.pop(0)
+        a, b = steps[i]
+        ci, cj = coord[i]
+        for (di, dj), step in (((1, 0), a), ((-1, 0), -a), ((0, 1), b), ((0, -1), -b)):
+            key = (ci + di, cj + dj)
+            if key in taken:
+                continue
+            dist, j = tree.query(c[i] + step)
+            if dist > 0.33 * np.linalg.norm(step) or j in coord:
+                continue
+            # The size must agree with the lattice's (text and clutter rarely do).
+            if not (0.3 < area[j] / area[i] < 6.0):
+                continue
+            coord[j] = key
+            taken[key] = j
+            new = c[j] - c[i]
+            steps[j] = (new * np.sign(di) if di else a, new * np.sign(dj) if dj else b)
+            queue.append(j)
+    ij = np.array(list(taken.keys()))
+    ij -= ij.min(axis=0)
+    n_i, n_j = ij.max(axis=0) + 1
+    # A marked origin dot cut by the border or merged with clutter leaves one corner empty.
+    missing_corner = None
+    if {n_i, n_j} == {rows, cols} and len(ij) == rows * cols - 1:
+        have = {tuple(k) for k in ij}
+        empty = [k for k in [(0, 0), (n_i - 1, 0), (0, n_j - 1), (n_i - 1, n_j - 1)] if k not in have]
+        if len(empty) == 1:
+            missing_corner = empty[0]
+    if {n_i, n_j} != {rows, cols} or (len(ij) != rows * cols and missing_corner is None):
+        raise GridError(f"the lattice found is {n_i} x {n_j} with {len(ij)} dots, not {cols} x {rows} "
+                        f"(occluded or cut by the image border?)")
+    members = np.array(list(taken.values()))
+    centres = c[members]
+    # Grid axes in the image: along i and along j.
+    lat = {tuple(k): m for k, m in zip(ij, members)}
+
+    def pos(i, j):
+        if (i, j) in lat:
+            return c[lat[(i, j)]]
+        # The empty corner: extrapolate from its two neighbours along each axis.
+        ni, nj = (1 if i == 0 else n_i - 2), (1 if j == 0 else n_j - 2)
+        return c[lat[(ni, j)]] + c[lat[(i, nj)]] - c[lat[(ni, nj)]]
+
+    corners = [(0, 0), (n_i - 1, 0), (0, n_j - 1), (n_i - 1, n_j - 1)]
+    med = np.median(area[members])
+    big = members[np.argmax(area[members])]
+    marked = area[big] > 2.0 * med or missing_corner is not None
+    if missing_corner is not None:
+        origin = missing_corner
+    elif marked:
+        origin = tuple(ij[list(members).index(big)])
+        if origin not in corners:
+            raise GridError("the big dot is not at a corner of the grid")
+    else:
+        if origin_hint is None:
+            h = np.array([0.0, image_shape[0] if image_shape else centres[:, 1].max()])
+        else:
+            h = np.asarray(origin_hint, dtype=float)
+        origin = min(corners, key=lambda k: np.linalg.norm(pos(*k) - h))
+    oi, oj = origin
+    si, sj = (1 if oi == 0 else -1), (1 if oj == 0 else -1)
+    # x is the axis with cols dots; on a square grid the handedness picks it.
+    vi = pos(oi + si, oj) - pos(oi, oj)
+    vj = pos(oi, oj + sj) - pos(oi, oj)
+    if rows != cols:
+        x_is_i = n_i == cols
+    else:
+        cross_ij = vi[0] * vj[1] - vi[1] * vj[0]  # image coordinates, v down
+        # +z toward the camera ("front") needs cross(x, y) < 0 in the image.
+        x_is_i = (cross_ij < 0) == (handedness == "front")
+    index = np.full(rows * cols, -1, dtype=int)
+    for (i, j), m in lat.items():
+        a, b = (i - oi) * si, (j - oj) * sj
+        x, y = (a, b) if x_is_i else (b, a)
+        index[y * cols + x] = good[m]
+    centers = np.array([ellipses[k]["center"] if k >= 0 else [np.nan, np.nan] for k in index])
+    return Grid(index=index, centers=centers, marked_origin=bool(marked))

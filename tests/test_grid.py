@@ -1,0 +1,53 @@
+"""Dot-grid detection and ordering on real photographs (rct-10x10, robot_cal_tools, Apache-2.0)."""
+
+import cv2
+import numpy as np
+import pytest
+
+from circlepose.detect import DetectParams
+from circlepose.ellipses import find_ellipses
+from circlepose.grid import GridError, find_grid
+from tests.shared_data import shared_path
+
+GRID_PARAMS = DetectParams(polarity="dark", fill_tolerance=0.3, min_contrast=8)
+
+
+def rct(k):
+    img = cv2.imread(str(shared_path(f"rct-10x10/images/{k}.png")), cv2.IMREAD_GRAYSCALE)
+    return img, find_ellipses(img, params=GRID_PARAMS, refine="none")
+
+
+def test_rct_grids_are_found_and_ordered():
+    found = 0
+    for k in range(15):
+        img, el = rct(k)
+        try:
+            g = find_grid(el, 10, 10, img.shape)
+        except GridError:
+            continue
+        found += 1
+        assert g.marked_origin
+        ok = g.index >= 0
+        # Ordering check: a homography from grid coordinates to the image explains every dot.
+        xy = np.stack(np.divmod(np.arange(100), 10)[::-1], axis=1).astype(float)
+        H, _ = cv2.findHomography(xy[ok], g.centers[ok])
+        pred = cv2.perspectiveTransform(xy[None], H)[0]
+        assert np.abs(pred[ok] - g.centers[ok]).max() < 2.0, k
+        # The big dot is the origin (or, cut by the border, its corner is the empty one).
+        areas = [np.prod(el[i]["semi_axes"]) for i in g.index[ok]]
+        if ok[0]:
+            assert np.argmax(areas) == 0
+        # +z toward the camera: x cross y < 0 in image coordinates (v down).
+        vx, vy = pred[1] - pred[0], pred[10] - pred[0]
+        assert vx[0] * vy[1] - vx[1] * vy[0] < 0
+    # Measured: 13 of the 15 photographs (0 and 5 lose dots to glare and the card's edge).
+    assert found >= 13
+
+
+def test_not_a_grid():
+    rng = np.random.default_rng(0)
+    el = [{"center": list(rng.uniform(0, 500, 2)), "semi_axes": [4.0, 4.0]} for _ in range(120)]
+    with pytest.raises(GridError):
+        find_grid(el, 10, 10, (480, 640))
+    with pytest.raises(GridError, match="fewer"):
+        find_grid(el[:50], 10, 10, (480, 640))
