@@ -30,6 +30,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_camera.py
 	$(BIN)/python benchmarks/bench_ellipses.py
 	$(BIN)/python benchmarks/bench_edges.py
+	$(BIN)/python benchmarks/bench_calibration.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis

@@ -241,6 +241,26 @@ def cmd_simulate(args) -> dict:
         raise UsageError(str(e)) from None
 
 
+def cmd_calibrate_images(args) -> dict:
+    from .calibration.multiview import calibrate_images
+    from .ellipses import ImageError, read_image
+    from .target import TargetError, load_target
+
+    try:
+        target = load_target(args.target)
+        images = [read_image(p) for p in args.images]
+    except (TargetError, ImageError) as e:
+        raise UsageError(str(e)) from None
+    try:
+        cal = calibrate_images(images, target, handedness=args.handedness)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    out = cal.to_dict()
+    out["images_used"] = [args.images[i] for i in cal.used]
+    out["images_skipped"] = {args.images[int(i)]: why for i, why in out["images_skipped"].items()}
+    return out
+
+
 def cmd_demo(args):
     from .demo import run_demo
 
@@ -322,6 +342,13 @@ def build_parser() -> argparse.ArgumentParser:
                     help="auto: coplanar when the points are on a plane (default)")
     cp.add_argument("--out", metavar="FILE", help="write the camera file here instead of stdout")
     cp.set_defaults(func=cmd_calibrate_tsai)
+    cp = csub.add_parser("images", help="multi-view calibration from photographs of a planar circle grid")
+    cp.add_argument("images", metavar="IMAGE", nargs="+")
+    cp.add_argument("--target", metavar="T.json", required=True, help="the grid (DESIGN.md target file)")
+    cp.add_argument("--handedness", choices=("front", "back"), default="front",
+                    help="the target's +z points toward the camera (front, default) or away")
+    cp.add_argument("--out", metavar="FILE", help="write the camera file here instead of stdout")
+    cp.set_defaults(func=cmd_calibrate_images)
 
     sp = sub.add_parser("demo", help="the seed's examples computed live beside its printed values")
     sp.add_argument("--json", action="store_true", help="print JSON instead of tables")

@@ -1,0 +1,123 @@
+"""Multi-view calibration from photographs of a planar circle grid, with bias-free dot centres.
+
+Contract
+--------
+Input: grey images of a target (a `target.Target`: ids, centres, radii on
+the plane z = 0), their size. Output: an `OpenCVCamera`, the RMS
+reprojection error in pixels (OpenCV's definition: the square root of the
+mean squared residual length), per-image RMS and target poses, and the
+intrinsics' standard deviations.
+
+Method
+------
+Each image: the image stage (`ellipses.find_ellipses`, grey-level
+refinement) and the grid's order (`grid.find_grid`). The centre of a
+circle's image is not the image of its centre (perspective, then lens
+distortion, move them apart: up to pixels for big oblique dots, opencv
+issue 7312), so treating ellipse centres as projected centres, as
+``findCirclesGrid`` + ``calibrateCamera`` do, biases the calibration. Here
+Zhang's method with OpenCV's distortion model (``cv2.calibrateCamera``,
+which does the homography initialisation and the bundle adjustment well)
+runs on centres corrected by the bias the current camera predicts: for each
+dot, the ellipse fitted to its projected rim (distortion included) against
+its projected centre. Three passes converge (the correction changes by well
+under 0.001 px on the last); the fixed point is the bundle adjustment of
+the projected circles themselves.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from ..camera import OpenCVCamera
+from ..detect import DetectParams
+from ..ellipses import find_ellipses
+from ..fit import fit_ellipse
+from ..grid import GridError, find_grid
+
+__all__ = ["MultiViewCalibration", "calibrate_images", "ellipse_centre_bias"]
+
+GRID_PARAMS = DetectParams(polarity="dark", fill_tolerance=0.3, min_contrast=8)
+
+
+@dataclass(frozen=True, eq=False)
+class MultiViewCalibration:
+    camera: OpenCVCamera
+    rms_px: float
+    per_image_rms_px: list
+    poses: list  # per used image: {"image": i, "rvec": [...], "tvec": [...]}
+    std: dict
+    used: list  # indices of the images used
+    skipped: dict = field(default_factory=dict)  # image index -> why
+    n_dots: int = 0
+
+    def to_dict(self):
+        return {**self.camera.to_dict(), "rms_px": self.rms_px, "per_image_rms_px": self.per_image_rms_px,
+                "poses": self.poses, "std": self.std, "images_used": self.used,
+                "images_skipped": {str(k): v for k, v in self.skipped.items()}, "n_dots": self.n_dots}
+
+
+def ellipse_centre_bias(K, dist, rvec, tvec, centres, radii, n=48):
+    """Projected centre minus the centre of the ellipse fitted to the projected rim, per circle (pixels)."""
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    rim = (centres[:, None, :] + radii[:, None, None] * np.stack([np.cos(t), np.sin(t), 0 * t], axis=1)[None])
+    rim_px, _ = cv2.projectPoints(rim.reshape(-1, 3), rvec, tvec, K, dist)
+    ctr_px, _ = cv2.projectPoints(centres, rvec, tvec, K, dist)
+    rim_px = rim_px.reshape(len(centres), n, 2)
+    out = np.empty((len(centres), 2))
+    for k in range(len(centres)):
+        out[k] = ctr_px[k, 0] - fit_ellipse(rim_px[k]).center
+    return out
+
+
+def calibrate_images(images, target, passes: int = 3, handedness: str = "front", log=None) -> MultiViewCalibration:
+    rows = int(round(np.ptp(target.center[:, 1]) / np.median(np.diff(np.unique(target.center[:, 1]))))) + 1
+    cols = int(round(np.ptp(target.center[:, 0]) / np.median(np.diff(np.unique(target.center[:, 0]))))) + 1
+    if rows * cols != len(target):
+        raise ValueError("multi-view calibration needs a rectangular grid target")
+    order = np.lexsort((target.center[:, 0], target.center[:, 1]))  # row by row, x along columns
+    obj_all = target.center[order].astype(np.float64)
+    rad_all = target.radius[order].astype(np.float64)
+    if np.ptp(target.center[:, 2]) > 0:
+        raise ValueError("multi-view calibration needs a planar target (z = 0)")
+    size = None
+    measured, objects, radii, used, skipped = [], [], [], [], {}
+    for i, img in enumerate(images):
+        size = (img.shape[1], img.shape[0]) if size is None else size
+        if (img.shape[1], img.shape[0]) != size:
+            skipped[i] = "image size differs from the first image's"
+            continue
+        el = find_ellipses(img, params=GRID_PARAMS)
+        try:
+            g = find_grid(el, rows, cols, img.shape, handedness=handedness)
+        except GridError as e:
+            skipped[i] = str(e)
+            continue
+        ok = g.index >= 0
+        measured.append(g.centers[ok].astype(np.float64))
+        objects.append(obj_all[ok])
+        radii.append(rad_all[ok])
+        used.append(i)
+        if log:
+            log(f"  image {i}: {ok.sum()} dots")
+    if len(used) < 3:
+        raise ValueError(f"only {len(used)} images with a complete grid (need 3): {skipped}")
+    points = [m.copy() for m in measured]
+    for p in range(passes):
+        rms, K, dist, rvecs, tvecs, std_int, _, per_view = cv2.calibrateCameraExtended(
+            [o.astype(np.float32) for o in objects], [q.astype(np.float32) for q in points], size, None, None)
+        if log:
+            log(f"  pass {p + 1}: rms {rms:.4f} px, fx {K[0, 0]:.2f}, fy {K[1, 1]:.2f}, c ({K[0, 2]:.2f}, {K[1, 2]:.2f})")
+        if p == passes - 1:
+            break
+        points = [m + ellipse_centre_bias(K, dist, r, t, o, rr)
+                  for m, r, t, o, rr in zip(measured, rvecs, tvecs, objects, radii)]
+    cam = OpenCVCamera(width=size[0], height=size[1], K=K, dist=dist.ravel()[:5])
+    names = ["fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3"]
+    std = {n: float(s) for n, s in zip(names, std_int.ravel())}
+    poses = [{"image": i, "rvec": r.ravel().tolist(), "tvec": t.ravel().tolist()} for i, r, t in zip(used, rvecs, tvecs)]
+    return MultiViewCalibration(camera=cam, rms_px=float(rms), per_image_rms_px=per_view.ravel().tolist(), poses=poses,
+                                std=std, used=used, skipped=skipped, n_dots=int(sum(len(m) for m in measured)))

@@ -1,0 +1,47 @@
+"""Multi-view calibration: real photographs (rct-10x10) within loose bounds, and the CLI."""
+
+import json
+
+import cv2
+import numpy as np
+
+from circlepose.calibration.multiview import calibrate_images, ellipse_centre_bias
+from circlepose.cli import main
+from circlepose.target import load_target
+from tests.shared_data import shared_path
+
+TARGET = "examples/rct-10x10-target.json"
+
+
+def test_ellipse_centre_bias_is_zero_head_on_and_grows_obliquely():
+    K = np.array([[800.0, 0, 320], [0, 800, 240], [0, 0, 1]])
+    dist = np.zeros(5)
+    centres = np.array([[0.0, 0, 0], [100.0, 50, 0]])
+    radii = np.array([10.0, 10.0])
+    head_on = ellipse_centre_bias(K, dist, np.zeros(3), np.array([0.0, 0, 500]), centres[:1], radii[:1])
+    assert np.abs(head_on).max() < 1e-9
+    oblique = ellipse_centre_bias(K, dist, np.array([0.9, 0.0, 0.0]), np.array([0.0, 0, 500]), centres, radii)
+    assert np.abs(oblique).max() > 0.05
+
+
+def test_rct_photographs():
+    imgs = [cv2.imread(str(shared_path(f"rct-10x10/images/{k}.png")), cv2.IMREAD_GRAYSCALE) for k in range(15)]
+    cal = calibrate_images(imgs, load_target(TARGET))
+    assert len(cal.used) >= 13
+    # Measured: rms 0.181 px; fx 545.2, fy 546.1, centre (321.9, 226.3); OpenCV's findCirclesGrid +
+    # calibrateCamera on the same photographs: 0.186 px, fx 542.4, fy 543.5, centre (320.5, 226.1).
+    assert cal.rms_px < 0.25
+    K = cal.camera.K
+    assert abs(K[0, 0] / 542.4 - 1) < 0.03 and abs(K[1, 1] / 543.5 - 1) < 0.03
+    assert abs(K[0, 2] - 320.5) < 8 and abs(K[1, 2] - 226.1) < 8
+    assert all(s > 0 for s in cal.std.values())
+
+
+def test_cli_calibrate_images(tmp_path, capsys):
+    paths = [str(shared_path(f"rct-10x10/images/{k}.png")) for k in (3, 6, 7, 8, 9)]
+    out = tmp_path / "cam.json"
+    assert main(["calibrate", "images", *paths, "--target", TARGET, "--out", str(out)]) == 0
+    cam = json.loads(out.read_text())
+    assert cam["model"] == "opencv" and cam["rms_px"] < 0.3 and len(cam["images_used"]) == 5
+    assert main(["calibrate", "images", paths[0], "--target", str(tmp_path / "none.json")]) == 2
+    assert "cannot read target" in capsys.readouterr().err
