@@ -100,3 +100,18 @@ def test_real_photographs_dot_counts():
         assert 90 <= len(found) <= 110, (k, len(found))
         small = np.median([f["semi_axes"][0] for f in found])
         assert 3 < small < 10
+
+
+def test_real_photographs_with_a_camera_never_raise():
+    """A fit that degenerates on clutter is reported, not raised (rct-10x10 image 9 once raised)."""
+    import cv2
+
+    from circlepose.camera import OpenCVCamera
+    from tests.shared_data import shared_path
+
+    cam = OpenCVCamera(width=640, height=480, K=[[545.2, 0, 321.9], [0, 546.1, 226.3], [0, 0, 1]],
+                       dist=[0.068, -0.169, 0.0083, -0.0019, 0.40])
+    for k in (8, 9, 10):
+        img = cv2.imread(str(shared_path(f"rct-10x10/images/{k}.png")), cv2.IMREAD_GRAYSCALE)
+        found = find_ellipses(img, camera=cam, polarity="dark")
+        assert sum("conic_image" in f for f in found) >= 90

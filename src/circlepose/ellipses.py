@@ -111,39 +111,47 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
         params = DetectParams(polarity=polarity)
     out = []
     for cand in detect_blobs(img, params):
-        v0, v1, u0, u1 = cand.roi
-        e = gradient_edges(img[v0:v1, u0:u1], cand.label_mask, cand.polarity, cand.inside_level, cand.outside_level)
-        start = np.r_[cand.centroid, cand.axes, cand.angle_rad]  # the blob's moments ellipse
-        if edges == "moment":  # the seed's kind, at the gradient maxima's pixels
-            at = np.rint(e.points).astype(int)
-            at = np.unique(at, axis=0)
-            m = moment_edges(img[v0:v1, u0:u1], at)
-            pts = m.points + [u0, v0]
-            fit = fit_ellipse(pts, initial=start)
-            if fit and correct_bias:
-                pts = moment_arc_correction(pts, fit, at + [u0, v0])
-                fit = fit_ellipse(pts, initial=np.r_[fit.center, fit.semi_axes, np.radians(fit.angle_deg)])
-        else:
-            pts = e.points + [u0, v0]
-            fit = fit_ellipse(pts, initial=start)
-            if fit and correct_bias and np.isfinite(e.sigma_px):
-                pts = curvature_correction(pts, fit, e.sigma_px)
-                fit = fit_ellipse(pts, initial=np.r_[fit.center, fit.semi_axes, np.radians(fit.angle_deg)])
-        edge_rms = fit.rms if fit else None
-        grey_rms, blur, contrast = None, e.sigma_px, cand.contrast
-        if fit and refine == "grey":
-            grey, extra = refine_grey(img, fit, cand.inside_level, cand.outside_level, e.sigma_px)
-            if grey:
-                fit, grey_rms, blur, contrast = grey, grey.rms, extra["blur_px"], abs(extra["contrast"])
-        rec = {"polarity": cand.polarity, "contrast": contrast, "edge_points": int(len(pts))}
-        if not fit:
-            rec["error"] = fit.reason
-            out.append(rec)
-            continue
-        rec.update({"center": fit.center.tolist(), "semi_axes": fit.semi_axes.tolist(), "angle_deg": fit.angle_deg,
-                    "conic_px": fit.conic.tolist(), "fit_rms_px": edge_rms, "grey_rms": grey_rms,
-                    "center_std_px": _std_or_none(np.diag(fit.cov)[:2]), "blur_px": _finite_or_none(blur)})
-        if camera is not None:
-            rec.update(_image_plane_fit(img, camera, pts, fit, cand, e, refine))
-        out.append(rec)
+        try:
+            out.append(_one_candidate(img, cand, camera, correct_bias, refine, edges))
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError) as e:  # one bad blob never stops the rest
+            out.append({"polarity": cand.polarity, "contrast": cand.contrast, "edge_points": 0,
+                        "error": f"fit failed: {e}"})
     return out
+
+
+def _one_candidate(img, cand, camera, correct_bias, refine, edges):
+    """One blob to one ellipse record (see `find_ellipses`)."""
+    v0, v1, u0, u1 = cand.roi
+    e = gradient_edges(img[v0:v1, u0:u1], cand.label_mask, cand.polarity, cand.inside_level, cand.outside_level)
+    start = np.r_[cand.centroid, cand.axes, cand.angle_rad]  # the blob's moments ellipse
+    if edges == "moment":  # the seed's kind, at the gradient maxima's pixels
+        at = np.rint(e.points).astype(int)
+        at = np.unique(at, axis=0)
+        m = moment_edges(img[v0:v1, u0:u1], at)
+        pts = m.points + [u0, v0]
+        fit = fit_ellipse(pts, initial=start)
+        if fit and correct_bias:
+            pts = moment_arc_correction(pts, fit, at + [u0, v0])
+            fit = fit_ellipse(pts, initial=np.r_[fit.center, fit.semi_axes, np.radians(fit.angle_deg)])
+    else:
+        pts = e.points + [u0, v0]
+        fit = fit_ellipse(pts, initial=start)
+        if fit and correct_bias and np.isfinite(e.sigma_px):
+            pts = curvature_correction(pts, fit, e.sigma_px)
+            fit = fit_ellipse(pts, initial=np.r_[fit.center, fit.semi_axes, np.radians(fit.angle_deg)])
+    edge_rms = fit.rms if fit else None
+    grey_rms, blur, contrast = None, e.sigma_px, cand.contrast
+    if fit and refine == "grey":
+        grey, extra = refine_grey(img, fit, cand.inside_level, cand.outside_level, e.sigma_px)
+        if grey:
+            fit, grey_rms, blur, contrast = grey, grey.rms, extra["blur_px"], abs(extra["contrast"])
+    rec = {"polarity": cand.polarity, "contrast": contrast, "edge_points": int(len(pts))}
+    if not fit:
+        rec["error"] = fit.reason
+        return rec
+    rec.update({"center": fit.center.tolist(), "semi_axes": fit.semi_axes.tolist(), "angle_deg": fit.angle_deg,
+                "conic_px": fit.conic.tolist(), "fit_rms_px": edge_rms, "grey_rms": grey_rms,
+                "center_std_px": _std_or_none(np.diag(fit.cov)[:2]), "blur_px": _finite_or_none(blur)})
+    if camera is not None:
+        rec.update(_image_plane_fit(img, camera, pts, fit, cand, e, refine))
+    return rec

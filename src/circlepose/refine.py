@@ -123,8 +123,12 @@ def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=3.
     half = band_sigmas * s0 + 0.5
     bx, by = (box_fit or fit).center
     ba = (box_fit or fit).semi_axes[0]
+    if not (np.isfinite([xc, yc, a, b, th, bx, by, ba]).all() and ba < max(H, W)):
+        return EllipseFit(reason="the edge fit is not a usable start for the grey-level fit"), {}
     u0, u1 = int(max(np.floor(bx - ba - half - 1), 0)), int(min(np.ceil(bx + ba + half + 1), W - 1))
     v0, v1 = int(max(np.floor(by - ba - half - 1), 0)), int(min(np.ceil(by + ba + half + 1), H - 1))
+    if u1 <= u0 or v1 <= v0:
+        return EllipseFit(reason="the ellipse is outside the image"), {}
     vv, uu = np.mgrid[v0:v1 + 1, u0:u1 + 1]
     px, py = uu.ravel().astype(np.float64), vv.ravel().astype(np.float64)
     if coords is not None:
