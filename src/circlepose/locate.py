@@ -127,11 +127,12 @@ def _match_target(target, centers, normals, valid, radius_ok, prefer=None):
     pred = tc @ R.T + t
     ids, chosen = [-1] * n, [None] * n
     for i in range(n):
+        best_d = radius_ok  # a circle farther than its radius from every predicted one is no target circle
         for s in range(2):
             if valid[i, s]:
                 d = np.linalg.norm(pred - centers[i, s], axis=1)
                 k = int(np.argmin(d))
-                if d[k] < 0.25 * max(radius_ok, 1e-9) * 4 and (chosen[i] is None or d[k] < best_d):
+                if d[k] < best_d:
                     ids[i], chosen[i], best_d = int(target.ids[k]), s, d[k]
     return ids, chosen, R, t
 

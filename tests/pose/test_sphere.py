@@ -3,7 +3,6 @@
 import numpy as np
 import pytest
 from hypothesis import given
-from hypothesis import strategies as st
 
 from circlepose import seed, sphere_center
 from circlepose.eig3 import eig_sym3
