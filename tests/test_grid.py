@@ -51,3 +51,16 @@ def test_not_a_grid():
         find_grid(el, 10, 10, (480, 640))
     with pytest.raises(GridError, match="fewer"):
         find_grid(el[:50], 10, 10, (480, 640))
+
+
+@pytest.mark.parametrize("side", ["left", "right"])
+def test_laparoscope_coplanar_grid_matches_niftycal_ids(side):
+    """niftycal-laparoscope (UCL, BSD-3): 7 x 10 dots, strongly oblique, interlaced (pixels twice as tall)."""
+    img = cv2.imread(str(shared_path(f"niftycal-laparoscope/coplanar/{side}.png")), cv2.IMREAD_GRAYSCALE)
+    el = find_ellipses(img, params=GRID_PARAMS, refine="none")
+    # model.txt: ids row by row, x (7 dots) fastest; NiftyCal's frame has +z away from the camera.
+    g = find_grid(el, rows=10, cols=7, image_shape=img.shape, handedness="back")
+    ref = np.loadtxt(shared_path(f"niftycal-laparoscope/coplanar/{side}-points-niftycal.txt"))
+    d = np.linalg.norm(g.centers[ref[:, 0].astype(int)] - ref[:, 1:], axis=1)
+    # Another program's detector, not ground truth: measured median 1.1-1.4 px, max 3.6 px.
+    assert np.median(d) < 2.0 and d.max() < 5.0

@@ -10,8 +10,8 @@ or a `GridError` saying why the grid was not found.
 Method
 ------
 Text, clutter and the card's edges make blobs too, so the grid is grown as
-a lattice rather than sorted: a seed dot whose four nearest neighbours pair
-up into two opposite directions starts it; each dot's neighbours are
+a lattice rather than sorted: a seed dot whose neighbours repeat two steps on
+both sides starts it; each dot's neighbours are
 looked for where its own neighbours' steps predict them (the steps follow
 the perspective as the lattice grows), within a third of a step. Blobs the
 lattice does not reach are not dots of the target. The lattice's extent
@@ -49,24 +49,37 @@ class Grid:
     marked_origin: bool
 
 
+def _lattice_steps(centres, tree, i, k=9):
+    """The two shortest non-parallel steps at dot ``i`` that its neighbours repeat on both sides, or None."""
+    d, nn = tree.query(centres[i], k=min(k, len(centres)))
+    vecs = centres[nn[1:]] - centres[i]
+    dd = d[1:]
+    cos = vecs @ vecs.T / np.outer(dd, dd)
+    pairs = sorted(((max(dd[a], dd[b]), a, b) for a in range(len(dd)) for b in range(a + 1, len(dd))
+                    if cos[a, b] < -0.95 and max(dd[a], dd[b]) < 1.3 * min(dd[a], dd[b])))
+    if not pairs:
+        return None
+    _, a, b = pairs[0]
+    e1 = vecs[a]
+    for _, a2, b2 in pairs[1:]:
+        if abs(vecs[a2] @ e1) / (dd[a2] * np.linalg.norm(e1)) < 0.8:  # not parallel to e1
+            return e1, vecs[a2], max(dd[a] / dd[b], dd[b] / dd[a], dd[a2] / dd[b2], dd[b2] / dd[a2])
+    return None
+
+
 def _seed(centres, tree):
-    """A dot whose four nearest neighbours form two opposite pairs of similar steps."""
-    d, nn = tree.query(centres, k=5)
+    """The dot whose lattice steps are the most symmetric, with those steps.
+
+    Within a pair the steps agree (perspective changes them slowly); across
+    pairs they may not (interlaced sensors have pixels twice as tall as wide),
+    so the two directions are found among the nine nearest neighbours.
+    """
     best, best_score = None, np.inf
     for i in range(len(centres)):
-        vecs = centres[nn[i, 1:]] - centres[i]
-        dd = d[i, 1:]
-        cos = vecs @ vecs.T / np.outer(dd, dd)
-        pairs = [(a, b) for a in range(4) for b in range(a + 1, 4) if cos[a, b] < -0.9]
-        used = {k for p in pairs for k in p}
-        if len(pairs) != 2 or len(used) != 4:
-            continue
-        # Within a pair the steps agree (perspective changes them slowly); across pairs they may not
-        # (interlaced sensors have pixels twice as tall as wide).
-        score = max(max(dd[a], dd[b]) / min(dd[a], dd[b]) for a, b in pairs)
-        if score < best_score:
-            best, best_score = i, score
-    return best if best_score < 1.3 else None
+        st = _lattice_steps(centres, tree, i)
+        if st is not None and st[2] < best_score:
+            best, best_score = (i, st[0], st[1]), st[2]
+    return best
 
 
 def find_grid(ellipses, rows: int, cols: int, image_shape=None, origin_hint=None, handedness="front") -> Grid:
@@ -76,13 +89,10 @@ def find_grid(ellipses, rows: int, cols: int, image_shape=None, origin_hint=None
     c = np.array([ellipses[k]["center"] for k in good])
     area = np.array([np.pi * ellipses[k]["semi_axes"][0] * ellipses[k]["semi_axes"][1] for k in good])
     tree = cKDTree(c)
-    s = _seed(c, tree)
-    if s is None:
+    seed = _seed(c, tree)
+    if seed is None:
         raise GridError("no dot has four neighbours in a lattice: is the grid in view?")
-    d, nn = tree.query(c[s], k=5)
-    vecs = c[nn[1:]] - c[s]
-    e1 = vecs[0]
-    e2 = vecs[np.argmin(np.abs(vecs[1:] @ e1) / (np.linalg.norm(vecs[1:], axis=1) * np.linalg.norm(e1))) + 1]
+    s, e1, e2 = seed
     coord = {s: (0, 0)}
     taken = {(0, 0): s}
     steps = {s: (e1, e2)}
