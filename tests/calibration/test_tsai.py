@@ -149,3 +149,23 @@ def test_read_willson_points_errors(tmp_path):
         read_willson_points(p)
     with pytest.raises(CalibrationError, match="cannot read"):
         read_willson_points(tmp_path / "nope.txt")
+
+
+def test_single_view_coplanar_from_a_real_image():
+    """Tsai's coplanar method on the laparoscope's plate image (niftycal-laparoscope, BSD-3), the seed's procedure."""
+    import cv2
+
+    from circlepose.calibration.multiview import GRID_PARAMS
+    from circlepose.ellipses import find_ellipses
+    from circlepose.grid import find_grid
+
+    img = cv2.imread(str(shared_path("niftycal-laparoscope/coplanar/left.png")), cv2.IMREAD_GRAYSCALE)
+    g = find_grid(find_ellipses(img, params=GRID_PARAMS), rows=10, cols=7, image_shape=img.shape, handedness="back")
+    world = np.loadtxt(shared_path("niftycal-laparoscope/coplanar/model.txt"))[:, 1:]
+    # Interlaced fields: a pixel is twice as tall as wide (the element size itself is a nominal 3 um).
+    sensor = Sensor(width=1920, height=540, dx=0.003, dy=0.006, Ncx=1920, Nfx=1920)
+    cal = calibrate_tsai(world, g.centers, sensor, method="coplanar")
+    # Measured: rms 0.44 px, f 5.0 mm (1665 px across), centre (913, 258).
+    assert cal.rms_px < 0.8
+    assert 600 < cal.camera.Cx < 1300 and 150 < cal.camera.Cy < 400
+    assert cal.stage_rms_px["linear"] > cal.stage_rms_px["full"]
