@@ -68,3 +68,22 @@ def test_failures_are_falsy_with_a_reason():
     assert not f and f.reason
     with pytest.raises(ValueError):
         fit_ellipse(np.zeros((5, 3)))
+
+
+@pytest.mark.parametrize("arc_deg,sigma", [(120, 0.1), (120, 0.2), (180, 0.1), (180, 0.2)])
+def test_arcs_centre_rms_at_the_kcr_bound(arc_deg, sigma):
+    """Arcs of 120-180 degrees: centre RMS within 1.1x the KCR bound (400 trials know the RMS to ~4%).
+
+    Measured over ellipses 30-60 px with 100-200 points: 0.94-1.06x; on 90 degree
+    arcs 1.00-1.12x at 0.1 px and up to 1.24x at 0.2 px, where the problem is no
+    longer linear enough for any estimator to reach the first-order bound.
+    """
+    rng = np.random.default_rng(arc_deg + int(100 * sigma))
+    a, b, th, n = 30.0, 20.0, 0.3, 150
+    truth = ellipse_points(100, 50, a, b, th, np.linspace(0, np.radians(arc_deg), n))
+    _, J = _residuals_jacobian(truth, np.array([100, 50, a, b, th]))
+    cov = sigma**2 * np.linalg.inv(J.T @ J)
+    kcr = np.sqrt(cov[0, 0] + cov[1, 1])
+    err = [fit_ellipse(truth + rng.normal(0, sigma, truth.shape)).center - [100, 50] for _ in range(400)]
+    rms = np.sqrt(np.mean(np.sum(np.square(err), axis=1)))
+    assert rms <= 1.1 * kcr, (rms / kcr)
