@@ -122,7 +122,7 @@ def _resid_jac(px, py, q, d, J, t_foot):
                 h = 1e-12 if h >= 0 else -1e-12
             step = g / h
             t -= step
-            if abs(step) < 1e-12:
+            if abs(step) < 1e-10:  # 1e-10 rad moves a foot by 1e-8 px on a 100 px ellipse
                 break
         t_foot[i] = t
         c, s = math.cos(t), math.sin(t)

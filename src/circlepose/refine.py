@@ -50,7 +50,8 @@ def _grey_model(px, py, vals, q, r, J, d, Jd, t):
     a, b, B, C, s = q[2], q[3], q[5], q[6], q[7]
     for i in range(px.shape[0]):
         c, sn = math.cos(t[i]), math.sin(t[i])
-        rho = (a * a * sn * sn + b * b * c * c) ** 1.5 / (a * b)  # radius of curvature at the foot
+        w = a * a * sn * sn + b * b * c * c
+        rho = w * math.sqrt(w) / (a * b)  # radius of curvature at the foot (no pow: it is the inner loop)
         z = -(d[i] + s * s / (2.0 * rho)) / s
         cdf = 0.5 * math.erfc(-z * _SQRT_HALF)
         phi = _INV_SQRT_2PI * math.exp(-0.5 * z * z)
@@ -135,12 +136,14 @@ def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=3.
         mapped = coords(np.stack([px, py], axis=1))
         px, py = np.ascontiguousarray(mapped[:, 0]), np.ascontiguousarray(mapped[:, 1])
     vals = img[v0:v1 + 1, u0:u1 + 1].ravel()
-    n = len(px)
-    d = np.empty(n)
-    Jd = np.empty((n, 5))
-    t = np.full(n, np.nan)
-    _resid_jac(px, py, np.array([xc, yc, a, b, th]), d, Jd, t)
-    sel = np.abs(d) <= half
+    # The band, by the first-order (Sampson) distance F / |grad F|: exact enough to
+    # choose pixels, and the exact foot points are then needed for those alone.
+    ct, st = np.cos(th), np.sin(th)
+    u = ct * (px - xc) + st * (py - yc)
+    v = -st * (px - xc) + ct * (py - yc)
+    F = (u / a) ** 2 + (v / b) ** 2 - 1.0
+    grad = 2.0 * np.sqrt((u / (a * a)) ** 2 + (v / (b * b)) ** 2)
+    sel = np.abs(F) <= half * np.maximum(grad, 1e-12)
     if sel.sum() < 20:
         return EllipseFit(reason="too few pixels around the ellipse for the grey-level fit"), {}
     px, py, vals = px[sel], py[sel], vals[sel]
