@@ -109,8 +109,12 @@ def gradient_edges(roi, mask, polarity, inside_level, outside_level, sigma_grad=
     return EdgePoints(pts, d, m0, sigma)
 
 
-def curvature_correction(points, fit, sigma_px):
-    """Move points outward by ``sigma^2 / (2 rho)``, ``rho`` the fitted ellipse's radius of curvature there."""
+def _normal_and_curvature(points, fit):
+    """Outward unit normal (N, 2) and radius of curvature (N,) of the fitted ellipse near each point.
+
+    The ellipse point at the scaled polar angle stands in for the foot point:
+    the points are within a pixel of the ellipse, where both barely change.
+    """
     xc, yc = fit.center
     a, b = fit.semi_axes
     th = np.radians(fit.angle_deg)
@@ -123,8 +127,13 @@ def curvature_correction(points, fit, sigma_px):
     nx, ny = b * c, a * s  # outward normal in the ellipse frame (unnormalised)
     nn = np.hypot(nx, ny)
     nx, ny = nx / nn, ny / nn
-    shift = sigma_px**2 / (2 * rho)
-    return points + shift[:, None] * np.stack([ct * nx - st * ny, st * nx + ct * ny], axis=1)
+    return np.stack([ct * nx - st * ny, st * nx + ct * ny], axis=1), rho
+
+
+def curvature_correction(points, fit, sigma_px):
+    """Move points outward by ``sigma^2 / (2 rho)``, ``rho`` the fitted ellipse's radius of curvature there."""
+    n, rho = _normal_and_curvature(points, fit)
+    return points + (sigma_px**2 / (2 * rho))[:, None] * n
 
 
 def _window(radius, S=32):
@@ -192,18 +201,7 @@ def moment_arc_correction(points, fit, at_uv):
     the arc and its tangent at the apex) less on its inside than the tangent
     line would: the equal-area line lies ``L^2 / (6 rho_c)`` inside the arc.
     """
-    xc, yc = fit.center
-    a, b = fit.semi_axes
-    th = np.radians(fit.angle_deg)
-    ct, st = np.cos(th), np.sin(th)
-    u = ct * (points[:, 0] - xc) + st * (points[:, 1] - yc)
-    v = -st * (points[:, 0] - xc) + ct * (points[:, 1] - yc)
-    t = np.arctan2(a * v, b * u)
-    c, s = np.cos(t), np.sin(t)
-    rho_c = (a * a * s * s + b * b * c * c) ** 1.5 / (a * b)
-    nx, ny = b * c, a * s
-    nn = np.hypot(nx, ny)
-    n = np.stack([ct * nx / nn - st * ny / nn, st * nx / nn + ct * ny / nn], axis=1)
+    n, rho_c = _normal_and_curvature(points, fit)
     d = np.sum((points - np.asarray(at_uv, dtype=float)) * n, axis=1)
     L2 = np.maximum(_MOMENT_RADIUS**2 - d * d, 0.0)
     return points + (L2 / (6 * rho_c))[:, None] * n
