@@ -40,8 +40,21 @@ def test_rct_grids_are_found_and_ordered():
         # +z toward the camera: x cross y < 0 in image coordinates (v down).
         vx, vy = pred[1] - pred[0], pred[10] - pred[0]
         assert vx[0] * vy[1] - vx[1] * vy[0] < 0
-    # Measured: 13 of the 15 photographs (0 and 5 lose dots to glare and the card's edge).
+    # Measured: 13 of the 15 photographs complete (0 and 5 lose 1-3 dots to glare and the card's edge).
     assert found >= 13
+
+
+def test_rct_partial_grids_with_the_origin_in_view():
+    for k in (0, 5):
+        img, el = rct(k)
+        with pytest.raises(GridError):
+            find_grid(el, 10, 10, img.shape)
+        g = find_grid(el, 10, 10, img.shape, min_fraction=0.9)
+        ok = g.index >= 0
+        assert ok[0] and 90 <= ok.sum() < 100
+        xy = np.stack(np.divmod(np.arange(100), 10)[::-1], axis=1).astype(float)
+        H, _ = cv2.findHomography(xy[ok], g.centers[ok])
+        assert np.abs(cv2.perspectiveTransform(xy[None], H)[0][ok] - g.centers[ok]).max() < 2.0
 
 
 def test_not_a_grid():

@@ -22,7 +22,8 @@ dots; a marked origin (a dot at least twice the median area, the rct
 target's big dot) is (0, 0); else the corner nearest ``origin_hint``
 (pixels; default the image's bottom-left). A marked origin cut by the
 image border leaves one corner of the lattice empty: that corner is the
-origin, and its id has no ellipse (index -1). For a square grid the
+origin, and its id has no ellipse (index -1). With the marked origin in
+view, ``min_fraction < 1`` accepts a lattice with some dots lost (index -1). For a square grid the
 handedness decides x from y: ``"front"`` makes the target's +z
 (x cross y) point toward the camera, ``"back"`` away; for a rectangle it is
 fixed by the counts and only the origin is chosen.
@@ -82,7 +83,8 @@ def _seed(centres, tree):
     return best
 
 
-def find_grid(ellipses, rows: int, cols: int, image_shape=None, origin_hint=None, handedness="front") -> Grid:
+def find_grid(ellipses, rows: int, cols: int, image_shape=None, origin_hint=None, handedness="front",
+              min_fraction: float = 1.0) -> Grid:
     good = [k for k, e in enumerate(ellipses) if "center" in e]
     if len(good) < rows * cols:
         raise GridError(f"found {len(good)} blobs, fewer than the grid's {rows * cols} dots")
@@ -126,7 +128,11 @@ def find_grid(ellipses, rows: int, cols: int, image_shape=None, origin_hint=None
         empty = [k for k in [(0, 0), (n_i - 1, 0), (0, n_j - 1), (n_i - 1, n_j - 1)] if k not in have]
         if len(empty) == 1:
             missing_corner = empty[0]
-    if {n_i, n_j} != {rows, cols} or (len(ij) != rows * cols and missing_corner is None):
+    # With a marked origin in view, dots lost to glare or clutter may be missing
+    # (``min_fraction`` < 1): the lattice's extent still fixes every id.
+    big_in_view = len(ij) and np.max(area[list(taken.values())]) > 2.0 * np.median(area[list(taken.values())])
+    partial_ok = big_in_view and len(ij) >= min_fraction * rows * cols
+    if {n_i, n_j} != {rows, cols} or (len(ij) != rows * cols and missing_corner is None and not partial_ok):
         raise GridError(f"the lattice found is {n_i} x {n_j} with {len(ij)} dots, not {cols} x {rows} "
                         f"(occluded or cut by the image border?)")
     members = np.array(list(taken.values()))
@@ -137,6 +143,9 @@ def find_grid(ellipses, rows: int, cols: int, image_shape=None, origin_hint=None
     def pos(i, j):
         if (i, j) in lat:
             return c[lat[(i, j)]]
+        if missing_corner is None:  # a missing non-corner dot: interpolate its neighbours
+            nb = [c[lat[k]] for k in ((i - 1, j), (i + 1, j), (i, j - 1), (i, j + 1)) if k in lat]
+            return np.mean(nb, axis=0)
         # The empty corner: extrapolate from its two neighbours along each axis.
         ni, nj = (1 if i == 0 else n_i - 2), (1 if j == 0 else n_j - 2)
         return c[lat[(ni, j)]] + c[lat[(i, nj)]] - c[lat[(ni, nj)]]

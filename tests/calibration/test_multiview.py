@@ -27,8 +27,8 @@ def test_ellipse_centre_bias_is_zero_head_on_and_grows_obliquely():
 def test_rct_photographs():
     imgs = [cv2.imread(str(shared_path(f"rct-10x10/images/{k}.png")), cv2.IMREAD_GRAYSCALE) for k in range(15)]
     cal = calibrate_images(imgs, load_target(TARGET))
-    assert len(cal.used) >= 13
-    # Measured: rms 0.181 px; fx 545.2, fy 546.1, centre (321.9, 226.3); OpenCV's findCirclesGrid +
+    assert len(cal.used) == 15 and cal.n_dots >= 1490
+    # Measured: rms 0.179 px; fx 542.6, fy 543.8, centre (319.9, 227.2); OpenCV's findCirclesGrid +
     # calibrateCamera on the same photographs: 0.186 px, fx 542.4, fy 543.5, centre (320.5, 226.1).
     assert cal.rms_px < 0.25
     K = cal.camera.K

@@ -92,7 +92,7 @@ def calibrate_images(images, target, passes: int = 3, handedness: str = "front",
             continue
         el = find_ellipses(img, params=GRID_PARAMS)
         try:
-            g = find_grid(el, rows, cols, img.shape, handedness=handedness)
+            g = find_grid(el, rows, cols, img.shape, handedness=handedness, min_fraction=0.9)
         except GridError as e:
             skipped[i] = str(e)
             continue
