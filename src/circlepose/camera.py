@@ -83,20 +83,27 @@ def _tsai_undistorted_to_distorted_radius(ru, k, out):
         out[i] = rd
 
 
+@numba.njit(cache=True, error_model="numpy", inline="always")
+def _opencv_residual_jacobian(x, y, xd, yd, k1, k2, p1, p2, k3):
+    """``distort(x, y) - (xd, yd)`` and its Jacobian ``(jxx, jxy = jyx, jyy)``."""
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    dradial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)  # d radial / d r2
+    fx = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x) - xd
+    fy = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y - yd
+    jxx = radial + 2.0 * x * x * dradial + 2.0 * p1 * y + 6.0 * p2 * x
+    jxy = 2.0 * x * y * dradial + 2.0 * p1 * x + 2.0 * p2 * y
+    jyy = radial + 2.0 * y * y * dradial + 6.0 * p1 * y + 2.0 * p2 * x
+    return fx, fy, jxx, jxy, jyy
+
+
 @numba.njit(cache=True, error_model="numpy")
 def _opencv_undistort(xyd, k1, k2, p1, p2, k3, r2_fold, out):
     for i in range(xyd.shape[0]):
         xd, yd = xyd[i, 0], xyd[i, 1]
         x, y = xd, yd
         for _ in range(60):
-            r2 = x * x + y * y
-            radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-            dradial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)  # d radial / d r2
-            fx = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x) - xd
-            fy = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y - yd
-            jxx = radial + 2.0 * x * x * dradial + 2.0 * p1 * y + 6.0 * p2 * x
-            jxy = 2.0 * x * y * dradial + 2.0 * p1 * x + 2.0 * p2 * y  # = jyx
-            jyy = radial + 2.0 * y * y * dradial + 6.0 * p1 * y + 2.0 * p2 * x
+            fx, fy, jxx, jxy, jyy = _opencv_residual_jacobian(x, y, xd, yd, k1, k2, p1, p2, k3)
             det = jxx * jyy - jxy * jxy
             sx = (jyy * fx - jxy * fy) / det
             sy = (jxx * fy - jxy * fx) / det
@@ -106,15 +113,8 @@ def _opencv_undistort(xyd, k1, k2, p1, p2, k3, r2_fold, out):
                 break
         # Accept only a true root on the model's own sheet, inside the first fold
         # of the radial map (strong coefficients have far roots on outer branches).
-        r2 = x * x + y * y
-        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        dradial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
-        fx = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x) - xd
-        fy = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y - yd
-        jxx = radial + 2.0 * x * x * dradial + 2.0 * p1 * y + 6.0 * p2 * x
-        jxy = 2.0 * x * y * dradial + 2.0 * p1 * x + 2.0 * p2 * y
-        jyy = radial + 2.0 * y * y * dradial + 6.0 * p1 * y + 2.0 * p2 * x
-        good = (max(abs(fx), abs(fy)) <= 1e-12 * (1.0 + abs(xd) + abs(yd)) and r2 < r2_fold
+        fx, fy, jxx, jxy, jyy = _opencv_residual_jacobian(x, y, xd, yd, k1, k2, p1, p2, k3)
+        good = (max(abs(fx), abs(fy)) <= 1e-12 * (1.0 + abs(xd) + abs(yd)) and x * x + y * y < r2_fold
                 and jxx * jyy - jxy * jxy > 0.0)
         out[i, 0] = x if good else math.nan
         out[i, 1] = y if good else math.nan

@@ -26,7 +26,7 @@ import numpy as np
 from .calibration.tsai import Sensor, calibrate_tsai
 from .camera import TsaiCamera
 from .ellipses import find_ellipses
-from .fit import fit_ellipse
+from .forward import ellipse_center_shift
 from .locate import locate
 from .simulate import render
 
@@ -80,19 +80,6 @@ def _world_centres(height):
     return np.stack([c * PITCH, r * PITCH, np.full(ROWS * COLS, height)], axis=1)
 
 
-def _ellipse_centre_shift(camera, centres_world):
-    """Projected circle centre minus the (distorted) image ellipse's centre, per circle."""
-    out = []
-    n_w = np.array([0.0, 0.0, 1.0])
-    u = np.array([1.0, 0.0, 0.0])
-    v = np.cross(n_w, u)
-    t = np.linspace(0, 2 * np.pi, 90, endpoint=False)[:, None]
-    for c in centres_world:
-        rim = camera.project(c + RADIUS * (np.cos(t) * u + np.sin(t) * v))
-        out.append(camera.project(c) - fit_ellipse(rim).center)
-    return np.array(out)
-
-
 def run(overlay_path=None, log=print) -> dict:
     t0 = time.perf_counter()
     truth_cam = true_camera()
@@ -113,7 +100,7 @@ def run(overlay_path=None, log=print) -> dict:
         cal = calibrate_tsai(world, points, SENSOR, method="noncoplanar")
         log(f"  Tsai calibration pass {p + 1}: f = {cal.camera.f:.4f} mm, kappa1 = {cal.camera.kappa1:.3e}, "
             f"sx = {cal.camera.sx:.5f}, centre = ({cal.camera.Cx:.2f}, {cal.camera.Cy:.2f}), rms = {cal.rms_px:.4f} px")
-        points = ellipse_centres + _ellipse_centre_shift(cal.camera, world)
+        points = ellipse_centres + ellipse_center_shift(cal.camera.project, world, RADIUS)
     cam = cal.camera
 
     img, truth = render(_scene(truth_cam, TEST_HEIGHT, seed=99))

@@ -40,7 +40,7 @@ import numba
 import numpy as np
 import scipy.linalg
 
-from .conics import ellipse_to_conic
+from .conics import conic_to_ellipse, ellipse_to_conic
 
 __all__ = ["EllipseFit", "fit_ellipse", "taubin_conic"]
 
@@ -149,8 +149,33 @@ def _residuals_jacobian(p, q):
 
 
 @numba.njit(cache=True, error_model="numpy")
+def damped_step(H, g, lam):
+    """The Levenberg-Marquardt step: solve ``(H + lam diag(H)) step = -g`` (shared by the ellipse fits)."""
+    A = H.copy()
+    for j in range(H.shape[0]):
+        A[j, j] += lam * (H[j, j] + 1e-18)
+    return np.linalg.solve(A, -g)
+
+
+def canonical(q, cov=None):
+    """``(xc, yc, a, b, angle, ...)`` with ``a >= b`` and the angle in [0, pi); the covariance rows follow."""
+    q = np.array(q, dtype=float)
+    if q[3] > q[2]:
+        q[2], q[3], q[4] = q[3], q[2], q[4] + np.pi / 2
+        if cov is not None:
+            perm = np.arange(len(q))
+            perm[2], perm[3] = 3, 2
+            cov = cov[np.ix_(perm, perm)]
+    q[4] = np.mod(q[4], np.pi)
+    return q, cov
+
+
+@numba.njit(cache=True, error_model="numpy")
 def _lm(px, py, q, robust, max_iter):
-    """Levenberg-Marquardt on the orthogonal distances (IRLS Huber weights if robust)."""
+    """Levenberg-Marquardt on the orthogonal distances (IRLS Huber weights if robust).
+
+    Returns ``(q, weights, d, J)``, the residuals and Jacobian at the solution.
+    """
     n = px.shape[0]
     d = np.empty(n)
     J = np.empty((n, 5))
@@ -174,10 +199,7 @@ def _lm(px, py, q, robust, max_iter):
         improved = False
         step = np.zeros(5)
         for _ in range(10):
-            A = H.copy()
-            for j in range(5):
-                A[j, j] += lam * (H[j, j] + 1e-18)
-            step = np.linalg.solve(A, -g)
+            step = damped_step(H, g, lam)
             q_new = q + step
             if q_new[2] <= 0 or q_new[3] <= 0:
                 lam *= 10
@@ -195,12 +217,10 @@ def _lm(px, py, q, robust, max_iter):
             lam *= 10
         if not improved or np.all(np.abs(step) <= 1e-12 * (1 + np.abs(q))):
             break
-    return q, w
+    return q, w, d, J
 
 
 def _from_conic(conic):
-    from .conics import conic_to_ellipse
-
     e = conic_to_ellipse(conic)
     return np.array([e.center[0], e.center[1], e.semi_axes[0], e.semi_axes[1], np.radians(e.angle_deg)])
 
@@ -236,19 +256,15 @@ def fit_ellipse(points, robust: bool = False, max_iter: int = 50, initial=None) 
             return EllipseFit(n_points=len(p), reason="the points do not determine a conic (collinear or coincident)")
     if not np.isfinite(q).all():
         return EllipseFit(n_points=len(p), reason="the points do not lie on an ellipse (algebraic fit is not one)")
-    q, w = _lm(np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1]), q, robust, max_iter)
-    xc, yc, a, b, th = q
-    if b > a:  # canonical: a >= b, angle of the major axis
-        a, b, th = b, a, th + np.pi / 2
-    th = np.mod(th, np.pi)
-    q = np.array([xc, yc, a, b, th])
-    d, J = _residuals_jacobian(p, q)
+    q, w, d, J = _lm(np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1]), q, robust, max_iter)
     dof = max(len(p) - 5, 1)
     s2 = np.sum(w * d * d) / dof
     try:
         cov = s2 * np.linalg.inv(J.T @ (J * w[:, None]))
     except np.linalg.LinAlgError:
         cov = np.full((5, 5), np.inf)
+    q, cov = canonical(q, cov)
+    xc, yc, a, b, th = q
     if not (np.isfinite(q).all() and a > 0 and b > 0):
         return EllipseFit(n_points=len(p), reason="the fit diverged")
     return EllipseFit(conic=ellipse_to_conic(q[:2], q[2:4], np.degrees(th)), center=q[:2], semi_axes=q[2:4],

@@ -12,7 +12,7 @@ import numpy as np
 
 from .conics import normalize_conic
 
-__all__ = ["circle_conic", "cone_to_conic", "sphere_conic"]
+__all__ = ["circle_conic", "cone_to_conic", "ellipse_center_shift", "sphere_conic"]
 
 
 def cone_to_conic(Q, focal) -> np.ndarray:
@@ -57,3 +57,22 @@ def sphere_conic(center_cam, radius, focal) -> np.ndarray:
     cc = np.einsum("...a,...a->...", c, c)[..., None, None]
     Q = (cc - r * r) * np.eye(3) - c[..., :, None] * c[..., None, :]
     return cone_to_conic(Q, focal)
+
+
+def ellipse_center_shift(project, centers, radii, n=48) -> np.ndarray:
+    """Projected centre minus the centre of the image ellipse, per circle, in pixels.
+
+    The circles lie in the plane ``z = 0`` of the frame of `centers` (a target's);
+    `project` maps ``(M, 3)`` points of that frame to ``(M, 2)`` pixels through the
+    whole camera (perspective and distortion). Adding the shift to a measured
+    ellipse centre gives the projection of the circle's centre.
+    """
+    from .fit import fit_ellipse
+
+    centers = np.asarray(centers, dtype=float)
+    radii = np.broadcast_to(np.asarray(radii, dtype=float), (len(centers),))
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    ring = np.stack([np.cos(t), np.sin(t), np.zeros(n)], axis=1)
+    rim_px = np.asarray(project((centers[:, None, :] + radii[:, None, None] * ring).reshape(-1, 3))).reshape(-1, n, 2)
+    ctr_px = np.asarray(project(centers)).reshape(-1, 2)
+    return np.array([ctr_px[k] - fit_ellipse(rim_px[k]).center for k in range(len(centers))])

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .conics import conic_to_ellipse
 from .ellipses import find_ellipses
 from .pose import circle_pose, sphere_center, two_view_pose
 
@@ -49,7 +50,6 @@ def _choose_coplanar(normals, valid, centers, radius):
         votes = np.sum(np.any((normals @ c > cos_tol) & valid, axis=1))
         if votes > best_votes:
             best, best_votes = c, votes
-    chosen = []
     for _ in range(2):  # vote, then refine the common normal on its inliers
         dots = np.where(valid, normals @ best, -2.0)
         k = np.argmax(dots, axis=1)
@@ -92,6 +92,9 @@ def _match_target(target, centers, normals, valid, radius_ok, prefer=None):
     best = (-1, None)
     if n < 3:
         return [-1] * n, [None] * n, None, None
+    cos_5 = np.cos(np.radians(5))
+    flat = centers.reshape(-1, 3)  # every solution's centre, for scoring
+    t_dist = np.linalg.norm(tc[:, None] - tc[None], axis=2)
     for i in range(n):
         for si in range(2):
             if not valid[i, si]:
@@ -99,24 +102,21 @@ def _match_target(target, centers, normals, valid, radius_ok, prefer=None):
             ci, ni = centers[i, si], normals[i, si]
             # Its nearest neighbour on the plane of this solution.
             cand = [(np.linalg.norm(centers[j, sj] - ci), j, sj) for j in range(n) if j != i for sj in range(2)
-                    if valid[j, sj] and abs(normals[j, sj] @ ni) > np.cos(np.radians(5))]
+                    if valid[j, sj] and abs(normals[j, sj] @ ni) > cos_5]
             if not cand:
                 continue
             dist, j, sj = min(cand)
-            for a in range(len(tc)):
-                for b in range(len(tc)):
-                    if a == b or abs(np.linalg.norm(tc[b] - tc[a]) - dist) > 0.1 * dist:
-                        continue
-                    # Pose from the two centres and the normal.
-                    src = np.array([tc[a], tc[b], tc[a] + tn[a] * dist])
-                    dst = np.array([ci, centers[j, sj], ci - ni * dist])  # target normals face away
-                    R, t = _kabsch(src, dst)
-                    pred = tc @ R.T + t
-                    dd = np.linalg.norm(pred[:, None, :] - centers[None, :, :, :].reshape(1, -1, 3), axis=2)
-                    score = int(np.sum(dd.min(axis=1) < 0.25 * dist))
-                    if score > best[0] or (score == best[0] and prefer is not None
-                                           and prefer(R, t) < prefer(*best[1]) - 1e-9):
-                        best = (score, (R, t))
+            for a, b in zip(*np.nonzero(np.abs(t_dist - dist) <= 0.1 * dist)):
+                # Pose from the two centres and the normal.
+                src = np.array([tc[a], tc[b], tc[a] + tn[a] * dist])
+                dst = np.array([ci, centers[j, sj], ci - ni * dist])  # target normals face away
+                R, t = _kabsch(src, dst)
+                pred = tc @ R.T + t
+                dd = np.linalg.norm(pred[:, None, :] - flat[None], axis=2)
+                score = int(np.sum(dd.min(axis=1) < 0.25 * dist))
+                if score > best[0] or (score == best[0] and prefer is not None
+                                       and prefer(R, t) < prefer(*best[1]) - 1e-9):
+                    best = (score, (R, t))
             if best[0] == len(tc) and prefer is None:
                 break
         if best[0] == len(tc) and prefer is None:
@@ -218,8 +218,6 @@ def _two_view(found, conics, camera, second, shift, polarity):
         return out
     # Image centres move radially from the principal point when the camera moves along z:
     # match by direction from the principal point (and then distance).
-    from .conics import conic_to_ellipse
-
     c1 = conic_to_ellipse(conics).center
     c2 = conic_to_ellipse(np.array([f["conic_image"] for f in found2])).center
     ang1, ang2 = np.arctan2(c1[:, 1], c1[:, 0]), np.arctan2(c2[:, 1], c2[:, 0])
@@ -331,29 +329,27 @@ def _with_target(found, conics, camera, target, radius):
 
     ids, chosen, R, t = _match_target(target, pose.center, pose.normal, pose.valid, r,
                                       prefer=prefer if has_pose else None)
+    row_of = {int(k): i for i, k in enumerate(target.ids)}
     out = []
     for i, f in enumerate(found):
         rec = _ellipse_part(f)
         rec["id"] = ids[i] if ids[i] >= 0 else None
         k = chosen[i]
+        # A matched circle's poses scale with its own radius from the layout.
+        scale = float(target.radius[row_of[ids[i]]]) / r if k is not None and ids[i] >= 0 else 1.0
+        rec["solutions"] = [{"center": _vec(scale * pose.center[i, j]), "normal": _vec(pose.normal[i, j])}
+                            for j in range(2) if pose.valid[i, j]]
         if k is not None and ids[i] >= 0:
-            # The circle's own radius from the layout (poses scale with it).
-            ri = float(target.radius[list(target.ids).index(ids[i])])
-            pose_i = circle_pose(conics[i], camera.focal, ri)
-            sols = [{"center": _vec(pose_i.center[j]), "normal": _vec(pose_i.normal[j])}
-                    for j in range(2) if pose_i.valid[j]]
-            rec["solutions"], rec["chosen"] = sols, min(k, len(sols) - 1)
-            rec["center_world"] = _vec(camera.camera_to_world(pose_i.center[rec["chosen"]]))
-            rec["normal_world"] = _vec(camera.R.T @ pose_i.normal[rec["chosen"]])
+            rec["chosen"] = k
+            rec["center_world"] = _vec(camera.camera_to_world(scale * pose.center[i, k]))
+            rec["normal_world"] = _vec(camera.R.T @ pose.normal[i, k])
         else:
-            rec["solutions"] = [{"center": _vec(pose.center[i, j]), "normal": _vec(pose.normal[i, j])}
-                                for j in range(2) if pose.valid[i, j]]
             rec.update({"chosen": None, "center_world": None, "normal_world": None, "outlier": True})
         out.append(rec)
     result = {"circles": out}
     if R is not None:
         # Refit the target's pose on every matched circle's chosen centre.
-        m = [(list(target.ids).index(c["id"]), np.array(c["solutions"][c["chosen"]]["center"]))
+        m = [(row_of[c["id"]], np.array(c["solutions"][c["chosen"]]["center"]))
              for c in out if c["chosen"] is not None]
         if len(m) >= 3:
             R, t = _kabsch(target.center[[a for a, _ in m]], np.array([b for _, b in m]))

@@ -35,7 +35,7 @@ import numba
 import numpy as np
 
 from .conics import ellipse_to_conic
-from .fit import EllipseFit, _resid_jac
+from .fit import EllipseFit, _resid_jac, canonical, damped_step
 
 __all__ = ["refine_grey"]
 
@@ -66,7 +66,7 @@ def _grey_model(px, py, vals, q, r, J, d, Jd, t):
 
 @numba.njit(cache=True, error_model="numpy")
 def _grey_lm(px, py, vals, q, max_iter):
-    """Levenberg-Marquardt on the grey-level model; returns ``(q, residuals, J^T J, ok)``."""
+    """Levenberg-Marquardt on the grey-level model; returns ``(q, residuals, J^T J)``."""
     n = px.shape[0]
     r, J = np.empty(n), np.empty((n, 8))
     r2, J2 = np.empty(n), np.empty((n, 8))
@@ -81,10 +81,7 @@ def _grey_lm(px, py, vals, q, max_iter):
         improved = False
         step = np.zeros(8)
         for _ in range(12):
-            A = H.copy()
-            for j in range(8):
-                A[j, j] += lam * (H[j, j] + 1e-18)
-            step = np.linalg.solve(A, -g)
+            step = damped_step(H, g, lam)
             q2 = q + step
             if q2[2] <= 0 or q2[3] <= 0 or q2[7] <= 0.05:
                 lam *= 10
@@ -104,7 +101,7 @@ def _grey_lm(px, py, vals, q, max_iter):
         # Converged when the step moves nothing by more than 1e-7 (px, grey levels).
         if not improved or np.all(np.abs(step) <= 1e-7 * (1 + np.abs(q))):
             break
-    return q, r, J.T @ J, np.all(np.isfinite(q))
+    return q, r, J.T @ J
 
 
 def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=3.0, coords=None, box_fit=None):
@@ -149,23 +146,16 @@ def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=3.
     px, py, vals = px[sel], py[sel], vals[sel]
     n = len(px)
     q0 = np.array([xc, yc, a, b, th, outside_level, inside_level - outside_level, s0])
-    q, r, JtJ, ok = _grey_lm(px, py, vals, q0, 100)
-    if not ok:
+    q, r, JtJ = _grey_lm(px, py, vals, q0, 100)
+    if not (np.all(np.isfinite(q)) and q[2] > 0 and q[3] > 0 and q[7] > 0):
         return EllipseFit(reason="grey-level fit did not converge"), {}
-    xc, yc, a, b, th, B, C, s = q
-    if not (np.all(np.isfinite(q)) and a > 0 and b > 0 and s > 0):
-        return EllipseFit(reason="grey-level fit did not converge"), {}
-    dof = max(n - 8, 1)
-    s2 = float(r @ r) / dof
+    s2 = float(r @ r) / max(n - 8, 1)
     try:
         cov8 = s2 * np.linalg.inv(JtJ)
     except np.linalg.LinAlgError:
         cov8 = np.full((8, 8), np.inf)
-    if b > a:  # canonical a >= b: swap the axes and their covariance rows
-        a, b, th = b, a, th + np.pi / 2
-        perm = [0, 1, 3, 2, 4, 5, 6, 7]
-        cov8 = cov8[np.ix_(perm, perm)]
-    th = np.mod(th, np.pi)
+    q, cov8 = canonical(q, cov8)
+    xc, yc, a, b, th, B, C, s = q
     return EllipseFit(conic=ellipse_to_conic([xc, yc], [a, b], np.degrees(th)), center=np.array([xc, yc]),
                       semi_axes=np.array([a, b]), angle_deg=float(np.degrees(th)), cov=cov8[:5, :5],
                       rms=float(np.sqrt(np.mean(r * r))), n_points=n, residuals=r, weights=np.ones(n),

@@ -35,7 +35,7 @@ import numpy as np
 from ..camera import OpenCVCamera
 from ..detect import DetectParams
 from ..ellipses import find_ellipses
-from ..fit import fit_ellipse
+from ..forward import ellipse_center_shift
 from ..grid import GridError, find_grid
 
 __all__ = ["MultiViewCalibration", "calibrate_images", "ellipse_centre_bias"]
@@ -61,16 +61,12 @@ class MultiViewCalibration:
 
 
 def ellipse_centre_bias(K, dist, rvec, tvec, centres, radii, n=48):
-    """Projected centre minus the centre of the ellipse fitted to the projected rim, per circle (pixels)."""
-    t = np.linspace(0, 2 * np.pi, n, endpoint=False)
-    rim = (centres[:, None, :] + radii[:, None, None] * np.stack([np.cos(t), np.sin(t), 0 * t], axis=1)[None])
-    rim_px, _ = cv2.projectPoints(rim.reshape(-1, 3), rvec, tvec, K, dist)
-    ctr_px, _ = cv2.projectPoints(centres, rvec, tvec, K, dist)
-    rim_px = rim_px.reshape(len(centres), n, 2)
-    out = np.empty((len(centres), 2))
-    for k in range(len(centres)):
-        out[k] = ctr_px[k, 0] - fit_ellipse(rim_px[k]).center
-    return out
+    """`forward.ellipse_center_shift` through OpenCV's camera model and a target pose."""
+
+    def project(X):
+        return cv2.projectPoints(np.ascontiguousarray(X, dtype=np.float64), rvec, tvec, K, dist)[0].reshape(-1, 2)
+
+    return ellipse_center_shift(project, centres, radii, n)
 
 
 def calibrate_images(images, target, passes: int = 3, handedness: str = "front", log=None) -> MultiViewCalibration:

@@ -99,7 +99,7 @@ def circle_from_cone(q00, q01, q02, q11, q12, q22, r):
 
     Returns ``(status, count, c0, n0, c1, n1)``: `PoseStatus` code, number of
     solutions (0, 1 head-on, or 2) and centres and normals as 3-tuples, zero
-    when not a solution. Branch-free; shared with `two_view` (``r = 1``).
+    when not a solution. Branch-free, for the vectorised kernel.
     """
     l1, l2, l3, e1, e2, e3, ok = sym3_eig(q00, q01, q02, q11, q12, q22)
     st = classify_cone_eigenvalues(l1, l3) if ok else 6
