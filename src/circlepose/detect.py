@@ -23,6 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import cv2
+import numba
 import numpy as np
 
 __all__ = ["Candidate", "DetectParams", "detect_blobs"]
@@ -78,6 +79,87 @@ def _local_threshold(img, window):
     return 0.5 * (hi + lo), hi - lo
 
 
+@numba.njit(cache=True)
+def _component_boxes(labels, n):
+    """OpenCV's component statistics (u0, v0, width, height, area) per label, in one pass.
+
+    ``connectedComponentsWithStats`` takes 5x longer than the labelling itself here.
+    """
+    lo_u = np.full(n, labels.shape[1])
+    lo_v = np.full(n, labels.shape[0])
+    hi_u = np.full(n, -1)
+    hi_v = np.full(n, -1)
+    area = np.zeros(n, np.int64)
+    for y in range(labels.shape[0]):
+        for x in range(labels.shape[1]):
+            k = labels[y, x]
+            if k:
+                area[k] += 1
+                lo_u[k] = min(lo_u[k], x)
+                hi_u[k] = max(hi_u[k], x)
+                lo_v[k] = min(lo_v[k], y)
+                hi_v[k] = max(hi_v[k], y)
+    out = np.empty((n, 5), np.int64)
+    for k in range(n):
+        out[k, 0], out[k, 1] = lo_u[k], lo_v[k]
+        out[k, 2], out[k, 3], out[k, 4] = hi_u[k] - lo_u[k] + 1, hi_v[k] - lo_v[k] + 1, area[k]
+    return out
+
+
+@numba.njit(cache=True)
+def _count(labels, y, x, r, k, enough):
+    """How many pixels of label ``k`` are within ``r`` (Chebyshev) of ``(y, x)``, counting up to ``enough``."""
+    c = 0
+    for yy in range(max(y - r, 0), min(y + r + 1, labels.shape[0])):
+        for xx in range(max(x - r, 0), min(x + r + 1, labels.shape[1])):
+            if labels[yy, xx] == k:
+                c += 1
+                if c >= enough:
+                    return c
+    return c
+
+
+@numba.njit(cache=True)
+def _blob_stats(img, labels, k, V0, V1, U0, U1):
+    """Centroid and second central moments of component ``k``, and its inside and outside levels.
+
+    Inside: the median of its pixels whose 8 neighbours are all in it (the
+    core); outside: the median of the unlabelled pixels within 2 pixels
+    (Chebyshev) of it (the ring); for blobs over 400 pixels, on every other
+    row and column, which still leaves a hundred samples or more for each
+    median. NaN levels when either set is empty. Compiled: per-blob numpy calls cost more than labelling the frame.
+    """
+    h, w = V1 - V0, U1 - U0
+    n, su, sv, suu, suv, svv = 0, 0.0, 0.0, 0.0, 0.0, 0.0
+    for y in range(h):
+        for x in range(w):
+            if labels[V0 + y, U0 + x] == k:
+                n += 1
+                su += x
+                sv += y
+                suu += x * x
+                suv += x * y
+                svv += y * y
+    cu, cv = su / n, sv / n
+    stride = 2 if n > 400 else 1
+    core = np.empty(h * w)
+    ring = np.empty(h * w)
+    nc = nr = 0
+    for y in range(0, h, stride):
+        for x in range(0, w, stride):
+            lab = labels[V0 + y, U0 + x]
+            if lab == k:
+                if 0 < y < h - 1 and 0 < x < w - 1 and _count(labels, V0 + y, U0 + x, 1, k, 9) == 9:
+                    core[nc] = img[V0 + y, U0 + x]
+                    nc += 1
+            elif lab == 0 and _count(labels, V0 + y, U0 + x, 2, k, 1):
+                ring[nr] = img[V0 + y, U0 + x]
+                nr += 1
+    inside = np.median(core[:nc]) if nc else np.nan
+    outside = np.median(ring[:nr]) if nr else np.nan
+    return cu + U0, cv + V0, suu / n - cu * cu, suv / n - cu * cv, svv / n - cv * cv, inside, outside
+
+
 def detect_blobs(image, params: DetectParams = DetectParams()) -> list[Candidate]:
     img = np.asarray(image, dtype=np.float32)
     H, W = img.shape
@@ -87,7 +169,8 @@ def detect_blobs(image, params: DetectParams = DetectParams()) -> list[Candidate
     out = []
     for pol in polarities:
         mask = ((img < thr) if pol == "dark" else (img > thr)) & (spread >= params.min_contrast)
-        n, labels, stats, centroids = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+        n, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+        stats = _component_boxes(labels, n)
         for k in range(1, n):
             u0, v0, w, h, area = stats[k]
             if not (params.min_area <= area <= params.max_area):
@@ -96,25 +179,19 @@ def detect_blobs(image, params: DetectParams = DetectParams()) -> list[Candidate
                 continue
             m = params.margin
             V0, V1, U0, U1 = max(v0 - m, 0), min(v0 + h + m, H), max(u0 - m, 0), min(u0 + w + m, W)
-            lab = labels[V0:V1, U0:U1] == k
-            vv, uu = np.nonzero(lab)
-            cu, cv = uu.mean(), vv.mean()
-            cov = np.cov(np.stack([uu - cu, vv - cv]), bias=True) + np.eye(2) / 12.0  # pixel extent
+            cu, cv, cuu, cuv, cvv, inside, outside = _blob_stats(img, labels, k, V0, V1, U0, U1)
+            if not np.isfinite(inside + outside):  # no core or no ring
+                continue
+            cov = np.array([[cuu, cuv], [cuv, cvv]]) + np.eye(2) / 12.0  # pixel extent
             ev, evec = np.linalg.eigh(cov)
             a, b = 2 * np.sqrt(ev[1]), 2 * np.sqrt(max(ev[0], 1e-12))
             angle = float(np.arctan2(evec[1, 1], evec[0, 1]))
             if b / a < params.min_axis_ratio or abs(area / (np.pi * a * b) - 1) > params.fill_tolerance:
                 continue
-            roi_img = img[V0:V1, U0:U1]
-            ring = cv2.dilate(lab.astype(np.uint8), np.ones((5, 5), np.uint8), iterations=1).astype(bool) & ~lab
-            ring &= labels[V0:V1, U0:U1] == 0
-            core = cv2.erode(lab.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-            if not ring.any() or not core.any():
-                continue
-            inside, outside = float(np.median(roi_img[core])), float(np.median(roi_img[ring]))
             if abs(outside - inside) < params.min_contrast:
                 continue
-            out.append(Candidate(lab, (V0, V1, U0, U1), float(area), np.array([cu + U0, cv + V0]), np.array([a, b]),
+            lab = labels[V0:V1, U0:U1] == k
+            out.append(Candidate(lab, (V0, V1, U0, U1), float(area), np.array([cu, cv]), np.array([a, b]),
                                  angle, pol, inside, outside))
     out.sort(key=lambda c: (round(c.centroid[1]), c.centroid[0]))
     return out

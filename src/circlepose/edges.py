@@ -41,9 +41,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import cv2
+import numba
 import numpy as np
-from scipy.ndimage import map_coordinates, spline_filter
 
 __all__ = ["EdgePoints", "curvature_correction", "gradient_edges", "moment_edges", "moment_arc_correction"]
 
@@ -54,6 +56,12 @@ class EdgePoints:
     direction: np.ndarray  # (N, 2) unit, dark to bright
     magnitude: np.ndarray  # (N,)
     sigma_px: float  # total blur of the edge (optics, pixel, gradient filter)
+    sigma_grad: float = 0.0  # the gradient filter's part of it
+
+    @property
+    def image_blur_px(self):
+        """The image's own edge blur (optics and pixel): ``sigma_px`` less the gradient filter, in quadrature."""
+        return float(np.sqrt(max(self.sigma_px**2 - self.sigma_grad**2, 0.0)))
 
 
 def _gaussian_kernels(sigma, truncate=4.0):
@@ -68,45 +76,157 @@ def _gaussian_kernels(sigma, truncate=4.0):
 
 def gradient_edges(roi, mask, polarity, inside_level, outside_level, sigma_grad=1.0, band=3,
                    min_fraction=0.25) -> EdgePoints:
-    I = np.asarray(roi, dtype=np.float64)
+    I = np.asarray(roi, dtype=np.float32)
     g0, g1 = _gaussian_kernels(sigma_grad)
-    gx = cv2.sepFilter2D(I, cv2.CV_64F, g1, g0, borderType=cv2.BORDER_REPLICATE)
-    gy = cv2.sepFilter2D(I, cv2.CV_64F, g0, g1, borderType=cv2.BORDER_REPLICATE)
-    mag = np.hypot(gx, gy)
-    m8 = mask.astype(np.uint8)
+    gx = cv2.sepFilter2D(I, cv2.CV_32F, g1, g0, borderType=cv2.BORDER_REPLICATE)
+    gy = cv2.sepFilter2D(I, cv2.CV_32F, g0, g1, borderType=cv2.BORDER_REPLICATE)
+    m8 = mask.view(np.uint8) if mask.dtype == np.bool_ else mask.astype(np.uint8)
     k = np.ones((2 * band + 1, 2 * band + 1), np.uint8)
-    zone = cv2.dilate(m8, k).astype(bool) & ~cv2.erode(m8, k).astype(bool)
-    vv, uu = np.nonzero(zone)
-    if len(uu) == 0:
-        return EdgePoints(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), float("nan"))
-    cu, cv = np.nonzero(mask)[1].mean(), np.nonzero(mask)[0].mean()
-    g = np.stack([gx[vv, uu], gy[vv, uu]], axis=1)
-    m0 = mag[vv, uu]
-    outward = np.stack([uu - cu, vv - cv], axis=1)
-    sign = 1.0 if polarity == "dark" else -1.0  # dark blob: brightness grows outward
-    right_way = sign * np.sum(g * outward, axis=1) > 0
-    peak = np.max(m0[right_way]) if right_way.any() else 0.0
-    keep = right_way & (m0 >= min_fraction * peak) & (m0 > 0)
-    uu, vv, g, m0 = uu[keep], vv[keep], g[keep], m0[keep]
-    d = g / m0[:, None]
-    coords_p = np.stack([vv + d[:, 1], uu + d[:, 0]])
-    coords_m = np.stack([vv - d[:, 1], uu - d[:, 0]])
+    zone = cv2.dilate(m8, k) > cv2.erode(m8, k)
+    pts, d, m0, peak_h = _edge_kernel(gx, gy, zone, m8, 1.0 if polarity == "dark" else -1.0, min_fraction)
+    contrast = abs(outside_level - inside_level)
+    # sigma from the peak height C / (sqrt(2 pi) sigma) of a blurred step's gradient.
+    sigma = float(contrast / (np.sqrt(2 * np.pi) * np.median(peak_h))) if len(peak_h) else float("nan")
+    return EdgePoints(pts, d, m0, sigma, sigma_grad)
+
+
+@numba.njit(cache=True, inline="always")
+def _bspline3(t):
+    """Cubic B-spline weights for the four samples around a point at fraction ``t`` in [0, 1)."""
+    s = 1.0 - t
+    return s * s * s / 6.0, (4.0 - 6.0 * t * t + 3.0 * t * t * t) / 6.0, \
+        (4.0 - 6.0 * s * s + 3.0 * s * s * s) / 6.0, t * t * t / 6.0
+
+
+@numba.njit(cache=True)
+def _spline_columns(c):
+    """In place: cubic B-spline coefficients down each column of ``c``, mirror boundaries.
+
+    Unser's recursive filter; each recursion is a chain of dependent
+    multiply-adds, so it runs down the columns with the rows as vectors
+    (across-column loops vectorise; along-row chains would not).
+    """
+    z = math.sqrt(3.0) - 2.0
+    n, m = c.shape
+    if n < 2:
+        return
+    first = np.zeros(m)
+    zk = 1.0
+    for k in range(30):  # z^30 < 1e-17: the causal start's sum over the mirrored line is exact to rounding
+        i = k % (2 * n - 2)
+        i = 2 * n - 2 - i if i >= n else i
+        for j in range(m):
+            first[j] += zk * c[i, j]
+        zk *= z
+    c[0, :] = first
+    for k in range(1, n):
+        for j in range(m):
+            c[k, j] += z * c[k - 1, j]
+    g = z / (z * z - 1.0)
+    for j in range(m):
+        c[n - 1, j] = g * (c[n - 1, j] + z * c[n - 2, j])
+    for k in range(n - 2, -1, -1):
+        for j in range(m):
+            c[k, j] = z * (c[k + 1, j] - c[k, j])
+    c *= 6.0  # the gain (1 - z)(1 - 1/z)
+
+
+@numba.njit(cache=True)
+def _spline_coefficients(f):
+    """Cubic B-spline coefficients interpolating ``f`` (2-D), mirror boundaries."""
+    ct = np.ascontiguousarray(f.T).astype(np.float64)
+    _spline_columns(ct)
+    c = np.ascontiguousarray(ct.T)
+    _spline_columns(c)
+    return c
+
+
+@numba.njit(cache=True, inline="always")
+def _mirror(i, n):
+    i = -i if i < 0 else i
+    i = 2 * (n - 1) - i if i > n - 1 else i
+    return min(max(i, 0), n - 1)
+
+
+@numba.njit(cache=True, inline="always")
+def _spline_at(c, x, y):
+    """The cubic spline with coefficients ``c`` at ``(x, y)`` (column, row), mirrored at the edges."""
+    H, W = c.shape
+    ix, iy = int(math.floor(x)), int(math.floor(y))
+    wx0, wx1, wx2, wx3 = _bspline3(x - ix)
+    wy0, wy1, wy2, wy3 = _bspline3(y - iy)
+    if 1 <= ix < W - 2 and 1 <= iy < H - 2:  # interior: no index mirroring
+        out = 0.0
+        for a, wy in ((-1, wy0), (0, wy1), (1, wy2), (2, wy3)):
+            r = c[iy + a]
+            out += wy * (wx0 * r[ix - 1] + wx1 * r[ix] + wx2 * r[ix + 1] + wx3 * r[ix + 2])
+        return out
+    wx = (wx0, wx1, wx2, wx3)
+    wy = (wy0, wy1, wy2, wy3)
+    out = 0.0
+    for a in range(4):
+        yy = _mirror(iy - 1 + a, H)
+        row = 0.0
+        for b in range(4):
+            row += wx[b] * c[yy, _mirror(ix - 1 + b, W)]
+        out += wy[a] * row
+    return out
+
+
+@numba.njit(cache=True)
+def _edge_kernel(gx, gy, zone, mask, sign, min_fraction):
+    """Gradient maxima in the zone: points, unit directions, magnitudes and interpolated peak heights.
+
+    Pixels whose gradient points the wrong way for the polarity (``sign`` 1:
+    brightness grows outward) or is below ``min_fraction`` of the strongest
+    are left out; a pixel is a maximum when its magnitude is not below the
+    cubic-spline samples one pixel along the gradient either way; the peak
+    is the vertex of the parabola through their logarithms.
+    """
+    H, W = gx.shape
+    mag = np.empty((H, W))
+    n_in, su, sv = 0, 0.0, 0.0
+    for y in range(H):
+        for x in range(W):
+            mag[y, x] = math.sqrt(gx[y, x] * gx[y, x] + gy[y, x] * gy[y, x])
+            if mask[y, x]:
+                n_in += 1
+                su += x
+                sv += y
+    cu, cv = su / max(n_in, 1), sv / max(n_in, 1)
+    peak, m = 0.0, 0
+    for y in range(H):
+        for x in range(W):
+            if zone[y, x] and sign * (gx[y, x] * (x - cu) + gy[y, x] * (y - cv)) > 0:
+                peak = max(peak, mag[y, x])
+                m += 1
     # Cubic-spline samples: the blurred magnitude is smooth, and bilinear
     # samples of a peak are biased by the sampling phase.
-    coeffs = spline_filter(mag, order=3, mode="nearest")
-    mp = map_coordinates(coeffs, coords_p, order=3, mode="nearest", prefilter=False)
-    mm = map_coordinates(coeffs, coords_m, order=3, mode="nearest", prefilter=False)
-    is_max = (m0 >= mp) & (m0 > mm)
-    uu, vv, d, m0, mp, mm = uu[is_max], vv[is_max], d[is_max], m0[is_max], mp[is_max], mm[is_max]
-    lm, l0, lp = np.log(np.maximum(mm, 1e-300)), np.log(m0), np.log(np.maximum(mp, 1e-300))
-    den = lm - 2 * l0 + lp
-    off = np.clip(np.where(den < 0, 0.5 * (lm - lp) / np.where(den < 0, den, -1.0), 0.0), -0.5, 0.5)
-    pts = np.stack([uu + off * d[:, 0], vv + off * d[:, 1]], axis=1)
-    contrast = abs(outside_level - inside_level)
-    # Interpolated peak height of the log-parabola, then sigma from C / (sqrt(2 pi) sigma).
-    peak_h = np.exp(l0 - 0.25 * (lm - lp) * off)
-    sigma = float(contrast / (np.sqrt(2 * np.pi) * np.median(peak_h))) if len(peak_h) else float("nan")
-    return EdgePoints(pts, d, m0, sigma)
+    coef = _spline_coefficients(mag)
+    pts, dirs = np.empty((m, 2)), np.empty((m, 2))
+    mags, heights = np.empty(m), np.empty(m)
+    k = 0
+    for y in range(H):
+        for x in range(W):
+            m0 = mag[y, x]
+            if not zone[y, x] or m0 <= 0 or m0 < min_fraction * peak:
+                continue
+            if sign * (gx[y, x] * (x - cu) + gy[y, x] * (y - cv)) <= 0:
+                continue
+            dx, dy = gx[y, x] / m0, gy[y, x] / m0
+            mp = _spline_at(coef, x + dx, y + dy)
+            mm = _spline_at(coef, x - dx, y - dy)
+            if not (m0 >= mp and m0 > mm):
+                continue
+            lm, l0, lp = math.log(max(mm, 1e-300)), math.log(m0), math.log(max(mp, 1e-300))
+            den = lm - 2 * l0 + lp
+            off = min(max(0.5 * (lm - lp) / den, -0.5), 0.5) if den < 0 else 0.0
+            pts[k, 0], pts[k, 1] = x + off * dx, y + off * dy
+            dirs[k, 0], dirs[k, 1] = dx, dy
+            mags[k] = m0
+            heights[k] = math.exp(l0 - 0.25 * (lm - lp) * off)  # the log-parabola's vertex
+            k += 1
+    return pts[:k], dirs[:k], mags[:k], heights[:k]
 
 
 def _normal_and_curvature(points, fit):

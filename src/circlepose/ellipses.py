@@ -83,7 +83,7 @@ def _image_plane_fit(img, camera, pts, fit_px, cand, e, refine):
 
     fit = fit_ellipse(ideal(pts), initial=np.r_[fit_px.center, fit_px.semi_axes, np.radians(fit_px.angle_deg)])
     if fit and refine == "grey":
-        grey, _ = refine_grey(img, fit, cand.inside_level, cand.outside_level, e.sigma_px, coords=ideal,
+        grey, _ = refine_grey(img, fit, cand.inside_level, cand.outside_level, e.image_blur_px, coords=ideal,
                               box_fit=fit_px)
         if grey:
             fit = grey
@@ -140,9 +140,9 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges):
             pts = curvature_correction(pts, fit, e.sigma_px)
             fit = fit_ellipse(pts, initial=np.r_[fit.center, fit.semi_axes, np.radians(fit.angle_deg)])
     edge_rms = fit.rms if fit else None
-    grey_rms, blur, contrast = None, e.sigma_px, cand.contrast
+    grey_rms, blur, contrast = None, e.image_blur_px, cand.contrast
     if fit and refine == "grey":
-        grey, extra = refine_grey(img, fit, cand.inside_level, cand.outside_level, e.sigma_px)
+        grey, extra = refine_grey(img, fit, cand.inside_level, cand.outside_level, e.image_blur_px)
         if grey:
             fit, grey_rms, blur, contrast = grey, grey.rms, extra["blur_px"], abs(extra["contrast"])
     rec = {"polarity": cand.polarity, "contrast": contrast, "edge_points": int(len(pts))}

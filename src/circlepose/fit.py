@@ -97,39 +97,59 @@ def taubin_conic(points) -> np.ndarray:
     return c / np.linalg.norm(c)
 
 
+@numba.njit(cache=True, inline="always")
+def foot_point(u, v, a, b, c, s, cold):
+    """The foot of ``(u, v)`` on the axis-aligned ellipse ``(a cos t, b sin t)``, as ``(cos t, sin t)``.
+
+    Newton's method on the derivative of half the squared distance, from
+    ``(c, s)`` or, when ``cold``, from the scaled polar angle. The steps are
+    applied as rotations, with cos and sin of a small step to 4th order
+    (error < 1e-11), so a warm start (the last iteration's foot, which an LM
+    step barely moves) costs no trigonometry; Newton converges
+    quadratically, so a step below 1e-5 rad leaves the foot good to ~1e-10 rad.
+    """
+    if cold:
+        c, s = b * u, a * v
+        nrm = 1.0 / math.sqrt(c * c + s * s + 1e-300)
+        c, s = c * nrm, s * nrm
+    ab2 = a * a - b * b
+    for _ in range(12):
+        g = ab2 * s * c - u * a * s + v * b * c
+        h = ab2 * (c * c - s * s) - u * a * c - v * b * s
+        if abs(h) < 1e-12:
+            h = 1e-12 if h >= 0 else -1e-12
+        step = g / h
+        if abs(step) < 1e-2:
+            s2 = step * step
+            cs, sn = 1.0 - 0.5 * s2 * (1.0 - s2 / 12.0), step * (1.0 - s2 / 6.0)
+        else:
+            cs, sn = math.cos(step), math.sin(step)
+        c, s = c * cs + s * sn, s * cs - c * sn
+        if abs(step) < 1e-5:
+            break
+    nrm = 1.0 / math.sqrt(c * c + s * s)
+    return c * nrm, s * nrm
+
+
 @numba.njit(cache=True, error_model="numpy")
-def _resid_jac(px, py, q, d, J, t_foot):
+def _resid_jac(px, py, q, d, J, fc, fs, cold):
     """Signed orthogonal distances ``d`` (> 0 outside) and their Jacobian ``J`` (N, 5) at ``q``.
 
-    Each foot point by Newton's method on ``t`` (the derivative of half the
-    squared distance), from the scaled polar angle; compiled because it is
-    the inner loop of every fit. ``t_foot`` holds each point's foot
-    parameter: NaN to start from the polar angle, else the last iteration's
-    (then one or two Newton steps suffice); it is updated.
+    ``(fc, fs)`` hold each point's foot as ``(cos t, sin t)`` (see
+    `foot_point`; ignored when ``cold``) and are updated. Compiled: it is
+    the inner loop of every fit.
     """
     xc, yc, a, b, th = q[0], q[1], q[2], q[3], q[4]
     ct, st = math.cos(th), math.sin(th)
-    ab2 = a * a - b * b
     for i in range(px.shape[0]):
         u = ct * (px[i] - xc) + st * (py[i] - yc)  # the point in the ellipse's frame
         v = -st * (px[i] - xc) + ct * (py[i] - yc)
-        t = t_foot[i] if math.isfinite(t_foot[i]) else math.atan2(a * v, b * u)
-        for _ in range(12):
-            c, s = math.cos(t), math.sin(t)
-            g = ab2 * s * c - u * a * s + v * b * c
-            h = ab2 * (c * c - s * s) - u * a * c - v * b * s
-            if abs(h) < 1e-12:
-                h = 1e-12 if h >= 0 else -1e-12
-            step = g / h
-            t -= step
-            if abs(step) < 1e-10:  # 1e-10 rad moves a foot by 1e-8 px on a 100 px ellipse
-                break
-        t_foot[i] = t
-        c, s = math.cos(t), math.sin(t)
+        c, s = foot_point(u, v, a, b, fc[i], fs[i], cold)
+        fc[i], fs[i] = c, s
         ex, ey = a * c, b * s
-        nx, ny = ex / (a * a), ey / (b * b)  # outward normal: gradient of (x/a)^2 + (y/b)^2
-        nn = math.sqrt(nx * nx + ny * ny)
-        nx, ny = nx / nn, ny / nn
+        nx, ny = c / a, s / b  # outward normal: gradient of (x/a)^2 + (y/b)^2
+        nn = 1.0 / math.sqrt(nx * nx + ny * ny)
+        nx, ny = nx * nn, ny * nn
         d[i] = nx * (u - ex) + ny * (v - ey)
         # dd/dparam = -N . dx/dparam (the foot is optimal: the envelope theorem).
         J[i, 0] = -(ct * nx - st * ny)
@@ -144,7 +164,8 @@ def _residuals_jacobian(p, q):
     p = np.ascontiguousarray(p, dtype=float)
     d = np.empty(len(p))
     J = np.empty((len(p), 5))
-    _resid_jac(p[:, 0].copy(), p[:, 1].copy(), np.asarray(q, dtype=float), d, J, np.full(len(p), np.nan))
+    _resid_jac(p[:, 0].copy(), p[:, 1].copy(), np.asarray(q, dtype=float), d, J, np.empty(len(p)), np.empty(len(p)),
+               True)
     return d, J
 
 
@@ -182,9 +203,8 @@ def _lm(px, py, q, robust, max_iter):
     d_new = np.empty(n)
     J_new = np.empty((n, 5))
     w = np.ones(n)
-    t = np.full(n, np.nan)
-    t_new = np.empty(n)
-    _resid_jac(px, py, q, d, J, t)
+    fc, fs, fc_new, fs_new = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    _resid_jac(px, py, q, d, J, fc, fs, True)
     lam = 1e-3
     for it in range(max_iter):
         if robust and it > 0:
@@ -204,13 +224,13 @@ def _lm(px, py, q, robust, max_iter):
             if q_new[2] <= 0 or q_new[3] <= 0:
                 lam *= 10
                 continue
-            t_new[:] = t
-            _resid_jac(px, py, q_new, d_new, J_new, t_new)
+            fc_new[:] = fc
+            fs_new[:] = fs
+            _resid_jac(px, py, q_new, d_new, J_new, fc_new, fs_new, False)
             if np.sum(w * d_new * d_new) <= cost:
                 q = q_new
-                d[:] = d_new
-                J[:, :] = J_new
-                t[:] = t_new
+                d, d_new, J, J_new = d_new, d, J_new, J
+                fc, fc_new, fs, fs_new = fc_new, fc, fs_new, fs
                 lam = max(lam / 10, 1e-12)
                 improved = True
                 break
