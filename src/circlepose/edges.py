@@ -65,29 +65,66 @@ class EdgePoints:
 
 
 def _gaussian_kernels(sigma, truncate=4.0):
-    """Sampled Gaussian and its derivative (as scipy's ``gaussian_filter`` uses), for OpenCV's separable filter."""
+    """Sampled Gaussian and its derivative (as scipy's ``gaussian_filter`` uses), for correlation."""
     r = int(truncate * sigma + 0.5)
     x = np.arange(-r, r + 1, dtype=np.float64)
     g = np.exp(-0.5 * (x / sigma) ** 2)
     g /= g.sum()
-    # cv2 correlates: the derivative kernel is flipped relative to convolution.
+    # Correlation: the derivative kernel is flipped relative to convolution.
     return g, (x / sigma**2 * g)
 
 
-def gradient_edges(roi, mask, polarity, inside_level, outside_level, sigma_grad=1.0, band=3,
-                   min_fraction=0.25) -> EdgePoints:
-    I = np.asarray(roi, dtype=np.float32)
+def image_gradient(image, sigma_grad=1.0):
+    """``(gx, gy)`` (float32): the image correlated with a Gaussian derivative of ``sigma_grad`` (OpenCV's separable filter)."""
     g0, g1 = _gaussian_kernels(sigma_grad)
-    gx = cv2.sepFilter2D(I, cv2.CV_32F, g1, g0, borderType=cv2.BORDER_REPLICATE)
-    gy = cv2.sepFilter2D(I, cv2.CV_32F, g0, g1, borderType=cv2.BORDER_REPLICATE)
-    m8 = mask.view(np.uint8) if mask.dtype == np.bool_ else mask.astype(np.uint8)
-    k = np.ones((2 * band + 1, 2 * band + 1), np.uint8)
-    zone = cv2.dilate(m8, k) > cv2.erode(m8, k)
-    pts, d, m0, peak_h = _edge_kernel(gx, gy, zone, m8, 1.0 if polarity == "dark" else -1.0, min_fraction)
-    contrast = abs(outside_level - inside_level)
-    # sigma from the peak height C / (sqrt(2 pi) sigma) of a blurred step's gradient.
-    sigma = float(contrast / (np.sqrt(2 * np.pi) * np.median(peak_h))) if len(peak_h) else float("nan")
-    return EdgePoints(pts, d, m0, sigma, sigma_grad)
+    I = np.asarray(image, dtype=np.float32)
+    return (cv2.sepFilter2D(I, cv2.CV_32F, g1, g0, borderType=cv2.BORDER_REPLICATE),
+            cv2.sepFilter2D(I, cv2.CV_32F, g0, g1, borderType=cv2.BORDER_REPLICATE))
+
+
+@numba.njit(cache=True)
+def _zone(mask, band):
+    """Pixels within ``band`` (Chebyshev) of both a mask pixel and a non-mask pixel of the ROI (box sums)."""
+    H, W = mask.shape
+    rows = np.zeros((H + 1, W), np.int32)  # cumulative down the columns of the row-window counts
+    total = np.zeros((H + 1, W), np.int32)
+    prefix = np.zeros(W + 1, np.int32)
+    for y in range(H):
+        for x in range(W):
+            prefix[x + 1] = prefix[x] + (1 if mask[y, x] else 0)
+        for x in range(W):
+            x0, x1 = max(x - band, 0), min(x + band + 1, W)
+            rows[y + 1, x] = rows[y, x] + prefix[x1] - prefix[x0]
+            total[y + 1, x] = total[y, x] + x1 - x0
+    zone = np.zeros((H, W), np.bool_)
+    for y in range(H):
+        y0, y1 = max(y - band, 0), min(y + band + 1, H)
+        for x in range(W):
+            c = rows[y1, x] - rows[y0, x]
+            zone[y, x] = 0 < c < total[y1, x] - total[y0, x]
+    return zone
+
+
+@numba.njit(cache=True)
+def gradient_edge_core(gx, gy, mask, sign, band, min_fraction):
+    """Compiled `gradient_edges` before the blur estimate: ``(points, directions, magnitudes, peak heights)``."""
+    return _edge_kernel(gx, gy, _zone(mask, band), mask, sign, min_fraction)
+
+
+def gradient_edges(roi, mask, polarity, inside_level, outside_level, sigma_grad=1.0, band=3,
+                   min_fraction=0.25, gradient=None) -> EdgePoints:
+    """Edge points of the blob ``mask`` in ``roi``; ``gradient``, if given, is the ROI's part of `image_gradient`
+    of the whole image (then the filter sees the real pixels beyond the ROI, not replicated ones)."""
+    gx, gy = image_gradient(roi, sigma_grad) if gradient is None else gradient
+    pts, d, m0, peak_h = gradient_edge_core(gx, gy, np.asarray(mask, dtype=np.bool_),
+                                            1.0 if polarity == "dark" else -1.0, band, min_fraction)
+    return EdgePoints(pts, d, m0, blur_from_peaks(peak_h, abs(outside_level - inside_level)), sigma_grad)
+
+
+@numba.njit(cache=True)
+def blur_from_peaks(peak_h, contrast):
+    """The edge's total blur from its gradient peaks: a step of contrast C blurred to sigma peaks at C / (sqrt(2 pi) sigma)."""
+    return contrast / (math.sqrt(2 * math.pi) * np.median(peak_h)) if peak_h.shape[0] else np.nan
 
 
 @numba.njit(cache=True, inline="always")

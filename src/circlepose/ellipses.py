@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from .detect import DetectParams, detect_blobs
-from .edges import curvature_correction, gradient_edges, moment_arc_correction, moment_edges
+from .edges import curvature_correction, gradient_edges, image_gradient, moment_arc_correction, moment_edges
 from .fit import fit_ellipse
 from .refine import refine_grey
 from .conics import transform_conic
@@ -110,19 +110,21 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
     if params is None:
         params = DetectParams(polarity=polarity)
     out = []
+    gradient = image_gradient(img)  # once for the frame: cheaper than per blob, and no replicated ROI borders
     for cand in detect_blobs(img, params):
         try:
-            out.append(_one_candidate(img, cand, camera, correct_bias, refine, edges))
+            out.append(_one_candidate(img, gradient, cand, camera, correct_bias, refine, edges))
         except (ValueError, ArithmeticError, np.linalg.LinAlgError) as e:  # one bad blob never stops the rest
             out.append({"polarity": cand.polarity, "contrast": cand.contrast, "edge_points": 0,
                         "error": f"fit failed: {e}"})
     return out
 
 
-def _one_candidate(img, cand, camera, correct_bias, refine, edges):
+def _one_candidate(img, gradient, cand, camera, correct_bias, refine, edges):
     """One blob to one ellipse record (see `find_ellipses`)."""
     v0, v1, u0, u1 = cand.roi
-    e = gradient_edges(img[v0:v1, u0:u1], cand.label_mask, cand.polarity, cand.inside_level, cand.outside_level)
+    e = gradient_edges(img[v0:v1, u0:u1], cand.label_mask, cand.polarity, cand.inside_level, cand.outside_level,
+                       gradient=(gradient[0][v0:v1, u0:u1], gradient[1][v0:v1, u0:u1]))
     start = np.r_[cand.centroid, cand.axes, cand.angle_rad]  # the blob's moments ellipse
     if edges == "moment":  # the seed's kind, at the gradient maxima's pixels
         at = np.rint(e.points).astype(int)
@@ -136,7 +138,8 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges):
     else:
         pts = e.points + [u0, v0]
         fit = fit_ellipse(pts, initial=start)
-        if fit and correct_bias and np.isfinite(e.sigma_px):
+        # The grey-level fit models the blur itself: the corrected edge fit is only needed without it.
+        if fit and correct_bias and np.isfinite(e.sigma_px) and (refine == "none" or camera is not None):
             pts = curvature_correction(pts, fit, e.sigma_px)
             fit = fit_ellipse(pts, initial=np.r_[fit.center, fit.semi_axes, np.radians(fit.angle_deg)])
     edge_rms = fit.rms if fit else None

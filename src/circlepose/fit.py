@@ -40,7 +40,7 @@ import numba
 import numpy as np
 import scipy.linalg
 
-from .conics import conic_to_ellipse, ellipse_to_conic
+from .conics import conic_to_ellipse
 
 __all__ = ["EllipseFit", "fit_ellipse", "taubin_conic"]
 
@@ -102,14 +102,16 @@ def foot_point(u, v, a, b, c, s, cold):
     """The foot of ``(u, v)`` on the axis-aligned ellipse ``(a cos t, b sin t)``, as ``(cos t, sin t)``.
 
     Newton's method on the derivative of half the squared distance, from
-    ``(c, s)`` or, when ``cold``, from the scaled polar angle. The steps are
+    ``(c, s)`` or, when ``cold``, from the first-order foot. The steps are
     applied as rotations, with cos and sin of a small step to 4th order
     (error < 1e-11), so a warm start (the last iteration's foot, which an LM
     step barely moves) costs no trigonometry; Newton converges
     quadratically, so a step below 1e-5 rad leaves the foot good to ~1e-10 rad.
     """
-    if cold:
-        c, s = b * u, a * v
+    if cold:  # from the first-order (Sampson) foot: within ~(d / rho)^2 rad of the true one
+        gu, gv = u / (a * a), v / (b * b)
+        k = 0.5 * ((u * gu + v * gv) - 1.0) / (gu * gu + gv * gv + 1e-300)
+        c, s = (u - k * gu) / a, (v - k * gv) / b
         nrm = 1.0 / math.sqrt(c * c + s * s + 1e-300)
         c, s = c * nrm, s * nrm
     ab2 = a * a - b * b
@@ -132,12 +134,12 @@ def foot_point(u, v, a, b, c, s, cold):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _resid_jac(px, py, q, d, J, fc, fs, cold):
+def _resid_jac(px, py, q, d, J, fc, fs, cold, fc_out, fs_out):
     """Signed orthogonal distances ``d`` (> 0 outside) and their Jacobian ``J`` (N, 5) at ``q``.
 
-    ``(fc, fs)`` hold each point's foot as ``(cos t, sin t)`` (see
-    `foot_point`; ignored when ``cold``) and are updated. Compiled: it is
-    the inner loop of every fit.
+    ``(fc, fs)`` hold each point's last foot as ``(cos t, sin t)`` (see
+    `foot_point`; ignored when ``cold``), the new ones go to ``(fc_out,
+    fs_out)``. Compiled: it is the inner loop of every fit.
     """
     xc, yc, a, b, th = q[0], q[1], q[2], q[3], q[4]
     ct, st = math.cos(th), math.sin(th)
@@ -145,7 +147,7 @@ def _resid_jac(px, py, q, d, J, fc, fs, cold):
         u = ct * (px[i] - xc) + st * (py[i] - yc)  # the point in the ellipse's frame
         v = -st * (px[i] - xc) + ct * (py[i] - yc)
         c, s = foot_point(u, v, a, b, fc[i], fs[i], cold)
-        fc[i], fs[i] = c, s
+        fc_out[i], fs_out[i] = c, s
         ex, ey = a * c, b * s
         nx, ny = c / a, s / b  # outward normal: gradient of (x/a)^2 + (y/b)^2
         nn = 1.0 / math.sqrt(nx * nx + ny * ny)
@@ -164,8 +166,8 @@ def _residuals_jacobian(p, q):
     p = np.ascontiguousarray(p, dtype=float)
     d = np.empty(len(p))
     J = np.empty((len(p), 5))
-    _resid_jac(p[:, 0].copy(), p[:, 1].copy(), np.asarray(q, dtype=float), d, J, np.empty(len(p)), np.empty(len(p)),
-               True)
+    fc, fs = np.empty(len(p)), np.empty(len(p))
+    _resid_jac(p[:, 0].copy(), p[:, 1].copy(), np.asarray(q, dtype=float), d, J, fc, fs, True, fc, fs)
     return d, J
 
 
@@ -178,24 +180,49 @@ def damped_step(H, g, lam):
     return np.linalg.solve(A, -g)
 
 
-def canonical(q, cov=None):
+@numba.njit(cache=True)
+def canonical(q, cov):
     """``(xc, yc, a, b, angle, ...)`` with ``a >= b`` and the angle in [0, pi); the covariance rows follow."""
-    q = np.array(q, dtype=float)
+    q, cov = q.copy(), cov.copy()
     if q[3] > q[2]:
         q[2], q[3], q[4] = q[3], q[2], q[4] + np.pi / 2
-        if cov is not None:
-            perm = np.arange(len(q))
-            perm[2], perm[3] = 3, 2
-            cov = cov[np.ix_(perm, perm)]
-    q[4] = np.mod(q[4], np.pi)
+        for k in range(cov.shape[0]):  # swap rows 2 and 3, then columns
+            cov[2, k], cov[3, k] = cov[3, k], cov[2, k]
+        for k in range(cov.shape[0]):
+            cov[k, 2], cov[k, 3] = cov[k, 3], cov[k, 2]
+    q[4] = q[4] % np.pi
     return q, cov
+
+
+@numba.njit(cache=True)
+def covariance(H, s2):
+    """``s2 H^-1`` for the symmetric normal matrix ``H``, by its eigendecomposition; all ``inf`` when ``H`` is singular."""
+    w, V = np.linalg.eigh(H)
+    if not w[0] > 1e-14 * abs(w[-1]):
+        return np.full(H.shape, np.inf)
+    return (V / w) @ V.T * s2
+
+
+@numba.njit(cache=True)
+def conic_coefficients(q):
+    """Unit-norm conic ``(A..F)``, ``A + C >= 0``, of the ellipse ``q = (xc, yc, a, b, angle_rad)``."""
+    x0, y0, a, b = q[0], q[1], q[2], q[3]
+    ct, st = math.cos(q[4]), math.sin(q[4])
+    A = b * b * ct * ct + a * a * st * st
+    C = b * b * st * st + a * a * ct * ct
+    B = 2 * ct * st * (b * b - a * a)
+    out = np.array([A, B, C, -2 * A * x0 - B * y0, -B * x0 - 2 * C * y0,
+                    A * x0 * x0 + B * x0 * y0 + C * y0 * y0 - a * a * b * b])
+    return out / math.sqrt(np.sum(out * out))
 
 
 @numba.njit(cache=True, error_model="numpy")
 def _lm(px, py, q, robust, max_iter):
     """Levenberg-Marquardt on the orthogonal distances (IRLS Huber weights if robust).
 
-    Returns ``(q, weights, d, J)``, the residuals and Jacobian at the solution.
+    Returns ``(q, weights, d, J)``, the residuals and Jacobian at the solution
+    (at the last evaluated point when the last step, below 1/20 of the
+    standard deviations, is taken without evaluating it: as in the grey-level fit).
     """
     n = px.shape[0]
     d = np.empty(n)
@@ -204,7 +231,8 @@ def _lm(px, py, q, robust, max_iter):
     J_new = np.empty((n, 5))
     w = np.ones(n)
     fc, fs, fc_new, fs_new = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
-    _resid_jac(px, py, q, d, J, fc, fs, True)
+    _resid_jac(px, py, q, d, J, fc, fs, True, fc, fs)
+    tiny = 1.0 / (400.0 * max(n - 5, 1))
     lam = 1e-3
     for it in range(max_iter):
         if robust and it > 0:
@@ -224,9 +252,9 @@ def _lm(px, py, q, robust, max_iter):
             if q_new[2] <= 0 or q_new[3] <= 0:
                 lam *= 10
                 continue
-            fc_new[:] = fc
-            fs_new[:] = fs
-            _resid_jac(px, py, q_new, d_new, J_new, fc_new, fs_new, False)
+            if lam <= 1e-3 and step @ (H @ step) <= tiny * cost:  # below 1/20 sigma: take it and stop
+                return q_new, w, d, J
+            _resid_jac(px, py, q_new, d_new, J_new, fc, fs, False, fc_new, fs_new)
             if np.sum(w * d_new * d_new) <= cost:
                 q = q_new
                 d, d_new, J, J_new = d_new, d, J_new, J
@@ -238,6 +266,16 @@ def _lm(px, py, q, robust, max_iter):
         if not improved or np.all(np.abs(step) <= 1e-12 * (1 + np.abs(q))):
             break
     return q, w, d, J
+
+
+@numba.njit(cache=True)
+def fit_core(px, py, q0, robust, max_iter):
+    """Compiled `fit_ellipse` from a start ``q0``: ``(q, cov, d, w)``, canonical, ``cov = s^2 (J^T W J)^-1``."""
+    q, w, d, J = _lm(px, py, q0.copy(), robust, max_iter)
+    s2 = np.sum(w * d * d) / max(px.shape[0] - 5, 1)
+    JW = J * w.reshape(-1, 1)
+    q, cov = canonical(q, covariance(J.T @ JW, s2))
+    return q, cov, d, w
 
 
 def _from_conic(conic):
@@ -276,17 +314,13 @@ def fit_ellipse(points, robust: bool = False, max_iter: int = 50, initial=None) 
             return EllipseFit(n_points=len(p), reason="the points do not determine a conic (collinear or coincident)")
     if not np.isfinite(q).all():
         return EllipseFit(n_points=len(p), reason="the points do not lie on an ellipse (algebraic fit is not one)")
-    q, w, d, J = _lm(np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1]), q, robust, max_iter)
-    dof = max(len(p) - 5, 1)
-    s2 = np.sum(w * d * d) / dof
-    try:
-        cov = s2 * np.linalg.inv(J.T @ (J * w[:, None]))
-    except np.linalg.LinAlgError:
-        cov = np.full((5, 5), np.inf)
-    q, cov = canonical(q, cov)
-    xc, yc, a, b, th = q
-    if not (np.isfinite(q).all() and a > 0 and b > 0):
-        return EllipseFit(n_points=len(p), reason="the fit diverged")
-    return EllipseFit(conic=ellipse_to_conic(q[:2], q[2:4], np.degrees(th)), center=q[:2], semi_axes=q[2:4],
-                      angle_deg=float(np.degrees(th)), cov=cov, rms=float(np.sqrt(np.mean(d * d))), n_points=len(p),
-                      residuals=d, weights=w)
+    q, cov, d, w = fit_core(np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1]), q, robust, max_iter)
+    return fit_result(q, cov, d, w)
+
+
+def fit_result(q, cov, d, w) -> EllipseFit:
+    """`fit_core`'s output as an `EllipseFit` (falsy when it diverged)."""
+    if not (np.isfinite(q).all() and q[2] > 0 and q[3] > 0):
+        return EllipseFit(n_points=len(d), reason="the fit diverged")
+    return EllipseFit(conic=conic_coefficients(q), center=q[:2], semi_axes=q[2:4], angle_deg=math.degrees(q[4]), cov=cov,
+                      rms=math.sqrt(float(d @ d) / len(d)), n_points=len(d), residuals=d, weights=w)

@@ -34,8 +34,7 @@ import math
 import numba
 import numpy as np
 
-from .conics import ellipse_to_conic
-from .fit import EllipseFit, canonical, damped_step, foot_point
+from .fit import EllipseFit, canonical, conic_coefficients, covariance, damped_step, foot_point
 
 __all__ = ["refine_grey"]
 
@@ -58,12 +57,12 @@ def _normal_cdf(z, e):
     return 1.0 - tail if z >= 0 else tail
 
 
-@numba.njit(cache=True, error_model="numpy", fastmath={"contract"})
-def _grey_eval(px, py, vals, q, fc, fs, cold, r, J):
+@numba.njit(cache=True, error_model="numpy", fastmath=True)
+def _grey_eval(px, py, vals, q, fc, fs, cold, r, J, fc_out, fs_out):
     """Residuals ``r = model - vals`` and their Jacobian ``J`` (n, 8) at ``q``; returns the cost.
 
-    ``(fc, fs)`` hold each pixel's foot point (`fit.foot_point`) and are
-    updated. This loop is the grey-level fit's whole cost.
+    ``(fc, fs)`` hold each pixel's last foot point (`fit.foot_point`), the
+    new ones go to ``(fc_out, fs_out)``. This loop is the grey-level fit's whole cost.
     """
     xc, yc, a, b, th, B, C, sg = q[0], q[1], q[2], q[3], q[4], q[5], q[6], q[7]
     ct, st = math.cos(th), math.sin(th)
@@ -74,7 +73,7 @@ def _grey_eval(px, py, vals, q, fc, fs, cold, r, J):
         u = ct * dx + st * dy  # the pixel in the ellipse's frame
         v = -st * dx + ct * dy
         c, s = foot_point(u, v, a, b, fc[i], fs[i], cold)
-        fc[i], fs[i] = c, s
+        fc_out[i], fs_out[i] = c, s
         ex, ey = a * c, b * s
         nx, ny = c / a, s / b  # outward normal: gradient of (x/a)^2 + (y/b)^2
         w = a * a * s * s + b * b * c * c
@@ -105,29 +104,40 @@ def _grey_eval(px, py, vals, q, fc, fs, cold, r, J):
 def _grey_lm(px, py, vals, q, max_iter):
     """Levenberg-Marquardt on the grey-level model; returns ``(q, residuals, J^T J)``.
 
-    It stops once a step moves the parameters by less than 1/100 of their
-    standard deviation (``step^T H step <= 1e-4 s^2``), accepted without
-    evaluating the model again.
+    It stops once a step moves the parameters by less than 1/20 of their
+    standard deviation (``step^T H step <= s^2 / 400``; the estimate's
+    mean-square error grows by 0.25% at most), accepted without evaluating
+    the model again.
     """
     n = px.shape[0]
     r, r2 = np.empty(n), np.empty(n)
     fc, fs, fc2, fs2 = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
     J, J2 = np.empty((n, 8)), np.empty((n, 8))
-    cost = _grey_eval(px, py, vals, q, fc, fs, True, r, J)
+    cost = _grey_eval(px, py, vals, q, fc, fs, True, r, J, fc, fs)
     # The model is linear in B and C: solve them exactly before the first step
     # (the medians that start them are off by a few grey levels).
-    A = J[:, 5:7].copy()
-    x = np.linalg.solve(A.T @ A, -(A.T @ r))
-    r += A @ x
-    scale = (q[6] + x[1]) / q[6]
-    for k in (0, 1, 2, 3, 4, 7):
-        J[:, k] *= scale
+    s1 = sc = scc = sr = scr = 0.0
+    for i in range(n):  # J[:, 5] = 1, J[:, 6] = Phi
+        c = J[i, 6]
+        s1 += 1.0
+        sc += c
+        scc += c * c
+        sr += r[i]
+        scr += c * r[i]
+    det = s1 * scc - sc * sc
+    dB, dC = -(scc * sr - sc * scr) / det, -(s1 * scr - sc * sr) / det
+    scale = (q[6] + dC) / q[6]
+    cost = 0.0
+    for i in range(n):
+        r[i] += dB + dC * J[i, 6]
+        cost += r[i] * r[i]
+        for k in (0, 1, 2, 3, 4, 7):  # the columns proportional to C
+            J[i, k] *= scale
     q = q.copy()
-    q[5] += x[0]
-    q[6] += x[1]
-    cost = r @ r
+    q[5] += dB
+    q[6] += dC
     H, g = J.T @ J, J.T @ r
-    tiny = 1e-4 / max(n - 8, 1)
+    tiny = 1.0 / (400.0 * max(n - 8, 1))
     lam = 1e-3
     for _ in range(max_iter):
         improved = False
@@ -139,9 +149,7 @@ def _grey_lm(px, py, vals, q, max_iter):
                 continue
             if lam <= 1e-3 and step @ (H @ step) <= tiny * cost:
                 return q2, r, H
-            fc2[:] = fc
-            fs2[:] = fs
-            c2 = _grey_eval(px, py, vals, q2, fc2, fs2, False, r2, J2)
+            c2 = _grey_eval(px, py, vals, q2, fc, fs, False, r2, J2, fc2, fs2)
             if c2 <= cost:
                 q, cost = q2, c2
                 r, r2, J, J2 = r2, r, J2, J
@@ -156,22 +164,63 @@ def _grey_lm(px, py, vals, q, max_iter):
     return q, r, H
 
 
-@numba.njit(cache=True, error_model="numpy")
-def _band_pixels(px, py, vals, xc, yc, a, b, th, half):
-    """The pixels whose Sampson distance ``F / |grad F|`` to the ellipse is within ``half``.
+@numba.njit(cache=True, inline="always")
+def _in_band(x, y, xc, yc, ia2, ib2, ct, st, half):
+    """Whether ``(x, y)`` is within ``half`` of the ellipse (``ia2 = 1 / a^2``, ``ib2 = 1 / b^2``).
 
-    The first-order distance is exact enough to choose pixels; the exact foot
-    points are then needed for those alone.
+    By the first-order (Sampson) distance ``|F| / |grad F|``, squared: exact
+    enough to choose pixels; the exact foot points are then needed for those alone.
     """
+    u = ct * (x - xc) + st * (y - yc)
+    v = -st * (x - xc) + ct * (y - yc)
+    F = u * u * ia2 + v * v * ib2 - 1.0
+    return F * F <= 4.0 * half * half * (u * u * ia2 * ia2 + v * v * ib2 * ib2)
+
+
+@numba.njit(cache=True)
+def _band_pixels(px, py, vals, q, half):
+    """The pixels (coordinates ``px, py``) within ``half`` of the ellipse ``q``."""
     keep = np.empty(px.shape[0], np.bool_)
-    ct, st = math.cos(th), math.sin(th)
+    ct, st = math.cos(q[4]), math.sin(q[4])
     for i in range(px.shape[0]):
-        u = ct * (px[i] - xc) + st * (py[i] - yc)
-        v = -st * (px[i] - xc) + ct * (py[i] - yc)
-        F = (u / a) ** 2 + (v / b) ** 2 - 1.0
-        grad = 2.0 * math.sqrt((u / (a * a)) ** 2 + (v / (b * b)) ** 2)
-        keep[i] = abs(F) <= half * max(grad, 1e-12)
+        keep[i] = _in_band(px[i], py[i], q[0], q[1], 1.0 / q[2] ** 2, 1.0 / q[3] ** 2, ct, st, half)
     return px[keep], py[keep], vals[keep]
+
+
+@numba.njit(cache=True)
+def _image_band(img, box, q, half):
+    """`_band_pixels` of the image pixels in ``box = (u0, u1, v0, v1)`` (inclusive), their centres at integers."""
+    u0, u1, v0, v1 = box
+    m = (u1 - u0 + 1) * (v1 - v0 + 1)
+    px, py, vals = np.empty(m), np.empty(m), np.empty(m)
+    ct, st = math.cos(q[4]), math.sin(q[4])
+    ia2, ib2 = 1.0 / q[2] ** 2, 1.0 / q[3] ** 2
+    k = 0
+    for y in range(v0, v1 + 1):
+        for x in range(u0, u1 + 1):
+            if _in_band(x, y, q[0], q[1], ia2, ib2, ct, st, half):
+                px[k], py[k], vals[k] = x, y, img[y, x]
+                k += 1
+    return px[:k], py[:k], vals[:k]
+
+
+_REASONS = ("", "too few pixels around the ellipse for the grey-level fit", "grey-level fit did not converge")
+
+
+@numba.njit(cache=True)
+def grey_solve(px, py, vals, q0):
+    """The grey-level fit on chosen pixels from ``q0`` (8 parameters): ``(q, cov, residuals, status)``, canonical.
+
+    ``status`` indexes `_REASONS` (0: success).
+    """
+    n = px.shape[0]
+    if n < 20:
+        return q0, np.full((8, 8), np.inf), np.zeros(n), 1
+    q, r, JtJ = _grey_lm(px, py, vals, q0, 100)
+    if not (np.all(np.isfinite(q)) and q[2] > 0 and q[3] > 0 and q[7] > 0):
+        return q0, np.full((8, 8), np.inf), r, 2
+    q, cov = canonical(q, covariance(JtJ, (r @ r) / max(n - 8, 1)))
+    return q, cov, r, 0
 
 
 def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=4.0, coords=None, box_fit=None):
@@ -184,41 +233,29 @@ def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=4.
     """
     img = np.asarray(image)
     H, W = img.shape
-    xc, yc = fit.center
-    a, b = fit.semi_axes
-    th = np.radians(fit.angle_deg)
-    s0 = max(float(blur_px) if np.isfinite(blur_px) else 1.0, 0.3)
+    q5 = np.array([*fit.center, *fit.semi_axes, math.radians(fit.angle_deg)])
+    s0 = max(float(blur_px) if math.isfinite(blur_px) else 1.0, 0.3)
     half = band_sigmas * s0 + 0.5
-    bx, by = (box_fit or fit).center
-    ba = (box_fit or fit).semi_axes[0]
-    if not (np.isfinite([xc, yc, a, b, th, bx, by, ba]).all() and ba < max(H, W)):
+    box = box_fit or fit
+    bx, by, ba = float(box.center[0]), float(box.center[1]), float(box.semi_axes[0])
+    if not (np.isfinite(q5).all() and math.isfinite(bx + by + ba) and ba < max(H, W)):
         return EllipseFit(reason="the edge fit is not a usable start for the grey-level fit"), {}
-    u0, u1 = int(max(np.floor(bx - ba - half - 1), 0)), int(min(np.ceil(bx + ba + half + 1), W - 1))
-    v0, v1 = int(max(np.floor(by - ba - half - 1), 0)), int(min(np.ceil(by + ba + half + 1), H - 1))
+    u0, u1 = max(math.floor(bx - ba - half - 1), 0), min(math.ceil(bx + ba + half + 1), W - 1)
+    v0, v1 = max(math.floor(by - ba - half - 1), 0), min(math.ceil(by + ba + half + 1), H - 1)
     if u1 <= u0 or v1 <= v0:
         return EllipseFit(reason="the ellipse is outside the image"), {}
-    vv, uu = np.mgrid[v0:v1 + 1, u0:u1 + 1]
-    px, py = uu.ravel().astype(np.float64), vv.ravel().astype(np.float64)
-    if coords is not None:
-        mapped = coords(np.stack([px, py], axis=1))
-        px, py = np.ascontiguousarray(mapped[:, 0]), np.ascontiguousarray(mapped[:, 1])
-    vals = img[v0:v1 + 1, u0:u1 + 1].astype(np.float64).ravel()
-    px, py, vals = _band_pixels(px, py, vals, xc, yc, a, b, th, half)
-    if len(px) < 20:
-        return EllipseFit(reason="too few pixels around the ellipse for the grey-level fit"), {}
-    n = len(px)
-    q0 = np.array([xc, yc, a, b, th, outside_level, inside_level - outside_level, s0])
-    q, r, JtJ = _grey_lm(px, py, vals, q0, 100)
-    if not (np.all(np.isfinite(q)) and q[2] > 0 and q[3] > 0 and q[7] > 0):
-        return EllipseFit(reason="grey-level fit did not converge"), {}
-    s2 = float(r @ r) / max(n - 8, 1)
-    try:
-        cov8 = s2 * np.linalg.inv(JtJ)
-    except np.linalg.LinAlgError:
-        cov8 = np.full((8, 8), np.inf)
-    q, cov8 = canonical(q, cov8)
-    xc, yc, a, b, th, B, C, s = q
-    return EllipseFit(conic=ellipse_to_conic([xc, yc], [a, b], np.degrees(th)), center=np.array([xc, yc]),
-                      semi_axes=np.array([a, b]), angle_deg=float(np.degrees(th)), cov=cov8[:5, :5],
-                      rms=float(np.sqrt(np.mean(r * r))), n_points=n, residuals=r, weights=np.ones(n),
-                      reason=""), {"background": float(B), "contrast": float(C), "blur_px": float(s)}
+    if coords is None:
+        px, py, vals = _image_band(img, (u0, u1, v0, v1), q5, half)
+    else:
+        vv, uu = np.mgrid[v0:v1 + 1, u0:u1 + 1]
+        mapped = coords(np.stack([uu.ravel(), vv.ravel()], axis=1).astype(np.float64))
+        px, py, vals = _band_pixels(np.ascontiguousarray(mapped[:, 0]), np.ascontiguousarray(mapped[:, 1]),
+                                    img[v0:v1 + 1, u0:u1 + 1].astype(np.float64).ravel(), q5, half)
+    q0 = np.array([*q5, outside_level, inside_level - outside_level, s0])
+    q, cov8, r, status = grey_solve(px, py, vals, q0)
+    if status:
+        return EllipseFit(reason=_REASONS[status]), {}
+    return EllipseFit(conic=conic_coefficients(q), center=q[:2], semi_axes=q[2:4], angle_deg=math.degrees(q[4]),
+                      cov=cov8[:5, :5], rms=math.sqrt(float(r @ r) / len(r)), n_points=len(r), residuals=r,
+                      weights=np.ones(len(r))), {"background": float(q[5]), "contrast": float(q[6]),
+                                                 "blur_px": float(q[7])}

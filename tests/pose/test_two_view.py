@@ -43,6 +43,8 @@ def test_round_trip_any_motion(field, az, dist, tilt, tdir, radius, tx, ty, tz, 
     center2, normal2 = R @ center1 + t, R @ normal1
     if center2[2] < 2 * radius or np.linalg.norm(t) < 1e-3 * dist * radius or np.dot(normal2, center2) > -0.05 * np.linalg.norm(center2):
         return  # circle behind, edge-on to, or too close to camera 2, or no baseline
+    if np.linalg.norm(np.cross(unit(R.T @ t), unit(center1))) < 1e-3:
+        return  # camera 2 on the line of sight: both views have the same mirror ambiguity (module docstring)
     k1 = circle_conic(center1, normal1, radius, 1.0)
     k2 = circle_conic(center2, normal2, radius, 1.0)
     p = two_view_pose(k1, k2, 1.0, R_cam2_from_cam1=R, t_cam2_from_cam1=t)
