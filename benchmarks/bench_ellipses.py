@@ -7,7 +7,10 @@ both polarities, tilts 0-50 degrees) with PSF sigma 0.6-0.8 px, contrast
 150-190 grey levels and noise sigma 1, no lens distortion so that the true
 pixel ellipses are exact. For each method: mean |centre error|, mean
 |semi-axis error| and mean signed semi-axis error (bias), in pixels, and the
-median time per frame on one thread. Methods:
+median time per frame on one thread, and the ratio to OpenCV's in the same
+run. Then the default's time by stage, and on the same frames padded to 4x
+the area (the same circles: only the per-frame detection should grow).
+Methods:
 - circlepose.find_ellipses (detection + subpixel edges + fit);
 - OpenCV: Otsu threshold, findContours, fitEllipse (pixel-level contours);
 - scikit-image (if installed): find_contours at the mid grey level, EllipseModel.
@@ -28,6 +31,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+from circlepose.detect import DetectParams, detect_blobs  # noqa: E402
 from circlepose.ellipses import find_ellipses  # noqa: E402
 from tests.scenes import match, seed_plate  # noqa: E402
 
@@ -88,12 +92,14 @@ def main():
         import skimage  # noqa: F401
     except ImportError:
         del methods["skimage"], times["skimage"]
+    frames = []
     for i in range(args.frames):
         pol = "bright" if i % 2 else "dark"
         contrast = rng.uniform(150, 190)
         bg, fg = (20, 20 + contrast) if pol == "bright" else (20 + contrast, 20)
         img, truth = seed_plate(tilt_deg=rng.uniform(0, 50), polarity=pol, blur=rng.uniform(0.6, 0.8), noise=1.0,
                                 seed=i, background=bg, foreground=fg, T=(-92.5, -74.0, rng.uniform(500, 1000)))
+        frames.append((img, pol))
         runs = {"circlepose": lambda: [(f["center"], f["semi_axes"]) for f in find_ellipses(img, polarity=pol)],
                 "circlepose-edges": lambda: [(f["center"], f["semi_axes"]) for f in find_ellipses(img, polarity=pol, refine="none")],
                 "circlepose-moment": lambda: [(f["center"], f["semi_axes"]) for f in
@@ -119,6 +125,34 @@ def main():
         t = statistics.median(times[name])
         print(f"{name:<12} {len(dc):>8} {dc.mean():>13.4f} {np.abs(da).mean():>13.4f} {da.mean():>11.4f} "
               f"{1e3 * t:>9.2f} {t / t_cv:>9.1f}x")
+    stage_times(frames, t_cv)
+
+
+def _best(f, repeats=5):
+    f()
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        f()
+        ts.append(time.perf_counter() - t)
+    return min(ts)
+
+
+def stage_times(frames, t_cv):
+    """The default pipeline's time by stage, and its growth with the frame's area alone."""
+    rows = {"detection": [], "+ edges and edge fit": [], "+ grey-level fit (default)": [],
+            "default, frame padded to 4x area": [], "opencv, frame padded to 4x area": []}
+    for img, pol in frames:
+        big = np.pad(img, ((0, img.shape[0]), (0, img.shape[1])), mode="edge")
+        rows["detection"].append(_best(lambda: detect_blobs(img, DetectParams(polarity=pol))))
+        rows["+ edges and edge fit"].append(_best(lambda: find_ellipses(img, polarity=pol, refine="none")))
+        rows["+ grey-level fit (default)"].append(_best(lambda: find_ellipses(img, polarity=pol)))
+        rows["default, frame padded to 4x area"].append(_best(lambda: find_ellipses(big, polarity=pol)))
+        rows["opencv, frame padded to 4x area"].append(_best(lambda: opencv_pipeline(big, pol)))
+    print(f"\n{'stage (cumulative)':<34} {'ms/frame':>9} {'vs opencv':>10}")
+    for name, ts in rows.items():
+        t = statistics.median(ts)
+        print(f"{name:<34} {1e3 * t:>9.2f} {t / t_cv:>9.1f}x")
 
 
 if __name__ == "__main__":

@@ -22,6 +22,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import cv2
 import numba
 import numpy as np
@@ -76,7 +78,7 @@ def _local_threshold(img, window):
     s = max(window / (4 * f), 1.0)
     hi = cv2.resize(cv2.GaussianBlur(hi, (0, 0), s), (W, H), interpolation=cv2.INTER_LINEAR)
     lo = cv2.resize(cv2.GaussianBlur(lo, (0, 0), s), (W, H), interpolation=cv2.INTER_LINEAR)
-    return 0.5 * (hi + lo), hi - lo
+    return cv2.addWeighted(hi, 0.5, lo, 0.5, 0.0), cv2.subtract(hi, lo)
 
 
 @numba.njit(cache=True)
@@ -160,38 +162,58 @@ def _blob_stats(img, labels, k, V0, V1, U0, U1):
     return cu + U0, cv + V0, suu / n - cu * cu, suv / n - cu * cv, svv / n - cv * cv, inside, outside
 
 
+@numba.njit(cache=True)
+def _select(img, labels, n, p):
+    """The components that pass the limits ``p`` (see `detect_blobs`): rows of
+    ``(label, V0, V1, U0, U1, area, cu, cv, a, b, angle, inside, outside)``."""
+    min_area, max_area, include_border, margin, min_axis_ratio, fill_tolerance, min_contrast = p
+    H, W = labels.shape
+    stats = _component_boxes(labels, n)
+    out = np.empty((n, 13))
+    m = 0
+    for k in range(1, n):
+        u0, v0, w, h, area = stats[k]
+        if not (min_area <= area <= max_area):
+            continue
+        if not include_border and (u0 == 0 or v0 == 0 or u0 + w >= W or v0 + h >= H):
+            continue
+        mg = int(margin)
+        V0, V1, U0, U1 = max(v0 - mg, 0), min(v0 + h + mg, H), max(u0 - mg, 0), min(u0 + w + mg, W)
+        cu, cv, cuu, cuv, cvv, inside, outside = _blob_stats(img, labels, k, V0, V1, U0, U1)
+        if not np.isfinite(inside + outside):  # no core or no ring
+            continue
+        # The moments ellipse (a pixel's own extent adds 1/12), by the closed-form 2 x 2 eigenvalues.
+        cuu += 1.0 / 12.0
+        cvv += 1.0 / 12.0
+        mean, half = 0.5 * (cuu + cvv), math.hypot(0.5 * (cuu - cvv), cuv)
+        a, b = 2.0 * math.sqrt(mean + half), 2.0 * math.sqrt(max(mean - half, 1e-12))
+        if b / a < min_axis_ratio or abs(area / (math.pi * a * b) - 1) > fill_tolerance:
+            continue
+        if abs(outside - inside) < min_contrast:
+            continue
+        out[m] = np.array([k, V0, V1, U0, U1, area, cu, cv, a, b, 0.5 * math.atan2(2.0 * cuv, cuu - cvv), inside,
+                           outside], dtype=np.float64)
+        m += 1
+    return out[:m]
+
+
 def detect_blobs(image, params: DetectParams = DetectParams()) -> list[Candidate]:
     img = np.asarray(image, dtype=np.float32)
     H, W = img.shape
     window = params.window or int(max(31, min(H, W) // 5)) | 1
     thr, spread = _local_threshold(img, window)
     polarities = ("dark", "bright") if params.polarity == "auto" else (params.polarity,)
+    limits = (float(params.min_area), float(params.max_area), bool(params.include_border), float(params.margin),
+              float(params.min_axis_ratio), float(params.fill_tolerance), float(params.min_contrast))
     out = []
     for pol in polarities:
-        mask = ((img < thr) if pol == "dark" else (img > thr)) & (spread >= params.min_contrast)
-        n, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
-        stats = _component_boxes(labels, n)
-        for k in range(1, n):
-            u0, v0, w, h, area = stats[k]
-            if not (params.min_area <= area <= params.max_area):
-                continue
-            if not params.include_border and (u0 == 0 or v0 == 0 or u0 + w >= W or v0 + h >= H):
-                continue
-            m = params.margin
-            V0, V1, U0, U1 = max(v0 - m, 0), min(v0 + h + m, H), max(u0 - m, 0), min(u0 + w + m, W)
-            cu, cv, cuu, cuv, cvv, inside, outside = _blob_stats(img, labels, k, V0, V1, U0, U1)
-            if not np.isfinite(inside + outside):  # no core or no ring
-                continue
-            cov = np.array([[cuu, cuv], [cuv, cvv]]) + np.eye(2) / 12.0  # pixel extent
-            ev, evec = np.linalg.eigh(cov)
-            a, b = 2 * np.sqrt(ev[1]), 2 * np.sqrt(max(ev[0], 1e-12))
-            angle = float(np.arctan2(evec[1, 1], evec[0, 1]))
-            if b / a < params.min_axis_ratio or abs(area / (np.pi * a * b) - 1) > params.fill_tolerance:
-                continue
-            if abs(outside - inside) < params.min_contrast:
-                continue
-            lab = labels[V0:V1, U0:U1] == k
-            out.append(Candidate(lab, (V0, V1, U0, U1), float(area), np.array([cu, cv]), np.array([a, b]),
-                                 angle, pol, inside, outside))
+        # OpenCV's comparisons: one vectorised pass each, no temporaries (0/255 masks).
+        mask = cv2.bitwise_and(cv2.compare(img, thr, cv2.CMP_LT if pol == "dark" else cv2.CMP_GT),
+                               cv2.compare(spread, float(params.min_contrast), cv2.CMP_GE))
+        n, labels = cv2.connectedComponents(mask, connectivity=8)
+        for k, V0, V1, U0, U1, area, cu, cv, a, b, angle, inside, outside in _select(img, labels, n, limits):
+            V0, V1, U0, U1 = int(V0), int(V1), int(U0), int(U1)
+            out.append(Candidate(labels[V0:V1, U0:U1] == k, (V0, V1, U0, U1), area, np.array([cu, cv]),
+                                 np.array([a, b]), angle, pol, inside, outside))
     out.sort(key=lambda c: (round(c.centroid[1]), c.centroid[0]))
     return out

@@ -110,21 +110,30 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
     if params is None:
         params = DetectParams(polarity=polarity)
     out = []
-    gradient = image_gradient(img)  # once for the frame: cheaper than per blob, and no replicated ROI borders
     for cand in detect_blobs(img, params):
         try:
-            out.append(_one_candidate(img, gradient, cand, camera, correct_bias, refine, edges))
+            out.append(_one_candidate(img, cand, camera, correct_bias, refine, edges))
         except (ValueError, ArithmeticError, np.linalg.LinAlgError) as e:  # one bad blob never stops the rest
             out.append({"polarity": cand.polarity, "contrast": cand.contrast, "edge_points": 0,
                         "error": f"fit failed: {e}"})
     return out
 
 
-def _one_candidate(img, gradient, cand, camera, correct_bias, refine, edges):
+def _roi_gradient(img, roi, pad=4):
+    """`image_gradient` of the ROI from the image around it (``pad`` >= the filter's radius), so the
+    filter sees real pixels beyond the ROI, not replicated ones; the cost follows the ROI, not the frame."""
+    v0, v1, u0, u1 = roi
+    V0, U0 = max(v0 - pad, 0), max(u0 - pad, 0)
+    gx, gy = image_gradient(img[V0:min(v1 + pad, img.shape[0]), U0:min(u1 + pad, img.shape[1])])
+    crop = (slice(v0 - V0, v1 - V0), slice(u0 - U0, u1 - U0))
+    return gx[crop], gy[crop]
+
+
+def _one_candidate(img, cand, camera, correct_bias, refine, edges):
     """One blob to one ellipse record (see `find_ellipses`)."""
     v0, v1, u0, u1 = cand.roi
     e = gradient_edges(img[v0:v1, u0:u1], cand.label_mask, cand.polarity, cand.inside_level, cand.outside_level,
-                       gradient=(gradient[0][v0:v1, u0:u1], gradient[1][v0:v1, u0:u1]))
+                       gradient=_roi_gradient(img, cand.roi))
     start = np.r_[cand.centroid, cand.axes, cand.angle_rad]  # the blob's moments ellipse
     if edges == "moment":  # the seed's kind, at the gradient maxima's pixels
         at = np.rint(e.points).astype(int)
