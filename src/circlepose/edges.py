@@ -10,8 +10,9 @@ dark to bright), the gradient magnitude, and the edge's total blur
 
 Method
 ------
-Gaussian-derivative gradient (``sigma_grad``); non-maximum suppression of
-the magnitude along the gradient direction; the maximum located by a
+Gaussian-derivative gradient (``sigma_grad``, OpenCV's separable filter);
+non-maximum suppression of the magnitude along the gradient direction,
+sampled from its cubic spline (mirror boundaries); the maximum located by a
 parabola through the *logarithm* of three magnitudes one pixel apart along
 the gradient (exact for the Gaussian profile of a blurred step, where the
 plain parabola of Devernay's detector has a phase-dependent bias of a few
@@ -26,15 +27,20 @@ data: a step of contrast ``C`` blurred to ``sigma`` has a gradient peak
 ``C / (sqrt(2 pi) sigma)``.
 
 Two detectors, and why the gradient one is the default (measured by
-``benchmarks/bench_ellipses.py``: 246 circles on 10 rendered frames, PSF
+``benchmarks/bench_ellipses.py``: 300 circles on 12 rendered frames, PSF
 0.6-0.8 px, contrast 150-190, noise 1, edge fit then ellipse fit, no
 grey-level refinement): gradient maxima with the curvature correction give
-mean centre / semi-axis errors of 0.0019 / 0.0033 px (bias -0.003 px);
+mean centre / semi-axis errors of 0.0019 / 0.0028 px (bias -0.0026 px);
 the seed's kind, `moment_edges` (Tabatabai-Mitchell moments in a
-3.5 px circular window) with its circular-arc correction, 0.0027 / 0.0081
-px (bias -0.008 px: the two-level step model ignores the blur), at 1.5x
-the time. The grey-level fit (`refine`), seeded by the gradient edges,
-reaches 0.0014 / 0.0011 px with no bias and is the image stage's default.
+3.5 px circular window) with its circular-arc correction, 0.0026 / 0.0080
+px (bias -0.008 px: the two-level step model ignores the blur), at 2.7x
+the time. Per edge point (``benchmarks/bench_edges.py``) the gradient
+detector's bias is -0.002 to -0.005 px, the moment detector's -0.006 to
+-0.018 px. The grey-level fit (`refine`), seeded by the gradient edges,
+reaches 0.0014 / 0.0012 px with no bias and is the image stage's default.
+
+The per-pixel work (zone, spline, maxima) is one compiled kernel: numpy
+and scipy calls per blob cost more than the arithmetic.
 """
 
 from __future__ import annotations

@@ -89,7 +89,9 @@ def _image_plane_fit(img, camera, pts, fit_px, cand, e, refine):
             fit = grey
     if not fit:
         return {"error_image": fit.reason}
-    return {"conic_image": transform_conic(fit.conic, Hinv).tolist()}
+    return {"conic_image": transform_conic(fit.conic, Hinv).tolist(),
+            "ellipse_ideal": {"center": fit.center.tolist(), "semi_axes": fit.semi_axes.tolist(),
+                              "angle_deg": fit.angle_deg, "cov": np.where(np.isfinite(fit.cov), fit.cov, -1.0).tolist()}}
 
 
 def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectParams | None = None,
@@ -101,7 +103,10 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
     points' RMS distance to the edge fit), ``grey_rms`` (grey levels, when refined),
     ``center_std_px``, ``polarity``, ``contrast``, ``blur_px`` (the edge's
     total blur, optics and pixel), and with a
-    camera ``conic_image`` (fitted to the undistorted image-plane points);
+    camera ``conic_image`` (fitted to the undistorted image-plane points)
+    and ``ellipse_ideal``, the same ellipse in the camera's ideal pixels
+    (``H_px_from_image`` of the image plane) with ``cov``, the covariance of
+    ``(xc, yc, a, b, angle_rad)`` (-1 where it is unknown);
     a candidate whose fit failed has ``error`` instead of the geometry.
     """
     img = as_grey_image(image)
