@@ -153,13 +153,43 @@ def cmd_calibrate_tsai(args) -> dict:
         raise UsageError(f"sensor file {args.sensor} is not valid JSON: {e}") from None
     if not isinstance(sensor_dict, dict):
         raise UsageError(f"sensor file {args.sensor} must hold a JSON object")
+    if (args.points is None) == (args.image is None) or (args.image is not None) != (args.target is not None):
+        raise UsageError("give either POINTS.txt, or --image IMAGE with --target T.json")
     try:
         sensor = Sensor.from_dict(sensor_dict)
-        world, pixels = read_willson_points(args.points)
-        cal = calibrate_tsai(world, pixels, sensor, method=args.method)
+        if args.image is None:
+            world, pixels = read_willson_points(args.points)
+            return calibrate_tsai(world, pixels, sensor, method=args.method).to_dict()
+        from .calibration.from_image import calibrate_tsai_image
+
+        res = calibrate_tsai_image(_read_image_arg(args.image), _load_target_arg(args.target), sensor,
+                                   method=args.method)
     except CalibrationError as e:
         raise UsageError(str(e)) from None
-    return cal.to_dict()
+    out = res.calibration.to_dict()
+    out["image"] = args.image
+    out["dots"] = [{"id": int(i), "pixel": [float(u), float(v)]} for i, (u, v) in zip(res.ids, res.pixels)]
+    # A symmetric target (e.g. two equal plates folded) fits equally well with its ids relabelled.
+    out["ids_ambiguous"] = bool(res.runner_up_ratio < 1.05)
+    return out
+
+
+def _read_image_arg(path):
+    from .ellipses import ImageError, read_image
+
+    try:
+        return read_image(path)
+    except ImageError as e:
+        raise UsageError(str(e)) from None
+
+
+def _load_target_arg(path):
+    from .target import TargetError, load_target
+
+    try:
+        return load_target(path)
+    except TargetError as e:
+        raise UsageError(str(e)) from None
 
 
 def _load_camera_arg(path):
@@ -199,14 +229,7 @@ def cmd_locate(args):
         raise UsageError("give --radius R (or --target T.json, or --second IMAGE2 --shift H for an unknown radius)")
     if args.target is not None and (args.second is not None or args.sphere):
         raise UsageError("--target does not combine with --second or --sphere")
-    target = None
-    if args.target is not None:
-        from .target import TargetError, load_target
-
-        try:
-            target = load_target(args.target)
-        except TargetError as e:
-            raise UsageError(str(e)) from None
+    target = _load_target_arg(args.target) if args.target is not None else None
     if args.sphere and (args.second is not None or args.coplanar):
         raise UsageError("--sphere does not combine with --second or --coplanar")
     try:
@@ -334,8 +357,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     sp = sub.add_parser("calibrate", help="camera calibration")
     csub = sp.add_subparsers(dest="calibration", parser_class=_Parser, metavar="METHOD", required=True)
-    cp = csub.add_parser("tsai", help="Tsai's mono-view calibration from 'xw yw zw Xf Yf' points (Willson's format)")
-    cp.add_argument("points", metavar="POINTS.txt")
+    cp = csub.add_parser("tsai", help="Tsai's mono-view calibration from 'xw yw zw Xf Yf' points (Willson's format)"
+                         " or from one image of a dot target (flat or folded)")
+    cp.add_argument("points", metavar="POINTS.txt", nargs="?")
+    cp.add_argument("--image", metavar="IMAGE", help="an image of the target instead of POINTS.txt (needs --target)")
+    cp.add_argument("--target", metavar="T.json", help="the target's dots (DESIGN.md target file, normals per plane)")
     cp.add_argument("--sensor", metavar="SENSOR.json", required=True,
                     help="width, height, dx, dy, Ncx, Nfx (optional Cx, Cy nominal centre; sx for coplanar)")
     cp.add_argument("--method", choices=("auto", "noncoplanar", "coplanar"), default="auto",

@@ -59,10 +59,11 @@ def sphere_conic(center_cam, radius, focal) -> np.ndarray:
     return cone_to_conic(Q, focal)
 
 
-def ellipse_center_shift(project, centers, radii, n=48) -> np.ndarray:
+def ellipse_center_shift(project, centers, radii, n=48, normals=None) -> np.ndarray:
     """Projected centre minus the centre of the image ellipse, per circle, in pixels.
 
-    The circles lie in the plane ``z = 0`` of the frame of `centers` (a target's);
+    The circles lie in the plane ``z = 0`` of the frame of `centers` (a target's),
+    or normal to ``normals`` (M, 3) when given;
     `project` maps ``(M, 3)`` points of that frame to ``(M, 2)`` pixels through the
     whole camera (perspective and distortion). Adding the shift to a measured
     ellipse centre gives the projection of the circle's centre.
@@ -72,7 +73,14 @@ def ellipse_center_shift(project, centers, radii, n=48) -> np.ndarray:
     centers = np.asarray(centers, dtype=float)
     radii = np.broadcast_to(np.asarray(radii, dtype=float), (len(centers),))
     t = np.linspace(0, 2 * np.pi, n, endpoint=False)
-    ring = np.stack([np.cos(t), np.sin(t), np.zeros(n)], axis=1)
+    if normals is None:
+        ring = np.broadcast_to(np.stack([np.cos(t), np.sin(t), np.zeros(n)], axis=1), (len(centers), n, 3))
+    else:
+        nrm = np.asarray(normals, dtype=float)
+        u = np.cross(nrm, np.where(np.abs(nrm[:, :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]]))
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        v = np.cross(nrm, u)
+        ring = np.cos(t)[None, :, None] * u[:, None] + np.sin(t)[None, :, None] * v[:, None]
     rim_px = np.asarray(project((centers[:, None, :] + radii[:, None, None] * ring).reshape(-1, 3))).reshape(-1, n, 2)
     ctr_px = np.asarray(project(centers)).reshape(-1, 2)
     return np.array([ctr_px[k] - fit_ellipse(rim_px[k]).center for k in range(len(centers))])

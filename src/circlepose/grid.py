@@ -23,7 +23,10 @@ target's big dot) is (0, 0); else the corner nearest ``origin_hint``
 (pixels; default the image's bottom-left). A marked origin cut by the
 image border leaves one corner of the lattice empty: that corner is the
 origin, and its id has no ellipse (index -1). With the marked origin in
-view, ``min_fraction < 1`` accepts a lattice with some dots lost (index -1). For a square grid the
+view, ``min_fraction < 1`` accepts a lattice with some dots lost (index -1).
+``marked=False`` says the target has no marked origin (dots that grow with
+perspective are not one; then ``min_fraction`` applies as well), ``True``
+requires one, ``None`` (default) decides by the sizes. For a square grid the
 handedness decides x from y: ``"front"`` makes the target's +z
 (x cross y) point toward the camera, ``"back"`` away; for a rectangle it is
 fixed by the counts and only the origin is chosen.
@@ -84,7 +87,7 @@ def _seed(centres, tree):
 
 
 def find_grid(ellipses, rows: int, cols: int, image_shape=None, origin_hint=None, handedness="front",
-              min_fraction: float = 1.0) -> Grid:
+              min_fraction: float = 1.0, marked: bool | None = None) -> Grid:
     good = [k for k, e in enumerate(ellipses) if "center" in e]
     if len(good) < rows * cols:
         raise GridError(f"found {len(good)} blobs, fewer than the grid's {rows * cols} dots")
@@ -123,15 +126,16 @@ def find_grid(ellipses, rows: int, cols: int, image_shape=None, origin_hint=None
     n_i, n_j = ij.max(axis=0) + 1
     # A marked origin dot cut by the border or merged with clutter leaves one corner empty.
     missing_corner = None
-    if {n_i, n_j} == {rows, cols} and len(ij) == rows * cols - 1:
+    if marked is not False and {n_i, n_j} == {rows, cols} and len(ij) == rows * cols - 1:
         have = {tuple(k) for k in ij}
         empty = [k for k in [(0, 0), (n_i - 1, 0), (0, n_j - 1), (n_i - 1, n_j - 1)] if k not in have]
         if len(empty) == 1:
             missing_corner = empty[0]
     # With a marked origin in view, dots lost to glare or clutter may be missing
     # (``min_fraction`` < 1): the lattice's extent still fixes every id.
-    big_in_view = len(ij) and np.max(area[list(taken.values())]) > 2.0 * np.median(area[list(taken.values())])
-    partial_ok = big_in_view and len(ij) >= min_fraction * rows * cols
+    big_in_view = marked is not False and len(ij) and \
+        np.max(area[list(taken.values())]) > 2.0 * np.median(area[list(taken.values())])
+    partial_ok = (big_in_view or marked is False) and len(ij) >= min_fraction * rows * cols
     if {n_i, n_j} != {rows, cols} or (len(ij) != rows * cols and missing_corner is None and not partial_ok):
         raise GridError(f"the lattice found is {n_i} x {n_j} with {len(ij)} dots, not {cols} x {rows} "
                         f"(occluded or cut by the image border?)")
@@ -143,17 +147,19 @@ def find_grid(ellipses, rows: int, cols: int, image_shape=None, origin_hint=None
     def pos(i, j):
         if (i, j) in lat:
             return c[lat[(i, j)]]
-        if missing_corner is None:  # a missing non-corner dot: interpolate its neighbours
-            nb = [c[lat[k]] for k in ((i - 1, j), (i + 1, j), (i, j - 1), (i, j + 1)) if k in lat]
-            return np.mean(nb, axis=0)
-        # The empty corner: extrapolate from its two neighbours along each axis.
-        ni, nj = (1 if i == 0 else n_i - 2), (1 if j == 0 else n_j - 2)
-        return c[lat[(ni, j)]] + c[lat[(i, nj)]] - c[lat[(ni, nj)]]
+        if i in (0, n_i - 1) and j in (0, n_j - 1):  # an empty corner: extrapolate from its neighbours
+            ni, nj = (1 if i == 0 else n_i - 2), (1 if j == 0 else n_j - 2)
+            return c[lat[(ni, j)]] + c[lat[(i, nj)]] - c[lat[(ni, nj)]]
+        nb = [c[lat[k]] for k in ((i - 1, j), (i + 1, j), (i, j - 1), (i, j + 1)) if k in lat]
+        return np.mean(nb, axis=0)  # a missing dot inside: its neighbours' mean
 
     corners = [(0, 0), (n_i - 1, 0), (0, n_j - 1), (n_i - 1, n_j - 1)]
     med = np.median(area[members])
     big = members[np.argmax(area[members])]
-    marked = area[big] > 2.0 * med or missing_corner is not None
+    if marked is None:
+        marked = area[big] > 2.0 * med or missing_corner is not None
+    elif marked and not (area[big] > 2.0 * med or missing_corner is not None):
+        raise GridError("no marked origin (a dot twice the median area) in the lattice")
     if missing_corner is not None:
         origin = missing_corner
     elif marked:

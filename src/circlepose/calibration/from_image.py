@@ -1,0 +1,154 @@
+"""Tsai's mono-view calibration from one image of a dot target: the seed's own procedure (its Section V-B).
+
+Contract
+--------
+Input: a grey-level image of a target whose dots lie on one or more planes
+(a flat plate: coplanar; a folded target, two plates at an angle:
+non-coplanar), the target file, and the sensor (`tsai.Sensor`). Output: a
+`tsai.TsaiCalibration` and which target id each dot was matched to.
+
+Method
+------
+The target's circles are split into planes (by their normals) and each
+plane's circles into a ``rows x cols`` lattice of ids. The image's dots
+(`ellipses.find_ellipses`) are grown into lattices one plane at a time
+(`grid.find_grid`, no marked origin, a few dots may be lost). Every
+assignment of image lattices to target planes, with every corner of each
+lattice as its origin, is calibrated, and the smallest RMS wins: a mirrored
+labelling is no camera's view, so it does not fit. A symmetric layout
+leaves labellings that fit equally (a flat grid turned 180 degrees, two
+equal plates swapped): then the first, `find_grid`'s own orientation, is
+taken, and ``runner_up_ratio`` (the next RMS over the best) near 1 says so.
+
+Ellipse centres are not projected circle centres (opencv issue 7312): once
+a calibration gives the poses, each dot's image-plane shift between the two
+(`forward.ellipse_center_shift`, with each circle's own normal) is added to
+its ellipse centre and the camera is calibrated again (``passes`` times).
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..ellipses import find_ellipses
+from ..forward import ellipse_center_shift
+from ..grid import GridError, find_grid
+from .multiview import GRID_PARAMS
+from .tsai import CalibrationError, Sensor, TsaiCalibration, calibrate_tsai
+
+__all__ = ["ImageCalibration", "calibrate_tsai_image", "plane_lattices"]
+
+
+@dataclass(frozen=True, eq=False)
+class ImageCalibration:
+    calibration: TsaiCalibration
+    ids: np.ndarray  # (M,) target ids of the matched dots
+    pixels: np.ndarray  # (M, 2) their bias-corrected centres
+    runner_up_ratio: float  # second-best hypothesis' RMS / the best's (inf when there was one)
+
+
+def plane_lattices(target):
+    """The target's circles as planar lattices: a list of ``(normal, table)``, ``table[row, col]`` = index into
+    the target, rows along the plane's shorter side. Raises `CalibrationError` for another layout."""
+    normals = np.round(target.normal, 6)
+    out = []
+    for n in np.unique(normals, axis=0):
+        members = np.flatnonzero((normals == n).all(axis=1))
+        P = target.center[members] - target.center[members].mean(axis=0)
+        # In-plane axes: the principal directions (the longer side first).
+        _, _, Vt = np.linalg.svd(P, full_matrices=False)
+        st = P @ Vt[:2].T
+        d = np.sort(np.linalg.norm(P[:, None] - P[None], axis=2), axis=1)[:, 1].min()  # the pitch
+        ij = np.rint((st - st.min(axis=0)) / d).astype(int)
+        cols, rows = ij.max(axis=0) + 1
+        table = np.full((rows, cols), -1)
+        table[ij[:, 1], ij[:, 0]] = members
+        if rows * cols != len(members) or (table < 0).any():
+            raise CalibrationError(f"target plane with normal {n.tolist()} is not a full rectangular grid of dots")
+        out.append((n, table))
+    return out
+
+
+def _image_lattices(ellipses, shapes, image_shape, min_fraction):
+    """One image lattice per target plane, grown one after another from the dots not yet taken.
+
+    Each is the lattice `find_grid` grows from its seed, whichever plane that is:
+    it is tried against each plane shape not yet found.
+    """
+    free = [k for k, e in enumerate(ellipses) if "center" in e]
+    todo, found = list(shapes), []
+    while todo:
+        sub = [ellipses[k] for k in free]
+        for rows, cols in todo:
+            try:
+                g = find_grid(sub, rows, cols, image_shape, min_fraction=min_fraction, marked=False)
+                break
+            except GridError as e:
+                error = e
+        else:
+            raise error
+        todo.remove((rows, cols))
+        table = np.array([free[i] if i >= 0 else -1 for i in g.index]).reshape(rows, cols)
+        found.append(table)
+        taken = set(table[table >= 0].tolist())
+        free = [k for k in free if k not in taken]
+    return found
+
+
+def _orientations(table):
+    """The lattice read from each of its corners (same shape): four tables."""
+    return [table, table[::-1], table[:, ::-1], table[::-1, ::-1]]
+
+
+def _correspondences(target, lattices, image_tables, ellipses):
+    world, pixels, ids = [], [], []
+    for (_, t_table), i_table in zip(lattices, image_tables):
+        ok = i_table >= 0
+        world.append(target.center[t_table[ok]])
+        ids.append(target.ids[t_table[ok]])
+        pixels.append(np.array([ellipses[k]["center"] for k in i_table[ok]]))
+    return np.concatenate(world), np.concatenate(pixels), np.concatenate(ids), np.concatenate(
+        [target.normal[t[i >= 0]] for (_, t), i in zip(lattices, image_tables)]), np.concatenate(
+        [target.radius[t[i >= 0]] for (_, t), i in zip(lattices, image_tables)])
+
+
+def calibrate_tsai_image(image, target, sensor: Sensor, method: str = "auto", passes: int = 2,
+                         min_fraction: float = 0.95) -> ImageCalibration:
+    """Calibrate from one image of the target (see the module's contract); raises `CalibrationError`."""
+    lattices = plane_lattices(target)
+    ellipses = find_ellipses(image, params=GRID_PARAMS)
+    shapes = [t.shape for _, t in lattices]
+    try:
+        tables = _image_lattices(ellipses, shapes, np.asarray(image).shape, min_fraction)
+    except GridError as e:
+        raise CalibrationError(f"the target's dots were not found as lattices: {e}") from None
+    hypotheses = []
+    for perm in itertools.permutations(range(len(tables))):
+        if any(tables[p].shape != shapes[k] for k, p in enumerate(perm)):
+            continue
+        hypotheses += [list(flips) for flips in itertools.product(*[_orientations(tables[p]) for p in perm])]
+    results = []
+    for h in hypotheses:
+        world, pixels, ids, normals, radii = _correspondences(target, lattices, h, ellipses)
+        try:
+            cal = calibrate_tsai(world, pixels, sensor, method=method)
+        except CalibrationError:
+            continue
+        results.append((cal.rms_px, cal, world, pixels, ids, normals, radii))
+    if not results:
+        raise CalibrationError("no assignment of the image's dots to the target gives a calibration")
+    rms = np.array([r[0] for r in results])
+    # Among equally good labellings (a symmetric target), the first: find_grid's own orientation.
+    best = int(np.flatnonzero(rms <= rms.min() * (1 + 1e-6))[0])
+    _, cal, world, pixels, ids, normals, radii = results[best]
+    others = np.delete(rms, best)
+    runner_up = float(others.min() / rms[best]) if len(others) else np.inf
+    measured = pixels
+    for _ in range(passes):
+        shift = ellipse_center_shift(cal.camera.project, world, radii, normals=normals)
+        pixels = measured + shift
+        cal = calibrate_tsai(world, pixels, sensor, method=method)
+    return ImageCalibration(cal, ids, pixels, runner_up)

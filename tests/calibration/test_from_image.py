@@ -1,0 +1,109 @@
+"""Tsai's calibration from one image of a dot target: rendered folded targets with known cameras, real laparoscope images."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from circlepose.calibration.from_image import calibrate_tsai_image, plane_lattices
+from circlepose.calibration.tsai import CalibrationError, Sensor
+from circlepose.cli import main
+from circlepose.simulate import render
+from circlepose.target import target_from_dict
+from tests.shared_data import shared_path
+
+SENSOR = {"width": 640, "height": 480, "dx": 0.017255, "dy": 0.013415, "Ncx": 510, "Nfx": 640}
+
+
+def folded(rows_b=5, rows=5, cols=6, pitch=20.0, radius=5.0):
+    """Two plates meeting at 90 degrees along the y axis: A in z = 0, B in x = 0."""
+    a = [{"center": [pitch * (cols - c), pitch * r, 0.0], "normal": [0, 0, 1]} for r in range(rows) for c in range(cols)]
+    b = [{"center": [0.0, pitch * r, pitch * (cols - c)], "normal": [1, 0, 0]} for r in range(rows_b) for c in range(cols)]
+    return [{"id": i, "radius": radius, **d} for i, d in enumerate(a + b)]
+
+
+def look_at(P, Q):
+    z = (Q - P) / np.linalg.norm(Q - P)
+    x = np.cross([0, 1.0, 0], z)
+    x /= np.linalg.norm(x)
+    R = np.stack([x, np.cross(z, x), z])
+    return R, -R @ P
+
+
+def render_folded(circles, seed=3):
+    R, T = look_at(np.array([420.0, 40.0, 420.0]), np.array([60.0, 40.0, 60.0]))
+    cam = {"model": "tsai", "f": 16.0, "kappa1": 5e-4, "sx": 1.02, "Cx": 318.0, "Cy": 243.0, **SENSOR,
+           "R": R.tolist(), "T": T.tolist()}
+    return render({"camera": cam, "target": {"circles": circles}, "polarity": "dark", "background": 200,
+                   "foreground": 30, "blur_px": 0.7, "noise": 1.0, "seed": seed})
+
+
+def test_plane_lattices_of_a_folded_target():
+    lat = plane_lattices(target_from_dict({"circles": folded(rows_b=4)}))
+    assert sorted(t.shape for _, t in lat) == [(4, 6), (5, 6)]
+    with pytest.raises(CalibrationError, match="not a full rectangular grid"):
+        plane_lattices(target_from_dict({"circles": folded()[:-1]}))
+
+
+@pytest.mark.parametrize("rows_b", [5, 4])
+def test_folded_target_recovers_the_camera(rows_b):
+    circles = folded(rows_b=rows_b)
+    img, truth = render_folded(circles)
+    res = calibrate_tsai_image(img, target_from_dict({"circles": circles}), Sensor(**SENSOR))
+    cal, true = res.calibration, truth["camera"]
+    assert res.calibration.method == "noncoplanar" and len(res.ids) == len(circles)
+    assert cal.rms_px < 0.01  # measured 0.0023 px
+    for k in ("f", "kappa1", "sx", "Cx", "Cy"):
+        assert abs(getattr(cal.camera, k) - true[k]) < 4 * cal.std[k], k
+    if rows_b == 4:  # unequal plates: one labelling fits, and it is the truth
+        assert res.runner_up_ratio > 10
+        uv = cal.camera.project(np.array([c["center"] for c in circles])[res.ids])
+        assert np.abs(uv - res.pixels).max() < 0.05
+    else:  # equal plates folded: swapping them fits as well, and it is said
+        assert res.runner_up_ratio < 1.001
+
+
+def test_cli_calibrate_tsai_from_an_image(tmp_path, capsys):
+    circles = folded(rows_b=4)
+    img, _ = render_folded(circles)
+    cv2.imwrite(str(tmp_path / "fold.png"), img)
+    (tmp_path / "t.json").write_text(json.dumps({"circles": circles}))
+    (tmp_path / "s.json").write_text(json.dumps(SENSOR))
+    args = ["calibrate", "tsai", "--image", str(tmp_path / "fold.png"), "--target", str(tmp_path / "t.json"),
+            "--sensor", str(tmp_path / "s.json")]
+    assert main(args) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["rms_px"] < 0.01 and len(out["dots"]) == len(circles) and out["ids_ambiguous"] is False
+    assert main(args[:4] + args[6:]) == 2  # --image without --target
+    assert "--target" in capsys.readouterr().err
+    assert main(["calibrate", "tsai", "--sensor", str(tmp_path / "s.json")]) == 2
+
+
+def test_real_flat_plate_laparoscope():
+    """niftycal-laparoscope coplanar/left.png (BSD-3): 10 x 7 dots on a plate, interlaced (dy = 2 dx)."""
+    img = cv2.imread(str(shared_path("niftycal-laparoscope/coplanar/left.png")), cv2.IMREAD_GRAYSCALE)
+    m = np.loadtxt(shared_path("niftycal-laparoscope/coplanar/model.txt"))
+    target = target_from_dict({"circles": [{"id": int(i), "center": [x, y, z], "radius": 1.0} for i, x, y, z in m]})
+    sensor = Sensor(width=1920, height=540, dx=0.003, dy=0.006, Ncx=1920, Nfx=1920)
+    res = calibrate_tsai_image(img, target, sensor)
+    # Measured: rms 0.46 px, f 5.0 mm, centre (914, 257); a flat grid turned 180 degrees fits as well.
+    assert res.calibration.rms_px < 0.8 and len(res.ids) == 70
+    assert 600 < res.calibration.camera.Cx < 1300 and 150 < res.calibration.camera.Cy < 400
+    assert res.runner_up_ratio < 1.001
+
+
+def test_real_folded_target_dots_are_found_as_two_lattices():
+    """niftycal-laparoscope noncoplanar/left.png: 2 x 70 dots on a folded card; one is merged with the card's edge."""
+    img = cv2.imread(str(shared_path("niftycal-laparoscope/noncoplanar/left.png")), cv2.IMREAD_GRAYSCALE)
+    m = np.loadtxt(shared_path("niftycal-laparoscope/noncoplanar/model-1.txt"))
+    circles = [{"id": int(i), "center": [x, y, z], "radius": 1.0, "normal": [0, 0, 1] if i < 70 else [1, 0, 0]}
+               for i, x, y, z in m]
+    sensor = Sensor(width=1920, height=540, dx=0.003, dy=0.006, Ncx=1920, Nfx=1920)
+    res = calibrate_tsai_image(img, target_from_dict({"circles": circles}), sensor)
+    assert len(res.ids) == 139
+    ref = np.loadtxt(shared_path("niftycal-laparoscope/noncoplanar/left-points-niftycal.txt"))
+    ref[:, 2] /= 2  # NiftyCal's rows are doubled
+    # Every dot found is one of NiftyCal's (its detector, not ground truth): measured median 0.3 px.
+    d = np.linalg.norm(res.pixels[:, None] - ref[None, :, 1:], axis=2).min(axis=1)
+    assert np.median(d) < 1.0 and d.max() < 3.0
