@@ -8,6 +8,16 @@ photograph it finds a grid in and on the photographs circlepose uses.
 circlepose: its grid finder, subpixel grey-level ellipse centres and the
 bias-corrected bundle adjustment (`calibration.multiview`). Prints the
 intrinsics, the RMS (OpenCV's definition) and the images and dots used.
+
+Then each dot's pose by the seed's method alone (`circlepose.locate` with
+circlepose's calibration; of each dot's two solutions the one nearer the
+plate's normal from the calibration is reported, the normals and centres
+stay each dot's own), as the
+seed's Tables I and II report them: per photograph, the plate's tilt, how far
+the dots' normals are from their mean (mean angle), the RMS normal error the
+image noise alone predicts (`locate`'s ``normal_std_deg``), the centres'
+RMS distance from their best-fit plane and the mean error of the spacing to
+the nearest dot (25.4 mm: twice the dots' 12.7 mm diameter).
 """
 
 from __future__ import annotations
@@ -21,7 +31,10 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
-from circlepose.calibration.multiview import calibrate_images  # noqa: E402
+from circlepose.calibration.multiview import GRID_PARAMS, calibrate_images  # noqa: E402
+from circlepose.ellipses import find_ellipses  # noqa: E402
+from circlepose.grid import find_grid  # noqa: E402
+from circlepose.locate import locate  # noqa: E402
 from circlepose.target import load_target  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "rct-10x10" / "images"
@@ -65,6 +78,37 @@ def main():
     row("OpenCV, circlepose's images", rms2, K2, d2, len(used2), 100 * len(used2), time.perf_counter() - t)
     row("circlepose calibrate images", cal.rms_px, cal.camera.K, cal.camera.dist, len(cal.used), cal.n_dots, t_ours)
     print(f"skipped by circlepose: {cal.skipped}")
+    dot_poses(images, cal)
+
+
+def dot_poses(images, cal, radius=6.35, pitch=25.4):
+    print(f"\n{'image':>5} {'tilt deg':>8} {'dots':>5} {'normal dev deg':>14} {'predicted deg':>13} "
+          f"{'off-plane mm':>12} {'spacing err mm':>14}")
+    devs, preds = [], []
+    for k, pose in zip(cal.used, cal.poses):
+        plate = cv2.Rodrigues(np.array(pose["rvec"]))[0][:, 2]
+        res = locate(images[k], cal.camera, radius, polarity="dark")
+        # The grid's dots only (no text or clutter), less the big origin dot (id 0, twice the radius).
+        grid = find_grid(find_ellipses(images[k], params=GRID_PARAMS), 10, 10, images[k].shape, min_fraction=0.9)
+        dots = grid.centers[1:][grid.index[1:] >= 0]
+        circles = [c for c in res["circles"] if c["solutions"]
+                   and np.linalg.norm(dots - c["ellipse"]["center"], axis=1).min() < 0.5]
+        sols = [max(c["solutions"], key=lambda s: abs(np.dot(s["normal"], plate))) for c in circles]
+        n = np.array([s["normal"] for s in sols])
+        x = np.array([s["center"] for s in sols])
+        mean = n.mean(axis=0) / np.linalg.norm(n.mean(axis=0))
+        dev = np.degrees(np.arccos(np.clip(n @ mean, -1, 1)))
+        pred = np.sqrt(np.mean([s["normal_std_deg"] ** 2 for s in sols if s["normal_std_deg"] is not None]))
+        plane_n = np.linalg.svd(x - x.mean(axis=0))[2][2]
+        off = (x - x.mean(axis=0)) @ plane_n
+        d = np.linalg.norm(x[:, None] - x[None], axis=2) + np.eye(len(x)) * 1e9
+        spacing = d.min(axis=1)
+        tilt = np.degrees(np.arccos(abs(mean[2])))
+        devs.append(dev.mean())
+        preds.append(pred)
+        print(f"{k:>5} {tilt:>8.1f} {len(x):>5} {dev.mean():>14.2f} {pred:>13.2f} {np.sqrt(np.mean(off**2)):>12.3f} "
+              f"{np.mean(np.abs(spacing - pitch)):>14.3f}")
+    print(f"{'all':>5} {'':>8} {'':>5} {np.mean(devs):>14.2f} {np.sqrt(np.mean(np.square(preds))):>13.2f}")
 
 
 if __name__ == "__main__":
