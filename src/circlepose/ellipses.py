@@ -66,7 +66,7 @@ def _std_or_none(variances):
     return [float(np.sqrt(v)) if np.isfinite(v) and v >= 0 else None for v in variances]
 
 
-def _image_plane_fit(img, camera, pts, fit_px, cand, e, refine):
+def _image_plane_fit(img, camera, pts, fit_px, cand, e, refine, saturation=np.inf):
     """The conic on the image plane, in the seed's order: undistort, then fit.
 
     The fit happens in "ideal pixels", ``H_px_from_image`` applied to the
@@ -84,6 +84,7 @@ def _image_plane_fit(img, camera, pts, fit_px, cand, e, refine):
     fit = fit_ellipse(ideal(pts), initial=np.r_[fit_px.center, fit_px.semi_axes, np.radians(fit_px.angle_deg)])
     if fit and refine == "grey":
         grey, _ = refine_grey(img, fit, cand.inside_level, cand.outside_level, e.image_blur_px, coords=ideal,
+                              saturation=saturation,
                               box_fit=fit_px)
         if grey:
             fit = grey
@@ -110,6 +111,9 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
     a candidate whose fit failed has ``error`` instead of the geometry.
     """
     img = as_grey_image(image)
+    # Where an integer image clipped: the grey-level fit treats that level as "at least".
+    kind = np.asarray(image).dtype
+    saturation = float(np.iinfo(kind).max) if kind.kind in "ui" else np.inf
     if refine not in ("grey", "none") or edges not in ("gradient", "moment"):
         raise ValueError(f"refine must be 'grey' or 'none' and edges 'gradient' or 'moment', got {refine!r}, {edges!r}")
     if params is None:
@@ -117,7 +121,7 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
     out = []
     for cand in detect_blobs(img, params):
         try:
-            out.append(_one_candidate(img, cand, camera, correct_bias, refine, edges))
+            out.append(_one_candidate(img, cand, camera, correct_bias, refine, edges, saturation))
         except (ValueError, ArithmeticError, np.linalg.LinAlgError) as e:  # one bad blob never stops the rest
             out.append({"polarity": cand.polarity, "contrast": cand.contrast, "edge_points": 0,
                         "error": f"fit failed: {e}"})
@@ -134,7 +138,7 @@ def _roi_gradient(img, roi, pad=4):
     return gx[crop], gy[crop]
 
 
-def _one_candidate(img, cand, camera, correct_bias, refine, edges):
+def _one_candidate(img, cand, camera, correct_bias, refine, edges, saturation=np.inf):
     """One blob to one ellipse record (see `find_ellipses`)."""
     v0, v1, u0, u1 = cand.roi
     e = gradient_edges(img[v0:v1, u0:u1], cand.label_mask, cand.polarity, cand.inside_level, cand.outside_level,
@@ -159,7 +163,8 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges):
     edge_rms = fit.rms if fit else None
     grey_rms, blur, contrast = None, e.image_blur_px, cand.contrast
     if fit and refine == "grey":
-        grey, extra = refine_grey(img, fit, cand.inside_level, cand.outside_level, e.image_blur_px)
+        grey, extra = refine_grey(img, fit, cand.inside_level, cand.outside_level, e.image_blur_px,
+                                  saturation=saturation)
         if grey:
             fit, grey_rms, blur, contrast = grey, grey.rms, extra["blur_px"], abs(extra["contrast"])
     rec = {"polarity": cand.polarity, "contrast": contrast, "edge_points": int(len(pts))}
@@ -170,5 +175,5 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges):
                 "conic_px": fit.conic.tolist(), "fit_rms_px": edge_rms, "grey_rms": grey_rms,
                 "center_std_px": _std_or_none(np.diag(fit.cov)[:2]), "blur_px": _finite_or_none(blur)})
     if camera is not None:
-        rec.update(_image_plane_fit(img, camera, pts, fit, cand, e, refine))
+        rec.update(_image_plane_fit(img, camera, pts, fit, cand, e, refine, saturation))
     return rec

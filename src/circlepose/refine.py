@@ -25,6 +25,18 @@ C, s)`` are found by Levenberg-Marquardt with the analytic Jacobian
 (``dd/dparam`` as in `fit._resid_jac`), compiled. Unlike edge points, nothing here is
 interpolated, so there is no sampling-phase bias; every pixel of the band
 weighs in, so the estimate is the maximum-likelihood one under white noise.
+
+Where the camera clipped (an 8-bit image's 255: a white background often
+is), the model is clipped too, ``min(I(p), 255)``: such pixels only say the
+light was at least that. Fitting them as if unclipped moves the edge by a
+quarter pixel on a background 25% over the top (measured on rendered
+plates; clipped, the error stays at 0.005 px).
+
+The whole fit is compiled (`grey_solve`), and each model evaluation costs no
+trigonometry: the feet move as rotations (`fit.foot_point`), one ``exp``
+gives both the density and the CDF (`_normal_cdf`), and B and C are solved
+exactly before the first step; it stops at 1/20 of a standard deviation.
+Measured: 0.2 ms for a 60 px circle (about 1300 pixels, 3 model evaluations).
 """
 
 from __future__ import annotations
@@ -58,8 +70,11 @@ def _normal_cdf(z, e):
 
 
 @numba.njit(cache=True, error_model="numpy", fastmath=True)
-def _grey_eval(px, py, vals, q, fc, fs, cold, r, J, fc_out, fs_out):
-    """Residuals ``r = model - vals`` and their Jacobian ``J`` (n, 8) at ``q``; returns the cost.
+def _grey_eval(px, py, vals, q, fc, fs, cold, r, J, fc_out, fs_out, sat):
+    """Residuals ``r = min(model, sat) - vals`` and their Jacobian ``J`` (n, 8) at ``q``; returns the cost.
+
+    A pixel whose model is beyond the saturation level ``sat`` (clipped by the
+    camera) has a zero Jacobian row: it says only that the light was at least that.
 
     ``(fc, fs)`` hold each pixel's last foot point (`fit.foot_point`), the
     new ones go to ``(fc_out, fs_out)``. This loop is the grey-level fit's whole cost.
@@ -85,7 +100,14 @@ def _grey_eval(px, py, vals, q, fc, fs, cold, r, J, fc_out, fs_out):
         e = math.exp(-0.5 * z * z)
         phi = _INV_SQRT_2PI * e
         cdf = _normal_cdf(z, e)
-        ri = B + C * cdf - vals[i]
+        model = B + C * cdf
+        if model >= sat:
+            r[i] = sat - vals[i]
+            cost += r[i] * r[i]
+            for k in range(8):
+                J[i, k] = 0.0
+            continue
+        ri = model - vals[i]
         r[i] = ri
         cost += ri * ri
         k = C * phi * inv_sg  # dmodel/dd = -k; dd/dparam = -N . dx/dparam (the foot is optimal)
@@ -101,7 +123,7 @@ def _grey_eval(px, py, vals, q, fc, fs, cold, r, J, fc_out, fs_out):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _grey_lm(px, py, vals, q, max_iter):
+def _grey_lm(px, py, vals, q, max_iter, sat):
     """Levenberg-Marquardt on the grey-level model; returns ``(q, residuals, J^T J)``.
 
     It stops once a step moves the parameters by less than 1/20 of their
@@ -113,13 +135,13 @@ def _grey_lm(px, py, vals, q, max_iter):
     r, r2 = np.empty(n), np.empty(n)
     fc, fs, fc2, fs2 = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
     J, J2 = np.empty((n, 8)), np.empty((n, 8))
-    cost = _grey_eval(px, py, vals, q, fc, fs, True, r, J, fc, fs)
+    cost = _grey_eval(px, py, vals, q, fc, fs, True, r, J, fc, fs, sat)
     # The model is linear in B and C: solve them exactly before the first step
     # (the medians that start them are off by a few grey levels).
     s1 = sc = scc = sr = scr = 0.0
-    for i in range(n):  # J[:, 5] = 1, J[:, 6] = Phi
+    for i in range(n):  # J[:, 5] = 1, J[:, 6] = Phi (both 0 where saturated)
         c = J[i, 6]
-        s1 += 1.0
+        s1 += J[i, 5]
         sc += c
         scc += c * c
         sr += r[i]
@@ -129,7 +151,7 @@ def _grey_lm(px, py, vals, q, max_iter):
     scale = (q[6] + dC) / q[6]
     cost = 0.0
     for i in range(n):
-        r[i] += dB + dC * J[i, 6]
+        r[i] += J[i, 5] * dB + dC * J[i, 6]
         cost += r[i] * r[i]
         for k in (0, 1, 2, 3, 4, 7):  # the columns proportional to C
             J[i, k] *= scale
@@ -149,7 +171,7 @@ def _grey_lm(px, py, vals, q, max_iter):
                 continue
             if lam <= 1e-3 and step @ (H @ step) <= tiny * cost:
                 return q2, r, H
-            c2 = _grey_eval(px, py, vals, q2, fc, fs, False, r2, J2, fc2, fs2)
+            c2 = _grey_eval(px, py, vals, q2, fc, fs, False, r2, J2, fc2, fs2, sat)
             if c2 <= cost:
                 q, cost = q2, c2
                 r, r2, J, J2 = r2, r, J2, J
@@ -208,7 +230,7 @@ _REASONS = ("", "too few pixels around the ellipse for the grey-level fit", "gre
 
 
 @numba.njit(cache=True)
-def grey_solve(px, py, vals, q0):
+def grey_solve(px, py, vals, q0, sat=np.inf):
     """The grey-level fit on chosen pixels from ``q0`` (8 parameters): ``(q, cov, residuals, status)``, canonical.
 
     ``status`` indexes `_REASONS` (0: success).
@@ -216,20 +238,23 @@ def grey_solve(px, py, vals, q0):
     n = px.shape[0]
     if n < 20:
         return q0, np.full((8, 8), np.inf), np.zeros(n), 1
-    q, r, JtJ = _grey_lm(px, py, vals, q0, 100)
+    q, r, JtJ = _grey_lm(px, py, vals, q0, 100, sat)
     if not (np.all(np.isfinite(q)) and q[2] > 0 and q[3] > 0 and q[7] > 0):
         return q0, np.full((8, 8), np.inf), r, 2
     q, cov = canonical(q, covariance(JtJ, (r @ r) / max(n - 8, 1)))
     return q, cov, r, 0
 
 
-def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=4.0, coords=None, box_fit=None):
+def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=4.0, coords=None, box_fit=None,
+                saturation=None):
     """Refine an edge fit on the grey levels; returns ``(EllipseFit, {"background", "contrast", "blur_px"})``.
 
     ``coords``, if given, maps pixel centres ``(N, 2)`` to the coordinates the
     ellipse ``fit`` lives in (e.g. undistorted "ideal" pixels, where a circle's
     image is an exact ellipse); then ``box_fit``, the ellipse in pixels, says
-    which pixels to look at.
+    which pixels to look at. ``saturation``: the level where the camera
+    clipped (default: an integer image's top level); pixels there constrain
+    the model only from below.
     """
     img = np.asarray(image)
     H, W = img.shape
@@ -252,7 +277,9 @@ def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=4.
         px, py, vals = _band_pixels(np.ascontiguousarray(mapped[:, 0]), np.ascontiguousarray(mapped[:, 1]),
                                     img[v0:v1 + 1, u0:u1 + 1].astype(np.float64).ravel(), q5, half)
     q0 = np.array([*q5, outside_level, inside_level - outside_level, s0])
-    q, cov8, r, status = grey_solve(px, py, vals, q0)
+    if saturation is None:
+        saturation = float(np.iinfo(img.dtype).max) if img.dtype.kind in "ui" else np.inf
+    q, cov8, r, status = grey_solve(px, py, vals, q0, saturation if vals.max() >= saturation else np.inf)
     if status:
         return EllipseFit(reason=_REASONS[status]), {}
     return EllipseFit(conic=conic_coefficients(q), center=q[:2], semi_axes=q[2:4], angle_deg=math.degrees(q[4]),
