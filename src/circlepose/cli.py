@@ -278,6 +278,18 @@ def cmd_calibrate_images(args) -> dict:
         cal = calibrate_images(images, target, handedness=args.handedness)
     except ValueError as e:
         raise UsageError(str(e)) from None
+    if args.overlay:
+        import os
+
+        from .calibration.multiview import overlay_calibration
+
+        try:
+            os.makedirs(args.overlay, exist_ok=True)
+            for i, pts, proj in zip(cal.used, cal.image_points, cal.projected):
+                stem = os.path.splitext(os.path.basename(args.images[i]))[0]
+                overlay_calibration(images[i], pts, proj, os.path.join(args.overlay, f"{stem}.overlay.png"))
+        except OSError as e:
+            raise UsageError(f"cannot write overlays to {args.overlay}: {e}") from None
     out = cal.to_dict()
     out["images_used"] = [args.images[i] for i in cal.used]
     out["images_skipped"] = {args.images[int(i)]: why for i, why in out["images_skipped"].items()}
@@ -373,6 +385,8 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--target", metavar="T.json", required=True, help="the grid (DESIGN.md target file)")
     cp.add_argument("--handedness", choices=("front", "back"), default="front",
                     help="the target's +z points toward the camera (front, default) or away")
+    cp.add_argument("--overlay", metavar="DIR",
+                    help="write IMAGE.overlay.png per image used: dots, projections, residuals x50")
     cp.add_argument("--out", metavar="FILE", help="write the camera file here instead of stdout")
     cp.set_defaults(func=cmd_calibrate_images)
 

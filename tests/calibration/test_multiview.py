@@ -40,8 +40,12 @@ def test_rct_photographs():
 def test_cli_calibrate_images(tmp_path, capsys):
     paths = [str(shared_path(f"rct-10x10/images/{k}.png")) for k in (3, 6, 7, 8, 9)]
     out = tmp_path / "cam.json"
-    assert main(["calibrate", "images", *paths, "--target", TARGET, "--out", str(out)]) == 0
+    assert main(["calibrate", "images", *paths, "--target", TARGET, "--out", str(out),
+                 "--overlay", str(tmp_path / "ov")]) == 0
     cam = json.loads(out.read_text())
     assert cam["model"] == "opencv" and cam["rms_px"] < 0.3 and len(cam["images_used"]) == 5
+    pictures = sorted(p.name for p in (tmp_path / "ov").iterdir())
+    assert pictures == [f"{k}.overlay.png" for k in (3, 6, 7, 8, 9)]
+    assert cv2.imread(str(tmp_path / "ov" / "3.overlay.png")).shape == (480, 640, 3)
     assert main(["calibrate", "images", paths[0], "--target", str(tmp_path / "none.json")]) == 2
     assert "cannot read target" in capsys.readouterr().err

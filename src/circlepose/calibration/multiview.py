@@ -53,6 +53,8 @@ class MultiViewCalibration:
     used: list  # indices of the images used
     skipped: dict = field(default_factory=dict)  # image index -> why
     n_dots: int = 0
+    image_points: list = field(default_factory=list)  # per used image: (M, 2) bias-corrected dot centres
+    projected: list = field(default_factory=list)  # per used image: (M, 2) the calibrated camera's projections
 
     def to_dict(self):
         return {**self.camera.to_dict(), "rms_px": self.rms_px, "per_image_rms_px": self.per_image_rms_px,
@@ -111,9 +113,28 @@ def calibrate_images(images, target, passes: int = 3, handedness: str = "front",
             break
         points = [m + ellipse_centre_bias(K, dist, r, t, o, rr)
                   for m, r, t, o, rr in zip(measured, rvecs, tvecs, objects, radii)]
+    projected = [cv2.projectPoints(o, r, t, K, dist)[0].reshape(-1, 2) for o, r, t in zip(objects, rvecs, tvecs)]
     cam = OpenCVCamera(width=size[0], height=size[1], K=K, dist=dist.ravel()[:5])
     names = ["fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3"]
     std = {n: float(s) for n, s in zip(names, std_int.ravel())}
     poses = [{"image": i, "rvec": r.ravel().tolist(), "tvec": t.ravel().tolist()} for i, r, t in zip(used, rvecs, tvecs)]
     return MultiViewCalibration(camera=cam, rms_px=float(rms), per_image_rms_px=per_view.ravel().tolist(), poses=poses,
-                                std=std, used=used, skipped=skipped, n_dots=int(sum(len(m) for m in measured)))
+                                std=std, used=used, skipped=skipped, n_dots=int(sum(len(m) for m in measured)),
+                                image_points=points, projected=projected)
+
+
+def overlay_calibration(image, points, projected, path, gain=50.0) -> None:
+    """Draw one calibration image's dots: measured centres (green), the calibrated projections (red),
+    and their residuals magnified ``gain`` times (yellow), so a pattern in them shows."""
+    img = np.asarray(image)
+    canvas = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR) if img.ndim == 2 else img.copy()
+    S = 16  # subpixel drawing: coordinates in 1/16 px
+    for p, q in zip(np.asarray(points), np.asarray(projected)):
+        a = tuple(int(round(x * S)) for x in p)
+        b = tuple(int(round(x * S)) for x in p + gain * (p - q))
+        cv2.line(canvas, a, b, (0, 220, 255), 1, cv2.LINE_AA, 4)
+        cv2.circle(canvas, tuple(int(round(x * S)) for x in q), 3 * S, (0, 0, 255), 1, cv2.LINE_AA, 4)
+        cv2.drawMarker(canvas, tuple(int(round(x)) for x in p), (0, 200, 0), cv2.MARKER_CROSS, 5, 1)
+    cv2.putText(canvas, f"residuals x{gain:g}", (8, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 220, 255), 1, cv2.LINE_AA)
+    if not cv2.imwrite(str(path), canvas):
+        raise OSError(f"cannot write {path}")
