@@ -49,3 +49,26 @@ def test_cli_calibrate_images(tmp_path, capsys):
     assert cv2.imread(str(tmp_path / "ov" / "3.overlay.png")).shape == (480, 640, 3)
     assert main(["calibrate", "images", paths[0], "--target", str(tmp_path / "none.json")]) == 2
     assert "cannot read target" in capsys.readouterr().err
+
+
+def test_rendered_views_recover_the_camera_within_its_uncertainty():
+    from circlepose.simulate import render
+
+    target = json.load(open(TARGET))
+    K, dist = [[540.0, 0, 322.0], [0, 545.0, 238.0], [0, 0, 1]], [0.08, -0.2, 0.001, -0.0005, 0.05]
+    rng = np.random.default_rng(0)
+    images = []
+    for k in range(5):
+        R = cv2.Rodrigues(np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), rng.uniform(-0.2, 0.2)]))[0]
+        T = np.array([rng.uniform(-30, 30), rng.uniform(-30, 30), rng.uniform(450, 600)]) - R @ [114.3, 114.3, 0]
+        cam = {"model": "opencv", "width": 640, "height": 480, "K": K, "dist": dist, "R": R.tolist(), "T": T.tolist()}
+        img, _ = render({"camera": cam, "target": target, "polarity": "dark", "background": 200, "foreground": 30,
+                         "blur_px": 0.7, "noise": 1.0, "seed": k})
+        images.append(img)
+    cal = calibrate_images(images, load_target(TARGET))
+    assert cal.used == list(range(5)) and cal.rms_px < 0.01  # measured 0.003 px with 8 views
+    est = {"fx": cal.camera.K[0, 0], "fy": cal.camera.K[1, 1], "cx": cal.camera.K[0, 2], "cy": cal.camera.K[1, 2],
+           "k1": cal.camera.dist[0], "k2": cal.camera.dist[1]}
+    true = {"fx": 540.0, "fy": 545.0, "cx": 322.0, "cy": 238.0, "k1": 0.08, "k2": -0.2}
+    for name in est:
+        assert abs(est[name] - true[name]) < 4 * cal.std[name], name
