@@ -23,8 +23,11 @@ A blurred curved edge's gradient maximum lies ``sigma^2 / (2 rho)`` inside
 the true edge (toward the centre of curvature, ``rho`` the local radius),
 whatever the polarity: the image stage shifts the points back once an
 ellipse gives ``rho`` (`curvature_correction`). ``sigma`` comes from the
-data: a step of contrast ``C`` blurred to ``sigma`` has a gradient peak
-``C / (sqrt(2 pi) sigma)``.
+data: the gradient of a blurred step is a Gaussian of that sigma, so its
+logarithm's second difference across the edge is ``-1 / sigma^2``; the
+median over the edge is within 1% of the truth on rendered edges (the peak
+height ``C / (sqrt(2 pi) sigma)`` would need the contrast, which the blob's
+medians underestimate by 5-10%).
 
 Two detectors, and why the gradient one is the default (measured by
 ``benchmarks/bench_ellipses.py``: 300 circles on 12 rendered frames, PSF
@@ -113,7 +116,7 @@ def _zone(mask, band):
 
 @numba.njit(cache=True)
 def gradient_edge_core(gx, gy, mask, sign, band, min_fraction):
-    """Compiled `gradient_edges` before the blur estimate: ``(points, directions, magnitudes, peak heights)``."""
+    """Compiled `gradient_edges` before the blur estimate: ``(points, directions, magnitudes, widths)``."""
     return _edge_kernel(gx, gy, _zone(mask, band), mask, sign, min_fraction)
 
 
@@ -122,15 +125,17 @@ def gradient_edges(roi, mask, polarity, inside_level, outside_level, sigma_grad=
     """Edge points of the blob ``mask`` in ``roi``; ``gradient``, if given, is the ROI's part of `image_gradient`
     of the whole image (then the filter sees the real pixels beyond the ROI, not replicated ones)."""
     gx, gy = image_gradient(roi, sigma_grad) if gradient is None else gradient
-    pts, d, m0, peak_h = gradient_edge_core(gx, gy, np.asarray(mask, dtype=np.bool_),
+    pts, d, m0, widths = gradient_edge_core(gx, gy, np.asarray(mask, dtype=np.bool_),
                                             1.0 if polarity == "dark" else -1.0, band, min_fraction)
-    return EdgePoints(pts, d, m0, blur_from_peaks(peak_h, abs(outside_level - inside_level)), sigma_grad)
+    return EdgePoints(pts, d, m0, blur_from_widths(widths), sigma_grad)
 
 
 @numba.njit(cache=True)
-def blur_from_peaks(peak_h, contrast):
-    """The edge's total blur from its gradient peaks: a step of contrast C blurred to sigma peaks at C / (sqrt(2 pi) sigma)."""
-    return contrast / (math.sqrt(2 * math.pi) * np.median(peak_h)) if peak_h.shape[0] else np.nan
+def blur_from_widths(widths):
+    """The edge's total blur: the median width of the log-parabolas, ``sigma^2 = -1 / (second difference)``
+    of a Gaussian gradient profile (independent of the contrast, which the blob's medians underestimate)."""
+    w = widths[np.isfinite(widths)]
+    return math.sqrt(np.median(w)) if w.shape[0] else np.nan
 
 
 @numba.njit(cache=True, inline="always")
@@ -218,7 +223,7 @@ def _spline_at(c, x, y):
 
 @numba.njit(cache=True)
 def _edge_kernel(gx, gy, zone, mask, sign, min_fraction):
-    """Gradient maxima in the zone: points, unit directions, magnitudes and interpolated peak heights.
+    """Gradient maxima in the zone: points, unit directions, magnitudes and the log-parabolas' widths.
 
     Pixels whose gradient points the wrong way for the polarity (``sign`` 1:
     brightness grows outward) or is below ``min_fraction`` of the strongest
@@ -247,7 +252,7 @@ def _edge_kernel(gx, gy, zone, mask, sign, min_fraction):
     # samples of a peak are biased by the sampling phase.
     coef = _spline_coefficients(mag)
     pts, dirs = np.empty((m, 2)), np.empty((m, 2))
-    mags, heights = np.empty(m), np.empty(m)
+    mags, widths = np.empty(m), np.empty(m)
     k = 0
     for y in range(H):
         for x in range(W):
@@ -267,9 +272,9 @@ def _edge_kernel(gx, gy, zone, mask, sign, min_fraction):
             pts[k, 0], pts[k, 1] = x + off * dx, y + off * dy
             dirs[k, 0], dirs[k, 1] = dx, dy
             mags[k] = m0
-            heights[k] = math.exp(l0 - 0.25 * (lm - lp) * off)  # the log-parabola's vertex
+            widths[k] = -1.0 / den if den < 0 else np.nan  # the log-parabola's sigma^2
             k += 1
-    return pts[:k], dirs[:k], mags[:k], heights[:k]
+    return pts[:k], dirs[:k], mags[:k], widths[:k]
 
 
 def _normal_and_curvature(points, fit):

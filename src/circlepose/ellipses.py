@@ -10,6 +10,8 @@ gives an empty list.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from .detect import DetectParams, detect_blobs
@@ -163,7 +165,12 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, saturation=np
     edge_rms = fit.rms if fit else None
     grey_rms, blur, contrast = None, e.image_blur_px, cand.contrast
     if fit and refine == "grey":
-        grey, extra = refine_grey(img, fit, cand.inside_level, cand.outside_level, e.image_blur_px,
+        seed = fit
+        if camera is None and np.isfinite(e.sigma_px):
+            # The uncorrected edges lie sigma^2 / (2 rho) inside: grow the seed by that much (rho ~ (a + b) / 2),
+            # which saves the grey-level fit one of its three model evaluations.
+            seed = dataclasses.replace(fit, semi_axes=fit.semi_axes + e.sigma_px**2 / fit.semi_axes.sum())
+        grey, extra = refine_grey(img, seed, cand.inside_level, cand.outside_level, e.image_blur_px,
                                   saturation=saturation)
         if grey:
             fit, grey_rms, blur, contrast = grey, grey.rms, extra["blur_px"], abs(extra["contrast"])
