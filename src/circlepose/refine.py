@@ -36,7 +36,8 @@ The whole fit is compiled (`grey_solve`), and each model evaluation costs no
 trigonometry: the feet move as rotations (`fit.foot_point`), one ``exp``
 gives both the density and the CDF (`_normal_cdf`), and B and C are solved
 exactly before the first step; it stops at 1/20 of a standard deviation.
-Measured: 0.2 ms for a 60 px circle (about 1300 pixels, 3 model evaluations).
+Measured: 0.13 ms for a 50 px circle (about 1000 pixels, two model
+evaluations from the seed the image stage gives).
 """
 
 from __future__ import annotations
@@ -69,7 +70,8 @@ def _normal_cdf(z, e):
     return 1.0 - tail if z >= 0 else tail
 
 
-@numba.njit(cache=True, error_model="numpy", fastmath=True)
+# Fast-math without "no infinities / no NaNs": sat is +inf when nothing clipped.
+@numba.njit(cache=True, error_model="numpy", fastmath={"nsz", "arcp", "contract", "afn", "reassoc"})
 def _grey_eval(px, py, vals, q, fc, fs, cold, r, J, fc_out, fs_out, sat):
     """Residuals ``r = min(model, sat) - vals`` and their Jacobian ``J`` (n, 8) at ``q``; returns the cost.
 
@@ -147,6 +149,8 @@ def _grey_lm(px, py, vals, q, max_iter, sat):
         sr += r[i]
         scr += c * r[i]
     det = s1 * scc - sc * sc
+    if not det > 1e-12 * max(s1 * scc, 1e-300):  # nearly everything clipped: leave B and C to the steps
+        det = np.inf
     dB, dC = -(scc * sr - sc * scr) / det, -(s1 * scr - sc * sr) / det
     scale = (q[6] + dC) / q[6]
     cost = 0.0
