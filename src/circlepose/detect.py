@@ -129,7 +129,8 @@ def _blob_stats(img, labels, k, V0, V1, U0, U1):
     core); outside: the median of the unlabelled pixels within 2 pixels
     (Chebyshev) of it (the ring); for blobs over 400 pixels, on every other
     row and column, which still leaves a hundred samples or more for each
-    median. NaN levels when either set is empty. Compiled: per-blob numpy calls cost more than labelling the frame.
+    median. NaN levels when either set is empty. Compiled: per-blob numpy
+    calls cost more than labelling the frame.
     """
     h, w = V1 - V0, U1 - U0
     n, su, sv, suu, suv, svv = 0, 0.0, 0.0, 0.0, 0.0, 0.0

@@ -33,14 +33,15 @@ Two detectors, and why the gradient one is the default (measured by
 ``benchmarks/bench_ellipses.py``: 300 circles on 12 rendered frames, PSF
 0.6-0.8 px, contrast 150-190, noise 1, edge fit then ellipse fit, no
 grey-level refinement): gradient maxima with the curvature correction give
-mean centre / semi-axis errors of 0.0019 / 0.0028 px (bias -0.0026 px);
+mean centre / semi-axis errors of 0.0019 / 0.0014 px (bias -0.0001 px);
 the seed's kind, `moment_edges` (Tabatabai-Mitchell moments in a
 3.5 px circular window) with its circular-arc correction, 0.0026 / 0.0080
 px (bias -0.008 px: the two-level step model ignores the blur), at 2.7x
 the time. Per edge point (``benchmarks/bench_edges.py``) the gradient
-detector's bias is -0.002 to -0.005 px, the moment detector's -0.006 to
--0.018 px. The grey-level fit (`refine`), seeded by the gradient edges,
-reaches 0.0014 / 0.0012 px with no bias and is the image stage's default.
+detector's bias is -0.0005 to +0.003 px (radius 40 to 8 px), the moment
+detector's -0.006 to -0.018 px. The grey-level fit (`refine`), seeded by
+the gradient edges, reaches 0.0014 / 0.0011 px with no bias and is the
+image stage's default.
 
 The per-pixel work (zone, spline, maxima) is one compiled kernel: numpy
 and scipy calls per blob cost more than the arithmetic.
