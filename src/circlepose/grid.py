@@ -36,6 +36,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -89,7 +90,7 @@ def _seed(centres, tree):
 def find_grid(ellipses, rows: int, cols: int, image_shape=None, origin_hint=None, handedness="front",
               min_fraction: float = 1.0, marked: bool | None = None) -> Grid:
     good = [k for k, e in enumerate(ellipses) if "center" in e]
-    if len(good) < rows * cols:
+    if len(good) < min_fraction * rows * cols:
         raise GridError(f"found {len(good)} blobs, fewer than the grid's {rows * cols} dots")
     c = np.array([ellipses[k]["center"] for k in good])
     area = np.array([np.pi * ellipses[k]["semi_axes"][0] * ellipses[k]["semi_axes"][1] for k in good])
@@ -144,14 +145,15 @@ def find_grid(ellipses, rows: int, cols: int, image_shape=None, origin_hint=None
     # Grid axes in the image: along i and along j.
     lat = {tuple(k): m for k, m in zip(ij, members)}
 
+    # A missing dot's position: the lattice-to-image homography of the dots found.
+    H_img_from_ij = cv2.findHomography(np.array(list(lat.keys()), dtype=np.float64),
+                                       c[np.array(list(lat.values()))].astype(np.float64), 0)[0]
+
     def pos(i, j):
         if (i, j) in lat:
             return c[lat[(i, j)]]
-        if i in (0, n_i - 1) and j in (0, n_j - 1):  # an empty corner: extrapolate from its neighbours
-            ni, nj = (1 if i == 0 else n_i - 2), (1 if j == 0 else n_j - 2)
-            return c[lat[(ni, j)]] + c[lat[(i, nj)]] - c[lat[(ni, nj)]]
-        nb = [c[lat[k]] for k in ((i - 1, j), (i + 1, j), (i, j - 1), (i, j + 1)) if k in lat]
-        return np.mean(nb, axis=0)  # a missing dot inside: its neighbours' mean
+        p = H_img_from_ij @ [i, j, 1.0]
+        return p[:2] / p[2]
 
     corners = [(0, 0), (n_i - 1, 0), (0, n_j - 1), (n_i - 1, n_j - 1)]
     med = np.median(area[members])

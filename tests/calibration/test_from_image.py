@@ -93,16 +93,18 @@ def test_real_flat_plate_laparoscope():
     assert res.runner_up_ratio < 1.001
 
 
-def test_real_folded_target_dots_are_found_as_two_lattices():
-    """niftycal-laparoscope noncoplanar/left.png: 2 x 70 dots on a folded card; one is merged with the card's edge."""
-    img = cv2.imread(str(shared_path("niftycal-laparoscope/noncoplanar/left.png")), cv2.IMREAD_GRAYSCALE)
+@pytest.mark.parametrize("side", ["left", "right"])
+def test_real_folded_target_dots_are_found_as_two_lattices(side):
+    """niftycal-laparoscope noncoplanar/*.png: 2 x 70 dots on a folded card; measured: 139 found on the left
+    image (one dot merges with the card's dark edge), 138 on the right."""
+    img = cv2.imread(str(shared_path(f"niftycal-laparoscope/noncoplanar/{side}.png")), cv2.IMREAD_GRAYSCALE)
     m = np.loadtxt(shared_path("niftycal-laparoscope/noncoplanar/model-1.txt"))
     circles = [{"id": int(i), "center": [x, y, z], "radius": 1.0, "normal": [0, 0, 1] if i < 70 else [1, 0, 0]}
                for i, x, y, z in m]
     sensor = Sensor(width=1920, height=540, dx=0.003, dy=0.006, Ncx=1920, Nfx=1920)
     res = calibrate_tsai_image(img, target_from_dict({"circles": circles}), sensor)
-    assert len(res.ids) == 139
-    ref = np.loadtxt(shared_path("niftycal-laparoscope/noncoplanar/left-points-niftycal.txt"))
+    assert len(res.ids) >= 138
+    ref = np.loadtxt(shared_path(f"niftycal-laparoscope/noncoplanar/{side}-points-niftycal.txt"))
     ref[:, 2] /= 2  # NiftyCal's rows are doubled
     # Every dot found is one of NiftyCal's (its detector, not ground truth): measured median 0.3 px.
     d = np.linalg.norm(res.pixels[:, None] - ref[None, :, 1:], axis=2).min(axis=1)
