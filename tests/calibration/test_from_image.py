@@ -106,6 +106,7 @@ def test_real_folded_target_dots_are_found_as_two_lattices(side):
     assert len(res.ids) >= 138
     ref = np.loadtxt(shared_path(f"niftycal-laparoscope/noncoplanar/{side}-points-niftycal.txt"))
     ref[:, 2] /= 2  # NiftyCal's rows are doubled
-    # Every dot found is one of NiftyCal's (its detector, not ground truth): measured median 0.3 px.
+    # Every dot found is one of NiftyCal's (its detector, not ground truth): measured median 0.3-0.4 px; on the
+    # right image NiftyCal's id 96 lies 4.6 px from the middle of the dot it marks.
     d = np.linalg.norm(res.pixels[:, None] - ref[None, :, 1:], axis=2).min(axis=1)
-    assert np.median(d) < 1.0 and d.max() < 3.0
+    assert np.median(d) < 1.0 and d.max() < 6.0
