@@ -1,0 +1,45 @@
+"""The ellipse fit on arcs against the KCR bound: centre RMS and bias over noisy trials.
+
+    make bench        # or: .venv/bin/python benchmarks/bench_fit.py [--trials N]
+
+A 30 x 20 px ellipse, 150 points on arcs of 90, 120 and 180 degrees starting at
+three places, isotropic point noise of 0.1 and 0.2 px. The KCR bound is the
+first-order covariance of the geometric fit, ``sigma^2 (J^T J)^-1``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
+from circlepose.fit import _residuals_jacobian, fit_ellipse  # noqa: E402
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--trials", type=int, default=1000)
+    args = ap.parse_args()
+    a, b, th, n = 30.0, 20.0, 0.3, 150
+    R = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    print(f"{'arc deg':>7} {'noise px':>8} {'start deg':>9} {'rms / KCR':>10} {'bias / KCR':>11}")
+    for arc in (90, 120, 180):
+        for sigma in (0.1, 0.2):
+            rng = np.random.default_rng(arc + int(100 * sigma))
+            for t0 in (0.0, 45.0, 90.0):
+                t = np.radians(np.linspace(t0, t0 + arc, n))
+                truth = np.stack([a * np.cos(t), b * np.sin(t)], axis=1) @ R.T + [100, 50]
+                _, J = _residuals_jacobian(truth, np.array([100, 50, a, b, th]))
+                cov = sigma**2 * np.linalg.inv(J.T @ J)
+                kcr = np.sqrt(cov[0, 0] + cov[1, 1])
+                err = np.array([fit_ellipse(truth + rng.normal(0, sigma, truth.shape)).center - [100, 50]
+                                for _ in range(args.trials)])
+                rms = np.sqrt(np.mean(np.sum(err**2, axis=1)))
+                print(f"{arc:>7} {sigma:>8.1f} {t0:>9.0f} {rms / kcr:>10.3f} {np.linalg.norm(err.mean(axis=0)) / kcr:>11.3f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,60 @@
+"""Per-circle pose accuracy on the seed's plate with the true camera, beside the accuracy the image allows.
+
+    make bench        # or: .venv/bin/python benchmarks/bench_locate.py [--plates N]
+
+The seed's set-up (25 mm holes on a 37 mm pitch at 864 mm, 25 mm lens, sx =
+1.02, radial distortion), rendered with blur 0.6 px, contrast 190 and noise
+1 grey level, both polarities; `circlepose.locate --coplanar` with the true
+camera. Prints the mean normal error and mean centre error against the
+truth, beside what each fit's own covariance predicts (`normal_std_deg`,
+`center_std`): the measured RMS should match the predicted one, and the
+predicted mean is the information the image holds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+from circlepose.camera_file import camera_from_dict  # noqa: E402
+from circlepose.locate import locate  # noqa: E402
+from tests.scenes import seed_plate  # noqa: E402
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--plates", type=int, default=12)
+    args = ap.parse_args()
+    ang, pred, cerr, cpred = [], [], [], []
+    for k in range(args.plates):
+        pol = "bright" if k % 2 else "dark"
+        bg, fg = (20, 210) if pol == "bright" else (210, 20)
+        img, truth = seed_plate(kappa1=4e-4, sx=1.02, polarity=pol, noise=1.0, blur=0.6, seed=20 + k,
+                                background=bg, foreground=fg)
+        res = locate(img, camera_from_dict(truth["camera"]), 12.5, coplanar=True)
+        true_c = np.array([c["center_cam"] for c in truth["circles"]])
+        true_n = np.array([c["normal_cam"] for c in truth["circles"]])
+        for c in res["circles"]:
+            s = c["solutions"][c["chosen"]]
+            i = np.argmin(np.linalg.norm(true_c - s["center"], axis=1))
+            ang.append(np.degrees(np.arccos(min(1.0, abs(np.dot(s["normal"], true_n[i]))))))
+            pred.append(s["normal_std_deg"])
+            cerr.append(np.array(s["center"]) - true_c[i])
+            cpred.append(s["center_std"])
+    ang, pred, cerr, cpred = map(np.array, (ang, pred, cerr, cpred))
+    rms_pred = np.sqrt(np.mean(pred**2))
+    print(f"{len(ang)} circles on {args.plates} plates at 864 mm, true camera")
+    print(f"normal: mean error {ang.mean():.4f} deg, RMS {np.sqrt(np.mean(ang**2)):.4f} deg; "
+          f"predicted RMS {rms_pred:.4f} deg (mean {rms_pred * np.sqrt(np.pi) / 2:.4f} deg)")
+    print(f"centre: mean error {np.linalg.norm(cerr, axis=1).mean():.4f} mm; RMS x, y, z "
+          f"{np.sqrt(np.mean(cerr**2, axis=0)).round(4).tolist()} mm, predicted "
+          f"{np.sqrt(np.mean(cpred**2, axis=0)).round(4).tolist()} mm")
+
+
+if __name__ == "__main__":
+    main()
