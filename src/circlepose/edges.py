@@ -51,6 +51,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import functools
 import math
 
 import cv2
@@ -74,6 +75,7 @@ class EdgePoints:
         return float(np.sqrt(max(self.sigma_px**2 - self.sigma_grad**2, 0.0)))
 
 
+@functools.lru_cache(maxsize=8)
 def _gaussian_kernels(sigma, truncate=4.0):
     """Sampled Gaussian and its derivative (as scipy's ``gaussian_filter`` uses), for correlation."""
     r = int(truncate * sigma + 0.5)
