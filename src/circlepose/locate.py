@@ -315,7 +315,7 @@ def overlay(image, camera, result, path) -> None:
 
 
 CSV_COLUMNS = ["id", "u", "v", "a", "b", "angle_deg", "solution", "chosen", "x", "y", "z", "nx", "ny", "nz",
-               "xw", "yw", "zw", "nxw", "nyw", "nzw", "radius", "sx", "sy", "sz", "normal_std_deg"]
+               "xw", "yw", "zw", "nxw", "nyw", "nzw", "radius", "x_std", "y_std", "z_std", "normal_std_deg"]
 
 
 def to_csv(result) -> str:
