@@ -78,6 +78,11 @@ def test_cli_calibrate_tsai_from_an_image(tmp_path, capsys):
     assert main(args[:4] + args[6:]) == 2  # --image without --target
     assert "--target" in capsys.readouterr().err
     assert main(["calibrate", "tsai", "--sensor", str(tmp_path / "s.json")]) == 2
+    (tmp_path / "bad.json").write_text(json.dumps({"circles": circles[:-1]}))  # a plate with a dot short
+    capsys.readouterr()
+    assert main(args[:5] + [str(tmp_path / "bad.json")] + args[6:]) == 2
+    err = capsys.readouterr().err
+    assert "not a full rectangular grid" in err and len(err.strip().splitlines()) == 1
 
 
 def test_real_flat_plate_laparoscope():
