@@ -76,9 +76,10 @@ def _local_threshold(img, window):
     lo = cv2.erode(np.ascontiguousarray(cv2.erode(img, pool)[::f, ::f]), k)
     # Smooth the envelopes so the threshold does not follow single blobs.
     s = max(window / (4 * f), 1.0)
-    hi = cv2.resize(cv2.GaussianBlur(hi, (0, 0), s), (W, H), interpolation=cv2.INTER_LINEAR)
-    lo = cv2.resize(cv2.GaussianBlur(lo, (0, 0), s), (W, H), interpolation=cv2.INTER_LINEAR)
-    return cv2.addWeighted(hi, 0.5, lo, 0.5, 0.0), cv2.subtract(hi, lo)
+    hi, lo = cv2.GaussianBlur(hi, (0, 0), s), cv2.GaussianBlur(lo, (0, 0), s)
+    # Linear interpolation commutes with the sums: combine on the coarse grid, then bring back.
+    return (cv2.resize(0.5 * (hi + lo), (W, H), interpolation=cv2.INTER_LINEAR),
+            cv2.resize(hi - lo, (W, H), interpolation=cv2.INTER_LINEAR))
 
 
 @numba.njit(cache=True)
