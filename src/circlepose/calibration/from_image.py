@@ -99,20 +99,17 @@ def _image_lattices(ellipses, shapes, image_shape, min_fraction):
 
 
 def _orientations(table):
-    """The lattice read from each of its corners (same shape): four tables."""
-    return [table, table[::-1], table[:, ::-1], table[::-1, ::-1]]
+    """The lattice read from each of its corners, both ways round when it is square: its 4 or 8 labellings."""
+    out = [table, table[::-1], table[:, ::-1], table[::-1, ::-1]]
+    return out + [t.T for t in out] if table.shape[0] == table.shape[1] else out
 
 
 def _correspondences(target, lattices, image_tables, ellipses):
-    world, pixels, ids = [], [], []
-    for (_, t_table), i_table in zip(lattices, image_tables):
-        ok = i_table >= 0
-        world.append(target.center[t_table[ok]])
-        ids.append(target.ids[t_table[ok]])
-        pixels.append(np.array([ellipses[k]["center"] for k in i_table[ok]]))
-    return np.concatenate(world), np.concatenate(pixels), np.concatenate(ids), np.concatenate(
-        [target.normal[t[i >= 0]] for (_, t), i in zip(lattices, image_tables)]), np.concatenate(
-        [target.radius[t[i >= 0]] for (_, t), i in zip(lattices, image_tables)])
+    """World points, ellipse centres, ids, normals and radii of the dots matched by one labelling."""
+    t_idx = np.concatenate([t[i >= 0] for (_, t), i in zip(lattices, image_tables)])
+    e_idx = np.concatenate([i[i >= 0] for i in image_tables])
+    pixels = np.array([ellipses[k]["center"] for k in e_idx])
+    return target.center[t_idx], pixels, target.ids[t_idx], target.normal[t_idx], target.radius[t_idx]
 
 
 def calibrate_tsai_image(image, target, sensor: Sensor, method: str = "auto", passes: int = 2,
