@@ -115,3 +115,19 @@ def test_real_folded_target_dots_are_found_as_two_lattices(side):
     # right image NiftyCal's id 96 lies 4.6 px from the middle of the dot it marks.
     d = np.linalg.norm(res.pixels[:, None] - ref[None, :, 1:], axis=2).min(axis=1)
     assert np.median(d) < 1.0 and d.max() < 6.0
+
+
+def test_flat_square_grid_is_calibrated_and_its_symmetry_said():
+    grid = [{"id": 6 * r + c, "center": [15.0 * c, 15.0 * r, 0.0], "radius": 4.0} for r in range(6) for c in range(6)]
+    R = cv2.Rodrigues(np.array([0.5, -0.3, 0.2]))[0]
+    T = np.array([0.0, 0.0, 420.0]) - R @ [37.5, 37.5, 0]
+    cam = {"model": "tsai", "f": 16.0, "kappa1": 5e-4, "sx": 1.02, "Cx": 318.0, "Cy": 243.0, **SENSOR,
+           "R": R.tolist(), "T": T.tolist()}
+    img, _ = render({"camera": cam, "target": {"circles": grid}, "polarity": "dark", "background": 200,
+                     "foreground": 30, "blur_px": 0.7, "noise": 1.0, "seed": 1})
+    res = calibrate_tsai_image(img, target_from_dict({"circles": grid}), Sensor(**SENSOR, sx=1.02))
+    cal = res.calibration
+    assert cal.method == "coplanar" and len(res.ids) == 36 and cal.rms_px < 0.01
+    assert abs(cal.camera.f - 16.0) < 4 * cal.std["f"] and abs(cal.camera.kappa1 - 5e-4) < 4 * cal.std["kappa1"]
+    # A square grid fits as well turned by 90 degrees: the ids are not fixed by the image.
+    assert res.runner_up_ratio < 1.001

@@ -50,6 +50,14 @@ class ImageCalibration:
     runner_up_ratio: float  # second-best hypothesis' RMS / the best's (inf when there was one)
 
 
+def _steps(s):
+    """Integer lattice indices of coordinates ``s`` that repeat on a regular step."""
+    u = np.unique(np.round(s, 6))
+    gaps = np.diff(u)
+    step = gaps[gaps > 1e-6 * max(np.ptp(u), 1e-12)].min() if len(u) > 1 else 1.0
+    return np.rint((s - s.min()) / step).astype(int)
+
+
 def plane_lattices(target):
     """The target's circles as planar lattices: a list of ``(normal, table)``, ``table[row, col]`` = index into
     the target, rows along the plane's shorter side. Raises `CalibrationError` for another layout."""
@@ -58,11 +66,14 @@ def plane_lattices(target):
     for n in np.unique(normals, axis=0):
         members = np.flatnonzero((normals == n).all(axis=1))
         P = target.center[members] - target.center[members].mean(axis=0)
-        # In-plane axes: the principal directions (the longer side first).
-        _, _, Vt = np.linalg.svd(P, full_matrices=False)
-        st = P @ Vt[:2].T
-        d = np.sort(np.linalg.norm(P[:, None] - P[None], axis=2), axis=1)[:, 1].min()  # the pitch
-        ij = np.rint((st - st.min(axis=0)) / d).astype(int)
+        # In-plane axes: a lattice step (to the first dot's nearest neighbour) and the normal across it.
+        d = np.linalg.norm(P - P[0], axis=1)
+        d[0] = np.inf
+        e1 = (P[np.argmin(d)] - P[0]) / d.min()
+        e2 = np.cross(n / np.linalg.norm(n), e1)
+        ij = np.stack([_steps(P @ e1), _steps(P @ e2)], axis=1)
+        if ij[:, 0].max() < ij[:, 1].max():
+            ij = ij[:, ::-1]
         cols, rows = ij.max(axis=0) + 1
         table = np.full((rows, cols), -1)
         table[ij[:, 1], ij[:, 0]] = members
