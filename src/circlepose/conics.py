@@ -14,6 +14,7 @@ real ellipses come back as NaN geometry and are named by `classify_conic`.
 from __future__ import annotations
 
 import enum
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -22,6 +23,7 @@ __all__ = [
     "ConicKind",
     "Ellipse",
     "as_conic_coefficients",
+    "ellipse_params_to_conic",
     "classify_conic",
     "conic_to_ellipse",
     "conic_to_matrix",
@@ -163,24 +165,32 @@ def conic_to_ellipse(coeffs) -> Ellipse:
     return Ellipse(center, semi, np.where(bad, nan, angle))
 
 
+def _ellipse_coefficients(x0, y0, a, b, ct, st):
+    """``(A, B, C, D, E, F)`` of ``(u/a)^2 + (v/b)^2 = 1`` scaled by ``a^2 b^2`` (``u, v`` along the axes at
+    angle ``(ct, st)``); elementwise, so floats and arrays alike."""
+    A = b * b * ct * ct + a * a * st * st
+    C = b * b * st * st + a * a * ct * ct
+    B = 2 * ct * st * (b * b - a * a)
+    return A, B, C, -2 * A * x0 - B * y0, -B * x0 - 2 * C * y0, A * x0 * x0 + B * x0 * y0 + C * y0 * y0 - a * a * b * b
+
+
 def ellipse_to_conic(center, semi_axes, angle_deg) -> np.ndarray:
     """Unit-norm conic coefficients ``(..., 6)`` of geometric ellipses."""
     center = np.asarray(center, dtype=float)
     semi_axes = np.asarray(semi_axes, dtype=float)
     if center.shape[-1:] != (2,) or semi_axes.shape[-1:] != (2,):
         raise ValueError("center and semi_axes must have shape (..., 2)")
-    x0, y0 = center[..., 0], center[..., 1]
-    a, b = semi_axes[..., 0], semi_axes[..., 1]
     t = np.radians(np.asarray(angle_deg, dtype=float))
-    ct, st = np.cos(t), np.sin(t)
-    # (u/a)^2 + (v/b)^2 = 1 with u, v along the axes, scaled by a^2 b^2.
-    A = b * b * ct * ct + a * a * st * st
-    C = b * b * st * st + a * a * ct * ct
-    B = 2 * ct * st * (b * b - a * a)
-    D = -2 * A * x0 - B * y0
-    E = -B * x0 - 2 * C * y0
-    F = A * x0 * x0 + B * x0 * y0 + C * y0 * y0 - a * a * b * b
-    return normalize_conic(np.stack([A, B, C, D, E, F], axis=-1))
+    coeffs = _ellipse_coefficients(center[..., 0], center[..., 1], semi_axes[..., 0], semi_axes[..., 1],
+                                   np.cos(t), np.sin(t))
+    return normalize_conic(np.stack(coeffs, axis=-1))
+
+
+def ellipse_params_to_conic(q) -> np.ndarray:
+    """`ellipse_to_conic` of one ellipse ``q = (xc, yc, a, b, angle_rad)``, without the array machinery
+    (the image stage calls it per blob). ``A + C = a^2 + b^2 > 0``: only the norm needs fixing."""
+    c = np.array(_ellipse_coefficients(q[0], q[1], q[2], q[3], math.cos(q[4]), math.sin(q[4])))
+    return c / math.sqrt(float(c @ c))
 
 
 def transform_conic(coeffs, H_new_from_old) -> np.ndarray:

@@ -40,7 +40,7 @@ import numba
 import numpy as np
 import scipy.linalg
 
-from .conics import conic_to_ellipse
+from .conics import conic_to_ellipse, ellipse_params_to_conic
 
 __all__ = ["EllipseFit", "fit_ellipse", "taubin_conic"]
 
@@ -133,32 +133,37 @@ def foot_point(u, v, a, b, c, s, cold):
     return c * nrm, s * nrm
 
 
+@numba.njit(cache=True, inline="always")
+def foot_distance(x, y, xc, yc, a, b, ct, st, c, s, cold):
+    """Signed orthogonal distance ``d`` (> 0 outside) of ``(x, y)`` to the ellipse ``(xc, yc, a, b)`` at angle
+    ``(ct, st)``, its foot ``(c, s)`` (`foot_point`, from ``(c, s)`` unless ``cold``), and ``g`` (5,) with
+    ``dd/dparam = -g``: the outward normal's share of each parameter's move (the foot is optimal: the
+    envelope theorem). Shared by the edge fit and the grey-level fit."""
+    u = ct * (x - xc) + st * (y - yc)  # the point in the ellipse's frame
+    v = -st * (x - xc) + ct * (y - yc)
+    c, s = foot_point(u, v, a, b, c, s, cold)
+    ex, ey = a * c, b * s
+    nx, ny = c / a, s / b  # outward normal: gradient of (x/a)^2 + (y/b)^2
+    nn = 1.0 / math.sqrt(nx * nx + ny * ny)
+    nx, ny = nx * nn, ny * nn
+    d = nx * (u - ex) + ny * (v - ey)
+    return d, c, s, (ct * nx - st * ny, st * nx + ct * ny, nx * c, ny * s, ny * ex - nx * ey)
+
+
 @numba.njit(cache=True, error_model="numpy")
 def _resid_jac(px, py, q, d, J, fc, fs, cold, fc_out, fs_out):
-    """Signed orthogonal distances ``d`` (> 0 outside) and their Jacobian ``J`` (N, 5) at ``q``.
+    """Signed orthogonal distances ``d`` and their Jacobian ``J`` (N, 5) at ``q`` (`foot_distance`).
 
     ``(fc, fs)`` hold each point's last foot as ``(cos t, sin t)`` (see
     `foot_point`; ignored when ``cold``), the new ones go to ``(fc_out,
     fs_out)``. Compiled: it is the inner loop of every fit.
     """
-    xc, yc, a, b, th = q[0], q[1], q[2], q[3], q[4]
-    ct, st = math.cos(th), math.sin(th)
+    ct, st = math.cos(q[4]), math.sin(q[4])
     for i in range(px.shape[0]):
-        u = ct * (px[i] - xc) + st * (py[i] - yc)  # the point in the ellipse's frame
-        v = -st * (px[i] - xc) + ct * (py[i] - yc)
-        c, s = foot_point(u, v, a, b, fc[i], fs[i], cold)
-        fc_out[i], fs_out[i] = c, s
-        ex, ey = a * c, b * s
-        nx, ny = c / a, s / b  # outward normal: gradient of (x/a)^2 + (y/b)^2
-        nn = 1.0 / math.sqrt(nx * nx + ny * ny)
-        nx, ny = nx * nn, ny * nn
-        d[i] = nx * (u - ex) + ny * (v - ey)
-        # dd/dparam = -N . dx/dparam (the foot is optimal: the envelope theorem).
-        J[i, 0] = -(ct * nx - st * ny)
-        J[i, 1] = -(st * nx + ct * ny)
-        J[i, 2] = -nx * c
-        J[i, 3] = -ny * s
-        J[i, 4] = -(ny * ex - nx * ey)
+        d[i], fc_out[i], fs_out[i], g = foot_distance(px[i], py[i], q[0], q[1], q[2], q[3], ct, st, fc[i], fs[i],
+                                                     cold)
+        for k in range(5):
+            J[i, k] = -g[k]
 
 
 def _residuals_jacobian(p, q):
@@ -201,19 +206,6 @@ def covariance(H, s2):
     if not w[0] > 1e-14 * abs(w[-1]):
         return np.full(H.shape, np.inf)
     return (V / w) @ V.T * s2
-
-
-@numba.njit(cache=True)
-def conic_coefficients(q):
-    """Unit-norm conic ``(A..F)``, ``A + C >= 0``, of the ellipse ``q = (xc, yc, a, b, angle_rad)``."""
-    x0, y0, a, b = q[0], q[1], q[2], q[3]
-    ct, st = math.cos(q[4]), math.sin(q[4])
-    A = b * b * ct * ct + a * a * st * st
-    C = b * b * st * st + a * a * ct * ct
-    B = 2 * ct * st * (b * b - a * a)
-    out = np.array([A, B, C, -2 * A * x0 - B * y0, -B * x0 - 2 * C * y0,
-                    A * x0 * x0 + B * x0 * y0 + C * y0 * y0 - a * a * b * b])
-    return out / math.sqrt(np.sum(out * out))
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -319,8 +311,9 @@ def fit_ellipse(points, robust: bool = False, max_iter: int = 50, initial=None) 
 
 
 def fit_result(q, cov, d, w) -> EllipseFit:
-    """`fit_core`'s output as an `EllipseFit` (falsy when it diverged)."""
+    """A solved ellipse ``q`` (its first five parameters), covariance, residuals and weights as an
+    `EllipseFit` (falsy when it diverged): `fit_core`'s output, or the grey-level fit's."""
     if not (np.isfinite(q).all() and q[2] > 0 and q[3] > 0):
         return EllipseFit(n_points=len(d), reason="the fit diverged")
-    return EllipseFit(conic=conic_coefficients(q), center=q[:2], semi_axes=q[2:4], angle_deg=math.degrees(q[4]), cov=cov,
-                      rms=math.sqrt(float(d @ d) / len(d)), n_points=len(d), residuals=d, weights=w)
+    return EllipseFit(conic=ellipse_params_to_conic(q), center=q[:2], semi_axes=q[2:4], angle_deg=math.degrees(q[4]),
+                      cov=cov, rms=math.sqrt(float(d @ d) / len(d)), n_points=len(d), residuals=d, weights=w)

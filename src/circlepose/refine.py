@@ -47,7 +47,7 @@ import math
 import numba
 import numpy as np
 
-from .fit import EllipseFit, canonical, conic_coefficients, covariance, damped_step, foot_point
+from .fit import EllipseFit, canonical, covariance, damped_step, fit_result, foot_distance
 
 __all__ = ["refine_grey"]
 
@@ -78,7 +78,7 @@ def _grey_eval(px, py, vals, q, fc, fs, cold, r, J, fc_out, fs_out, sat):
     A pixel whose model is beyond the saturation level ``sat`` (clipped by the
     camera) has a zero Jacobian row: it says only that the light was at least that.
 
-    ``(fc, fs)`` hold each pixel's last foot point (`fit.foot_point`), the
+    ``(fc, fs)`` hold each pixel's last foot point (`fit.foot_distance`), the
     new ones go to ``(fc_out, fs_out)``. This loop is the grey-level fit's whole cost.
     """
     xc, yc, a, b, th, B, C, sg = q[0], q[1], q[2], q[3], q[4], q[5], q[6], q[7]
@@ -86,17 +86,9 @@ def _grey_eval(px, py, vals, q, fc, fs, cold, r, J, fc_out, fs_out, sat):
     inv_sg = 1.0 / sg
     cost = 0.0
     for i in range(px.shape[0]):
-        dx, dy = px[i] - xc, py[i] - yc
-        u = ct * dx + st * dy  # the pixel in the ellipse's frame
-        v = -st * dx + ct * dy
-        c, s = foot_point(u, v, a, b, fc[i], fs[i], cold)
+        d, c, s, g = foot_distance(px[i], py[i], xc, yc, a, b, ct, st, fc[i], fs[i], cold)
         fc_out[i], fs_out[i] = c, s
-        ex, ey = a * c, b * s
-        nx, ny = c / a, s / b  # outward normal: gradient of (x/a)^2 + (y/b)^2
         w = a * a * s * s + b * b * c * c
-        nn = 1.0 / math.sqrt(nx * nx + ny * ny)
-        nx, ny = nx * nn, ny * nn
-        d = nx * (u - ex) + ny * (v - ey)
         rho = w * math.sqrt(w) / (a * b)  # radius of curvature at the foot
         z = -(d + 0.5 * sg * sg / rho) * inv_sg
         e = math.exp(-0.5 * z * z)
@@ -112,12 +104,9 @@ def _grey_eval(px, py, vals, q, fc, fs, cold, r, J, fc_out, fs_out, sat):
         ri = model - vals[i]
         r[i] = ri
         cost += ri * ri
-        k = C * phi * inv_sg  # dmodel/dd = -k; dd/dparam = -N . dx/dparam (the foot is optimal)
-        J[i, 0] = k * (ct * nx - st * ny)
-        J[i, 1] = k * (st * nx + ct * ny)
-        J[i, 2] = k * nx * c
-        J[i, 3] = k * ny * s
-        J[i, 4] = k * (ny * ex - nx * ey)
+        k = C * phi * inv_sg  # dmodel/dd = -k, dd/dparam = -g
+        for m in range(5):
+            J[i, m] = k * g[m]
         J[i, 5] = 1.0
         J[i, 6] = cdf
         J[i, 7] = C * phi * (-z * inv_sg - 1.0 / rho)
@@ -286,7 +275,5 @@ def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=4.
     q, cov8, r, status = grey_solve(px, py, vals, q0, saturation if vals.max() >= saturation else np.inf)
     if status:
         return EllipseFit(reason=_REASONS[status]), {}
-    return EllipseFit(conic=conic_coefficients(q), center=q[:2], semi_axes=q[2:4], angle_deg=math.degrees(q[4]),
-                      cov=cov8[:5, :5], rms=math.sqrt(float(r @ r) / len(r)), n_points=len(r), residuals=r,
-                      weights=np.ones(len(r))), {"background": float(q[5]), "contrast": float(q[6]),
-                                                 "blur_px": float(q[7])}
+    return fit_result(q[:5], cov8[:5, :5], r, np.ones(len(r))), {"background": float(q[5]), "contrast": float(q[6]),
+                                                                  "blur_px": float(q[7])}
