@@ -144,13 +144,9 @@ def cmd_pose2(args) -> dict:
 def cmd_calibrate_tsai(args) -> dict:
     from .calibration.tsai import CalibrationError, Sensor, calibrate_tsai, read_willson_points
 
-    try:
-        with open(args.sensor, encoding="utf-8") as fh:
-            sensor_dict = json.load(fh)
-    except OSError as e:
-        raise UsageError(f"cannot read sensor file {args.sensor}: {e.strerror}") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise UsageError(f"sensor file {args.sensor} is not valid JSON: {e}") from None
+    from ._json import read_json
+
+    sensor_dict = read_json(args.sensor, "sensor file", UsageError)
     if not isinstance(sensor_dict, dict):
         raise UsageError(f"sensor file {args.sensor} must hold a JSON object")
     if (args.points is None) == (args.image is None) or (args.image is not None) != (args.target is not None):
@@ -201,23 +197,27 @@ def _load_camera_arg(path):
         raise UsageError(str(e)) from None
 
 
+def _check_size(camera, img, name="image"):
+    if camera is not None and img is not None and (camera.width, camera.height) != (img.shape[1], img.shape[0]):
+        raise UsageError(f"{name} is {img.shape[1]} x {img.shape[0]} but the camera file says "
+                         f"{camera.width} x {camera.height}")
+
+
 def cmd_ellipses(args) -> dict:
-    from .ellipses import ImageError, find_ellipses, read_image
+    from .ellipses import ImageError, find_ellipses
 
     camera = _load_camera_arg(args.camera) if args.camera else None
+    img = _read_image_arg(args.image)
+    _check_size(camera, img)
     try:
-        img = read_image(args.image)
         found = find_ellipses(img, camera=camera, polarity=args.polarity, edges=args.edges, refine=args.refine)
     except ImageError as e:
         raise UsageError(str(e)) from None
-    if camera is not None and (camera.width, camera.height) != (img.shape[1], img.shape[0]):
-        raise UsageError(f"image is {img.shape[1]} x {img.shape[0]} but the camera file says "
-                         f"{camera.width} x {camera.height}")
     return {"image": args.image, "ellipses": found}
 
 
 def cmd_locate(args):
-    from .ellipses import ImageError, read_image
+    from .ellipses import ImageError
     from .locate import locate, overlay, to_csv
 
     camera = _load_camera_arg(args.camera)
@@ -232,15 +232,10 @@ def cmd_locate(args):
     target = _load_target_arg(args.target) if args.target is not None else None
     if args.sphere and (args.second is not None or args.coplanar):
         raise UsageError("--sphere does not combine with --second or --coplanar")
-    try:
-        img = read_image(args.image)
-        img2 = read_image(args.second) if args.second is not None else None
-    except ImageError as e:
-        raise UsageError(str(e)) from None
-    for name, im in (("image", img), ("second image", img2)):
-        if im is not None and (camera.width, camera.height) != (im.shape[1], im.shape[0]):
-            raise UsageError(f"{name} is {im.shape[1]} x {im.shape[0]} but the camera file says "
-                             f"{camera.width} x {camera.height}")
+    img = _read_image_arg(args.image)
+    img2 = _read_image_arg(args.second) if args.second is not None else None
+    _check_size(camera, img)
+    _check_size(camera, img2, "second image")
     try:
         result = locate(img, camera, args.radius, coplanar=args.coplanar, second=img2, shift=args.shift,
                         sphere=args.sphere, polarity=args.polarity, target=target)
@@ -266,14 +261,9 @@ def cmd_simulate(args) -> dict:
 
 def cmd_calibrate_images(args) -> dict:
     from .calibration.multiview import calibrate_images
-    from .ellipses import ImageError, read_image
-    from .target import TargetError, load_target
 
-    try:
-        target = load_target(args.target)
-        images = [read_image(p) for p in args.images]
-    except (TargetError, ImageError) as e:
-        raise UsageError(str(e)) from None
+    target = _load_target_arg(args.target)
+    images = [_read_image_arg(p) for p in args.images]
     try:
         cal = calibrate_images(images, target, handedness=args.handedness)
     except ValueError as e:

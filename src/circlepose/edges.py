@@ -86,10 +86,19 @@ def _gaussian_kernels(sigma, truncate=4.0):
     return g, (x / sigma**2 * g)
 
 
-def image_gradient(image, sigma_grad=1.0):
-    """``(gx, gy)`` (float32): the image correlated with a Gaussian derivative of ``sigma_grad`` (OpenCV's separable filter)."""
+def image_gradient(image, sigma_grad=1.0, roi=None):
+    """``(gx, gy)`` (float32): the image correlated with a Gaussian derivative of ``sigma_grad`` (OpenCV's
+    separable filter). With ``roi = (v0, v1, u0, u1)``, only that region's, filtered from the image around
+    it: the filter sees real pixels beyond the ROI, not replicated ones, and the cost follows the ROI."""
     g0, g1 = _gaussian_kernels(sigma_grad)
     I = np.asarray(image, dtype=np.float32)
+    if roi is not None:
+        pad = len(g0) // 2
+        v0, v1, u0, u1 = roi
+        V0, U0 = max(v0 - pad, 0), max(u0 - pad, 0)
+        gx, gy = image_gradient(I[V0:min(v1 + pad, I.shape[0]), U0:min(u1 + pad, I.shape[1])], sigma_grad)
+        crop = (slice(v0 - V0, v1 - V0), slice(u0 - U0, u1 - U0))
+        return gx[crop], gy[crop]
     return (cv2.sepFilter2D(I, cv2.CV_32F, g1, g0, borderType=cv2.BORDER_REPLICATE),
             cv2.sepFilter2D(I, cv2.CV_32F, g0, g1, borderType=cv2.BORDER_REPLICATE))
 

@@ -17,7 +17,7 @@ import numpy as np
 from .detect import DetectParams, detect_blobs
 from .edges import curvature_correction, gradient_edges, image_gradient, moment_arc_correction, moment_edges
 from .fit import fit_ellipse
-from .refine import refine_grey
+from .refine import refine_grey, saturation_level
 from .conics import transform_conic
 
 __all__ = ["ImageError", "as_grey_image", "find_ellipses", "read_image"]
@@ -113,9 +113,9 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
     a candidate whose fit failed has ``error`` instead of the geometry.
     """
     img = as_grey_image(image)
-    # Where an integer image clipped: the grey-level fit treats that level as "at least".
-    kind = np.asarray(image).dtype
-    saturation = float(np.iinfo(kind).max) if kind.kind in "ui" else np.inf
+    # Where an integer image clipped (the grey-level fit treats that level as "at least"): known before
+    # the conversion to floats.
+    saturation = saturation_level(np.asarray(image).dtype)
     if refine not in ("grey", "none") or edges not in ("gradient", "moment"):
         raise ValueError(f"refine must be 'grey' or 'none' and edges 'gradient' or 'moment', got {refine!r}, {edges!r}")
     if params is None:
@@ -130,21 +130,11 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
     return out
 
 
-def _roi_gradient(img, roi, pad=4):
-    """`image_gradient` of the ROI from the image around it (``pad`` >= the filter's radius), so the
-    filter sees real pixels beyond the ROI, not replicated ones; the cost follows the ROI, not the frame."""
-    v0, v1, u0, u1 = roi
-    V0, U0 = max(v0 - pad, 0), max(u0 - pad, 0)
-    gx, gy = image_gradient(img[V0:min(v1 + pad, img.shape[0]), U0:min(u1 + pad, img.shape[1])])
-    crop = (slice(v0 - V0, v1 - V0), slice(u0 - U0, u1 - U0))
-    return gx[crop], gy[crop]
-
-
 def _one_candidate(img, cand, camera, correct_bias, refine, edges, saturation=np.inf):
     """One blob to one ellipse record (see `find_ellipses`)."""
     v0, v1, u0, u1 = cand.roi
     e = gradient_edges(img[v0:v1, u0:u1], cand.label_mask, cand.polarity, cand.inside_level, cand.outside_level,
-                       gradient=_roi_gradient(img, cand.roi))
+                       gradient=image_gradient(img, roi=cand.roi))
     start = np.r_[cand.centroid, cand.axes, cand.angle_rad]  # the blob's moments ellipse
     if edges == "moment":  # the seed's kind, at the gradient maxima's pixels
         at = np.rint(e.points).astype(int)

@@ -132,15 +132,15 @@ def find_grid(ellipses, rows: int, cols: int, image_shape=None, origin_hint=None
         empty = [k for k in [(0, 0), (n_i - 1, 0), (0, n_j - 1), (n_i - 1, n_j - 1)] if k not in have]
         if len(empty) == 1:
             missing_corner = empty[0]
-    # With a marked origin in view, dots lost to glare or clutter may be missing
-    # (``min_fraction`` < 1): the lattice's extent still fixes every id.
-    big_in_view = marked is not False and len(ij) and \
-        np.max(area[list(taken.values())]) > 2.0 * np.median(area[list(taken.values())])
+    members = np.array(list(taken.values()))
+    big = members[np.argmax(area[members])]
+    big_in_view = marked is not False and area[big] > 2.0 * np.median(area[members])
+    # With a marked origin in view, or none to look for, dots lost to glare or clutter may be
+    # missing (``min_fraction`` < 1): the lattice's extent still fixes every id.
     partial_ok = (big_in_view or marked is False) and len(ij) >= min_fraction * rows * cols
     if {n_i, n_j} != {rows, cols} or (len(ij) != rows * cols and missing_corner is None and not partial_ok):
         raise GridError(f"the lattice found is {n_i} x {n_j} with {len(ij)} dots, not {cols} x {rows} "
                         f"(occluded or cut by the image border?)")
-    members = np.array(list(taken.values()))
     centres = c[members]
     # Grid axes in the image: along i and along j.
     lat = {tuple(k): m for k, m in zip(ij, members)}
@@ -156,11 +156,9 @@ def find_grid(ellipses, rows: int, cols: int, image_shape=None, origin_hint=None
         return p[:2] / p[2]
 
     corners = [(0, 0), (n_i - 1, 0), (0, n_j - 1), (n_i - 1, n_j - 1)]
-    med = np.median(area[members])
-    big = members[np.argmax(area[members])]
     if marked is None:
-        marked = area[big] > 2.0 * med or missing_corner is not None
-    elif marked and not (area[big] > 2.0 * med or missing_corner is not None):
+        marked = big_in_view or missing_corner is not None
+    elif marked and not (big_in_view or missing_corner is not None):
         raise GridError("no marked origin (a dot twice the median area) in the lattice")
     if missing_corner is not None:
         origin = missing_corner

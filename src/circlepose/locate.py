@@ -176,7 +176,7 @@ def locate(image, camera, radius=None, *, coplanar=False, second=None, shift=Non
     if second is not None:
         return {"circles": _two_view(found, conics, camera, second, shift, polarity)}
     pose = circle_pose(conics, camera.focal, radius)
-    std = _pose_std(found, camera, radius)
+    std = _pose_std(found, camera, radius, pose)
     chosen = [None] * len(found)
     plane = None
     if coplanar:
@@ -210,7 +210,7 @@ def locate(image, camera, radius=None, *, coplanar=False, second=None, shift=Non
     return result
 
 
-def _pose_std(found, camera, radius):
+def _pose_std(found, camera, radius, pose):
     """Per circle and solution: the centre's standard deviations (camera frame) and the normal's RMS angle,
     from the image-plane fit's covariance (`pose.uncertainty`); None where it is unknown."""
     q = np.array([[*f["ellipse_ideal"]["center"], *f["ellipse_ideal"]["semi_axes"],
@@ -218,7 +218,7 @@ def _pose_std(found, camera, radius):
     cov = np.array([f["ellipse_ideal"]["cov"] for f in found])
     known = (np.diagonal(cov, axis1=1, axis2=2) >= 0).all(axis=1)
     cc, nc = pose_covariance(q, np.where(known[:, None, None], cov, 0.0), np.linalg.inv(camera.H_px_from_image),
-                             camera.focal, radius)
+                             camera.focal, radius, nominal=pose)
     c_std = np.sqrt(np.clip(np.diagonal(cc, axis1=2, axis2=3), 0, None))
     n_std = angle_std_deg(nc)
     return ([[_vec(c_std[i, j]) if known[i] else None for j in range(2)] for i in range(len(found))],

@@ -49,7 +49,7 @@ import numpy as np
 
 from .fit import EllipseFit, canonical, covariance, damped_step, fit_result, foot_distance
 
-__all__ = ["refine_grey"]
+__all__ = ["refine_grey", "saturation_level"]
 
 _INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
 _SQRT_HALF = math.sqrt(0.5)
@@ -238,6 +238,12 @@ def grey_solve(px, py, vals, q0, sat=np.inf):
     return q, cov, r, 0
 
 
+def saturation_level(dtype) -> float:
+    """Where a camera's image of this dtype clips: an integer type's top level; none (inf) for floats."""
+    dtype = np.dtype(dtype)
+    return float(np.iinfo(dtype).max) if dtype.kind in "ui" else np.inf
+
+
 def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=4.0, coords=None, box_fit=None,
                 saturation=None):
     """Refine an edge fit on the grey levels; returns ``(EllipseFit, {"background", "contrast", "blur_px"})``.
@@ -271,7 +277,7 @@ def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=4.
                                     img[v0:v1 + 1, u0:u1 + 1].astype(np.float64).ravel(), q5, half)
     q0 = np.array([*q5, outside_level, inside_level - outside_level, s0])
     if saturation is None:
-        saturation = float(np.iinfo(img.dtype).max) if img.dtype.kind in "ui" else np.inf
+        saturation = saturation_level(img.dtype)
     q, cov8, r, status = grey_solve(px, py, vals, q0, saturation if vals.max() >= saturation else np.inf)
     if status:
         return EllipseFit(reason=_REASONS[status]), {}

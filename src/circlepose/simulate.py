@@ -37,6 +37,7 @@ import os
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
+from ._json import read_json
 from .camera_file import CameraFileError, camera_from_dict, load_camera
 from .conics import conic_to_ellipse, transform_conic
 from .forward import circle_conic, sphere_conic
@@ -242,13 +243,7 @@ def simulate(scene_path, out_path) -> dict:
     """Render ``SCENE.json`` to ``out_path`` (PNG) and the truth to ``<out_path stem>.truth.json``."""
     import cv2
 
-    try:
-        with open(scene_path, encoding="utf-8") as fh:
-            scene = json.load(fh)
-    except OSError as e:
-        raise SceneError(f"cannot read scene {scene_path}: {e.strerror}") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise SceneError(f"scene {scene_path} is not valid JSON: {e}") from None
+    scene = read_json(scene_path, "scene", SceneError)
     image, truth = render(scene, os.path.dirname(os.path.abspath(scene_path)))
     if not cv2.imwrite(os.fspath(out_path), image):
         raise SceneError(f"cannot write image {out_path}")

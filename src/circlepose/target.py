@@ -7,11 +7,11 @@
 
 from __future__ import annotations
 
-import json
-import os
 from dataclasses import dataclass
 
 import numpy as np
+
+from ._json import read_json
 
 __all__ = ["Target", "TargetError", "load_target", "target_from_dict"]
 
@@ -88,13 +88,7 @@ def target_from_dict(d) -> Target:
 
 
 def load_target(path) -> Target:
-    try:
-        with open(os.fspath(path), encoding="utf-8") as fh:
-            d = json.load(fh)
-    except OSError as e:
-        raise TargetError(f"cannot read target file {path}: {e.strerror}") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise TargetError(f"target file {path} is not valid JSON: {e}") from None
+    d = read_json(path, "target file", TargetError)
     try:
         return target_from_dict(d)
     except TargetError as e:

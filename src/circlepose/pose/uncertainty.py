@@ -40,12 +40,15 @@ def _poses(q, Hinv, focal, radius):
     return circle_pose(conic, focal, radius)
 
 
-def pose_covariance(q, cov, H_image_from_q, focal, radius):
-    """``(center_cov, normal_cov)``, each ``(N, 2, 3, 3)``, for ellipses ``q`` ``(N, 5)`` with covariances ``(N, 5, 5)``."""
+def pose_covariance(q, cov, H_image_from_q, focal, radius, nominal=None):
+    """``(center_cov, normal_cov)``, each ``(N, 2, 3, 3)``, for ellipses ``q`` ``(N, 5)`` with covariances ``(N, 5, 5)``.
+
+    ``nominal``: the `circle_pose` of the same ellipses, when the caller has it already.
+    """
     q = np.atleast_2d(np.asarray(q, dtype=float))
     cov = np.asarray(cov, dtype=float).reshape(len(q), 5, 5)
     Hinv = np.asarray(H_image_from_q, dtype=float)
-    nominal = _poses(q, Hinv, focal, radius)
+    nominal = _poses(q, Hinv, focal, radius) if nominal is None else nominal
     sd = np.sqrt(np.clip(np.diagonal(cov, axis1=1, axis2=2), 0, np.inf))
     steps = np.where(np.isfinite(sd) & (sd > 0), 1e-4 * sd, 1e-7)
     Jc = np.zeros((len(q), 2, 3, 5))
