@@ -78,15 +78,25 @@ def main():
     row("OpenCV, circlepose's images", rms2, K2, d2, len(used2), 100 * len(used2), time.perf_counter() - t)
     row("circlepose calibrate images", cal.rms_px, cal.camera.K, cal.camera.dist, len(cal.used), cal.n_dots, t_ours)
     print(f"skipped by circlepose: {cal.skipped}")
+    t = time.perf_counter()
+    fitted = calibrate_images(images, load_target(TARGET), gamma="fit")
+    row("circlepose, --gamma fit", fitted.rms_px, fitted.camera.K, fitted.camera.dist, len(fitted.used),
+        fitted.n_dots, time.perf_counter() - t)
+    print(f"fitted tone curve: gamma {fitted.camera.gamma:.3f} +- {fitted.std['gamma']:.3f}")
+    print("\nPer-dot poses, images taken as linear (gamma 1):")
     dot_poses(images, cal)
+    print(f"\nPer-dot poses with the fitted gamma {fitted.camera.gamma:.2f}:")
+    dot_poses(images, fitted)
 
 
 def dot_poses(images, cal, radius=6.35, pitch=25.4):
-    print(f"\n{'image':>5} {'tilt deg':>8} {'dots':>5} {'normal dev deg':>14} {'predicted deg':>13} "
-          f"{'off-plane mm':>12} {'spacing err mm':>14}")
-    devs, preds = [], []
+    print(f"{'image':>5} {'tilt deg':>8} {'dots':>5} {'normal dev deg':>14} {'predicted deg':>13} "
+          f"{'to plate deg':>12} {'depth ratio':>11} {'off-plane mm':>12} {'spacing err mm':>14}")
+    devs, preds, to_plate, depth = [], [], [], []
+    middle = load_target(TARGET).center.mean(axis=0)  # the plate's depth: at its middle
     for k, pose in zip(cal.used, cal.poses):
-        plate = cv2.Rodrigues(np.array(pose["rvec"]))[0][:, 2]
+        R_cam_from_target = cv2.Rodrigues(np.array(pose["rvec"]))[0]
+        plate = R_cam_from_target[:, 2]
         res = locate(images[k], cal.camera, radius, polarity="dark")
         # The grid's dots only (no text or clutter), less the big origin dot (id 0, twice the radius).
         grid = find_grid(find_ellipses(images[k], params=GRID_PARAMS), 10, 10, images[k].shape, min_fraction=0.9)
@@ -106,9 +116,12 @@ def dot_poses(images, cal, radius=6.35, pitch=25.4):
         tilt = np.degrees(np.arccos(abs(mean[2])))
         devs.append(dev.mean())
         preds.append(pred)
-        print(f"{k:>5} {tilt:>8.1f} {len(x):>5} {dev.mean():>14.2f} {pred:>13.2f} {np.sqrt(np.mean(off**2)):>12.3f} "
-              f"{np.mean(np.abs(spacing - pitch)):>14.3f}")
-    print(f"{'all':>5} {'':>8} {'':>5} {np.mean(devs):>14.2f} {np.sqrt(np.mean(np.square(preds))):>13.2f}")
+        to_plate.append(np.degrees(np.arccos(min(abs(mean @ plate), 1.0))))
+        depth.append(np.median(x[:, 2]) / (R_cam_from_target @ middle + np.ravel(pose["tvec"]))[2])
+        print(f"{k:>5} {tilt:>8.1f} {len(x):>5} {dev.mean():>14.2f} {pred:>13.2f} {to_plate[-1]:>12.2f} "
+              f"{depth[-1]:>11.4f} {np.sqrt(np.mean(off**2)):>12.3f} {np.mean(np.abs(spacing - pitch)):>14.3f}")
+    print(f"{'all':>5} {'':>8} {'':>5} {np.mean(devs):>14.2f} {np.sqrt(np.mean(np.square(preds))):>13.2f} "
+          f"{np.mean(to_plate):>12.2f} {np.median(depth):>11.4f}")
 
 
 if __name__ == "__main__":

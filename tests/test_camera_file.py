@@ -69,6 +69,16 @@ def test_opencv_json_round_trip(tmp_path):
     np.testing.assert_array_equal(back.T, [1, 2, 3])
 
 
+def test_gamma_optional_and_round_trips(tmp_path):
+    p = tmp_path / "c.json"
+    p.write_text(json.dumps(DESIGN_EXAMPLE))
+    assert load_camera(p).gamma == 1.0 and "gamma" not in load_camera(p).to_dict()  # linear: not written
+    p.write_text(json.dumps({**DESIGN_EXAMPLE, "gamma": 2.2}))
+    q = tmp_path / "out.json"
+    save_camera(load_camera(p), q)
+    assert json.loads(q.read_text())["gamma"] == 2.2 and load_camera(q).gamma == 2.2
+
+
 def test_pose_optional(tmp_path):
     d = {k: v for k, v in DESIGN_EXAMPLE.items() if k not in ("R", "T")}
     p = tmp_path / "c.json"
@@ -111,6 +121,8 @@ BAD = [
     ({**DESIGN_EXAMPLE, "R": [[1, 0, 0], [0, 1, 0], [0, 0, -1]]}, "not a rotation"),
     ({**DESIGN_EXAMPLE, "T": [0, 0, "x"]}, "'T' must be numbers"),
     ({**DESIGN_EXAMPLE, "width": 0}, "width"),
+    ({**DESIGN_EXAMPLE, "gamma": 0}, "'gamma' must be a positive number"),
+    ({**DESIGN_EXAMPLE, "gamma": "srgb"}, "'gamma' must be a positive number"),
     ({**DESIGN_EXAMPLE, "model": "fisheye"}, "unknown camera model"),
     ({"model": "opencv", "width": 640, "height": 480, "K": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]}, "missing key 'dist'"),
     ([1, 2, 3], "mapping"),

@@ -163,6 +163,12 @@ def test_simulate_then_ellipses(tmp_path, capsys):
     assert main(["ellipses", str(img), "--camera", str(cam)]) == 0
     (e,) = json.loads(capsys.readouterr().out)["ellipses"]
     assert "conic_image" in e
+    # The rendered light is linear: decoding it as gamma 2 grows the dark dot (its edge moves out).
+    assert main(["ellipses", str(img), "--gamma", "2"]) == 0
+    (g,) = json.loads(capsys.readouterr().out)["ellipses"]
+    assert g["semi_axes"][0] > e["semi_axes"][0] + 0.1
+    assert main(["ellipses", str(img), "--gamma", "0"]) == 2
+    assert "gamma must be a finite number > 0" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("setup,msg", [("missing", "no such file"), ("corrupt", "corrupt"), ("badcam", "camera file")])

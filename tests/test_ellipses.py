@@ -80,6 +80,28 @@ def test_bad_images(image, msg):
         find_ellipses(image)
 
 
+@pytest.mark.parametrize("polarity", ["dark", "bright"])
+def test_gamma_encoded_images_are_fitted_in_light(polarity):
+    # An sRGB-like camera (gamma 2.2): the encoded half-level is a quarter of the light's range, so a dark dot's
+    # fitted edge sits ~0.8 sigma inside (a bright one's outside) unless the levels are decoded first.
+    light = (230, 5) if polarity == "dark" else (5, 230)
+    img, truth = seed_plate(tilt_deg=30.0, polarity=polarity, gamma=2.2, background=light[0], foreground=light[1])
+    dc, da, _ = errors(find_ellipses(img, polarity=polarity, gamma=2.2), truth)
+    assert len(dc) == 30 and dc.mean() < 0.004 and abs(da.mean()) < 0.003  # measured 0.0009, bias 0.0002 px
+    _, raw, _ = errors(find_ellipses(img, polarity=polarity), truth)
+    assert (raw.mean() < -0.2) if polarity == "dark" else (raw.mean() > 0.2)  # measured -0.40 px (dark)
+    cam = camera_from_dict({**truth["camera"], "gamma": 2.2})
+    assert np.allclose([f["center"] for f in find_ellipses(img, camera=cam, polarity=polarity)],
+                       [f["center"] for f in find_ellipses(img, camera=cam, polarity=polarity, gamma=2.2)])
+
+
+@pytest.mark.parametrize("image,gamma,msg", [(np.linspace(0, 2, 400).reshape(20, 20), 2.2, r"\[0, 1\]"),
+                                             (np.eye(20, dtype=np.uint8), -1.0, "positive")])
+def test_bad_gamma(image, gamma, msg):
+    with pytest.raises(ImageError, match=msg):
+        find_ellipses(image, gamma=gamma)
+
+
 def test_moment_edges_the_seeds_detector():
     img, truth = seed_plate(tilt_deg=13.0, noise=1.0)
     dc, da, _ = errors(find_ellipses(img, refine="none", edges="moment"), truth)

@@ -53,10 +53,21 @@ def test_spheres_and_bits():
                                        ({"camera": "missing.json"}, "cannot read"),
                                        ({"camera": {"model": "opencv", "width": 10, "height": 10,
                                                     "K": [[10, 0, 5], [0, 10, 5], [0, 0, 1]], "dist": [0] * 5},
-                                         "bit_depth": 12}, "bit_depth")])
+                                         "bit_depth": 12}, "bit_depth"),
+                                       ({"camera": {"model": "opencv", "width": 10, "height": 10,
+                                                    "K": [[10, 0, 5], [0, 10, 5], [0, 0, 1]], "dist": [0] * 5},
+                                         "gamma": -2}, "gamma")])
 def test_bad_scenes(scene, msg):
     with pytest.raises(SceneError, match=msg):
         render(scene)
+
+
+def test_gamma_encodes_the_light():
+    scene = {"camera": {"model": "opencv", "width": 40, "height": 30, "K": [[100, 0, 19.5], [0, 100, 14.5], [0, 0, 1]],
+                        "dist": [0] * 5}, "background": 64, "noise": 0}
+    flat, _ = render(scene)
+    srgb, truth = render({**scene, "gamma": 2.0})
+    assert flat.max() == 64 and srgb.max() == round(255 * (64 / 255) ** 0.5) and truth["gamma"] == 2.0
 
 
 def test_simulate_writes_image_and_truth(tmp_path):

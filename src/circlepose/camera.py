@@ -124,13 +124,23 @@ def _opencv_undistort(xyd, k1, k2, p1, p2, k3, r2_fold, out):
 class _Posed:
     R: np.ndarray = field(default_factory=lambda: np.eye(3))
     T: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    # The image's tone curve: light = top (stored / top) ** gamma (1: linear; sRGB webcams are about 2.2).
+    gamma: float = 1.0
 
     def _check_pose(self):
+        g = self.gamma
+        if isinstance(g, bool) or not isinstance(g, (int, float)) or not (0 < g < np.inf):
+            raise CameraError(f"gamma must be a positive number, got {g!r}")
+        object.__setattr__(self, "gamma", float(g))
         object.__setattr__(self, "R", check_rotation(self.R))
         T = np.asarray(self.T, dtype=float)
         if T.shape != (3,) or not np.isfinite(T).all():
             raise CameraError(f"T must be 3 finite numbers, got {self.T!r}")
         object.__setattr__(self, "T", T)
+
+    def _tone(self) -> dict:
+        """The camera file's optional ``gamma`` (written only when the images are not linear)."""
+        return {"gamma": self.gamma} if self.gamma != 1.0 else {}
 
     def world_to_camera(self, X_world) -> np.ndarray:
         return _points(X_world, 3, "X_world") @ self.R.T + self.T
@@ -228,7 +238,7 @@ class TsaiCamera(_Posed):
     def to_dict(self) -> dict:
         return {"model": "tsai", "width": int(self.width), "height": int(self.height), "f": self.f,
                 "kappa1": self.kappa1, "sx": self.sx, "Cx": self.Cx, "Cy": self.Cy, "dx": self.dx, "dy": self.dy,
-                "Ncx": self.Ncx, "Nfx": self.Nfx, "R": self.R.tolist(), "T": self.T.tolist()}
+                "Ncx": self.Ncx, "Nfx": self.Nfx, "R": self.R.tolist(), "T": self.T.tolist(), **self._tone()}
 
 
 @dataclass(frozen=True, eq=False)  # arrays inside: compare to_dict() instead
@@ -314,4 +324,4 @@ class OpenCVCamera(_Posed):
 
     def to_dict(self) -> dict:
         return {"model": "opencv", "width": int(self.width), "height": int(self.height), "K": self.K.tolist(),
-                "dist": self.dist.tolist(), "R": self.R.tolist(), "T": self.T.tolist()}
+                "dist": self.dist.tolist(), "R": self.R.tolist(), "T": self.T.tolist(), **self._tone()}

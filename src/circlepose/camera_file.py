@@ -2,7 +2,9 @@
 
 - circlepose JSON: ``{"model": "tsai", "f": ..., "kappa1": ..., ...}`` or
   ``{"model": "opencv", "K": 3x3, "dist": [k1, k2, p1, p2, k3], ...}``, with
-  optional ``R``, ``T`` (absent: the world frame is the camera frame).
+  optional ``R``, ``T`` (absent: the world frame is the camera frame) and
+  ``gamma``, the images' tone curve (light = top (stored / top)^gamma;
+  absent: 1, linear images).
 - OpenCV FileStorage, YAML (``%YAML:1.0``, ``!!opencv-matrix``) or JSON, as
   written by ``cv::FileStorage`` after ``calibrateCamera``: ``camera_matrix``
   and ``distortion_coefficients`` (also ``image_width``, ``image_height``).
@@ -56,6 +58,13 @@ def _pose(d):
     return R, T
 
 
+def _gamma(d):
+    g = d.get("gamma", 1.0)
+    if isinstance(g, bool) or not isinstance(g, (int, float)) or not (0 < g < float("inf")):
+        raise CameraFileError(f"'gamma' must be a positive number, got {g!r}")
+    return float(g)
+
+
 def _size(d, default=None):
     out = []
     for key in ("width", "height"):
@@ -88,7 +97,7 @@ def camera_from_dict(d: dict):
                 vals[k] = float(v)
             width, height = _size(d)
             R, T = _pose(d)
-            return TsaiCamera(width=width, height=height, R=R, T=T, **vals)
+            return TsaiCamera(width=width, height=height, R=R, T=T, gamma=_gamma(d), **vals)
         if model == "opencv":
             Kkey = "K" if "K" in d else "camera_matrix"
             Dkey = "dist" if "dist" in d else "distortion_coefficients"
@@ -106,7 +115,7 @@ def camera_from_dict(d: dict):
             dist = _matrix(dist[:5], (min(dist.size, 5),), Dkey)
             width, height = _size(d)
             R, T = _pose(d)
-            return OpenCVCamera(width=width, height=height, K=K, dist=dist, R=R, T=T)
+            return OpenCVCamera(width=width, height=height, K=K, dist=dist, R=R, T=T, gamma=_gamma(d))
     except CameraError as e:
         raise CameraFileError(str(e)) from None
     except (TypeError, ValueError) as e:

@@ -38,6 +38,15 @@ def _positive(name):
     return parse
 
 
+GAMMA_HELP = ("the image's tone curve: light = (stored / top)^gamma (default: the camera file's 'gamma', else 1, "
+              "linear; sRGB webcams are about 2.2, or fit it with 'calibrate images --gamma fit')")
+
+
+def _gamma(text):
+    """``--gamma``: a positive exponent, or (for calibration) ``fit``."""
+    return "fit" if text == "fit" else _positive("gamma")(text)
+
+
 def _number(text):
     try:
         v = float(text)
@@ -210,7 +219,8 @@ def cmd_ellipses(args) -> dict:
     img = _read_image_arg(args.image)
     _check_size(camera, img)
     try:
-        found = find_ellipses(img, camera=camera, polarity=args.polarity, edges=args.edges, refine=args.refine)
+        found = find_ellipses(img, camera=camera, polarity=args.polarity, edges=args.edges, refine=args.refine,
+                              gamma=args.gamma)
     except ImageError as e:
         raise UsageError(str(e)) from None
     return {"image": args.image, "ellipses": found}
@@ -221,6 +231,10 @@ def cmd_locate(args):
     from .locate import locate, overlay, to_csv
 
     camera = _load_camera_arg(args.camera)
+    if args.gamma is not None:
+        import dataclasses
+
+        camera = dataclasses.replace(camera, gamma=args.gamma)
     if args.second is not None and args.shift is None:
         raise UsageError("--second needs --shift H (the camera's move along its +z)")
     if args.shift is not None and args.second is None:
@@ -265,7 +279,7 @@ def cmd_calibrate_images(args) -> dict:
     target = _load_target_arg(args.target)
     images = [_read_image_arg(p) for p in args.images]
     try:
-        cal = calibrate_images(images, target, handedness=args.handedness)
+        cal = calibrate_images(images, target, handedness=args.handedness, gamma=args.gamma)
     except ValueError as e:
         raise UsageError(str(e)) from None
     if args.overlay:
@@ -331,6 +345,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="dark blobs on light, bright on dark, or both (default)")
     sp.add_argument("--edges", choices=("gradient", "moment"), default="gradient",
                     help="subpixel edge detector: gradient maxima (default) or the seed's moment-preserving one")
+    sp.add_argument("--gamma", type=_positive("gamma"), help=GAMMA_HELP)
     sp.add_argument("--refine", choices=("grey", "none"), default="grey",
                     help="fit the ellipse to the grey levels (default; most accurate) or stop at the edge fit")
     sp.add_argument("--out", metavar="FILE", help="write the JSON here instead of stdout")
@@ -346,6 +361,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--shift", type=_number, metavar="H")
     sp.add_argument("--sphere", action="store_true", help="locate spheres of --radius instead of circles")
     sp.add_argument("--polarity", choices=("auto", "dark", "bright"), default="auto")
+    sp.add_argument("--gamma", type=_positive("gamma"), help=GAMMA_HELP)
     sp.add_argument("--overlay", metavar="OUT.png", help="draw what was found")
     sp.add_argument("--format", choices=("json", "csv"), default="json")
     sp.add_argument("--out", metavar="FILE", help="write the result here instead of stdout")
@@ -373,6 +389,9 @@ def build_parser() -> argparse.ArgumentParser:
     cp = csub.add_parser("images", help="multi-view calibration from photographs of a planar circle grid")
     cp.add_argument("images", metavar="IMAGE", nargs="+")
     cp.add_argument("--target", metavar="T.json", required=True, help="the grid (DESIGN.md target file)")
+    cp.add_argument("--gamma", type=_gamma, default=1.0,
+                    help="the images' tone curve (light = (stored / top)^gamma; default 1, linear), or 'fit': "
+                         "estimated from the dots' known size and written to the camera file")
     cp.add_argument("--handedness", choices=("front", "back"), default="front",
                     help="the target's +z points toward the camera (front, default) or away")
     cp.add_argument("--overlay", metavar="DIR",

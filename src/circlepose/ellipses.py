@@ -11,6 +11,7 @@ gives an empty list.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 
@@ -20,7 +21,7 @@ from .fit import fit_ellipse
 from .refine import refine_grey, saturation_level
 from .conics import transform_conic
 
-__all__ = ["ImageError", "as_grey_image", "find_ellipses", "read_image"]
+__all__ = ["ImageError", "as_grey_image", "find_ellipses", "linear_image", "read_image"]
 
 
 class ImageError(ValueError):
@@ -41,6 +42,25 @@ def as_grey_image(image) -> np.ndarray:
     if a.max() == a.min():
         raise ImageError("image is constant: nothing to detect")
     return a
+
+
+def linear_image(img, gamma, top):
+    """Stored grey levels to light, ``top (img / top) ** gamma`` (``top``: the level where the camera clips).
+
+    The blurred-step model of the edges and the grey-level fit holds for
+    light, not for gamma-encoded levels: a dark dot's edge in an sRGB image
+    sits about ``0.8 sigma`` inside its true edge (the encoded half-level is
+    a quarter of the light's range), so its ellipse comes out small.
+    """
+    if gamma == 1.0:
+        return img
+    if not (gamma > 0 and math.isfinite(gamma)):
+        raise ImageError(f"gamma must be a positive number, got {gamma!r}")
+    if not math.isfinite(top):  # a float image: levels in [0, 1]
+        if img.min() < 0 or img.max() > 1:
+            raise ImageError("a float image with a gamma other than 1 must hold levels in [0, 1]")
+        top = 1.0
+    return (top * (np.maximum(img, 0) / top) ** gamma).astype(np.float32)
 
 
 def read_image(path) -> np.ndarray:
@@ -98,7 +118,8 @@ def _image_plane_fit(img, camera, pts, fit_px, cand, e, refine, saturation=np.in
 
 
 def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectParams | None = None,
-                  correct_bias: bool = True, refine: str = "grey", edges: str = "gradient") -> list[dict]:
+                  correct_bias: bool = True, refine: str = "grey", edges: str = "gradient",
+                  gamma: float | None = None) -> list[dict]:
     """Detect and fit the ellipses of circular features in a grey-level image.
 
     Returns a list of dicts: ``center`` (u, v), ``semi_axes`` (a >= b),
@@ -111,6 +132,10 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
     (``H_px_from_image`` of the image plane) with ``cov``, the covariance of
     ``(xc, yc, a, b, angle_rad)`` (-1 where it is unknown);
     a candidate whose fit failed has ``error`` instead of the geometry.
+
+    ``gamma``: the image's tone curve (`linear_image`; default: the camera's,
+    else 1, linear). Blobs are detected on the stored levels and fitted on
+    the light; ``contrast`` is then in light units.
     """
     img = as_grey_image(image)
     # Where an integer image clipped (the grey-level fit treats that level as "at least"): known before
@@ -120,10 +145,16 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
         raise ValueError(f"refine must be 'grey' or 'none' and edges 'gradient' or 'moment', got {refine!r}, {edges!r}")
     if params is None:
         params = DetectParams(polarity=polarity)
+    if gamma is None:
+        gamma = camera.gamma if camera is not None else 1.0
+    light = linear_image(img, gamma, saturation)
     out = []
     for cand in detect_blobs(img, params):
+        if light is not img:
+            inside, outside = linear_image(np.array([cand.inside_level, cand.outside_level]), gamma, saturation)
+            cand = dataclasses.replace(cand, inside_level=float(inside), outside_level=float(outside))
         try:
-            out.append(_one_candidate(img, cand, camera, correct_bias, refine, edges, saturation))
+            out.append(_one_candidate(light, cand, camera, correct_bias, refine, edges, saturation))
         except (ValueError, ArithmeticError, np.linalg.LinAlgError) as e:  # one bad blob never stops the rest
             out.append({"polarity": cand.polarity, "contrast": cand.contrast, "edge_points": 0,
                         "error": f"fit failed: {e}"})

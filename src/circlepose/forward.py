@@ -12,7 +12,7 @@ import numpy as np
 
 from .conics import normalize_conic
 
-__all__ = ["circle_conic", "cone_to_conic", "ellipse_center_shift", "sphere_conic"]
+__all__ = ["circle_conic", "cone_to_conic", "ellipse_center_shift", "projected_ellipses", "sphere_conic"]
 
 
 def cone_to_conic(Q, focal) -> np.ndarray:
@@ -59,14 +59,13 @@ def sphere_conic(center_cam, radius, focal) -> np.ndarray:
     return cone_to_conic(Q, focal)
 
 
-def ellipse_center_shift(project, centers, radii, n=48, normals=None) -> np.ndarray:
-    """Projected centre minus the centre of the image ellipse, per circle, in pixels.
+def projected_ellipses(project, centers, radii, n=48, normals=None):
+    """The image ellipses (`fit.EllipseFit`, pixels) of circles and their projected centres ``(M, 2)``.
 
     The circles lie in the plane ``z = 0`` of the frame of `centers` (a target's),
     or normal to ``normals`` (M, 3) when given;
     `project` maps ``(M, 3)`` points of that frame to ``(M, 2)`` pixels through the
-    whole camera (perspective and distortion). Adding the shift to a measured
-    ellipse centre gives the projection of the circle's centre.
+    whole camera (perspective and distortion); each ellipse is fitted to ``n`` projected rim points.
     """
     from .fit import fit_ellipse
 
@@ -82,5 +81,13 @@ def ellipse_center_shift(project, centers, radii, n=48, normals=None) -> np.ndar
         v = np.cross(nrm, u)
         ring = np.cos(t)[None, :, None] * u[:, None] + np.sin(t)[None, :, None] * v[:, None]
     rim_px = np.asarray(project((centers[:, None, :] + radii[:, None, None] * ring).reshape(-1, 3))).reshape(-1, n, 2)
-    ctr_px = np.asarray(project(centers)).reshape(-1, 2)
-    return np.array([ctr_px[k] - fit_ellipse(rim_px[k]).center for k in range(len(centers))])
+    return [fit_ellipse(rim) for rim in rim_px], np.asarray(project(centers)).reshape(-1, 2)
+
+
+def ellipse_center_shift(project, centers, radii, n=48, normals=None) -> np.ndarray:
+    """Projected centre minus the centre of the image ellipse, per circle, in pixels (`projected_ellipses`).
+
+    Adding the shift to a measured ellipse centre gives the projection of the circle's centre.
+    """
+    fits, ctr_px = projected_ellipses(project, centers, radii, n, normals)
+    return ctr_px - np.array([f.center for f in fits])

@@ -20,7 +20,11 @@ Scene (JSON or dict)::
      "polarity": "dark" | "bright",        # dark dots on light (default), or back-lit holes
      "background": 200, "foreground": 20,  # grey levels (defaults from polarity)
      "blur_px": 0.7, "noise": 1.0, "poisson_gain": null, "bit_depth": 8,
+     "gamma": 1.0,                         # stored = top (light / top)^(1 / gamma), as an sRGB camera's ~2.2
      "supersample": 16, "psf_oversample": 4, "seed": 0}
+
+Levels, noise and blur are the light's; ``gamma`` encodes the noisy light
+last, before quantisation, as a camera's tone curve does.
 
 Ground truth: per circle its id, centre and normal (facing the camera) in
 camera and world frames, radius, ``conic_image`` (exact, on the image plane
@@ -164,6 +168,9 @@ def render(scene: dict, base_dir: str = "."):
     # k times finer, then average k x k cells into each pixel (k = 1 blurs the
     # pixel values themselves, a cruder model that is faster).
     k = int(scene.get("psf_oversample", 4))
+    gamma = scene.get("gamma", 1.0)
+    if isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not 0 < gamma < np.inf:
+        raise SceneError(f"scene: 'gamma' must be a positive number, got {gamma!r}")
     if S < 1 or k < 1 or blur < 0 or noise < 0 or (gain is not None and gain <= 0):
         raise SceneError("scene: supersample >= 1, blur_px >= 0, noise >= 0 and poisson_gain > 0 please")
     rng = np.random.default_rng(scene.get("seed", 0))
@@ -172,7 +179,7 @@ def render(scene: dict, base_dir: str = "."):
     H_px = camera.H_px_from_image
     coverage = np.zeros(fine)
     truth = {"camera": camera.to_dict(), "image_size": [camera.width, camera.height], "circles": [], "spheres": [],
-             "background": bg, "foreground": fg, "blur_px": blur, "noise": noise}
+             "background": bg, "foreground": fg, "blur_px": blur, "noise": noise, "gamma": float(gamma)}
 
     if target is not None:
         pose = scene.get("target_pose", {})
@@ -235,7 +242,10 @@ def render(scene: dict, base_dir: str = "."):
         image = rng.poisson(np.clip(image, 0, None) * gain) / gain
     if noise > 0:
         image = image + rng.normal(0.0, noise, shape)
-    image = np.clip(np.rint(image), 0, full).astype(np.uint8 if bits == 8 else np.uint16)
+    image = np.clip(image, 0, full)
+    if gamma != 1:
+        image = full * (image / full) ** (1.0 / gamma)
+    image = np.rint(image).astype(np.uint8 if bits == 8 else np.uint16)
     return image, truth
 
 

@@ -26,8 +26,10 @@ def test_ellipse_centre_bias_is_zero_head_on_and_grows_obliquely():
 
 def test_rct_photographs():
     imgs = [cv2.imread(str(shared_path(f"rct-10x10/images/{k}.png")), cv2.IMREAD_GRAYSCALE) for k in range(15)]
-    cal = calibrate_images(imgs, load_target(TARGET))
+    cal = calibrate_images(imgs, load_target(TARGET), gamma="fit")
     assert len(cal.used) == 15 and cal.n_dots >= 1490
+    # The webcam's tone curve, from the dots' known size: measured 1.92 +- 0.03 (sRGB is about 2.2).
+    assert 1.6 < cal.camera.gamma < 2.3 and 0 < cal.std["gamma"] < 0.1
     # Measured: rms 0.179 px; fx 542.6, fy 543.8, centre (319.9, 227.2); OpenCV's findCirclesGrid +
     # calibrateCamera on the same photographs: 0.186 px, fx 542.4, fy 543.5, centre (320.5, 226.1).
     assert cal.rms_px < 0.25
@@ -51,24 +53,38 @@ def test_cli_calibrate_images(tmp_path, capsys):
     assert "cannot read target" in capsys.readouterr().err
 
 
-def test_rendered_views_recover_the_camera_within_its_uncertainty():
+def _rendered_views(n=5, gamma=1.0):
     from circlepose.simulate import render
 
     target = json.load(open(TARGET))
-    K, dist = [[540.0, 0, 322.0], [0, 545.0, 238.0], [0, 0, 1]], [0.08, -0.2, 0.001, -0.0005, 0.05]
     rng = np.random.default_rng(0)
     images = []
-    for k in range(5):
+    for k in range(n):
         R = cv2.Rodrigues(np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), rng.uniform(-0.2, 0.2)]))[0]
         T = np.array([rng.uniform(-30, 30), rng.uniform(-30, 30), rng.uniform(450, 600)]) - R @ [114.3, 114.3, 0]
-        cam = {"model": "opencv", "width": 640, "height": 480, "K": K, "dist": dist, "R": R.tolist(), "T": T.tolist()}
+        cam = {"model": "opencv", "width": 640, "height": 480, "K": RENDER_K, "dist": RENDER_DIST, "R": R.tolist(),
+               "T": T.tolist()}
         img, _ = render({"camera": cam, "target": target, "polarity": "dark", "background": 200, "foreground": 30,
-                         "blur_px": 0.7, "noise": 1.0, "seed": k})
+                         "blur_px": 0.7, "noise": 1.0, "seed": k, "gamma": gamma})
         images.append(img)
-    cal = calibrate_images(images, load_target(TARGET))
+    return images
+
+
+RENDER_K, RENDER_DIST = [[540.0, 0, 322.0], [0, 545.0, 238.0], [0, 0, 1]], [0.08, -0.2, 0.001, -0.0005, 0.05]
+
+
+def test_rendered_views_recover_the_camera_within_its_uncertainty():
+    cal = calibrate_images(_rendered_views(), load_target(TARGET))
     assert cal.used == list(range(5)) and cal.rms_px < 0.01  # measured 0.003 px with 8 views
     est = {"fx": cal.camera.K[0, 0], "fy": cal.camera.K[1, 1], "cx": cal.camera.K[0, 2], "cy": cal.camera.K[1, 2],
            "k1": cal.camera.dist[0], "k2": cal.camera.dist[1]}
     true = {"fx": 540.0, "fy": 545.0, "cx": 322.0, "cy": 238.0, "k1": 0.08, "k2": -0.2}
     for name in est:
         assert abs(est[name] - true[name]) < 4 * cal.std[name], name
+    assert cal.camera.gamma == 1.0 and "gamma" not in cal.to_dict()
+
+
+def test_rendered_srgb_views_give_their_gamma():
+    cal = calibrate_images(_rendered_views(3, gamma=2.2), load_target(TARGET), gamma="fit")
+    assert abs(cal.camera.gamma - 2.2) < max(4 * cal.std["gamma"], 0.05), (cal.camera.gamma, cal.std["gamma"])
+    assert cal.to_dict()["gamma"] == cal.camera.gamma

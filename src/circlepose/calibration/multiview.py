@@ -23,11 +23,23 @@ dot, the ellipse fitted to its projected rim (distortion included) against
 its projected centre. Three passes converge (the correction changes by well
 under 0.001 px on the last); the fixed point is the bundle adjustment of
 the projected circles themselves.
+
+The images' tone curve (``gamma``, `ellipses.linear_image`) moves the
+dots' edges, not their centres: a dark dot in a gamma-encoded image looks
+smaller by about ``0.8 sigma`` of blur. ``gamma="fit"`` estimates it once
+the camera is calibrated, from the target's known dot size: the exponent
+at which the fitted ellipses are, in the median, as big as the calibrated
+camera projects the dots (`fit_gamma`). On the rct webcam photographs it
+comes out near 2, an sRGB camera's, and `locate`'s distances there lose a
+6.6% bias. It absorbs whatever else makes the dots look smaller or bigger
+(printing, flare) too, which is what a user of the poses wants corrected.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+
+import math
 
 import cv2
 import numpy as np
@@ -35,10 +47,10 @@ import numpy as np
 from ..camera import OpenCVCamera
 from ..detect import DetectParams
 from ..ellipses import find_ellipses
-from ..forward import ellipse_center_shift
+from ..forward import ellipse_center_shift, projected_ellipses
 from ..grid import GridError, find_grid
 
-__all__ = ["MultiViewCalibration", "calibrate_images", "ellipse_centre_bias"]
+__all__ = ["MultiViewCalibration", "calibrate_images", "ellipse_centre_bias", "fit_gamma"]
 
 GRID_PARAMS = DetectParams(polarity="dark", fill_tolerance=0.3, min_contrast=8)
 
@@ -62,16 +74,72 @@ class MultiViewCalibration:
                 "images_skipped": {str(k): v for k, v in self.skipped.items()}, "n_dots": self.n_dots}
 
 
-def ellipse_centre_bias(K, dist, rvec, tvec, centres, radii, n=48):
-    """`forward.ellipse_center_shift` through OpenCV's camera model and a target pose."""
-
+def _projector(K, dist, rvec, tvec):
     def project(X):
         return cv2.projectPoints(np.ascontiguousarray(X, dtype=np.float64), rvec, tvec, K, dist)[0].reshape(-1, 2)
 
-    return ellipse_center_shift(project, centres, radii, n)
+    return project
 
 
-def calibrate_images(images, target, passes: int = 3, handedness: str = "front", log=None) -> MultiViewCalibration:
+def ellipse_centre_bias(K, dist, rvec, tvec, centres, radii, n=48):
+    """`forward.ellipse_center_shift` through OpenCV's camera model and a target pose."""
+    return ellipse_center_shift(_projector(K, dist, rvec, tvec), centres, radii, n)
+
+
+def _dot_sizes(image, gamma, centers):
+    """The mean semi-axis of the fitted ellipse at each of ``centers`` (M, 2) (NaN where none is within 1 px)."""
+    el = [e for e in find_ellipses(image, params=GRID_PARAMS, gamma=gamma) if "center" in e]
+    if not el:
+        return np.full(len(centers), np.nan)
+    c = np.array([e["center"] for e in el])
+    d = np.linalg.norm(np.asarray(centers)[:, None] - c[None], axis=2)
+    k = d.argmin(axis=1)
+    return np.where(d[np.arange(len(k)), k] < 1.0, np.array([np.mean(e["semi_axes"]) for e in el])[k], np.nan)
+
+
+def fit_gamma(images, centers, predicted, start=1.0, log=None):
+    """The tone curve's exponent at which the dots are as big as the camera predicts: ``(gamma, std)``.
+
+    ``centers``, ``predicted``: per image, the dots' measured centres (M, 2)
+    and the mean semi-axes (M,) of their projected rims (the calibrated
+    camera's). The median size ratio, measured / predicted, is monotone in
+    gamma; a secant search on log gamma finds where it is 1. ``std`` from
+    the median's scatter and the ratio's slope. Raises ``ValueError`` when
+    no gamma in [0.25, 6] makes the sizes agree.
+    """
+    pred = np.concatenate(predicted)
+
+    def excess(g):  # median relative size error and the per-dot ratios
+        q = np.concatenate([_dot_sizes(im, g, c) for im, c in zip(images, centers)]) / pred
+        q = q[np.isfinite(q)]
+        return float(np.median(q)) - 1.0, q
+
+    x0, (r0, q) = math.log(start), excess(start)
+    x1 = x0 + 0.4 * (1 if r0 < 0 else -1)  # a dark dot grows with gamma (a bright one shrinks: the secant adapts)
+    r1, q = excess(math.exp(x1))
+    for _ in range(10):
+        if log:
+            log(f"  gamma {math.exp(x1):.3f}: dots {100 * r1:+.2f}% against their predicted size")
+        if r1 == r0 or abs(x1 - x0) < 2e-3:
+            break
+        x0, x1, r0 = x1, min(max(x1 - r1 * (x1 - x0) / (r1 - r0), math.log(0.25)), math.log(6.0)), r1
+        r1, q = excess(math.exp(x1))
+    slope = (r1 - r0) / (math.exp(x1) - math.exp(x0)) if x1 != x0 else 0.0
+    if abs(r1) > 2e-3 or slope == 0:
+        raise ValueError(f"no tone curve (gamma in 0.25..6) makes the dots their known size ({100 * r1:+.1f}% off)")
+    return math.exp(x1), float(1.2533 * np.std(q) / math.sqrt(len(q)) / abs(slope))
+
+
+def calibrate_images(images, target, passes: int = 3, handedness: str = "front", log=None,
+                     gamma: float | str = 1.0) -> MultiViewCalibration:
+    """Calibrate from images of a planar grid ``target`` (see the module's contract).
+
+    ``gamma``: the images' tone curve (`ellipses.linear_image`), or ``"fit"``
+    to estimate it from the dots' known size (`fit_gamma`); the camera
+    carries it.
+    """
+    fitting = gamma == "fit"
+    g0 = 1.0 if fitting else float(gamma)
     rows = int(round(np.ptp(target.center[:, 1]) / np.median(np.diff(np.unique(target.center[:, 1]))))) + 1
     cols = int(round(np.ptp(target.center[:, 0]) / np.median(np.diff(np.unique(target.center[:, 0]))))) + 1
     if rows * cols != len(target):
@@ -88,7 +156,7 @@ def calibrate_images(images, target, passes: int = 3, handedness: str = "front",
         if (img.shape[1], img.shape[0]) != size:
             skipped[i] = "image size differs from the first image's"
             continue
-        el = find_ellipses(img, params=GRID_PARAMS)
+        el = find_ellipses(img, params=GRID_PARAMS, gamma=g0)
         try:
             g = find_grid(el, rows, cols, img.shape, handedness=handedness, min_fraction=0.9)
         except GridError as e:
@@ -114,9 +182,13 @@ def calibrate_images(images, target, passes: int = 3, handedness: str = "front",
         points = [m + ellipse_centre_bias(K, dist, r, t, o, rr)
                   for m, r, t, o, rr in zip(measured, rvecs, tvecs, objects, radii)]
     projected = [cv2.projectPoints(o, r, t, K, dist)[0].reshape(-1, 2) for o, r, t in zip(objects, rvecs, tvecs)]
-    cam = OpenCVCamera(width=size[0], height=size[1], K=K, dist=dist.ravel()[:5])
     names = ["fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3"]
     std = {n: float(s) for n, s in zip(names, std_int.ravel())}
+    if fitting:
+        sizes = [[np.mean(f.semi_axes) for f in projected_ellipses(_projector(K, dist, r, t), o, rr)[0]]
+                 for r, t, o, rr in zip(rvecs, tvecs, objects, radii)]
+        g0, std["gamma"] = fit_gamma([images[i] for i in used], measured, sizes, log=log)
+    cam = OpenCVCamera(width=size[0], height=size[1], K=K, dist=dist.ravel()[:5], gamma=g0)
     poses = [{"image": i, "rvec": r.ravel().tolist(), "tvec": t.ravel().tolist()} for i, r, t in zip(used, rvecs, tvecs)]
     return MultiViewCalibration(camera=cam, rms_px=float(rms), per_image_rms_px=per_view.ravel().tolist(), poses=poses,
                                 std=std, used=used, skipped=skipped, n_dots=int(sum(len(m) for m in measured)),
