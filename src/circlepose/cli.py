@@ -168,7 +168,7 @@ def cmd_calibrate_tsai(args) -> dict:
         from .calibration.from_image import calibrate_tsai_image
 
         res = calibrate_tsai_image(_read_image_arg(args.image), _load_target_arg(args.target), sensor,
-                                   method=args.method)
+                                   method=args.method, gamma=args.gamma)
     except CalibrationError as e:
         raise UsageError(str(e)) from None
     out = res.calibration.to_dict()
@@ -382,6 +382,7 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--target", metavar="T.json", help="the target's dots (DESIGN.md target file, normals per plane)")
     cp.add_argument("--sensor", metavar="SENSOR.json", required=True,
                     help="width, height, dx, dy, Ncx, Nfx (optional Cx, Cy nominal centre; sx for coplanar)")
+    cp.add_argument("--gamma", type=_positive("gamma"), default=1.0, help="with --image: the image's tone curve, light = (stored / top)^gamma (default 1, linear)")
     cp.add_argument("--method", choices=("auto", "noncoplanar", "coplanar"), default="auto",
                     help="auto: coplanar when the points are on a plane (default)")
     cp.add_argument("--out", metavar="FILE", help="write the camera file here instead of stdout")

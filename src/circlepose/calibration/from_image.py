@@ -28,6 +28,7 @@ its ellipse centre and the camera is calibrated again (``passes`` times).
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 from dataclasses import dataclass
 
@@ -124,10 +125,13 @@ def _correspondences(target, lattices, image_tables, ellipses):
 
 
 def calibrate_tsai_image(image, target, sensor: Sensor, method: str = "auto", passes: int = 2,
-                         min_fraction: float = 0.95) -> ImageCalibration:
-    """Calibrate from one image of the target (see the module's contract); raises `CalibrationError`."""
+                         min_fraction: float = 0.95, gamma: float = 1.0) -> ImageCalibration:
+    """Calibrate from one image of the target (see the module's contract); raises `CalibrationError`.
+
+    ``gamma``: the image's tone curve (`ellipses.linear_image`); the camera carries it.
+    """
     lattices = plane_lattices(target)
-    ellipses = find_ellipses(image, params=GRID_PARAMS)
+    ellipses = find_ellipses(image, params=GRID_PARAMS, gamma=gamma)
     shapes = [t.shape for _, t in lattices]
     try:
         tables = _image_lattices(ellipses, shapes, np.asarray(image).shape, min_fraction)
@@ -159,4 +163,5 @@ def calibrate_tsai_image(image, target, sensor: Sensor, method: str = "auto", pa
         shift = ellipse_center_shift(cal.camera.project, world, radii, normals=normals)
         pixels = measured + shift
         cal = calibrate_tsai(world, pixels, sensor, method=method)
+    cal = dataclasses.replace(cal, camera=dataclasses.replace(cal.camera, gamma=gamma))
     return ImageCalibration(cal, ids, pixels, runner_up)
