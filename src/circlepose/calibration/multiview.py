@@ -29,14 +29,15 @@ dots' edges, not their centres: a dark dot in a gamma-encoded image looks
 smaller by about ``0.8 sigma`` of blur. ``gamma="fit"`` estimates it once
 the camera is calibrated, from the target's known dot size: the exponent
 at which the fitted ellipses are, in the median, as big as the calibrated
-camera projects the dots (`fit_gamma`). On the rct webcam photographs it
-comes out near 2, an sRGB camera's, and `locate`'s distances there lose a
-6.6% bias. It absorbs whatever else makes the dots look smaller or bigger
+camera projects the dots (`fit_gamma`), and calibrates again in that
+light. On the rct webcam photographs it comes out near 2, an sRGB
+camera's, and `locate`'s distances there lose a 6.5% bias. It absorbs whatever else makes the dots look smaller or bigger
 (printing, flare) too, which is what a user of the poses wants corrected.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import math
@@ -187,7 +188,10 @@ def calibrate_images(images, target, passes: int = 3, handedness: str = "front",
     if fitting:
         sizes = [[np.mean(f.semi_axes) for f in projected_ellipses(_projector(K, dist, r, t), o, rr)[0]]
                  for r, t, o, rr in zip(rvecs, tvecs, objects, radii)]
-        g0, std["gamma"] = fit_gamma([images[i] for i in used], measured, sizes, log=log)
+        g, g_std = fit_gamma([images[i] for i in used], measured, sizes, log=log)
+        # The light moves the centres a little too (it weighs the pixels differently): calibrate again in it.
+        cal = calibrate_images(images, target, passes, handedness, log, gamma=g)
+        return dataclasses.replace(cal, std={**cal.std, "gamma": g_std})
     cam = OpenCVCamera(width=size[0], height=size[1], K=K, dist=dist.ravel()[:5], gamma=g0)
     poses = [{"image": i, "rvec": r.ravel().tolist(), "tvec": t.ravel().tolist()} for i, r, t in zip(used, rvecs, tvecs)]
     return MultiViewCalibration(camera=cam, rms_px=float(rms), per_image_rms_px=per_view.ravel().tolist(), poses=poses,
