@@ -68,6 +68,9 @@ def test_gamma_encodes_the_light():
     flat, _ = render(scene)
     srgb, truth = render({**scene, "gamma": 2.0})
     assert flat.max() == 64 and srgb.max() == round(255 * (64 / 255) ** 0.5) and truth["gamma"] == 2.0
+    assert truth["camera"]["gamma"] == 2.0  # the camera that stored it; a camera file's own gamma is the default
+    again, _ = render({**scene, "camera": truth["camera"]})
+    assert np.array_equal(again, srgb)
 
 
 def test_simulate_writes_image_and_truth(tmp_path):

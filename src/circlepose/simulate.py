@@ -20,7 +20,7 @@ Scene (JSON or dict)::
      "polarity": "dark" | "bright",        # dark dots on light (default), or back-lit holes
      "background": 200, "foreground": 20,  # grey levels (defaults from polarity)
      "blur_px": 0.7, "noise": 1.0, "poisson_gain": null, "bit_depth": 8,
-     "gamma": 1.0,                         # stored = top (light / top)^(1 / gamma), as an sRGB camera's ~2.2
+     "gamma": 1.0,                         # stored = top (light / top)^(1 / gamma) (default: the camera's)
      "supersample": 16, "psf_oversample": 4, "seed": 0}
 
 Levels, noise and blur are the light's; ``gamma`` encodes the noisy light
@@ -35,6 +35,7 @@ on); per sphere its centre and ``conic_image``.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 
@@ -168,9 +169,10 @@ def render(scene: dict, base_dir: str = "."):
     # k times finer, then average k x k cells into each pixel (k = 1 blurs the
     # pixel values themselves, a cruder model that is faster).
     k = int(scene.get("psf_oversample", 4))
-    gamma = scene.get("gamma", 1.0)
+    gamma = scene.get("gamma", camera.gamma)
     if isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not 0 < gamma < np.inf:
         raise SceneError(f"scene: 'gamma' must be a positive number, got {gamma!r}")
+    camera = dataclasses.replace(camera, gamma=float(gamma))  # the truth's camera is the one that stored the image
     if S < 1 or k < 1 or blur < 0 or noise < 0 or (gain is not None and gain <= 0):
         raise SceneError("scene: supersample >= 1, blur_px >= 0, noise >= 0 and poisson_gain > 0 please")
     rng = np.random.default_rng(scene.get("seed", 0))
