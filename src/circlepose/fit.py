@@ -138,7 +138,8 @@ def foot_distance(x, y, xc, yc, a, b, ct, st, c, s, cold):
     """Signed orthogonal distance ``d`` (> 0 outside) of ``(x, y)`` to the ellipse ``(xc, yc, a, b)`` at angle
     ``(ct, st)``, its foot ``(c, s)`` (`foot_point`, from ``(c, s)`` unless ``cold``), and ``g`` (5,) with
     ``dd/dparam = -g``: the outward normal's share of each parameter's move (the foot is optimal: the
-    envelope theorem). Shared by the edge fit and the grey-level fit."""
+    envelope theorem), and the ellipse's curvature ``1 / rho`` at the foot. Shared by the edge fit and the
+    grey-level fit."""
     u = ct * (x - xc) + st * (y - yc)  # the point in the ellipse's frame
     v = -st * (x - xc) + ct * (y - yc)
     c, s = foot_point(u, v, a, b, c, s, cold)
@@ -147,7 +148,9 @@ def foot_distance(x, y, xc, yc, a, b, ct, st, c, s, cold):
     nn = 1.0 / math.sqrt(nx * nx + ny * ny)
     nx, ny = nx * nn, ny * nn
     d = nx * (u - ex) + ny * (v - ey)
-    return d, c, s, (ct * nx - st * ny, st * nx + ct * ny, nx * c, ny * s, ny * ex - nx * ey)
+    # The curvature there, 1 / rho = a b / (a^2 s^2 + b^2 c^2)^(3/2) = nn^3 / (a b)^2: no root or division more.
+    inv_rho = nn * nn * nn / (a * a * b * b)
+    return d, c, s, (ct * nx - st * ny, st * nx + ct * ny, nx * c, ny * s, ny * ex - nx * ey), inv_rho
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -160,7 +163,7 @@ def _resid_jac(px, py, q, d, J, fc, fs, cold, fc_out, fs_out):
     """
     ct, st = math.cos(q[4]), math.sin(q[4])
     for i in range(px.shape[0]):
-        d[i], fc_out[i], fs_out[i], g = foot_distance(px[i], py[i], q[0], q[1], q[2], q[3], ct, st, fc[i], fs[i],
+        d[i], fc_out[i], fs_out[i], g, _ = foot_distance(px[i], py[i], q[0], q[1], q[2], q[3], ct, st, fc[i], fs[i],
                                                      cold)
         for k in range(5):
             J[i, k] = -g[k]

@@ -86,11 +86,9 @@ def _grey_eval(px, py, vals, q, fc, fs, cold, r, J, fc_out, fs_out, sat):
     inv_sg = 1.0 / sg
     cost = 0.0
     for i in range(px.shape[0]):
-        d, c, s, g = foot_distance(px[i], py[i], xc, yc, a, b, ct, st, fc[i], fs[i], cold)
+        d, c, s, g, inv_rho = foot_distance(px[i], py[i], xc, yc, a, b, ct, st, fc[i], fs[i], cold)
         fc_out[i], fs_out[i] = c, s
-        w = a * a * s * s + b * b * c * c
-        rho = w * math.sqrt(w) / (a * b)  # radius of curvature at the foot
-        z = -(d + 0.5 * sg * sg / rho) * inv_sg
+        z = -(d + 0.5 * sg * sg * inv_rho) * inv_sg
         e = math.exp(-0.5 * z * z)
         phi = _INV_SQRT_2PI * e
         cdf = _normal_cdf(z, e)
@@ -109,7 +107,7 @@ def _grey_eval(px, py, vals, q, fc, fs, cold, r, J, fc_out, fs_out, sat):
             J[i, m] = k * g[m]
         J[i, 5] = 1.0
         J[i, 6] = cdf
-        J[i, 7] = C * phi * (-z * inv_sg - 1.0 / rho)
+        J[i, 7] = C * phi * (-z * inv_sg - inv_rho)
     return cost
 
 
