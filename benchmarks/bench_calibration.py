@@ -7,7 +7,10 @@ grid). OpenCV: findCirclesGrid (symmetric grid) + calibrateCamera, on every
 photograph it finds a grid in and on the photographs circlepose uses.
 circlepose: its grid finder, subpixel grey-level ellipse centres and the
 bias-corrected bundle adjustment (`calibration.multiview`). Prints the
-intrinsics, the RMS (OpenCV's definition) and the images and dots used.
+intrinsics, the RMS (OpenCV's definition) and the images and dots used;
+then both on a rendered replica of the same session (the calibrated camera
+and poses, white noise 3 and 8 grey levels), whose RMS is what the
+detectors themselves leave.
 
 Then each dot's pose by the seed's method alone (`circlepose.locate` with
 circlepose's calibration; of each dot's two solutions the one nearer the
@@ -83,10 +86,33 @@ def main():
     row("circlepose, --gamma fit", fitted.rms_px, fitted.camera.K, fitted.camera.dist, len(fitted.used),
         fitted.n_dots, time.perf_counter() - t)
     print(f"fitted tone curve: gamma {fitted.camera.gamma:.3f} +- {fitted.std['gamma']:.3f}")
+    replica(cal)
     print("\nPer-dot poses, images taken as linear (gamma 1):")
     dot_poses(images, cal)
     print(f"\nPer-dot poses with the fitted gamma {fitted.camera.gamma:.2f}:")
     dot_poses(images, fitted)
+
+
+def replica(cal, noise=(3.0, 8.0)):
+    """The same calibration on rendered photographs: circlepose's camera and poses, the target as specified,
+    blur 0.6 px, white noise; what is left of the real RMS is neither detector's doing."""
+    import json
+
+    from circlepose.simulate import render
+
+    target = json.loads(TARGET.read_text())
+    for sigma in noise:
+        images = []
+        for k, pose in enumerate(cal.poses):
+            R = cv2.Rodrigues(np.array(pose["rvec"]))[0]
+            cam = {**cal.camera.to_dict(), "R": R.tolist(), "T": np.ravel(pose["tvec"]).tolist()}
+            images.append(render({"camera": cam, "target": target, "polarity": "dark", "background": 250,
+                                  "foreground": 13, "blur_px": 0.6, "noise": sigma, "seed": k, "psf_oversample": 2,
+                                  "supersample": 8})[0])
+        ours = calibrate_images(images, load_target(TARGET))
+        rms, _, _, used = opencv(images)
+        print(f"rendered replica, noise {sigma:g}: circlepose {ours.rms_px:.4f} px ({len(ours.used)} images), "
+              f"OpenCV {rms:.4f} px ({len(used)} images)")
 
 
 def dot_poses(images, cal, radius=6.35, pitch=25.4):
