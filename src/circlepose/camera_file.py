@@ -58,13 +58,6 @@ def _pose(d):
     return R, T
 
 
-def _gamma(d):
-    g = d.get("gamma", 1.0)
-    if isinstance(g, bool) or not isinstance(g, (int, float)) or not (0 < g < float("inf")):
-        raise CameraFileError(f"'gamma' must be a positive number, got {g!r}")
-    return float(g)
-
-
 def _size(d, default=None):
     out = []
     for key in ("width", "height"):
@@ -97,7 +90,7 @@ def camera_from_dict(d: dict):
                 vals[k] = float(v)
             width, height = _size(d)
             R, T = _pose(d)
-            return TsaiCamera(width=width, height=height, R=R, T=T, gamma=_gamma(d), **vals)
+            return TsaiCamera(width=width, height=height, R=R, T=T, gamma=d.get("gamma", 1.0), **vals)
         if model == "opencv":
             Kkey = "K" if "K" in d else "camera_matrix"
             Dkey = "dist" if "dist" in d else "distortion_coefficients"
@@ -115,7 +108,7 @@ def camera_from_dict(d: dict):
             dist = _matrix(dist[:5], (min(dist.size, 5),), Dkey)
             width, height = _size(d)
             R, T = _pose(d)
-            return OpenCVCamera(width=width, height=height, K=K, dist=dist, R=R, T=T, gamma=_gamma(d))
+            return OpenCVCamera(width=width, height=height, K=K, dist=dist, R=R, T=T, gamma=d.get("gamma", 1.0))
     except CameraError as e:
         raise CameraFileError(str(e)) from None
     except (TypeError, ValueError) as e:

@@ -43,6 +43,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter
 
 from ._json import read_json
+from .camera import CameraError
 from .camera_file import CameraFileError, camera_from_dict, load_camera
 from .conics import conic_to_ellipse, transform_conic
 from .forward import circle_conic, sphere_conic
@@ -169,10 +170,11 @@ def render(scene: dict, base_dir: str = "."):
     # k times finer, then average k x k cells into each pixel (k = 1 blurs the
     # pixel values themselves, a cruder model that is faster).
     k = int(scene.get("psf_oversample", 4))
-    gamma = scene.get("gamma", camera.gamma)
-    if isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not 0 < gamma < np.inf:
-        raise SceneError(f"scene: 'gamma' must be a positive number, got {gamma!r}")
-    camera = dataclasses.replace(camera, gamma=float(gamma))  # the truth's camera is the one that stored the image
+    try:  # the truth's camera is the one that stored the image
+        camera = dataclasses.replace(camera, gamma=scene.get("gamma", camera.gamma))
+    except CameraError as e:
+        raise SceneError(f"scene: {e}") from None
+    gamma = camera.gamma
     if S < 1 or k < 1 or blur < 0 or noise < 0 or (gain is not None and gain <= 0):
         raise SceneError("scene: supersample >= 1, blur_px >= 0, noise >= 0 and poisson_gain > 0 please")
     rng = np.random.default_rng(scene.get("seed", 0))
