@@ -382,7 +382,8 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--target", metavar="T.json", help="the target's dots (DESIGN.md target file, normals per plane)")
     cp.add_argument("--sensor", metavar="SENSOR.json", required=True,
                     help="width, height, dx, dy, Ncx, Nfx (optional Cx, Cy nominal centre; sx for coplanar)")
-    cp.add_argument("--gamma", type=_positive("gamma"), default=1.0, help="with --image: the image's tone curve, light = (stored / top)^gamma (default 1, linear)")
+    cp.add_argument("--gamma", type=_positive("gamma"), default=1.0,
+                    help="with --image: the image's tone curve, light = (stored / top)^gamma (default 1, linear)")
     cp.add_argument("--method", choices=("auto", "noncoplanar", "coplanar"), default="auto",
                     help="auto: coplanar when the points are on a plane (default)")
     cp.add_argument("--out", metavar="FILE", help="write the camera file here instead of stdout")

@@ -31,8 +31,9 @@ the camera is calibrated, from the target's known dot size: the exponent
 at which the fitted ellipses are, in the median, as big as the calibrated
 camera projects the dots (`fit_gamma`), and calibrates again in that
 light. On the rct webcam photographs it comes out near 2, an sRGB
-camera's, and `locate`'s distances there lose a 6.5% bias. It absorbs whatever else makes the dots look smaller or bigger
-(printing, flare) too, which is what a user of the poses wants corrected.
+camera's, and `locate`'s distances there lose a 6.5% bias. It absorbs
+whatever else makes the dots look smaller or bigger (printing, flare) too,
+which is what a user of the poses wants corrected.
 """
 
 from __future__ import annotations
