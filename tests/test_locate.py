@@ -147,6 +147,20 @@ def test_cli_locate_json_csv_overlay(tmp_path, capsys):
     assert lines[0].startswith("id,u,v,a,b") and len(lines) == 1 + 60
 
 
+def test_cli_locate_decodes_the_camera_files_gamma(tmp_path, capsys):
+    # The truth's camera carries the renderer's gamma: the dots come out at their depth; taken as linear
+    # (--gamma 1) the dark dots look small, so they come out too far.
+    img, truth = seed_plate(gamma=2.2, background=230, foreground=5)
+    p, cam = _files(tmp_path, img, truth)
+    z_true = np.median([c["center_cam"][2] for c in truth["circles"]])
+    depth = {}
+    for extra in ([], ["--gamma", "1"]):
+        assert main(["locate", p, "--camera", cam, "--radius", "12.5", "--coplanar", *extra]) == 0
+        out = json.loads(capsys.readouterr().out)["circles"]
+        depth[len(extra)] = np.median([c["solutions"][c["chosen"]]["center"][2] for c in out]) / z_true
+    assert abs(depth[0] - 1) < 2e-4 and depth[2] > 1.01, depth  # measured 1.00001 and 1.016
+
+
 def test_cli_no_circles(tmp_path, capsys):
     import cv2
 
