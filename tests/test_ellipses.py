@@ -67,6 +67,15 @@ def test_border_blobs_left_out_unless_asked():
     assert len(more) > len(found)
 
 
+def test_float_images_in_the_unit_range():
+    img, _ = seed_plate(tilt_deg=13.0)
+    ref = find_ellipses(img)
+    unit = find_ellipses(img / 255.0)  # scikit-image's float convention: the same dots, the same geometry
+    assert len(ref) == len(unit) == 30
+    np.testing.assert_allclose([f["center"] for f in unit], [f["center"] for f in ref], atol=1e-5)
+    np.testing.assert_allclose([f["semi_axes"] for f in unit], [f["semi_axes"] for f in ref], atol=1e-5)
+
+
 def test_no_circles_gives_an_empty_list():
     rng = np.random.default_rng(0)
     img = (100 + rng.normal(0, 1, (120, 160))).astype(np.uint8)

@@ -38,7 +38,7 @@ class DetectParams:
     max_area: float = 40000.0
     min_axis_ratio: float = 0.15  # minor / major of the moments ellipse
     fill_tolerance: float = 0.12  # |area / (pi a b) - 1|
-    min_contrast: float = 12.0  # grey levels between inside and the ring around
+    min_contrast: float = 12.0  # grey levels (of 255) between inside and the ring around
     window: int | None = None  # local threshold window (default: max(31, min(H, W) / 5))
     include_border: bool = False
     margin: int = 4  # region of interest beyond the blob's box, pixels

@@ -133,6 +133,9 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
     ``(xc, yc, a, b, angle_rad)`` (-1 where it is unknown);
     a candidate whose fit failed has ``error`` instead of the geometry.
 
+    A float image whose levels lie in [0, 1] is taken as such (the
+    detection's ``min_contrast`` is in levels of 255).
+
     ``gamma``: the image's tone curve (`linear_image`; default: the camera's,
     else 1, linear). Blobs are detected on the stored levels and fitted on
     the light; ``contrast`` is then in light units.
@@ -145,6 +148,9 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
         raise ValueError(f"refine must be 'grey' or 'none' and edges 'gradient' or 'moment', got {refine!r}, {edges!r}")
     if params is None:
         params = DetectParams(polarity=polarity)
+    if np.asarray(image).dtype.kind == "f" and img.min() >= 0 and img.max() <= 1:
+        # Levels in [0, 1] (scikit-image's convention for floats): the contrast limit is in 8-bit levels.
+        params = dataclasses.replace(params, min_contrast=params.min_contrast / 255)
     if gamma is None:
         gamma = camera.gamma if camera is not None else 1.0
     light = linear_image(img, gamma, saturation)
