@@ -6,6 +6,7 @@ import pytest
 from circlepose.camera_file import camera_from_dict
 from circlepose.conics import conic_to_ellipse
 from circlepose.ellipses import ImageError, find_ellipses
+from circlepose.simulate import render
 from tests.scenes import match, seed_plate
 
 
@@ -74,6 +75,19 @@ def test_float_images_in_the_unit_range():
     assert len(ref) == len(unit) == 30
     np.testing.assert_allclose([f["center"] for f in unit], [f["center"] for f in ref], atol=1e-5)
     np.testing.assert_allclose([f["semi_axes"] for f in unit], [f["semi_axes"] for f in ref], atol=1e-5)
+
+
+@pytest.mark.parametrize("size,radius", [((640, 480), 120), ((1920, 1080), 300)])
+def test_big_circles_are_found(size, radius):
+    # The default area limit is a quarter of the image (a fixed 40000 px once dropped these silently).
+    W, H = size
+    scene = {"camera": {"model": "opencv", "width": W, "height": H, "K": [[300, 0, (W - 1) / 2], [0, 300, (H - 1) / 2],
+                                                                          [0, 0, 1]], "dist": [0] * 5},
+             "target": {"circles": [{"center": [0, 0, 100], "radius": radius / 3}]}, "supersample": 4,
+             "psf_oversample": 1}
+    img, _ = render(scene)
+    (e,) = find_ellipses(img)
+    np.testing.assert_allclose(e["semi_axes"], [radius, radius], atol=0.01)
 
 
 def test_no_circles_gives_an_empty_list():
