@@ -18,7 +18,7 @@ import numpy as np
 from .detect import DetectParams, detect_blobs
 from .edges import curvature_correction, gradient_edges, image_gradient, moment_arc_correction, moment_edges
 from .fit import fit_ellipse
-from .refine import refine_grey, saturation_level
+from .refine import clip_levels, refine_grey
 from .conics import transform_conic
 
 __all__ = ["ImageError", "as_grey_image", "find_ellipses", "linear_image", "read_image"]
@@ -88,7 +88,7 @@ def _std_or_none(variances):
     return [float(np.sqrt(v)) if np.isfinite(v) and v >= 0 else None for v in variances]
 
 
-def _image_plane_fit(img, camera, pts, fit_px, cand, e, refine, saturation=np.inf):
+def _image_plane_fit(img, camera, pts, fit_px, cand, e, refine, clip=(-np.inf, np.inf)):
     """The conic on the image plane, in the seed's order: undistort, then fit.
 
     The fit happens in "ideal pixels", ``H_px_from_image`` applied to the
@@ -106,7 +106,7 @@ def _image_plane_fit(img, camera, pts, fit_px, cand, e, refine, saturation=np.in
     fit = fit_ellipse(ideal(pts), initial=np.r_[fit_px.center, fit_px.semi_axes, np.radians(fit_px.angle_deg)])
     if fit and refine == "grey":
         grey, _ = refine_grey(img, fit, cand.inside_level, cand.outside_level, e.image_blur_px, coords=ideal,
-                              saturation=saturation,
+                              clip=clip,
                               box_fit=fit_px)
         if grey:
             fit = grey
@@ -141,9 +141,9 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
     the light; ``contrast`` is then in light units.
     """
     img = as_grey_image(image)
-    # Where an integer image clipped (the grey-level fit treats that level as "at least"): known before
-    # the conversion to floats.
-    saturation = saturation_level(np.asarray(image).dtype)
+    # Where an integer image clips (the grey-level fit treats its black and top as "at most" and "at least"):
+    # known before the conversion to floats.
+    clip = clip_levels(np.asarray(image).dtype)
     if refine not in ("grey", "none") or edges not in ("gradient", "moment"):
         raise ValueError(f"refine must be 'grey' or 'none' and edges 'gradient' or 'moment', got {refine!r}, {edges!r}")
     if params is None:
@@ -153,21 +153,21 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
         params = dataclasses.replace(params, min_contrast=params.min_contrast / 255)
     if gamma is None:
         gamma = camera.gamma if camera is not None else 1.0
-    light = linear_image(img, gamma, saturation)
+    light = linear_image(img, gamma, clip[1])
     out = []
     for cand in detect_blobs(img, params):
         if light is not img:
-            inside, outside = linear_image(np.array([cand.inside_level, cand.outside_level]), gamma, saturation)
+            inside, outside = linear_image(np.array([cand.inside_level, cand.outside_level]), gamma, clip[1])
             cand = dataclasses.replace(cand, inside_level=float(inside), outside_level=float(outside))
         try:
-            out.append(_one_candidate(light, cand, camera, correct_bias, refine, edges, saturation))
+            out.append(_one_candidate(light, cand, camera, correct_bias, refine, edges, clip))
         except (ValueError, ArithmeticError, np.linalg.LinAlgError) as e:  # one bad blob never stops the rest
             out.append({"polarity": cand.polarity, "contrast": cand.contrast, "edge_points": 0,
                         "error": f"fit failed: {e}"})
     return out
 
 
-def _one_candidate(img, cand, camera, correct_bias, refine, edges, saturation=np.inf):
+def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip=(-np.inf, np.inf)):
     """One blob to one ellipse record (see `find_ellipses`)."""
     v0, v1, u0, u1 = cand.roi
     e = gradient_edges(img[v0:v1, u0:u1], cand.label_mask, cand.polarity, cand.inside_level, cand.outside_level,
@@ -198,7 +198,7 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, saturation=np
             # which saves the grey-level fit one of its three model evaluations.
             seed = dataclasses.replace(fit, semi_axes=fit.semi_axes + e.sigma_px**2 / fit.semi_axes.sum())
         grey, extra = refine_grey(img, seed, cand.inside_level, cand.outside_level, e.image_blur_px,
-                                  saturation=saturation)
+                                  clip=clip)
         if grey:
             fit, grey_rms, blur, contrast = grey, grey.rms, extra["blur_px"], abs(extra["contrast"])
     rec = {"polarity": cand.polarity, "contrast": contrast, "edge_points": int(len(pts))}
@@ -209,5 +209,5 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, saturation=np
                 "conic_px": fit.conic.tolist(), "fit_rms_px": edge_rms, "grey_rms": grey_rms,
                 "center_std_px": _std_or_none(np.diag(fit.cov)[:2]), "blur_px": _finite_or_none(blur)})
     if camera is not None:
-        rec.update(_image_plane_fit(img, camera, pts, fit, cand, e, refine, saturation))
+        rec.update(_image_plane_fit(img, camera, pts, fit, cand, e, refine, clip))
     return rec

@@ -27,10 +27,11 @@ interpolated, so there is no sampling-phase bias; every pixel of the band
 weighs in, so the estimate is the maximum-likelihood one under white noise.
 
 Where the camera clipped (an 8-bit image's 255: a white background often
-is), the model is clipped too, ``min(I(p), 255)``: such pixels only say the
-light was at least that. Fitting them as if unclipped moves the edge by a
-quarter pixel on a background 25% over the top (measured on rendered
-plates; clipped, the error stays at 0.005 px).
+is; or its 0, crushed blacks), the model is clipped too,
+``clip(I(p), 0, 255)``: such pixels only say the light was at least (at
+most) that. Fitting them as if unclipped moves the edge by a quarter pixel
+on a background 25% over the top or dots 30% under the black (measured on
+rendered plates; clipped, the error stays within 0.005 px).
 
 The whole fit is compiled (`grey_solve`), and each model evaluation costs no
 trigonometry: the feet move as rotations (`fit.foot_point`), one ``exp``
@@ -49,7 +50,7 @@ import numpy as np
 
 from .fit import EllipseFit, canonical, covariance, damped_step, fit_result, foot_distance
 
-__all__ = ["refine_grey", "saturation_level"]
+__all__ = ["clip_levels", "refine_grey"]
 
 _INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
 _SQRT_HALF = math.sqrt(0.5)
@@ -70,13 +71,14 @@ def _normal_cdf(z, e):
     return 1.0 - tail if z >= 0 else tail
 
 
-# Fast-math without "no infinities / no NaNs": sat is +inf when nothing clipped.
+# Fast-math without "no infinities / no NaNs": lo, hi are -inf, +inf when nothing clipped.
 @numba.njit(cache=True, error_model="numpy", fastmath={"nsz", "arcp", "contract", "afn", "reassoc"})
-def _grey_eval(px, py, vals, q, fc, fs, cold, r, J, fc_out, fs_out, sat):
-    """Residuals ``r = min(model, sat) - vals`` and their Jacobian ``J`` (n, 8) at ``q``; returns the cost.
+def _grey_eval(px, py, vals, q, fc, fs, cold, r, J, fc_out, fs_out, lo, hi):
+    """Residuals ``r = clip(model, lo, hi) - vals`` and their Jacobian ``J`` (n, 8) at ``q``; returns the cost.
 
-    A pixel whose model is beyond the saturation level ``sat`` (clipped by the
-    camera) has a zero Jacobian row: it says only that the light was at least that.
+    A pixel whose model is beyond a level where the camera clips (``hi``, or
+    its black ``lo``) has a zero Jacobian row: it says only that the light was
+    at least (at most) that.
 
     ``(fc, fs)`` hold each pixel's last foot point (`fit.foot_distance`), the
     new ones go to ``(fc_out, fs_out)``. This loop is the grey-level fit's whole cost.
@@ -93,8 +95,8 @@ def _grey_eval(px, py, vals, q, fc, fs, cold, r, J, fc_out, fs_out, sat):
         phi = _INV_SQRT_2PI * e
         cdf = _normal_cdf(z, e)
         model = B + C * cdf
-        if model >= sat:
-            r[i] = sat - vals[i]
+        if model >= hi or model <= lo:
+            r[i] = (hi if model >= hi else lo) - vals[i]
             cost += r[i] * r[i]
             for k in range(8):
                 J[i, k] = 0.0
@@ -112,7 +114,7 @@ def _grey_eval(px, py, vals, q, fc, fs, cold, r, J, fc_out, fs_out, sat):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _grey_lm(px, py, vals, q, max_iter, sat):
+def _grey_lm(px, py, vals, q, max_iter, lo, hi):
     """Levenberg-Marquardt on the grey-level model; returns ``(q, residuals, J^T J)``.
 
     It stops once a step moves the parameters by less than 1/20 of their
@@ -124,7 +126,7 @@ def _grey_lm(px, py, vals, q, max_iter, sat):
     r, r2 = np.empty(n), np.empty(n)
     fc, fs, fc2, fs2 = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
     J, J2 = np.empty((n, 8)), np.empty((n, 8))
-    cost = _grey_eval(px, py, vals, q, fc, fs, True, r, J, fc, fs, sat)
+    cost = _grey_eval(px, py, vals, q, fc, fs, True, r, J, fc, fs, lo, hi)
     # The model is linear in B and C: solve them exactly before the first step
     # (the medians that start them are off by a few grey levels).
     s1 = sc = scc = sr = scr = 0.0
@@ -162,7 +164,7 @@ def _grey_lm(px, py, vals, q, max_iter, sat):
                 continue
             if lam <= 1e-3 and step @ (H @ step) <= tiny * cost:
                 return q2, r, H
-            c2 = _grey_eval(px, py, vals, q2, fc, fs, False, r2, J2, fc2, fs2, sat)
+            c2 = _grey_eval(px, py, vals, q2, fc, fs, False, r2, J2, fc2, fs2, lo, hi)
             if c2 <= cost:
                 q, cost = q2, c2
                 r, r2, J, J2 = r2, r, J2, J
@@ -221,7 +223,7 @@ _REASONS = ("", "too few pixels around the ellipse for the grey-level fit", "gre
 
 
 @numba.njit(cache=True)
-def grey_solve(px, py, vals, q0, sat=np.inf):
+def grey_solve(px, py, vals, q0, lo=-np.inf, hi=np.inf):
     """The grey-level fit on chosen pixels from ``q0`` (8 parameters): ``(q, cov, residuals, status)``, canonical.
 
     ``status`` indexes `_REASONS` (0: success).
@@ -229,29 +231,30 @@ def grey_solve(px, py, vals, q0, sat=np.inf):
     n = px.shape[0]
     if n < 20:
         return q0, np.full((8, 8), np.inf), np.zeros(n), 1
-    q, r, JtJ = _grey_lm(px, py, vals, q0, 100, sat)
+    q, r, JtJ = _grey_lm(px, py, vals, q0, 100, lo, hi)
     if not (np.all(np.isfinite(q)) and q[2] > 0 and q[3] > 0 and q[7] > 0):
         return q0, np.full((8, 8), np.inf), r, 2
     q, cov = canonical(q, covariance(JtJ, (r @ r) / max(n - 8, 1)))
     return q, cov, r, 0
 
 
-def saturation_level(dtype) -> float:
-    """Where a camera's image of this dtype clips: an integer type's top level; none (inf) for floats."""
+def clip_levels(dtype) -> tuple:
+    """Where a camera's image of this dtype clips, ``(black, top)``: 0 and an integer type's top level;
+    none (-inf, inf) for floats."""
     dtype = np.dtype(dtype)
-    return float(np.iinfo(dtype).max) if dtype.kind in "ui" else np.inf
+    return (0.0, float(np.iinfo(dtype).max)) if dtype.kind in "ui" else (-np.inf, np.inf)
 
 
 def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=4.0, coords=None, box_fit=None,
-                saturation=None):
+                clip=None):
     """Refine an edge fit on the grey levels; returns ``(EllipseFit, {"background", "contrast", "blur_px"})``.
 
     ``coords``, if given, maps pixel centres ``(N, 2)`` to the coordinates the
     ellipse ``fit`` lives in (e.g. undistorted "ideal" pixels, where a circle's
     image is an exact ellipse); then ``box_fit``, the ellipse in pixels, says
-    which pixels to look at. ``saturation``: the level where the camera
-    clipped (default: an integer image's top level); pixels there constrain
-    the model only from below.
+    which pixels to look at. ``clip``: ``(black, top)``, the levels where the
+    camera clipped (default: `clip_levels` of the image's dtype); pixels there
+    constrain the model from one side only.
     """
     img = np.asarray(image)
     H, W = img.shape
@@ -274,9 +277,9 @@ def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=4.
         px, py, vals = _band_pixels(np.ascontiguousarray(mapped[:, 0]), np.ascontiguousarray(mapped[:, 1]),
                                     img[v0:v1 + 1, u0:u1 + 1].astype(np.float64).ravel(), q5, half)
     q0 = np.array([*q5, outside_level, inside_level - outside_level, s0])
-    if saturation is None:
-        saturation = saturation_level(img.dtype)
-    q, cov8, r, status = grey_solve(px, py, vals, q0, saturation if vals.max() >= saturation else np.inf)
+    lo, hi = clip_levels(img.dtype) if clip is None else clip
+    q, cov8, r, status = grey_solve(px, py, vals, q0, lo if vals.min() <= lo else -np.inf,
+                                    hi if vals.max() >= hi else np.inf)
     if status:
         return EllipseFit(reason=_REASONS[status]), {}
     return fit_result(q[:5], cov8[:5, :5], r, np.ones(len(r))), {"background": float(q[5]), "contrast": float(q[6]),
