@@ -116,9 +116,9 @@ def replica(cal, noise=(3.0, 8.0)):
 
 
 def dot_poses(images, cal, radius=6.35, pitch=25.4):
-    print(f"{'image':>5} {'tilt deg':>8} {'dots':>5} {'normal dev deg':>14} {'predicted deg':>13} "
+    print(f"{'image':>5} {'tilt deg':>8} {'dots':>5} {'normal dev deg':>14} {'rms dev':>7} {'predicted rms':>13} "
           f"{'to plate deg':>12} {'depth ratio':>11} {'off-plane mm':>12} {'spacing err mm':>14}")
-    devs, preds, to_plate, depth = [], [], [], []
+    devs, rms_devs, preds, to_plate, depth = [], [], [], [], []
     middle = load_target(TARGET).center.mean(axis=0)  # the plate's depth: at its middle
     for k, pose in zip(cal.used, cal.poses):
         R_cam_from_target = cv2.Rodrigues(np.array(pose["rvec"]))[0]
@@ -141,12 +141,15 @@ def dot_poses(images, cal, radius=6.35, pitch=25.4):
         spacing = d.min(axis=1)
         tilt = np.degrees(np.arccos(abs(mean[2])))
         devs.append(dev.mean())
+        rms_devs.append(np.sqrt(np.mean(dev**2)))
         preds.append(pred)
         to_plate.append(np.degrees(np.arccos(min(abs(mean @ plate), 1.0))))
         depth.append(np.median(x[:, 2]) / (R_cam_from_target @ middle + np.ravel(pose["tvec"]))[2])
-        print(f"{k:>5} {tilt:>8.1f} {len(x):>5} {dev.mean():>14.2f} {pred:>13.2f} {to_plate[-1]:>12.2f} "
+        print(f"{k:>5} {tilt:>8.1f} {len(x):>5} {dev.mean():>14.2f} {rms_devs[-1]:>7.2f} {pred:>13.2f} "
+              f"{to_plate[-1]:>12.2f} "
               f"{depth[-1]:>11.4f} {np.sqrt(np.mean(off**2)):>12.3f} {np.mean(np.abs(spacing - pitch)):>14.3f}")
-    print(f"{'all':>5} {'':>8} {'':>5} {np.mean(devs):>14.2f} {np.sqrt(np.mean(np.square(preds))):>13.2f} "
+    print(f"{'all':>5} {'':>8} {'':>5} {np.mean(devs):>14.2f} {np.sqrt(np.mean(np.square(rms_devs))):>7.2f} "
+          f"{np.sqrt(np.mean(np.square(preds))):>13.2f} "
           f"{np.mean(to_plate):>12.2f} {np.median(depth):>11.4f}")
 
 

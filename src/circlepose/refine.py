@@ -115,7 +115,8 @@ def _grey_eval(px, py, vals, q, fc, fs, cold, r, J, fc_out, fs_out, lo, hi):
 
 @numba.njit(cache=True, error_model="numpy")
 def _grey_lm(px, py, vals, q, max_iter, lo, hi):
-    """Levenberg-Marquardt on the grey-level model; returns ``(q, residuals, J^T J)``.
+    """Levenberg-Marquardt on the grey-level model; returns ``(q, residuals, J, J^T J)`` (the last three at
+    the last evaluated parameters).
 
     It stops once a step moves the parameters by less than 1/20 of their
     standard deviation (``step^T H step <= s^2 / 400``; the estimate's
@@ -163,7 +164,7 @@ def _grey_lm(px, py, vals, q, max_iter, lo, hi):
                 lam *= 10
                 continue
             if lam <= 1e-3 and step @ (H @ step) <= tiny * cost:
-                return q2, r, H
+                return q2, r, J, H
             c2 = _grey_eval(px, py, vals, q2, fc, fs, False, r2, J2, fc2, fs2, lo, hi)
             if c2 <= cost:
                 q, cost = q2, c2
@@ -176,7 +177,44 @@ def _grey_lm(px, py, vals, q, max_iter, lo, hi):
             lam *= 10
         if not improved:
             break
-    return q, r, H
+    return q, r, J, H
+
+
+@numba.njit(cache=True)
+def robust_covariance(J, H, r, dof):
+    """The covariance of ``(xc, yc, a, b, angle)``, honest when the residuals are not white noise.
+
+    White's sandwich, ``He^-1 (sum_i r_i^2 Je_i Je_i^T) He^-1``, ``Je`` the
+    geometric columns of the Jacobian with background, contrast and blur
+    projected out (Frisch-Waugh), ``He = Je^T Je`` (``H = J^T J``), ``dof``:
+    the pixels less the fitted parameters. For white noise it is the usual
+    ``s^2 (J^T J)^-1`` (within 1% on rendered plates). On real photographs
+    the residuals are several times larger at the edge, which fixes the
+    ellipse, than in the flat parts (rct webcam: 20-25 grey levels against
+    1.5-13), and the usual estimate is half the poses' real scatter there;
+    this one is as large as it. (Adding the neighbouring pixels' products,
+    Newey-West on the grid, raises it by another 5-10%.)
+    """
+    H33 = covariance(np.ascontiguousarray(H[5:, 5:]), 1.0)  # all inf when singular (everything clipped)
+    if not np.isfinite(H33[0, 0]):
+        return np.full((5, 5), np.inf)
+    P = H33 @ np.ascontiguousarray(H[5:, :5])
+    He = H[:5, :5] - np.ascontiguousarray(H[:5, 5:]) @ P
+    M = np.zeros((5, 5))
+    s = np.empty(5)
+    for i in range(J.shape[0]):
+        for a in range(5):
+            s[a] = r[i] * (J[i, a] - J[i, 5] * P[0, a] - J[i, 6] * P[1, a] - J[i, 7] * P[2, a])
+        for a in range(5):
+            for b in range(a + 1):
+                M[a, b] += s[a] * s[b]
+    for a in range(5):
+        for b in range(a):
+            M[b, a] = M[a, b]
+    Hi = covariance(He, 1.0)
+    if not np.isfinite(Hi[0, 0]):
+        return Hi
+    return Hi @ M @ Hi * (J.shape[0] / dof)
 
 
 @numba.njit(cache=True, inline="always")
@@ -226,15 +264,17 @@ _REASONS = ("", "too few pixels around the ellipse for the grey-level fit", "gre
 def grey_solve(px, py, vals, q0, lo=-np.inf, hi=np.inf):
     """The grey-level fit on chosen pixels from ``q0`` (8 parameters): ``(q, cov, residuals, status)``, canonical.
 
-    ``status`` indexes `_REASONS` (0: success).
+    ``lo, hi``: the levels where the camera clipped (-inf, inf: none); ``cov``:
+    `robust_covariance` of the ellipse's five parameters. ``status`` indexes
+    `_REASONS` (0: success).
     """
     n = px.shape[0]
     if n < 20:
-        return q0, np.full((8, 8), np.inf), np.zeros(n), 1
-    q, r, JtJ = _grey_lm(px, py, vals, q0, 100, lo, hi)
+        return q0, np.full((5, 5), np.inf), np.zeros(n), 1
+    q, r, J, H = _grey_lm(px, py, vals, q0, 100, lo, hi)
     if not (np.all(np.isfinite(q)) and q[2] > 0 and q[3] > 0 and q[7] > 0):
-        return q0, np.full((8, 8), np.inf), r, 2
-    q, cov = canonical(q, covariance(JtJ, (r @ r) / max(n - 8, 1)))
+        return q0, np.full((5, 5), np.inf), r, 2
+    q, cov = canonical(q, robust_covariance(J, H, r, max(n - 8, 1)))
     return q, cov, r, 0
 
 
@@ -278,9 +318,11 @@ def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=4.
                                     img[v0:v1 + 1, u0:u1 + 1].astype(np.float64).ravel(), q5, half)
     q0 = np.array([*q5, outside_level, inside_level - outside_level, s0])
     lo, hi = clip_levels(img.dtype) if clip is None else clip
-    q, cov8, r, status = grey_solve(px, py, vals, q0, lo if vals.min() <= lo else -np.inf,
-                                    hi if vals.max() >= hi else np.inf)
+    if len(vals) < 20:
+        return EllipseFit(reason=_REASONS[1]), {}
+    q, cov, r, status = grey_solve(px, py, vals, q0, lo if vals.min() <= lo else -np.inf,
+                                   hi if vals.max() >= hi else np.inf)
     if status:
         return EllipseFit(reason=_REASONS[status]), {}
-    return fit_result(q[:5], cov8[:5, :5], r, np.ones(len(r))), {"background": float(q[5]), "contrast": float(q[6]),
+    return fit_result(q[:5], cov, r, np.ones(len(r))), {"background": float(q[5]), "contrast": float(q[6]),
                                                                   "blur_px": float(q[7])}
