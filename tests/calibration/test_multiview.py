@@ -28,8 +28,9 @@ def test_rct_photographs():
     imgs = [cv2.imread(str(shared_path(f"rct-10x10/images/{k}.png")), cv2.IMREAD_GRAYSCALE) for k in range(15)]
     cal = calibrate_images(imgs, load_target(TARGET), gamma="fit")
     assert len(cal.used) == 15 and cal.n_dots >= 1490
-    # The webcam's tone curve, from the dots' known size: measured 1.92 +- 0.03 (sRGB is about 2.2).
-    assert 1.6 < cal.camera.gamma < 2.3 and 0 < cal.std["gamma"] < 0.1
+    # The webcam's tone curve, from the dots' known size: measured 1.93 +- 0.10 (sRGB is about 2.2; each photograph
+    # alone gives 1.6-3.6).
+    assert 1.6 < cal.camera.gamma < 2.3 and 0.02 < cal.std["gamma"] < 0.25
     # Measured: rms 0.179 px; fx 542.6, fy 543.8, centre (319.9, 227.2); OpenCV's findCirclesGrid +
     # calibrateCamera on the same photographs: 0.186 px, fx 542.4, fy 543.5, centre (320.5, 226.1).
     assert cal.rms_px < 0.25

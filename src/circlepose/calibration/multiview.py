@@ -105,16 +105,20 @@ def fit_gamma(images, centers, predicted, start=1.0, log=None):
     ``centers``, ``predicted``: per image, the dots' measured centres (M, 2)
     and the mean semi-axes (M,) of their projected rims (the calibrated
     camera's). The median size ratio, measured / predicted, is monotone in
-    gamma; a secant search on log gamma finds where it is 1. ``std`` from
-    the median's scatter and the ratio's slope. Raises ``ValueError`` when
-    no gamma in [0.25, 6] makes the sizes agree.
+    gamma; a secant search on log gamma finds where it is 1. ``std``: the
+    scatter of the images' own median ratios, through the ratio's slope
+    (each image alone gives 1.6 to 3.6 on the rct photographs: focus, poses
+    and the rest of the image formation differ, so the dots' scatter alone,
+    ten times smaller, would overstate the precision), and never below the
+    median's own. Raises ``ValueError`` when no gamma in [0.25, 6] makes the
+    sizes agree.
     """
+    image_of = np.concatenate([np.full(len(p), k) for k, p in enumerate(predicted)])
     pred = np.concatenate(predicted)
 
     def excess(g):  # median relative size error and the per-dot ratios
         q = np.concatenate([_dot_sizes(im, g, c) for im, c in zip(images, centers)]) / pred
-        q = q[np.isfinite(q)]
-        return float(np.median(q)) - 1.0, q
+        return float(np.nanmedian(q)) - 1.0, q
 
     x0, (r0, q) = math.log(start), excess(start)
     x1 = x0 + 0.4 * (1 if r0 < 0 else -1)  # a dark dot grows with gamma (a bright one shrinks: the secant adapts)
@@ -129,7 +133,10 @@ def fit_gamma(images, centers, predicted, start=1.0, log=None):
     slope = (r1 - r0) / (math.exp(x1) - math.exp(x0)) if x1 != x0 else 0.0
     if abs(r1) > 2e-3 or slope == 0:
         raise ValueError(f"no tone curve (gamma in 0.25..6) makes the dots their known size ({100 * r1:+.1f}% off)")
-    return math.exp(x1), float(1.2533 * np.std(q) / math.sqrt(len(q)) / abs(slope))
+    ok = np.isfinite(q)
+    per_image = [np.median(q[ok & (image_of == k)]) for k in range(len(predicted)) if np.any(ok & (image_of == k))]
+    spread = np.std(per_image, ddof=1) / math.sqrt(len(per_image)) if len(per_image) > 1 else 0.0
+    return math.exp(x1), float(max(spread, 1.2533 * np.std(q[ok]) / math.sqrt(ok.sum())) / abs(slope))
 
 
 def calibrate_images(images, target, passes: int = 3, handedness: str = "front", log=None,
