@@ -103,19 +103,22 @@ def test_bad_images(image, msg):
         find_ellipses(image)
 
 
-@pytest.mark.parametrize("polarity", ["dark", "bright"])
-def test_gamma_encoded_images_are_fitted_in_light(polarity):
+@pytest.mark.parametrize("polarity,gamma", [("dark", 2.2), ("bright", 2.2), ("dark", 1.6), ("bright", 2.8)])
+def test_gamma_encoded_images_are_fitted_in_light(polarity, gamma):
     # An sRGB-like camera (gamma 2.2): the encoded half-level is a quarter of the light's range, so a dark dot's
     # fitted edge sits ~0.8 sigma inside (a bright one's outside) unless the levels are decoded first.
     light = (230, 5) if polarity == "dark" else (5, 230)
-    img, truth = seed_plate(tilt_deg=30.0, polarity=polarity, gamma=2.2, background=light[0], foreground=light[1])
-    dc, da, _ = errors(find_ellipses(img, polarity=polarity, gamma=2.2), truth)
+    img, truth = seed_plate(tilt_deg=30.0, polarity=polarity, gamma=gamma, background=light[0], foreground=light[1])
+    dc, da, _ = errors(find_ellipses(img, polarity=polarity, gamma=gamma), truth)
     assert len(dc) == 30 and dc.mean() < 0.004 and abs(da.mean()) < 0.003  # measured 0.0009, bias 0.0002 px
     _, raw, _ = errors(find_ellipses(img, polarity=polarity), truth)
-    assert (raw.mean() < -0.2) if polarity == "dark" else (raw.mean() > 0.2)  # measured -0.40 px (dark)
-    cam = camera_from_dict({**truth["camera"], "gamma": 2.2})
-    assert np.allclose([f["center"] for f in find_ellipses(img, camera=cam, polarity=polarity)],
-                       [f["center"] for f in find_ellipses(img, camera=cam, polarity=polarity, gamma=2.2)])
+    assert (raw.mean() < -0.1) if polarity == "dark" else (raw.mean() > 0.1)  # measured -0.40 px (dark, 2.2)
+    cam = camera_from_dict(truth["camera"])  # the renderer's camera carries the gamma it stored the image with
+    assert cam.gamma == gamma
+    linear_cam = camera_from_dict({**truth["camera"], "gamma": 1.0})
+    np.testing.assert_allclose([f["semi_axes"] for f in find_ellipses(img, camera=cam, polarity=polarity)],
+                               [f["semi_axes"] for f in find_ellipses(img, camera=linear_cam, polarity=polarity,
+                                                                      gamma=gamma)], atol=1e-9)
 
 
 @pytest.mark.parametrize("image,gamma,msg", [(np.linspace(0, 2, 400).reshape(20, 20), 2.2, r"\[0, 1\]"),
