@@ -191,9 +191,9 @@ def robust_covariance(J, H, r, dof):
     ``s^2 (J^T J)^-1`` (within 1% on rendered plates). On real photographs
     the residuals are several times larger at the edge, which fixes the
     ellipse, than in the flat parts (rct webcam: 20-25 grey levels against
-    1.5-13), and the usual estimate is half the poses' real scatter there;
-    this one is as large as it. (Adding the neighbouring pixels' products,
-    Newey-West on the grid, raises it by another 5-10%.)
+    1.5-13): there the per-dot normals scatter by 5.3 degrees RMS, this
+    predicts 3.8 and the usual estimate 2.3. (Adding the neighbouring
+    pixels' products, Newey-West on the grid, raises it by another 5-10%.)
     """
     H33 = covariance(np.ascontiguousarray(H[5:, 5:]), 1.0)  # all inf when singular (everything clipped)
     if not np.isfinite(H33[0, 0]):
