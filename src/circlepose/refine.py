@@ -4,8 +4,9 @@ Contract
 --------
 Input: the image, an ellipse from the edge fit (the seed) and the blob's
 polarity. Output: an `EllipseFit` (the same fields as `fit.fit_ellipse`;
-``rms`` in grey levels) plus the fitted background, contrast and blur, or a
-falsy fit with the reason.
+``rms`` in grey levels; ``cov`` White's sandwich, `robust_covariance`, which
+real photographs' uneven residuals need) plus the fitted background,
+contrast and blur, or a falsy fit with the reason.
 
 Model
 -----
