@@ -79,7 +79,7 @@ def test_float_images_in_the_unit_range():
 
 @pytest.mark.parametrize("size,radius", [((640, 480), 120), ((1920, 1080), 300)])
 def test_big_circles_are_found(size, radius):
-    # The default area limit is a quarter of the image (a fixed 40000 px once dropped these silently).
+    # No default area limit (a fixed 40000 px once dropped these silently).
     W, H = size
     scene = {"camera": {"model": "opencv", "width": W, "height": H, "K": [[300, 0, (W - 1) / 2], [0, 300, (H - 1) / 2],
                                                                           [0, 0, 1]], "dist": [0] * 5},
@@ -148,6 +148,21 @@ def test_real_photographs_dot_counts():
         assert 90 <= len(found) <= 110, (k, len(found))
         small = np.median([f["semi_axes"][0] for f in found])
         assert 3 < small < 10
+
+
+def test_real_photographs_give_no_absurd_ellipses():
+    """Clutter's few edge points once fitted ellipses 6e9 px across (rct image 0): now reported as failures."""
+    import cv2
+
+    from tests.shared_data import shared_path
+
+    for k in (0, 5, 6):
+        img = cv2.imread(str(shared_path(f"rct-10x10/images/{k}.png")), cv2.IMREAD_GRAYSCALE)
+        found = find_ellipses(img)
+        fitted = [f for f in found if "center" in f]
+        assert len(fitted) >= 90 and any("do not close an ellipse" in f.get("error", "") for f in found)
+        for f in fitted:
+            assert f["semi_axes"][0] < 60 and 0 <= f["center"][0] < 640 and 0 <= f["center"][1] < 480, f
 
 
 def test_real_photographs_with_a_camera_never_raise():

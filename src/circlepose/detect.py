@@ -35,7 +35,7 @@ __all__ = ["Candidate", "DetectParams", "detect_blobs"]
 class DetectParams:
     polarity: str = "auto"  # "dark" (dark blobs on light), "bright", or "auto" (both)
     min_area: float = 12.0  # pixels
-    max_area: float | None = None  # pixels (default: a quarter of the image)
+    max_area: float | None = None  # pixels (default: none; the shape tests reject what is not an ellipse)
     min_axis_ratio: float = 0.15  # minor / major of the moments ellipse
     fill_tolerance: float = 0.12  # |area / (pi a b) - 1|
     min_contrast: float = 12.0  # grey levels (of 255) between inside and the ring around
@@ -205,7 +205,7 @@ def detect_blobs(image, params: DetectParams = DetectParams()) -> list[Candidate
     window = params.window or int(max(31, min(H, W) // 5)) | 1
     thr, spread = _local_threshold(img, window)
     polarities = ("dark", "bright") if params.polarity == "auto" else (params.polarity,)
-    max_area = params.max_area if params.max_area is not None else H * W / 4
+    max_area = params.max_area if params.max_area is not None else float(H * W)
     limits = (float(params.min_area), float(max_area), bool(params.include_border), float(params.margin),
               float(params.min_axis_ratio), float(params.fill_tolerance), float(params.min_contrast))
     out = []

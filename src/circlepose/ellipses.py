@@ -167,6 +167,17 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
     return out
 
 
+def _like_the_blob(fit, cand):
+    """Whether a fitted ellipse is the blob's: centre within its major semi-axis (+3 px) of the blob's
+    centroid, major semi-axis at most twice the blob's (+3 px; a border-cut half disc's is half its
+    circle's radius and its centroid 0.42 radii off), minor at least half the blob's (-3 px). A few edge
+    points on a nearly straight or ragged boundary (text, clutter) can fit an ellipse many times the
+    image, which is no measurement."""
+    a, b = cand.axes
+    return bool(np.linalg.norm(fit.center - cand.centroid) <= a + 3 and fit.semi_axes[0] <= 2 * a + 3
+                and fit.semi_axes[1] >= 0.5 * b - 3)
+
+
 def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip=(-np.inf, np.inf)):
     """One blob to one ellipse record (see `find_ellipses`)."""
     v0, v1, u0, u1 = cand.roi
@@ -202,6 +213,10 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip=(-np.inf
         if grey:
             fit, grey_rms, blur, contrast = grey, grey.rms, extra["blur_px"], abs(extra["contrast"])
     rec = {"polarity": cand.polarity, "contrast": contrast, "edge_points": int(len(pts))}
+    if fit and not _like_the_blob(fit, cand):
+        fit = dataclasses.replace(fit, reason=f"the edge points do not close an ellipse like the blob's (fitted "
+                                              f"{fit.semi_axes[0]:.3g} x {fit.semi_axes[1]:.3g} px, the blob "
+                                              f"{cand.axes[0]:.3g} x {cand.axes[1]:.3g} px)")
     if not fit:
         rec["error"] = fit.reason
         return rec
