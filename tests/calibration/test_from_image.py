@@ -75,6 +75,9 @@ def test_cli_calibrate_tsai_from_an_image(tmp_path, capsys):
     assert main(args) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["rms_px"] < 0.01 and len(out["dots"]) == len(circles) and out["ids_ambiguous"] is False
+    assert "gamma" not in out
+    assert main(args + ["--gamma", "2.2"]) == 0  # the camera file says how its images are to be decoded
+    assert json.loads(capsys.readouterr().out)["gamma"] == 2.2
     assert main(args[:4] + args[6:]) == 2  # --image without --target
     assert "--target" in capsys.readouterr().err
     assert main(["calibrate", "tsai", "--sensor", str(tmp_path / "s.json")]) == 2
