@@ -168,11 +168,11 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
 
 
 def _like_the_blob(fit, cand):
-    """Whether a fitted ellipse is the blob's: centre within its major semi-axis (+3 px) of the blob's
-    centroid, major semi-axis at most twice the blob's (+3 px; a border-cut half disc's is half its
-    circle's radius and its centroid 0.42 radii off), minor at least half the blob's (-3 px). A few edge
-    points on a nearly straight or ragged boundary (text, clutter) can fit an ellipse many times the
-    image, which is no measurement."""
+    """Whether a fitted ellipse is the blob's: centre within the blob's major semi-axis (+3 px) of its
+    centroid, major semi-axis at most twice the blob's (+3 px), minor at least half the blob's (-3 px).
+    A border-cut half disc passes (its moments give its circle's radius as the major semi-axis, 0.53 of
+    it as the minor, and a centroid 0.42 radii off the centre); a few edge points on a nearly straight
+    or ragged boundary (text, clutter), which can fit an ellipse many times the image, do not."""
     a, b = cand.axes
     return bool(np.linalg.norm(fit.center - cand.centroid) <= a + 3 and fit.semi_axes[0] <= 2 * a + 3
                 and fit.semi_axes[1] >= 0.5 * b - 3)
