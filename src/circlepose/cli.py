@@ -279,7 +279,9 @@ def cmd_calibrate_images(args) -> dict:
     target = _load_target_arg(args.target)
     images = [_read_image_arg(p) for p in args.images]
     try:
-        cal = calibrate_images(images, target, handedness=args.handedness, gamma=args.gamma)
+        # Progress on a terminal (the dots per image, each pass, the tone curve's search); pipes stay clean.
+        log = (lambda msg: print(msg, file=sys.stderr, flush=True)) if sys.stderr.isatty() else None
+        cal = calibrate_images(images, target, handedness=args.handedness, gamma=args.gamma, log=log)
     except ValueError as e:
         raise UsageError(str(e)) from None
     if args.overlay:

@@ -198,6 +198,8 @@ def calibrate_images(images, target, passes: int = 3, handedness: str = "front",
                  for r, t, o, rr in zip(rvecs, tvecs, objects, radii)]
         g, g_std = fit_gamma([images[i] for i in used], measured, sizes, log=log)
         # The light moves the centres a little too (it weighs the pixels differently): calibrate again in it.
+        if log:
+            log(f"  calibrating again in that light (gamma {g:.3f} +- {g_std:.3f})")
         cal = calibrate_images(images, target, passes, handedness, log, gamma=g)
         return dataclasses.replace(cal, std={**cal.std, "gamma": g_std})
     cam = OpenCVCamera(width=size[0], height=size[1], K=K, dist=dist.ravel()[:5], gamma=g0)
