@@ -4,6 +4,7 @@ import json
 
 import cv2
 import numpy as np
+import pytest
 
 from circlepose.calibration.multiview import calibrate_images, ellipse_centre_bias
 from circlepose.cli import main
@@ -85,7 +86,9 @@ def test_rendered_views_recover_the_camera_within_its_uncertainty():
     assert cal.camera.gamma == 1.0 and "gamma" not in cal.to_dict()
 
 
-def test_rendered_srgb_views_give_their_gamma():
-    cal = calibrate_images(_rendered_views(3, gamma=2.2), load_target(TARGET), gamma="fit")
-    assert abs(cal.camera.gamma - 2.2) < max(4 * cal.std["gamma"], 0.05), (cal.camera.gamma, cal.std["gamma"])
-    assert cal.to_dict()["gamma"] == cal.camera.gamma
+@pytest.mark.parametrize("gamma", [1.0, 2.2])
+def test_rendered_views_give_their_gamma(gamma):
+    # Measured: 1.0007 +- 0.0007 on linear views, 2.2003 +- 0.001 on sRGB-like ones.
+    cal = calibrate_images(_rendered_views(3, gamma=gamma), load_target(TARGET), gamma="fit")
+    assert abs(cal.camera.gamma - gamma) < max(4 * cal.std["gamma"], 0.01), (cal.camera.gamma, cal.std["gamma"])
+    assert cal.to_dict().get("gamma", 1.0) == cal.camera.gamma
