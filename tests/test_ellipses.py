@@ -66,6 +66,10 @@ def test_border_blobs_left_out_unless_asked():
     assert len(found) == 30 - len(cut)
     more = find_ellipses(img, params=DetectParams(include_border=True))
     assert len(more) > len(found)
+    # The cut circles' arcs give their whole ellipses (the blob check lets a cut blob's bigger fit pass).
+    centres = np.array([f["center"] for f in more if "center" in f])
+    for c in cut:
+        assert np.linalg.norm(centres - c["ellipse_px"]["center"], axis=1).min() < 0.1  # measured 0.023 at most
 
 
 def test_float_images_in_the_unit_range():
