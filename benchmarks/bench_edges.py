@@ -47,8 +47,7 @@ def main():
             img = img.astype(np.float32)
             (cand,) = detect_blobs(img)
             v0, v1, u0, u1 = cand.roi
-            e = gradient_edges(img[v0:v1, u0:u1], cand.label_mask, cand.polarity, cand.inside_level,
-                               cand.outside_level)
+            e = gradient_edges(img[v0:v1, u0:u1], cand.label_mask, cand.polarity)
             pts = e.points + [u0, v0]
             fit = fit_ellipse(pts)
             pts = curvature_correction(pts, fit, e.sigma_px)

@@ -132,8 +132,7 @@ def gradient_edge_core(gx, gy, mask, sign, band, min_fraction):
     return _edge_kernel(gx, gy, _zone(mask, band), mask, sign, min_fraction)
 
 
-def gradient_edges(roi, mask, polarity, inside_level, outside_level, sigma_grad=1.0, band=3,
-                   min_fraction=0.25, gradient=None) -> EdgePoints:
+def gradient_edges(roi, mask, polarity, sigma_grad=1.0, band=3, min_fraction=0.25, gradient=None) -> EdgePoints:
     """Edge points of the blob ``mask`` in ``roi``; ``gradient``, if given, is the ROI's part of `image_gradient`
     of the whole image (then the filter sees the real pixels beyond the ROI, not replicated ones)."""
     gx, gy = image_gradient(roi, sigma_grad) if gradient is None else gradient

@@ -88,7 +88,7 @@ def _std_or_none(variances):
     return [float(np.sqrt(v)) if np.isfinite(v) and v >= 0 else None for v in variances]
 
 
-def _image_plane_fit(img, camera, pts, fit_px, cand, e, refine, clip=(-np.inf, np.inf)):
+def _image_plane_fit(img, camera, pts, fit_px, cand, e, refine, clip):
     """The conic on the image plane, in the seed's order: undistort, then fit.
 
     The fit happens in "ideal pixels", ``H_px_from_image`` applied to the
@@ -106,8 +106,7 @@ def _image_plane_fit(img, camera, pts, fit_px, cand, e, refine, clip=(-np.inf, n
     fit = fit_ellipse(ideal(pts), initial=np.r_[fit_px.center, fit_px.semi_axes, np.radians(fit_px.angle_deg)])
     if fit and refine == "grey":
         grey, _ = refine_grey(img, fit, cand.inside_level, cand.outside_level, e.image_blur_px, coords=ideal,
-                              clip=clip,
-                              box_fit=fit_px)
+                              box_fit=fit_px, clip=clip)
         if grey:
             fit = grey
     if not fit:
@@ -178,11 +177,10 @@ def _like_the_blob(fit, cand):
                 and fit.semi_axes[1] >= 0.5 * b - 3)
 
 
-def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip=(-np.inf, np.inf)):
+def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip):
     """One blob to one ellipse record (see `find_ellipses`)."""
     v0, v1, u0, u1 = cand.roi
-    e = gradient_edges(img[v0:v1, u0:u1], cand.label_mask, cand.polarity, cand.inside_level, cand.outside_level,
-                       gradient=image_gradient(img, roi=cand.roi))
+    e = gradient_edges(img[v0:v1, u0:u1], cand.label_mask, cand.polarity, gradient=image_gradient(img, roi=cand.roi))
     start = np.r_[cand.centroid, cand.axes, cand.angle_rad]  # the blob's moments ellipse
     if edges == "moment":  # the seed's kind, at the gradient maxima's pixels
         at = np.rint(e.points).astype(int)
@@ -208,8 +206,7 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip=(-np.inf
             # The uncorrected edges lie sigma^2 / (2 rho) inside: grow the seed by that much (rho ~ (a + b) / 2),
             # which saves the grey-level fit one of its three model evaluations.
             seed = dataclasses.replace(fit, semi_axes=fit.semi_axes + e.sigma_px**2 / fit.semi_axes.sum())
-        grey, extra = refine_grey(img, seed, cand.inside_level, cand.outside_level, e.image_blur_px,
-                                  clip=clip)
+        grey, extra = refine_grey(img, seed, cand.inside_level, cand.outside_level, e.image_blur_px, clip=clip)
         if grey:
             fit, grey_rms, blur, contrast = grey, grey.rms, extra["blur_px"], abs(extra["contrast"])
     rec = {"polarity": cand.polarity, "contrast": contrast, "edge_points": int(len(pts))}

@@ -12,7 +12,7 @@ import numpy as np
 
 from .conics import normalize_conic
 
-__all__ = ["circle_conic", "cone_to_conic", "ellipse_center_shift", "projected_ellipses", "sphere_conic"]
+__all__ = ["circle_conic", "circle_rim", "cone_to_conic", "ellipse_center_shift", "projected_ellipses", "sphere_conic"]
 
 
 def cone_to_conic(Q, focal) -> np.ndarray:
@@ -59,6 +59,18 @@ def sphere_conic(center_cam, radius, focal) -> np.ndarray:
     return cone_to_conic(Q, focal)
 
 
+def circle_rim(centers, normals, radii, n):
+    """``n`` points evenly round each circle (centre, unit normal, radius), ``(M, n, 3)`` in the circles' frame."""
+    centers = np.atleast_2d(np.asarray(centers, dtype=float))
+    nrm = np.broadcast_to(np.asarray(normals, dtype=float), centers.shape)
+    radii = np.broadcast_to(np.asarray(radii, dtype=float), (len(centers),))
+    u = np.cross(nrm, np.where(np.abs(nrm[:, :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]]))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    v = np.cross(nrm, u)
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False)[None, :, None]
+    return centers[:, None] + radii[:, None, None] * (np.cos(t) * u[:, None] + np.sin(t) * v[:, None])
+
+
 def projected_ellipses(project, centers, radii, n=48, normals=None):
     """The image ellipses (`fit.EllipseFit`, pixels) of circles and their projected centres ``(M, 2)``.
 
@@ -70,18 +82,9 @@ def projected_ellipses(project, centers, radii, n=48, normals=None):
     from .fit import fit_ellipse
 
     centers = np.asarray(centers, dtype=float)
-    radii = np.broadcast_to(np.asarray(radii, dtype=float), (len(centers),))
-    t = np.linspace(0, 2 * np.pi, n, endpoint=False)
-    if normals is None:
-        ring = np.broadcast_to(np.stack([np.cos(t), np.sin(t), np.zeros(n)], axis=1), (len(centers), n, 3))
-    else:
-        nrm = np.asarray(normals, dtype=float)
-        u = np.cross(nrm, np.where(np.abs(nrm[:, :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]]))
-        u /= np.linalg.norm(u, axis=1, keepdims=True)
-        v = np.cross(nrm, u)
-        ring = np.cos(t)[None, :, None] * u[:, None] + np.sin(t)[None, :, None] * v[:, None]
-    rim_px = np.asarray(project((centers[:, None, :] + radii[:, None, None] * ring).reshape(-1, 3))).reshape(-1, n, 2)
-    return [fit_ellipse(rim) for rim in rim_px], np.asarray(project(centers)).reshape(-1, 2)
+    rim = circle_rim(centers, [0.0, 0.0, 1.0] if normals is None else normals, radii, n)
+    rim_px = np.asarray(project(rim.reshape(-1, 3))).reshape(-1, n, 2)
+    return [fit_ellipse(r) for r in rim_px], np.asarray(project(centers)).reshape(-1, 2)
 
 
 def ellipse_center_shift(project, centers, radii, n=48, normals=None) -> np.ndarray:

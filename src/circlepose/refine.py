@@ -265,13 +265,15 @@ _REASONS = ("", "too few pixels around the ellipse for the grey-level fit", "gre
 def grey_solve(px, py, vals, q0, lo=-np.inf, hi=np.inf):
     """The grey-level fit on chosen pixels from ``q0`` (8 parameters): ``(q, cov, residuals, status)``, canonical.
 
-    ``lo, hi``: the levels where the camera clipped (-inf, inf: none); ``cov``:
-    `robust_covariance` of the ellipse's five parameters. ``status`` indexes
-    `_REASONS` (0: success).
+    ``lo, hi``: the levels where the camera clips (-inf, inf: never); they
+    bind only where some pixel reached them. ``cov``: `robust_covariance`
+    of the ellipse's five parameters. ``status`` indexes `_REASONS` (0: success).
     """
     n = px.shape[0]
     if n < 20:
         return q0, np.full((5, 5), np.inf), np.zeros(n), 1
+    lo = lo if vals.min() <= lo else -np.inf
+    hi = hi if vals.max() >= hi else np.inf
     q, r, J, H = _grey_lm(px, py, vals, q0, 100, lo, hi)
     if not (np.all(np.isfinite(q)) and q[2] > 0 and q[3] > 0 and q[7] > 0):
         return q0, np.full((5, 5), np.inf), r, 2
@@ -319,11 +321,8 @@ def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=4.
                                     img[v0:v1 + 1, u0:u1 + 1].astype(np.float64).ravel(), q5, half)
     q0 = np.array([*q5, outside_level, inside_level - outside_level, s0])
     lo, hi = clip_levels(img.dtype) if clip is None else clip
-    if len(vals) < 20:
-        return EllipseFit(reason=_REASONS[1]), {}
-    q, cov, r, status = grey_solve(px, py, vals, q0, lo if vals.min() <= lo else -np.inf,
-                                   hi if vals.max() >= hi else np.inf)
+    q, cov, r, status = grey_solve(px, py, vals, q0, lo, hi)
     if status:
         return EllipseFit(reason=_REASONS[status]), {}
-    return fit_result(q[:5], cov, r, np.ones(len(r))), {"background": float(q[5]), "contrast": float(q[6]),
-                                                                  "blur_px": float(q[7])}
+    extra = {"background": float(q[5]), "contrast": float(q[6]), "blur_px": float(q[7])}
+    return fit_result(q[:5], cov, r, np.ones(len(r))), extra

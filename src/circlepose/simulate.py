@@ -46,7 +46,7 @@ from ._json import read_json
 from .camera import CameraError
 from .camera_file import CameraFileError, camera_from_dict, load_camera
 from .conics import conic_to_ellipse, transform_conic
-from .forward import circle_conic, sphere_conic
+from .forward import circle_conic, circle_rim, sphere_conic
 from .target import TargetError, load_target, target_from_dict
 
 __all__ = ["SceneError", "render", "simulate"]
@@ -74,14 +74,6 @@ def _inside_sphere(rays, center, radius):
     along = d @ center
     with np.errstate(invalid="ignore"):
         return (along > 0) & (center @ center - along * along <= radius * radius)
-
-
-def _boundary_cam(center, normal, radius, n=720):
-    u = np.cross(normal, [1.0, 0, 0] if abs(normal[0]) < 0.9 else [0, 1.0, 0])
-    u /= np.linalg.norm(u)
-    v = np.cross(normal, u)
-    t = np.linspace(0, 2 * np.pi, n, endpoint=False)[:, None]
-    return center + radius * (np.cos(t) * u + np.sin(t) * v)
 
 
 def _coverage(camera, inside, boundary_cam, S, shape, k=1):
@@ -199,7 +191,7 @@ def render(scene: dict, base_dir: str = "."):
             r = float(target.radius[i])
             if c_c[2] <= 0:
                 continue
-            box = _coverage(camera, lambda rays: _inside_circle(rays, c_c, n_c, r), _boundary_cam(c_c, n_c, r), S,
+            box = _coverage(camera, lambda rays: _inside_circle(rays, c_c, n_c, r), circle_rim(c_c, n_c, r, 720)[0], S,
                             fine, k)
             if box is None or not box[1].any():
                 continue
@@ -227,8 +219,8 @@ def render(scene: dict, base_dir: str = "."):
             continue
         axis = c_c / d
         rim_center, rim_radius = c_c * (1 - r * r / (d * d)), r * np.sqrt(d * d - r * r) / d
-        box = _coverage(camera, lambda rays: _inside_sphere(rays, c_c, r), _boundary_cam(rim_center, axis, rim_radius),
-                        S, fine, k)
+        rim = circle_rim(rim_center, axis, rim_radius, 720)[0]
+        box = _coverage(camera, lambda rays: _inside_sphere(rays, c_c, r), rim, S, fine, k)
         if box is None:
             continue
         (sv, su), block = box

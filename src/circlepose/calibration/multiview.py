@@ -88,9 +88,9 @@ def ellipse_centre_bias(K, dist, rvec, tvec, centres, radii, n=48):
     return ellipse_center_shift(_projector(K, dist, rvec, tvec), centres, radii, n)
 
 
-def _dot_sizes(image, gamma, centers):
+def _dot_sizes(ellipses, centers):
     """The mean semi-axis of the fitted ellipse at each of ``centers`` (M, 2) (NaN where none is within 1 px)."""
-    el = [e for e in find_ellipses(image, params=GRID_PARAMS, gamma=gamma) if "center" in e]
+    el = [e for e in ellipses if "center" in e]
     if not el:
         return np.full(len(centers), np.nan)
     c = np.array([e["center"] for e in el])
@@ -99,44 +99,46 @@ def _dot_sizes(image, gamma, centers):
     return np.where(d[np.arange(len(k)), k] < 1.0, np.array([np.mean(e["semi_axes"]) for e in el])[k], np.nan)
 
 
-def fit_gamma(images, centers, predicted, start=1.0, log=None):
-    """The tone curve's exponent at which the dots are as big as the camera predicts: ``(gamma, std)``.
+def fit_gamma(images, centers, predicted, start=1.0, log=None, found=None):
+    """The tone curve's exponent at which the dots are as big as the camera predicts: ``(gamma, std, ellipses)``.
 
     ``centers``, ``predicted``: per image, the dots' measured centres (M, 2)
     and the mean semi-axes (M,) of their projected rims (the calibrated
-    camera's). The median size ratio, measured / predicted, is monotone in
-    gamma; a secant search on log gamma finds where it is 1. ``std``: the
-    scatter of the images' own median ratios, through the ratio's slope
-    (each image alone gives 1.6 to 3.6 on the rct photographs: focus, poses
-    and the rest of the image formation differ, so the dots' scatter alone,
-    ten times smaller, would overstate the precision), and never below the
-    median's own. Raises ``ValueError`` when no gamma in [0.25, 6] makes the
-    sizes agree.
+    camera's); ``found``: the images' `find_ellipses` at ``start``, if the
+    caller has them. The median size ratio, measured / predicted, is
+    monotone in gamma; a secant search on log gamma finds where it is 1.
+    ``std``: the scatter of the images' own median ratios, through the
+    ratio's slope (each image alone gives 1.6 to 3.6 on the rct photographs:
+    focus, poses and the rest of the image formation differ, so the dots'
+    scatter alone, ten times smaller, would overstate the precision), and
+    never below the median's own. ``ellipses``: the images' ellipses at that
+    gamma. Raises ``ValueError`` when no gamma in [0.25, 6] makes the sizes agree.
     """
     image_of = np.concatenate([np.full(len(p), k) for k, p in enumerate(predicted)])
     pred = np.concatenate(predicted)
 
-    def excess(g):  # median relative size error and the per-dot ratios
-        q = np.concatenate([_dot_sizes(im, g, c) for im, c in zip(images, centers)]) / pred
-        return float(np.nanmedian(q)) - 1.0, q
+    def excess(g, found=None):  # median relative size error, the per-dot ratios, the ellipses
+        found = found or [find_ellipses(im, params=GRID_PARAMS, gamma=g) for im in images]
+        q = np.concatenate([_dot_sizes(el, c) for el, c in zip(found, centers)]) / pred
+        return float(np.nanmedian(q)) - 1.0, q, found
 
-    x0, (r0, q) = math.log(start), excess(start)
+    x0, (r0, q, found) = math.log(start), excess(start, found)
     x1 = x0 + 0.4 * (1 if r0 < 0 else -1)  # a dark dot grows with gamma (a bright one shrinks: the secant adapts)
-    r1, q = excess(math.exp(x1))
+    r1, q, found = excess(math.exp(x1))
     for _ in range(10):
         if log:
             log(f"  gamma {math.exp(x1):.3f}: dots {100 * r1:+.2f}% against their predicted size")
         if r1 == r0 or abs(x1 - x0) < 2e-3:
             break
         x0, x1, r0 = x1, min(max(x1 - r1 * (x1 - x0) / (r1 - r0), math.log(0.25)), math.log(6.0)), r1
-        r1, q = excess(math.exp(x1))
+        r1, q, found = excess(math.exp(x1))
     slope = (r1 - r0) / (math.exp(x1) - math.exp(x0)) if x1 != x0 else 0.0
     if abs(r1) > 2e-3 or slope == 0:
         raise ValueError(f"no tone curve (gamma in 0.25..6) makes the dots their known size ({100 * r1:+.1f}% off)")
     ok = np.isfinite(q)
     per_image = [np.median(q[ok & (image_of == k)]) for k in range(len(predicted)) if np.any(ok & (image_of == k))]
     spread = np.std(per_image, ddof=1) / math.sqrt(len(per_image)) if len(per_image) > 1 else 0.0
-    return math.exp(x1), float(max(spread, 1.2533 * np.std(q[ok]) / math.sqrt(ok.sum())) / abs(slope))
+    return math.exp(x1), float(max(spread, 1.2533 * np.std(q[ok]) / math.sqrt(ok.sum())) / abs(slope)), found
 
 
 def calibrate_images(images, target, passes: int = 3, handedness: str = "front", log=None,
@@ -149,6 +151,34 @@ def calibrate_images(images, target, passes: int = 3, handedness: str = "front",
     """
     fitting = gamma == "fit"
     g0 = 1.0 if fitting else float(gamma)
+    if np.ptp(target.center[:, 2]) > 0:
+        raise ValueError("multi-view calibration needs a planar target (z = 0)")
+    size = (images[0].shape[1], images[0].shape[0]) if len(images) else (0, 0)
+    found, skipped = {}, {}
+    for i, img in enumerate(images):
+        if (img.shape[1], img.shape[0]) != size:
+            skipped[i] = "image size differs from the first image's"
+        else:
+            found[i] = find_ellipses(img, params=GRID_PARAMS, gamma=g0)
+    cal, (K, dist, rvecs, tvecs, measured, objects, radii) = _calibrate(found, skipped, size, target, passes,
+                                                                       handedness, log, g0)
+    if not fitting:
+        return cal
+    sizes = [[np.mean(f.semi_axes) for f in projected_ellipses(_projector(K, dist, r, t), o, rr)[0]]
+             for r, t, o, rr in zip(rvecs, tvecs, objects, radii)]
+    g, g_std, refound = fit_gamma([images[i] for i in cal.used], measured, sizes, log=log,
+                                  found=[found[i] for i in cal.used])
+    # The light moves the centres a little too (it weighs the pixels differently): calibrate again in it,
+    # from the ellipses the search ended on.
+    if log:
+        log(f"  calibrating again in that light (gamma {g:.3f} +- {g_std:.3f})")
+    cal, _ = _calibrate(dict(zip(cal.used, refound)), cal.skipped, size, target, passes, handedness, log, g)
+    return dataclasses.replace(cal, std={**cal.std, "gamma": g_std})
+
+
+def _calibrate(found, skipped, size, target, passes, handedness, log, gamma):
+    """The calibration from each image's ellipses (``found``: image index -> `find_ellipses`), and
+    ``(K, dist, rvecs, tvecs, measured, objects, radii)`` per used image for what follows."""
     rows = int(round(np.ptp(target.center[:, 1]) / np.median(np.diff(np.unique(target.center[:, 1]))))) + 1
     cols = int(round(np.ptp(target.center[:, 0]) / np.median(np.diff(np.unique(target.center[:, 0]))))) + 1
     if rows * cols != len(target):
@@ -156,18 +186,11 @@ def calibrate_images(images, target, passes: int = 3, handedness: str = "front",
     order = np.lexsort((target.center[:, 0], target.center[:, 1]))  # row by row, x along columns
     obj_all = target.center[order].astype(np.float64)
     rad_all = target.radius[order].astype(np.float64)
-    if np.ptp(target.center[:, 2]) > 0:
-        raise ValueError("multi-view calibration needs a planar target (z = 0)")
-    size = None
-    measured, objects, radii, used, skipped = [], [], [], [], {}
-    for i, img in enumerate(images):
-        size = (img.shape[1], img.shape[0]) if size is None else size
-        if (img.shape[1], img.shape[0]) != size:
-            skipped[i] = "image size differs from the first image's"
-            continue
-        el = find_ellipses(img, params=GRID_PARAMS, gamma=g0)
+    skipped = dict(skipped)
+    measured, objects, radii, used = [], [], [], []
+    for i, el in found.items():
         try:
-            g = find_grid(el, rows, cols, img.shape, handedness=handedness, min_fraction=0.9)
+            g = find_grid(el, rows, cols, (size[1], size[0]), handedness=handedness, min_fraction=0.9)
         except GridError as e:
             skipped[i] = str(e)
             continue
@@ -185,7 +208,8 @@ def calibrate_images(images, target, passes: int = 3, handedness: str = "front",
         rms, K, dist, rvecs, tvecs, std_int, _, per_view = cv2.calibrateCameraExtended(
             [o.astype(np.float32) for o in objects], [q.astype(np.float32) for q in points], size, None, None)
         if log:
-            log(f"  pass {p + 1}: rms {rms:.4f} px, fx {K[0, 0]:.2f}, fy {K[1, 1]:.2f}, c ({K[0, 2]:.2f}, {K[1, 2]:.2f})")
+            log(f"  pass {p + 1}: rms {rms:.4f} px, fx {K[0, 0]:.2f}, fy {K[1, 1]:.2f}, "
+                f"c ({K[0, 2]:.2f}, {K[1, 2]:.2f})")
         if p == passes - 1:
             break
         points = [m + ellipse_centre_bias(K, dist, r, t, o, rr)
@@ -193,20 +217,13 @@ def calibrate_images(images, target, passes: int = 3, handedness: str = "front",
     projected = [cv2.projectPoints(o, r, t, K, dist)[0].reshape(-1, 2) for o, r, t in zip(objects, rvecs, tvecs)]
     names = ["fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3"]
     std = {n: float(s) for n, s in zip(names, std_int.ravel())}
-    if fitting:
-        sizes = [[np.mean(f.semi_axes) for f in projected_ellipses(_projector(K, dist, r, t), o, rr)[0]]
-                 for r, t, o, rr in zip(rvecs, tvecs, objects, radii)]
-        g, g_std = fit_gamma([images[i] for i in used], measured, sizes, log=log)
-        # The light moves the centres a little too (it weighs the pixels differently): calibrate again in it.
-        if log:
-            log(f"  calibrating again in that light (gamma {g:.3f} +- {g_std:.3f})")
-        cal = calibrate_images(images, target, passes, handedness, log, gamma=g)
-        return dataclasses.replace(cal, std={**cal.std, "gamma": g_std})
-    cam = OpenCVCamera(width=size[0], height=size[1], K=K, dist=dist.ravel()[:5], gamma=g0)
-    poses = [{"image": i, "rvec": r.ravel().tolist(), "tvec": t.ravel().tolist()} for i, r, t in zip(used, rvecs, tvecs)]
-    return MultiViewCalibration(camera=cam, rms_px=float(rms), per_image_rms_px=per_view.ravel().tolist(), poses=poses,
-                                std=std, used=used, skipped=skipped, n_dots=int(sum(len(m) for m in measured)),
-                                image_points=points, projected=projected)
+    cam = OpenCVCamera(width=size[0], height=size[1], K=K, dist=dist.ravel()[:5], gamma=gamma)
+    poses = [{"image": i, "rvec": r.ravel().tolist(), "tvec": t.ravel().tolist()}
+             for i, r, t in zip(used, rvecs, tvecs)]
+    cal = MultiViewCalibration(camera=cam, rms_px=float(rms), per_image_rms_px=per_view.ravel().tolist(), poses=poses,
+                               std=std, used=used, skipped=skipped, n_dots=int(sum(len(m) for m in measured)),
+                               image_points=points, projected=projected)
+    return cal, (K, dist, rvecs, tvecs, measured, objects, radii)
 
 
 def overlay_calibration(image, points, projected, path, gain=50.0) -> None:
