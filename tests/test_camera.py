@@ -63,6 +63,53 @@ def test_opencv_typical_full_frame():
     assert np.abs(cam.image_to_pixel(xy) - uv).max() < 1e-9
 
 
+FULL_DIST = [-0.3, 0.12, 0.001, -0.0005, -0.02, 0.1, 0.02, -0.01, 0.003, -0.001, 0.002, 0.0005, 0.01, -0.02]
+
+
+@pytest.mark.parametrize("n", [5, 8, 12, 14])
+def test_opencv_models_match_opencv(n):
+    """Every layout of OpenCV's distortion vector (plain, rational, thin prism, tilted sensor) projects as
+    ``cv2.projectPoints`` does, and undistortion inverts it to rounding over the whole frame."""
+    import cv2
+
+    K = np.array([[600.0, 0, 320.0], [0, 610.0, 240.0], [0, 0, 1]])
+    cam = OpenCVCamera(K=K, dist=FULL_DIST[:n])
+    xy = np.random.default_rng(n).uniform(-0.6, 0.6, (400, 2))
+    ref = cv2.projectPoints(np.c_[xy, np.ones(len(xy))], np.zeros(3), np.zeros(3), K, np.array(FULL_DIST[:n]))[0]
+    np.testing.assert_allclose(cam.image_to_pixel(xy), ref.reshape(-1, 2), rtol=0, atol=1e-9)
+    uv = frame_grid(cam, 60)
+    back = cam.image_to_pixel(cam.pixel_to_image(uv))
+    assert np.abs(back - uv).max() < 1e-9
+    assert cam.to_dict()["dist"] == FULL_DIST[:n]
+
+
+@given(st.lists(st.floats(-0.05, 0.05), min_size=3, max_size=3), st.lists(st.floats(-5e-3, 5e-3), min_size=4,
+                                                                          max_size=4),
+       st.floats(-0.05, 0.05), st.floats(-0.05, 0.05))
+def test_opencv_full_model_round_trip(rational, prism, tau_x, tau_y):
+    cam = OpenCVCamera(K=[[520.0, 0.3, 318.0], [0, 515.0, 243.0], [0, 0, 1]],
+                       dist=[-0.25, 0.08, 1e-3, -1e-3, -0.01, *rational, *prism, tau_x, tau_y])
+    uv = frame_grid(cam, 40)
+    xy = cam.pixel_to_image(uv)
+    ok = np.isfinite(xy).all(axis=1)
+    assert ok.mean() > 0.5
+    assert np.abs(cam.image_to_pixel(xy[ok]) - uv[ok]).max() < 1e-9
+
+
+def test_rational_fold_is_nan():
+    """The rational model's radial map r radial(r) turns back at its fold: no pixel maps beyond it."""
+    cam = OpenCVCamera(dist=[-0.5, 0, 0, 0, 0, 0.2, 0, 0])
+    s = cam.r2_fold
+    r = np.sqrt(s) + np.array([-1e-4, 0.0, 1e-4])
+    rd = cam.distort(np.stack([r, 0 * r], axis=1))[:, 0]
+    assert rd[1] > rd[0] and rd[1] > rd[2]  # the distorted radius peaks there
+    # Beyond the fold a point's image is also an inner point's: undistortion gives the inner one; a
+    # distorted radius beyond the peak is no point's image.
+    out = cam.undistort(np.vstack([cam.distort([[1.2 * np.sqrt(s), 0.0]]), [[1.01 * rd[1], 0.0]]]))
+    assert np.sum(out[0] ** 2) < s and np.isnan(out[1]).all()
+    np.testing.assert_allclose(cam.distort(out[:1]), cam.distort([[1.2 * np.sqrt(s), 0.0]]), atol=1e-14)
+
+
 def test_projection_and_pose():
     rng = np.random.default_rng(0)
     R = np.linalg.qr(rng.normal(size=(3, 3)))[0]
@@ -91,5 +138,8 @@ def test_tsai_validation(kw, msg):
 def test_opencv_validation():
     with pytest.raises(CameraError, match="K"):
         OpenCVCamera(K=[[0, 0, 1], [0, 1, 1], [0, 0, 1]])
-    with pytest.raises(CameraError, match="dist"):
-        OpenCVCamera(dist=[0, 0, 0])
+    for bad in ([0, 0, 0], [0] * 6, [0] * 13, [0, 0, 0, 0, np.nan]):
+        with pytest.raises(CameraError, match="dist must be 4, 5, 8, 12 or 14"):
+            OpenCVCamera(dist=bad)
+    with pytest.raises(CameraError, match="tilt"):
+        OpenCVCamera(dist=[0] * 12 + [2.0, 0])

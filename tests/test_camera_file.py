@@ -113,6 +113,19 @@ def test_ros_camera_info(tmp_path):
     assert cam.width == 1280 and cam.K[1, 2] == 360.4 and cam.dist[3] == 0.002
 
 
+def test_opencv_rational_and_tilted_files(tmp_path):
+    """OpenCV's 8- and 14-term distortion vectors load whole (ROS's rational_polynomial has 8)."""
+    p = tmp_path / "ost.yaml"
+    p.write_text(ROS_YAML.replace("plumb_bob", "rational_polynomial").replace("cols: 5", "cols: 8")
+                 .replace("[0.01, -0.02, 0.001, 0.002, 0]", "[0.01, -0.02, 0.001, 0.002, 0, 0.3, -0.1, 0.02]"))
+    assert load_camera(p).dist.tolist() == [0.01, -0.02, 0.001, 0.002, 0, 0.3, -0.1, 0.02]
+    dist = [0.1, 0, 0, 0, 0, 0.01, 0, 0, 1e-3, 0, 0, 0, 0.02, -0.01]
+    cam = OpenCVCamera(K=[[500, 0, 300], [0, 505, 200], [0, 0, 1]], dist=dist)
+    save_camera(cam, tmp_path / "c.json")
+    again = load_camera(tmp_path / "c.json")
+    assert again.to_dict() == cam.to_dict() and json.loads((tmp_path / "c.json").read_text())["dist"] == dist
+
+
 BAD = [
     ({**DESIGN_EXAMPLE, "f": -1}, "f must be > 0"),
     ({**DESIGN_EXAMPLE, "f": "25"}, "'f' must be a number"),
@@ -126,6 +139,8 @@ BAD = [
     ({**DESIGN_EXAMPLE, "model": "fisheye"}, "unknown camera model"),
     ({"model": "opencv", "width": 640, "height": 480, "K": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]}, "missing key 'dist'"),
     ([1, 2, 3], "mapping"),
+    ({"model": "opencv", "width": 640, "height": 480, "K": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "dist": [0] * 6},
+     "has 6 terms; OpenCV's models have 4, 5, 8, 12 or 14"),
 ]
 
 

@@ -16,7 +16,8 @@ Two models, both with a pose ``X_cam = R X_world + T`` (``docs/conventions.md``)
   convex or concave on ``rd > 0``) and exact to rounding. Beyond the fold of
   a barrel lens (``kappa1 < 0``, ``ru > 2 / (3 sqrt(-3 kappa1))``) no pixel
   maps there: NaN.
-- `OpenCVCamera`: OpenCV's pinhole with ``k1, k2, p1, p2, k3``; the image
+- `OpenCVCamera`: OpenCV's pinhole with its whole distortion model (``k1, k2,
+  p1, p2, k3``, and the rational, thin-prism and tilted-sensor terms); the image
   plane is normalised (``z = 1``, ``focal == 1``). Undistortion is a 2-D
   Newton solve with the analytic Jacobian to rounding (OpenCV's own
   ``undistortPoints`` stops after a few fixed-point steps); points that do
@@ -35,7 +36,7 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["CameraError", "OpenCVCamera", "TsaiCamera", "check_rotation"]
+__all__ = ["CameraError", "DIST_NAMES", "OpenCVCamera", "TsaiCamera", "check_rotation", "tilt_matrix"]
 
 
 class CameraError(ValueError):
@@ -84,40 +85,54 @@ def _tsai_undistorted_to_distorted_radius(ru, k, out):
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
-def _opencv_residual_jacobian(x, y, xd, yd, k1, k2, p1, p2, k3):
-    """``distort(x, y) - (xd, yd)`` and its Jacobian ``(jxx, jxy = jyx, jyy)``."""
+def _opencv_residual_jacobian(x, y, xd, yd, d):
+    """OpenCV's distortion before the sensor tilt, less ``(xd, yd)``, and its Jacobian
+    ``(jxx, jxy, jyx, jyy)``; ``d``: the 14 coefficients (see `OpenCVCamera`)."""
+    k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = d[0], d[1], d[2], d[3], d[4], d[5], d[6], d[7], d[8], d[9], \
+        d[10], d[11]
     r2 = x * x + y * y
-    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    dradial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)  # d radial / d r2
-    fx = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x) - xd
-    fy = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y - yd
-    jxx = radial + 2.0 * x * x * dradial + 2.0 * p1 * y + 6.0 * p2 * x
-    jxy = 2.0 * x * y * dradial + 2.0 * p1 * x + 2.0 * p2 * y
-    jyy = radial + 2.0 * y * y * dradial + 6.0 * p1 * y + 2.0 * p2 * x
-    return fx, fy, jxx, jxy, jyy
+    num = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    den = 1.0 + r2 * (k4 + r2 * (k5 + r2 * k6))
+    radial = num / den
+    dradial = ((k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)) * den - num * (k4 + r2 * (2.0 * k5 + 3.0 * k6 * r2))) / (den * den)
+    dpx, dpy = s1 + 2.0 * s2 * r2, s3 + 2.0 * s4 * r2  # the thin prism's d / d r2
+    fx = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x) + r2 * (s1 + s2 * r2) - xd
+    fy = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y + r2 * (s3 + s4 * r2) - yd
+    cross = 2.0 * x * y * dradial + 2.0 * p1 * x + 2.0 * p2 * y
+    jxx = radial + 2.0 * x * x * dradial + 2.0 * p1 * y + 6.0 * p2 * x + 2.0 * x * dpx
+    jyy = radial + 2.0 * y * y * dradial + 6.0 * p1 * y + 2.0 * p2 * x + 2.0 * y * dpy
+    return fx, fy, jxx, cross + 2.0 * y * dpx, cross + 2.0 * x * dpy, jyy
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _opencv_undistort(xyd, k1, k2, p1, p2, k3, r2_fold, out):
+def _opencv_undistort(xyd, d, r2_fold, out):
     for i in range(xyd.shape[0]):
         xd, yd = xyd[i, 0], xyd[i, 1]
         x, y = xd, yd
         for _ in range(60):
-            fx, fy, jxx, jxy, jyy = _opencv_residual_jacobian(x, y, xd, yd, k1, k2, p1, p2, k3)
-            det = jxx * jyy - jxy * jxy
+            fx, fy, jxx, jxy, jyx, jyy = _opencv_residual_jacobian(x, y, xd, yd, d)
+            det = jxx * jyy - jxy * jyx
             sx = (jyy * fx - jxy * fy) / det
-            sy = (jxx * fy - jxy * fx) / det
+            sy = (jxx * fy - jyx * fx) / det
             x -= sx
             y -= sy
             if max(abs(sx), abs(sy)) <= 1e-15 * (1.0 + abs(x) + abs(y)):
                 break
         # Accept only a true root on the model's own sheet, inside the first fold
         # of the radial map (strong coefficients have far roots on outer branches).
-        fx, fy, jxx, jxy, jyy = _opencv_residual_jacobian(x, y, xd, yd, k1, k2, p1, p2, k3)
+        fx, fy, jxx, jxy, jyx, jyy = _opencv_residual_jacobian(x, y, xd, yd, d)
         good = (max(abs(fx), abs(fy)) <= 1e-12 * (1.0 + abs(xd) + abs(yd)) and x * x + y * y < r2_fold
-                and jxx * jyy - jxy * jxy > 0.0)
+                and jxx * jyy - jxy * jyx > 0.0)
         out[i, 0] = x if good else math.nan
         out[i, 1] = y if good else math.nan
+
+
+def tilt_matrix(tau_x, tau_y) -> np.ndarray:
+    """OpenCV's sensor-tilt homography (``computeTiltProjectionMatrix``): distorted normalised points
+    ``[x, y, 1]`` to the tilted sensor's, ``~ M [x, y, 1]``."""
+    cx, sx, cy, sy = math.cos(tau_x), math.sin(tau_x), math.cos(tau_y), math.sin(tau_y)
+    R = np.array([[cy, 0, -sy], [0, 1, 0], [sy, 0, cy]]) @ np.array([[1, 0, 0], [0, cx, sx], [0, -sx, cx]])
+    return np.array([[R[2, 2], 0, -R[0, 2]], [0, R[2, 2], -R[1, 2]], [0, 0, 1]]) @ R
 
 
 @dataclass(frozen=True, eq=False)  # arrays inside: compare to_dict() instead
@@ -241,9 +256,22 @@ class TsaiCamera(_Posed):
                 "Ncx": self.Ncx, "Nfx": self.Nfx, "R": self.R.tolist(), "T": self.T.tolist(), **self._tone()}
 
 
+_DIST_SIZES = (4, 5, 8, 12, 14)
+DIST_NAMES = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6", "s1", "s2", "s3", "s4", "tau_x", "tau_y")
+
+
 @dataclass(frozen=True, eq=False)  # arrays inside: compare to_dict() instead
 class OpenCVCamera(_Posed):
-    """OpenCV's pinhole camera with ``dist = [k1, k2, p1, p2, k3]`` (``"model": "opencv"``)."""
+    """OpenCV's pinhole camera (``"model": "opencv"``) with its distortion vector in OpenCV's order,
+    ``dist = [k1, k2, p1, p2, k3[, k4, k5, k6[, s1, s2, s3, s4[, tau_x, tau_y]]]]`` (4, 5, 8, 12 or 14
+    numbers: the plain, rational, thin-prism and tilted-sensor models)::
+
+        r2 = x^2 + y^2
+        radial = (1 + k1 r2 + k2 r2^2 + k3 r2^3) / (1 + k4 r2 + k5 r2^2 + k6 r2^3)
+        x' = x radial + 2 p1 x y + p2 (r2 + 2 x^2) + s1 r2 + s2 r2^2
+        y' = y radial + p1 (r2 + 2 y^2) + 2 p2 x y + s3 r2 + s4 r2^2
+        [x'', y'', 1] ~ tilt_matrix(tau_x, tau_y) [x', y', 1],   [u, v, 1] = K [x'', y'', 1]
+    """
 
     width: int = 640
     height: int = 480
@@ -257,10 +285,13 @@ class OpenCVCamera(_Posed):
         if K[0, 0] <= 0 or K[1, 1] <= 0 or K[1, 0] != 0 or np.any(K[2] != [0, 0, 1]):
             raise CameraError("K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0")
         d = np.asarray(self.dist, dtype=float).ravel()
-        if d.size not in (4, 5) or not np.isfinite(d).all():
-            raise CameraError(f"dist must be 4 or 5 finite numbers [k1, k2, p1, p2(, k3)], got {self.dist!r}")
+        if d.size not in _DIST_SIZES or not np.isfinite(d).all():
+            raise CameraError(f"dist must be 4, 5, 8, 12 or 14 finite numbers in OpenCV's order "
+                              f"[k1, k2, p1, p2, k3, k4, ...], got {self.dist!r}")
+        if d.size == 14 and max(abs(d[12]), abs(d[13])) >= math.pi / 2:
+            raise CameraError(f"the sensor tilt (tau_x, tau_y) must be under 90 degrees, got {d[12:].tolist()}")
         object.__setattr__(self, "K", K)
-        object.__setattr__(self, "dist", np.pad(d, (0, 5 - d.size)))
+        object.__setattr__(self, "dist", np.pad(d, (0, max(5 - d.size, 0))))
         for name in ("width", "height"):
             if int(getattr(self, name)) != getattr(self, name) or getattr(self, name) <= 0:
                 raise CameraError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
@@ -269,39 +300,68 @@ class OpenCVCamera(_Posed):
     focal = 1.0
 
     @property
-    def r2_fold(self) -> float:
-        """Squared radius of the radial model's first fold: d(r radial(r))/dr = 0 (inf if none).
+    def _d14(self) -> np.ndarray:
+        return np.pad(self.dist, (0, 14 - self.dist.size))
 
-        ``1 + 3 k1 s + 5 k2 s^2 + 7 k3 s^3 = 0`` in ``s = r^2``: its smallest positive root.
+    @property
+    def _tilt(self):
+        """The tilt homography, or None for an untilted sensor."""
+        d = self._d14
+        return tilt_matrix(d[12], d[13]) if d[12] or d[13] else None
+
+    @property
+    def r2_fold(self) -> float:
+        """Squared radius of the radial model's first fold, d(r radial(r))/dr = 0, or of its first pole
+        (inf if neither).
+
+        With ``radial = N(s) / D(s)`` in ``s = r^2``, the fold is the smallest positive root of
+        ``N D + 2 s (N' D - N D')`` (``1 + 3 k1 s + 5 k2 s^2 + 7 k3 s^3`` when ``D = 1``).
         """
-        k1, k2, _, _, k3 = self.dist
-        c = [7 * k3, 5 * k2, 3 * k1, 1.0]
-        # Leading terms too small to matter at any radius the model is used at (r^2 < 1e3)
-        # only make the companion matrix ill-conditioned: drop them.
-        while len(c) > 1 and abs(c[0]) * 1e3 ** (len(c) - 1) < 1e-9:
-            c = c[1:]
-        roots = np.roots(c) if len(c) > 1 else []
-        real = [r.real for r in roots if abs(r.imag) <= 1e-12 * abs(r) and r.real > 0]
-        return float(min(real)) if real else float("inf")
+        P = np.polynomial.polynomial
+        d = self._d14
+        N, D = np.r_[1.0, d[0], d[1], d[4]], np.r_[1.0, d[5], d[6], d[7]]
+        fold = P.polyadd(P.polymul(N, D), P.polymulx(2 * P.polysub(P.polymul(P.polyder(N), D),
+                                                                    P.polymul(N, P.polyder(D)))))
+        out = math.inf
+        for c in (fold, D):
+            c = list(c)
+            # Leading terms too small to matter at any radius the model is used at (r^2 < 1e3)
+            # only make the companion matrix ill-conditioned: drop them.
+            while len(c) > 1 and abs(c[-1]) * 1e3 ** (len(c) - 1) < 1e-9:
+                c.pop()
+            roots = P.polyroots(c) if len(c) > 1 else []
+            real = [r.real for r in roots if abs(r.imag) <= 1e-12 * abs(r) and r.real > 0]
+            out = min([out, *real])
+        return float(out)
 
     def distort(self, xy) -> np.ndarray:
-        """Distorted normalised coordinates of undistorted ones."""
+        """Distorted normalised coordinates of undistorted ones (the tilted sensor's, if it is)."""
         xy = _points(xy, 2, "image points")
-        k1, k2, p1, p2, k3 = self.dist
+        k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = self._d14[:12]
         x, y = xy[..., 0], xy[..., 1]
         r2 = x * x + y * y
-        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        return np.stack([x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x),
-                         y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y], axis=-1)
+        radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+        out = np.stack([x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + r2 * (s1 + s2 * r2),
+                        y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + r2 * (s3 + s4 * r2)], axis=-1)
+        M = self._tilt
+        if M is None:
+            return out
+        h = out @ M[:, :2].T + M[:, 2]
+        return h[..., :2] / h[..., 2:]
 
     def undistort(self, xyd) -> np.ndarray:
-        """Undistorted normalised coordinates: 2-D Newton on `distort`, NaN where it fails."""
+        """Undistorted normalised coordinates: the tilt undone exactly, then 2-D Newton on the rest of
+        `distort`; NaN where it fails."""
         xyd = _points(xyd, 2, "image points")
         if not np.any(self.dist):
             return xyd.copy()
-        flat = np.ascontiguousarray(xyd.reshape(-1, 2))
+        flat = np.ascontiguousarray(xyd.reshape(-1, 2), dtype=np.float64)
+        M = self._tilt
+        if M is not None:
+            h = flat @ np.linalg.inv(M)[:, :2].T + np.linalg.inv(M)[:, 2]
+            flat = np.ascontiguousarray(h[:, :2] / h[:, 2:])
         out = np.empty_like(flat)
-        _opencv_undistort(flat, *map(float, self.dist), self.r2_fold, out)
+        _opencv_undistort(flat, self._d14, self.r2_fold, out)
         return out.reshape(xyd.shape)
 
     @property

@@ -1,7 +1,8 @@
 """Camera files: DESIGN.md's JSON (read and write), OpenCV FileStorage and ROS camera_info (read).
 
 - circlepose JSON: ``{"model": "tsai", "f": ..., "kappa1": ..., ...}`` or
-  ``{"model": "opencv", "K": 3x3, "dist": [k1, k2, p1, p2, k3], ...}``, with
+  ``{"model": "opencv", "K": 3x3, "dist": [k1, k2, p1, p2, k3], ...}`` (``dist``
+  may also have OpenCV's 8, 12 or 14 terms: rational, thin prism, tilt), with
   optional ``R``, ``T`` (absent: the world frame is the camera frame) and
   ``gamma``, the images' tone curve (light = top (stored / top)^gamma;
   absent: 1, linear images).
@@ -10,7 +11,7 @@
   and ``distortion_coefficients`` (also ``image_width``, ``image_height``).
 - ROS ``camera_info`` YAML (``camera_calibration``'s output): ``camera_matrix``
   and ``distortion_coefficients`` as ``{rows, cols, data}``, ``image_width``,
-  ``image_height``, ``distortion_model: plumb_bob``.
+  ``image_height``, ``distortion_model: plumb_bob`` or ``rational_polynomial``.
 
 Every problem is a `CameraFileError` (a ``ValueError``) naming the file and
 the key.
@@ -100,12 +101,13 @@ def camera_from_dict(d: dict):
                 raise CameraFileError("missing key 'dist' (or 'distortion_coefficients')")
             dm = d.get("distortion_model", "plumb_bob")
             if dm not in ("plumb_bob", "rational_polynomial") and Kkey == "camera_matrix":
-                raise CameraFileError(f"distortion_model {dm!r} is not supported (plumb_bob is)")
+                raise CameraFileError(f"distortion_model {dm!r} is not supported (plumb_bob and "
+                                      "rational_polynomial are)")
             K = _matrix(d[Kkey], (3, 3), Kkey)
             dist = np.asarray(d[Dkey]["data"] if isinstance(d[Dkey], dict) else d[Dkey], dtype=float).ravel()
-            if dist.size > 5 and np.any(dist[5:] != 0):
-                raise CameraFileError(f"'{Dkey}' has {dist.size} terms; only k1, k2, p1, p2, k3 are supported")
-            dist = _matrix(dist[:5], (min(dist.size, 5),), Dkey)
+            if dist.size not in (4, 5, 8, 12, 14):
+                raise CameraFileError(f"'{Dkey}' has {dist.size} terms; OpenCV's models have 4, 5, 8, 12 or 14 "
+                                      "(k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4, tau_x, tau_y)")
             width, height = _size(d)
             R, T = _pose(d)
             return OpenCVCamera(width=width, height=height, K=K, dist=dist, R=R, T=T, gamma=d.get("gamma", 1.0))

@@ -281,7 +281,9 @@ def cmd_calibrate_images(args) -> dict:
     try:
         # Progress on a terminal (the dots per image, each pass, the tone curve's search); pipes stay clean.
         log = (lambda msg: print(msg, file=sys.stderr, flush=True)) if sys.stderr.isatty() else None
-        cal = calibrate_images(images, target, handedness=args.handedness, gamma=args.gamma, log=log)
+        terms = [name for name in ("rational", "thin_prism", "tilted") if getattr(args, name)]
+        cal = calibrate_images(images, target, handedness=args.handedness, gamma=args.gamma, log=log,
+                               distortion=terms)
     except ValueError as e:
         raise UsageError(str(e)) from None
     if args.overlay:
@@ -398,6 +400,11 @@ def build_parser() -> argparse.ArgumentParser:
                          "estimated from the dots' known size and written to the camera file")
     cp.add_argument("--handedness", choices=("front", "back"), default="front",
                     help="the target's +z points toward the camera (front, default) or away")
+    lens = cp.add_argument_group("distortion terms beyond k1, k2, p1, p2, k3 (OpenCV's CALIB_* flags)")
+    lens.add_argument("--rational", action="store_true", help="also k4, k5, k6 (CALIB_RATIONAL_MODEL)")
+    lens.add_argument("--thin-prism", action="store_true", help="also s1-s4 (CALIB_THIN_PRISM_MODEL)")
+    lens.add_argument("--tilted", action="store_true",
+                      help="also the sensor's tilt tau_x, tau_y (CALIB_TILTED_MODEL; many webcams need it)")
     cp.add_argument("--overlay", metavar="DIR",
                     help="write IMAGE.overlay.png per image used: dots, projections, residuals x50")
     cp.add_argument("--out", metavar="FILE", help="write the camera file here instead of stdout")

@@ -55,7 +55,7 @@ def test_cli_calibrate_images(tmp_path, capsys):
     assert "cannot read target" in capsys.readouterr().err
 
 
-def _rendered_views(n=5, gamma=1.0):
+def _rendered_views(n=5, gamma=1.0, dist=None):
     from circlepose.simulate import render
 
     target = json.load(open(TARGET))
@@ -64,7 +64,7 @@ def _rendered_views(n=5, gamma=1.0):
     for k in range(n):
         R = cv2.Rodrigues(np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), rng.uniform(-0.2, 0.2)]))[0]
         T = np.array([rng.uniform(-30, 30), rng.uniform(-30, 30), rng.uniform(450, 600)]) - R @ [114.3, 114.3, 0]
-        cam = {"model": "opencv", "width": 640, "height": 480, "K": RENDER_K, "dist": RENDER_DIST, "R": R.tolist(),
+        cam = {"model": "opencv", "width": 640, "height": 480, "K": RENDER_K, "dist": dist or RENDER_DIST, "R": R.tolist(),
                "T": T.tolist()}
         img, _ = render({"camera": cam, "target": target, "polarity": "dark", "background": 200, "foreground": 30,
                          "blur_px": 0.7, "noise": 1.0, "seed": k, "gamma": gamma})
@@ -92,3 +92,21 @@ def test_rendered_views_give_their_gamma(gamma):
     cal = calibrate_images(_rendered_views(3, gamma=gamma), load_target(TARGET), gamma="fit")
     assert abs(cal.camera.gamma - gamma) < max(4 * cal.std["gamma"], 0.01), (cal.camera.gamma, cal.std["gamma"])
     assert cal.to_dict().get("gamma", 1.0) == cal.camera.gamma
+
+
+def test_rendered_tilted_sensor():
+    """A tilted sensor (OpenCV's 14-term model), rendered: ``distortion=("tilted",)`` recovers the tilt and the
+    camera within their uncertainty; the plain model cannot follow it."""
+    tilt = [0.012, -0.018]  # radians: 0.7 and 1.0 degrees
+    views = _rendered_views(6, dist=[*RENDER_DIST, *[0.0] * 7, *tilt])
+    cal = calibrate_images(views, load_target(TARGET), distortion=("tilted",))
+    plain = calibrate_images(views, load_target(TARGET))
+    assert cal.camera.dist.size == 14 and cal.rms_px < 0.01 and plain.rms_px > 2 * cal.rms_px
+    est = dict(zip(["fx", "fy", "cx", "cy", "tau_x", "tau_y"], [*cal.camera.K[[0, 1, 0, 1], [0, 1, 2, 2]],
+                                                                 *cal.camera.dist[12:]]))
+    true = dict(zip(["fx", "fy", "cx", "cy", "tau_x", "tau_y"], [540.0, 545.0, 322.0, 238.0, *tilt]))
+    for name in est:
+        assert abs(est[name] - true[name]) < 4 * cal.std[name], (name, est[name], cal.std[name])
+    assert set(cal.std) == {"fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "tau_x", "tau_y"}
+    with pytest.raises(ValueError, match="unknown distortion terms"):
+        calibrate_images(views, load_target(TARGET), distortion=("fisheye",))

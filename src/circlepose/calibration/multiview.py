@@ -46,7 +46,7 @@ import math
 import cv2
 import numpy as np
 
-from ..camera import OpenCVCamera
+from ..camera import DIST_NAMES, OpenCVCamera
 from ..detect import DetectParams
 from ..ellipses import find_ellipses
 from ..forward import ellipse_center_shift, projected_ellipses
@@ -55,6 +55,9 @@ from ..grid import GridError, find_grid
 __all__ = ["MultiViewCalibration", "calibrate_images", "ellipse_centre_bias", "fit_gamma"]
 
 GRID_PARAMS = DetectParams(polarity="dark", fill_tolerance=0.3, min_contrast=8)
+DISTORTION_TERMS = {"rational": cv2.CALIB_RATIONAL_MODEL, "thin_prism": cv2.CALIB_THIN_PRISM_MODEL,
+                    "tilted": cv2.CALIB_TILTED_MODEL}
+_TERM_FLAG = [0] * 5 + [cv2.CALIB_RATIONAL_MODEL] * 3 + [cv2.CALIB_THIN_PRISM_MODEL] * 4 + [cv2.CALIB_TILTED_MODEL] * 2
 
 
 @dataclass(frozen=True, eq=False)
@@ -142,13 +145,20 @@ def fit_gamma(images, centers, predicted, start=1.0, log=None, found=None):
 
 
 def calibrate_images(images, target, passes: int = 3, handedness: str = "front", log=None,
-                     gamma: float | str = 1.0) -> MultiViewCalibration:
+                     gamma: float | str = 1.0, distortion=()) -> MultiViewCalibration:
     """Calibrate from images of a planar grid ``target`` (see the module's contract).
 
     ``gamma``: the images' tone curve (`ellipses.linear_image`), or ``"fit"``
     to estimate it from the dots' known size (`fit_gamma`); the camera
-    carries it.
+    carries it. ``distortion``: OpenCV's extra terms to fit besides ``k1, k2,
+    p1, p2, k3``, any of `DISTORTION_TERMS` (``"rational"``: k4-k6,
+    ``"thin_prism"``: s1-s4, ``"tilted"``: the sensor's tilt).
     """
+    flags = 0
+    for name in distortion:
+        if name not in DISTORTION_TERMS:
+            raise ValueError(f"unknown distortion terms {name!r} (expected any of {', '.join(DISTORTION_TERMS)})")
+        flags |= DISTORTION_TERMS[name]
     fitting = gamma == "fit"
     g0 = 1.0 if fitting else float(gamma)
     if np.ptp(target.center[:, 2]) > 0:
@@ -161,7 +171,7 @@ def calibrate_images(images, target, passes: int = 3, handedness: str = "front",
         else:
             found[i] = find_ellipses(img, params=GRID_PARAMS, gamma=g0)
     cal, (K, dist, rvecs, tvecs, measured, objects, radii) = _calibrate(found, skipped, size, target, passes,
-                                                                       handedness, log, g0)
+                                                                       handedness, log, g0, flags)
     if not fitting:
         return cal
     sizes = [[np.mean(f.semi_axes) for f in projected_ellipses(_projector(K, dist, r, t), o, rr)[0]]
@@ -172,11 +182,11 @@ def calibrate_images(images, target, passes: int = 3, handedness: str = "front",
     # from the ellipses the search ended on.
     if log:
         log(f"  calibrating again in that light (gamma {g:.3f} +- {g_std:.3f})")
-    cal, _ = _calibrate(dict(zip(cal.used, refound)), cal.skipped, size, target, passes, handedness, log, g)
+    cal, _ = _calibrate(dict(zip(cal.used, refound)), cal.skipped, size, target, passes, handedness, log, g, flags)
     return dataclasses.replace(cal, std={**cal.std, "gamma": g_std})
 
 
-def _calibrate(found, skipped, size, target, passes, handedness, log, gamma):
+def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, flags=0):
     """The calibration from each image's ellipses (``found``: image index -> `find_ellipses`), and
     ``(K, dist, rvecs, tvecs, measured, objects, radii)`` per used image for what follows."""
     rows = int(round(np.ptp(target.center[:, 1]) / np.median(np.diff(np.unique(target.center[:, 1]))))) + 1
@@ -206,7 +216,8 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma):
     points = [m.copy() for m in measured]
     for p in range(passes):
         rms, K, dist, rvecs, tvecs, std_int, _, per_view = cv2.calibrateCameraExtended(
-            [o.astype(np.float32) for o in objects], [q.astype(np.float32) for q in points], size, None, None)
+            [o.astype(np.float32) for o in objects], [q.astype(np.float32) for q in points], size, None, None,
+            flags=flags)
         if log:
             log(f"  pass {p + 1}: rms {rms:.4f} px, fx {K[0, 0]:.2f}, fy {K[1, 1]:.2f}, "
                 f"c ({K[0, 2]:.2f}, {K[1, 2]:.2f})")
@@ -215,9 +226,12 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma):
         points = [m + ellipse_centre_bias(K, dist, r, t, o, rr)
                   for m, r, t, o, rr in zip(measured, rvecs, tvecs, objects, radii)]
     projected = [cv2.projectPoints(o, r, t, K, dist)[0].reshape(-1, 2) for o, r, t in zip(objects, rvecs, tvecs)]
-    names = ["fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3"]
-    std = {n: float(s) for n, s in zip(names, std_int.ravel())}
-    cam = OpenCVCamera(width=size[0], height=size[1], K=K, dist=dist.ravel()[:5], gamma=gamma)
+    # OpenCV returns 14 terms whatever it fitted: keep the shortest of its layouts that holds them.
+    fitted = [k for k in range(14) if k < 5 or flags & _TERM_FLAG[k]]
+    dist = dist.ravel()[:max(5, *(k + 1 for k in fitted))]
+    names = ("fx", "fy", "cx", "cy", *DIST_NAMES)
+    std = {names[k]: float(std_int.ravel()[k]) for k in [0, 1, 2, 3, *(k + 4 for k in fitted)]}
+    cam = OpenCVCamera(width=size[0], height=size[1], K=K, dist=dist, gamma=gamma)
     poses = [{"image": i, "rvec": r.ravel().tolist(), "tvec": t.ravel().tolist()}
              for i, r, t in zip(used, rvecs, tvecs)]
     cal = MultiViewCalibration(camera=cam, rms_px=float(rms), per_image_rms_px=per_view.ravel().tolist(), poses=poses,
