@@ -8,6 +8,8 @@ photograph it finds a grid in and on the photographs circlepose uses.
 circlepose: its grid finder, subpixel grey-level ellipse centres and the
 bias-corrected bundle adjustment (`calibration.multiview`). Prints the
 intrinsics, the RMS (OpenCV's definition) and the images and dots used;
+then both with the printed grid's skew fitted (OpenCV's centres through the
+same profile search) and with OpenCV's tilted-sensor model, like for like;
 then both on a rendered replica of the same session (the calibrated camera
 and poses, white noise 3 and 8 grey levels), whose RMS is what the
 detectors themselves leave.
@@ -34,7 +36,7 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
-from circlepose.calibration.multiview import GRID_PARAMS, calibrate_images  # noqa: E402
+from circlepose.calibration.multiview import GRID_PARAMS, _bundle, _fit_shear, calibrate_images, sheared  # noqa: E402
 from circlepose.ellipses import find_ellipses  # noqa: E402
 from circlepose.grid import find_grid  # noqa: E402
 from circlepose.locate import locate  # noqa: E402
@@ -44,22 +46,25 @@ DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "rct-10x10" / "
 TARGET = Path(__file__).resolve().parents[1] / "examples" / "rct-10x10-target.json"
 
 
-def opencv(images):
-    obj = np.zeros((100, 3), np.float32)
+def opencv(images, shear=False, flags=0):
+    """findCirclesGrid + calibrateCamera; with ``shear``, also the target's skew (the same profile search as
+    circlepose's, on OpenCV's centres). Returns ``(rms, K, dist, used, shear)``."""
+    obj = np.zeros((100, 3), np.float64)
     obj[:, :2] = np.stack(np.divmod(np.arange(100), 10)[::-1], axis=1) * 25.4
-    op, ip, used = [], [], []
+    ip, used = [], []
     for k, img in enumerate(images):
         ok, c = cv2.findCirclesGrid(img, (10, 10), flags=cv2.CALIB_CB_SYMMETRIC_GRID)
         if ok:
-            op.append(obj)
-            ip.append(c)
+            ip.append(c.reshape(-1, 2).astype(np.float64))
             used.append(k)
-    rms, K, d, _, _ = cv2.calibrateCamera(op, ip, images[0].shape[::-1], None, None)
-    return rms, K, d.ravel(), used
+    size = images[0].shape[::-1]
+    s = _fit_shear([obj] * len(ip), ip, size, flags)[0] if shear else 0.0
+    rms, K, d = _bundle([sheared(obj, s)] * len(ip), ip, size, flags)[:3]
+    return rms, K, d.ravel(), used, s
 
 
 def row(name, rms, K, d, n_img, n_dots, t):
-    print(f"{name:<34} {rms:>8.4f} {K[0, 0]:>8.2f} {K[1, 1]:>8.2f} {K[0, 2]:>7.2f} {K[1, 2]:>7.2f} "
+    print(f"{name:<38} {rms:>8.4f} {K[0, 0]:>8.2f} {K[1, 1]:>8.2f} {K[0, 2]:>7.2f} {K[1, 2]:>7.2f} "
           f"{d[0]:>8.4f} {d[1]:>8.4f} {n_img:>4} {n_dots:>5} {t:>7.2f}")
 
 
@@ -68,16 +73,16 @@ def main():
         print(f"(data not found at {DATA})")
         return
     images = [cv2.imread(str(DATA / f"{k}.png"), cv2.IMREAD_GRAYSCALE) for k in range(15)]
-    print(f"{'method':<34} {'rms px':>8} {'fx':>8} {'fy':>8} {'cx':>7} {'cy':>7} {'k1':>8} {'k2':>8} {'imgs':>4} "
+    print(f"{'method':<38} {'rms px':>8} {'fx':>8} {'fy':>8} {'cx':>7} {'cy':>7} {'k1':>8} {'k2':>8} {'imgs':>4} "
           f"{'dots':>5} {'s':>7}")
     t = time.perf_counter()
-    rms, K, d, used = opencv(images)
+    rms, K, d, used, _ = opencv(images)
     row("OpenCV findCirclesGrid+calibrate", rms, K, d, len(used), 100 * len(used), time.perf_counter() - t)
     t = time.perf_counter()
     cal = calibrate_images(images, load_target(TARGET))
     t_ours = time.perf_counter() - t
     t = time.perf_counter()
-    rms2, K2, d2, used2 = opencv([images[k] for k in cal.used])
+    rms2, K2, d2, used2, _ = opencv([images[k] for k in cal.used])
     row("OpenCV, circlepose's images", rms2, K2, d2, len(used2), 100 * len(used2), time.perf_counter() - t)
     row("circlepose calibrate images", cal.rms_px, cal.camera.K, cal.camera.dist, len(cal.used), cal.n_dots, t_ours)
     print(f"skipped by circlepose: {cal.skipped}")
@@ -86,6 +91,23 @@ def main():
     row("circlepose, --gamma fit", fitted.rms_px, fitted.camera.K, fitted.camera.dist, len(fitted.used),
         fitted.n_dots, time.perf_counter() - t)
     print(f"fitted tone curve: gamma {fitted.camera.gamma:.3f} +- {fitted.std['gamma']:.3f}")
+    print("\nThe same with the printed grid's skew fitted (--target-shear), and with a tilted sensor (--tilted):")
+    t = time.perf_counter()
+    rms3, K3, d3, used3, s3 = opencv(images, shear=True)
+    row("OpenCV + target shear", rms3, K3, d3, len(used3), 100 * len(used3), time.perf_counter() - t)
+    for name, kw in (("circlepose --target-shear", dict(fit_shear=True)),
+                     ("circlepose --target-shear --gamma fit", dict(fit_shear=True, gamma="fit"))):
+        t = time.perf_counter()
+        c = calibrate_images(images, load_target(TARGET), **kw)
+        row(name, c.rms_px, c.camera.K, c.camera.dist, len(c.used), c.n_dots, time.perf_counter() - t)
+    print(f"target shear: OpenCV's centres {abs(s3):.5f}, circlepose's {abs(c.target_shear):.5f} +- "
+          f"{c.std['target_shear']:.5f} (formal; sign by each one's grid axes)")
+    t = time.perf_counter()
+    rms4, K4, d4, used4, _ = opencv(images, flags=cv2.CALIB_TILTED_MODEL)
+    row("OpenCV, tilted sensor", rms4, K4, d4, len(used4), 100 * len(used4), time.perf_counter() - t)
+    t = time.perf_counter()
+    c = calibrate_images(images, load_target(TARGET), distortion=("tilted",))
+    row("circlepose --tilted", c.rms_px, c.camera.K, c.camera.dist, len(c.used), c.n_dots, time.perf_counter() - t)
     replica(cal)
     print("\nPer-dot poses, images taken as linear (gamma 1):")
     dot_poses(images, cal)
@@ -110,7 +132,7 @@ def replica(cal, noise=(3.0, 8.0)):
                                   "foreground": 13, "blur_px": 0.6, "noise": sigma, "seed": k, "psf_oversample": 2,
                                   "supersample": 8})[0])
         ours = calibrate_images(images, load_target(TARGET))
-        rms, _, _, used = opencv(images)
+        rms, _, _, used, _ = opencv(images)
         print(f"rendered replica, noise {sigma:g}: circlepose {ours.rms_px:.4f} px ({len(ours.used)} images), "
               f"OpenCV {rms:.4f} px ({len(used)} images)")
 

@@ -283,7 +283,7 @@ def cmd_calibrate_images(args) -> dict:
         log = (lambda msg: print(msg, file=sys.stderr, flush=True)) if sys.stderr.isatty() else None
         terms = [name for name in ("rational", "thin_prism", "tilted") if getattr(args, name)]
         cal = calibrate_images(images, target, handedness=args.handedness, gamma=args.gamma, log=log,
-                               distortion=terms)
+                               distortion=terms, fit_shear=args.target_shear)
     except ValueError as e:
         raise UsageError(str(e)) from None
     if args.overlay:
@@ -405,6 +405,9 @@ def build_parser() -> argparse.ArgumentParser:
     lens.add_argument("--thin-prism", action="store_true", help="also s1-s4 (CALIB_THIN_PRISM_MODEL)")
     lens.add_argument("--tilted", action="store_true",
                       help="also the sensor's tilt tau_x, tau_y (CALIB_TILTED_MODEL; many webcams need it)")
+    cp.add_argument("--target-shear", action="store_true",
+                    help="also fit the printed grid's skew (columns leaning by atan(shear); a printer feeding "
+                         "the paper askew); written as 'target_shear'")
     cp.add_argument("--overlay", metavar="DIR",
                     help="write IMAGE.overlay.png per image used: dots, projections, residuals x50")
     cp.add_argument("--out", metavar="FILE", help="write the camera file here instead of stdout")

@@ -55,10 +55,12 @@ def test_cli_calibrate_images(tmp_path, capsys):
     assert "cannot read target" in capsys.readouterr().err
 
 
-def _rendered_views(n=5, gamma=1.0, dist=None):
+def _rendered_views(n=5, gamma=1.0, dist=None, shear=0.0):
     from circlepose.simulate import render
 
     target = json.load(open(TARGET))
+    for c in target["circles"]:  # a printer's skew moves the dots' centres (their shapes by 0.5%: left round)
+        c["center"][0] += shear * c["center"][1]
     rng = np.random.default_rng(0)
     images = []
     for k in range(n):
@@ -110,3 +112,16 @@ def test_rendered_tilted_sensor():
     assert set(cal.std) == {"fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "tau_x", "tau_y"}
     with pytest.raises(ValueError, match="unknown distortion terms"):
         calibrate_images(views, load_target(TARGET), distortion=("fisheye",))
+
+
+def test_rendered_target_shear():
+    """A skewed print (columns leaning by 0.34 degrees), rendered: ``fit_shear`` recovers the skew within its
+    uncertainty and the camera with it; on the true square grid it finds none."""
+    views = _rendered_views(5, shear=0.006)
+    cal = calibrate_images(views, load_target(TARGET), fit_shear=True)
+    plain = calibrate_images(views, load_target(TARGET))
+    assert abs(cal.target_shear - 0.006) < 4 * cal.std["target_shear"] and cal.std["target_shear"] < 2e-4
+    assert cal.rms_px < 0.01 and plain.rms_px > 3 * cal.rms_px
+    assert abs(cal.camera.K[0, 0] - 540.0) < 4 * cal.std["fx"] and cal.to_dict()["target_shear"] == cal.target_shear
+    square = calibrate_images(_rendered_views(5), load_target(TARGET), fit_shear=True)
+    assert abs(square.target_shear) < 4 * square.std["target_shear"]

@@ -24,6 +24,15 @@ its projected centre. Three passes converge (the correction changes by well
 under 0.001 px on the last); the fixed point is the bundle adjustment of
 the projected circles themselves.
 
+The model can grow where the data ask: OpenCV's rational, thin-prism and
+tilted-sensor terms (``distortion``), and the printed grid's skew
+(``fit_shear``, `_fit_shear`). On the rct webcam photographs the skew is
+0.0046 (the columns lean by 0.26 degrees) and takes the RMS from 0.178 to
+0.166 px; fitted on half the photographs, it also lowers the other half's
+RMS (by 4-12% on OpenCV's centres, six splits), so it is the print's and
+not noise. The tilted sensor takes the RMS to 0.154 px but moves the
+principal point by 62 px, which the views cannot tell from the tilt.
+
 The images' tone curve (``gamma``, `ellipses.linear_image`) moves the
 dots' edges, not their centres: a dark dot in a gamma-encoded image looks
 smaller by about ``0.8 sigma`` of blur. ``gamma="fit"`` estimates it once
@@ -52,7 +61,7 @@ from ..ellipses import find_ellipses
 from ..forward import ellipse_center_shift, projected_ellipses
 from ..grid import GridError, find_grid
 
-__all__ = ["MultiViewCalibration", "calibrate_images", "ellipse_centre_bias", "fit_gamma"]
+__all__ = ["MultiViewCalibration", "calibrate_images", "ellipse_centre_bias", "fit_gamma", "sheared"]
 
 GRID_PARAMS = DetectParams(polarity="dark", fill_tolerance=0.3, min_contrast=8)
 DISTORTION_TERMS = {"rational": cv2.CALIB_RATIONAL_MODEL, "thin_prism": cv2.CALIB_THIN_PRISM_MODEL,
@@ -72,11 +81,13 @@ class MultiViewCalibration:
     n_dots: int = 0
     image_points: list = field(default_factory=list)  # per used image: (M, 2) bias-corrected dot centres
     projected: list = field(default_factory=list)  # per used image: (M, 2) the calibrated camera's projections
+    target_shear: float | None = None  # the printed grid's skew, when fitted (`sheared`)
 
     def to_dict(self):
         return {**self.camera.to_dict(), "rms_px": self.rms_px, "per_image_rms_px": self.per_image_rms_px,
                 "poses": self.poses, "std": self.std, "images_used": self.used,
-                "images_skipped": {str(k): v for k, v in self.skipped.items()}, "n_dots": self.n_dots}
+                "images_skipped": {str(k): v for k, v in self.skipped.items()}, "n_dots": self.n_dots,
+                **({} if self.target_shear is None else {"target_shear": self.target_shear})}
 
 
 def _projector(K, dist, rvec, tvec):
@@ -145,14 +156,16 @@ def fit_gamma(images, centers, predicted, start=1.0, log=None, found=None):
 
 
 def calibrate_images(images, target, passes: int = 3, handedness: str = "front", log=None,
-                     gamma: float | str = 1.0, distortion=()) -> MultiViewCalibration:
+                     gamma: float | str = 1.0, distortion=(), fit_shear: bool = False) -> MultiViewCalibration:
     """Calibrate from images of a planar grid ``target`` (see the module's contract).
 
     ``gamma``: the images' tone curve (`ellipses.linear_image`), or ``"fit"``
     to estimate it from the dots' known size (`fit_gamma`); the camera
     carries it. ``distortion``: OpenCV's extra terms to fit besides ``k1, k2,
     p1, p2, k3``, any of `DISTORTION_TERMS` (``"rational"``: k4-k6,
-    ``"thin_prism"``: s1-s4, ``"tilted"``: the sensor's tilt).
+    ``"thin_prism"``: s1-s4, ``"tilted"``: the sensor's tilt). ``fit_shear``:
+    also fit the printed grid's skew (`_fit_shear`; the poses are then the
+    sheared target's).
     """
     flags = 0
     for name in distortion:
@@ -171,7 +184,7 @@ def calibrate_images(images, target, passes: int = 3, handedness: str = "front",
         else:
             found[i] = find_ellipses(img, params=GRID_PARAMS, gamma=g0)
     cal, (K, dist, rvecs, tvecs, measured, objects, radii) = _calibrate(found, skipped, size, target, passes,
-                                                                       handedness, log, g0, flags)
+                                                                       handedness, log, g0, flags, fit_shear)
     if not fitting:
         return cal
     sizes = [[np.mean(f.semi_axes) for f in projected_ellipses(_projector(K, dist, r, t), o, rr)[0]]
@@ -182,13 +195,59 @@ def calibrate_images(images, target, passes: int = 3, handedness: str = "front",
     # from the ellipses the search ended on.
     if log:
         log(f"  calibrating again in that light (gamma {g:.3f} +- {g_std:.3f})")
-    cal, _ = _calibrate(dict(zip(cal.used, refound)), cal.skipped, size, target, passes, handedness, log, g, flags)
+    cal, _ = _calibrate(dict(zip(cal.used, refound)), cal.skipped, size, target, passes, handedness, log, g, flags,
+                        fit_shear)
     return dataclasses.replace(cal, std={**cal.std, "gamma": g_std})
 
 
-def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, flags=0):
+def _fitted_terms(flags):
+    """Indices into OpenCV's 14 distortion terms that the calibration ``flags`` fit."""
+    return [k for k in range(14) if k < 5 or flags & _TERM_FLAG[k]]
+
+
+def _bundle(objects, points, size, flags):
+    """OpenCV's calibration (Zhang's initialisation, then the bundle adjustment) of target points and their
+    images: ``calibrateCameraExtended``'s results."""
+    return cv2.calibrateCameraExtended([o.astype(np.float32) for o in objects], [q.astype(np.float32) for q in points],
+                                       size, None, None, flags=flags)
+
+
+def sheared(objects, shear):
+    """Target points with the printed grid's skew: ``x + shear y`` (its columns lean by ``atan(shear)``)."""
+    out = np.array(objects, dtype=np.float64)
+    out[:, 0] += shear * out[:, 1]
+    return out
+
+
+def _fit_shear(objects, points, size, flags):
+    """The target's skew that minimises the bundle adjustment's residuals, and its standard deviation.
+
+    The skew of a printed grid (paper fed askew) is the one deformation of a
+    planar target that the camera cannot absorb (a different x and y scale
+    is nearly fx / fy). The minimum of the profile, calibrated at each
+    skew, is the joint least-squares estimate; its curvature gives the
+    standard deviation, ``sqrt(2 s^2 / S'')`` (``S`` the squared residuals'
+    sum, ``s^2`` its mean per degree of freedom).
+    """
+    from scipy.optimize import minimize_scalar
+
+    n = sum(len(q) for q in points)
+
+    def S(shear):
+        return _bundle([sheared(o, shear) for o in objects], points, size, flags)[0] ** 2 * n
+
+    best = minimize_scalar(S, bounds=(-0.05, 0.05), method="bounded", options={"xatol": 1e-7})
+    h = 1e-3
+    curvature = (S(best.x + h) - 2 * best.fun + S(best.x - h)) / h**2
+    dof = 2 * n - 6 * len(points) - 4 - len(_fitted_terms(flags)) - 1
+    std = math.sqrt(2 * best.fun / dof / curvature) if curvature > 0 else math.inf
+    return float(best.x), std
+
+
+def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, flags=0, fit_shear=False):
     """The calibration from each image's ellipses (``found``: image index -> `find_ellipses`), and
-    ``(K, dist, rvecs, tvecs, measured, objects, radii)`` per used image for what follows."""
+    ``(K, dist, rvecs, tvecs, measured, objects, radii)`` per used image for what follows (``objects``
+    sheared when ``fit_shear``)."""
     rows = int(round(np.ptp(target.center[:, 1]) / np.median(np.diff(np.unique(target.center[:, 1]))))) + 1
     cols = int(round(np.ptp(target.center[:, 0]) / np.median(np.diff(np.unique(target.center[:, 0]))))) + 1
     if rows * cols != len(target):
@@ -213,30 +272,36 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
             log(f"  image {i}: {ok.sum()} dots")
     if len(used) < 3:
         raise ValueError(f"only {len(used)} images with a complete grid (need 3): {skipped}")
+    flat = objects
     points = [m.copy() for m in measured]
+    shear = shear_std = 0.0
     for p in range(passes):
-        rms, K, dist, rvecs, tvecs, std_int, _, per_view = cv2.calibrateCameraExtended(
-            [o.astype(np.float32) for o in objects], [q.astype(np.float32) for q in points], size, None, None,
-            flags=flags)
+        if fit_shear:
+            shear, shear_std = _fit_shear(flat, points, size, flags)
+            objects = [sheared(o, shear) for o in flat]
+        rms, K, dist, rvecs, tvecs, std_int, _, per_view = _bundle(objects, points, size, flags)
         if log:
             log(f"  pass {p + 1}: rms {rms:.4f} px, fx {K[0, 0]:.2f}, fy {K[1, 1]:.2f}, "
-                f"c ({K[0, 2]:.2f}, {K[1, 2]:.2f})")
+                f"c ({K[0, 2]:.2f}, {K[1, 2]:.2f})" + (f", target shear {shear:+.5f}" if fit_shear else ""))
         if p == passes - 1:
             break
         points = [m + ellipse_centre_bias(K, dist, r, t, o, rr)
                   for m, r, t, o, rr in zip(measured, rvecs, tvecs, objects, radii)]
     projected = [cv2.projectPoints(o, r, t, K, dist)[0].reshape(-1, 2) for o, r, t in zip(objects, rvecs, tvecs)]
     # OpenCV returns 14 terms whatever it fitted: keep the shortest of its layouts that holds them.
-    fitted = [k for k in range(14) if k < 5 or flags & _TERM_FLAG[k]]
+    fitted = _fitted_terms(flags)
     dist = dist.ravel()[:max(5, *(k + 1 for k in fitted))]
     names = ("fx", "fy", "cx", "cy", *DIST_NAMES)
     std = {names[k]: float(std_int.ravel()[k]) for k in [0, 1, 2, 3, *(k + 4 for k in fitted)]}
+    if fit_shear:
+        std["target_shear"] = shear_std
     cam = OpenCVCamera(width=size[0], height=size[1], K=K, dist=dist, gamma=gamma)
     poses = [{"image": i, "rvec": r.ravel().tolist(), "tvec": t.ravel().tolist()}
              for i, r, t in zip(used, rvecs, tvecs)]
     cal = MultiViewCalibration(camera=cam, rms_px=float(rms), per_image_rms_px=per_view.ravel().tolist(), poses=poses,
                                std=std, used=used, skipped=skipped, n_dots=int(sum(len(m) for m in measured)),
-                               image_points=points, projected=projected)
+                               image_points=points, projected=projected,
+                               target_shear=shear if fit_shear else None)
     return cal, (K, dist, rvecs, tvecs, measured, objects, radii)
 
 
