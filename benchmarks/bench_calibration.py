@@ -102,6 +102,7 @@ def main():
         row(name, c.rms_px, c.camera.K, c.camera.dist, len(c.used), c.n_dots, time.perf_counter() - t)
     print(f"target shear: OpenCV's centres {abs(s3):.5f}, circlepose's {abs(c.target_shear):.5f} +- "
           f"{c.std['target_shear']:.5f} (formal; sign by each one's grid axes)")
+    held_out(c)
     t = time.perf_counter()
     rms4, K4, d4, used4, _ = opencv(images, flags=cv2.CALIB_TILTED_MODEL)
     row("OpenCV, tilted sensor", rms4, K4, d4, len(used4), 100 * len(used4), time.perf_counter() - t)
@@ -113,6 +114,30 @@ def main():
     dot_poses(images, cal)
     print(f"\nPer-dot poses with the fitted gamma {fitted.camera.gamma:.2f}:")
     dot_poses(images, fitted)
+
+
+def held_out(cal, splits=6):
+    """Whether the skew is the print's: calibrated (on circlepose's centres) on 8 of the photographs, with and
+    without it, the other photographs' RMS with the camera fixed (each pose by solvePnP)."""
+    rng = np.random.default_rng(1)
+    n = len(cal.used)
+    size = (cal.camera.width, cal.camera.height)
+    print(f"held-out photographs' RMS, camera from the other 8 ({splits} splits): plain -> with the skew")
+    for _ in range(splits):
+        train = sorted(rng.choice(n, 8, replace=False))
+        test = [k for k in range(n) if k not in train]
+        out = []
+        for fit in (False, True):
+            objs, pts = [cal.object_points[k] for k in train], [cal.image_points[k] for k in train]
+            s = _fit_shear(objs, pts, size, 0)[0] if fit else 0.0
+            _, K, d = _bundle([sheared(o, s) for o in objs], pts, size, 0)[:3]
+            err = []
+            for k in test:
+                o = sheared(cal.object_points[k], s)
+                _, r, t = cv2.solvePnP(o, cal.image_points[k], K, d)
+                err.append(np.sum((cv2.projectPoints(o, r, t, K, d)[0].reshape(-1, 2) - cal.image_points[k]) ** 2, 1))
+            out.append(np.sqrt(np.mean(np.concatenate(err))))
+        print(f"  {out[0]:.4f} -> {out[1]:.4f} px ({100 * (out[1] / out[0] - 1):+.1f}%)")
 
 
 def replica(cal, noise=(3.0, 8.0)):

@@ -41,6 +41,15 @@ def test_rct_photographs():
     assert all(s > 0 for s in cal.std.values())
 
 
+def test_rct_printed_skew():
+    """The rct card's columns lean: measured shear 0.0046 (0.26 degrees; OpenCV's centres give 0.0049), the RMS
+    0.178 -> 0.166 px, focal lengths 0.6% shorter."""
+    imgs = [cv2.imread(str(shared_path(f"rct-10x10/images/{k}.png")), cv2.IMREAD_GRAYSCALE) for k in range(15)]
+    cal = calibrate_images(imgs, load_target(TARGET), fit_shear=True)
+    assert 0.003 < abs(cal.target_shear) < 0.0065 and cal.rms_px < 0.172
+    assert abs(cal.camera.K[0, 0] / 542.4 - 1) < 0.015 and abs(cal.camera.K[1, 2] - 226.1) < 8
+
+
 def test_cli_calibrate_images(tmp_path, capsys):
     paths = [str(shared_path(f"rct-10x10/images/{k}.png")) for k in (3, 6, 7, 8, 9)]
     out = tmp_path / "cam.json"
@@ -51,6 +60,10 @@ def test_cli_calibrate_images(tmp_path, capsys):
     pictures = sorted(p.name for p in (tmp_path / "ov").iterdir())
     assert pictures == [f"{k}.overlay.png" for k in (3, 6, 7, 8, 9)]
     assert cv2.imread(str(tmp_path / "ov" / "3.overlay.png")).shape == (480, 640, 3)
+    assert main(["calibrate", "images", *paths, "--target", TARGET, "--out", str(out), "--target-shear",
+                 "--rational"]) == 0
+    cam = json.loads(out.read_text())
+    assert len(cam["dist"]) == 8 and "k6" in cam["std"] and abs(cam["target_shear"]) < 0.02
     assert main(["calibrate", "images", paths[0], "--target", str(tmp_path / "none.json")]) == 2
     assert "cannot read target" in capsys.readouterr().err
 

@@ -29,7 +29,7 @@ tilted-sensor terms (``distortion``), and the printed grid's skew
 (``fit_shear``, `_fit_shear`). On the rct webcam photographs the skew is
 0.0046 (the columns lean by 0.26 degrees) and takes the RMS from 0.178 to
 0.166 px; fitted on half the photographs, it also lowers the other half's
-RMS (by 4-12% on OpenCV's centres, six splits), so it is the print's and
+RMS (by 4-11% in six splits, `benchmarks/bench_calibration.py`), so it is the print's and
 not noise. The tilted sensor takes the RMS to 0.154 px but moves the
 principal point by 62 px, which the views cannot tell from the tilt.
 
@@ -81,6 +81,7 @@ class MultiViewCalibration:
     n_dots: int = 0
     image_points: list = field(default_factory=list)  # per used image: (M, 2) bias-corrected dot centres
     projected: list = field(default_factory=list)  # per used image: (M, 2) the calibrated camera's projections
+    object_points: list = field(default_factory=list)  # per used image: (M, 3) their target points (unsheared)
     target_shear: float | None = None  # the printed grid's skew, when fitted (`sheared`)
 
     def to_dict(self):
@@ -300,7 +301,7 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
              for i, r, t in zip(used, rvecs, tvecs)]
     cal = MultiViewCalibration(camera=cam, rms_px=float(rms), per_image_rms_px=per_view.ravel().tolist(), poses=poses,
                                std=std, used=used, skipped=skipped, n_dots=int(sum(len(m) for m in measured)),
-                               image_points=points, projected=projected,
+                               image_points=points, projected=projected, object_points=flat,
                                target_shear=shear if fit_shear else None)
     return cal, (K, dist, rvecs, tvecs, measured, objects, radii)
 
