@@ -1,5 +1,6 @@
 """Multi-view calibration: real photographs (rct-10x10) within loose bounds, and the CLI."""
 
+import functools
 import json
 
 import cv2
@@ -68,6 +69,7 @@ def test_cli_calibrate_images(tmp_path, capsys):
     assert "cannot read target" in capsys.readouterr().err
 
 
+@functools.lru_cache(maxsize=4)  # several tests calibrate the same rendered views
 def _rendered_views(n=5, gamma=1.0, dist=None, shear=0.0):
     from circlepose.simulate import render
 
@@ -79,12 +81,12 @@ def _rendered_views(n=5, gamma=1.0, dist=None, shear=0.0):
     for k in range(n):
         R = cv2.Rodrigues(np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), rng.uniform(-0.2, 0.2)]))[0]
         T = np.array([rng.uniform(-30, 30), rng.uniform(-30, 30), rng.uniform(450, 600)]) - R @ [114.3, 114.3, 0]
-        cam = {"model": "opencv", "width": 640, "height": 480, "K": RENDER_K, "dist": dist or RENDER_DIST, "R": R.tolist(),
+        cam = {"model": "opencv", "width": 640, "height": 480, "K": RENDER_K, "dist": list(dist or RENDER_DIST), "R": R.tolist(),
                "T": T.tolist()}
         img, _ = render({"camera": cam, "target": target, "polarity": "dark", "background": 200, "foreground": 30,
                          "blur_px": 0.7, "noise": 1.0, "seed": k, "gamma": gamma})
         images.append(img)
-    return images
+    return tuple(images)
 
 
 RENDER_K, RENDER_DIST = [[540.0, 0, 322.0], [0, 545.0, 238.0], [0, 0, 1]], [0.08, -0.2, 0.001, -0.0005, 0.05]
@@ -113,7 +115,7 @@ def test_rendered_tilted_sensor():
     """A tilted sensor (OpenCV's 14-term model), rendered: ``distortion=("tilted",)`` recovers the tilt and the
     camera within their uncertainty; the plain model cannot follow it."""
     tilt = [0.012, -0.018]  # radians: 0.7 and 1.0 degrees
-    views = _rendered_views(6, dist=[*RENDER_DIST, *[0.0] * 7, *tilt])
+    views = _rendered_views(6, dist=(*RENDER_DIST, *[0.0] * 7, *tilt))
     cal = calibrate_images(views, load_target(TARGET), distortion=("tilted",))
     plain = calibrate_images(views, load_target(TARGET))
     assert cal.camera.dist.size == 14 and cal.rms_px < 0.01 and plain.rms_px > 2 * cal.rms_px
