@@ -45,8 +45,12 @@ def test_tsai_beyond_fold_is_nan():
 
 @given(st.floats(-0.4, 0.4), st.floats(-0.2, 0.2), st.floats(-2e-3, 2e-3), st.floats(-2e-3, 2e-3), st.floats(-0.05, 0.05))
 def test_opencv_round_trip_whole_frame(k1, k2, p1, p2, k3):
-    cam = OpenCVCamera(K=[[520.0, 0.3, 318.0], [0, 515.0, 243.0], [0, 0, 1]], dist=[k1, k2, p1, p2, k3])
-    uv = frame_grid(cam, 60)
+    _assert_round_trip([k1, k2, p1, p2, k3], 60)
+
+
+def _assert_round_trip(dist, n):
+    cam = OpenCVCamera(K=[[520.0, 0.3, 318.0], [0, 515.0, 243.0], [0, 0, 1]], dist=dist)
+    uv = frame_grid(cam, n)
     xy = cam.pixel_to_image(uv)
     ok = np.isfinite(xy).all(axis=1)
     # A model can fold over inside the frame for strong barrel coefficients;
@@ -87,13 +91,7 @@ def test_opencv_models_match_opencv(n):
                                                                           max_size=4),
        st.floats(-0.05, 0.05), st.floats(-0.05, 0.05))
 def test_opencv_full_model_round_trip(rational, prism, tau_x, tau_y):
-    cam = OpenCVCamera(K=[[520.0, 0.3, 318.0], [0, 515.0, 243.0], [0, 0, 1]],
-                       dist=[-0.25, 0.08, 1e-3, -1e-3, -0.01, *rational, *prism, tau_x, tau_y])
-    uv = frame_grid(cam, 40)
-    xy = cam.pixel_to_image(uv)
-    ok = np.isfinite(xy).all(axis=1)
-    assert ok.mean() > 0.5
-    assert np.abs(cam.image_to_pixel(xy[ok]) - uv[ok]).max() < 1e-9
+    _assert_round_trip([-0.25, 0.08, 1e-3, -1e-3, -0.01, *rational, *prism, tau_x, tau_y], 40)
 
 
 def test_rational_fold_is_nan():
