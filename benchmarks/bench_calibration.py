@@ -8,8 +8,10 @@ photograph it finds a grid in and on the photographs circlepose uses.
 circlepose: its grid finder, subpixel grey-level ellipse centres and the
 bias-corrected bundle adjustment (`calibration.multiview`). Prints the
 intrinsics, the RMS (OpenCV's definition) and the images and dots used;
-then both with the printed grid's skew fitted (OpenCV's centres through the
-same profile search) and with OpenCV's tilted-sensor model, like for like;
+then both with the printed grid's skew and the card's bow fitted (OpenCV's
+centres through the same profile search), with a held-out check of them
+(camera from 8 photographs, the others' RMS), and with OpenCV's
+tilted-sensor model, like for like;
 then both on a rendered replica of the same session (the calibrated camera
 and poses, white noise 3 and 8 grey levels), whose RMS is what the
 detectors themselves leave.
@@ -36,7 +38,7 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
-from circlepose.calibration.multiview import GRID_PARAMS, _bundle, _fit_shear, calibrate_images, sheared  # noqa: E402
+from circlepose.calibration.multiview import GRID_PARAMS, _bundle, _fit_shape, calibrate_images, deformed, grid_extent  # noqa: E402
 from circlepose.ellipses import find_ellipses  # noqa: E402
 from circlepose.grid import find_grid  # noqa: E402
 from circlepose.locate import locate  # noqa: E402
@@ -46,9 +48,9 @@ DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "rct-10x10" / "
 TARGET = Path(__file__).resolve().parents[1] / "examples" / "rct-10x10-target.json"
 
 
-def opencv(images, shear=False, flags=0):
-    """findCirclesGrid + calibrateCamera; with ``shear``, also the target's skew (the same profile search as
-    circlepose's, on OpenCV's centres). Returns ``(rms, K, dist, used, shear)``."""
+def opencv(images, shape=(), flags=0):
+    """findCirclesGrid + calibrateCamera; with ``shape`` terms, also the target's skew and bow (the same
+    profile search as circlepose's, on OpenCV's centres). Returns ``(rms, K, dist, used, shape)``."""
     obj = np.zeros((100, 3), np.float64)
     obj[:, :2] = np.stack(np.divmod(np.arange(100), 10)[::-1], axis=1) * 25.4
     ip, used = [], []
@@ -58,8 +60,10 @@ def opencv(images, shear=False, flags=0):
             ip.append(c.reshape(-1, 2).astype(np.float64))
             used.append(k)
     size = images[0].shape[::-1]
-    s = _fit_shear([obj] * len(ip), ip, size, flags)[0] if shear else 0.0
-    rms, K, d = _bundle([sheared(obj, s)] * len(ip), ip, size, flags)[:3]
+    extent = grid_extent(obj)
+    s = _fit_shape([obj] * len(ip), ip, size, flags, shape, extent)[0] if shape else np.zeros(3)
+    guess = _bundle([obj] * len(ip), ip, size, flags)[1:3] if s[1] or s[2] else None
+    rms, K, d = _bundle([deformed(obj, s, extent)] * len(ip), ip, size, flags, guess)[:3]
     return rms, K, d.ravel(), used, s
 
 
@@ -91,17 +95,18 @@ def main():
     row("circlepose, --gamma fit", fitted.rms_px, fitted.camera.K, fitted.camera.dist, len(fitted.used),
         fitted.n_dots, time.perf_counter() - t)
     print(f"fitted tone curve: gamma {fitted.camera.gamma:.3f} +- {fitted.std['gamma']:.3f}")
-    print("\nThe same with the printed grid's skew fitted (--target-shear), and with a tilted sensor (--tilted):")
-    t = time.perf_counter()
-    rms3, K3, d3, used3, s3 = opencv(images, shear=True)
-    row("OpenCV + target shear", rms3, K3, d3, len(used3), 100 * len(used3), time.perf_counter() - t)
-    for name, kw in (("circlepose --target-shear", dict(fit_shear=True)),
-                     ("circlepose --target-shear --gamma fit", dict(fit_shear=True, gamma="fit"))):
+    print("\nThe same with the printed grid's skew (--target-shear) and the card's bow (--target-warp) fitted, "
+          "and with a tilted sensor (--tilted):")
+    for terms, flag in ((("shear",), "--target-shear"), (("shear", "warp"), "--target-shear --target-warp")):
         t = time.perf_counter()
-        c = calibrate_images(images, load_target(TARGET), **kw)
-        row(name, c.rms_px, c.camera.K, c.camera.dist, len(c.used), c.n_dots, time.perf_counter() - t)
-    print(f"target shear: OpenCV's centres {abs(s3):.5f}, circlepose's {abs(c.target_shear):.5f} +- "
-          f"{c.std['target_shear']:.5f} (formal; sign by each one's grid axes)")
+        rms3, K3, d3, used3, s3 = opencv(images, shape=terms)
+        row(f"OpenCV + {' + '.join(terms)}", rms3, K3, d3, len(used3), 100 * len(used3), time.perf_counter() - t)
+        t = time.perf_counter()
+        c = calibrate_images(images, load_target(TARGET), target_shape=terms)
+        row(f"circlepose {flag}", c.rms_px, c.camera.K, c.camera.dist, len(c.used), c.n_dots, time.perf_counter() - t)
+        print("  shape (formal std; signs by each one's target axes): OpenCV's centres "
+              f"{np.round(s3, 5).tolist()}, circlepose's " +
+              ", ".join(f"{k} {v:+.5f} +- {c.std[k]:.5f}" for k, v in c.target_shape.items()))
     held_out(c)
     t = time.perf_counter()
     rms4, K4, d4, used4, _ = opencv(images, flags=cv2.CALIB_TILTED_MODEL)
@@ -117,27 +122,30 @@ def main():
 
 
 def held_out(cal, splits=6):
-    """Whether the skew is the print's: calibrated (on circlepose's centres) on 8 of the photographs, with and
-    without it, the other photographs' RMS with the camera fixed (each pose by solvePnP)."""
+    """Whether the target's shape is real: calibrated (on circlepose's centres) on 8 of the photographs, flat,
+    skewed, and skewed and bowed, the other photographs' RMS with the camera fixed (each pose by solvePnP)."""
     rng = np.random.default_rng(1)
     n = len(cal.used)
     size = (cal.camera.width, cal.camera.height)
-    print(f"held-out photographs' RMS, camera from the other 8 ({splits} splits): plain -> with the skew")
+    extent = grid_extent(load_target(TARGET).center)
+    print(f"held-out photographs' RMS, camera from the other 8 ({splits} splits): flat, skewed, skewed and bowed")
     for _ in range(splits):
         train = sorted(rng.choice(n, 8, replace=False))
         test = [k for k in range(n) if k not in train]
+        objs, pts = [cal.object_points[k] for k in train], [cal.image_points[k] for k in train]
         out = []
-        for fit in (False, True):
-            objs, pts = [cal.object_points[k] for k in train], [cal.image_points[k] for k in train]
-            s = _fit_shear(objs, pts, size, 0)[0] if fit else 0.0
-            _, K, d = _bundle([sheared(o, s) for o in objs], pts, size, 0)[:3]
+        for terms in ((), ("shear",), ("shear", "warp")):
+            s = _fit_shape(objs, pts, size, 0, terms, extent)[0] if terms else np.zeros(3)
+            guess = _bundle(objs, pts, size, 0)[1:3] if "warp" in terms else None
+            _, K, d = _bundle([deformed(o, s, extent) for o in objs], pts, size, 0, guess)[:3]
             err = []
             for k in test:
-                o = sheared(cal.object_points[k], s)
+                o = deformed(cal.object_points[k], s, extent)
                 _, r, t = cv2.solvePnP(o, cal.image_points[k], K, d)
                 err.append(np.sum((cv2.projectPoints(o, r, t, K, d)[0].reshape(-1, 2) - cal.image_points[k]) ** 2, 1))
             out.append(np.sqrt(np.mean(np.concatenate(err))))
-        print(f"  {out[0]:.4f} -> {out[1]:.4f} px ({100 * (out[1] / out[0] - 1):+.1f}%)")
+        print("  " + " -> ".join(f"{x:.4f}" for x in out) + " px (" +
+              ", ".join(f"{100 * (x / out[0] - 1):+.1f}%" for x in out[1:]) + ")")
 
 
 def replica(cal, noise=(3.0, 8.0)):

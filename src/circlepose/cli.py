@@ -283,7 +283,8 @@ def cmd_calibrate_images(args) -> dict:
         log = (lambda msg: print(msg, file=sys.stderr, flush=True)) if sys.stderr.isatty() else None
         terms = [name for name in ("rational", "thin_prism", "tilted") if getattr(args, name)]
         cal = calibrate_images(images, target, handedness=args.handedness, gamma=args.gamma, log=log,
-                               distortion=terms, fit_shear=args.target_shear)
+                               distortion=terms,
+                               target_shape=[n for n in ("shear", "warp") if getattr(args, f"target_{n}")])
     except ValueError as e:
         raise UsageError(str(e)) from None
     if args.overlay:
@@ -408,6 +409,9 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--target-shear", action="store_true",
                     help="also fit the printed grid's skew (columns leaning by atan(shear); a printer feeding "
                          "the paper askew); written as 'target_shear'")
+    cp.add_argument("--target-warp", action="store_true",
+                    help="also fit the card's bow, z = warp_x (1 - xn^2) + warp_y (1 - yn^2) across the grid "
+                         "(mrcal's calobject_warp); written as 'target_warp_x', 'target_warp_y' (target units)")
     cp.add_argument("--overlay", metavar="DIR",
                     help="write IMAGE.overlay.png per image used: dots, projections, residuals x50")
     cp.add_argument("--out", metavar="FILE", help="write the camera file here instead of stdout")

@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from circlepose.calibration.multiview import calibrate_images, ellipse_centre_bias
+from circlepose.calibration.multiview import calibrate_images, deformed, ellipse_centre_bias, grid_extent
 from circlepose.cli import main
 from circlepose.target import load_target
 from tests.shared_data import shared_path
@@ -42,13 +42,16 @@ def test_rct_photographs():
     assert all(s > 0 for s in cal.std.values())
 
 
-def test_rct_printed_skew():
-    """The rct card's columns lean: measured shear 0.0046 (0.26 degrees; OpenCV's centres give 0.0049), the RMS
-    0.178 -> 0.166 px, focal lengths 0.6% shorter."""
+def test_rct_printed_skew_and_bow():
+    """The rct card's columns lean and it bows: measured shear 0.0049 (0.28 degrees; OpenCV's centres give
+    0.0050), bow 0.47 and 0.66 mm at the middle (OpenCV's: 0.48, 0.66), the RMS 0.178 -> 0.150 px, fx 542.5 ->
+    528.3 (OpenCV's centres: 527.9)."""
     imgs = [cv2.imread(str(shared_path(f"rct-10x10/images/{k}.png")), cv2.IMREAD_GRAYSCALE) for k in range(15)]
-    cal = calibrate_images(imgs, load_target(TARGET), fit_shear=True)
-    assert 0.003 < abs(cal.target_shear) < 0.0065 and cal.rms_px < 0.172
-    assert abs(cal.camera.K[0, 0] / 542.4 - 1) < 0.015 and abs(cal.camera.K[1, 2] - 226.1) < 8
+    cal = calibrate_images(imgs, load_target(TARGET), target_shape=("shear", "warp"))
+    shape = cal.target_shape
+    assert 0.003 < abs(shape["target_shear"]) < 0.0065 and cal.rms_px < 0.156
+    assert 0.3 < abs(shape["target_warp_x"]) < 0.65 and 0.45 < abs(shape["target_warp_y"]) < 0.85
+    assert 520 < cal.camera.K[0, 0] < 535 and abs(cal.camera.K[1, 2] - 226.1) < 8
 
 
 def test_cli_calibrate_images(tmp_path, capsys):
@@ -70,12 +73,15 @@ def test_cli_calibrate_images(tmp_path, capsys):
 
 
 @functools.lru_cache(maxsize=4)  # several tests calibrate the same rendered views
-def _rendered_views(n=5, gamma=1.0, dist=None, shear=0.0):
+def _rendered_views(n=5, gamma=1.0, dist=None, shape=(0.0, 0.0, 0.0)):
     from circlepose.simulate import render
 
     target = json.load(open(TARGET))
-    for c in target["circles"]:  # a printer's skew moves the dots' centres (their shapes by 0.5%: left round)
-        c["center"][0] += shear * c["center"][1]
+    centers = np.array([c["center"] for c in target["circles"]])
+    # A printer's skew and a card's bow move the dots' centres (their shapes and normals by under 0.5%: left as
+    # they were).
+    for c, moved in zip(target["circles"], deformed(centers, shape, grid_extent(centers))):
+        c["center"] = moved.tolist()
     rng = np.random.default_rng(0)
     images = []
     for k in range(n):
@@ -130,13 +136,32 @@ def test_rendered_tilted_sensor():
 
 
 def test_rendered_target_shear():
-    """A skewed print (columns leaning by 0.34 degrees), rendered: ``fit_shear`` recovers the skew within its
+    """A skewed print (columns leaning by 0.34 degrees), rendered: ``target_shape=("shear",)`` recovers the skew within its
     uncertainty and the camera with it; on the true square grid it finds none."""
-    views = _rendered_views(5, shear=0.006)
-    cal = calibrate_images(views, load_target(TARGET), fit_shear=True)
+    views = _rendered_views(5, shape=(0.006, 0.0, 0.0))
+    cal = calibrate_images(views, load_target(TARGET), target_shape=("shear",))
     plain = calibrate_images(views, load_target(TARGET))
-    assert abs(cal.target_shear - 0.006) < 4 * cal.std["target_shear"] and cal.std["target_shear"] < 2e-4
+    shear = cal.target_shape["target_shear"]
+    assert abs(shear - 0.006) < 4 * cal.std["target_shear"] and cal.std["target_shear"] < 2e-4
     assert cal.rms_px < 0.01 and plain.rms_px > 3 * cal.rms_px
-    assert abs(cal.camera.K[0, 0] - 540.0) < 4 * cal.std["fx"] and cal.to_dict()["target_shear"] == cal.target_shear
-    square = calibrate_images(_rendered_views(5), load_target(TARGET), fit_shear=True)
-    assert abs(square.target_shear) < 4 * square.std["target_shear"]
+    assert abs(cal.camera.K[0, 0] - 540.0) < 4 * cal.std["fx"] and cal.to_dict()["target_shear"] == shear
+    square = calibrate_images(_rendered_views(5), load_target(TARGET), target_shape=("shear",))
+    assert abs(square.target_shape["target_shear"]) < 4 * square.std["target_shear"]
+
+
+def test_rendered_target_warp():
+    """A skewed print on a bowed card (0.5 and 0.8 mm at the middle), rendered: ``target_shape=("shear", "warp")``
+    recovers the shape and the camera within their uncertainty (measured: all within 1.4 sigma), where the flat
+    model is 58 times off."""
+    truth = (0.004, 0.5, -0.8)
+    views = _rendered_views(5, shape=truth)
+    # The rendered target's +z points away from the camera ("back"); the grid's other labelling, mirrored
+    # across its diagonal, calibrates the same camera, with the bow in its own axes.
+    cal = calibrate_images(views, load_target(TARGET), target_shape=("shear", "warp"), handedness="back")
+    plain = calibrate_images(views, load_target(TARGET))
+    for name, value in zip(("target_shear", "target_warp_x", "target_warp_y"), truth):
+        assert abs(cal.target_shape[name] - value) < 4 * cal.std[name], (name, cal.target_shape[name], cal.std[name])
+    assert abs(cal.camera.K[0, 0] - 540.0) < 4 * cal.std["fx"] and abs(cal.camera.K[1, 2] - 238.0) < 4 * cal.std["cy"]
+    assert cal.rms_px < 0.01 and plain.rms_px > 10 * cal.rms_px
+    with pytest.raises(ValueError, match="unknown target shape terms"):
+        calibrate_images(views, load_target(TARGET), target_shape=("bend",))

@@ -25,13 +25,17 @@ under 0.001 px on the last); the fixed point is the bundle adjustment of
 the projected circles themselves.
 
 The model can grow where the data ask: OpenCV's rational, thin-prism and
-tilted-sensor terms (``distortion``), and the printed grid's skew
-(``fit_shear``, `_fit_shear`). On the rct webcam photographs the skew is
-0.0046 (the columns lean by 0.26 degrees) and takes the RMS from 0.178 to
-0.166 px; fitted on half the photographs, it also lowers the other half's
-RMS (by 4-11% in six splits, `benchmarks/bench_calibration.py`), so it is the print's and
-not noise. The tilted sensor takes the RMS to 0.154 px but moves the
-principal point by 62 px, which the views cannot tell from the tilt.
+tilted-sensor terms (``distortion``), and the target's shape
+(``target_shape``, `deformed`, `_fit_shape`): the printed grid's skew and
+the card's bow. On the rct webcam photographs the skew is 0.0047 (the
+columns lean by 0.27 degrees) and the bow 0.47 and 0.66 mm at the middle
+(over 229 mm); they take the RMS from 0.178 to 0.166 px (skew) and 0.150 px
+(both), and fx from 542.5 to 528.3 px: a flat-target calibration of this
+card is 2.6% long. They are the card's, not noise: fitted on 8 of the
+photographs, they lower the other photographs' RMS by 4-12% (skew) and
+12-25% (both), in each of six splits (`benchmarks/bench_calibration.py`).
+The tilted sensor takes the RMS to 0.154 px but moves the principal point
+by 62 px, which these views cannot tell from the tilt.
 
 The images' tone curve (``gamma``, `ellipses.linear_image`) moves the
 dots' edges, not their centres: a dark dot in a gamma-encoded image looks
@@ -61,7 +65,7 @@ from ..ellipses import find_ellipses
 from ..forward import ellipse_center_shift, projected_ellipses
 from ..grid import GridError, find_grid
 
-__all__ = ["MultiViewCalibration", "calibrate_images", "ellipse_centre_bias", "fit_gamma", "sheared"]
+__all__ = ["MultiViewCalibration", "calibrate_images", "ellipse_centre_bias", "deformed", "fit_gamma", "grid_extent"]
 
 GRID_PARAMS = DetectParams(polarity="dark", fill_tolerance=0.3, min_contrast=8)
 DISTORTION_TERMS = {"rational": cv2.CALIB_RATIONAL_MODEL, "thin_prism": cv2.CALIB_THIN_PRISM_MODEL,
@@ -81,14 +85,14 @@ class MultiViewCalibration:
     n_dots: int = 0
     image_points: list = field(default_factory=list)  # per used image: (M, 2) bias-corrected dot centres
     projected: list = field(default_factory=list)  # per used image: (M, 2) the calibrated camera's projections
-    object_points: list = field(default_factory=list)  # per used image: (M, 3) their target points (unsheared)
-    target_shear: float | None = None  # the printed grid's skew, when fitted (`sheared`)
+    object_points: list = field(default_factory=list)  # per used image: (M, 3) their target points, as specified
+    target_shape: dict | None = None  # when fitted: target_shear, target_warp_x, target_warp_y (`deformed`)
 
     def to_dict(self):
         return {**self.camera.to_dict(), "rms_px": self.rms_px, "per_image_rms_px": self.per_image_rms_px,
                 "poses": self.poses, "std": self.std, "images_used": self.used,
                 "images_skipped": {str(k): v for k, v in self.skipped.items()}, "n_dots": self.n_dots,
-                **({} if self.target_shear is None else {"target_shear": self.target_shear})}
+                **(self.target_shape or {})}
 
 
 def _projector(K, dist, rvec, tvec):
@@ -157,22 +161,25 @@ def fit_gamma(images, centers, predicted, start=1.0, log=None, found=None):
 
 
 def calibrate_images(images, target, passes: int = 3, handedness: str = "front", log=None,
-                     gamma: float | str = 1.0, distortion=(), fit_shear: bool = False) -> MultiViewCalibration:
+                     gamma: float | str = 1.0, distortion=(), target_shape=()) -> MultiViewCalibration:
     """Calibrate from images of a planar grid ``target`` (see the module's contract).
 
     ``gamma``: the images' tone curve (`ellipses.linear_image`), or ``"fit"``
     to estimate it from the dots' known size (`fit_gamma`); the camera
     carries it. ``distortion``: OpenCV's extra terms to fit besides ``k1, k2,
     p1, p2, k3``, any of `DISTORTION_TERMS` (``"rational"``: k4-k6,
-    ``"thin_prism"``: s1-s4, ``"tilted"``: the sensor's tilt). ``fit_shear``:
-    also fit the printed grid's skew (`_fit_shear`; the poses are then the
-    sheared target's).
+    ``"thin_prism"``: s1-s4, ``"tilted"``: the sensor's tilt). ``target_shape``:
+    also fit the printed grid's ``"shear"`` (skew) and ``"warp"`` (bow),
+    `deformed`, `_fit_shape`; the poses are then the deformed target's.
     """
     flags = 0
     for name in distortion:
         if name not in DISTORTION_TERMS:
             raise ValueError(f"unknown distortion terms {name!r} (expected any of {', '.join(DISTORTION_TERMS)})")
         flags |= DISTORTION_TERMS[name]
+    for name in target_shape:
+        if name not in TARGET_TERMS:
+            raise ValueError(f"unknown target shape terms {name!r} (expected any of {', '.join(TARGET_TERMS)})")
     fitting = gamma == "fit"
     g0 = 1.0 if fitting else float(gamma)
     if np.ptp(target.center[:, 2]) > 0:
@@ -185,7 +192,7 @@ def calibrate_images(images, target, passes: int = 3, handedness: str = "front",
         else:
             found[i] = find_ellipses(img, params=GRID_PARAMS, gamma=g0)
     cal, (K, dist, rvecs, tvecs, measured, objects, radii) = _calibrate(found, skipped, size, target, passes,
-                                                                       handedness, log, g0, flags, fit_shear)
+                                                                       handedness, log, g0, flags, tuple(target_shape))
     if not fitting:
         return cal
     sizes = [[np.mean(f.semi_axes) for f in projected_ellipses(_projector(K, dist, r, t), o, rr)[0]]
@@ -197,7 +204,7 @@ def calibrate_images(images, target, passes: int = 3, handedness: str = "front",
     if log:
         log(f"  calibrating again in that light (gamma {g:.3f} +- {g_std:.3f})")
     cal, _ = _calibrate(dict(zip(cal.used, refound)), cal.skipped, size, target, passes, handedness, log, g, flags,
-                        fit_shear)
+                        tuple(target_shape))
     return dataclasses.replace(cal, std={**cal.std, "gamma": g_std})
 
 
@@ -206,49 +213,92 @@ def _fitted_terms(flags):
     return [k for k in range(14) if k < 5 or flags & _TERM_FLAG[k]]
 
 
-def _bundle(objects, points, size, flags):
+def _bundle(objects, points, size, flags, guess=None):
     """OpenCV's calibration (Zhang's initialisation, then the bundle adjustment) of target points and their
-    images: ``calibrateCameraExtended``'s results."""
+    images: ``calibrateCameraExtended``'s results. A non-planar target needs a ``guess``, ``(K, dist)``."""
+    K, d = (None, None) if guess is None else (guess[0].copy(), guess[1].copy())
     return cv2.calibrateCameraExtended([o.astype(np.float32) for o in objects], [q.astype(np.float32) for q in points],
-                                       size, None, None, flags=flags)
+                                       size, K, d, flags=flags | (0 if guess is None else cv2.CALIB_USE_INTRINSIC_GUESS))
 
 
-def sheared(objects, shear):
-    """Target points with the printed grid's skew: ``x + shear y`` (its columns lean by ``atan(shear)``)."""
+TARGET_TERMS = ("shear", "warp")
+_SHAPE_NAMES = ("target_shear", "target_warp_x", "target_warp_y")
+
+
+def deformed(objects, shape, extent):
+    """Target points of a printed grid with ``shape = (shear, warp_x, warp_y)``::
+
+        x' = x + shear y                                   (the print's skew: columns lean by atan(shear))
+        z' = warp_x (1 - xn^2) + warp_y (1 - yn^2)         (the card's bow, mrcal's calobject_warp)
+
+    ``xn, yn`` the point's place across the grid in [-1, 1]; ``extent = (x_mid, y_mid, half_x, half_y)``.
+    """
     out = np.array(objects, dtype=np.float64)
+    shear, wx, wy = shape
+    xm, ym, hx, hy = extent
+    xn, yn = (out[:, 0] - xm) / hx, (out[:, 1] - ym) / hy
     out[:, 0] += shear * out[:, 1]
+    out[:, 2] += wx * (1 - xn * xn) + wy * (1 - yn * yn)
     return out
 
 
-def _fit_shear(objects, points, size, flags):
-    """The target's skew that minimises the bundle adjustment's residuals, and its standard deviation.
+def grid_extent(centers):
+    """``(x_mid, y_mid, half_x, half_y)`` of a grid's points (`deformed`'s ``extent``)."""
+    lo, hi = np.min(centers[:, :2], axis=0), np.max(centers[:, :2], axis=0)
+    return (*(0.5 * (lo + hi)), *(0.5 * (hi - lo)))
 
-    The skew of a printed grid (paper fed askew) is the one deformation of a
-    planar target that the camera cannot absorb (a different x and y scale
-    is nearly fx / fy). The minimum of the profile, calibrated at each
-    skew, is the joint least-squares estimate; its curvature gives the
-    standard deviation, ``sqrt(2 s^2 / S'')`` (``S`` the squared residuals'
-    sum, ``s^2`` its mean per degree of freedom).
+
+def _fit_shape(objects, points, size, flags, terms, extent):
+    """The target's shape (`deformed`) that minimises the bundle adjustment's residuals: ``(shape, std)``.
+
+    The skew of a printed grid (paper fed askew) is the one deformation of
+    a flat target that the camera cannot absorb (a different x and y scale
+    is nearly fx / fy); a card also bows. The minimum of the profile,
+    calibrated at each shape, is the joint least-squares estimate; its
+    curvature ``H`` (of ``S``, the squared residuals' sum) gives the
+    covariance ``2 s^2 H^-1``, ``s^2`` the mean square per degree of freedom.
     """
-    from scipy.optimize import minimize_scalar
+    from scipy.optimize import minimize, minimize_scalar
 
     n = sum(len(q) for q in points)
+    idx = [0] * ("shear" in terms) + [1, 2] * ("warp" in terms)
+    guess = _bundle(objects, points, size, flags)[1:3] if "warp" in terms else None
 
-    def S(shear):
-        return _bundle([sheared(o, shear) for o in objects], points, size, flags)[0] ** 2 * n
+    def S(x):
+        shape = np.zeros(3)
+        shape[idx] = x
+        return _bundle([deformed(o, shape, extent) for o in objects], points, size, flags, guess)[0] ** 2 * n
 
-    best = minimize_scalar(S, bounds=(-0.05, 0.05), method="bounded", options={"xatol": 1e-7})
-    h = 1e-3
-    curvature = (S(best.x + h) - 2 * best.fun + S(best.x - h)) / h**2
-    dof = 2 * n - 6 * len(points) - 4 - len(_fitted_terms(flags)) - 1
-    std = math.sqrt(2 * best.fun / dof / curvature) if curvature > 0 else math.inf
-    return float(best.x), std
+    step = np.array([1e-3, 1e-3 * extent[2], 1e-3 * extent[3]])[idx]  # shear, and the bow in target units
+    if idx == [0]:
+        best = minimize_scalar(lambda x: S([x]), bounds=(-0.05, 0.05), method="bounded", options={"xatol": 1e-7})
+        x, fun = np.array([best.x]), best.fun
+    else:
+        best = minimize(S, np.zeros(len(idx)), method="Nelder-Mead",
+                        options={"initial_simplex": np.vstack([np.zeros(len(idx)), np.diag(5 * step)]),
+                                 "xatol": 1e-3 * step.min(), "fatol": 1e-9 * n})
+        x, fun = best.x, best.fun
+    H = np.empty((len(idx), len(idx)))  # central differences
+    for i in range(len(idx)):
+        for j in range(i + 1):
+            e_i, e_j = np.eye(len(idx))[i] * step[i], np.eye(len(idx))[j] * step[j]
+            H[i, j] = H[j, i] = (S(x + e_i + e_j) - S(x + e_i - e_j) - S(x - e_i + e_j) + S(x - e_i - e_j)) / (
+                4 * step[i] * step[j])
+    dof = 2 * n - 6 * len(points) - 4 - len(_fitted_terms(flags)) - len(idx)
+    try:
+        cov = 2 * fun / dof * np.linalg.inv(H)
+        std = np.sqrt(np.where(np.diag(cov) > 0, np.diag(cov), np.inf))
+    except np.linalg.LinAlgError:
+        std = np.full(len(idx), np.inf)
+    shape = np.zeros(3)
+    shape[idx] = x
+    return shape, {_SHAPE_NAMES[k]: float(v) for k, v in zip(idx, std)}
 
 
-def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, flags=0, fit_shear=False):
+def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, flags=0, shape_terms=()):
     """The calibration from each image's ellipses (``found``: image index -> `find_ellipses`), and
     ``(K, dist, rvecs, tvecs, measured, objects, radii)`` per used image for what follows (``objects``
-    sheared when ``fit_shear``)."""
+    `deformed` by the fitted shape, ``shape_terms`` of `TARGET_TERMS`)."""
     rows = int(round(np.ptp(target.center[:, 1]) / np.median(np.diff(np.unique(target.center[:, 1]))))) + 1
     cols = int(round(np.ptp(target.center[:, 0]) / np.median(np.diff(np.unique(target.center[:, 0]))))) + 1
     if rows * cols != len(target):
@@ -274,16 +324,19 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
     if len(used) < 3:
         raise ValueError(f"only {len(used)} images with a complete grid (need 3): {skipped}")
     flat = objects
+    extent = grid_extent(obj_all)
     points = [m.copy() for m in measured]
-    shear = shear_std = 0.0
+    shape, shape_std, guess = np.zeros(3), {}, None
     for p in range(passes):
-        if fit_shear:
-            shear, shear_std = _fit_shear(flat, points, size, flags)
-            objects = [sheared(o, shear) for o in flat]
-        rms, K, dist, rvecs, tvecs, std_int, _, per_view = _bundle(objects, points, size, flags)
+        if shape_terms:
+            shape, shape_std = _fit_shape(flat, points, size, flags, shape_terms, extent)
+            objects = [deformed(o, shape, extent) for o in flat]
+            guess = _bundle(flat, points, size, flags)[1:3] if "warp" in shape_terms else None
+        rms, K, dist, rvecs, tvecs, std_int, _, per_view = _bundle(objects, points, size, flags, guess)
         if log:
             log(f"  pass {p + 1}: rms {rms:.4f} px, fx {K[0, 0]:.2f}, fy {K[1, 1]:.2f}, "
-                f"c ({K[0, 2]:.2f}, {K[1, 2]:.2f})" + (f", target shear {shear:+.5f}" if fit_shear else ""))
+                f"c ({K[0, 2]:.2f}, {K[1, 2]:.2f})" + (f", target shear {shape[0]:+.5f}, warp "
+                                                       f"({shape[1]:+.3f}, {shape[2]:+.3f})" if shape_terms else ""))
         if p == passes - 1:
             break
         points = [m + ellipse_centre_bias(K, dist, r, t, o, rr)
@@ -294,15 +347,14 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
     dist = dist.ravel()[:max(5, *(k + 1 for k in fitted))]
     names = ("fx", "fy", "cx", "cy", *DIST_NAMES)
     std = {names[k]: float(std_int.ravel()[k]) for k in [0, 1, 2, 3, *(k + 4 for k in fitted)]}
-    if fit_shear:
-        std["target_shear"] = shear_std
+    std.update(shape_std)
     cam = OpenCVCamera(width=size[0], height=size[1], K=K, dist=dist, gamma=gamma)
     poses = [{"image": i, "rvec": r.ravel().tolist(), "tvec": t.ravel().tolist()}
              for i, r, t in zip(used, rvecs, tvecs)]
     cal = MultiViewCalibration(camera=cam, rms_px=float(rms), per_image_rms_px=per_view.ravel().tolist(), poses=poses,
                                std=std, used=used, skipped=skipped, n_dots=int(sum(len(m) for m in measured)),
                                image_points=points, projected=projected, object_points=flat,
-                               target_shear=shear if fit_shear else None)
+                               target_shape={n: float(shape[_SHAPE_NAMES.index(n)]) for n in shape_std} or None)
     return cal, (K, dist, rvecs, tvecs, measured, objects, radii)
 
 
