@@ -30,8 +30,8 @@ tilted-sensor terms (``distortion``), and the target's shape
 the card's bow. On the rct webcam photographs the skew is 0.0047 (the
 columns lean by 0.27 degrees) and the bow 0.47 and 0.66 mm at the middle
 (over 229 mm); they take the RMS from 0.178 to 0.166 px (skew) and 0.150 px
-(both), and fx from 542.5 to 528.3 px: a flat-target calibration of this
-card is 2.6% long. They are the card's, not noise: fitted on 8 of the
+(both), and fx from 542.5 to 528.3 px, which suggests that a flat-target
+calibration of this card is 2.6% long. They are the card's, not noise: fitted on 8 of the
 photographs, they lower the other photographs' RMS by 4-12% (skew) and
 12-25% (both), in each of six splits (`benchmarks/bench_calibration.py`).
 The tilted sensor takes the RMS to 0.154 px but moves the principal point
@@ -251,9 +251,9 @@ def grid_extent(centers):
 def _fit_shape(objects, points, size, flags, terms, extent):
     """The target's shape (`deformed`) that minimises the bundle adjustment's residuals: ``(shape, std)``.
 
-    The skew of a printed grid (paper fed askew) is the one deformation of
-    a flat target that the camera cannot absorb (a different x and y scale
-    is nearly fx / fy); a card also bows. The minimum of the profile,
+    The skew of a printed grid (paper fed askew) is the one deformation in
+    its plane that the camera cannot absorb (a different x and y scale is
+    nearly fx / fy); out of it, a card bows. The minimum of the profile,
     calibrated at each shape, is the joint least-squares estimate; its
     curvature ``H`` (of ``S``, the squared residuals' sum) gives the
     covariance ``2 s^2 H^-1``, ``s^2`` the mean square per degree of freedom.
@@ -292,7 +292,7 @@ def _fit_shape(objects, points, size, flags, terms, extent):
         std = np.full(len(idx), np.inf)
     shape = np.zeros(3)
     shape[idx] = x
-    return shape, {_SHAPE_NAMES[k]: float(v) for k, v in zip(idx, std)}
+    return shape, {_SHAPE_NAMES[k]: float(v) if np.isfinite(v) else None for k, v in zip(idx, std)}  # JSON: no inf
 
 
 def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, flags=0, shape_terms=()):
