@@ -299,6 +299,12 @@ def cmd_calibrate_images(args) -> dict:
                 overlay_calibration(images[i], pts, proj, os.path.join(args.overlay, f"{stem}.overlay.png"))
         except OSError as e:
             raise UsageError(f"cannot write overlays to {args.overlay}: {e}") from None
+    if args.target_out:
+        try:
+            with open(args.target_out, "w", encoding="utf-8") as fh:
+                json.dump(cal.fitted_target(target).to_dict(), fh)
+        except OSError as e:
+            raise UsageError(f"cannot write the target to {args.target_out}: {e.strerror}") from None
     out = cal.to_dict()
     out["images_used"] = [args.images[i] for i in cal.used]
     out["images_skipped"] = {args.images[int(i)]: why for i, why in out["images_skipped"].items()}
@@ -412,6 +418,8 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--target-warp", action="store_true",
                     help="also fit the card's bow, z = warp_x (1 - xn^2) + warp_y (1 - yn^2) across the grid "
                          "(mrcal's calobject_warp); written as 'target_warp_x', 'target_warp_y' (target units)")
+    cp.add_argument("--target-out", metavar="T.json",
+                    help="write the target with its fitted shape (--target-shear, --target-warp) here, for locate")
     cp.add_argument("--overlay", metavar="DIR",
                     help="write IMAGE.overlay.png per image used: dots, projections, residuals x50")
     cp.add_argument("--out", metavar="FILE", help="write the camera file here instead of stdout")

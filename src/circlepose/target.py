@@ -30,6 +30,11 @@ class Target:
     def __len__(self):
         return len(self.ids)
 
+    def to_dict(self) -> dict:
+        """The target file's ``{"circles": [...]}`` form."""
+        return {"circles": [{"id": int(i), "center": c.tolist(), "radius": float(r), "normal": n.tolist()}
+                            for i, c, r, n in zip(self.ids, self.center, self.radius, self.normal)]}
+
 
 def _vector(v, n, what):
     try:

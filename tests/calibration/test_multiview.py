@@ -65,9 +65,12 @@ def test_cli_calibrate_images(tmp_path, capsys):
     assert pictures == [f"{k}.overlay.png" for k in (3, 6, 7, 8, 9)]
     assert cv2.imread(str(tmp_path / "ov" / "3.overlay.png")).shape == (480, 640, 3)
     assert main(["calibrate", "images", *paths, "--target", TARGET, "--out", str(out), "--target-shear",
-                 "--rational"]) == 0
+                 "--rational", "--target-out", str(tmp_path / "t.json")]) == 0
     cam = json.loads(out.read_text())
     assert len(cam["dist"]) == 8 and "k6" in cam["std"] and abs(cam["target_shear"]) < 0.02
+    fitted, specified = load_target(tmp_path / "t.json"), load_target(TARGET)
+    np.testing.assert_allclose(fitted.center[:, 0], specified.center[:, 0] + cam["target_shear"] * specified.center[:, 1])
+    assert np.array_equal(fitted.ids, specified.ids) and np.array_equal(fitted.radius, specified.radius)
     assert main(["calibrate", "images", paths[0], "--target", str(tmp_path / "none.json")]) == 2
     assert "cannot read target" in capsys.readouterr().err
 

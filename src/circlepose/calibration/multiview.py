@@ -88,6 +88,14 @@ class MultiViewCalibration:
     object_points: list = field(default_factory=list)  # per used image: (M, 3) their target points, as specified
     target_shape: dict | None = None  # when fitted: target_shear, target_warp_x, target_warp_y (`deformed`)
 
+    def fitted_target(self, target):
+        """``target`` with the fitted shape (`deformed`; the dots' normals left +z, within 0.5 degrees on a
+        bowed card), for `locate` on the same card; ``target`` itself when no shape was fitted."""
+        if not self.target_shape:
+            return target
+        shape = [self.target_shape.get(n, 0.0) for n in _SHAPE_NAMES]
+        return dataclasses.replace(target, center=deformed(target.center, shape, grid_extent(target.center)))
+
     def to_dict(self):
         return {**self.camera.to_dict(), "rms_px": self.rms_px, "per_image_rms_px": self.per_image_rms_px,
                 "poses": self.poses, "std": self.std, "images_used": self.used,
