@@ -103,7 +103,7 @@ def _image_plane_fit(img, camera, pts, fit_px, cand, e, refine, clip):
         xy = camera.pixel_to_image(uv)
         return xy @ H[:2, :2].T + H[:2, 2]
 
-    fit = fit_ellipse(ideal(pts), initial=np.r_[fit_px.center, fit_px.semi_axes, np.radians(fit_px.angle_deg)])
+    fit = fit_ellipse(ideal(pts), initial=_params(fit_px))
     if fit and refine == "grey":
         grey, _ = refine_grey(img, fit, cand.inside_level, cand.outside_level, e.image_blur_px, coords=ideal,
                               box_fit=fit_px, clip=clip)
@@ -166,6 +166,11 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
     return out
 
 
+def _params(fit):
+    """``(xc, yc, a, b, angle_rad)`` of a fit, to start another from."""
+    return np.array([*fit.center, *fit.semi_axes, math.radians(fit.angle_deg)])
+
+
 def _like_the_blob(fit, cand):
     """Whether a fitted ellipse is the blob's: centre within the blob's major semi-axis (+3 px) of its
     centroid, major semi-axis at most twice the blob's (+3 px), minor at least half the blob's (-3 px).
@@ -181,7 +186,7 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip):
     """One blob to one ellipse record (see `find_ellipses`)."""
     v0, v1, u0, u1 = cand.roi
     e = gradient_edges(img[v0:v1, u0:u1], cand.label_mask, cand.polarity, gradient=image_gradient(img, roi=cand.roi))
-    start = np.r_[cand.centroid, cand.axes, cand.angle_rad]  # the blob's moments ellipse
+    start = np.array([*cand.centroid, *cand.axes, cand.angle_rad])  # the blob's moments ellipse
     if edges == "moment":  # the seed's kind, at the gradient maxima's pixels
         at = np.rint(e.points).astype(int)
         at = np.unique(at, axis=0)
@@ -190,14 +195,14 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip):
         fit = fit_ellipse(pts, initial=start)
         if fit and correct_bias:
             pts = moment_arc_correction(pts, fit, at + [u0, v0])
-            fit = fit_ellipse(pts, initial=np.r_[fit.center, fit.semi_axes, np.radians(fit.angle_deg)])
+            fit = fit_ellipse(pts, initial=_params(fit))
     else:
         pts = e.points + [u0, v0]
         fit = fit_ellipse(pts, initial=start)
         # The grey-level fit models the blur itself: the corrected edge fit is only needed without it.
         if fit and correct_bias and np.isfinite(e.sigma_px) and (refine == "none" or camera is not None):
             pts = curvature_correction(pts, fit, e.sigma_px)
-            fit = fit_ellipse(pts, initial=np.r_[fit.center, fit.semi_axes, np.radians(fit.angle_deg)])
+            fit = fit_ellipse(pts, initial=_params(fit))
     edge_rms = fit.rms if fit else None
     grey_rms, blur, contrast = None, e.image_blur_px, cand.contrast
     if fit and refine == "grey":
