@@ -411,7 +411,8 @@ def build_parser() -> argparse.ArgumentParser:
     lens.add_argument("--rational", action="store_true", help="also k4, k5, k6 (CALIB_RATIONAL_MODEL)")
     lens.add_argument("--thin-prism", action="store_true", help="also s1-s4 (CALIB_THIN_PRISM_MODEL)")
     lens.add_argument("--tilted", action="store_true",
-                      help="also the sensor's tilt tau_x, tau_y (CALIB_TILTED_MODEL; many webcams need it)")
+                      help="also the sensor's tilt tau_x, tau_y (CALIB_TILTED_MODEL; it trades off against the "
+                           "principal point: on the rct photographs it moves cy by 62 px)")
     cp.add_argument("--target-shear", action="store_true",
                     help="also fit the printed grid's skew (columns leaning by atan(shear); a printer feeding "
                          "the paper askew); written as 'target_shear'")
