@@ -85,9 +85,23 @@ def _tsai_undistorted_to_distorted_radius(ru, k, out):
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
-def _opencv_residual_jacobian(x, y, xd, yd, d):
-    """OpenCV's distortion before the sensor tilt, less ``(xd, yd)``, and its Jacobian
-    ``(jxx, jxy, jyx, jyy)``; ``d``: the 14 coefficients (see `OpenCVCamera`)."""
+def _plain_residual_jacobian(x, y, xd, yd, d):
+    """OpenCV's ``k1, k2, p1, p2, k3`` distortion less ``(xd, yd)``, and its Jacobian ``(jxx, jxy, jyx, jyy)``."""
+    k1, k2, p1, p2, k3 = d[0], d[1], d[2], d[3], d[4]
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    dradial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)  # d radial / d r2
+    fx = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x) - xd
+    fy = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y - yd
+    jxx = radial + 2.0 * x * x * dradial + 2.0 * p1 * y + 6.0 * p2 * x
+    jxy = 2.0 * x * y * dradial + 2.0 * p1 * x + 2.0 * p2 * y
+    jyy = radial + 2.0 * y * y * dradial + 6.0 * p1 * y + 2.0 * p2 * x
+    return fx, fy, jxx, jxy, jxy, jyy
+
+
+@numba.njit(cache=True, error_model="numpy", inline="always")
+def _full_residual_jacobian(x, y, xd, yd, d):
+    """The same with the rational and thin-prism terms (``d``: the 14 coefficients, see `OpenCVCamera`)."""
     k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = d[0], d[1], d[2], d[3], d[4], d[5], d[6], d[7], d[8], d[9], \
         d[10], d[11]
     r2 = x * x + y * y
@@ -104,27 +118,42 @@ def _opencv_residual_jacobian(x, y, xd, yd, d):
     return fx, fy, jxx, cross + 2.0 * y * dpx, cross + 2.0 * x * dpy, jyy
 
 
+@numba.njit(cache=True, error_model="numpy", inline="always")
+def _undistort_point(xd, yd, d, r2_fold, full):
+    """Newton from a distorted point on the full model or the plain one; NaN where it fails."""
+    x, y = xd, yd
+    for _ in range(60):
+        if full:
+            fx, fy, jxx, jxy, jyx, jyy = _full_residual_jacobian(x, y, xd, yd, d)
+        else:
+            fx, fy, jxx, jxy, jyx, jyy = _plain_residual_jacobian(x, y, xd, yd, d)
+        det = jxx * jyy - jxy * jyx
+        sx = (jyy * fx - jxy * fy) / det
+        sy = (jxx * fy - jyx * fx) / det
+        x -= sx
+        y -= sy
+        if max(abs(sx), abs(sy)) <= 1e-15 * (1.0 + abs(x) + abs(y)):
+            break
+    # Accept only a true root on the model's own sheet, inside the first fold
+    # of the radial map (strong coefficients have far roots on outer branches).
+    if full:
+        fx, fy, jxx, jxy, jyx, jyy = _full_residual_jacobian(x, y, xd, yd, d)
+    else:
+        fx, fy, jxx, jxy, jyx, jyy = _plain_residual_jacobian(x, y, xd, yd, d)
+    good = (max(abs(fx), abs(fy)) <= 1e-12 * (1.0 + abs(xd) + abs(yd)) and x * x + y * y < r2_fold
+            and jxx * jyy - jxy * jyx > 0.0)
+    return (x, y) if good else (math.nan, math.nan)
+
+
 @numba.njit(cache=True, error_model="numpy")
 def _opencv_undistort(xyd, d, r2_fold, out):
-    for i in range(xyd.shape[0]):
-        xd, yd = xyd[i, 0], xyd[i, 1]
-        x, y = xd, yd
-        for _ in range(60):
-            fx, fy, jxx, jxy, jyx, jyy = _opencv_residual_jacobian(x, y, xd, yd, d)
-            det = jxx * jyy - jxy * jyx
-            sx = (jyy * fx - jxy * fy) / det
-            sy = (jxx * fy - jyx * fx) / det
-            x -= sx
-            y -= sy
-            if max(abs(sx), abs(sy)) <= 1e-15 * (1.0 + abs(x) + abs(y)):
-                break
-        # Accept only a true root on the model's own sheet, inside the first fold
-        # of the radial map (strong coefficients have far roots on outer branches).
-        fx, fy, jxx, jxy, jyx, jyy = _opencv_residual_jacobian(x, y, xd, yd, d)
-        good = (max(abs(fx), abs(fy)) <= 1e-12 * (1.0 + abs(xd) + abs(yd)) and x * x + y * y < r2_fold
-                and jxx * jyy - jxy * jyx > 0.0)
-        out[i, 0] = x if good else math.nan
-        out[i, 1] = y if good else math.nan
+    # One loop per model, each with a constant ``full``: the plain model's is a quarter faster.
+    if np.any(d[5:12] != 0.0):
+        for i in range(xyd.shape[0]):
+            out[i, 0], out[i, 1] = _undistort_point(xyd[i, 0], xyd[i, 1], d, r2_fold, True)
+    else:
+        for i in range(xyd.shape[0]):
+            out[i, 0], out[i, 1] = _undistort_point(xyd[i, 0], xyd[i, 1], d, r2_fold, False)
 
 
 def tilt_matrix(tau_x, tau_y) -> np.ndarray:
@@ -361,7 +390,8 @@ class OpenCVCamera(_Posed):
             h = flat @ np.linalg.inv(M)[:, :2].T + np.linalg.inv(M)[:, 2]
             flat = np.ascontiguousarray(h[:, :2] / h[:, 2:])
         out = np.empty_like(flat)
-        _opencv_undistort(flat, self._d14, self.r2_fold, out)
+        d = self._d14
+        _opencv_undistort(flat, d, self.r2_fold, out)
         return out.reshape(xyd.shape)
 
     @property
