@@ -369,9 +369,13 @@ class OpenCVCamera(_Posed):
         k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = self._d14[:12]
         x, y = xy[..., 0], xy[..., 1]
         r2 = x * x + y * y
-        radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
-        out = np.stack([x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + r2 * (s1 + s2 * r2),
-                        y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + r2 * (s3 + s4 * r2)], axis=-1)
+        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        if k4 or k5 or k6:
+            radial = radial / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+        out = np.stack([x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x),
+                        y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y], axis=-1)
+        if s1 or s2 or s3 or s4:
+            out += np.stack([r2 * (s1 + s2 * r2), r2 * (s3 + s4 * r2)], axis=-1)
         M = self._tilt
         if M is None:
             return out
