@@ -206,3 +206,34 @@ def test_cli_locate_errors(tmp_path, capsys, case, msg):
     assert main(args) == 2
     err = capsys.readouterr().err
     assert msg in err and len(err.strip().splitlines()) == 1, err
+
+
+# circlepose calibrate images on the 15 rct photographs (flat target, gamma 1), and its pose of image 6.
+RCT_CAMERA = {"model": "opencv", "width": 640, "height": 480,
+              "K": [[542.5228, 0.0, 319.8603], [0.0, 543.7687, 227.1515], [0.0, 0.0, 1.0]],
+              "dist": [0.071314, -0.171900, 0.0099199, -0.0023582, 0.402474]}
+RCT_IMAGE_6 = {"normal": [0.047502, 0.690248, -0.722012], "t": [-68.164, -105.007, 870.144]}
+
+
+def test_known_target_on_a_real_photograph(tmp_path, capsys):
+    """rct image 6, 45 degrees oblique, 9 px dots, clutter: every dot matched to its id (the big one is id 0) in
+    the image, where each dot's own depth is a few percent off, and the target's pose agrees with the
+    calibration's (measured: plane within 0.1 degree, origin within 1.5 mm). Took 55 s and matched 2 dots when
+    the hypotheses were scored and grown in 3-D."""
+    from tests.shared_data import shared_path
+
+    cam = tmp_path / "cam.json"
+    cam.write_text(json.dumps(RCT_CAMERA))
+    image = str(shared_path("rct-10x10/images/6.png"))
+    assert main(["locate", image, "--camera", str(cam), "--target", "examples/rct-10x10-target.json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    tp = res["target_pose"]
+    matched = [c for c in res["circles"] if c["id"] is not None]
+    assert tp["matched"] == len(matched) >= 97 and not tp["ids_ambiguous"]
+    assert len({c["id"] for c in matched}) == len(matched)
+    size = {c["id"]: c["ellipse"]["semi_axes"][0] for c in matched}
+    assert size[0] > 1.7 * np.median(list(size.values()))  # the origin dot, twice the others' diameter
+    normal = np.array(tp["R_cam_from_target"])[:, 2]
+    # locate's target faces away from the camera, calibrate's (handedness "front") toward it.
+    assert np.degrees(np.arccos(min(abs(normal @ RCT_IMAGE_6["normal"]), 1.0))) < 0.5
+    assert np.linalg.norm(np.array(tp["t_cam_from_target"]) - RCT_IMAGE_6["t"]) < 5.0

@@ -15,6 +15,10 @@ ambiguity resolved when there is information to resolve it:
   ``shift`` along its +z), which also gives each circle's radius
   (`pose.two_view_pose`); circles are matched between the views by their
   image centres, which move radially from the principal point.
+- ``target``: the known layout (`_match_target`): ids, each circle's
+  solution from the target's plane, and the target's pose, matched in the
+  image, where small dots' own depths (a few percent off) do not enter. The
+  target's normals face away from the camera.
 - nothing: both solutions, ``chosen: null``.
 
 Each single-view solution also carries how well the image fixes it:
@@ -83,7 +87,68 @@ def _kabsch(src, dst):
     return R, cd - R @ cs
 
 
-def _match_target(target, centers, normals, valid, radius_ok, prefer=None):
+def _grow(tc, rays, R, t, spacing, rounds=10):
+    """Refine a target pose hypothesis on every circle it explains, in the image.
+
+    A hypothesis from one pair and one circle's normal is only as good as
+    that normal and those two depths: on real 9 px dots the normal is a few
+    degrees off and a dot's own distance a few percent, which puts the far
+    side of a grid a whole spacing from its dots. Each round pairs the target
+    circles whose projection falls within ``0.4 spacing`` of a detected
+    circle's (``rays``: each detected circle's ``(x / z, y / z)``) and refits
+    the pose to those image positions (``cv2.solvePnP`` from the current
+    pose), so the match grows outward from the pair and no circle's noisy
+    depth enters.
+    """
+    import cv2
+
+    for _ in range(rounds):
+        pred = tc @ R.T + t
+        if not np.all(pred[:, 2] > 0):
+            break
+        dd = np.linalg.norm(pred[:, None, :2] / pred[:, None, 2:] - rays[None], axis=2)
+        k = np.argmin(dd, axis=1)
+        near = dd[np.arange(len(tc)), k] < 0.4 * spacing / pred[:, 2]
+        if near.sum() < 4:
+            break
+        ok, rvec, tvec = cv2.solvePnP(tc[near], rays[k[near]], np.eye(3), None, cv2.Rodrigues(R)[0], t.copy(),
+                                      useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
+        if not ok:
+            break
+        R2, t2 = cv2.Rodrigues(rvec)[0], tvec.ravel()
+        done = np.allclose(R2, R, atol=1e-10) and np.allclose(t2, t, atol=1e-10 * np.linalg.norm(t))
+        R, t = R2, t2
+        if done:
+            break
+    return R, t
+
+
+def _refit_pose(X_target, c_cam, R, t):
+    """The target's pose from its matched circles' centres: in 3-D (`_kabsch`), or to their directions alone
+    (``cv2.solvePnP`` from ``R, t``) where the 3-D fit misses them in the image by over twice as much.
+
+    A circle's depth comes from its own size: on rendered plates it is as good
+    as its direction and pins the tilt of a head-on plate, which directions
+    alone hardly do; on real 9 px dots it is a few percent off, and the 3-D fit
+    then tilts the target by degrees.
+    """
+    import cv2
+
+    def miss(R, t):  # RMS angle between the circles' directions and the pose's
+        p = X_target @ R.T + t
+        return np.sqrt(np.mean(np.sum((p[:, :2] / p[:, 2:] - c_cam[:, :2] / c_cam[:, 2:]) ** 2, axis=1)))
+
+    R3, t3 = _kabsch(X_target, c_cam)
+    ok, rvec, tvec = cv2.solvePnP(X_target, c_cam[:, :2] / c_cam[:, 2:], np.eye(3), None, cv2.Rodrigues(R)[0],
+                                  np.array(t, dtype=float).copy(), useExtrinsicGuess=True,
+                                  flags=cv2.SOLVEPNP_ITERATIVE)
+    if not ok:
+        return R3, t3
+    R2, t2 = cv2.Rodrigues(rvec)[0], tvec.ravel()
+    return (R3, t3) if miss(R3, t3) <= 2 * miss(R2, t2) else (R2, t2)
+
+
+def _match_target(target, centers, normals, valid, radius_ok, prefer=None, sizes=None):
     """Ids of the detected circles from the target's layout, with no pose known.
 
     Every pair (detected circle, its nearest detected neighbour) against every
@@ -91,57 +156,118 @@ def _match_target(target, centers, normals, valid, radius_ok, prefer=None):
     the first circle, a hypothesis for the target's pose; the one that puts
     the most target circles on detected ones wins (ties, e.g. a symmetric
     grid's 180-degree turn, go to the smallest ``prefer(R, t)``, e.g. the
-    distance to the pose that the camera file's world frame implies). Returns
-    ``(ids per detected circle or -1, chosen solution per circle, R, t)``.
+    distance to the pose that the camera file's world frame implies), and
+    grows to every circle it explains (`_grow`). A detected circle takes the
+    id of the target circle projected nearest it, within that circle's
+    projected radius (``radius_ok``, per target circle), and of its two
+    solutions the one whose normal is nearer the target's. ``sizes``: each
+    detected circle's angular radius (its radius over its distance), if
+    known; then a target circle counts only where its projected size is
+    within 30% of it, which tells a grid's turns apart by its odd-sized
+    circles (the big origin dot). Returns ``(ids per detected circle or -1,
+    chosen solution per circle, R, t, ambiguous)``, ``ambiguous`` when another
+    labelling explains as many circles.
     """
+    from scipy.spatial import cKDTree
+
     n = len(centers)
     tc, tn = target.center, target.normal
-    best = (-1, None)
     if n < 3:
-        return [-1] * n, [None] * n, None, None
-    cos_5 = np.cos(np.radians(5))
-    flat = centers.reshape(-1, 3)  # every solution's centre, for scoring
+        return [-1] * n, [None] * n, None, None, False
+    # Each detected circle's ray: its solutions' centres differ along it by a few percent at most.
+    ok = valid.any(axis=1)
+    rays = np.full((n, 2), 1e9)  # far from everything where no solution is valid
+    for i in np.nonzero(ok)[0]:
+        rays[i] = np.mean([centers[i, s, :2] / centers[i, s, 2] for s in range(2) if valid[i, s]], axis=0)
+    tree = cKDTree(rays[ok])
+    size_ok = None if sizes is None else np.asarray(sizes, dtype=float)[ok]
+
+    def score(R, t, spacing):
+        """How many target circles project within a quarter spacing of a detected one (of their size)."""
+        pred = tc @ R.T + t
+        if not np.all(pred[:, 2] > 0):
+            return -1
+        near, k = tree.query(pred[:, :2] / pred[:, 2:])
+        hit = near < 0.25 * spacing / pred[:, 2]
+        if sizes is not None:
+            hit &= np.abs(np.log(size_ok[k] * pred[:, 2] / target.radius)) < np.log(1.3)
+        return int(np.sum(hit))
+
+    rays3 = np.c_[rays, np.ones(n)]
     t_dist = np.linalg.norm(tc[:, None] - tc[None], axis=2)
-    for i in range(n):
+    # Seeds: the circles nearest the middle of the detected ones, which have neighbours on every side; a
+    # dozen is plenty (each is tried against every target pair) and keeps the search to a fraction of a second.
+    middle = np.median(rays[ok], axis=0)
+    seeds = [i for i in np.argsort(np.linalg.norm(rays - middle, axis=1)) if ok[i]][:12]
+    hyps = []  # (score, R, t, spacing)
+    for i in seeds:
         for si in range(2):
             if not valid[i, si]:
                 continue
             ci, ni = centers[i, si], normals[i, si]
-            # Its nearest neighbour on the plane of this solution.
-            cand = [(np.linalg.norm(centers[j, sj] - ci), j, sj) for j in range(n) if j != i for sj in range(2)
-                    if valid[j, sj] and abs(normals[j, sj] @ ni) > cos_5]
-            if not cand:
+            # The other circles' rays met with this solution's plane: their own depths (a few percent off
+            # on small dots) would make the pair's spacing too uncertain to look up.
+            with np.errstate(divide="ignore", invalid="ignore"):
+                on_plane = rays3 * ((ni @ ci) / (rays3 @ ni))[:, None]
+            gap = np.linalg.norm(on_plane - ci, axis=1)
+            gap[i] = np.inf
+            gap[~np.isfinite(gap) | (on_plane[:, 2] <= 0)] = np.inf
+            j = int(np.argmin(gap))
+            dist = gap[j]
+            if not np.isfinite(dist):
                 continue
-            dist, j, sj = min(cand)
-            for a, b in zip(*np.nonzero(np.abs(t_dist - dist) <= 0.1 * dist)):
-                # Pose from the two centres and the normal.
-                src = np.array([tc[a], tc[b], tc[a] + tn[a] * dist])
-                dst = np.array([ci, centers[j, sj], ci - ni * dist])  # target normals face away
+            for a, b in zip(*np.nonzero(np.abs(t_dist - dist) <= 0.15 * dist)):
+                # Pose from the two centres and the normal, the detected ones scaled (along their rays, so
+                # that the image stays) to the target pair's spacing: depths from small dots' sizes are
+                # some percent off, which a rigid fit would turn into a rotation.
+                L = t_dist[a, b]
+                src = np.array([tc[a], tc[b], tc[a] + tn[a] * L])
+                dst = np.array([ci, on_plane[j], ci - ni * dist]) * (L / dist)  # target normals face away
                 R, t = _kabsch(src, dst)
-                pred = tc @ R.T + t
-                dd = np.linalg.norm(pred[:, None, :] - flat[None], axis=2)
-                score = int(np.sum(dd.min(axis=1) < 0.25 * dist))
-                if score > best[0] or (score == best[0] and prefer is not None
-                                       and prefer(R, t) < prefer(*best[1]) - 1e-9):
-                    best = (score, (R, t))
-            if best[0] == len(tc) and prefer is None:
-                break
-        if best[0] == len(tc) and prefer is None:
+                hyps.append((score(R, t, dist), R, t, dist))
+    # The best dozen distinct hypotheses, each grown to all it explains and scored again: a hypothesis
+    # from one pair sees only the circles near it, where a symmetric grid's turns look alike.
+    grown, seen = [], []
+    for sc, R, t, dist in sorted(hyps, key=lambda h: -h[0]):
+        if sc < 3 or len(grown) == 12:
             break
-    if best[1] is None:
-        return [-1] * n, [None] * n, None, None
-    R, t = best[1]
+        pred = tc @ R.T + t
+        if any(np.mean(np.linalg.norm(pred - p, axis=1)) < 0.5 * dist for p in seen):
+            continue
+        seen.append(pred)
+        R, t = _grow(tc, rays, R, t, dist)
+        grown.append((score(R, t, dist), R, t, dist))
+    if not grown:
+        return [-1] * n, [None] * n, None, None, False
+    top = max(g[0] for g in grown)
+    best = [g for g in grown if g[0] == top]
+    if prefer is not None:
+        best.sort(key=lambda g: prefer(g[1], g[2]))
+    _, R, t, dist = best[0]
+    # Another labelling as good (a symmetric target whose odd circles were not seen): the ids are a guess.
     pred = tc @ R.T + t
+    ambiguous = any(np.mean(np.linalg.norm(tc @ g[1].T + g[2] - pred, axis=1)) > 0.5 * dist for g in best[1:])
+    pred = tc @ R.T + t
+    tn_cam = tn @ R.T
     ids, chosen = [-1] * n, [None] * n
+    taken = {}
     for i in range(n):
-        best_d = radius_ok  # a circle farther than its radius from every predicted one is no target circle
-        for s in range(2):
-            if valid[i, s]:
-                d = np.linalg.norm(pred - centers[i, s], axis=1)
-                k = int(np.argmin(d))
-                if d[k] < best_d:
-                    ids[i], chosen[i], best_d = int(target.ids[k]), s, d[k]
-    return ids, chosen, R, t
+        if not valid[i].any() or not np.all(pred[:, 2] > 0):
+            continue
+        # The nearest projected target circle, within its own projected radius; of the circle's two
+        # solutions, the one whose normal is nearer the target's there.
+        d = np.linalg.norm(pred[:, :2] / pred[:, 2:] - rays[i], axis=1)
+        k = int(np.argmin(d))
+        if d[k] * pred[k, 2] >= radius_ok[k] or (k in taken and taken[k][0] <= d[k]):
+            continue
+        if sizes is not None and abs(np.log(sizes[i] * pred[k, 2] / target.radius[k])) >= np.log(1.5):
+            continue
+        if k in taken:
+            ids[taken[k][1]], chosen[taken[k][1]] = -1, None
+        taken[k] = (d[k], i)
+        s_best = max((s for s in range(2) if valid[i, s]), key=lambda s: abs(normals[i, s] @ tn_cam[k]))
+        ids[i], chosen[i] = int(target.ids[k]), s_best
+    return ids, chosen, R, t, ambiguous
 
 
 def locate(image, camera, radius=None, *, coplanar=False, second=None, shift=None, sphere=False,
@@ -352,8 +478,10 @@ def _with_target(found, conics, camera, target, radius):
     def prefer(R, t):  # the camera file's world frame is the target's: target pose ~ camera pose
         return np.linalg.norm(R - camera.R) + np.linalg.norm(t - camera.T) / max(np.linalg.norm(camera.T), 1.0)
 
-    ids, chosen, R, t = _match_target(target, pose.center, pose.normal, pose.valid, r,
-                                      prefer=prefer if has_pose else None)
+    with np.errstate(invalid="ignore"):  # angular radii (NaN where no solution is valid: never matched)
+        sizes = r / np.linalg.norm(np.where(pose.valid[..., None], pose.center, np.nan), axis=2).max(axis=1)
+    ids, chosen, R, t, ambiguous = _match_target(target, pose.center, pose.normal, pose.valid, target.radius,
+                                      prefer=prefer if has_pose else None, sizes=sizes)
     row_of = {int(k): i for i, k in enumerate(target.ids)}
     out = []
     for i, f in enumerate(found):
@@ -373,13 +501,14 @@ def _with_target(found, conics, camera, target, radius):
         out.append(rec)
     result = {"circles": out}
     if R is not None:
-        # Refit the target's pose on every matched circle's chosen centre.
-        m = [(row_of[c["id"]], np.array(c["solutions"][c["chosen"]]["center"]))
-             for c in out if c["chosen"] is not None]
-        if len(m) >= 3:
-            R, t = _kabsch(target.center[[a for a, _ in m]], np.array([b for _, b in m]))
+        # Refit the target's pose on every matched circle's chosen centre (scaled to its own radius).
+        m = [(row_of[ids[i]], float(target.radius[row_of[ids[i]]]) / r * pose.center[i, chosen[i]])
+             for i in range(len(found)) if chosen[i] is not None and ids[i] >= 0]
+        if len(m) >= 4:
+            R, t = _refit_pose(target.center[[a for a, _ in m]], np.array([b for _, b in m]), R, t)
         result["target_pose"] = {"R_cam_from_target": R.tolist(), "t_cam_from_target": _vec(t),
                                  "R_world_from_target": (camera.R.T @ R).tolist(),
                                  "t_world_from_target": _vec(camera.R.T @ (t - camera.T)),
-                                 "matched": int(sum(c["id"] is not None for c in out))}
+                                 "matched": int(sum(c["id"] is not None for c in out)),
+                                 "ids_ambiguous": bool(ambiguous)}
     return result
