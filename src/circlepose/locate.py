@@ -33,7 +33,9 @@ World-frame poses use the camera file's ``R``, ``T`` (``X_cam = R X_world + T``)
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
 from .conics import conic_to_ellipse
 from .ellipses import find_ellipses
@@ -100,8 +102,6 @@ def _grow(tc, rays, R, t, spacing, rounds=10):
     pose), so the match grows outward from the pair and no circle's noisy
     depth enters.
     """
-    import cv2
-
     for _ in range(rounds):
         pred = tc @ R.T + t
         if not np.all(pred[:, 2] > 0):
@@ -132,8 +132,6 @@ def _refit_pose(X_target, c_cam, R, t):
     alone hardly do; on real 9 px dots it is a few percent off, and the 3-D fit
     then tilts the target by degrees.
     """
-    import cv2
-
     def miss(R, t):  # RMS angle between the circles' directions and the pose's
         p = X_target @ R.T + t
         return np.sqrt(np.mean(np.sum((p[:, :2] / p[:, 2:] - c_cam[:, :2] / c_cam[:, 2:]) ** 2, axis=1)))
@@ -168,8 +166,6 @@ def _match_target(target, centers, normals, valid, radius_ok, prefer=None, sizes
     chosen solution per circle, R, t, ambiguous)``, ``ambiguous`` when another
     labelling explains as many circles.
     """
-    from scipy.spatial import cKDTree
-
     n = len(centers)
     tc, tn = target.center, target.normal
     if n < 3:
