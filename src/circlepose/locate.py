@@ -400,8 +400,6 @@ def _two_view(found, conics, camera, second, shift, polarity):
 
 def overlay(image, camera, result, path) -> None:
     """Draw what `locate` found: ellipses, centres, chosen normals as arrows, ids."""
-    import cv2
-
     img = np.asarray(image)
     if img.dtype != np.uint8:
         img = cv2.normalize(img.astype(np.float64), None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
