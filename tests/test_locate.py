@@ -234,6 +234,17 @@ def test_known_target_on_a_real_photograph(tmp_path, capsys):
     size = {c["id"]: c["ellipse"]["semi_axes"][0] for c in matched}
     assert size[0] > 1.7 * np.median(list(size.values()))  # the origin dot, twice the others' diameter
     normal = np.array(tp["R_cam_from_target"])[:, 2]
-    # locate's target faces away from the camera, calibrate's (handedness "front") toward it.
-    assert np.degrees(np.arccos(min(abs(normal @ RCT_IMAGE_6["normal"]), 1.0))) < 0.5
+    # By default locate's target faces away from the camera, calibrate's (handedness "front") toward it.
+    assert np.degrees(np.arccos(min(-normal @ RCT_IMAGE_6["normal"], 1.0))) < 0.5
     assert np.linalg.norm(np.array(tp["t_cam_from_target"]) - RCT_IMAGE_6["t"]) < 5.0
+    assert main(["locate", image, "--camera", str(cam), "--target", "examples/rct-10x10-target.json",
+                 "--handedness", "front"]) == 0
+    front = json.loads(capsys.readouterr().out)
+    np.testing.assert_allclose(np.array(front["target_pose"]["R_cam_from_target"]) @ [0, 0, 1], RCT_IMAGE_6["normal"],
+                               atol=2e-3)
+    # The same dots, mirrored across the grid's diagonal: id 10 y is id 1 x.
+    ids = {tuple(np.round(c["ellipse"]["center"])): c["id"] for c in matched}
+    for c in front["circles"]:
+        key = tuple(np.round(c["ellipse"]["center"]))
+        if c["id"] is not None and ids.get(key) is not None:
+            assert ids[key] == 10 * (c["id"] % 10) + c["id"] // 10

@@ -252,7 +252,7 @@ def cmd_locate(args):
     _check_size(camera, img2, "second image")
     try:
         result = locate(img, camera, args.radius, coplanar=args.coplanar, second=img2, shift=args.shift,
-                        sphere=args.sphere, polarity=args.polarity, target=target)
+                        sphere=args.sphere, polarity=args.polarity, target=target, handedness=args.handedness)
     except ImageError as e:
         raise UsageError(str(e)) from None
     result = {"image": args.image, **result}
@@ -368,6 +368,9 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--radius", type=_positive("radius"), help="circle (or sphere) radius, in the world's unit")
     sp.add_argument("--coplanar", action="store_true", help="all circles on one plane: resolves the two-fold ambiguity")
     sp.add_argument("--target", metavar="T.json", help="the circles' known layout: ids, solutions and the target's pose")
+    sp.add_argument("--handedness", choices=("front", "back"), default="back",
+                    help="with --target: its +z points toward the camera (front, as calibrate images has it) or "
+                         "away (back, default)")
     sp.add_argument("--second", metavar="IMAGE2", help="a second image, camera moved --shift along its +z")
     sp.add_argument("--shift", type=_number, metavar="H")
     sp.add_argument("--sphere", action="store_true", help="locate spheres of --radius instead of circles")

@@ -18,7 +18,7 @@ ambiguity resolved when there is information to resolve it:
 - ``target``: the known layout (`_match_target`): ids, each circle's
   solution from the target's plane, and the target's pose, matched in the
   image, where small dots' own depths (a few percent off) do not enter. The
-  target's normals face away from the camera.
+  target's normals face away from the camera unless ``handedness="front"``.
 - nothing: both solutions, ``chosen: null``.
 
 Each single-view solution also carries how well the image fixes it:
@@ -146,7 +146,7 @@ def _refit_pose(X_target, c_cam, R, t):
     return (R3, t3) if miss(R3, t3) <= 2 * miss(R2, t2) else (R2, t2)
 
 
-def _match_target(target, centers, normals, valid, radius_ok, prefer=None, sizes=None):
+def _match_target(target, centers, normals, valid, radius_ok, prefer=None, sizes=None, facing=-1.0):
     """Ids of the detected circles from the target's layout, with no pose known.
 
     Every pair (detected circle, its nearest detected neighbour) against every
@@ -164,7 +164,8 @@ def _match_target(target, centers, normals, valid, radius_ok, prefer=None, sizes
     within 30% of it, which tells a grid's turns apart by its odd-sized
     circles (the big origin dot). Returns ``(ids per detected circle or -1,
     chosen solution per circle, R, t, ambiguous)``, ``ambiguous`` when another
-    labelling explains as many circles.
+    labelling explains as many circles. ``facing``: -1 where the target's
+    normals face away from the camera, +1 where they face it.
     """
     n = len(centers)
     tc, tn = target.center, target.normal
@@ -218,7 +219,7 @@ def _match_target(target, centers, normals, valid, radius_ok, prefer=None, sizes
                 # some percent off, which a rigid fit would turn into a rotation.
                 L = t_dist[a, b]
                 src = np.array([tc[a], tc[b], tc[a] + tn[a] * L])
-                dst = np.array([ci, on_plane[j], ci - ni * dist]) * (L / dist)  # target normals face away
+                dst = np.array([ci, on_plane[j], ci + facing * ni * dist]) * (L / dist)
                 R, t = _kabsch(src, dst)
                 hyps.append((score(R, t, dist), R, t, dist))
     # The best dozen distinct hypotheses, each grown to all it explains and scored again: a hypothesis
@@ -267,15 +268,20 @@ def _match_target(target, centers, normals, valid, radius_ok, prefer=None, sizes
 
 
 def locate(image, camera, radius=None, *, coplanar=False, second=None, shift=None, sphere=False,
-           polarity="auto", target=None) -> dict:
+           polarity="auto", target=None, handedness="back") -> dict:
     """Locate every circle (or sphere) in an image; the `circlepose locate` result as a dict.
 
     ``target`` (a `target.Target`) matches the circles to its ids, chooses each
     one's solution from the layout, and adds the target's pose
     (``R_cam_from_target``, ``t_cam_from_target``; with the camera's pose also
     ``R_world_from_target``, ``t_world_from_target``). Each circle's own radius
-    from the target is used (``radius`` may be None).
+    from the target is used (``radius`` may be None). ``handedness``: whether
+    the target's normals (its +z) point toward the camera (``"front"``, as
+    `calibrate images` has it by default) or away (``"back"``, the default);
+    it decides how a mirror-symmetric layout is labelled.
     """
+    if handedness not in ("front", "back"):
+        raise ValueError(f"handedness must be 'front' or 'back', got {handedness!r}")
     found = [f for f in find_ellipses(image, camera=camera, polarity=polarity) if "conic_image" in f]
     out = []
     if sphere:
@@ -294,7 +300,7 @@ def locate(image, camera, radius=None, *, coplanar=False, second=None, shift=Non
         return {"circles": []}
     conics = np.array([f["conic_image"] for f in found])
     if target is not None:
-        return _with_target(found, conics, camera, target, radius)
+        return _with_target(found, conics, camera, target, radius, 1.0 if handedness == "front" else -1.0)
     if second is not None:
         return {"circles": _two_view(found, conics, camera, second, shift, polarity)}
     pose = circle_pose(conics, camera.focal, radius)
@@ -464,7 +470,7 @@ def to_csv(result) -> str:
     return buf.getvalue().rstrip("\n")
 
 
-def _with_target(found, conics, camera, target, radius):
+def _with_target(found, conics, camera, target, radius, facing):
     r = float(np.median(target.radius)) if radius is None else radius
     pose = circle_pose(conics, camera.focal, r)
     has_pose = not (np.allclose(camera.R, np.eye(3)) and np.allclose(camera.T, 0))
@@ -475,7 +481,7 @@ def _with_target(found, conics, camera, target, radius):
     with np.errstate(invalid="ignore"):  # angular radii (NaN where no solution is valid: never matched)
         sizes = r / np.linalg.norm(np.where(pose.valid[..., None], pose.center, np.nan), axis=2).max(axis=1)
     ids, chosen, R, t, ambiguous = _match_target(target, pose.center, pose.normal, pose.valid, target.radius,
-                                      prefer=prefer if has_pose else None, sizes=sizes)
+                                      prefer=prefer if has_pose else None, sizes=sizes, facing=facing)
     row_of = {int(k): i for i, k in enumerate(target.ids)}
     out = []
     for i, f in enumerate(found):
