@@ -256,7 +256,7 @@ def grid_extent(centers):
     return (*(0.5 * (lo + hi)), *(0.5 * (hi - lo)))
 
 
-def _fit_shape(objects, points, size, flags, terms, extent):
+def _fit_shape(objects, points, size, flags, terms, extent, start=None):
     """The target's shape (`deformed`) that minimises the bundle adjustment's residuals: ``(shape, std)``.
 
     The skew of a printed grid (paper fed askew) is the one deformation in
@@ -265,9 +265,11 @@ def _fit_shape(objects, points, size, flags, terms, extent):
     calibrated at each shape, is the joint least-squares estimate; its
     curvature ``H`` (of ``S``, the squared residuals' sum) gives the
     covariance ``2 s^2 H^-1``, ``s^2`` the mean square per degree of freedom.
+    The shape enters the residuals almost linearly, so ``S`` is nearly
+    quadratic: Newton's method on central differences (from ``start``, the
+    last pass's shape) converges in a few steps of ``2 k^2 + 1``
+    calibrations for ``k`` terms, a third of what a simplex search takes.
     """
-    from scipy.optimize import minimize, minimize_scalar
-
     n = sum(len(q) for q in points)
     idx = [0] * ("shear" in terms) + [1, 2] * ("warp" in terms)
     guess = _bundle(objects, points, size, flags)[1:3] if "warp" in terms else None
@@ -277,27 +279,39 @@ def _fit_shape(objects, points, size, flags, terms, extent):
         shape[idx] = x
         return _bundle([deformed(o, shape, extent) for o in objects], points, size, flags, guess)[0] ** 2 * n
 
-    step = np.array([1e-3, 1e-3 * extent[2], 1e-3 * extent[3]])[idx]  # shear, and the bow in target units
-    if idx == [0]:
-        best = minimize_scalar(lambda x: S([x]), bounds=(-0.05, 0.05), method="bounded", options={"xatol": 1e-7})
-        x, fun = np.array([best.x]), best.fun
-    else:
-        best = minimize(S, np.zeros(len(idx)), method="Nelder-Mead",
-                        options={"initial_simplex": np.vstack([np.zeros(len(idx)), np.diag(5 * step)]),
-                                 "xatol": 1e-3 * step.min(), "fatol": 1e-9 * n})
-        x, fun = best.x, best.fun
-    H = np.empty((len(idx), len(idx)))  # central differences
-    for i in range(len(idx)):
-        for j in range(i + 1):
-            e_i, e_j = np.eye(len(idx))[i] * step[i], np.eye(len(idx))[j] * step[j]
-            H[i, j] = H[j, i] = (S(x + e_i + e_j) - S(x + e_i - e_j) - S(x - e_i + e_j) + S(x - e_i - e_j)) / (
-                4 * step[i] * step[j])
-    dof = 2 * n - 6 * len(points) - 4 - len(_fitted_terms(flags)) - len(idx)
-    try:
+    h0 = np.array([1e-3, 1e-3 * extent[2], 1e-3 * extent[3]])[idx]  # shear, and the bow in target units
+    m = len(idx)
+    dof = 2 * n - 6 * len(points) - 4 - len(_fitted_terms(flags)) - m
+    x = np.zeros(m) if start is None else np.asarray(start, dtype=float)[idx]
+    fun, h, std = S(x), h0, np.full(m, np.inf)
+    for _ in range(10):
+        E = np.diag(h)
+        fp, fm = np.array([S(x + E[i]) for i in range(m)]), np.array([S(x - E[i]) for i in range(m)])
+        g = (fp - fm) / (2 * h)
+        H = np.diag((fp - 2 * fun + fm) / h**2)
+        for i in range(m):
+            for j in range(i):
+                H[i, j] = H[j, i] = (S(x + E[i] + E[j]) - S(x + E[i] - E[j]) - S(x - E[i] + E[j])
+                                     + S(x - E[i] - E[j])) / (4 * h[i] * h[j])
+        if not np.all(np.linalg.eigvalsh(H) > 0):
+            break
         cov = 2 * fun / dof * np.linalg.inv(H)
-        std = np.sqrt(np.where(np.diag(cov) > 0, np.diag(cov), np.inf))
-    except np.linalg.LinAlgError:
-        std = np.full(len(idx), np.inf)
+        std = np.sqrt(np.diag(cov))
+        step = np.clip(-np.linalg.solve(H, g), -50 * h0, 50 * h0)  # at most a shear of 0.05, a 5% bow
+        for _ in range(6):  # halve until it goes down
+            f2 = S(x + step)
+            if f2 < fun:
+                break
+            step /= 2
+        else:
+            break
+        x, fun = x + step, f2
+        # Differences over a few standard deviations, where S is quadratic (over wider ones its cubic
+        # part shifts the gradient, and so the minimum, by a standard deviation on rendered views).
+        h_next = np.clip(3 * std, 1e-4 * h0, h0)
+        if np.all(np.abs(step) < 0.05 * std) and np.all(np.abs(np.log(h_next / h)) < 0.7):
+            break
+        h = h_next
     shape = np.zeros(3)
     shape[idx] = x
     return shape, {_SHAPE_NAMES[k]: float(v) if np.isfinite(v) else None for k, v in zip(idx, std)}  # JSON: no inf
@@ -337,7 +351,7 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
     shape, shape_std, guess = np.zeros(3), {}, None
     for p in range(passes):
         if shape_terms:
-            shape, shape_std = _fit_shape(flat, points, size, flags, shape_terms, extent)
+            shape, shape_std = _fit_shape(flat, points, size, flags, shape_terms, extent, start=shape)
             objects = [deformed(o, shape, extent) for o in flat]
             guess = _bundle(flat, points, size, flags)[1:3] if "warp" in shape_terms else None
         rms, K, dist, rvecs, tvecs, std_int, _, per_view = _bundle(objects, points, size, flags, guess)
