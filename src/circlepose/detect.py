@@ -65,11 +65,13 @@ def _local_threshold(img, window):
     """Mid-level and spread of the local grey envelopes (dilation, erosion) over ``window``.
 
     The envelopes are smooth at the window's scale, so they are formed on a
-    4x coarser image (max/min pooling keeps them envelopes) and brought back
-    by linear interpolation: 20x cheaper than at full resolution.
+    coarser image, 4x or a 24th of the window (max/min pooling keeps them
+    envelopes), and brought back by linear interpolation: 20x cheaper than
+    at full resolution, and on bigger frames (whose default window is wider)
+    no costlier a pixel.
     """
     H, W = img.shape
-    f = 4
+    f = max(4, window // 24)
     pool = np.ones((f, f), np.uint8)
     k = cv2.getStructuringElement(cv2.MORPH_RECT, (max(3, window // f) | 1,) * 2)
     hi = cv2.dilate(np.ascontiguousarray(cv2.dilate(img, pool)[::f, ::f]), k)
