@@ -36,12 +36,12 @@ def as_grey_image(image) -> np.ndarray:
         raise ImageError(f"image must be 2-D (grey levels), got shape {a.shape}")
     if a.size == 0:
         raise ImageError("image is empty")
-    a = a.astype(np.float32)
-    if not np.isfinite(a).all():
-        raise ImageError("image has non-finite values")
+    f = a.astype(np.float32)
+    if a.dtype.kind == "f" and not np.isfinite(f).all():  # integers always are
+        raise ImageError("image has non-finite values (or beyond float32's range)")
     if a.max() == a.min():
         raise ImageError("image is constant: nothing to detect")
-    return a
+    return f
 
 
 def linear_image(img, gamma, top):
