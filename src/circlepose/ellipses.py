@@ -36,7 +36,8 @@ def as_grey_image(image) -> np.ndarray:
         raise ImageError(f"image must be 2-D (grey levels), got shape {a.shape}")
     if a.size == 0:
         raise ImageError("image is empty")
-    f = a.astype(np.float32)
+    with np.errstate(over="ignore", invalid="ignore"):  # beyond float32: inf, refused just below
+        f = a.astype(np.float32)
     if a.dtype.kind == "f" and not np.isfinite(f).all():  # integers always are
         raise ImageError("image has non-finite values (or beyond float32's range)")
     if a.max() == a.min():
