@@ -27,8 +27,8 @@ the projected circles themselves.
 The model can grow where the data ask: OpenCV's rational, thin-prism and
 tilted-sensor terms (``distortion``), and the target's shape
 (``target_shape``, `deformed`, `_fit_shape`): the printed grid's skew and
-the card's bow. On the rct webcam photographs the skew is 0.0047 (the
-columns lean by 0.27 degrees) and the bow 0.47 and 0.66 mm at the middle
+the card's bow. On the rct webcam photographs the skew is 0.0048 (the
+columns lean by 0.28 degrees) and the bow 0.47 and 0.66 mm at the middle
 (over 229 mm); they take the RMS from 0.178 to 0.166 px (skew) and 0.150 px
 (both), and fx from 542.5 to 528.3 px, which suggests that a flat-target
 calibration of this card is 2.6% long. They are the card's, not noise: fitted on 8 of the
