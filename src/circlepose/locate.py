@@ -493,7 +493,7 @@ def _with_target(found, conics, camera, target, radius, facing):
         rec["solutions"] = [{"center": _vec(scale * pose.center[i, j]), "normal": _vec(pose.normal[i, j])}
                             for j in range(2) if pose.valid[i, j]]
         if k is not None and ids[i] >= 0:
-            rec["chosen"] = k
+            rec["chosen"] = int(pose.valid[i, :k].sum())  # its place among the valid solutions listed
             rec["center_world"] = _vec(camera.camera_to_world(scale * pose.center[i, k]))
             rec["normal_world"] = _vec(camera.R.T @ pose.normal[i, k])
         else:
