@@ -61,8 +61,8 @@ def opencv(images, shape=(), flags=0):
             used.append(k)
     size = images[0].shape[::-1]
     extent = grid_extent(obj)
-    s = _fit_shape([obj] * len(ip), ip, size, flags, shape, extent)[0] if shape else np.zeros(3)
-    guess = _bundle([obj] * len(ip), ip, size, flags)[1:3] if s[1] or s[2] else None
+    guess = _bundle([obj] * len(ip), ip, size, flags)[1:3] if "warp" in shape else None
+    s = _fit_shape([obj] * len(ip), ip, size, flags, shape, extent, guess=guess)[0] if shape else np.zeros(3)
     rms, K, d = _bundle([deformed(obj, s, extent)] * len(ip), ip, size, flags, guess)[:3]
     return rms, K, d.ravel(), used, s
 
@@ -135,8 +135,8 @@ def held_out(cal, splits=6):
         objs, pts = [cal.object_points[k] for k in train], [cal.image_points[k] for k in train]
         out = []
         for terms in ((), ("shear",), ("shear", "warp")):
-            s = _fit_shape(objs, pts, size, 0, terms, extent)[0] if terms else np.zeros(3)
             guess = _bundle(objs, pts, size, 0)[1:3] if "warp" in terms else None
+            s = _fit_shape(objs, pts, size, 0, terms, extent, guess=guess)[0] if terms else np.zeros(3)
             _, K, d = _bundle([deformed(o, s, extent) for o in objs], pts, size, 0, guess)[:3]
             err = []
             for k in test:

@@ -156,6 +156,12 @@ def _opencv_undistort(xyd, d, r2_fold, out):
             out[i, 0], out[i, 1] = _undistort_point(xyd[i, 0], xyd[i, 1], d, r2_fold, False)
 
 
+def _homography(M, xy):
+    """Points ``(..., 2)`` through the homography ``M``: ``[x', y', 1] ~ M [x, y, 1]``."""
+    h = xy @ M[:, :2].T + M[:, 2]
+    return h[..., :2] / h[..., 2:]
+
+
 def tilt_matrix(tau_x, tau_y) -> np.ndarray:
     """OpenCV's sensor-tilt homography (``computeTiltProjectionMatrix``): distorted normalised points
     ``[x, y, 1]`` to the tilted sensor's, ``~ M [x, y, 1]``."""
@@ -377,10 +383,7 @@ class OpenCVCamera(_Posed):
         if s1 or s2 or s3 or s4:
             out += np.stack([r2 * (s1 + s2 * r2), r2 * (s3 + s4 * r2)], axis=-1)
         M = self._tilt
-        if M is None:
-            return out
-        h = out @ M[:, :2].T + M[:, 2]
-        return h[..., :2] / h[..., 2:]
+        return out if M is None else _homography(M, out)
 
     def undistort(self, xyd) -> np.ndarray:
         """Undistorted normalised coordinates: the tilt undone exactly, then 2-D Newton on the rest of
@@ -391,8 +394,7 @@ class OpenCVCamera(_Posed):
         flat = np.ascontiguousarray(xyd.reshape(-1, 2), dtype=np.float64)
         M = self._tilt
         if M is not None:
-            h = flat @ np.linalg.inv(M)[:, :2].T + np.linalg.inv(M)[:, 2]
-            flat = np.ascontiguousarray(h[:, :2] / h[:, 2:])
+            flat = np.ascontiguousarray(_homography(np.linalg.inv(M), flat))
         out = np.empty_like(flat)
         d = self._d14
         _opencv_undistort(flat, d, self.r2_fold, out)

@@ -146,7 +146,7 @@ def _refit_pose(X_target, c_cam, R, t):
     return (R3, t3) if miss(R3, t3) <= 2 * miss(R2, t2) else (R2, t2)
 
 
-def _match_target(target, centers, normals, valid, radius_ok, prefer=None, sizes=None, facing=-1.0):
+def _match_target(target, centers, normals, valid, prefer=None, sizes=None, facing=-1.0):
     """Ids of the detected circles from the target's layout, with no pose known.
 
     Every pair (detected circle, its nearest detected neighbour) against every
@@ -157,7 +157,7 @@ def _match_target(target, centers, normals, valid, radius_ok, prefer=None, sizes
     distance to the pose that the camera file's world frame implies), and
     grows to every circle it explains (`_grow`). A detected circle takes the
     id of the target circle projected nearest it, within that circle's
-    projected radius (``radius_ok``, per target circle), and of its two
+    projected radius, and of its two
     solutions the one whose normal is nearer the target's. ``sizes``: each
     detected circle's angular radius (its radius over its distance), if
     known; then a target circle counts only where its projected size is
@@ -241,10 +241,9 @@ def _match_target(target, centers, normals, valid, radius_ok, prefer=None, sizes
     if prefer is not None:
         best.sort(key=lambda g: prefer(g[1], g[2]))
     _, R, t, dist = best[0]
+    pred = tc @ R.T + t
     # Another labelling as good (a symmetric target whose odd circles were not seen): the ids are a guess.
-    pred = tc @ R.T + t
     ambiguous = any(np.mean(np.linalg.norm(tc @ g[1].T + g[2] - pred, axis=1)) > 0.5 * dist for g in best[1:])
-    pred = tc @ R.T + t
     tn_cam = tn @ R.T
     ids, chosen = [-1] * n, [None] * n
     taken = {}
@@ -255,7 +254,7 @@ def _match_target(target, centers, normals, valid, radius_ok, prefer=None, sizes
         # solutions, the one whose normal is nearer the target's there.
         d = np.linalg.norm(pred[:, :2] / pred[:, 2:] - rays[i], axis=1)
         k = int(np.argmin(d))
-        if d[k] * pred[k, 2] >= radius_ok[k] or (k in taken and taken[k][0] <= d[k]):
+        if d[k] * pred[k, 2] >= target.radius[k] or (k in taken and taken[k][0] <= d[k]):
             continue
         if sizes is not None and abs(np.log(sizes[i] * pred[k, 2] / target.radius[k])) >= np.log(1.5):
             continue
@@ -480,10 +479,10 @@ def _with_target(found, conics, camera, target, radius, facing):
 
     with np.errstate(invalid="ignore"):  # angular radii (NaN where no solution is valid: never matched)
         sizes = r / np.linalg.norm(np.where(pose.valid[..., None], pose.center, np.nan), axis=2).max(axis=1)
-    ids, chosen, R, t, ambiguous = _match_target(target, pose.center, pose.normal, pose.valid, target.radius,
-                                      prefer=prefer if has_pose else None, sizes=sizes, facing=facing)
+    ids, chosen, R, t, ambiguous = _match_target(target, pose.center, pose.normal, pose.valid,
+                                                 prefer=prefer if has_pose else None, sizes=sizes, facing=facing)
     row_of = {int(k): i for i, k in enumerate(target.ids)}
-    out = []
+    out, matched = [], []  # matched: (target row, chosen centre) per matched circle
     for i, f in enumerate(found):
         rec = _ellipse_part(f)
         rec["id"] = ids[i] if ids[i] >= 0 else None
@@ -494,21 +493,19 @@ def _with_target(found, conics, camera, target, radius, facing):
                             for j in range(2) if pose.valid[i, j]]
         if k is not None and ids[i] >= 0:
             rec["chosen"] = int(pose.valid[i, :k].sum())  # its place among the valid solutions listed
-            rec["center_world"] = _vec(camera.camera_to_world(scale * pose.center[i, k]))
+            matched.append((row_of[ids[i]], scale * pose.center[i, k]))
+            rec["center_world"] = _vec(camera.camera_to_world(matched[-1][1]))
             rec["normal_world"] = _vec(camera.R.T @ pose.normal[i, k])
         else:
             rec.update({"chosen": None, "center_world": None, "normal_world": None, "outlier": True})
         out.append(rec)
     result = {"circles": out}
     if R is not None:
-        # Refit the target's pose on every matched circle's chosen centre (scaled to its own radius).
-        m = [(row_of[ids[i]], float(target.radius[row_of[ids[i]]]) / r * pose.center[i, chosen[i]])
-             for i in range(len(found)) if chosen[i] is not None and ids[i] >= 0]
-        if len(m) >= 4:
-            R, t = _refit_pose(target.center[[a for a, _ in m]], np.array([b for _, b in m]), R, t)
+        if len(matched) >= 4:  # refit on every matched circle's chosen centre
+            R, t = _refit_pose(target.center[[a for a, _ in matched]], np.array([b for _, b in matched]), R, t)
         result["target_pose"] = {"R_cam_from_target": R.tolist(), "t_cam_from_target": _vec(t),
                                  "R_world_from_target": (camera.R.T @ R).tolist(),
                                  "t_world_from_target": _vec(camera.R.T @ (t - camera.T)),
-                                 "matched": int(sum(c["id"] is not None for c in out)),
+                                 "matched": len(matched),
                                  "ids_ambiguous": bool(ambiguous)}
     return result

@@ -256,7 +256,7 @@ def grid_extent(centers):
     return (*(0.5 * (lo + hi)), *(0.5 * (hi - lo)))
 
 
-def _fit_shape(objects, points, size, flags, terms, extent, start=None):
+def _fit_shape(objects, points, size, flags, terms, extent, start=None, guess=None):
     """The target's shape (`deformed`) that minimises the bundle adjustment's residuals: ``(shape, std)``.
 
     The skew of a printed grid (paper fed askew) is the one deformation in
@@ -269,10 +269,12 @@ def _fit_shape(objects, points, size, flags, terms, extent, start=None):
     quadratic: Newton's method on central differences (from ``start``, the
     last pass's shape) converges in a few steps of ``2 k^2 + 1``
     calibrations for ``k`` terms, a third of what a simplex search takes.
+    ``guess``: the flat target's ``(K, dist)``, which a bowed one needs (`_bundle`).
     """
     n = sum(len(q) for q in points)
     idx = [0] * ("shear" in terms) + [1, 2] * ("warp" in terms)
-    guess = _bundle(objects, points, size, flags)[1:3] if "warp" in terms else None
+    if "warp" in terms and guess is None:
+        guess = _bundle(objects, points, size, flags)[1:3]
 
     def S(x):
         shape = np.zeros(3)
@@ -351,9 +353,10 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
     shape, shape_std, guess = np.zeros(3), {}, None
     for p in range(passes):
         if shape_terms:
-            shape, shape_std = _fit_shape(flat, points, size, flags, shape_terms, extent, start=shape)
-            objects = [deformed(o, shape, extent) for o in flat]
+            # A bowed target is not flat: OpenCV calibrates it only from a start, the flat one's.
             guess = _bundle(flat, points, size, flags)[1:3] if "warp" in shape_terms else None
+            shape, shape_std = _fit_shape(flat, points, size, flags, shape_terms, extent, start=shape, guess=guess)
+            objects = [deformed(o, shape, extent) for o in flat]
         rms, K, dist, rvecs, tvecs, std_int, _, per_view = _bundle(objects, points, size, flags, guess)
         if log:
             log(f"  pass {p + 1}: rms {rms:.4f} px, fx {K[0, 0]:.2f}, fy {K[1, 1]:.2f}, "
