@@ -98,6 +98,16 @@ def taubin_conic(points) -> np.ndarray:
 
 
 @numba.njit(cache=True, inline="always")
+def _sampson_foot(u, v, a, b):
+    """The first-order foot of ``(u, v)`` on ``(a cos t, b sin t)``: within ~(d / rho)^2 rad of the true one."""
+    gu, gv = u / (a * a), v / (b * b)
+    k = 0.5 * ((u * gu + v * gv) - 1.0) / (gu * gu + gv * gv + 1e-300)
+    c, s = (u - k * gu) / a, (v - k * gv) / b
+    nrm = 1.0 / math.sqrt(c * c + s * s + 1e-300)
+    return c * nrm, s * nrm
+
+
+@numba.njit(cache=True, inline="always")
 def foot_point(u, v, a, b, c, s, cold):
     """The foot of ``(u, v)`` on the axis-aligned ellipse ``(a cos t, b sin t)``, as ``(cos t, sin t)``.
 
@@ -105,15 +115,12 @@ def foot_point(u, v, a, b, c, s, cold):
     ``(c, s)`` or, when ``cold``, from the first-order foot. The steps are
     applied as rotations, with cos and sin of a small step to 4th order
     (error < 1e-11), so a warm start (the last iteration's foot, which an LM
-    step barely moves) costs no trigonometry; Newton converges
-    quadratically, so a step below 1e-5 rad leaves the foot good to ~1e-10 rad.
+    step barely moves) costs no trigonometry. Newton converges
+    quadratically: after a step below 1e-3 rad the foot is good to ~1e-6
+    rad, and the distance, stationary in the foot, to ~rho 1e-12.
     """
-    if cold:  # from the first-order (Sampson) foot: within ~(d / rho)^2 rad of the true one
-        gu, gv = u / (a * a), v / (b * b)
-        k = 0.5 * ((u * gu + v * gv) - 1.0) / (gu * gu + gv * gv + 1e-300)
-        c, s = (u - k * gu) / a, (v - k * gv) / b
-        nrm = 1.0 / math.sqrt(c * c + s * s + 1e-300)
-        c, s = c * nrm, s * nrm
+    if cold:
+        c, s = _sampson_foot(u, v, a, b)
     ab2 = a * a - b * b
     for _ in range(12):
         g = ab2 * s * c - u * a * s + v * b * c
@@ -127,22 +134,78 @@ def foot_point(u, v, a, b, c, s, cold):
         else:
             cs, sn = math.cos(step), math.sin(step)
         c, s = c * cs + s * sn, s * cs - c * sn
-        if abs(step) < 1e-5:
+        if abs(step) < 1e-3:
             break
     nrm = 1.0 / math.sqrt(c * c + s * s)
     return c * nrm, s * nrm
 
 
 @numba.njit(cache=True, inline="always")
-def foot_distance(x, y, xc, yc, a, b, ct, st, c, s, cold):
+def _turn(u, v, a, b, c, s):
+    """One of `foot_point`'s Newton steps with no branch, so that loops over points vectorise: ``(c, s, step)``.
+
+    The rotation is cut at 0.1 rad (where the 4th-order cos and sin are
+    still good to 1e-7: a slightly short step); ``step`` is the uncut one
+    (inf or NaN where the Newton step has none), for the caller's check.
+    """
+    ab2 = a * a - b * b
+    step = (ab2 * s * c - u * a * s + v * b * c) / (ab2 * (c * c - s * s) - u * a * c - v * b * s)
+    t = min(max(step, -0.1), 0.1)
+    t2 = t * t
+    cs, sn = 1.0 - 0.5 * t2 * (1.0 - t2 / 12.0), t * (1.0 - t2 / 6.0)
+    c, s = c * cs + s * sn, s * cs - c * sn
+    nrm = 1.0 / math.sqrt(c * c + s * s)
+    return c * nrm, s * nrm, step
+
+
+# Fast-math without "no infinities / no NaNs", so that the checks for them still hold.
+FAST = {"nsz", "arcp", "contract", "afn", "reassoc"}
+
+
+@numba.njit(cache=True, error_model="numpy", fastmath=FAST)
+def feet(px, py, q, fc, fs, cold, fc_out, fs_out):
+    """Each point's `foot_point` on the ellipse ``q`` into ``(fc_out, fs_out)``, from ``(fc, fs)`` or, when
+    ``cold``, from the first-order foot (the two pairs may be the same arrays).
+
+    Vectorised: every point takes a fixed number of branch-free Newton steps
+    (`_turn`: one from a warm start, which an LM step leaves within 1e-3 rad
+    of its new foot; three cold), and only the few whose last step was still
+    above 1e-3 rad go through `foot_point`'s loop. Written by hand because
+    the grey-level fit's cost is this loop over every pixel of the band.
+    """
+    xc, yc, a, b = q[0], q[1], q[2], q[3]
+    ct, st = math.cos(q[4]), math.sin(q[4])
+    n = px.shape[0]
+    loose = np.empty(n, np.bool_)
+    if cold:
+        for i in range(n):
+            u, v = ct * (px[i] - xc) + st * (py[i] - yc), -st * (px[i] - xc) + ct * (py[i] - yc)
+            c, s = _sampson_foot(u, v, a, b)
+            c, s, _ = _turn(u, v, a, b, c, s)
+            c, s, _ = _turn(u, v, a, b, c, s)
+            c, s, step = _turn(u, v, a, b, c, s)
+            fc_out[i], fs_out[i] = c, s
+            loose[i] = not abs(step) <= 1e-3
+    else:
+        for i in range(n):
+            u, v = ct * (px[i] - xc) + st * (py[i] - yc), -st * (px[i] - xc) + ct * (py[i] - yc)
+            c, s, step = _turn(u, v, a, b, fc[i], fs[i])
+            fc_out[i], fs_out[i] = c, s
+            loose[i] = not abs(step) <= 1e-3
+    for i in range(n):
+        if loose[i]:
+            u, v = ct * (px[i] - xc) + st * (py[i] - yc), -st * (px[i] - xc) + ct * (py[i] - yc)
+            fc_out[i], fs_out[i] = foot_point(u, v, a, b, 1.0, 0.0, True)
+
+
+@numba.njit(cache=True, inline="always")
+def at_foot(x, y, xc, yc, a, b, ct, st, c, s):
     """Signed orthogonal distance ``d`` (> 0 outside) of ``(x, y)`` to the ellipse ``(xc, yc, a, b)`` at angle
-    ``(ct, st)``, its foot ``(c, s)`` (`foot_point`, from ``(c, s)`` unless ``cold``), and ``g`` (5,) with
-    ``dd/dparam = -g``: the outward normal's share of each parameter's move (the foot is optimal: the
-    envelope theorem), and the ellipse's curvature ``1 / rho`` at the foot. Shared by the edge fit and the
-    grey-level fit."""
+    ``(ct, st)`` whose foot is ``(c, s)`` (`feet`), ``g`` (5,) with ``dd/dparam = -g``: the outward
+    normal's share of each parameter's move (the foot is optimal: the envelope theorem), and the
+    ellipse's curvature ``1 / rho`` at the foot. Shared by the edge fit and the grey-level fit."""
     u = ct * (x - xc) + st * (y - yc)  # the point in the ellipse's frame
     v = -st * (x - xc) + ct * (y - yc)
-    c, s = foot_point(u, v, a, b, c, s, cold)
     ex, ey = a * c, b * s
     nx, ny = c / a, s / b  # outward normal: gradient of (x/a)^2 + (y/b)^2
     nn = 1.0 / math.sqrt(nx * nx + ny * ny)
@@ -150,21 +213,21 @@ def foot_distance(x, y, xc, yc, a, b, ct, st, c, s, cold):
     d = nx * (u - ex) + ny * (v - ey)
     # The curvature there, 1 / rho = a b / (a^2 s^2 + b^2 c^2)^(3/2) = nn^3 / (a b)^2: no root or division more.
     inv_rho = nn * nn * nn / (a * a * b * b)
-    return d, c, s, (ct * nx - st * ny, st * nx + ct * ny, nx * c, ny * s, ny * ex - nx * ey), inv_rho
+    return d, (ct * nx - st * ny, st * nx + ct * ny, nx * c, ny * s, ny * ex - nx * ey), inv_rho
 
 
-@numba.njit(cache=True, error_model="numpy")
+@numba.njit(cache=True, error_model="numpy", fastmath=FAST)
 def _resid_jac(px, py, q, d, J, fc, fs, cold, fc_out, fs_out):
-    """Signed orthogonal distances ``d`` and their Jacobian ``J`` (N, 5) at ``q`` (`foot_distance`).
+    """Signed orthogonal distances ``d`` and their Jacobian ``J`` (N, 5) at ``q`` (`at_foot`).
 
     ``(fc, fs)`` hold each point's last foot as ``(cos t, sin t)`` (see
-    `foot_point`; ignored when ``cold``), the new ones go to ``(fc_out,
+    `feet`; ignored when ``cold``), the new ones go to ``(fc_out,
     fs_out)``. Compiled: it is the inner loop of every fit.
     """
+    feet(px, py, q, fc, fs, cold, fc_out, fs_out)
     ct, st = math.cos(q[4]), math.sin(q[4])
     for i in range(px.shape[0]):
-        d[i], fc_out[i], fs_out[i], g, _ = foot_distance(px[i], py[i], q[0], q[1], q[2], q[3], ct, st, fc[i], fs[i],
-                                                     cold)
+        d[i], g, _ = at_foot(px[i], py[i], q[0], q[1], q[2], q[3], ct, st, fc_out[i], fs_out[i])
         for k in range(5):
             J[i, k] = -g[k]
 

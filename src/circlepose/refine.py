@@ -49,7 +49,7 @@ import math
 import numba
 import numpy as np
 
-from .fit import EllipseFit, canonical, covariance, damped_step, fit_result, foot_distance
+from .fit import FAST, EllipseFit, at_foot, canonical, covariance, damped_step, feet, fit_result
 
 __all__ = ["clip_levels", "refine_grey"]
 
@@ -72,51 +72,62 @@ def _normal_cdf(z, e):
     return 1.0 - tail if z >= 0 else tail
 
 
-# Fast-math without "no infinities / no NaNs": lo, hi are -inf, +inf when nothing clipped.
-@numba.njit(cache=True, error_model="numpy", fastmath={"nsz", "arcp", "contract", "afn", "reassoc"})
+@numba.njit(cache=True, error_model="numpy", fastmath=FAST)
 def _grey_eval(px, py, vals, q, fc, fs, cold, r, J, fc_out, fs_out, lo, hi):
-    """Residuals ``r = clip(model, lo, hi) - vals`` and their Jacobian ``J`` (n, 8) at ``q``; returns the cost.
+    """Residuals ``r = clip(model, lo, hi) - vals`` and their Jacobian ``J`` (8, n: a row per parameter, so
+    that the loop over pixels vectorises) at ``q``; returns the cost.
 
     A pixel whose model is beyond a level where the camera clips (``hi``, or
-    its black ``lo``) has a zero Jacobian row: it says only that the light was
+    its black ``lo``) has a zero Jacobian column: it says only that the light was
     at least (at most) that.
 
-    ``(fc, fs)`` hold each pixel's last foot point (`fit.foot_distance`), the
+    ``(fc, fs)`` hold each pixel's last foot point (`fit.feet`), the
     new ones go to ``(fc_out, fs_out)``. This loop is the grey-level fit's whole cost.
     """
+    feet(px, py, q, fc, fs, cold, fc_out, fs_out)
     xc, yc, a, b, th, B, C, sg = q[0], q[1], q[2], q[3], q[4], q[5], q[6], q[7]
     ct, st = math.cos(th), math.sin(th)
     inv_sg = 1.0 / sg
     cost = 0.0
     for i in range(px.shape[0]):
-        d, c, s, g, inv_rho = foot_distance(px[i], py[i], xc, yc, a, b, ct, st, fc[i], fs[i], cold)
-        fc_out[i], fs_out[i] = c, s
+        d, g, inv_rho = at_foot(px[i], py[i], xc, yc, a, b, ct, st, fc_out[i], fs_out[i])
         z = -(d + 0.5 * sg * sg * inv_rho) * inv_sg
         e = math.exp(-0.5 * z * z)
         phi = _INV_SQRT_2PI * e
         cdf = _normal_cdf(z, e)
         model = B + C * cdf
-        if model >= hi or model <= lo:
-            r[i] = (hi if model >= hi else lo) - vals[i]
-            cost += r[i] * r[i]
-            for k in range(8):
-                J[i, k] = 0.0
-            continue
-        ri = model - vals[i]
+        live = 1.0 if lo < model < hi else 0.0
+        ri = min(max(model, lo), hi) - vals[i]
         r[i] = ri
         cost += ri * ri
-        k = C * phi * inv_sg  # dmodel/dd = -k, dd/dparam = -g
+        k = live * C * phi * inv_sg  # dmodel/dd = -k, dd/dparam = -g
         for m in range(5):
-            J[i, m] = k * g[m]
-        J[i, 5] = 1.0
-        J[i, 6] = cdf
-        J[i, 7] = C * phi * (-z * inv_sg - inv_rho)
+            J[m, i] = k * g[m]
+        J[5, i] = live
+        J[6, i] = live * cdf
+        J[7, i] = live * C * phi * (-z * inv_sg - inv_rho)
     return cost
+
+
+@numba.njit(cache=True, error_model="numpy", fastmath=FAST)
+def _normal_equations(J, r, H, g):
+    """``H = J J^T`` and ``g = J r`` for the (8, n) Jacobian (a compiled loop beats BLAS on this shape)."""
+    m, n = J.shape
+    for a in range(m):
+        for b in range(a + 1):
+            acc = 0.0
+            for i in range(n):
+                acc += J[a, i] * J[b, i]
+            H[a, b] = H[b, a] = acc
+        acc = 0.0
+        for i in range(n):
+            acc += J[a, i] * r[i]
+        g[a] = acc
 
 
 @numba.njit(cache=True, error_model="numpy")
 def _grey_lm(px, py, vals, q, max_iter, lo, hi):
-    """Levenberg-Marquardt on the grey-level model; returns ``(q, residuals, J, J^T J)`` (the last three at
+    """Levenberg-Marquardt on the grey-level model; returns ``(q, residuals, J, J J^T)`` (the last three at
     the last evaluated parameters).
 
     It stops once a step moves the parameters by less than 1/20 of their
@@ -127,14 +138,14 @@ def _grey_lm(px, py, vals, q, max_iter, lo, hi):
     n = px.shape[0]
     r, r2 = np.empty(n), np.empty(n)
     fc, fs, fc2, fs2 = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
-    J, J2 = np.empty((n, 8)), np.empty((n, 8))
+    J, J2 = np.empty((8, n)), np.empty((8, n))
     cost = _grey_eval(px, py, vals, q, fc, fs, True, r, J, fc, fs, lo, hi)
     # The model is linear in B and C: solve them exactly before the first step
     # (the medians that start them are off by a few grey levels).
     s1 = sc = scc = sr = scr = 0.0
-    for i in range(n):  # J[:, 5] = 1, J[:, 6] = Phi (both 0 where saturated)
-        c = J[i, 6]
-        s1 += J[i, 5]
+    for i in range(n):  # J[5] = 1, J[6] = Phi (both 0 where saturated)
+        c = J[6, i]
+        s1 += J[5, i]
         sc += c
         scc += c * c
         sr += r[i]
@@ -146,14 +157,15 @@ def _grey_lm(px, py, vals, q, max_iter, lo, hi):
     scale = (q[6] + dC) / q[6]
     cost = 0.0
     for i in range(n):
-        r[i] += J[i, 5] * dB + dC * J[i, 6]
+        r[i] += J[5, i] * dB + dC * J[6, i]
         cost += r[i] * r[i]
-        for k in (0, 1, 2, 3, 4, 7):  # the columns proportional to C
-            J[i, k] *= scale
+    for k in (0, 1, 2, 3, 4, 7):  # the rows proportional to C
+        J[k] *= scale
     q = q.copy()
     q[5] += dB
     q[6] += dC
-    H, g = J.T @ J, J.T @ r
+    H, g = np.empty((8, 8)), np.empty(8)
+    _normal_equations(J, r, H, g)
     tiny = 1.0 / (400.0 * max(n - 8, 1))
     lam = 1e-3
     for _ in range(max_iter):
@@ -170,7 +182,7 @@ def _grey_lm(px, py, vals, q, max_iter, lo, hi):
             if c2 <= cost:
                 q, cost = q2, c2
                 r, r2, J, J2 = r2, r, J2, J
-                H, g = J.T @ J, J.T @ r
+                _normal_equations(J, r, H, g)
                 fc, fc2, fs, fs2 = fc2, fc, fs2, fs
                 lam = max(lam / 10, 1e-12)
                 improved = True
@@ -203,9 +215,9 @@ def robust_covariance(J, H, r, dof):
     He = H[:5, :5] - np.ascontiguousarray(H[:5, 5:]) @ P
     M = np.zeros((5, 5))
     s = np.empty(5)
-    for i in range(J.shape[0]):
+    for i in range(J.shape[1]):
         for a in range(5):
-            s[a] = r[i] * (J[i, a] - J[i, 5] * P[0, a] - J[i, 6] * P[1, a] - J[i, 7] * P[2, a])
+            s[a] = r[i] * (J[a, i] - J[5, i] * P[0, a] - J[6, i] * P[1, a] - J[7, i] * P[2, a])
         for a in range(5):
             for b in range(a + 1):
                 M[a, b] += s[a] * s[b]
@@ -215,7 +227,7 @@ def robust_covariance(J, H, r, dof):
     Hi = covariance(He, 1.0)
     if not np.isfinite(Hi[0, 0]):
         return Hi
-    return Hi @ M @ Hi * (J.shape[0] / dof)
+    return Hi @ M @ Hi * (J.shape[1] / dof)
 
 
 @numba.njit(cache=True, inline="always")
