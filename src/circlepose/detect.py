@@ -112,16 +112,31 @@ def _component_boxes(labels, n):
 
 
 @numba.njit(cache=True)
-def _count(labels, y, x, r, k, enough):
-    """How many pixels of label ``k`` are within ``r`` (Chebyshev) of ``(y, x)``, counting up to ``enough``."""
-    c = 0
-    for yy in range(max(y - r, 0), min(y + r + 1, labels.shape[0])):
-        for xx in range(max(x - r, 0), min(x + r + 1, labels.shape[1])):
-            if labels[yy, xx] == k:
-                c += 1
-                if c >= enough:
-                    return c
-    return c
+def _spread(m, r, grow):
+    """``m`` (bool) dilated (``grow``) or eroded by the (2r + 1)-square, out of the box counting as outside.
+
+    The square is separable: window counts from running sums along the
+    rows, then down the columns (row by row, so that the loops stream).
+    """
+    h, w = m.shape
+    need = 1 if grow else 2 * r + 1
+    S = np.zeros(w + 2 * r + 1, np.int64)  # a row's running sums, r zeros padded each side
+    T = np.zeros((h + 2 * r + 1, w), np.int64)  # running sums down the columns of the row pass
+    for y in range(h):
+        acc = 0  # in a register: a chain through memory would cost twice the whole pass
+        for x in range(w):
+            acc += m[y, x]
+            S[r + x + 1] = acc
+        S[w + r + 1:] = acc
+        for x in range(w):
+            T[y + r + 1, x] = T[y + r, x] + (S[x + 2 * r + 1] - S[x] >= need)
+    for y in range(h + r, h + 2 * r):
+        T[y + 1] = T[y]
+    out = np.empty((h, w), np.bool_)
+    for y in range(h):
+        for x in range(w):
+            out[y, x] = T[y + 2 * r + 1, x] - T[y, x] >= need
+    return out
 
 
 @numba.njit(cache=True)
@@ -136,10 +151,12 @@ def _blob_stats(img, labels, k, V0, V1, U0, U1):
     calls cost more than labelling the frame.
     """
     h, w = V1 - V0, U1 - U0
+    mine = np.empty((h, w), np.bool_)
     n, su, sv, suu, suv, svv = 0, 0.0, 0.0, 0.0, 0.0, 0.0
     for y in range(h):
         for x in range(w):
-            if labels[V0 + y, U0 + x] == k:
+            mine[y, x] = labels[V0 + y, U0 + x] == k
+            if mine[y, x]:
                 n += 1
                 su += x
                 sv += y
@@ -147,21 +164,20 @@ def _blob_stats(img, labels, k, V0, V1, U0, U1):
                 suv += x * y
                 svv += y * y
     cu, cv = su / n, sv / n
+    core, near = _spread(mine, 1, False), _spread(mine, 2, True)
     stride = 2 if n > 400 else 1
-    core = np.empty(h * w)
+    inner = np.empty(h * w)
     ring = np.empty(h * w)
     nc = nr = 0
     for y in range(0, h, stride):
         for x in range(0, w, stride):
-            lab = labels[V0 + y, U0 + x]
-            if lab == k:
-                if 0 < y < h - 1 and 0 < x < w - 1 and _count(labels, V0 + y, U0 + x, 1, k, 9) == 9:
-                    core[nc] = img[V0 + y, U0 + x]
-                    nc += 1
-            elif lab == 0 and _count(labels, V0 + y, U0 + x, 2, k, 1):
+            if core[y, x]:
+                inner[nc] = img[V0 + y, U0 + x]
+                nc += 1
+            elif near[y, x] and labels[V0 + y, U0 + x] == 0:
                 ring[nr] = img[V0 + y, U0 + x]
                 nr += 1
-    inside = np.median(core[:nc]) if nc else np.nan
+    inside = np.median(inner[:nc]) if nc else np.nan
     outside = np.median(ring[:nr]) if nr else np.nan
     return cu + U0, cv + V0, suu / n - cu * cu, suv / n - cu * cv, svv / n - cv * cv, inside, outside
 
