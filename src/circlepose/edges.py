@@ -71,8 +71,14 @@ class EdgePoints:
 
     @property
     def image_blur_px(self):
-        """The image's own edge blur (optics and pixel): ``sigma_px`` less the gradient filter, in quadrature."""
-        return float(np.sqrt(max(self.sigma_px**2 - self.sigma_grad**2, 0.0)))
+        return image_blur(self.sigma_px, self.sigma_grad)
+
+
+@numba.njit(cache=True)
+def image_blur(sigma_px, sigma_grad):
+    """The image's own edge blur (optics and pixel): ``sigma_px`` less the gradient filter, in quadrature
+    (NaN when ``sigma_px`` is)."""
+    return math.sqrt(max(sigma_px * sigma_px - sigma_grad * sigma_grad, 0.0)) if math.isfinite(sigma_px) else np.nan
 
 
 @functools.lru_cache(maxsize=8)
@@ -132,7 +138,11 @@ def gradient_edge_core(gx, gy, mask, sign, band, min_fraction):
     return _edge_kernel(gx, gy, _zone(mask, band), mask, sign, min_fraction)
 
 
-def gradient_edges(roi, mask, polarity, sigma_grad=1.0, band=3, min_fraction=0.25, gradient=None) -> EdgePoints:
+SIGMA_GRAD, BAND, MIN_FRACTION = 1.0, 3, 0.25  # `gradient_edges`' defaults, which the image stage uses
+
+
+def gradient_edges(roi, mask, polarity, sigma_grad=SIGMA_GRAD, band=BAND, min_fraction=MIN_FRACTION,
+                   gradient=None) -> EdgePoints:
     """Edge points of the blob ``mask`` in ``roi``; ``gradient``, if given, is the ROI's part of `image_gradient`
     of the whole image (then the filter sees the real pixels beyond the ROI, not replicated ones)."""
     gx, gy = image_gradient(roi, sigma_grad) if gradient is None else gradient
@@ -288,31 +298,46 @@ def _edge_kernel(gx, gy, zone, mask, sign, min_fraction):
     return pts[:k], dirs[:k], mags[:k], widths[:k]
 
 
-def _normal_and_curvature(points, fit):
-    """Outward unit normal (N, 2) and radius of curvature (N,) of the fitted ellipse near each point.
+@numba.njit(cache=True)
+def normal_and_curvature(px, py, q):
+    """Outward unit normal ``(nx, ny)`` and radius of curvature ``rho`` of the ellipse ``q = (xc, yc, a, b,
+    angle_rad)`` near each point ``(px, py)``.
 
     The ellipse point at the scaled polar angle stands in for the foot point:
     the points are within a pixel of the ellipse, where both barely change.
     """
-    xc, yc = fit.center
-    a, b = fit.semi_axes
-    th = np.radians(fit.angle_deg)
-    ct, st = np.cos(th), np.sin(th)
-    u = ct * (points[:, 0] - xc) + st * (points[:, 1] - yc)
-    v = -st * (points[:, 0] - xc) + ct * (points[:, 1] - yc)
-    t = np.arctan2(a * v, b * u)
-    c, s = np.cos(t), np.sin(t)
-    rho = (a * a * s * s + b * b * c * c) ** 1.5 / (a * b)
-    nx, ny = b * c, a * s  # outward normal in the ellipse frame (unnormalised)
-    nn = np.hypot(nx, ny)
-    nx, ny = nx / nn, ny / nn
-    return np.stack([ct * nx - st * ny, st * nx + ct * ny], axis=1), rho
+    xc, yc, a, b = q[0], q[1], q[2], q[3]
+    ct, st = math.cos(q[4]), math.sin(q[4])
+    n = px.shape[0]
+    nx, ny, rho = np.empty(n), np.empty(n), np.empty(n)
+    for i in range(n):
+        u = ct * (px[i] - xc) + st * (py[i] - yc)
+        v = -st * (px[i] - xc) + ct * (py[i] - yc)
+        t = math.atan2(a * v, b * u)
+        c, s = math.cos(t), math.sin(t)
+        rho[i] = (a * a * s * s + b * b * c * c) ** 1.5 / (a * b)
+        ex, ey = b * c, a * s  # outward normal in the ellipse frame (unnormalised)
+        nn = math.hypot(ex, ey)
+        ex, ey = ex / nn, ey / nn
+        nx[i], ny[i] = ct * ex - st * ey, st * ex + ct * ey
+    return nx, ny, rho
+
+
+@numba.njit(cache=True)
+def curvature_shift(px, py, q, sigma_px):
+    """In place: `curvature_correction` of the points ``(px, py)`` for the ellipse ``q``."""
+    nx, ny, rho = normal_and_curvature(px, py, q)
+    for i in range(px.shape[0]):
+        k = sigma_px * sigma_px / (2.0 * rho[i])
+        px[i] += k * nx[i]
+        py[i] += k * ny[i]
 
 
 def curvature_correction(points, fit, sigma_px):
     """Move points outward by ``sigma^2 / (2 rho)``, ``rho`` the fitted ellipse's radius of curvature there."""
-    n, rho = _normal_and_curvature(points, fit)
-    return points + (sigma_px**2 / (2 * rho))[:, None] * n
+    px, py = np.array(points[:, 0], dtype=np.float64), np.array(points[:, 1], dtype=np.float64)
+    curvature_shift(px, py, fit.params, float(sigma_px))
+    return np.stack([px, py], axis=1)
 
 
 def _window(radius, S=32):
@@ -380,7 +405,9 @@ def moment_arc_correction(points, fit, at_uv):
     the arc and its tangent at the apex) less on its inside than the tangent
     line would: the equal-area line lies ``L^2 / (6 rho_c)`` inside the arc.
     """
-    n, rho_c = _normal_and_curvature(points, fit)
-    d = np.sum((points - np.asarray(at_uv, dtype=float)) * n, axis=1)
+    p = np.asarray(points, dtype=np.float64)
+    nx, ny, rho_c = normal_and_curvature(np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1]), fit.params)
+    n = np.stack([nx, ny], axis=1)
+    d = np.sum((p - np.asarray(at_uv, dtype=float)) * n, axis=1)
     L2 = np.maximum(_MOMENT_RADIUS**2 - d * d, 0.0)
     return points + (L2 / (6 * rho_c))[:, None] * n

@@ -13,12 +13,14 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import numba
 import numpy as np
 
 from .detect import DetectParams, detect_blobs
-from .edges import curvature_correction, gradient_edges, image_gradient, moment_arc_correction, moment_edges
-from .fit import fit_ellipse
-from .refine import clip_levels, refine_grey
+from .edges import (BAND, MIN_FRACTION, SIGMA_GRAD, blur_from_widths, curvature_shift, gradient_edge_core,
+                    gradient_edges, image_blur, image_gradient, moment_arc_correction, moment_edges)
+from .fit import MIN_POINTS, EllipseFit, fit_core, fit_ellipse, fit_ok, fit_result
+from .refine import clip_levels, grey_fit_image, refine_grey
 from .conics import transform_conic
 
 __all__ = ["ImageError", "as_grey_image", "find_ellipses", "linear_image", "read_image"]
@@ -89,7 +91,7 @@ def _std_or_none(variances):
     return [float(np.sqrt(v)) if np.isfinite(v) and v >= 0 else None for v in variances]
 
 
-def _image_plane_fit(img, camera, pts, fit_px, cand, e, refine, clip):
+def _image_plane_fit(img, camera, pts, fit_px, cand, blur_px, refine, clip):
     """The conic on the image plane, in the seed's order: undistort, then fit.
 
     The fit happens in "ideal pixels", ``H_px_from_image`` applied to the
@@ -104,9 +106,9 @@ def _image_plane_fit(img, camera, pts, fit_px, cand, e, refine, clip):
         xy = camera.pixel_to_image(uv)
         return xy @ H[:2, :2].T + H[:2, 2]
 
-    fit = fit_ellipse(ideal(pts), initial=_params(fit_px))
+    fit = fit_ellipse(ideal(pts), initial=fit_px.params)
     if fit and refine == "grey":
-        grey, _ = refine_grey(img, fit, cand.inside_level, cand.outside_level, e.image_blur_px, coords=ideal,
+        grey, _ = refine_grey(img, fit, cand.inside_level, cand.outside_level, blur_px, coords=ideal,
                               box_fit=fit_px, clip=clip)
         if grey:
             fit = grey
@@ -167,11 +169,6 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
     return out
 
 
-def _params(fit):
-    """``(xc, yc, a, b, angle_rad)`` of a fit, to start another from."""
-    return np.array([*fit.center, *fit.semi_axes, math.radians(fit.angle_deg)])
-
-
 def _like_the_blob(fit, cand):
     """Whether a fitted ellipse is the blob's: centre within the blob's major semi-axis (+3 px) of its
     centroid, major semi-axis at most twice the blob's (+3 px), minor at least half the blob's (-3 px).
@@ -179,43 +176,84 @@ def _like_the_blob(fit, cand):
     it as the minor, and a centroid 0.42 radii off the centre); a few edge points on a nearly straight
     or ragged boundary (text, clutter), which can fit an ellipse many times the image, do not."""
     a, b = cand.axes
-    return bool(np.linalg.norm(fit.center - cand.centroid) <= a + 3 and fit.semi_axes[0] <= 2 * a + 3
+    (xc, yc), (cu, cv) = fit.center, cand.centroid
+    return bool(math.hypot(xc - cu, yc - cv) <= a + 3 and fit.semi_axes[0] <= 2 * a + 3
                 and fit.semi_axes[1] >= 0.5 * b - 3)
+
+
+@numba.njit(cache=True)
+def _gradient_chain(light, gx, gy, mask, sign, v0, u0, start, inside, outside, correct, grey, lo, hi):
+    """One blob's gradient edges, edge fit, curvature correction and refit (``correct``) and grey-level fit
+    (``grey``), compiled, since per-blob Python calls cost more than their arithmetic: `edges.gradient_edges`,
+    `fit.fit_ellipse` from the blob's moments ellipse ``start``, `edges.curvature_correction`,
+    `refine.refine_grey`.
+
+    Returns ``(status, q, cov, residuals, px, py, blur_px, edge_rms, q_grey)``: ``status`` 0, or 1 (too few
+    edge points) or 2 (the edge fit diverged); ``q, cov, residuals`` the final fit's (the grey-level fit's
+    unless it failed, and then ``q_grey`` is NaN); ``(px, py)`` the edge points in the image; ``blur_px``
+    the edges' (`edges.EdgePoints.image_blur_px`).
+    """
+    pts, _, _, widths = gradient_edge_core(gx, gy, mask, sign, BAND, MIN_FRACTION)
+    sigma = blur_from_widths(widths)
+    blur = image_blur(sigma, SIGMA_GRAD)
+    px, py = pts[:, 0] + u0, pts[:, 1] + v0
+    nan = np.full(8, np.nan)
+    if px.shape[0] < MIN_POINTS:
+        return 1, start, np.full((5, 5), np.nan), np.zeros(0), px, py, blur, np.nan, nan
+    q, cov, d, _ = fit_core(px, py, start, False, 50)
+    if correct and math.isfinite(sigma) and fit_ok(q):
+        curvature_shift(px, py, q, sigma)
+        q, cov, d, _ = fit_core(px, py, q, False, 50)
+    if not fit_ok(q):
+        return 2, q, cov, d, px, py, blur, np.nan, nan
+    edge_rms = math.sqrt(d @ d / d.shape[0])
+    if grey:
+        seed = q.copy()
+        if not correct and math.isfinite(sigma):
+            # The uncorrected edges lie sigma^2 / (2 rho) inside: grow the seed by that much (rho ~ (a + b) / 2),
+            # which saves the grey-level fit one of its three model evaluations.
+            seed[2:4] += sigma * sigma / (q[2] + q[3])
+        g, g_cov, r, status = grey_fit_image(light, seed, inside, outside, blur, 4.0, lo, hi)
+        if status == 0:
+            return 0, g[:5].copy(), g_cov, r, px, py, blur, edge_rms, g
+    return 0, q, cov, d, px, py, blur, edge_rms, nan
 
 
 def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip):
     """One blob to one ellipse record (see `find_ellipses`)."""
     v0, v1, u0, u1 = cand.roi
-    e = gradient_edges(img[v0:v1, u0:u1], cand.label_mask, cand.polarity, gradient=image_gradient(img, roi=cand.roi))
+    gx, gy = image_gradient(img, roi=cand.roi)
     start = np.array([*cand.centroid, *cand.axes, cand.angle_rad])  # the blob's moments ellipse
+    rec = {"polarity": cand.polarity, "contrast": cand.contrast}
+    grey_rms = None
     if edges == "moment":  # the seed's kind, at the gradient maxima's pixels
-        at = np.rint(e.points).astype(int)
-        at = np.unique(at, axis=0)
-        m = moment_edges(img[v0:v1, u0:u1], at)
-        pts = m.points + [u0, v0]
+        e = gradient_edges(img[v0:v1, u0:u1], cand.label_mask, cand.polarity, gradient=(gx, gy))
+        blur = edge_blur = e.image_blur_px
+        at = np.unique(np.rint(e.points).astype(int), axis=0)
+        pts = moment_edges(img[v0:v1, u0:u1], at).points + [u0, v0]
+        n_edges = len(pts)
         fit = fit_ellipse(pts, initial=start)
         if fit and correct_bias:
             pts = moment_arc_correction(pts, fit, at + [u0, v0])
-            fit = fit_ellipse(pts, initial=_params(fit))
+            fit = fit_ellipse(pts, initial=fit.params)
+        edge_rms = fit.rms if fit else None
+        if fit and refine == "grey":
+            grey, extra = refine_grey(img, fit, cand.inside_level, cand.outside_level, blur, clip=clip)
+            if grey:
+                fit, grey_rms, blur, rec["contrast"] = grey, grey.rms, extra["blur_px"], abs(extra["contrast"])
     else:
-        pts = e.points + [u0, v0]
-        fit = fit_ellipse(pts, initial=start)
-        # The grey-level fit models the blur itself: the corrected edge fit is only needed without it.
-        if fit and correct_bias and np.isfinite(e.sigma_px) and (refine == "none" or camera is not None):
-            pts = curvature_correction(pts, fit, e.sigma_px)
-            fit = fit_ellipse(pts, initial=_params(fit))
-    edge_rms = fit.rms if fit else None
-    grey_rms, blur, contrast = None, e.image_blur_px, cand.contrast
-    if fit and refine == "grey":
-        seed = fit
-        if camera is None and np.isfinite(e.sigma_px):
-            # The uncorrected edges lie sigma^2 / (2 rho) inside: grow the seed by that much (rho ~ (a + b) / 2),
-            # which saves the grey-level fit one of its three model evaluations.
-            seed = dataclasses.replace(fit, semi_axes=fit.semi_axes + e.sigma_px**2 / fit.semi_axes.sum())
-        grey, extra = refine_grey(img, seed, cand.inside_level, cand.outside_level, e.image_blur_px, clip=clip)
-        if grey:
-            fit, grey_rms, blur, contrast = grey, grey.rms, extra["blur_px"], abs(extra["contrast"])
-    rec = {"polarity": cand.polarity, "contrast": contrast, "edge_points": int(len(pts))}
+        correct = correct_bias and (refine == "none" or camera is not None)
+        status, q, cov, res, px, py, edge_blur, edge_rms, g = _gradient_chain(
+            img, gx, gy, cand.label_mask, 1.0 if cand.polarity == "dark" else -1.0, v0, u0, start,
+            cand.inside_level, cand.outside_level, correct, refine == "grey", *clip)
+        pts = np.stack([px, py], axis=1) if camera is not None else None
+        n_edges = len(px)
+        fit = (EllipseFit(reason=f"need at least {MIN_POINTS} points, got {n_edges}") if status == 1
+               else fit_result(q, cov, res, np.ones(len(res))))
+        edge_rms, blur = _finite_or_none(edge_rms), edge_blur
+        if np.isfinite(g[0]):
+            grey_rms, blur, rec["contrast"] = fit.rms, float(g[7]), float(abs(g[6]))
+    rec["edge_points"] = n_edges
     if fit and not _like_the_blob(fit, cand):
         fit = dataclasses.replace(fit, reason=f"the edge points do not close an ellipse like the blob's (fitted "
                                               f"{fit.semi_axes[0]:.3g} x {fit.semi_axes[1]:.3g} px, the blob "
@@ -227,5 +265,5 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip):
                 "conic_px": fit.conic.tolist(), "fit_rms_px": edge_rms, "grey_rms": grey_rms,
                 "center_std_px": _std_or_none(np.diag(fit.cov)[:2]), "blur_px": _finite_or_none(blur)})
     if camera is not None:
-        rec.update(_image_plane_fit(img, camera, pts, fit, cand, e, refine, clip))
+        rec.update(_image_plane_fit(img, camera, pts, fit, cand, edge_blur, refine, clip))
     return rec

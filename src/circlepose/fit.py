@@ -63,6 +63,11 @@ class EllipseFit:
     def __bool__(self):
         return not self.reason
 
+    @property
+    def params(self) -> np.ndarray:
+        """``(xc, yc, a, b, angle_rad)``, to start another fit from."""
+        return np.array([*self.center, *self.semi_axes, math.radians(self.angle_deg)])
+
 
 def taubin_conic(points) -> np.ndarray:
     """Taubin's algebraic fit: unit-norm conic coefficients in the points' coordinates."""
@@ -376,10 +381,16 @@ def fit_ellipse(points, robust: bool = False, max_iter: int = 50, initial=None) 
     return fit_result(q, cov, d, w)
 
 
+@numba.njit(cache=True)
+def fit_ok(q):
+    """Whether a solved ellipse ``q`` (its first five parameters) is one: finite, both semi-axes positive."""
+    return bool(np.all(np.isfinite(q[:5])) and q[2] > 0 and q[3] > 0)
+
+
 def fit_result(q, cov, d, w) -> EllipseFit:
     """A solved ellipse ``q`` (its first five parameters), covariance, residuals and weights as an
     `EllipseFit` (falsy when it diverged): `fit_core`'s output, or the grey-level fit's."""
-    if not (np.isfinite(q).all() and q[2] > 0 and q[3] > 0):
+    if not fit_ok(q):
         return EllipseFit(n_points=len(d), reason="the fit diverged")
     return EllipseFit(conic=ellipse_params_to_conic(q), center=q[:2], semi_axes=q[2:4], angle_deg=math.degrees(q[4]),
                       cov=cov, rms=math.sqrt(float(d @ d) / len(d)), n_points=len(d), residuals=d, weights=w)

@@ -270,7 +270,8 @@ def _image_band(img, box, q, half):
     return px[:k], py[:k], vals[:k]
 
 
-_REASONS = ("", "too few pixels around the ellipse for the grey-level fit", "grey-level fit did not converge")
+_REASONS = ("", "too few pixels around the ellipse for the grey-level fit", "grey-level fit did not converge",
+            "the edge fit is not a usable start for the grey-level fit", "the ellipse is outside the image")
 
 
 @numba.njit(cache=True)
@@ -293,6 +294,32 @@ def grey_solve(px, py, vals, q0, lo=-np.inf, hi=np.inf):
     return q, cov, r, 0
 
 
+@numba.njit(cache=True)
+def _band_box(q_box, H, W, blur_px, band_sigmas):
+    """The pixel box ``(u0, u1, v0, v1)`` (inclusive) around the ellipse ``q_box`` that holds its band, the
+    band's half width, the blur to start from and a status (`_REASONS`: 3, 4 when there is no box)."""
+    s0 = max(blur_px if math.isfinite(blur_px) else 1.0, 0.3)
+    half = band_sigmas * s0 + 0.5
+    bx, by, ba = q_box[0], q_box[1], max(q_box[2], q_box[3])
+    if not (np.all(np.isfinite(q_box)) and ba < max(H, W)):
+        return (0, 0, 0, 0), half, s0, 3
+    u0, u1 = max(math.floor(bx - ba - half - 1), 0), min(math.ceil(bx + ba + half + 1), W - 1)
+    v0, v1 = max(math.floor(by - ba - half - 1), 0), min(math.ceil(by + ba + half + 1), H - 1)
+    return (u0, u1, v0, v1), half, s0, 0 if u1 > u0 and v1 > v0 else 4
+
+
+@numba.njit(cache=True)
+def grey_fit_image(img, q5, inside_level, outside_level, blur_px, band_sigmas, lo, hi):
+    """The grey-level fit of the ellipse ``q5`` on the image's own pixels (`refine_grey` without ``coords``),
+    compiled for the image stage's chain: ``(q, cov, residuals, status)`` as `grey_solve`."""
+    box, half, s0, status = _band_box(q5, img.shape[0], img.shape[1], blur_px, band_sigmas)
+    q0 = np.array([q5[0], q5[1], q5[2], q5[3], q5[4], outside_level, inside_level - outside_level, s0])
+    if status:
+        return q0, np.full((5, 5), np.inf), np.zeros(0), status
+    px, py, vals = _image_band(img, box, q5, half)
+    return grey_solve(px, py, vals, q0, lo, hi)
+
+
 def clip_levels(dtype) -> tuple:
     """Where a camera's image of this dtype clips, ``(black, top)``: 0 and an integer type's top level;
     none (-inf, inf) for floats."""
@@ -312,28 +339,21 @@ def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=4.
     constrain the model from one side only.
     """
     img = np.asarray(image)
-    H, W = img.shape
-    q5 = np.array([*fit.center, *fit.semi_axes, math.radians(fit.angle_deg)])
-    s0 = max(float(blur_px) if math.isfinite(blur_px) else 1.0, 0.3)
-    half = band_sigmas * s0 + 0.5
-    box = box_fit or fit
-    bx, by, ba = float(box.center[0]), float(box.center[1]), float(box.semi_axes[0])
-    if not (np.isfinite(q5).all() and math.isfinite(bx + by + ba) and ba < max(H, W)):
-        return EllipseFit(reason="the edge fit is not a usable start for the grey-level fit"), {}
-    u0, u1 = max(math.floor(bx - ba - half - 1), 0), min(math.ceil(bx + ba + half + 1), W - 1)
-    v0, v1 = max(math.floor(by - ba - half - 1), 0), min(math.ceil(by + ba + half + 1), H - 1)
-    if u1 <= u0 or v1 <= v0:
-        return EllipseFit(reason="the ellipse is outside the image"), {}
-    if coords is None:
-        px, py, vals = _image_band(img, (u0, u1, v0, v1), q5, half)
-    else:
-        vv, uu = np.mgrid[v0:v1 + 1, u0:u1 + 1]
-        mapped = coords(np.stack([uu.ravel(), vv.ravel()], axis=1).astype(np.float64))
-        px, py, vals = _band_pixels(np.ascontiguousarray(mapped[:, 0]), np.ascontiguousarray(mapped[:, 1]),
-                                    img[v0:v1 + 1, u0:u1 + 1].astype(np.float64).ravel(), q5, half)
-    q0 = np.array([*q5, outside_level, inside_level - outside_level, s0])
+    q5 = fit.params
     lo, hi = clip_levels(img.dtype) if clip is None else clip
-    q, cov, r, status = grey_solve(px, py, vals, q0, lo, hi)
+    if coords is None:
+        q, cov, r, status = grey_fit_image(img, q5, inside_level, outside_level, float(blur_px), band_sigmas, lo, hi)
+    else:
+        (u0, u1, v0, v1), half, s0, status = _band_box((box_fit or fit).params, *img.shape, float(blur_px),
+                                                       band_sigmas)
+        status = status or (0 if np.isfinite(q5).all() else 3)
+        if not status:
+            vv, uu = np.mgrid[v0:v1 + 1, u0:u1 + 1]
+            mapped = coords(np.stack([uu.ravel(), vv.ravel()], axis=1).astype(np.float64))
+            px, py, vals = _band_pixels(np.ascontiguousarray(mapped[:, 0]), np.ascontiguousarray(mapped[:, 1]),
+                                        img[v0:v1 + 1, u0:u1 + 1].astype(np.float64).ravel(), q5, half)
+            q0 = np.array([*q5, outside_level, inside_level - outside_level, s0])
+            q, cov, r, status = grey_solve(px, py, vals, q0, lo, hi)
     if status:
         return EllipseFit(reason=_REASONS[status]), {}
     extra = {"background": float(q[5]), "contrast": float(q[6]), "blur_px": float(q[7])}
