@@ -117,8 +117,10 @@ def _zone(mask, band):
     total = np.zeros((H + 1, W), np.int32)
     prefix = np.zeros(W + 1, np.int32)
     for y in range(H):
+        acc = 0  # in a register: a chain through memory costs several times more
         for x in range(W):
-            prefix[x + 1] = prefix[x] + (1 if mask[y, x] else 0)
+            acc += mask[y, x]
+            prefix[x + 1] = acc
         for x in range(W):
             x0, x1 = max(x - band, 0), min(x + band + 1, W)
             rows[y + 1, x] = rows[y, x] + prefix[x1] - prefix[x0]

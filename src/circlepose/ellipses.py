@@ -157,7 +157,8 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
         gamma = camera.gamma if camera is not None else 1.0
     light = linear_image(img, gamma, clip[1])
     out = []
-    for cand in detect_blobs(img, params):
+    stored = np.asarray(image)
+    for cand in detect_blobs(stored if stored.dtype in (np.uint8, np.uint16) else img, params):
         if light is not img:
             inside, outside = linear_image(np.array([cand.inside_level, cand.outside_level]), gamma, clip[1])
             cand = dataclasses.replace(cand, inside_level=float(inside), outside_level=float(outside))
