@@ -152,6 +152,9 @@ def _turn(u, v, a, b, c, s):
     The rotation is cut at 0.1 rad (where the 4th-order cos and sin are
     still good to 1e-7: a slightly short step); ``step`` is the uncut one
     (inf or NaN where the Newton step has none), for the caller's check.
+    ``(c, s)`` must be a unit vector to 1e-7 or better: the result is brought
+    back to unit length by one Newton step of ``1 / sqrt`` (no root or
+    division), which squares the error (1e-7 -> 1e-14).
     """
     ab2 = a * a - b * b
     step = (ab2 * s * c - u * a * s + v * b * c) / (ab2 * (c * c - s * s) - u * a * c - v * b * s)
@@ -159,7 +162,7 @@ def _turn(u, v, a, b, c, s):
     t2 = t * t
     cs, sn = 1.0 - 0.5 * t2 * (1.0 - t2 / 12.0), t * (1.0 - t2 / 6.0)
     c, s = c * cs + s * sn, s * cs - c * sn
-    nrm = 1.0 / math.sqrt(c * c + s * s)
+    nrm = 1.5 - 0.5 * (c * c + s * s)
     return c * nrm, s * nrm, step
 
 
