@@ -271,19 +271,27 @@ def _band_pixels(px, py, vals, q, half):
     return px[keep], py[keep], vals[keep]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=FAST)
 def _image_band(img, box, q, half):
-    """`_band_pixels` of the image pixels in ``box = (u0, u1, v0, v1)`` (inclusive), their centres at integers."""
+    """`_band_pixels` of the image pixels in ``box = (u0, u1, v0, v1)`` (inclusive), their centres at integers.
+
+    Row by row: the test for every pixel of the row first (a loop that
+    vectorises), then the chosen ones copied out.
+    """
     u0, u1, v0, v1 = box
-    m = (u1 - u0 + 1) * (v1 - v0 + 1)
+    w = u1 - u0 + 1
+    m = w * (v1 - v0 + 1)
     px, py, vals = np.empty(m), np.empty(m), np.empty(m)
+    keep = np.empty(w, np.bool_)
     ct, st = math.cos(q[4]), math.sin(q[4])
     ia2, ib2 = 1.0 / q[2] ** 2, 1.0 / q[3] ** 2
     k = 0
     for y in range(v0, v1 + 1):
-        for x in range(u0, u1 + 1):
-            if _in_band(x, y, q[0], q[1], ia2, ib2, ct, st, half):
-                px[k], py[k], vals[k] = x, y, img[y, x]
+        for j in range(w):
+            keep[j] = _in_band(u0 + j, y, q[0], q[1], ia2, ib2, ct, st, half)
+        for j in range(w):
+            if keep[j]:
+                px[k], py[k], vals[k] = u0 + j, y, img[y, u0 + j]
                 k += 1
     return px[:k], py[:k], vals[:k]
 
