@@ -252,11 +252,42 @@ def _residuals_jacobian(p, q):
 
 @numba.njit(cache=True, error_model="numpy")
 def damped_step(H, g, lam):
-    """The Levenberg-Marquardt step: solve ``(H + lam diag(H)) step = -g`` (shared by the ellipse fits)."""
-    A = H.copy()
-    for j in range(H.shape[0]):
-        A[j, j] += lam * (H[j, j] + 1e-18)
-    return np.linalg.solve(A, -g)
+    """The Levenberg-Marquardt step: solve ``(H + lam diag(H)) step = -g`` (shared by the ellipse fits).
+
+    By Cholesky, written out: LAPACK's call costs several times the
+    arithmetic of these 5 x 5 and 8 x 8 systems inside the compiled fits;
+    `np.linalg.solve` only where the damped matrix is not positive definite.
+    """
+    m = H.shape[0]
+    L = H.copy()
+    for j in range(m):
+        L[j, j] += lam * (H[j, j] + 1e-18)
+    for j in range(m):
+        d = L[j, j]
+        for k in range(j):
+            d -= L[j, k] * L[j, k]
+        if not d > 1e-300:
+            A = H.copy()
+            for i in range(m):
+                A[i, i] += lam * (H[i, i] + 1e-18)
+            return np.linalg.solve(A, -g)
+        d = math.sqrt(d)
+        L[j, j] = d
+        for i in range(j + 1, m):
+            t = L[i, j]
+            for k in range(j):
+                t -= L[i, k] * L[j, k]
+            L[i, j] = t / d
+    x = -g.copy()
+    for i in range(m):  # L y = -g
+        for k in range(i):
+            x[i] -= L[i, k] * x[k]
+        x[i] /= L[i, i]
+    for i in range(m - 1, -1, -1):  # L^T x = y
+        for k in range(i + 1, m):
+            x[i] -= L[k, i] * x[k]
+        x[i] /= L[i, i]
+    return x
 
 
 @numba.njit(cache=True)
@@ -282,6 +313,26 @@ def covariance(H, s2):
     return (V / w) @ V.T * s2
 
 
+@numba.njit(cache=True, fastmath=FAST)
+def _weighted_normal(J, w, d, H, g):
+    """``H = J^T W J``, ``g = J^T W d`` (``W = diag(w)``) in place, in one pass; returns ``d^T W d``."""
+    H[:] = 0.0
+    g[:] = 0.0
+    cost = 0.0
+    for i in range(J.shape[0]):
+        wi = w[i]
+        for a in range(5):
+            ja = wi * J[i, a]
+            for b in range(a + 1):
+                H[a, b] += ja * J[i, b]
+            g[a] += ja * d[i]
+        cost += wi * d[i] * d[i]
+    for a in range(5):
+        for b in range(a):
+            H[b, a] = H[a, b]
+    return cost
+
+
 @numba.njit(cache=True, error_model="numpy")
 def _lm(px, py, q, robust, max_iter):
     """Levenberg-Marquardt on the orthogonal distances (IRLS Huber weights if robust).
@@ -297,6 +348,7 @@ def _lm(px, py, q, robust, max_iter):
     J_new = np.empty((n, 5))
     w = np.ones(n)
     fc, fs, fc_new, fs_new = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    H, g = np.empty((5, 5)), np.empty(5)
     _resid_jac(px, py, q, d, J, fc, fs, True, fc, fs)
     tiny = 1.0 / (400.0 * max(n - 5, 1))
     lam = 1e-3
@@ -306,10 +358,7 @@ def _lm(px, py, q, robust, max_iter):
             k = 1.345 * sigma
             for i in range(n):
                 w[i] = 1.0 if abs(d[i]) <= k else k / abs(d[i])
-        cost = np.sum(w * d * d)
-        JW = J * w.reshape(-1, 1)
-        H = J.T @ JW
-        g = JW.T @ d
+        cost = _weighted_normal(J, w, d, H, g)
         improved = False
         step = np.zeros(5)
         for _ in range(10):
@@ -321,7 +370,10 @@ def _lm(px, py, q, robust, max_iter):
             if lam <= 1e-3 and step @ (H @ step) <= tiny * cost:  # below 1/20 sigma: take it and stop
                 return q_new, w, d, J
             _resid_jac(px, py, q_new, d_new, J_new, fc, fs, False, fc_new, fs_new)
-            if np.sum(w * d_new * d_new) <= cost:
+            cost_new = 0.0
+            for i in range(n):
+                cost_new += w[i] * d_new[i] * d_new[i]
+            if cost_new <= cost:
                 q = q_new
                 d, d_new, J, J_new = d_new, d, J_new, J
                 fc, fc_new, fs, fs_new = fc_new, fc, fs_new, fs
@@ -338,9 +390,9 @@ def _lm(px, py, q, robust, max_iter):
 def fit_core(px, py, q0, robust, max_iter):
     """Compiled `fit_ellipse` from a start ``q0``: ``(q, cov, d, w)``, canonical, ``cov = s^2 (J^T W J)^-1``."""
     q, w, d, J = _lm(px, py, q0.copy(), robust, max_iter)
-    s2 = np.sum(w * d * d) / max(px.shape[0] - 5, 1)
-    JW = J * w.reshape(-1, 1)
-    q, cov = canonical(q, covariance(J.T @ JW, s2))
+    H, g = np.empty((5, 5)), np.empty(5)
+    s2 = _weighted_normal(J, w, d, H, g) / max(px.shape[0] - 5, 1)
+    q, cov = canonical(q, covariance(H, s2))
     return q, cov, d, w
 
 
