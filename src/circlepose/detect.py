@@ -225,6 +225,7 @@ def detect_blobs(image, params: DetectParams = DetectParams()) -> list[Candidate
     H, W = img.shape
     window = params.window or int(max(31, min(H, W) // 5)) | 1
     thr, spread = _local_threshold(native if native.dtype in (np.uint8, np.uint16) else img, window)
+    spread_ok = cv2.compare(spread, float(params.min_contrast), cv2.CMP_GE)  # the same for both polarities
     polarities = ("dark", "bright") if params.polarity == "auto" else (params.polarity,)
     max_area = params.max_area if params.max_area is not None else float(H * W)
     limits = (float(params.min_area), float(max_area), bool(params.include_border), float(params.margin),
@@ -232,8 +233,7 @@ def detect_blobs(image, params: DetectParams = DetectParams()) -> list[Candidate
     out = []
     for pol in polarities:
         # OpenCV's comparisons: one vectorised pass each, no temporaries (0/255 masks).
-        mask = cv2.bitwise_and(cv2.compare(img, thr, cv2.CMP_LT if pol == "dark" else cv2.CMP_GT),
-                               cv2.compare(spread, float(params.min_contrast), cv2.CMP_GE))
+        mask = cv2.bitwise_and(cv2.compare(img, thr, cv2.CMP_LT if pol == "dark" else cv2.CMP_GT), spread_ok)
         n, labels = cv2.connectedComponents(mask, connectivity=8)
         for k, V0, V1, U0, U1, area, cu, cv, a, b, angle, inside, outside in _select(img, labels, n, limits):
             V0, V1, U0, U1 = int(V0), int(V1), int(U0), int(U1)

@@ -35,11 +35,13 @@ on a background 25% over the top or dots 30% under the black (measured on
 rendered plates; clipped, the error stays within 0.005 px).
 
 The whole fit is compiled (`grey_solve`), and each model evaluation costs no
-trigonometry: the feet move as rotations (`fit.foot_point`), one ``exp``
-gives both the density and the CDF (`_normal_cdf`), and B and C are solved
+trigonometry and no library call, so that its loop over pixels vectorises:
+the feet move as rotations (`fit.feet`), one polynomial ``exp`` gives both
+the density and the CDF (`_gauss`, `_normal_cdf`), and B and C are solved
 exactly before the first step; it stops at 1/20 of a standard deviation.
-Measured: 0.13 ms for a 50 px circle (about 1000 pixels, two model
-evaluations from the seed the image stage gives).
+Measured: about 0.07 ms a circle on `benchmarks/bench_ellipses.py`'s frames
+(25-60 px across, about 1400 pixels in the band, two model evaluations
+from the seed the image stage gives: 24 us cold, 11 us warm).
 """
 
 from __future__ import annotations
