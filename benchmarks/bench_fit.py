@@ -4,7 +4,11 @@
 
 A 30 x 20 px ellipse, 150 points on arcs of 90, 120 and 180 degrees starting at
 three places, isotropic point noise of 0.1 and 0.2 px. The KCR bound is the
-first-order covariance of the geometric fit, ``sigma^2 (J^T J)^-1``.
+first-order covariance of the geometric fit, ``sigma^2 (J^T J)^-1``. The
+last column is a reference for the maximum-likelihood estimate itself: each
+trial's lower minimum of the fit and of a fit started at the true ellipse
+(not an estimator: it knows the truth), which shows how much of the excess
+over the bound is the estimate's own, not the search's.
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ def main():
     args = ap.parse_args()
     a, b, th, n = 30.0, 20.0, 0.3, 150
     R = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
-    print(f"{'arc deg':>7} {'noise px':>8} {'start deg':>9} {'rms / KCR':>10} {'bias / KCR':>11}")
+    print(f"{'arc deg':>7} {'noise px':>8} {'start deg':>9} {'rms / KCR':>10} {'bias / KCR':>11} {'ML ref / KCR':>13}")
     for arc in (90, 120, 180):
         for sigma in (0.1, 0.2):
             rng = np.random.default_rng(arc + int(100 * sigma))
@@ -35,10 +39,17 @@ def main():
                 _, J = _residuals_jacobian(truth, np.array([100, 50, a, b, th]))
                 cov = sigma**2 * np.linalg.inv(J.T @ J)
                 kcr = np.sqrt(cov[0, 0] + cov[1, 1])
-                err = np.array([fit_ellipse(truth + rng.normal(0, sigma, truth.shape)).center - [100, 50]
-                                for _ in range(args.trials)])
-                rms = np.sqrt(np.mean(np.sum(err**2, axis=1)))
-                print(f"{arc:>7} {sigma:>8.1f} {t0:>9.0f} {rms / kcr:>10.3f} {np.linalg.norm(err.mean(axis=0)) / kcr:>11.3f}")
+                err, ref = [], []
+                for _ in range(args.trials):
+                    p = truth + rng.normal(0, sigma, truth.shape)
+                    fits = [fit_ellipse(p), fit_ellipse(p, initial=[100, 50, a, b, th])]
+                    err.append(fits[0].center - [100, 50])
+                    ref.append(min(fits, key=lambda f: np.sum(_residuals_jacobian(p, f.params)[0] ** 2)).center
+                               - [100, 50])
+                err, ref = np.array(err), np.array(ref)
+                rms, rms_ref = (np.sqrt(np.mean(np.sum(e**2, axis=1))) for e in (err, ref))
+                print(f"{arc:>7} {sigma:>8.1f} {t0:>9.0f} {rms / kcr:>10.3f} {np.linalg.norm(err.mean(axis=0)) / kcr:>11.3f}"
+                      f" {rms_ref / kcr:>13.3f}")
 
 
 if __name__ == "__main__":

@@ -75,8 +75,8 @@ def test_arcs_centre_rms_at_the_kcr_bound(arc_deg, sigma):
     """Arcs of 120-180 degrees: centre RMS within 1.1x the KCR bound (400 trials know the RMS to ~4%).
 
     Measured over ellipses 30-60 px with 100-200 points: 0.94-1.06x; on 90 degree
-    arcs 1.00-1.12x at 0.1 px and up to 1.24x at 0.2 px, where the problem is no
-    longer linear enough for any estimator to reach the first-order bound.
+    arcs 1.04-1.11x at 0.1 px and 1.17-1.29x at 0.2 px (`benchmarks/bench_fit.py`), where the problem is
+    no longer linear enough for the maximum-likelihood estimate to reach the first-order bound.
     """
     rng = np.random.default_rng(arc_deg + int(100 * sigma))
     a, b, th, n = 30.0, 20.0, 0.3, 150
@@ -87,3 +87,37 @@ def test_arcs_centre_rms_at_the_kcr_bound(arc_deg, sigma):
     err = [fit_ellipse(truth + rng.normal(0, sigma, truth.shape)).center - [100, 50] for _ in range(400)]
     rms = np.sqrt(np.mean(np.sum(np.square(err), axis=1)))
     assert rms <= 1.1 * kcr, (rms / kcr)
+
+
+def _cost(p, q):
+    return float(np.sum(_residuals_jacobian(p, q)[0] ** 2))
+
+
+def test_short_arcs_find_the_lowest_minimum():
+    """On a 90-degree arc at 0.2 px the objective has several local minima: the fit must find the lowest
+    one it can be shown, i.e. no lower than where a fit started at the true ellipse ends.
+
+    Without the valley search 44 of these 200 trials stop in a higher minimum
+    (by more than 1% of the noise variance).
+    """
+    rng = np.random.default_rng(7)
+    a, b, th, n, sigma = 30.0, 20.0, 0.3, 150, 0.2
+    q_true = np.array([100, 50, a, b, th])
+    truth = ellipse_points(100, 50, a, b, th, np.radians(np.linspace(90, 180, n)))
+    higher = 0
+    for _ in range(200):
+        p = truth + rng.normal(0, sigma, truth.shape)
+        fit, ref = fit_ellipse(p), fit_ellipse(p, initial=q_true)
+        assert fit
+        higher += _cost(p, fit.params) > _cost(p, ref.params) + 0.01 * sigma**2
+    assert higher <= 10, higher  # 44 without the search
+
+
+def test_full_ellipses_do_not_search_the_valley():
+    """The search is for ill-determined fits only: a full noisy ellipse's centre std is far below the trigger."""
+    from circlepose.fit import VALLEY
+
+    rng = np.random.default_rng(8)
+    p = ellipse_points(100, 50, 30, 20, 0.3, np.linspace(0, 2 * np.pi, 150, endpoint=False))
+    fit = fit_ellipse(p + rng.normal(0, 0.5, p.shape))
+    assert np.sqrt(fit.cov[0, 0] + fit.cov[1, 1]) < 0.5 * VALLEY * fit.semi_axes[1]
