@@ -243,6 +243,7 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip):
             if grey:
                 fit, grey_rms, blur, rec["contrast"] = grey, grey.rms, extra["blur_px"], abs(extra["contrast"])
     else:
+        # The grey-level fit models the blur itself: the corrected edge fit is only needed without it.
         correct = correct_bias and (refine == "none" or camera is not None)
         status, q, cov, res, px, py, edge_blur, edge_rms, g = _gradient_chain(
             img, gx, gy, cand.label_mask, 1.0 if cand.polarity == "dark" else -1.0, v0, u0, start,

@@ -131,7 +131,7 @@ def _grey_eval(px, py, vals, q, fc, fs, cold, r, J, fc_out, fs_out, lo, hi):
 
 @numba.njit(cache=True, error_model="numpy", fastmath=FAST)
 def _normal_equations(J, r, H, g):
-    """``H = J J^T`` and ``g = J r`` for the (8, n) Jacobian (a compiled loop beats BLAS on this shape)."""
+    """``H = J J^T`` and ``g = J r`` for the (8, n) Jacobian, in place (BLAS is no faster on this shape)."""
     m, n = J.shape
     for a in range(m):
         for b in range(a + 1):
