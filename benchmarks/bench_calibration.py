@@ -38,7 +38,7 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
-from circlepose.calibration.multiview import GRID_PARAMS, _bundle, _fit_shape, calibrate_images, deformed, grid_extent  # noqa: E402
+from circlepose.calibration.multiview import GRID_PARAMS, calibrate_images, deformed, grid_extent, shaped_bundle  # noqa: E402
 from circlepose.ellipses import find_ellipses  # noqa: E402
 from circlepose.grid import find_grid  # noqa: E402
 from circlepose.locate import locate  # noqa: E402
@@ -61,9 +61,7 @@ def opencv(images, shape=(), flags=0):
             used.append(k)
     size = images[0].shape[::-1]
     extent = grid_extent(obj)
-    guess = _bundle([obj] * len(ip), ip, size, flags)[1:3] if "warp" in shape else None
-    s = _fit_shape([obj] * len(ip), ip, size, flags, shape, extent, guess=guess)[0] if shape else np.zeros(3)
-    rms, K, d = _bundle([deformed(obj, s, extent)] * len(ip), ip, size, flags, guess)[:3]
+    s, _, (rms, K, d, *_) = shaped_bundle([obj] * len(ip), ip, size, flags, shape, extent)
     return rms, K, d.ravel(), used, s
 
 
@@ -135,9 +133,7 @@ def held_out(cal, splits=6):
         objs, pts = [cal.object_points[k] for k in train], [cal.image_points[k] for k in train]
         out = []
         for terms in ((), ("shear",), ("shear", "warp")):
-            guess = _bundle(objs, pts, size, 0)[1:3] if "warp" in terms else None
-            s = _fit_shape(objs, pts, size, 0, terms, extent, guess=guess)[0] if terms else np.zeros(3)
-            _, K, d = _bundle([deformed(o, s, extent) for o in objs], pts, size, 0, guess)[:3]
+            s, _, (_, K, d, *_) = shaped_bundle(objs, pts, size, 0, terms, extent)
             err = []
             for k in test:
                 o = deformed(cal.object_points[k], s, extent)

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import functools
 import math
 
 import numba
@@ -119,14 +120,19 @@ def _full_residual_jacobian(x, y, xd, yd, d):
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
+def _residual_jacobian(x, y, xd, yd, d, full):
+    """`_full_residual_jacobian` or, for the plain model (``full`` False), `_plain_residual_jacobian`."""
+    if full:
+        return _full_residual_jacobian(x, y, xd, yd, d)
+    return _plain_residual_jacobian(x, y, xd, yd, d)
+
+
+@numba.njit(cache=True, error_model="numpy", inline="always")
 def _undistort_point(xd, yd, d, r2_fold, full):
     """Newton from a distorted point on the full model or the plain one; NaN where it fails."""
     x, y = xd, yd
     for _ in range(60):
-        if full:
-            fx, fy, jxx, jxy, jyx, jyy = _full_residual_jacobian(x, y, xd, yd, d)
-        else:
-            fx, fy, jxx, jxy, jyx, jyy = _plain_residual_jacobian(x, y, xd, yd, d)
+        fx, fy, jxx, jxy, jyx, jyy = _residual_jacobian(x, y, xd, yd, d, full)
         det = jxx * jyy - jxy * jyx
         sx = (jyy * fx - jxy * fy) / det
         sy = (jxx * fy - jyx * fx) / det
@@ -136,10 +142,7 @@ def _undistort_point(xd, yd, d, r2_fold, full):
             break
     # Accept only a true root on the model's own sheet, inside the first fold
     # of the radial map (strong coefficients have far roots on outer branches).
-    if full:
-        fx, fy, jxx, jxy, jyx, jyy = _full_residual_jacobian(x, y, xd, yd, d)
-    else:
-        fx, fy, jxx, jxy, jyx, jyy = _plain_residual_jacobian(x, y, xd, yd, d)
+    fx, fy, jxx, jxy, jyx, jyy = _residual_jacobian(x, y, xd, yd, d, full)
     good = (max(abs(fx), abs(fy)) <= 1e-12 * (1.0 + abs(xd) + abs(yd)) and x * x + y * y < r2_fold
             and jxx * jyy - jxy * jyx > 0.0)
     return (x, y) if good else (math.nan, math.nan)
@@ -154,6 +157,17 @@ def _opencv_undistort(xyd, d, r2_fold, out):
     else:
         for i in range(xyd.shape[0]):
             out[i, 0], out[i, 1] = _undistort_point(xyd[i, 0], xyd[i, 1], d, r2_fold, False)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _opencv_distort(xy, d, out):
+    """The distortion (before the tilt) of each point: the models' residuals at ``(xd, yd) = 0``."""
+    if np.any(d[5:12] != 0.0):
+        for i in range(xy.shape[0]):
+            out[i, 0], out[i, 1], _, _, _, _ = _residual_jacobian(xy[i, 0], xy[i, 1], 0.0, 0.0, d, True)
+    else:
+        for i in range(xy.shape[0]):
+            out[i, 0], out[i, 1], _, _, _, _ = _residual_jacobian(xy[i, 0], xy[i, 1], 0.0, 0.0, d, False)
 
 
 def _homography(M, xy):
@@ -334,17 +348,21 @@ class OpenCVCamera(_Posed):
 
     focal = 1.0
 
-    @property
+    # Derived once (the camera is frozen): undistortion needs all three on every call.
+    @functools.cached_property
     def _d14(self) -> np.ndarray:
         return np.pad(self.dist, (0, 14 - self.dist.size))
 
-    @property
+    @functools.cached_property
     def _tilt(self):
-        """The tilt homography, or None for an untilted sensor."""
+        """The tilt homography and its inverse, or None for an untilted sensor."""
         d = self._d14
-        return tilt_matrix(d[12], d[13]) if d[12] or d[13] else None
+        if not (d[12] or d[13]):
+            return None
+        M = tilt_matrix(d[12], d[13])
+        return M, np.linalg.inv(M)
 
-    @property
+    @functools.cached_property
     def r2_fold(self) -> float:
         """Squared radius of the radial model's first fold, d(r radial(r))/dr = 0, or of its first pole
         (inf if neither).
@@ -372,18 +390,12 @@ class OpenCVCamera(_Posed):
     def distort(self, xy) -> np.ndarray:
         """Distorted normalised coordinates of undistorted ones (the tilted sensor's, if it is)."""
         xy = _points(xy, 2, "image points")
-        k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = self._d14[:12]
-        x, y = xy[..., 0], xy[..., 1]
-        r2 = x * x + y * y
-        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        if k4 or k5 or k6:
-            radial = radial / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
-        out = np.stack([x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x),
-                        y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y], axis=-1)
-        if s1 or s2 or s3 or s4:
-            out += np.stack([r2 * (s1 + s2 * r2), r2 * (s3 + s4 * r2)], axis=-1)
-        M = self._tilt
-        return out if M is None else _homography(M, out)
+        flat = np.ascontiguousarray(xy.reshape(-1, 2), dtype=np.float64)
+        out = np.empty_like(flat)
+        _opencv_distort(flat, self._d14, out)
+        if self._tilt is not None:
+            out = _homography(self._tilt[0], out)
+        return out.reshape(xy.shape)
 
     def undistort(self, xyd) -> np.ndarray:
         """Undistorted normalised coordinates: the tilt undone exactly, then 2-D Newton on the rest of
@@ -392,12 +404,10 @@ class OpenCVCamera(_Posed):
         if not np.any(self.dist):
             return xyd.copy()
         flat = np.ascontiguousarray(xyd.reshape(-1, 2), dtype=np.float64)
-        M = self._tilt
-        if M is not None:
-            flat = np.ascontiguousarray(_homography(np.linalg.inv(M), flat))
+        if self._tilt is not None:
+            flat = np.ascontiguousarray(_homography(self._tilt[1], flat))
         out = np.empty_like(flat)
-        d = self._d14
-        _opencv_undistort(flat, d, self.r2_fold, out)
+        _opencv_undistort(flat, self._d14, self.r2_fold, out)
         return out.reshape(xyd.shape)
 
     @property

@@ -142,22 +142,22 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
     else 1, linear). Blobs are detected on the stored levels and fitted on
     the light; ``contrast`` is then in light units.
     """
-    img = as_grey_image(image)
+    stored = np.asarray(image)
+    img = as_grey_image(stored)
     # Where an integer image clips (the grey-level fit treats its black and top as "at most" and "at least"):
     # known before the conversion to floats.
-    clip = clip_levels(np.asarray(image).dtype)
+    clip = clip_levels(stored.dtype)
     if refine not in ("grey", "none") or edges not in ("gradient", "moment"):
         raise ValueError(f"refine must be 'grey' or 'none' and edges 'gradient' or 'moment', got {refine!r}, {edges!r}")
     if params is None:
         params = DetectParams(polarity=polarity)
-    if np.asarray(image).dtype.kind == "f" and img.min() >= 0 and img.max() <= 1:
+    if stored.dtype.kind == "f" and img.min() >= 0 and img.max() <= 1:
         # Levels in [0, 1] (scikit-image's convention for floats): the contrast limit is in 8-bit levels.
         params = dataclasses.replace(params, min_contrast=params.min_contrast / 255)
     if gamma is None:
         gamma = camera.gamma if camera is not None else 1.0
     light = linear_image(img, gamma, clip[1])
     out = []
-    stored = np.asarray(image)
     for cand in detect_blobs(stored if stored.dtype in (np.uint8, np.uint16) else img, params):
         if light is not img:
             inside, outside = linear_image(np.array([cand.inside_level, cand.outside_level]), gamma, clip[1])

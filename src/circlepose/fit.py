@@ -261,17 +261,15 @@ def damped_step(H, g, lam):
     `np.linalg.solve` only where the damped matrix is not positive definite.
     """
     m = H.shape[0]
-    L = H.copy()
+    A = H.copy()
     for j in range(m):
-        L[j, j] += lam * (H[j, j] + 1e-18)
+        A[j, j] += lam * (H[j, j] + 1e-18)
+    L = A.copy()
     for j in range(m):
         d = L[j, j]
         for k in range(j):
             d -= L[j, k] * L[j, k]
         if not d > 1e-300:
-            A = H.copy()
-            for i in range(m):
-                A[i, i] += lam * (H[i, i] + 1e-18)
             return np.linalg.solve(A, -g)
         d = math.sqrt(d)
         L[j, j] = d

@@ -89,6 +89,14 @@ def _kabsch(src, dst):
     return R, cd - R @ cs
 
 
+def _pnp(X, rays, R, t):
+    """The pose ``(R, t)`` refined (``cv2.solvePnP``, from ``R, t``) so that the points ``X`` project on their
+    ``rays`` (``(x / z, y / z)``); None where it fails."""
+    ok, rvec, tvec = cv2.solvePnP(X, rays, np.eye(3), None, cv2.Rodrigues(R)[0], np.array(t, dtype=float),
+                                  useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
+    return (cv2.Rodrigues(rvec)[0], tvec.ravel()) if ok else None
+
+
 def _grow(tc, rays, R, t, spacing, rounds=10):
     """Refine a target pose hypothesis on every circle it explains, in the image.
 
@@ -111,11 +119,10 @@ def _grow(tc, rays, R, t, spacing, rounds=10):
         near = dd[np.arange(len(tc)), k] < 0.4 * spacing / pred[:, 2]
         if near.sum() < 4:
             break
-        ok, rvec, tvec = cv2.solvePnP(tc[near], rays[k[near]], np.eye(3), None, cv2.Rodrigues(R)[0], t.copy(),
-                                      useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
-        if not ok:
+        refit = _pnp(tc[near], rays[k[near]], R, t)
+        if refit is None:
             break
-        R2, t2 = cv2.Rodrigues(rvec)[0], tvec.ravel()
+        R2, t2 = refit
         done = np.allclose(R2, R, atol=1e-10) and np.allclose(t2, t, atol=1e-10 * np.linalg.norm(t))
         R, t = R2, t2
         if done:
@@ -137,13 +144,10 @@ def _refit_pose(X_target, c_cam, R, t):
         return np.sqrt(np.mean(np.sum((p[:, :2] / p[:, 2:] - c_cam[:, :2] / c_cam[:, 2:]) ** 2, axis=1)))
 
     R3, t3 = _kabsch(X_target, c_cam)
-    ok, rvec, tvec = cv2.solvePnP(X_target, c_cam[:, :2] / c_cam[:, 2:], np.eye(3), None, cv2.Rodrigues(R)[0],
-                                  np.array(t, dtype=float).copy(), useExtrinsicGuess=True,
-                                  flags=cv2.SOLVEPNP_ITERATIVE)
-    if not ok:
+    refit = _pnp(X_target, c_cam[:, :2] / c_cam[:, 2:], R, t)
+    if refit is None:
         return R3, t3
-    R2, t2 = cv2.Rodrigues(rvec)[0], tvec.ravel()
-    return (R3, t3) if miss(R3, t3) <= 2 * miss(R2, t2) else (R2, t2)
+    return (R3, t3) if miss(R3, t3) <= 2 * miss(*refit) else refit
 
 
 def _match_target(target, centers, normals, valid, prefer=None, sizes=None, facing=-1.0):

@@ -26,7 +26,7 @@ the projected circles themselves.
 
 The model can grow where the data ask: OpenCV's rational, thin-prism and
 tilted-sensor terms (``distortion``), and the target's shape
-(``target_shape``, `deformed`, `_fit_shape`): the printed grid's skew and
+(``target_shape``, `deformed`, `shaped_bundle`): the printed grid's skew and
 the card's bow. On the rct webcam photographs the skew is 0.0048 (the
 columns lean by 0.28 degrees) and the bow 0.47 and 0.66 mm at the middle
 (over 229 mm); they take the RMS from 0.178 to 0.166 px (skew) and 0.150 px
@@ -65,7 +65,8 @@ from ..ellipses import find_ellipses
 from ..forward import ellipse_center_shift, projected_ellipses
 from ..grid import GridError, find_grid
 
-__all__ = ["MultiViewCalibration", "calibrate_images", "ellipse_centre_bias", "deformed", "fit_gamma", "grid_extent"]
+__all__ = ["MultiViewCalibration", "calibrate_images", "ellipse_centre_bias", "deformed", "fit_gamma", "grid_extent",
+           "shaped_bundle"]
 
 GRID_PARAMS = DetectParams(polarity="dark", fill_tolerance=0.3, min_contrast=8)
 DISTORTION_TERMS = {"rational": cv2.CALIB_RATIONAL_MODEL, "thin_prism": cv2.CALIB_THIN_PRISM_MODEL,
@@ -178,7 +179,7 @@ def calibrate_images(images, target, passes: int = 3, handedness: str = "front",
     p1, p2, k3``, any of `DISTORTION_TERMS` (``"rational"``: k4-k6,
     ``"thin_prism"``: s1-s4, ``"tilted"``: the sensor's tilt). ``target_shape``:
     also fit the printed grid's ``"shear"`` (skew) and ``"warp"`` (bow),
-    `deformed`, `_fit_shape`; the poses are then the deformed target's.
+    `deformed`, `shaped_bundle`; the poses are then the deformed target's.
     """
     flags = 0
     for name in distortion:
@@ -256,8 +257,19 @@ def grid_extent(centers):
     return (*(0.5 * (lo + hi)), *(0.5 * (hi - lo)))
 
 
-def _fit_shape(objects, points, size, flags, terms, extent, start=None, guess=None):
-    """The target's shape (`deformed`) that minimises the bundle adjustment's residuals: ``(shape, std)``.
+def shaped_bundle(flat, points, size, flags, terms, extent, start=None):
+    """The bundle adjustment (`_bundle`) with the target's shape ``terms`` (of `TARGET_TERMS`) fitted too:
+    ``(shape, shape_std, results)``, ``results`` `_bundle`'s at that shape (with no terms: flat, no std)."""
+    if not terms:
+        return np.zeros(3), {}, _bundle(flat, points, size, flags)
+    # A bowed target is not flat: OpenCV calibrates it only from a start, the flat one's.
+    guess = _bundle(flat, points, size, flags)[1:3] if "warp" in terms else None
+    return _fit_shape(flat, points, size, flags, terms, extent, start, guess)
+
+
+def _fit_shape(objects, points, size, flags, terms, extent, start, guess):
+    """The target's shape (`deformed`) that minimises the bundle adjustment's residuals: ``(shape, std,
+    results)``, ``results`` the bundle adjustment's there.
 
     The skew of a printed grid (paper fed askew) is the one deformation in
     its plane that the camera cannot absorb (a different x and y scale is
@@ -273,13 +285,13 @@ def _fit_shape(objects, points, size, flags, terms, extent, start=None, guess=No
     """
     n = sum(len(q) for q in points)
     idx = [0] * ("shear" in terms) + [1, 2] * ("warp" in terms)
-    if "warp" in terms and guess is None:
-        guess = _bundle(objects, points, size, flags)[1:3]
+    results = {}  # shape -> the bundle adjustment there: the one at the minimum is the answer's
 
     def S(x):
         shape = np.zeros(3)
         shape[idx] = x
-        return _bundle([deformed(o, shape, extent) for o in objects], points, size, flags, guess)[0] ** 2 * n
+        results[tuple(x)] = _bundle([deformed(o, shape, extent) for o in objects], points, size, flags, guess)
+        return results[tuple(x)][0] ** 2 * n
 
     h0 = np.array([1e-3, 1e-3 * extent[2], 1e-3 * extent[3]])[idx]  # shear, and the bow in target units
     m = len(idx)
@@ -316,7 +328,8 @@ def _fit_shape(objects, points, size, flags, terms, extent, start=None, guess=No
         h = h_next
     shape = np.zeros(3)
     shape[idx] = x
-    return shape, {_SHAPE_NAMES[k]: float(v) if np.isfinite(v) else None for k, v in zip(idx, std)}  # JSON: no inf
+    std = {_SHAPE_NAMES[k]: float(v) if np.isfinite(v) else None for k, v in zip(idx, std)}  # JSON: no inf
+    return shape, std, results[tuple(x)]
 
 
 def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, flags=0, shape_terms=()):
@@ -350,14 +363,11 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
     flat = objects
     extent = grid_extent(obj_all)
     points = [m.copy() for m in measured]
-    shape, shape_std, guess = np.zeros(3), {}, None
+    shape = np.zeros(3)
     for p in range(passes):
-        if shape_terms:
-            # A bowed target is not flat: OpenCV calibrates it only from a start, the flat one's.
-            guess = _bundle(flat, points, size, flags)[1:3] if "warp" in shape_terms else None
-            shape, shape_std = _fit_shape(flat, points, size, flags, shape_terms, extent, start=shape, guess=guess)
-            objects = [deformed(o, shape, extent) for o in flat]
-        rms, K, dist, rvecs, tvecs, std_int, _, per_view = _bundle(objects, points, size, flags, guess)
+        shape, shape_std, (rms, K, dist, rvecs, tvecs, std_int, _, per_view) = shaped_bundle(
+            flat, points, size, flags, shape_terms, extent, start=shape)
+        objects = [deformed(o, shape, extent) for o in flat]
         if log:
             log(f"  pass {p + 1}: rms {rms:.4f} px, fx {K[0, 0]:.2f}, fy {K[1, 1]:.2f}, "
                 f"c ({K[0, 2]:.2f}, {K[1, 2]:.2f})" + (f", target shear {shape[0]:+.5f}, warp "
