@@ -54,7 +54,6 @@ from dataclasses import dataclass
 import functools
 import math
 
-import cv2
 import numba
 import numpy as np
 
@@ -82,31 +81,76 @@ def image_blur(sigma_px, sigma_grad):
 
 
 @functools.lru_cache(maxsize=8)
-def _gaussian_kernels(sigma, truncate=4.0):
-    """Sampled Gaussian and its derivative (as scipy's ``gaussian_filter`` uses), for correlation."""
+def gaussian_kernels(sigma, truncate=4.0):
+    """Sampled Gaussian and its derivative (as scipy's ``gaussian_filter`` uses), for correlation, float32."""
     r = int(truncate * sigma + 0.5)
     x = np.arange(-r, r + 1, dtype=np.float64)
     g = np.exp(-0.5 * (x / sigma) ** 2)
     g /= g.sum()
     # Correlation: the derivative kernel is flipped relative to convolution.
-    return g, (x / sigma**2 * g)
+    return g.astype(np.float32), (x / sigma**2 * g).astype(np.float32)
+
+
+@numba.njit(cache=True)
+def gradient_roi(I, v0, v1, u0, u1, g0, g1):
+    """``(gx, gy)`` of the float32 image ``I`` in the box ``[v0, v1) x [u0, u1)``: ``I`` correlated with the
+    separable kernels ``g1 (x) g0`` and ``g0 (x) g1`` (`gaussian_kernels`), from the real pixels around
+    the box, the image's border replicated.
+
+    Written out (OpenCV's sepFilter2D does this filter well) because a
+    blob's box is small: two filter calls on a padded crop cost about 1.5x
+    this one pass, which folds the symmetric and antisymmetric taps and
+    keeps every loop over a row vectorised (rows as slices, so that no index
+    can wrap).
+    """
+    H, W = I.shape
+    r = g0.shape[0] // 2
+    h, w = v1 - v0, u1 - u0
+    wp = w + 2 * r
+    row = np.empty(wp, np.float32)
+    S = np.empty((h + 2 * r, w), np.float32)  # along the rows: smoothed, and differentiated
+    D = np.empty((h + 2 * r, w), np.float32)
+    lo, hi = max(u0 - r, 0), min(u1 + r, W)
+    for j in range(h + 2 * r):
+        yy = min(max(v0 - r + j, 0), H - 1)
+        row[lo - (u0 - r):hi - (u0 - r)] = I[yy, lo:hi]
+        for x in range(lo - (u0 - r)):
+            row[x] = I[yy, 0]
+        for x in range(hi - (u0 - r), wp):
+            row[x] = I[yy, W - 1]
+        Sj, Dj, rc = S[j], D[j], row[r:r + w]
+        for x in range(w):
+            Sj[x] = g0[r] * rc[x]
+            Dj[x] = 0.0
+        for k in range(1, r + 1):
+            a, b = g0[r + k], g1[r + k]
+            rp, rm = row[r + k:r + k + w], row[r - k:r - k + w]
+            for x in range(w):
+                Sj[x] += a * (rp[x] + rm[x])
+                Dj[x] += b * (rp[x] - rm[x])
+    gx = np.empty((h, w), np.float32)
+    gy = np.empty((h, w), np.float32)
+    for y in range(h):
+        gxy, gyy, Dc = gx[y], gy[y], D[y + r]
+        for x in range(w):
+            gxy[x] = g0[r] * Dc[x]
+            gyy[x] = 0.0
+        for k in range(1, r + 1):
+            a, b = g0[r + k], g1[r + k]
+            Dp, Dm, Sp, Sm = D[y + r + k], D[y + r - k], S[y + r + k], S[y + r - k]
+            for x in range(w):
+                gxy[x] += a * (Dp[x] + Dm[x])
+                gyy[x] += b * (Sp[x] - Sm[x])
+    return gx, gy
 
 
 def image_gradient(image, sigma_grad=1.0, roi=None):
-    """``(gx, gy)`` (float32): the image correlated with a Gaussian derivative of ``sigma_grad`` (OpenCV's
-    separable filter). With ``roi = (v0, v1, u0, u1)``, only that region's, filtered from the image around
+    """``(gx, gy)`` (float32): the image correlated with a Gaussian derivative of ``sigma_grad``
+    (`gradient_roi`). With ``roi = (v0, v1, u0, u1)``, only that region's, filtered from the image around
     it: the filter sees real pixels beyond the ROI, not replicated ones, and the cost follows the ROI."""
-    g0, g1 = _gaussian_kernels(sigma_grad)
     I = np.asarray(image, dtype=np.float32)
-    if roi is not None:
-        pad = len(g0) // 2
-        v0, v1, u0, u1 = roi
-        V0, U0 = max(v0 - pad, 0), max(u0 - pad, 0)
-        gx, gy = image_gradient(I[V0:min(v1 + pad, I.shape[0]), U0:min(u1 + pad, I.shape[1])], sigma_grad)
-        crop = (slice(v0 - V0, v1 - V0), slice(u0 - U0, u1 - U0))
-        return gx[crop], gy[crop]
-    return (cv2.sepFilter2D(I, cv2.CV_32F, g1, g0, borderType=cv2.BORDER_REPLICATE),
-            cv2.sepFilter2D(I, cv2.CV_32F, g0, g1, borderType=cv2.BORDER_REPLICATE))
+    return gradient_roi(I, *(roi if roi is not None else (0, I.shape[0], 0, I.shape[1])),
+                        *gaussian_kernels(sigma_grad))
 
 
 @numba.njit(cache=True)

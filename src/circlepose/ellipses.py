@@ -17,8 +17,9 @@ import numba
 import numpy as np
 
 from .detect import DetectParams, detect_blobs
-from .edges import (BAND, MIN_FRACTION, SIGMA_GRAD, blur_from_widths, curvature_shift, gradient_edge_core,
-                    gradient_edges, image_blur, image_gradient, moment_arc_correction, moment_edges)
+from .edges import (BAND, MIN_FRACTION, SIGMA_GRAD, blur_from_widths, curvature_shift, gaussian_kernels,
+                    gradient_edge_core, gradient_edges, gradient_roi, image_blur, image_gradient,
+                    moment_arc_correction, moment_edges)
 from .fit import MIN_POINTS, EllipseFit, fit_core, fit_ellipse, fit_ok, fit_result
 from .refine import clip_levels, grey_fit_image, refine_grey
 from .conics import transform_conic
@@ -183,8 +184,8 @@ def _like_the_blob(fit, cand):
 
 
 @numba.njit(cache=True)
-def _gradient_chain(light, gx, gy, mask, sign, v0, u0, start, inside, outside, correct, grey, lo, hi):
-    """One blob's gradient edges, edge fit, curvature correction and refit (``correct``) and grey-level fit
+def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, correct, grey, lo, hi):
+    """One blob's gradient (`edges.gradient_roi` over ``roi`` with the kernels ``g0, g1``), gradient edges, edge fit, curvature correction and refit (``correct``) and grey-level fit
     (``grey``), compiled, since per-blob Python calls cost more than their arithmetic: `edges.gradient_edges`,
     `fit.fit_ellipse` from the blob's moments ellipse ``start``, `edges.curvature_correction`,
     `refine.refine_grey`.
@@ -194,6 +195,8 @@ def _gradient_chain(light, gx, gy, mask, sign, v0, u0, start, inside, outside, c
     unless it failed, and then ``q_grey`` is NaN); ``(px, py)`` the edge points in the image; ``blur_px``
     the edges' (`edges.EdgePoints.image_blur_px`).
     """
+    v0, v1, u0, u1 = roi
+    gx, gy = gradient_roi(light, v0, v1, u0, u1, g0, g1)
     pts, _, _, widths = gradient_edge_core(gx, gy, mask, sign, BAND, MIN_FRACTION)
     sigma = blur_from_widths(widths)
     blur = image_blur(sigma, SIGMA_GRAD)
@@ -211,9 +214,13 @@ def _gradient_chain(light, gx, gy, mask, sign, v0, u0, start, inside, outside, c
     if grey:
         seed = q.copy()
         if not correct and math.isfinite(sigma):
-            # The uncorrected edges lie sigma^2 / (2 rho) inside: grow the seed by that much (rho ~ (a + b) / 2),
-            # which saves the grey-level fit one of its three model evaluations.
-            seed[2:4] += sigma * sigma / (q[2] + q[3])
+            # The uncorrected edges lie sigma^2 / (2 rho) inside: grow the seed by that much at the vertices
+            # (rho = b^2 / a, a^2 / b), which brings it close enough for the grey-level fit's first step to
+            # settle (`refine._settled_step`, 98% of the circles on bench_ellipses.py; 45% with a mean rho):
+            # one model evaluation, where a seed at the uncorrected edges needs three.
+            a2, b2 = q[2] * q[2], q[3] * q[3]
+            seed[2] += 0.5 * sigma * sigma * q[2] / b2
+            seed[3] += 0.5 * sigma * sigma * q[3] / a2
         g, g_cov, r, status = grey_fit_image(light, seed, inside, outside, blur, 4.0, lo, hi)
         if status == 0:
             return 0, g[:5].copy(), g_cov, r, px, py, blur, edge_rms, g
@@ -223,12 +230,12 @@ def _gradient_chain(light, gx, gy, mask, sign, v0, u0, start, inside, outside, c
 def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip):
     """One blob to one ellipse record (see `find_ellipses`)."""
     v0, v1, u0, u1 = cand.roi
-    gx, gy = image_gradient(img, roi=cand.roi)
     start = np.array([*cand.centroid, *cand.axes, cand.angle_rad])  # the blob's moments ellipse
     rec = {"polarity": cand.polarity, "contrast": cand.contrast}
     grey_rms = None
     if edges == "moment":  # the seed's kind, at the gradient maxima's pixels
-        e = gradient_edges(img[v0:v1, u0:u1], cand.label_mask, cand.polarity, gradient=(gx, gy))
+        e = gradient_edges(img[v0:v1, u0:u1], cand.label_mask, cand.polarity,
+                           gradient=image_gradient(img, roi=cand.roi))
         blur = edge_blur = e.image_blur_px
         at = np.unique(np.rint(e.points).astype(int), axis=0)
         pts = moment_edges(img[v0:v1, u0:u1], at).points + [u0, v0]
@@ -246,8 +253,8 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip):
         # The grey-level fit models the blur itself: the corrected edge fit is only needed without it.
         correct = correct_bias and (refine == "none" or camera is not None)
         status, q, cov, res, px, py, edge_blur, edge_rms, g = _gradient_chain(
-            img, gx, gy, cand.label_mask, 1.0 if cand.polarity == "dark" else -1.0, v0, u0, start,
-            cand.inside_level, cand.outside_level, correct, refine == "grey", *clip)
+            img, cand.roi, *gaussian_kernels(SIGMA_GRAD), cand.label_mask, 1.0 if cand.polarity == "dark" else -1.0,
+            start, cand.inside_level, cand.outside_level, correct, refine == "grey", *clip)
         pts = np.stack([px, py], axis=1) if camera is not None else None
         n_edges = len(px)
         fit = (EllipseFit(reason=f"need at least {MIN_POINTS} points, got {n_edges}") if status == 1

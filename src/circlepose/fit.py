@@ -252,25 +252,19 @@ def _residuals_jacobian(p, q):
     return d, J
 
 
-@numba.njit(cache=True, error_model="numpy")
-def damped_step(H, g, lam):
-    """The Levenberg-Marquardt step: solve ``(H + lam diag(H)) step = -g`` (shared by the ellipse fits).
-
-    By Cholesky, written out: LAPACK's call costs several times the
-    arithmetic of these 5 x 5 and 8 x 8 systems inside the compiled fits;
-    `np.linalg.solve` only where the damped matrix is not positive definite.
-    """
-    m = H.shape[0]
-    A = H.copy()
-    for j in range(m):
-        A[j, j] += lam * (H[j, j] + 1e-18)
+@numba.njit(cache=True)
+def cholesky(A):
+    """The lower Cholesky factor of the small symmetric ``A``, or an empty (0, 0) array when ``A`` is not
+    positive definite. Written out, as is `cholesky_solve`: LAPACK's call costs several times the
+    arithmetic of the 5 x 5 and 8 x 8 systems inside the compiled fits."""
+    m = A.shape[0]
     L = A.copy()
     for j in range(m):
         d = L[j, j]
         for k in range(j):
             d -= L[j, k] * L[j, k]
         if not d > 1e-300:
-            return np.linalg.solve(A, -g)
+            return np.empty((0, 0))
         d = math.sqrt(d)
         L[j, j] = d
         for i in range(j + 1, m):
@@ -278,8 +272,15 @@ def damped_step(H, g, lam):
             for k in range(j):
                 t -= L[i, k] * L[j, k]
             L[i, j] = t / d
-    x = -g.copy()
-    for i in range(m):  # L y = -g
+    return L
+
+
+@numba.njit(cache=True)
+def cholesky_solve(L, b):
+    """``x`` with ``L L^T x = b``, ``L`` from `cholesky`."""
+    m = L.shape[0]
+    x = b.copy()
+    for i in range(m):  # L y = b
         for k in range(i):
             x[i] -= L[i, k] * x[k]
         x[i] /= L[i, i]
@@ -288,6 +289,19 @@ def damped_step(H, g, lam):
             x[i] -= L[k, i] * x[k]
         x[i] /= L[i, i]
     return x
+
+
+@numba.njit(cache=True)
+def damped_step(H, g, lam):
+    """The Levenberg-Marquardt step: solve ``(H + lam diag(H)) step = -g`` (shared by the ellipse fits);
+    `np.linalg.solve` only where the damped matrix is not positive definite."""
+    A = H.copy()
+    for j in range(H.shape[0]):
+        A[j, j] += lam * (H[j, j] + 1e-18)
+    L = cholesky(A)
+    if L.shape[0] == 0:
+        return np.linalg.solve(A, -g)
+    return cholesky_solve(L, -g)
 
 
 @numba.njit(cache=True)

@@ -51,7 +51,7 @@ import math
 import numba
 import numpy as np
 
-from .fit import FAST, EllipseFit, at_foot, canonical, covariance, damped_step, feet, fit_result
+from .fit import FAST, EllipseFit, at_foot, canonical, cholesky, cholesky_solve, covariance, damped_step, feet, fit_result
 
 __all__ = ["clip_levels", "refine_grey"]
 
@@ -145,6 +145,41 @@ def _normal_equations(J, r, H, g):
         g[a] = acc
 
 
+@numba.njit(cache=True)
+def _settled_step(q, H, g, s2):
+    """The Gauss-Newton step ``-H^-1 g`` if it may be taken without evaluating the model again, else empty.
+
+    A step that moves the edge by at most ``delta`` (the largest of its
+    moves of the centre and semi-axes, ``(a - b) dangle``, the blur's and
+    ``s dC / C``) lands within about ``delta^2 / s`` of where the evaluated
+    fit would (the model's curvature is on the scale of the blur ``s``;
+    measured on `benchmarks/bench_ellipses.py`'s frames: at most 1.0
+    ``delta^2 / s``). Settled when twice that is at most 1/20 of the smallest
+    standard deviation (white noise, ``s2 H^-1``) of centre and semi-axes,
+    the fit's stopping tolerance. Measured there: every first step settles,
+    and lands within 0.013 standard deviations of the evaluated fit's end.
+    """
+    L = cholesky(H)
+    if L.shape[0] == 0:
+        return np.empty(0)
+    step = cholesky_solve(L, -g)
+    var = np.inf
+    for m in range(4):  # (H^-1)_mm = |L^-1 e_m|^2
+        e = np.zeros(8)
+        e[m] = 1.0
+        for i in range(m, 8):
+            for k in range(m, i):
+                e[i] -= L[i, k] * e[k]
+            e[i] /= L[i, i]
+        var = min(var, e @ e)
+    s = q[7]
+    delta = max(abs(step[0]), abs(step[1]), abs(step[2]), abs(step[3]), abs(q[2] - q[3]) * abs(step[4]),
+                abs(step[7]), s * abs(step[6] / q[6]))
+    if 2.0 * delta * delta / s <= math.sqrt(s2 * var) / 20.0:
+        return step
+    return np.empty(0)
+
+
 @numba.njit(cache=True, error_model="numpy")
 def _grey_lm(px, py, vals, q, max_iter, lo, hi):
     """Levenberg-Marquardt on the grey-level model; returns ``(q, residuals, J, J J^T)`` (the last three at
@@ -153,7 +188,10 @@ def _grey_lm(px, py, vals, q, max_iter, lo, hi):
     It stops once a step moves the parameters by less than 1/20 of their
     standard deviation (``step^T H step <= s^2 / 400``; the estimate's
     mean-square error grows by 0.25% at most), accepted without evaluating
-    the model again.
+    the model again; or once the Gauss-Newton step is settled
+    (`_settled_step`), also accepted unevaluated: from the edge fit's seed,
+    that is the first step, and the fit costs one model evaluation, not two.
+    The returned residuals are then moved by the step to first order.
     """
     n = px.shape[0]
     r, r2 = np.empty(n), np.empty(n)
@@ -189,6 +227,12 @@ def _grey_lm(px, py, vals, q, max_iter, lo, hi):
     tiny = 1.0 / (400.0 * max(n - 8, 1))
     lam = 1e-3
     for _ in range(max_iter):
+        step = _settled_step(q, H, g, cost / max(n - 8, 1))
+        if step.shape[0]:
+            for i in range(n):
+                for m in range(8):
+                    r[i] += J[m, i] * step[m]
+            return q + step, r, J, H
         improved = False
         for _ in range(12):
             step = damped_step(H, g, lam)
@@ -213,6 +257,26 @@ def _grey_lm(px, py, vals, q, max_iter, lo, hi):
     return q, r, J, H
 
 
+@numba.njit(cache=True, fastmath=FAST)
+def _score_products(J, r, P):
+    """``sum_i s_i s_i^T``, ``s_i = r_i (J[:5, i] - P^T J[5:, i])``: the sandwich's meat, row by row so that
+    the loops over pixels vectorise (4x faster than a pixel at a time)."""
+    n = J.shape[1]
+    S = np.empty((5, n))
+    for a in range(5):
+        p0, p1, p2 = P[0, a], P[1, a], P[2, a]
+        for i in range(n):
+            S[a, i] = r[i] * (J[a, i] - J[5, i] * p0 - J[6, i] * p1 - J[7, i] * p2)
+    M = np.empty((5, 5))
+    for a in range(5):
+        for b in range(a + 1):
+            acc = 0.0
+            for i in range(n):
+                acc += S[a, i] * S[b, i]
+            M[a, b] = M[b, a] = acc
+    return M
+
+
 @numba.njit(cache=True)
 def robust_covariance(J, H, r, dof):
     """The covariance of ``(xc, yc, a, b, angle)``, honest when the residuals are not white noise.
@@ -233,17 +297,7 @@ def robust_covariance(J, H, r, dof):
         return np.full((5, 5), np.inf)
     P = H33 @ np.ascontiguousarray(H[5:, :5])
     He = H[:5, :5] - np.ascontiguousarray(H[:5, 5:]) @ P
-    M = np.zeros((5, 5))
-    s = np.empty(5)
-    for i in range(J.shape[1]):
-        for a in range(5):
-            s[a] = r[i] * (J[a, i] - J[5, i] * P[0, a] - J[6, i] * P[1, a] - J[7, i] * P[2, a])
-        for a in range(5):
-            for b in range(a + 1):
-                M[a, b] += s[a] * s[b]
-    for a in range(5):
-        for b in range(a):
-            M[b, a] = M[a, b]
+    M = _score_products(J, r, P)
     Hi = covariance(He, 1.0)
     if not np.isfinite(Hi[0, 0]):
         return Hi
