@@ -330,8 +330,10 @@ def _edge_kernel(gx, gy, zone, mask, sign, min_fraction):
                 continue
             dx, dy = gx[y, x] / m0, gy[y, x] / m0
             mp = _spline_at(coef, x + dx, y + dy)
+            if not m0 >= mp:  # (half the pixels fail on the first sample)
+                continue
             mm = _spline_at(coef, x - dx, y - dy)
-            if not (m0 >= mp and m0 > mm):
+            if not m0 > mm:
                 continue
             lm, l0, lp = math.log(max(mm, 1e-300)), math.log(m0), math.log(max(mp, 1e-300))
             den = lm - 2 * l0 + lp

@@ -291,6 +291,60 @@ def cholesky_solve(L, b):
     return x
 
 
+VALLEY = 0.02  # centre std / minor semi-axis beyond which the fit searches along its valley
+_VALLEY_STEPS = (0.5, -0.5, 1.0, -1.0, 2.0, -2.0, 3.0, -3.0, 4.0, -4.0, 6.0, -6.0)  # in standard deviations along the weakest direction
+
+
+@numba.njit(cache=True)
+def newton_step(H, g, cost, dof):
+    """The Gauss-Newton step ``-H^-1 g`` and the smallest and largest standard deviations (white noise,
+    ``s2 H^-1``) of the centre and semi-axes (the first four parameters) at its end, ``s2`` the cost
+    predicted there (``cost + g^T step``: the cost here holds the misfit too) per degree of freedom;
+    an empty step when ``H`` is not positive definite.
+
+    For the fits' settled-step rule, `settled`.
+    """
+    L = cholesky(H)
+    if L.shape[0] == 0:
+        return np.empty(0), np.inf, np.inf
+    step = cholesky_solve(L, -g)
+    m = H.shape[0]
+    lo, hi = np.inf, 0.0
+    for j in range(4):  # (H^-1)_jj = |L^-1 e_j|^2
+        e = np.zeros(m)
+        e[j] = 1.0
+        for i in range(j, m):
+            for k in range(j, i):
+                e[i] -= L[i, k] * e[k]
+            e[i] /= L[i, i]
+        lo, hi = min(lo, e @ e), max(hi, e @ e)
+    s2 = max(cost + g @ step, 0.0) / dof
+    return step, math.sqrt(s2 * lo), math.sqrt(s2 * hi)
+
+
+@numba.njit(cache=True)
+def settled(q, step, std, std_max, delta, L):
+    """Whether the Gauss-Newton ``step`` (`newton_step`, with its ``std`` and ``std_max``) from the ellipse
+    ``q`` may be taken without evaluating the model again.
+
+    A step that moves the ellipse by at most ``delta`` lands within about
+    ``delta^2 / L`` of where an evaluated fit would, ``L`` the length over
+    which the model bends (the grey-level edge's blur; the edge points'
+    smallest radius of curvature); and the angle bends on its own: the
+    ellipticity ``(a - b) / 2`` turns by ``2 dangle``, the linear step
+    leaves ``(a - b) dangle^2`` off (near circles: large turns). Taken
+    when twice the larger is at most 1/20 of that standard deviation, the
+    fits' stopping tolerance, and only on well-determined ellipses (no
+    standard deviation beyond `VALLEY` of the minor semi-axis): on a short
+    arc the objective's valley bends on the scale of the errors themselves
+    (there, 31 of the 200 trials of `tests/test_fit.py`'s short-arc test
+    would stop short of a minimum).
+    """
+    if std_max > VALLEY * min(q[2], q[3]):
+        return False
+    return 2.0 * max(delta * delta / L, abs(q[2] - q[3]) * step[4] * step[4]) <= std / 20.0
+
+
 @numba.njit(cache=True)
 def damped_step(H, g, lam):
     """The Levenberg-Marquardt step: solve ``(H + lam diag(H)) step = -g`` (shared by the ellipse fits);
@@ -353,7 +407,9 @@ def _lm(px, py, q, robust, max_iter):
 
     Returns ``(q, weights, d, J)``, the residuals and Jacobian at the solution
     (at the last evaluated point when the last step, below 1/20 of the
-    standard deviations, is taken without evaluating it: as in the grey-level fit).
+    standard deviations or, unless robust, `settled`, is taken without
+    evaluating it, the residuals then moved by it to first order: as in the
+    grey-level fit).
     """
     n = px.shape[0]
     d = np.empty(n)
@@ -373,6 +429,15 @@ def _lm(px, py, q, robust, max_iter):
             for i in range(n):
                 w[i] = 1.0 if abs(d[i]) <= k else k / abs(d[i])
         cost = _weighted_normal(J, w, d, H, g)
+        if not robust:  # (the weights would move with the step)
+            step, std, std_max = newton_step(H, g, cost, max(n - 5, 1))
+            a, b = max(q[2], q[3]), min(q[2], q[3])
+            if step.shape[0] and b > 0 and settled(q, step, std, std_max, max(  # bending over the smallest radius, b^2 / a
+                    abs(step[0]), abs(step[1]), abs(step[2]), abs(step[3]), (a - b) * abs(step[4])), b * b / a):
+                for i in range(n):
+                    for k in range(5):
+                        d[i] += J[i, k] * step[k]
+                return q + step, w, d, J
         improved = False
         step = np.zeros(5)
         for _ in range(10):
@@ -410,10 +475,6 @@ def _loss(d, k):
     return out
 
 
-VALLEY = 0.02  # centre std / minor semi-axis beyond which the fit searches along its valley
-_VALLEY_STEPS = (0.5, -0.5, 1.0, -1.0, 2.0, -2.0, 3.0, -3.0, 4.0, -4.0, 6.0, -6.0)  # in standard deviations along the weakest direction
-
-
 @numba.njit(cache=True)
 def fit_core(px, py, q0, robust, max_iter):
     """Compiled `fit_ellipse` from a start ``q0``: ``(q, cov, d, w)``, canonical, ``cov = s^2 (J^T W J)^-1``.
@@ -423,12 +484,13 @@ def fit_core(px, py, q0, robust, max_iter):
     arc at 0.2 px of noise, a third of the fits stop in one that is not the
     lowest (started at the true ellipse, they find lower ones). So where the
     centre is that poorly determined (its std beyond `VALLEY` of the minor
-    semi-axis: arcs under about 150 degrees), the fit starts again at 1, 2
-    and 4 standard deviations either way along its worst-determined
-    direction and keeps the lowest minimum (`benchmarks/bench_fit.py`: the
-    centre's RMS on 90-degree arcs 6-10% lower at 0.2 px and 2-3% at 0.1 px,
-    within 3% of the best that fits also started at the true ellipse find;
-    full ellipses never search).
+    semi-axis: arcs under about 150 degrees), the fit starts again at 0.5,
+    1, 2, 3, 4 and 6 standard deviations either way along its
+    worst-determined direction and keeps the lowest minimum
+    (`benchmarks/bench_fit.py`: the centre's RMS on 90-degree arcs at 0.2 px
+    1.17-1.29x the KCR bound, was 1.24-1.43x, and at 0.1 px 1.04-1.11x, was
+    1.06-1.15x; within 3% of the best that fits also started at the true
+    ellipse find; full ellipses never search).
     """
     q, w, d, J = _lm(px, py, q0.copy(), robust, max_iter)
     H, g = np.empty((5, 5)), np.empty(5)

@@ -51,7 +51,7 @@ import math
 import numba
 import numpy as np
 
-from .fit import FAST, EllipseFit, at_foot, canonical, cholesky, cholesky_solve, covariance, damped_step, feet, fit_result
+from .fit import FAST, EllipseFit, at_foot, canonical, covariance, damped_step, feet, fit_result, newton_step, settled
 
 __all__ = ["clip_levels", "refine_grey"]
 
@@ -146,38 +146,23 @@ def _normal_equations(J, r, H, g):
 
 
 @numba.njit(cache=True)
-def _settled_step(q, H, g, s2):
-    """The Gauss-Newton step ``-H^-1 g`` if it may be taken without evaluating the model again, else empty.
+def _settled_step(q, H, g, cost, dof):
+    """The Gauss-Newton step if it is settled (`fit.newton_step`) on the scale of the blur ``s``, else empty.
 
-    A step that moves the edge by at most ``delta`` (the largest of its
-    moves of the centre and semi-axes, ``(a - b) dangle``, the blur's and
-    ``s dC / C``) lands within about ``delta^2 / s`` of where the evaluated
-    fit would (the model's curvature is on the scale of the blur ``s``;
-    measured on `benchmarks/bench_ellipses.py`'s frames: at most 1.0
-    ``delta^2 / s``). Settled when twice that is at most 1/20 of the smallest
-    standard deviation (white noise, ``s2 H^-1``) of centre and semi-axes,
-    the fit's stopping tolerance. Measured there: every first step settles,
-    and lands within 0.013 standard deviations of the evaluated fit's end.
+    The step moves the edge by at most ``delta``: the largest of its moves
+    of the centre and semi-axes, ``(a - b) dangle``, the blur's and
+    ``s dC / C``. Measured on `benchmarks/bench_ellipses.py`'s frames: such a
+    step lands within ``1.0 delta^2 / s`` of the evaluated fit's end; every
+    first step from the image stage's seed settles, within 0.013 standard
+    deviations of that end.
     """
-    L = cholesky(H)
-    if L.shape[0] == 0:
-        return np.empty(0)
-    step = cholesky_solve(L, -g)
-    var = np.inf
-    for m in range(4):  # (H^-1)_mm = |L^-1 e_m|^2
-        e = np.zeros(8)
-        e[m] = 1.0
-        for i in range(m, 8):
-            for k in range(m, i):
-                e[i] -= L[i, k] * e[k]
-            e[i] /= L[i, i]
-        var = min(var, e @ e)
+    step, std, std_max = newton_step(H, g, cost, dof)
+    if step.shape[0] == 0:
+        return step
     s = q[7]
     delta = max(abs(step[0]), abs(step[1]), abs(step[2]), abs(step[3]), abs(q[2] - q[3]) * abs(step[4]),
                 abs(step[7]), s * abs(step[6] / q[6]))
-    if 2.0 * delta * delta / s <= math.sqrt(s2 * var) / 20.0:
-        return step
-    return np.empty(0)
+    return step if settled(q, step, std, std_max, delta, s) else np.empty(0)
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -227,7 +212,7 @@ def _grey_lm(px, py, vals, q, max_iter, lo, hi):
     tiny = 1.0 / (400.0 * max(n - 8, 1))
     lam = 1e-3
     for _ in range(max_iter):
-        step = _settled_step(q, H, g, cost / max(n - 8, 1))
+        step = _settled_step(q, H, g, cost, max(n - 8, 1))
         if step.shape[0]:
             for i in range(n):
                 for m in range(8):
