@@ -97,13 +97,19 @@ def _component_boxes(labels, n):
     hi_u = np.full(n, -1)
     hi_v = np.full(n, -1)
     area = np.zeros(n, np.int64)
-    for y in range(labels.shape[0]):
-        for x in range(labels.shape[1]):
-            k = labels[y, x]
+    W = labels.shape[1]
+    for y in range(labels.shape[0]):  # run by run: a run's pixels cost one comparison each
+        row = labels[y]
+        x = 0
+        while x < W:
+            k, x0 = row[x], x
+            x += 1
+            while x < W and row[x] == k:
+                x += 1
             if k:
-                area[k] += 1
-                lo_u[k] = min(lo_u[k], x)
-                hi_u[k] = max(hi_u[k], x)
+                area[k] += x - x0
+                lo_u[k] = min(lo_u[k], x0)
+                hi_u[k] = max(hi_u[k], x - 1)
                 lo_v[k] = min(lo_v[k], y)
                 hi_v[k] = max(hi_v[k], y)
     out = np.empty((n, 5), np.int64)
@@ -114,84 +120,80 @@ def _component_boxes(labels, n):
 
 
 @numba.njit(cache=True)
-def _spread(m, r, grow):
-    """``m`` (bool) dilated (``grow``) or eroded by the (2r + 1)-square, out of the box counting as outside.
-
-    The square is separable: window counts from running sums along the
-    rows, then down the columns (row by row, so that the loops stream).
-    """
-    h, w = m.shape
-    need = 1 if grow else 2 * r + 1
-    S = np.zeros(w + 2 * r + 1, np.int64)  # a row's running sums, r zeros padded each side
-    T = np.zeros((h + 2 * r + 1, w), np.int64)  # running sums down the columns of the row pass
-    for y in range(h):
-        acc = 0  # in a register: a chain through memory would cost twice the whole pass
-        for x in range(w):
-            acc += m[y, x]
-            S[r + x + 1] = acc
-        S[w + r + 1:] = acc
-        for x in range(w):
-            T[y + r + 1, x] = T[y + r, x] + (S[x + 2 * r + 1] - S[x] >= need)
-    for y in range(h + r, h + 2 * r):
-        T[y + 1] = T[y]
-    out = np.empty((h, w), np.bool_)
-    for y in range(h):
-        for x in range(w):
-            out[y, x] = T[y + 2 * r + 1, x] - T[y, x] >= need
-    return out
-
-
-@numba.njit(cache=True)
-def _blob_stats(img, labels, k, V0, V1, U0, U1):
-    """Centroid and second central moments of component ``k``, and its inside and outside levels.
+def _blob_stats(img, labels, core, near, k, V0, V1, U0, U1):
+    """Centroid and second central moments of component ``k``, its inside and outside levels, and its
+    pixels in the box (a bool mask).
 
     Inside: the median of its pixels whose 8 neighbours are all in it (the
     core); outside: the median of the unlabelled pixels within 2 pixels
     (Chebyshev) of it (the ring); for blobs over 400 pixels, on every other
     row and column, which still leaves a hundred samples or more for each
-    median. NaN levels when either set is empty. Compiled: per-blob numpy
-    calls cost more than labelling the frame.
+    median. NaN levels when either set is empty. ``core`` and ``near``: the
+    whole mask eroded by the 3 x 3 square and dilated by the 5 x 5 (OpenCV,
+    once a frame); a component's core is exactly its pixels in ``core``,
+    and a ``near`` pixel is in its ring when one of its 5 x 5 is the
+    component's (all of them, with no other component within 2 pixels of
+    the box). Compiled: per-blob numpy calls cost more than labelling the
+    frame.
     """
+    H, W = labels.shape
     h, w = V1 - V0, U1 - U0
     mine = np.empty((h, w), np.bool_)
-    n, su, sv, suu, suv, svv = 0, 0.0, 0.0, 0.0, 0.0, 0.0
+    n, su, sv, suu, suv, svv = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
     for y in range(h):
+        rn, ru, ruu = 0.0, 0.0, 0.0
         for x in range(w):
-            mine[y, x] = labels[V0 + y, U0 + x] == k
-            if mine[y, x]:
-                n += 1
-                su += x
-                sv += y
-                suu += x * x
-                suv += x * y
-                svv += y * y
+            m = labels[V0 + y, U0 + x] == k
+            mine[y, x] = m
+            f = np.float64(m)
+            rn += f
+            ru += f * x
+            ruu += f * x * x
+        n += rn
+        su += ru
+        sv += rn * y
+        suu += ruu
+        suv += ru * y
+        svv += rn * y * y
     cu, cv = su / n, sv / n
-    core, near = _spread(mine, 1, False), _spread(mine, 2, True)
+    # With no other component within 2 pixels of the box, every near pixel in it is near this one.
+    alone = True
+    for Y in range(max(V0 - 2, 0), min(V1 + 2, H)):
+        for X in range(max(U0 - 2, 0), min(U1 + 2, W)):
+            alone &= labels[Y, X] == 0 or labels[Y, X] == k
     stride = 2 if n > 400 else 1
     inner = np.empty(h * w)
     ring = np.empty(h * w)
     nc = nr = 0
     for y in range(0, h, stride):
         for x in range(0, w, stride):
-            if core[y, x]:
-                inner[nc] = img[V0 + y, U0 + x]
-                nc += 1
-            elif near[y, x] and labels[V0 + y, U0 + x] == 0:
-                ring[nr] = img[V0 + y, U0 + x]
-                nr += 1
+            Y, X = V0 + y, U0 + x
+            if mine[y, x]:
+                if core[Y, X]:
+                    inner[nc] = img[Y, X]
+                    nc += 1
+            elif near[Y, X] and labels[Y, X] == 0:
+                hit = alone
+                for yy in range(max(Y - 2, 0), min(Y + 3, H) if not alone else 0):
+                    for xx in range(max(X - 2, 0), min(X + 3, W)):
+                        hit |= labels[yy, xx] == k
+                if hit:
+                    ring[nr] = img[Y, X]
+                    nr += 1
     inside = np.median(inner[:nc]) if nc else np.nan
     outside = np.median(ring[:nr]) if nr else np.nan
-    return cu + U0, cv + V0, suu / n - cu * cu, suv / n - cu * cv, svv / n - cv * cv, inside, outside
+    return cu + U0, cv + V0, suu / n - cu * cu, suv / n - cu * cv, svv / n - cv * cv, inside, outside, mine
 
 
 @numba.njit(cache=True)
-def _select(img, labels, n, p):
+def _select(img, labels, core, near, n, p):
     """The components that pass the limits ``p`` (see `detect_blobs`): rows of
-    ``(label, V0, V1, U0, U1, area, cu, cv, a, b, angle, inside, outside)``."""
+    ``(label, V0, V1, U0, U1, area, cu, cv, a, b, angle, inside, outside)``, and their masks in their boxes."""
     min_area, max_area, include_border, margin, min_axis_ratio, fill_tolerance, min_contrast = p
     H, W = labels.shape
     stats = _component_boxes(labels, n)
     out = np.empty((n, 13))
+    masks = [np.empty((0, 0), np.bool_)]
     m = 0
     for k in range(1, n):
         u0, v0, w, h, area = stats[k]
@@ -201,7 +203,7 @@ def _select(img, labels, n, p):
             continue
         mg = int(margin)
         V0, V1, U0, U1 = max(v0 - mg, 0), min(v0 + h + mg, H), max(u0 - mg, 0), min(u0 + w + mg, W)
-        cu, cv, cuu, cuv, cvv, inside, outside = _blob_stats(img, labels, k, V0, V1, U0, U1)
+        cu, cv, cuu, cuv, cvv, inside, outside, mine = _blob_stats(img, labels, core, near, k, V0, V1, U0, U1)
         if not np.isfinite(inside + outside):  # no core or no ring
             continue
         # The moments ellipse (a pixel's own extent adds 1/12), by the closed-form 2 x 2 eigenvalues.
@@ -215,8 +217,13 @@ def _select(img, labels, n, p):
             continue
         out[m] = np.array([k, V0, V1, U0, U1, area, cu, cv, a, b, 0.5 * math.atan2(2.0 * cuv, cuu - cvv), inside,
                            outside], dtype=np.float64)
+        masks.append(mine)
         m += 1
-    return out[:m]
+    return out[:m], masks[1:]
+
+
+_SQUARE3 = np.ones((3, 3), np.uint8)
+_SQUARE5 = np.ones((5, 5), np.uint8)
 
 
 def detect_blobs(image, params: DetectParams = DetectParams()) -> list[Candidate]:
@@ -235,9 +242,12 @@ def detect_blobs(image, params: DetectParams = DetectParams()) -> list[Candidate
         # OpenCV's comparisons: one vectorised pass each, no temporaries (0/255 masks).
         mask = cv2.bitwise_and(cv2.compare(img, thr, cv2.CMP_LT if pol == "dark" else cv2.CMP_GT), spread_ok)
         n, labels = cv2.connectedComponents(mask, connectivity=8)
-        for k, V0, V1, U0, U1, area, cu, cv, a, b, angle, inside, outside in _select(img, labels, n, limits):
-            V0, V1, U0, U1 = int(V0), int(V1), int(U0), int(U1)
-            out.append(Candidate(labels[V0:V1, U0:U1] == k, (V0, V1, U0, U1), area, np.array([cu, cv]),
+        # Out of the frame counts as outside the blobs (as a blob's own box does).
+        core = cv2.erode(mask, _SQUARE3, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+        near = cv2.dilate(mask, _SQUARE5, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+        rows, masks = _select(img, labels, core, near, n, limits)
+        for (k, V0, V1, U0, U1, area, cu, cv, a, b, angle, inside, outside), mine in zip(rows, masks):
+            out.append(Candidate(mine, (int(V0), int(V1), int(U0), int(U1)), area, np.array([cu, cv]),
                                  np.array([a, b]), angle, pol, inside, outside))
     out.sort(key=lambda c: (round(c.centroid[1]), c.centroid[0]))
     return out
