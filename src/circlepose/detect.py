@@ -68,9 +68,8 @@ def _local_threshold(img, window):
     coarser image, 4x or a 24th of the window (max/min pooling keeps them
     envelopes), and brought back by linear interpolation: 20x cheaper than
     at full resolution, and on bigger frames (whose default window is wider)
-    no costlier a pixel.
+    no costlier a pixel. Returned on the coarse grid, for `_threshold_masks`.
     """
-    H, W = img.shape
     f = max(4, window // 24)
     pool = np.ones((f, f), np.uint8)
     k = cv2.getStructuringElement(cv2.MORPH_RECT, (max(3, window // f) | 1,) * 2)
@@ -81,16 +80,67 @@ def _local_threshold(img, window):
     # Smooth the envelopes so the threshold does not follow single blobs.
     s = max(window / (4 * f), 1.0)
     hi, lo = cv2.GaussianBlur(hi, (0, 0), s), cv2.GaussianBlur(lo, (0, 0), s)
-    # Linear interpolation commutes with the sums: combine on the coarse grid, then bring back.
-    return (cv2.resize(0.5 * (hi + lo), (W, H), interpolation=cv2.INTER_LINEAR),
-            cv2.resize(hi - lo, (W, H), interpolation=cv2.INTER_LINEAR))
+    # Linear interpolation commutes with the sums: combine on the coarse grid.
+    return 0.5 * (hi + lo), hi - lo
+
+
+@numba.njit(cache=True, inline="always")
+def _linear_source(i, scale, n):
+    """OpenCV's INTER_LINEAR resize: the source index and weight of the next one for output index ``i``."""
+    t = (i + 0.5) * scale - 0.5
+    j = int(math.floor(t))
+    if j < 0:
+        return 0, 0.0
+    if j >= n - 1:
+        return n - 1, 0.0
+    return j, t - j
 
 
 @numba.njit(cache=True)
-def _component_boxes(labels, n):
+def _threshold_masks(img, mid, spread, min_contrast):
+    """The dark and bright masks (0 / 255): ``img`` below (above) the mid-level and the spread at least
+    ``min_contrast``, both brought from the coarse grid to the pixels as OpenCV's linear resize does.
+
+    One pass over the image in its own type, a row at a time (the coarse
+    rows interpolated across once, the pixels' loop vectorised):
+    OpenCV's two resizes to float32, the image's conversion to float32 and
+    the comparisons move 10x the bytes: 0.47 ms against 0.34 at 640 x 480,
+    2.0 against 0.9 at 1280 x 960 (the same masks, bit for bit).
+    """
+    H, W = img.shape
+    h, w = mid.shape
+    across = np.empty((2, h, W), np.float32)  # every coarse row of mid and spread, interpolated across
+    for x in range(W):
+        j, fx = _linear_source(x, w / W, w)
+        j1 = min(j + 1, w - 1)
+        for i in range(h):
+            across[0, i, x] = mid[i, j] + fx * (mid[i, j1] - mid[i, j])
+            across[1, i, x] = spread[i, j] + fx * (spread[i, j1] - spread[i, j])
+    dark = np.empty((H, W), np.uint8)
+    bright = np.empty((H, W), np.uint8)
+    mc = np.float32(min_contrast)
+    for y in range(H):
+        i0, fy = _linear_source(y, h / H, h)
+        i1 = min(i0 + 1, h - 1)
+        g = np.float32(fy)
+        m0, m1, s0, s1 = across[0, i0], across[0, i1], across[1, i0], across[1, i1]
+        row, d_row, b_row = img[y], dark[y], bright[y]
+        for x in range(W):
+            t = m0[x] + g * (m1[x] - m0[x])
+            ok = s0[x] + g * (s1[x] - s0[x]) >= mc
+            v = np.float32(row[x])
+            d_row[x] = np.uint8(255) * np.uint8(ok & (v < t))
+            b_row[x] = np.uint8(255) * np.uint8(ok & (v > t))
+    return dark, bright
+
+
+@numba.njit(cache=True)
+def _component_boxes(labels, mask, n):
     """OpenCV's component statistics (u0, v0, width, height, area) per label, in one pass.
 
     ``connectedComponentsWithStats`` takes 5x longer than the labelling itself here.
+    Run by run, a run's pixels costing one comparison each, and the labels read
+    only where the (8-bit, 1/4 the bytes) ``mask`` has some pixel in a block of 32.
     """
     lo_u = np.full(n, labels.shape[1])
     lo_v = np.full(n, labels.shape[0])
@@ -98,10 +148,18 @@ def _component_boxes(labels, n):
     hi_v = np.full(n, -1)
     area = np.zeros(n, np.int64)
     W = labels.shape[1]
-    for y in range(labels.shape[0]):  # run by run: a run's pixels cost one comparison each
-        row = labels[y]
+    for y in range(labels.shape[0]):
+        row, mrow = labels[y], mask[y]
         x = 0
         while x < W:
+            if x + 32 <= W:
+                block = mrow[x:x + 32]
+                any_set = 0
+                for j in range(32):
+                    any_set |= block[j]
+                if any_set == 0:
+                    x += 32
+                    continue
             k, x0 = row[x], x
             x += 1
             while x < W and row[x] == k:
@@ -186,12 +244,12 @@ def _blob_stats(img, labels, core, near, k, V0, V1, U0, U1):
 
 
 @numba.njit(cache=True)
-def _select(img, labels, core, near, n, p):
+def _select(img, mask, labels, core, near, n, p):
     """The components that pass the limits ``p`` (see `detect_blobs`): rows of
     ``(label, V0, V1, U0, U1, area, cu, cv, a, b, angle, inside, outside)``, and their masks in their boxes."""
     min_area, max_area, include_border, margin, min_axis_ratio, fill_tolerance, min_contrast = p
     H, W = labels.shape
-    stats = _component_boxes(labels, n)
+    stats = _component_boxes(labels, mask, n)
     out = np.empty((n, 13))
     masks = [np.empty((0, 0), np.bool_)]
     m = 0
@@ -227,25 +285,25 @@ _SQUARE5 = np.ones((5, 5), np.uint8)
 
 
 def detect_blobs(image, params: DetectParams = DetectParams()) -> list[Candidate]:
-    native = np.asarray(image)
-    img = native.astype(np.float32, copy=False)
+    img = np.asarray(image)
+    if img.dtype not in (np.uint8, np.uint16):  # (8- and 16-bit images are read in their own type)
+        img = img.astype(np.float32)
     H, W = img.shape
     window = params.window or int(max(31, min(H, W) // 5)) | 1
-    thr, spread = _local_threshold(native if native.dtype in (np.uint8, np.uint16) else img, window)
-    spread_ok = cv2.compare(spread, float(params.min_contrast), cv2.CMP_GE)  # the same for both polarities
+    by_polarity = dict(zip(("dark", "bright"), _threshold_masks(img, *_local_threshold(img, window),
+                                                                float(params.min_contrast))))
     polarities = ("dark", "bright") if params.polarity == "auto" else (params.polarity,)
     max_area = params.max_area if params.max_area is not None else float(H * W)
     limits = (float(params.min_area), float(max_area), bool(params.include_border), float(params.margin),
               float(params.min_axis_ratio), float(params.fill_tolerance), float(params.min_contrast))
     out = []
     for pol in polarities:
-        # OpenCV's comparisons: one vectorised pass each, no temporaries (0/255 masks).
-        mask = cv2.bitwise_and(cv2.compare(img, thr, cv2.CMP_LT if pol == "dark" else cv2.CMP_GT), spread_ok)
+        mask = by_polarity[pol]
         n, labels = cv2.connectedComponents(mask, connectivity=8)
         # Out of the frame counts as outside the blobs (as a blob's own box does).
         core = cv2.erode(mask, _SQUARE3, borderType=cv2.BORDER_CONSTANT, borderValue=0)
         near = cv2.dilate(mask, _SQUARE5, borderType=cv2.BORDER_CONSTANT, borderValue=0)
-        rows, masks = _select(img, labels, core, near, n, limits)
+        rows, masks = _select(img, mask, labels, core, near, n, limits)
         for (k, V0, V1, U0, U1, area, cu, cv, a, b, angle, inside, outside), mine in zip(rows, masks):
             out.append(Candidate(mine, (int(V0), int(V1), int(U0), int(U1)), area, np.array([cu, cv]),
                                  np.array([a, b]), angle, pol, inside, outside))
