@@ -165,6 +165,40 @@ def _settled_step(q, H, g, cost, dof):
     return step if settled(q, step, std, std_max, delta, s) else np.empty(0)
 
 
+@numba.njit(cache=True, error_model="numpy", fastmath=FAST)
+def _solve_levels(J, r):
+    """The model is linear in B and C: their exact least-squares moves ``(dB, dC)`` from the residuals ``r``
+    and the Jacobian ``J`` (its rows 5 and 6: 1 and Phi, both 0 where clipped), applied to ``r`` in place;
+    returns them and the new cost. Unmoved where nearly everything is clipped."""
+    n = r.shape[0]
+    s1 = sc = scc = sr = scr = 0.0
+    for i in range(n):
+        c = J[6, i]
+        s1 += J[5, i]
+        sc += c
+        scc += c * c
+        sr += r[i]
+        scr += c * r[i]
+    det = s1 * scc - sc * sc
+    if not det > 1e-12 * max(s1 * scc, 1e-300):
+        det = np.inf
+    dB, dC = -(scc * sr - sc * scr) / det, -(s1 * scr - sc * sr) / det
+    cost = 0.0
+    for i in range(n):
+        r[i] += J[5, i] * dB + dC * J[6, i]
+        cost += r[i] * r[i]
+    return dB, dC, cost
+
+
+@numba.njit(cache=True, fastmath=FAST)
+def _move_residuals(J, r, step):
+    """``r += J^T step`` in place: the residuals after a step, to first order."""
+    for m in range(J.shape[0]):
+        t = step[m]
+        for i in range(r.shape[0]):
+            r[i] += J[m, i] * t
+
+
 @numba.njit(cache=True, error_model="numpy")
 def _grey_lm(px, py, vals, q, max_iter, lo, hi):
     """Levenberg-Marquardt on the grey-level model; returns ``(q, residuals, J, J J^T)`` (the last three at
@@ -179,31 +213,13 @@ def _grey_lm(px, py, vals, q, max_iter, lo, hi):
     The returned residuals are then moved by the step to first order.
     """
     n = px.shape[0]
-    r, r2 = np.empty(n), np.empty(n)
-    fc, fs, fc2, fs2 = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
-    J, J2 = np.empty((8, n)), np.empty((8, n))
-    cost = _grey_eval(px, py, vals, q, fc, fs, True, r, J, fc, fs, lo, hi)
-    # The model is linear in B and C: solve them exactly before the first step
-    # (the medians that start them are off by a few grey levels).
-    s1 = sc = scc = sr = scr = 0.0
-    for i in range(n):  # J[5] = 1, J[6] = Phi (both 0 where saturated)
-        c = J[6, i]
-        s1 += J[5, i]
-        sc += c
-        scc += c * c
-        sr += r[i]
-        scr += c * r[i]
-    det = s1 * scc - sc * sc
-    if not det > 1e-12 * max(s1 * scc, 1e-300):  # nearly everything clipped: leave B and C to the steps
-        det = np.inf
-    dB, dC = -(scc * sr - sc * scr) / det, -(s1 * scr - sc * sr) / det
-    scale = (q[6] + dC) / q[6]
-    cost = 0.0
-    for i in range(n):
-        r[i] += J[5, i] * dB + dC * J[6, i]
-        cost += r[i] * r[i]
+    r, fc, fs, J = np.empty(n), np.empty(n), np.empty(n), np.empty((8, n))
+    # The second set, for trial steps, only when the first step does not settle.
+    r2, fc2, fs2, J2 = np.empty(0), np.empty(0), np.empty(0), np.empty((8, 0))
+    _grey_eval(px, py, vals, q, fc, fs, True, r, J, fc, fs, lo, hi)
+    dB, dC, cost = _solve_levels(J, r)
     for k in (0, 1, 2, 3, 4, 7):  # the rows proportional to C
-        J[k] *= scale
+        J[k] *= (q[6] + dC) / q[6]
     q = q.copy()
     q[5] += dB
     q[6] += dC
@@ -214,10 +230,10 @@ def _grey_lm(px, py, vals, q, max_iter, lo, hi):
     for _ in range(max_iter):
         step = _settled_step(q, H, g, cost, max(n - 8, 1))
         if step.shape[0]:
-            for i in range(n):
-                for m in range(8):
-                    r[i] += J[m, i] * step[m]
+            _move_residuals(J, r, step)
             return q + step, r, J, H
+        if J2.shape[1] != n:
+            r2, fc2, fs2, J2 = np.empty(n), np.empty(n), np.empty(n), np.empty((8, n))
         improved = False
         for _ in range(12):
             step = damped_step(H, g, lam)
