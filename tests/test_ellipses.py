@@ -109,6 +109,11 @@ def test_bad_images(image, msg):
         find_ellipses(image)
 
 
+def test_bad_polarity():
+    with pytest.raises(ValueError, match="polarity must be"):
+        find_ellipses(np.eye(20, dtype=np.uint8), polarity="darkest")
+
+
 @pytest.mark.parametrize("polarity,gamma", [("dark", 2.2), ("bright", 2.2), ("dark", 1.6), ("bright", 2.8)])
 def test_gamma_encoded_images_are_fitted_in_light(polarity, gamma):
     # An sRGB-like camera (gamma 2.2): the encoded half-level is a quarter of the light's range, so a dark dot's

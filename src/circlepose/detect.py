@@ -43,6 +43,10 @@ class DetectParams:
     include_border: bool = False
     margin: int = 4  # region of interest beyond the blob's box, pixels
 
+    def __post_init__(self):
+        if self.polarity not in ("auto", "dark", "bright"):
+            raise ValueError(f"polarity must be 'auto', 'dark' or 'bright', got {self.polarity!r}")
+
 
 @dataclass(frozen=True, eq=False)
 class Candidate:
@@ -97,9 +101,10 @@ def _linear_source(i, scale, n):
 
 
 @numba.njit(cache=True)
-def _threshold_masks(img, mid, spread, min_contrast):
+def _threshold_masks(img, mid, spread, min_contrast, dark_too, bright_too):
     """The dark and bright masks (0 / 255): ``img`` below (above) the mid-level and the spread at least
-    ``min_contrast``, both brought from the coarse grid to the pixels as OpenCV's linear resize does.
+    ``min_contrast``, both brought from the coarse grid to the pixels as OpenCV's linear resize does;
+    a polarity not asked for (``dark_too``, ``bright_too``) gives an empty mask.
 
     One pass over the image in its own type, a row at a time (the coarse
     rows interpolated across once, the pixels' loop vectorised):
@@ -116,21 +121,29 @@ def _threshold_masks(img, mid, spread, min_contrast):
         for i in range(h):
             across[0, i, x] = mid[i, j] + fx * (mid[i, j1] - mid[i, j])
             across[1, i, x] = spread[i, j] + fx * (spread[i, j1] - spread[i, j])
-    dark = np.empty((H, W), np.uint8)
-    bright = np.empty((H, W), np.uint8)
+    dark = np.empty((H if dark_too else 0, W), np.uint8)
+    bright = np.empty((H if bright_too else 0, W), np.uint8)
     mc = np.float32(min_contrast)
     for y in range(H):
         i0, fy = _linear_source(y, h / H, h)
         i1 = min(i0 + 1, h - 1)
         g = np.float32(fy)
         m0, m1, s0, s1 = across[0, i0], across[0, i1], across[1, i0], across[1, i1]
-        row, d_row, b_row = img[y], dark[y], bright[y]
-        for x in range(W):
-            t = m0[x] + g * (m1[x] - m0[x])
-            ok = s0[x] + g * (s1[x] - s0[x]) >= mc
-            v = np.float32(row[x])
-            d_row[x] = np.uint8(255) * np.uint8(ok & (v < t))
-            b_row[x] = np.uint8(255) * np.uint8(ok & (v > t))
+        row = img[y]
+        if dark_too and bright_too:
+            d_row, b_row = dark[y], bright[y]
+            for x in range(W):
+                t = m0[x] + g * (m1[x] - m0[x])
+                ok = s0[x] + g * (s1[x] - s0[x]) >= mc
+                v = np.float32(row[x])
+                d_row[x] = np.uint8(255) * np.uint8(ok & (v < t))
+                b_row[x] = np.uint8(255) * np.uint8(ok & (v > t))
+        else:
+            out, sign = (dark[y], np.float32(1.0)) if dark_too else (bright[y], np.float32(-1.0))
+            for x in range(W):  # dark: v < t; bright: -v < -t
+                t = m0[x] + g * (m1[x] - m0[x])
+                ok = s0[x] + g * (s1[x] - s0[x]) >= mc
+                out[x] = np.uint8(255) * np.uint8(ok & (sign * np.float32(row[x]) < sign * t))
     return dark, bright
 
 
@@ -290,9 +303,9 @@ def detect_blobs(image, params: DetectParams = DetectParams()) -> list[Candidate
         img = img.astype(np.float32)
     H, W = img.shape
     window = params.window or int(max(31, min(H, W) // 5)) | 1
-    by_polarity = dict(zip(("dark", "bright"), _threshold_masks(img, *_local_threshold(img, window),
-                                                                float(params.min_contrast))))
     polarities = ("dark", "bright") if params.polarity == "auto" else (params.polarity,)
+    by_polarity = dict(zip(("dark", "bright"), _threshold_masks(
+        img, *_local_threshold(img, window), float(params.min_contrast), "dark" in polarities, "bright" in polarities)))
     max_area = params.max_area if params.max_area is not None else float(H * W)
     limits = (float(params.min_area), float(max_area), bool(params.include_border), float(params.margin),
               float(params.min_axis_ratio), float(params.fill_tolerance), float(params.min_contrast))
