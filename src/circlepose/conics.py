@@ -189,8 +189,9 @@ def ellipse_to_conic(center, semi_axes, angle_deg) -> np.ndarray:
 def ellipse_params_to_conic(q) -> np.ndarray:
     """`ellipse_to_conic` of one ellipse ``q = (xc, yc, a, b, angle_rad)``, without the array machinery
     (the image stage calls it per blob). ``A + C = a^2 + b^2 > 0``: only the norm needs fixing."""
-    c = np.array(_ellipse_coefficients(q[0], q[1], q[2], q[3], math.cos(q[4]), math.sin(q[4])))
-    return c / math.sqrt(float(c @ c))
+    xc, yc, a, b, t = np.asarray(q, dtype=float)[:5].tolist()  # Python floats: numpy scalars' arithmetic is slower
+    c = _ellipse_coefficients(xc, yc, a, b, math.cos(t), math.sin(t))
+    return np.array(c) / math.sqrt(sum(v * v for v in c))
 
 
 def transform_conic(coeffs, H_new_from_old) -> np.ndarray:
