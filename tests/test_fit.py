@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import assume, given
 from hypothesis import strategies as st
 
 from circlepose.fit import _residuals_jacobian, fit_ellipse, taubin_conic
@@ -24,6 +24,31 @@ def test_exact_points_exact_fit(xc, yc, a, ratio, th, arc, t0):
     np.testing.assert_allclose(fit.center, [xc, yc], atol=1e-6 * a)
     np.testing.assert_allclose(fit.semi_axes, [a, b], rtol=1e-6)
     assert fit.rms < 1e-6 * a
+
+
+@given(st.floats(5, 80), st.one_of(st.floats(0.3, 1.0), st.floats(0.98, 1.0)), st.floats(0, np.pi),
+       st.floats(0.02, 0.3), st.integers(0, 2**32 - 1))
+def test_settled_steps_stop_within_the_tolerance(a, ratio, th, sigma, seed):
+    """Steps taken without evaluating the model (`fit.settled`) leave the fit within 1/20 of a standard
+    deviation of the converged minimum, near circles (where the angle bends) included. The noise stays
+    under a tenth of the smallest radius of curvature, where each point's nearest foot is unique (beyond
+    it, near the evolute, the reference's own cold-started feet may pick another branch)."""
+    from scipy.optimize import least_squares
+
+    assume(sigma < 0.1 * a * ratio**2)
+    rng = np.random.default_rng(seed)
+    p = ellipse_points(50.0, -20.0, a, a * ratio, th, np.linspace(0, 2 * np.pi, 120, endpoint=False))
+    p += rng.normal(0, sigma, p.shape)
+    start = np.array([50.3, -20.2, a * 1.01 + 0.3, a * ratio * 0.99, th + 0.05])  # a blob's moments are this far off
+    fit = fit_ellipse(p, initial=start)
+    assert fit
+    ref = least_squares(lambda q: _residuals_jacobian(p, q)[0], fit.params, method="lm", xtol=1e-15, ftol=1e-15)
+    q_ref = ref.x.copy()
+    if q_ref[2] < q_ref[3]:
+        q_ref[2], q_ref[3], q_ref[4] = q_ref[3], q_ref[2], q_ref[4] + np.pi / 2
+    std = np.sqrt(np.diag(fit.cov))[:4]
+    err = np.abs(np.r_[fit.center, fit.semi_axes] - q_ref[:4]) / std
+    assert err.max() <= 0.05, err
 
 
 def test_taubin_is_close_and_centred():

@@ -39,3 +39,44 @@ def test_crushed_blacks_constrain_only_from_above(polarity):
     assert abs(da.mean()) < 0.006 and dc.mean() < 0.005
     da_float, _ = _axis_errors(find_ellipses(img.astype(np.float32), polarity=polarity), truth)
     assert abs(da_float.mean()) > 0.1
+
+
+@pytest.mark.parametrize("tilt,blur,noise,grow", [(0.0, 0.7, 1.0, True), (45.0, 0.7, 1.0, True), (70.0, 0.6, 1.0, True),
+                                                  (30.0, 1.5, 4.0, True), (30.0, 1.5, 1.0, False)])
+def test_the_settled_first_step_stops_within_the_tolerance(tilt, blur, noise, grow):
+    """The image stage's grey-level fit takes its first step unevaluated when it settles: it must end within
+    1/20 of a standard deviation of the converged fit on the same pixels (measured: 0.017 at most), also
+    from a seed at the uncorrected edges (``grow`` False), whose first steps must not settle."""
+    from circlepose.detect import DetectParams, detect_blobs
+    from circlepose.refine import _band_box, _grey_eval, _image_band, grey_solve
+
+    img, _ = seed_plate(polarity="dark", tilt_deg=tilt, blur=blur, noise=noise, background=190, foreground=20)
+    light = img.astype(np.float32)
+    found = find_ellipses(img, polarity="dark", refine="none", correct_bias=False)
+    worst = 0.0
+    for cand, f in zip(detect_blobs(img, DetectParams(polarity="dark")), found):
+        q5 = np.array([*f["center"], *f["semi_axes"], np.radians(f["angle_deg"])])
+        s2 = f["blur_px"] ** 2 + 1.0  # the edges' total blur: the image's and the gradient filter's
+        if grow:  # the image stage's seed (`ellipses._gradient_chain`)
+            q5[2:4] += 0.5 * s2 * q5[2:4] / q5[3:1:-1] ** 2
+        box, half, s0, _ = _band_box(q5, *img.shape, f["blur_px"], 4.0)
+        q0 = np.array([*q5, cand.outside_level, cand.inside_level - cand.outside_level, s0])
+        px, py, vals = _image_band(light, box, q5, half)
+        q, _, _, status = grey_solve(px, py, vals, q0, 0.0, 255.0)
+        assert status == 0
+        n = len(px)
+        r, fc, fs, J = np.empty(n), np.empty(n), np.empty(n), np.empty((8, n))
+        ref = q0.copy()
+        for _ in range(30):  # Gauss-Newton, every step evaluated, to 1e-4 of a standard deviation
+            cost = _grey_eval(px, py, vals, ref, fc, fs, True, r, J, fc, fs, 0.0, 255.0)
+            H = J @ J.T
+            step = np.linalg.solve(H, -J @ r)
+            ref += step
+            if step @ H @ step < 1e-8 * cost / (n - 8):
+                break
+        std = np.sqrt(np.diag(np.linalg.inv(H)) * cost / (n - 8))
+        if ref[2] < ref[3]:  # grey_solve's result is canonical (a >= b)
+            ref[[2, 3]] = ref[[3, 2]]
+            std[[2, 3]] = std[[3, 2]]
+        worst = max(worst, np.max(np.abs(q[:4] - ref[:4]) / std[:4]))
+    assert worst <= 0.05, worst

@@ -10,7 +10,7 @@ dark to bright), the gradient magnitude, and the edge's total blur
 
 Method
 ------
-Gaussian-derivative gradient (``sigma_grad``, OpenCV's separable filter);
+Gaussian-derivative gradient (``sigma_grad``, separable, `gradient_roi`);
 non-maximum suppression of the magnitude along the gradient direction,
 sampled from its cubic spline (mirror boundaries); the maximum located by a
 parabola through the *logarithm* of three magnitudes one pixel apart along

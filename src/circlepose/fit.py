@@ -331,8 +331,9 @@ def settled(q, step, std, std_max, delta, L):
     ``delta^2 / L`` of where an evaluated fit would, ``L`` the length over
     which the model bends (the grey-level edge's blur; the edge points'
     smallest radius of curvature); and the angle bends on its own: the
-    ellipticity ``(a - b) / 2`` turns by ``2 dangle``, the linear step
-    leaves ``(a - b) dangle^2`` off (near circles: large turns). Taken
+    ellipticity ``(a - b) / 2`` turns by ``2 dangle`` while it grows by
+    ``(da - db) / 2``, and the linear step leaves ``(a - b) dangle^2 +
+    |da - db| |dangle|`` off (near circles: large turns). Taken
     when twice the larger is at most 1/20 of that standard deviation, the
     fits' stopping tolerance, and only on well-determined ellipses (no
     standard deviation beyond `VALLEY` of the minor semi-axis): on a short
@@ -342,7 +343,8 @@ def settled(q, step, std, std_max, delta, L):
     """
     if std_max > VALLEY * min(q[2], q[3]):
         return False
-    return 2.0 * max(delta * delta / L, abs(q[2] - q[3]) * step[4] * step[4]) <= std / 20.0
+    turn = abs(step[4])
+    return 2.0 * max(delta * delta / L, (abs(q[2] - q[3]) * turn + abs(step[2] - step[3])) * turn) <= std / 20.0
 
 
 @numba.njit(cache=True)

@@ -38,10 +38,12 @@ The whole fit is compiled (`grey_solve`), and each model evaluation costs no
 trigonometry and no library call, so that its loop over pixels vectorises:
 the feet move as rotations (`fit.feet`), one polynomial ``exp`` gives both
 the density and the CDF (`_gauss`, `_normal_cdf`), and B and C are solved
-exactly before the first step; it stops at 1/20 of a standard deviation.
-Measured: about 0.07 ms a circle on `benchmarks/bench_ellipses.py`'s frames
-(25-60 px across, about 1400 pixels in the band, two model evaluations
-from the seed the image stage gives: 24 us cold, 11 us warm).
+exactly before the first step; it stops at 1/20 of a standard deviation,
+and a step that settles (`_settled_step`) is taken without evaluating the
+model again. Measured on `benchmarks/bench_ellipses.py`'s frames (25-60 px
+across, about 1400 pixels in the band): from the seed the image stage
+gives, one model evaluation (20 us) and about 0.06 ms a circle in all,
+covariance included.
 """
 
 from __future__ import annotations

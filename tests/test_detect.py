@@ -1,0 +1,52 @@
+import cv2
+import numpy as np
+import pytest
+
+from circlepose.detect import DetectParams, _component_boxes, _local_threshold, _threshold_masks, detect_blobs
+from tests.scenes import seed_plate
+
+
+@pytest.mark.parametrize("shape", [(480, 640), (301, 517)])
+def test_threshold_masks_are_opencvs_resize_and_comparisons(shape):
+    """The one-pass masks against OpenCV's linear resize of the coarse mid-level and spread and its
+    comparisons, bit for bit."""
+    img, _ = seed_plate(tilt_deg=25.0, noise=1.0)
+    img = np.ascontiguousarray(img[:shape[0], :shape[1]])
+    mid, spread = _local_threshold(img, 97)
+    dark, bright = _threshold_masks(img, mid, spread, 12.0, True, True)
+    H, W = img.shape
+    thr = cv2.resize(mid, (W, H), interpolation=cv2.INTER_LINEAR)
+    ok = cv2.compare(cv2.resize(spread, (W, H), interpolation=cv2.INTER_LINEAR), 12.0, cv2.CMP_GE)
+    f = img.astype(np.float32)
+    np.testing.assert_array_equal(dark, cv2.bitwise_and(cv2.compare(f, thr, cv2.CMP_LT), ok))
+    np.testing.assert_array_equal(bright, cv2.bitwise_and(cv2.compare(f, thr, cv2.CMP_GT), ok))
+    only_dark, none = _threshold_masks(img, mid, spread, 12.0, True, False)
+    np.testing.assert_array_equal(only_dark, dark)
+    assert none.size == 0
+    assert dark.any() and not (dark & bright).any()
+
+
+def test_component_boxes_are_opencvs_statistics():
+    rng = np.random.default_rng(3)
+    mask = ((rng.random((200, 333)) < 0.3) * 255).astype(np.uint8)  # many small components, some 32-px gaps
+    mask[:, 100:140] = 0
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    np.testing.assert_array_equal(_component_boxes(labels, mask, n)[1:], stats[1:])
+
+
+def test_unknown_polarity_is_refused():
+    with pytest.raises(ValueError, match="polarity must be"):
+        DetectParams(polarity="both")
+
+
+@pytest.mark.parametrize("polarity", ["dark", "bright"])
+def test_auto_finds_what_each_polarity_finds(polarity):
+    """Both masks come from one pass: "auto" must give each polarity's blobs exactly as asking for it alone."""
+    bg, fg = (200, 30) if polarity == "dark" else (30, 200)
+    img, truth = seed_plate(tilt_deg=10.0, noise=1.0, polarity=polarity, background=bg, foreground=fg)
+    alone = detect_blobs(img, DetectParams(polarity=polarity))
+    auto = [c for c in detect_blobs(img, DetectParams(polarity="auto")) if c.polarity == polarity]
+    assert len(alone) == len(auto) == len(truth["circles"]) == 30
+    for a, b in zip(alone, auto):
+        assert a.roi == b.roi and np.array_equal(a.label_mask, b.label_mask) and a.inside_level == b.inside_level
+        assert a.label_mask.shape == (a.roi[1] - a.roi[0], a.roi[3] - a.roi[2]) and a.label_mask.any()
