@@ -41,42 +41,80 @@ def test_crushed_blacks_constrain_only_from_above(polarity):
     assert abs(da_float.mean()) > 0.1
 
 
+def _against_converged(img, polarity, grow):
+    """The image stage's grey-level fits from its seeds, each against Gauss-Newton on the same pixels with
+    every step evaluated, to 1e-4 of a standard deviation: the largest differences of centre and
+    semi-axes in (white-noise) standard deviations, and of their reported (sandwich) standard
+    deviations, relative."""
+    from circlepose.detect import DetectParams, detect_blobs
+    from circlepose.refine import _band_box, _grey_eval, _image_band, grey_solve, robust_covariance
+
+    light = img.astype(np.float32)
+    found = find_ellipses(img, polarity=polarity, refine="none", correct_bias=False)
+    worst = worst_std = 0.0
+    compared = 0
+    for cand, f in zip(detect_blobs(img, DetectParams(polarity=polarity)), found):
+        if "error" in f:
+            continue
+        q5 = np.array([*f["center"], *f["semi_axes"], np.radians(f["angle_deg"])])
+        if grow:  # the image stage's seed (`ellipses._gradient_chain`); the edges' blur adds the gradient filter's
+            q5[2:4] += 0.5 * (f["blur_px"] ** 2 + 1.0) * q5[2:4] / q5[3:1:-1] ** 2
+        box, half, s0, _ = _band_box(q5, *img.shape, f["blur_px"], 4.0)
+        q0 = np.array([*q5, cand.outside_level, cand.inside_level - cand.outside_level, s0])
+        px, py, vals = _image_band(light, box, q5, half)
+        q, cov, _, status = grey_solve(px, py, vals, q0, 0.0, 255.0)
+        if status:
+            continue
+        n = len(px)
+        r, fc, fs, J = np.empty(n), np.empty(n), np.empty(n), np.empty((8, n))
+        ref = q0.copy()
+        for _ in range(30):
+            cost = _grey_eval(px, py, vals, ref, fc, fs, True, r, J, fc, fs, 0.0, 255.0)
+            H = J @ J.T
+            step = np.linalg.lstsq(H, -J @ r, rcond=None)[0]
+            ref += step
+            if step @ H @ step < 1e-8 * cost / (n - 8):
+                break
+        else:  # no reference (clutter, text: no ellipse to converge to)
+            continue
+        cost = _grey_eval(px, py, vals, ref, fc, fs, True, r, J, fc, fs, 0.0, 255.0)
+        H = J @ J.T
+        white = np.sqrt(np.diag(np.linalg.pinv(H))[:5] * cost / (n - 8))  # the stopping rules' unit
+        std = np.sqrt(np.diag(robust_covariance(J, H, r, n - 8)))  # what grey_solve reports
+        if not (np.all(white[:4] > 0) and np.all(np.isfinite(std[:4]))):  # (an ellipse the pixels do not fix)
+            continue
+        if ref[2] < ref[3]:  # grey_solve's result is canonical (a >= b)
+            ref[[2, 3]], white[[2, 3]], std[[2, 3]] = ref[[3, 2]], white[[3, 2]], std[[3, 2]]
+        compared += 1
+        worst = max(worst, np.max(np.abs(q[:4] - ref[:4]) / white[:4]))
+        worst_std = max(worst_std, np.max(np.abs(np.sqrt(np.diag(cov)[:4]) / std[:4] - 1)))
+    return worst, worst_std, compared
+
+
 @pytest.mark.parametrize("tilt,blur,noise,grow", [(0.0, 0.7, 1.0, True), (45.0, 0.7, 1.0, True), (70.0, 0.6, 1.0, True),
                                                   (30.0, 1.5, 4.0, True), (30.0, 1.5, 1.0, False)])
 def test_the_settled_first_step_stops_within_the_tolerance(tilt, blur, noise, grow):
     """The image stage's grey-level fit takes its first step unevaluated when it settles: it must end within
-    1/20 of a standard deviation of the converged fit on the same pixels (measured: 0.017 at most), also
-    from a seed at the uncorrected edges (``grow`` False), whose first steps must not settle."""
-    from circlepose.detect import DetectParams, detect_blobs
-    from circlepose.refine import _band_box, _grey_eval, _image_band, grey_solve
-
+    1/20 of a standard deviation of the converged fit (measured: 0.017 at most), with the converged fit's
+    covariance (it comes from before the step), also from a seed at the uncorrected edges (``grow``
+    False), whose first steps must not settle."""
     img, _ = seed_plate(polarity="dark", tilt_deg=tilt, blur=blur, noise=noise, background=190, foreground=20)
-    light = img.astype(np.float32)
-    found = find_ellipses(img, polarity="dark", refine="none", correct_bias=False)
-    worst = 0.0
-    for cand, f in zip(detect_blobs(img, DetectParams(polarity="dark")), found):
-        q5 = np.array([*f["center"], *f["semi_axes"], np.radians(f["angle_deg"])])
-        s2 = f["blur_px"] ** 2 + 1.0  # the edges' total blur: the image's and the gradient filter's
-        if grow:  # the image stage's seed (`ellipses._gradient_chain`)
-            q5[2:4] += 0.5 * s2 * q5[2:4] / q5[3:1:-1] ** 2
-        box, half, s0, _ = _band_box(q5, *img.shape, f["blur_px"], 4.0)
-        q0 = np.array([*q5, cand.outside_level, cand.inside_level - cand.outside_level, s0])
-        px, py, vals = _image_band(light, box, q5, half)
-        q, _, _, status = grey_solve(px, py, vals, q0, 0.0, 255.0)
-        assert status == 0
-        n = len(px)
-        r, fc, fs, J = np.empty(n), np.empty(n), np.empty(n), np.empty((8, n))
-        ref = q0.copy()
-        for _ in range(30):  # Gauss-Newton, every step evaluated, to 1e-4 of a standard deviation
-            cost = _grey_eval(px, py, vals, ref, fc, fs, True, r, J, fc, fs, 0.0, 255.0)
-            H = J @ J.T
-            step = np.linalg.solve(H, -J @ r)
-            ref += step
-            if step @ H @ step < 1e-8 * cost / (n - 8):
-                break
-        std = np.sqrt(np.diag(np.linalg.inv(H)) * cost / (n - 8))
-        if ref[2] < ref[3]:  # grey_solve's result is canonical (a >= b)
-            ref[[2, 3]] = ref[[3, 2]]
-            std[[2, 3]] = std[[3, 2]]
-        worst = max(worst, np.max(np.abs(q[:4] - ref[:4]) / std[:4]))
+    worst, worst_std, compared = _against_converged(img, "dark", grow)
+    assert compared == 30
     assert worst <= 0.05, worst
+    assert worst_std <= 0.02, worst_std
+
+
+def test_real_photographs_fits_end_near_the_converged_fit():
+    """The rct webcam's oblique photograph: its white paper clips, so no step settles there (`refine._grey_lm`),
+    and with residuals far from white the fit ends within 0.06 standard deviations of the converged one
+    (measured), its covariance within 2%."""
+    import cv2
+
+    from tests.shared_data import shared_path
+
+    img = cv2.imread(str(shared_path("rct-10x10/images/6.png")), cv2.IMREAD_GRAYSCALE)
+    worst, worst_std, compared = _against_converged(img, "dark", True)
+    assert compared >= 95  # the grid's 100 dots, less those at the border
+    assert worst <= 0.1, worst
+    assert worst_std <= 0.03, worst_std

@@ -335,13 +335,17 @@ def settled(q, step, std, std_max, delta, L):
     ``(da - db) / 2``, and the linear step leaves ``(a - b) dangle^2 +
     |da - db| |dangle|`` off (near circles: large turns). Taken
     when twice the larger is at most 1/20 of that standard deviation, the
-    fits' stopping tolerance, and only on well-determined ellipses (no
-    standard deviation beyond `VALLEY` of the minor semi-axis): on a short
-    arc the objective's valley bends on the scale of the errors themselves
-    (there, 31 of the 200 trials of `tests/test_fit.py`'s short-arc test
-    would stop short of a minimum).
+    fits' stopping tolerance, and only
+    - on well-determined ellipses (no standard deviation beyond `VALLEY` of
+      the minor semi-axis): on a short arc the objective's valley bends on
+      the scale of the errors themselves (there, 31 of the 200 trials of
+      `tests/test_fit.py`'s short-arc test would stop short of a minimum);
+    - for steps of at most 0.5% of ``L`` and 0.01 rad: the covariance comes
+      from the Jacobian before the step, which then differs from the one
+      after by about as much (noisy fits, whose tolerance is wider, would
+      otherwise settle with a covariance several per cent off).
     """
-    if std_max > VALLEY * min(q[2], q[3]):
+    if std_max > VALLEY * min(q[2], q[3]) or delta > 0.005 * L or abs(step[4]) > 0.01:
         return False
     turn = abs(step[4])
     return 2.0 * max(delta * delta / L, (abs(q[2] - q[3]) * turn + abs(step[2] - step[3])) * turn) <= std / 20.0

@@ -211,8 +211,9 @@ def _grey_lm(px, py, vals, q, max_iter, lo, hi):
     mean-square error grows by 0.25% at most), accepted without evaluating
     the model again; or once the Gauss-Newton step is settled
     (`_settled_step`), also accepted unevaluated: from the edge fit's seed,
-    that is the first step, and the fit costs one model evaluation, not two.
-    The returned residuals are then moved by the step to first order.
+    that is the first step, and the fit costs one model evaluation, not two
+    (never where some pixel clipped). The returned residuals are then moved
+    by the step to first order.
     """
     n = px.shape[0]
     r, fc, fs, J = np.empty(n), np.empty(n), np.empty(n), np.empty((8, n))
@@ -229,8 +230,10 @@ def _grey_lm(px, py, vals, q, max_iter, lo, hi):
     _normal_equations(J, r, H, g)
     tiny = 1.0 / (400.0 * max(n - 8, 1))
     lam = 1e-3
+    # Where the camera clipped, pixels enter and leave the clip with each step: the model bends there.
+    may_settle = not (math.isfinite(lo) or math.isfinite(hi))
     for _ in range(max_iter):
-        step = _settled_step(q, H, g, cost, max(n - 8, 1))
+        step = _settled_step(q, H, g, cost, max(n - 8, 1)) if may_settle else np.empty(0)
         if step.shape[0]:
             _move_residuals(J, r, step)
             return q + step, r, J, H
