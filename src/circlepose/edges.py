@@ -98,7 +98,7 @@ def gradient_roi(I, v0, v1, u0, u1, g0, g1):
     the box, the image's border replicated.
 
     Written out (OpenCV's sepFilter2D does this filter well) because a
-    blob's box is small: two filter calls on a padded crop cost about 1.5x
+    blob's box is small: two filter calls on a padded crop cost about 1.4x
     this one pass, which folds the symmetric and antisymmetric taps and
     keeps every loop over a row vectorised (rows as slices, so that no index
     can wrap).

@@ -185,8 +185,9 @@ def _like_the_blob(fit, cand):
 
 @numba.njit(cache=True)
 def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, correct, grey, lo, hi):
-    """One blob's gradient (`edges.gradient_roi` over ``roi`` with the kernels ``g0, g1``), gradient edges, edge fit, curvature correction and refit (``correct``) and grey-level fit
-    (``grey``), compiled, since per-blob Python calls cost more than their arithmetic: `edges.gradient_edges`,
+    """One blob's gradient (`edges.gradient_roi` over ``roi`` with the kernels ``g0, g1``), gradient edges,
+    edge fit, curvature correction and refit (``correct``) and grey-level fit (``grey``), compiled, since
+    per-blob Python calls cost more than their arithmetic: `edges.gradient_edges`,
     `fit.fit_ellipse` from the blob's moments ellipse ``start``, `edges.curvature_correction`,
     `refine.refine_grey`.
 
@@ -216,8 +217,8 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
         if not correct and math.isfinite(sigma):
             # The uncorrected edges lie sigma^2 / (2 rho) inside: grow the seed by that much at the vertices
             # (rho = b^2 / a, a^2 / b), which brings it close enough for the grey-level fit's first step to
-            # settle (`refine._settled_step`, 98% of the circles on bench_ellipses.py; 45% with a mean rho):
-            # one model evaluation, where a seed at the uncorrected edges needs three.
+            # settle (`refine._settled_step`; every circle of bench_ellipses.py's frames): one model
+            # evaluation, where a seed at the uncorrected edges, or grown by a mean rho, needs two.
             a2, b2 = q[2] * q[2], q[3] * q[3]
             seed[2] += 0.5 * sigma * sigma * q[2] / b2
             seed[3] += 0.5 * sigma * sigma * q[3] / a2
