@@ -155,8 +155,9 @@ def _settled_step(q, H, g, cost, dof):
     of the centre and semi-axes, ``(a - b) dangle``, the blur's and
     ``s dC / C``. Measured on `benchmarks/bench_ellipses.py`'s frames: such a
     step lands within ``1.0 delta^2 / s`` of the evaluated fit's end; every
-    first step from the image stage's seed settles, within 0.013 standard
-    deviations of that end.
+    first step from the image stage's seed settles, within 0.01 standard
+    deviations of that end (0.017 on plates at 0-70 degrees, blur up to
+    1.5 px, noise up to 4 levels: `tests/test_refine.py`).
     """
     step, std, std_max = newton_step(H, g, cost, dof)
     if step.shape[0] == 0:
