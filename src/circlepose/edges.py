@@ -57,6 +57,8 @@ import math
 import numba
 import numpy as np
 
+from .fit import at_foot, to_frame
+
 __all__ = ["EdgePoints", "curvature_correction", "gradient_edges", "moment_edges", "moment_arc_correction"]
 
 
@@ -362,25 +364,22 @@ def _edge_kernel(gx, gy, zone, mask, sign, min_fraction):
 @numba.njit(cache=True)
 def normal_and_curvature(px, py, q):
     """Outward unit normal ``(nx, ny)`` and radius of curvature ``rho`` of the ellipse ``q = (xc, yc, a, b,
-    angle_rad)`` near each point ``(px, py)``.
+    angle_rad)`` near each point ``(px, py)``: `fit.at_foot`'s.
 
-    The ellipse point at the scaled polar angle stands in for the foot point:
-    the points are within a pixel of the ellipse, where both barely change.
+    The ellipse point at the scaled polar angle, ``(u / a, v / b)`` normalised,
+    stands in for the foot point: the points are within a pixel of the
+    ellipse, where both barely change.
     """
     xc, yc, a, b = q[0], q[1], q[2], q[3]
     ct, st = math.cos(q[4]), math.sin(q[4])
     n = px.shape[0]
     nx, ny, rho = np.empty(n), np.empty(n), np.empty(n)
     for i in range(n):
-        u = ct * (px[i] - xc) + st * (py[i] - yc)
-        v = -st * (px[i] - xc) + ct * (py[i] - yc)
-        t = math.atan2(a * v, b * u)
-        c, s = math.cos(t), math.sin(t)
-        rho[i] = (a * a * s * s + b * b * c * c) ** 1.5 / (a * b)
-        ex, ey = b * c, a * s  # outward normal in the ellipse frame (unnormalised)
-        nn = math.hypot(ex, ey)
-        ex, ey = ex / nn, ey / nn
-        nx[i], ny[i] = ct * ex - st * ey, st * ex + ct * ey
+        u, v = to_frame(px[i], py[i], xc, yc, ct, st)
+        c, s = u / a, v / b
+        k = 1.0 / math.sqrt(c * c + s * s)
+        _, g, inv_rho = at_foot(px[i], py[i], xc, yc, a, b, ct, st, c * k, s * k)
+        nx[i], ny[i], rho[i] = g[0], g[1], 1.0 / inv_rho  # g's first two: the normal in the image
     return nx, ny, rho
 
 

@@ -105,6 +105,12 @@ def taubin_conic(points) -> np.ndarray:
 
 
 @numba.njit(cache=True, inline="always")
+def to_frame(x, y, xc, yc, ct, st):
+    """``(x, y)`` in the frame of an ellipse centred at ``(xc, yc)`` whose major axis is at ``(ct, st)``."""
+    return ct * (x - xc) + st * (y - yc), -st * (x - xc) + ct * (y - yc)
+
+
+@numba.njit(cache=True, inline="always")
 def _sampson_foot(u, v, a, b):
     """The first-order foot of ``(u, v)`` on ``(a cos t, b sin t)``: within ~(d / rho)^2 rad of the true one."""
     gu, gv = u / (a * a), v / (b * b)
@@ -189,7 +195,7 @@ def feet(px, py, q, fc, fs, cold, fc_out, fs_out):
     loose = np.empty(n, np.bool_)
     if cold:
         for i in range(n):
-            u, v = ct * (px[i] - xc) + st * (py[i] - yc), -st * (px[i] - xc) + ct * (py[i] - yc)
+            u, v = to_frame(px[i], py[i], xc, yc, ct, st)
             c, s = _sampson_foot(u, v, a, b)
             c, s, _ = _turn(u, v, a, b, c, s)
             c, s, _ = _turn(u, v, a, b, c, s)
@@ -198,13 +204,13 @@ def feet(px, py, q, fc, fs, cold, fc_out, fs_out):
             loose[i] = not abs(step) <= 1e-3
     else:
         for i in range(n):
-            u, v = ct * (px[i] - xc) + st * (py[i] - yc), -st * (px[i] - xc) + ct * (py[i] - yc)
+            u, v = to_frame(px[i], py[i], xc, yc, ct, st)
             c, s, step = _turn(u, v, a, b, fc[i], fs[i])
             fc_out[i], fs_out[i] = c, s
             loose[i] = not abs(step) <= 1e-3
     for i in range(n):
         if loose[i]:
-            u, v = ct * (px[i] - xc) + st * (py[i] - yc), -st * (px[i] - xc) + ct * (py[i] - yc)
+            u, v = to_frame(px[i], py[i], xc, yc, ct, st)
             fc_out[i], fs_out[i] = foot_point(u, v, a, b, 1.0, 0.0, True)
 
 
@@ -214,8 +220,7 @@ def at_foot(x, y, xc, yc, a, b, ct, st, c, s):
     ``(ct, st)`` whose foot is ``(c, s)`` (`feet`), ``g`` (5,) with ``dd/dparam = -g``: the outward
     normal's share of each parameter's move (the foot is optimal: the envelope theorem), and the
     ellipse's curvature ``1 / rho`` at the foot. Shared by the edge fit and the grey-level fit."""
-    u = ct * (x - xc) + st * (y - yc)  # the point in the ellipse's frame
-    v = -st * (x - xc) + ct * (y - yc)
+    u, v = to_frame(x, y, xc, yc, ct, st)
     ex, ey = a * c, b * s
     nx, ny = c / a, s / b  # outward normal: gradient of (x/a)^2 + (y/b)^2
     nn = 1.0 / math.sqrt(nx * nx + ny * ny)

@@ -53,7 +53,8 @@ import math
 import numba
 import numpy as np
 
-from .fit import FAST, EllipseFit, at_foot, canonical, covariance, damped_step, feet, fit_result, newton_step, settled
+from .fit import (FAST, EllipseFit, at_foot, canonical, covariance, damped_step, feet, fit_result, newton_step, settled,
+                  to_frame)
 
 __all__ = ["clip_levels", "refine_grey"]
 
@@ -318,8 +319,7 @@ def _in_band(x, y, xc, yc, ia2, ib2, ct, st, half):
     By the first-order (Sampson) distance ``|F| / |grad F|``, squared: exact
     enough to choose pixels; the exact foot points are then needed for those alone.
     """
-    u = ct * (x - xc) + st * (y - yc)
-    v = -st * (x - xc) + ct * (y - yc)
+    u, v = to_frame(x, y, xc, yc, ct, st)
     F = u * u * ia2 + v * v * ib2 - 1.0
     return F * F <= 4.0 * half * half * (u * u * ia2 * ia2 + v * v * ib2 * ib2)
 
