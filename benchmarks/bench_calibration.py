@@ -38,7 +38,8 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
-from circlepose.calibration.multiview import GRID_PARAMS, calibrate_images, deformed, grid_extent, shaped_bundle  # noqa: E402
+from circlepose.calibration.multiview import (GRID_PARAMS, calibrate_images, deformed, grid_extent,  # noqa: E402
+                                             jackknife_std, shaped_bundle)
 from circlepose.ellipses import find_ellipses  # noqa: E402
 from circlepose.grid import find_grid  # noqa: E402
 from circlepose.locate import locate  # noqa: E402
@@ -106,6 +107,7 @@ def main():
               f"{np.round(s3, 5).tolist()}, circlepose's " +
               ", ".join(f"{k} {v:+.5f} +- {c.std[k]:.5f}" for k, v in c.target_shape.items()))
     held_out(c)
+    std_check(cal)
     t = time.perf_counter()
     rms4, K4, d4, used4, _ = opencv(images, flags=cv2.CALIB_TILTED_MODEL)
     row("OpenCV, tilted sensor", rms4, K4, d4, len(used4), 100 * len(used4), time.perf_counter() - t)
@@ -142,6 +144,31 @@ def held_out(cal, splits=6):
             out.append(np.sqrt(np.mean(np.concatenate(err))))
         print("  " + " -> ".join(f"{x:.4f}" for x in out) + " px (" +
               ", ".join(f"{100 * (x / out[0] - 1):+.1f}%" for x in out[1:]) + ")")
+
+
+def std_check(cal, splits=6):
+    """Whether the reported standard deviations are honest: the intrinsics from two disjoint sets of 7
+    photographs (circlepose's centres, flat target) differ by ``d``; ``d / sqrt(std_1^2 + std_2^2)`` should
+    have an RMS near 1 (below it: conservative). For the bundle adjustment's formal deviations and for the
+    jackknife over the photographs (`jackknife_std`), which ``calibrate images`` reports as ``std``."""
+    rng = np.random.default_rng(1)
+    size = (cal.camera.width, cal.camera.height)
+    extent = grid_extent(load_target(TARGET).center)
+    z = {"formal": [], "jackknife": []}
+    for _ in range(splits):
+        order = rng.permutation(len(cal.used))
+        halves = []
+        for part in (order[:7], order[7:14]):
+            objs, pts = [cal.object_points[k] for k in part], [cal.image_points[k] for k in part]
+            _, _, (_, K, d, _, _, std_int, _, _) = shaped_bundle(objs, pts, size, 0, (), extent)
+            value = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
+            jk = jackknife_std(objs, pts, size, 0, K, d, [0, 1, 2, 3])
+            halves.append((value, std_int.ravel()[:4], np.array([jk[k] for k in ("fx", "fy", "cx", "cy")])))
+        (v1, f1, j1), (v2, f2, j2) = halves
+        z["formal"].append((v1 - v2) / np.hypot(f1, f2))
+        z["jackknife"].append((v1 - v2) / np.hypot(j1, j2))
+    print(f"honesty of the std (fx, fy, cx, cy from two disjoint sets of 7 photographs, {splits} splits): RMS of "
+          "difference / std, " + ", ".join(f"{k} {np.sqrt(np.mean(np.square(v))):.2f}" for k, v in z.items()))
 
 
 def replica(cal, noise=(3.0, 8.0)):

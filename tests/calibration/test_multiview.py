@@ -40,6 +40,12 @@ def test_rct_photographs():
     assert abs(K[0, 0] / 542.4 - 1) < 0.03 and abs(K[1, 1] / 543.5 - 1) < 0.03
     assert abs(K[0, 2] - 320.5) < 8 and abs(K[1, 2] - 226.1) < 8
     assert all(s > 0 for s in cal.std.values())
+    # The photographs' errors are shared within each one: the intrinsics scatter over the images left out (the
+    # jackknife) 4.7-13x more than the formal deviations say (benchmarks/bench_calibration.py: between two disjoint
+    # sets of 7 photographs they differ by 6.0 formal deviations RMS, by 0.63 of the jackknife's).
+    for k in ("fx", "fy", "cx", "cy", "k1", "k2"):
+        assert cal.std_jackknife[k] > 3 * cal.std_formal[k], k
+        assert cal.std[k] == max(cal.std_formal[k], cal.std_jackknife[k])
 
 
 def test_rct_printed_skew_and_bow():
@@ -134,6 +140,11 @@ def test_rendered_tilted_sensor():
     for name in est:
         assert abs(est[name] - true[name]) < 4 * cal.std[name], (name, est[name], cal.std[name])
     assert set(cal.std) == {"fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "tau_x", "tau_y"}
+    # White noise alone: the jackknife over the 6 views agrees with the formal deviations to within what 6
+    # samples allow (measured 0.4-2.4x here, 1.1-2.6x with 8 views and the plain model).
+    assert set(cal.std_jackknife) == set(cal.std_formal) == set(cal.std)
+    for name in cal.std_formal:
+        assert 0.25 < cal.std_jackknife[name] / cal.std_formal[name] < 4, (name, cal.std_jackknife, cal.std_formal)
     with pytest.raises(ValueError, match="unknown distortion terms"):
         calibrate_images(views, load_target(TARGET), distortion=("fisheye",))
 

@@ -6,7 +6,10 @@ Input: grey images of a target (a `target.Target`: ids, centres, radii on
 the plane z = 0), their size. Output: an `OpenCVCamera`, the RMS
 reprojection error in pixels (OpenCV's definition: the square root of the
 mean squared residual length), per-image RMS and target poses, and the
-intrinsics' standard deviations.
+intrinsics' standard deviations: the larger of the bundle adjustment's
+formal ones and the jackknife over the images (`jackknife_std`), which
+sees the errors an image's dots share (5-13x the formal figure on the rct
+photographs).
 
 Method
 ------
@@ -66,7 +69,7 @@ from ..forward import ellipse_center_shift, projected_ellipses
 from ..grid import GridError, find_grid
 
 __all__ = ["MultiViewCalibration", "calibrate_images", "ellipse_centre_bias", "deformed", "fit_gamma", "grid_extent",
-           "shaped_bundle"]
+           "jackknife_std", "shaped_bundle"]
 
 GRID_PARAMS = DetectParams(polarity="dark", fill_tolerance=0.3, min_contrast=8)
 DISTORTION_TERMS = {"rational": cv2.CALIB_RATIONAL_MODEL, "thin_prism": cv2.CALIB_THIN_PRISM_MODEL,
@@ -80,7 +83,7 @@ class MultiViewCalibration:
     rms_px: float
     per_image_rms_px: list
     poses: list  # per used image: {"image": i, "rvec": [...], "tvec": [...]}
-    std: dict
+    std: dict  # the larger of std_formal and std_jackknife (the target shape's: formal)
     used: list  # indices of the images used
     skipped: dict = field(default_factory=dict)  # image index -> why
     n_dots: int = 0
@@ -88,6 +91,8 @@ class MultiViewCalibration:
     projected: list = field(default_factory=list)  # per used image: (M, 2) the calibrated camera's projections
     object_points: list = field(default_factory=list)  # per used image: (M, 3) their target points, as specified
     target_shape: dict | None = None  # when fitted: target_shear, target_warp_x, target_warp_y (`deformed`)
+    std_formal: dict = field(default_factory=dict)  # the bundle adjustment's, for white noise on each dot
+    std_jackknife: dict = field(default_factory=dict)  # over the images left out (`jackknife_std`; >= 5 images)
 
     def fitted_target(self, target):
         """``target`` with the fitted shape (`deformed`; the dots' normals left +z, within 0.5 degrees on a
@@ -99,7 +104,8 @@ class MultiViewCalibration:
 
     def to_dict(self):
         return {**self.camera.to_dict(), "rms_px": self.rms_px, "per_image_rms_px": self.per_image_rms_px,
-                "poses": self.poses, "std": self.std, "images_used": self.used,
+                "poses": self.poses, "std": self.std, "std_formal": self.std_formal,
+                "std_jackknife": self.std_jackknife, "images_used": self.used,
                 "images_skipped": {str(k): v for k, v in self.skipped.items()}, "n_dots": self.n_dots,
                 **(self.target_shape or {})}
 
@@ -379,18 +385,54 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
     projected = [cv2.projectPoints(o, r, t, K, dist)[0].reshape(-1, 2) for o, r, t in zip(objects, rvecs, tvecs)]
     # OpenCV returns 14 terms whatever it fitted: keep the shortest of its layouts that holds them.
     fitted = _fitted_terms(flags)
-    dist = dist.ravel()[:max(5, *(k + 1 for k in fitted))]
+    dist_all, dist = dist, dist.ravel()[:max(5, *(k + 1 for k in fitted))]
     names = ("fx", "fy", "cx", "cy", *DIST_NAMES)
-    std = {names[k]: float(std_int.ravel()[k]) for k in [0, 1, 2, 3, *(k + 4 for k in fitted)]}
+    kept = [0, 1, 2, 3, *(k + 4 for k in fitted)]
+    std_formal = {names[k]: float(std_int.ravel()[k]) for k in kept}
+    between = (jackknife_std(objects, points, size, flags, K, dist_all, kept) if len(used) >= JACKKNIFE_MIN_IMAGES
+               else {})
+    std = {k: max(v, between.get(k, 0.0)) for k, v in std_formal.items()}
+    # JSON has no inf: None where the images do not fix a parameter.
+    std, between = ({k: v if math.isfinite(v) else None for k, v in d.items()} for d in (std, between))
     std.update(shape_std)
     cam = OpenCVCamera(width=size[0], height=size[1], K=K, dist=dist, gamma=gamma)
     poses = [{"image": i, "rvec": r.ravel().tolist(), "tvec": t.ravel().tolist()}
              for i, r, t in zip(used, rvecs, tvecs)]
     cal = MultiViewCalibration(camera=cam, rms_px=float(rms), per_image_rms_px=per_view.ravel().tolist(), poses=poses,
-                               std=std, used=used, skipped=skipped, n_dots=int(sum(len(m) for m in measured)),
+                               std=std, std_formal=std_formal, std_jackknife=between, used=used, skipped=skipped, n_dots=int(sum(len(m) for m in measured)),
                                image_points=points, projected=projected, object_points=flat,
                                target_shape={n: float(shape[_SHAPE_NAMES.index(n)]) for n in shape_std} or None)
     return cal, (K, dist, rvecs, tvecs, measured, objects, radii)
+
+
+JACKKNIFE_MIN_IMAGES = 5  # each calibration left with 4 images at least
+
+
+def jackknife_std(objects, points, size, flags, K, dist, kept):
+    """The intrinsics' standard deviations from their spread over the calibrations that leave one image
+    out (the jackknife, ``sqrt((n - 1) / n sum (theta_i - theta_mean)^2)``), from the full calibration, with
+    the same target points, measured centres and target shape.
+
+    The bundle adjustment's own (formal) deviations assume independent white
+    noise on every dot. On real photographs the errors are shared within an
+    image (the card's flatness, the light, the focus): on the rct set the
+    spread over images is 5x the formal figure for the focal lengths and
+    11-13x for the principal point. The jackknife sees that spread; with
+    white noise alone the two agree (`tests/calibration/test_multiview.py`).
+    """
+    n = len(objects)
+    est = np.full((n, len(kept)), np.nan)
+    for j in range(n):
+        rest = [i for i in range(n) if i != j]
+        try:
+            _, Kj, dj, *_ = _bundle([objects[i] for i in rest], [points[i] for i in rest], size, flags,
+                                    guess=(K, dist))
+        except cv2.error:  # without this image the views do not fix the camera: not even a spread
+            return {("fx", "fy", "cx", "cy", *DIST_NAMES)[k]: math.inf for k in kept}
+        est[j] = np.concatenate([[Kj[0, 0], Kj[1, 1], Kj[0, 2], Kj[1, 2]], dj.ravel()])[kept]
+    spread = np.sqrt((n - 1) / n * np.sum((est - est.mean(axis=0)) ** 2, axis=0))
+    names = ("fx", "fy", "cx", "cy", *DIST_NAMES)
+    return {names[k]: float(v) for k, v in zip(kept, spread)}
 
 
 def overlay_calibration(image, points, projected, path, gain=50.0) -> None:
