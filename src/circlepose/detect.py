@@ -214,13 +214,14 @@ def _blob_stats(img, labels, core, near, k, V0, V1, U0, U1):
     H, W = labels.shape
     h, w = V1 - V0, U1 - U0
     mine = np.empty((h, w), np.bool_)
-    n, su, sv, suu, suv, svv = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    # The moments' sums in integers: exact, and the loop vectorises (a float sum is a chain of dependent adds).
+    n, su, sv, suu, suv, svv = 0, 0, 0, 0, 0, 0
     for y in range(h):
-        rn, ru, ruu = 0.0, 0.0, 0.0
+        rn, ru, ruu = 0, 0, 0
         for x in range(w):
             m = labels[V0 + y, U0 + x] == k
             mine[y, x] = m
-            f = np.float64(m)
+            f = np.int64(m)
             rn += f
             ru += f * x
             ruu += f * x * x
@@ -230,12 +231,15 @@ def _blob_stats(img, labels, core, near, k, V0, V1, U0, U1):
         suu += ruu
         suv += ru * y
         svv += rn * y * y
+    n, su, sv, suu, suv, svv = float(n), float(su), float(sv), float(suu), float(suv), float(svv)
     cu, cv = su / n, sv / n
     # With no other component within 2 pixels of the box, every near pixel in it is near this one.
-    alone = True
+    others = 0
     for Y in range(max(V0 - 2, 0), min(V1 + 2, H)):
         for X in range(max(U0 - 2, 0), min(U1 + 2, W)):
-            alone &= labels[Y, X] == 0 or labels[Y, X] == k
+            lab = labels[Y, X]
+            others += (lab != 0) & (lab != k)
+    alone = others == 0
     stride = 2 if n > 400 else 1
     inner = np.empty(h * w)
     ring = np.empty(h * w)
