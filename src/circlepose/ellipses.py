@@ -20,9 +20,9 @@ from .detect import DetectParams, detect_blobs
 from .edges import (BAND, MIN_FRACTION, SIGMA_GRAD, blur_from_widths, curvature_shift, gaussian_kernels,
                     gradient_edge_core, gradient_edges, gradient_roi, image_blur, image_gradient,
                     moment_arc_correction, moment_edges)
-from .fit import MIN_POINTS, EllipseFit, fit_core, fit_ellipse, fit_ok, fit_result
+from .conics import ellipse_params_to_conic, transform_conic
+from .fit import MIN_POINTS, fit_core, fit_ellipse, fit_ok, fit_result
 from .refine import clip_levels, grey_fit_image, refine_grey
-from .conics import transform_conic
 
 __all__ = ["ImageError", "as_grey_image", "find_ellipses", "linear_image", "read_image"]
 
@@ -84,12 +84,12 @@ def read_image(path) -> np.ndarray:
 
 
 def _finite_or_none(x):
-    return float(x) if np.isfinite(x) else None
+    return float(x) if math.isfinite(x) else None
 
 
 def _std_or_none(variances):
     """Standard deviations for JSON: None where the covariance is singular (never NaN)."""
-    return [float(np.sqrt(v)) if np.isfinite(v) and v >= 0 else None for v in variances]
+    return [math.sqrt(v) if math.isfinite(v) and v >= 0 else None for v in map(float, variances)]
 
 
 def _image_plane_fit(img, camera, pts, fit_px, cand, blur_px, refine, clip):
@@ -171,16 +171,16 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
     return out
 
 
-def _like_the_blob(fit, cand):
-    """Whether a fitted ellipse is the blob's: centre within the blob's major semi-axis (+3 px) of its
-    centroid, major semi-axis at most twice the blob's (+3 px), minor at least half the blob's (-3 px).
+def _like_the_blob(q, cand):
+    """Whether a fitted ellipse ``q = (xc, yc, a, b, ...)`` is the blob's: centre within the blob's major
+    semi-axis (+3 px) of its centroid, major semi-axis at most twice the blob's (+3 px), minor at least half
+    the blob's (-3 px).
     A border-cut half disc passes (its moments give its circle's radius as the major semi-axis, 0.53 of
     it as the minor, and a centroid 0.42 radii off the centre); a few edge points on a nearly straight
     or ragged boundary (text, clutter), which can fit an ellipse many times the image, do not."""
-    a, b = cand.axes
-    (xc, yc), (cu, cv) = fit.center, cand.centroid
-    return bool(math.hypot(xc - cu, yc - cv) <= a + 3 and fit.semi_axes[0] <= 2 * a + 3
-                and fit.semi_axes[1] >= 0.5 * b - 3)
+    a, b = cand.axes.tolist()
+    cu, cv = cand.centroid.tolist()
+    return math.hypot(q[0] - cu, q[1] - cv) <= a + 3 and q[2] <= 2 * a + 3 and q[3] >= 0.5 * b - 3
 
 
 @numba.njit(cache=True)
@@ -250,30 +250,38 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip):
             grey, extra = refine_grey(img, fit, cand.inside_level, cand.outside_level, blur, clip=clip)
             if grey:
                 fit, grey_rms, blur, rec["contrast"] = grey, grey.rms, extra["blur_px"], abs(extra["contrast"])
+        reason, cov = fit.reason, fit.cov
+        if fit:
+            q = [*fit.center.tolist(), *fit.semi_axes.tolist()]
+            geometry = (q[:2], q[2:], fit.angle_deg, fit.conic.tolist())
     else:
         # The grey-level fit models the blur itself: the corrected edge fit is only needed without it.
         correct = correct_bias and (refine == "none" or camera is not None)
         status, q, cov, res, px, py, edge_blur, edge_rms, g = _gradient_chain(
             img, cand.roi, *gaussian_kernels(SIGMA_GRAD), cand.label_mask, 1.0 if cand.polarity == "dark" else -1.0,
             start, cand.inside_level, cand.outside_level, correct, refine == "grey", *clip)
-        pts = np.stack([px, py], axis=1) if camera is not None else None
         n_edges = len(px)
-        fit = (EllipseFit(reason=f"need at least {MIN_POINTS} points, got {n_edges}") if status == 1
-               else fit_result(q, cov, res, np.ones(len(res))))
+        # No `EllipseFit` unless the camera's fit needs one: it costs more than the record.
+        reason = (f"need at least {MIN_POINTS} points, got {n_edges}" if status == 1
+                  else "" if fit_ok(q) else "the fit diverged")
         edge_rms, blur = _finite_or_none(edge_rms), edge_blur
-        if np.isfinite(g[0]):
-            grey_rms, blur, rec["contrast"] = fit.rms, float(g[7]), float(abs(g[6]))
+        if not math.isnan(g[0]):
+            grey_rms, blur, rec["contrast"] = math.sqrt(float(res @ res) / len(res)), float(g[7]), float(abs(g[6]))
+        if not reason:
+            xc, yc, a, b, t = q[:5].tolist()
+            geometry = ([xc, yc], [a, b], math.degrees(t), ellipse_params_to_conic(q).tolist())
+            if camera is not None:
+                pts, fit = np.stack([px, py], axis=1), fit_result(q, cov, res, np.ones(len(res)))
     rec["edge_points"] = n_edges
-    if fit and not _like_the_blob(fit, cand):
-        fit = dataclasses.replace(fit, reason=f"the edge points do not close an ellipse like the blob's (fitted "
-                                              f"{fit.semi_axes[0]:.3g} x {fit.semi_axes[1]:.3g} px, the blob "
-                                              f"{cand.axes[0]:.3g} x {cand.axes[1]:.3g} px)")
-    if not fit:
-        rec["error"] = fit.reason
+    if not reason and not _like_the_blob(q, cand):
+        reason = (f"the edge points do not close an ellipse like the blob's (fitted {q[2]:.3g} x {q[3]:.3g} px, "
+                  f"the blob {cand.axes[0]:.3g} x {cand.axes[1]:.3g} px)")
+    if reason:
+        rec["error"] = reason
         return rec
-    rec.update({"center": fit.center.tolist(), "semi_axes": fit.semi_axes.tolist(), "angle_deg": fit.angle_deg,
-                "conic_px": fit.conic.tolist(), "fit_rms_px": edge_rms, "grey_rms": grey_rms,
-                "center_std_px": _std_or_none(np.diag(fit.cov)[:2]), "blur_px": _finite_or_none(blur)})
+    rec.update(zip(("center", "semi_axes", "angle_deg", "conic_px"), geometry))
+    rec.update({"fit_rms_px": edge_rms, "grey_rms": grey_rms, "center_std_px": _std_or_none((cov[0, 0], cov[1, 1])),
+                "blur_px": _finite_or_none(blur)})
     if camera is not None:
         rec.update(_image_plane_fit(img, camera, pts, fit, cand, edge_blur, refine, clip))
     return rec
