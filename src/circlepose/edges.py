@@ -275,11 +275,13 @@ def _spline_at(c, x, y):
     wy0, wy1, wy2, wy3 = _bspline3(y - iy)
     if 1 <= ix < W - 2 and 1 <= iy < H - 2:  # interior: no index mirroring
         # Unsigned indices: numba then skips the wrap-around test of each of the 16 loads (1.5x faster).
-        u = np.uint64(ix - 1)
+        one = np.uint64(1)
+        u0 = np.uint64(ix - 1)
+        u1, u2, u3 = u0 + one, u0 + one + one, u0 + one + one + one
         out = 0.0
         for a in range(4):
             j = np.uint64(iy - 1 + a)
-            row = wx0 * c[j, u] + wx1 * c[j, u + np.uint64(1)] + wx2 * c[j, u + np.uint64(2)] + wx3 * c[j, u + np.uint64(3)]
+            row = wx0 * c[j, u0] + wx1 * c[j, u1] + wx2 * c[j, u2] + wx3 * c[j, u3]
             out += (wy0 if a == 0 else wy1 if a == 1 else wy2 if a == 2 else wy3) * row
         return out
     wx = (wx0, wx1, wx2, wx3)

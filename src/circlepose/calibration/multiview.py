@@ -74,6 +74,7 @@ __all__ = ["MultiViewCalibration", "calibrate_images", "ellipse_centre_bias", "d
 GRID_PARAMS = DetectParams(polarity="dark", fill_tolerance=0.3, min_contrast=8)
 DISTORTION_TERMS = {"rational": cv2.CALIB_RATIONAL_MODEL, "thin_prism": cv2.CALIB_THIN_PRISM_MODEL,
                     "tilted": cv2.CALIB_TILTED_MODEL}
+_INTRINSICS = ("fx", "fy", "cx", "cy", *DIST_NAMES)  # calibrateCameraExtended's stdDeviationsIntrinsics
 _TERM_FLAG = [0] * 5 + [cv2.CALIB_RATIONAL_MODEL] * 3 + [cv2.CALIB_THIN_PRISM_MODEL] * 4 + [cv2.CALIB_TILTED_MODEL] * 2
 
 
@@ -386,9 +387,8 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
     # OpenCV returns 14 terms whatever it fitted: keep the shortest of its layouts that holds them.
     fitted = _fitted_terms(flags)
     dist_all, dist = dist, dist.ravel()[:max(5, *(k + 1 for k in fitted))]
-    names = ("fx", "fy", "cx", "cy", *DIST_NAMES)
     kept = [0, 1, 2, 3, *(k + 4 for k in fitted)]
-    std_formal = {names[k]: float(std_int.ravel()[k]) for k in kept}
+    std_formal = {_INTRINSICS[k]: float(std_int.ravel()[k]) for k in kept}
     between = (jackknife_std(objects, points, size, flags, K, dist_all, kept) if len(used) >= JACKKNIFE_MIN_IMAGES
                else {})
     std = {k: max(v, between.get(k, 0.0)) for k, v in std_formal.items()}
@@ -399,7 +399,8 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
     poses = [{"image": i, "rvec": r.ravel().tolist(), "tvec": t.ravel().tolist()}
              for i, r, t in zip(used, rvecs, tvecs)]
     cal = MultiViewCalibration(camera=cam, rms_px=float(rms), per_image_rms_px=per_view.ravel().tolist(), poses=poses,
-                               std=std, std_formal=std_formal, std_jackknife=between, used=used, skipped=skipped, n_dots=int(sum(len(m) for m in measured)),
+                               std=std, std_formal=std_formal, std_jackknife=between, used=used, skipped=skipped,
+                               n_dots=int(sum(len(m) for m in measured)),
                                image_points=points, projected=projected, object_points=flat,
                                target_shape={n: float(shape[_SHAPE_NAMES.index(n)]) for n in shape_std} or None)
     return cal, (K, dist, rvecs, tvecs, measured, objects, radii)
@@ -418,21 +419,21 @@ def jackknife_std(objects, points, size, flags, K, dist, kept):
     image (the card's flatness, the light, the focus): on the rct set the
     spread over images is 5x the formal figure for the focal lengths and
     11-13x for the principal point. The jackknife sees that spread; with
-    white noise alone the two agree (`tests/calibration/test_multiview.py`).
+    white noise alone the two agree to within what a few views allow
+    (`tests/calibration/test_multiview.py`).
     """
     n = len(objects)
-    est = np.full((n, len(kept)), np.nan)
+    est = np.empty((n, len(kept)))
     for j in range(n):
         rest = [i for i in range(n) if i != j]
         try:
             _, Kj, dj, *_ = _bundle([objects[i] for i in rest], [points[i] for i in rest], size, flags,
                                     guess=(K, dist))
         except cv2.error:  # without this image the views do not fix the camera: not even a spread
-            return {("fx", "fy", "cx", "cy", *DIST_NAMES)[k]: math.inf for k in kept}
+            return {_INTRINSICS[k]: math.inf for k in kept}
         est[j] = np.concatenate([[Kj[0, 0], Kj[1, 1], Kj[0, 2], Kj[1, 2]], dj.ravel()])[kept]
     spread = np.sqrt((n - 1) / n * np.sum((est - est.mean(axis=0)) ** 2, axis=0))
-    names = ("fx", "fy", "cx", "cy", *DIST_NAMES)
-    return {names[k]: float(v) for k, v in zip(kept, spread)}
+    return {_INTRINSICS[k]: float(v) for k, v in zip(kept, spread)}
 
 
 def overlay_calibration(image, points, projected, path, gain=50.0) -> None:
