@@ -214,7 +214,7 @@ def _blob_stats(img, labels, core, near, k, V0, V1, U0, U1):
     H, W = labels.shape
     h, w = V1 - V0, U1 - U0
     mine = np.empty((h, w), np.bool_)
-    # The moments' sums in integers: exact, and the loop vectorises (a float sum is a chain of dependent adds).
+    # The moments' sums in integers: exact, and no chain of dependent float adds to wait on.
     n, su, sv, suu, suv, svv = 0, 0, 0, 0, 0, 0
     for y in range(h):
         rn, ru, ruu = 0, 0, 0
