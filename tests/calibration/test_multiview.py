@@ -81,6 +81,27 @@ def test_cli_calibrate_images(tmp_path, capsys):
     assert "cannot read target" in capsys.readouterr().err
 
 
+def test_a_camera_the_views_without_one_cannot_fix_has_no_std(monkeypatch):
+    """Where a calibration that leaves out one photograph fails, the jackknife cannot say how well the
+    others fix the camera: ``std`` is None (null in the camera file), never a number."""
+    import circlepose.calibration.multiview as mv
+
+    bundle, calls = mv._bundle, []
+
+    def refusing_one_leave_out(objects, points, size, flags, guess=None):
+        calls.append(guess is not None)
+        if guess is not None and calls.count(True) == 2:
+            raise cv2.error("as for views that do not fix the camera")
+        return bundle(objects, points, size, flags, guess)
+
+    monkeypatch.setattr(mv, "_bundle", refusing_one_leave_out)
+    imgs = [cv2.imread(str(shared_path(f"rct-10x10/images/{k}.png")), cv2.IMREAD_GRAYSCALE) for k in (3, 6, 7, 8, 9)]
+    cal = calibrate_images(imgs, load_target(TARGET), passes=1)
+    assert all(v is None for v in cal.std.values()) and all(v is None for v in cal.std_jackknife.values())
+    assert all(v > 0 for v in cal.std_formal.values())
+    json.dumps(cal.to_dict(), allow_nan=False)
+
+
 @functools.lru_cache(maxsize=4)  # several tests calibrate the same rendered views
 def _rendered_views(n=5, gamma=1.0, dist=None, shape=(0.0, 0.0, 0.0)):
     from circlepose.simulate import render
