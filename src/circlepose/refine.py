@@ -133,15 +133,24 @@ def _grey_eval(px, py, vals, q, fc, fs, cold, r, J, fc_out, fs_out, lo, hi):
 
 
 @numba.njit(cache=True, error_model="numpy", fastmath=FAST)
-def _normal_equations(J, r, H, g):
-    """``H = J J^T`` and ``g = J r`` for the (8, n) Jacobian, in place (BLAS is no faster on this shape)."""
-    m, n = J.shape
+def _gram(A, G):
+    """``G = A A^T`` for the (m, n) ``A``, in place: a row's products with the others as loops over the
+    pixels, which vectorise (BLAS is no faster on this shape)."""
+    m, n = A.shape
     for a in range(m):
         for b in range(a + 1):
             acc = 0.0
             for i in range(n):
-                acc += J[a, i] * J[b, i]
-            H[a, b] = H[b, a] = acc
+                acc += A[a, i] * A[b, i]
+            G[a, b] = G[b, a] = acc
+
+
+@numba.njit(cache=True, error_model="numpy", fastmath=FAST)
+def _normal_equations(J, r, H, g):
+    """``H = J J^T`` (`_gram`) and ``g = J r`` for the (8, n) Jacobian, in place."""
+    _gram(J, H)
+    m, n = J.shape
+    for a in range(m):
         acc = 0.0
         for i in range(n):
             acc += J[a, i] * r[i]
@@ -276,12 +285,7 @@ def _score_products(J, r, P):
         for i in range(n):
             S[a, i] = r[i] * (J[a, i] - J[5, i] * p0 - J[6, i] * p1 - J[7, i] * p2)
     M = np.empty((5, 5))
-    for a in range(5):
-        for b in range(a + 1):
-            acc = 0.0
-            for i in range(n):
-                acc += S[a, i] * S[b, i]
-            M[a, b] = M[b, a] = acc
+    _gram(S, M)
     return M
 
 

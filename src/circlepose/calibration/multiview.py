@@ -207,8 +207,10 @@ def calibrate_images(images, target, passes: int = 3, handedness: str = "front",
             skipped[i] = "image size differs from the first image's"
         else:
             found[i] = find_ellipses(img, params=GRID_PARAMS, gamma=g0)
+    # When the light is fitted, this first calibration only starts it: no jackknife of its deviations.
     cal, (K, dist, rvecs, tvecs, measured, objects, radii) = _calibrate(found, skipped, size, target, passes,
-                                                                       handedness, log, g0, flags, tuple(target_shape))
+                                                                       handedness, log, g0, flags, tuple(target_shape),
+                                                                       jackknife=not fitting)
     if not fitting:
         return cal
     sizes = [[np.mean(f.semi_axes) for f in projected_ellipses(_projector(K, dist, r, t), o, rr)[0]]
@@ -339,10 +341,11 @@ def _fit_shape(objects, points, size, flags, terms, extent, start, guess):
     return shape, std, results[tuple(x)]
 
 
-def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, flags=0, shape_terms=()):
+def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, flags=0, shape_terms=(), jackknife=True):
     """The calibration from each image's ellipses (``found``: image index -> `find_ellipses`), and
     ``(K, dist, rvecs, tvecs, measured, objects, radii)`` per used image for what follows (``objects``
-    `deformed` by the fitted shape, ``shape_terms`` of `TARGET_TERMS`)."""
+    `deformed` by the fitted shape, ``shape_terms`` of `TARGET_TERMS`). ``jackknife``: whether the
+    deviations include `jackknife_std`'s."""
     rows = int(round(np.ptp(target.center[:, 1]) / np.median(np.diff(np.unique(target.center[:, 1]))))) + 1
     cols = int(round(np.ptp(target.center[:, 0]) / np.median(np.diff(np.unique(target.center[:, 0]))))) + 1
     if rows * cols != len(target):
@@ -389,8 +392,8 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
     dist_all, dist = dist, dist.ravel()[:max(5, *(k + 1 for k in fitted))]
     kept = [0, 1, 2, 3, *(k + 4 for k in fitted)]
     std_formal = {_INTRINSICS[k]: float(std_int.ravel()[k]) for k in kept}
-    between = (jackknife_std(objects, points, size, flags, K, dist_all, kept) if len(used) >= JACKKNIFE_MIN_IMAGES
-               else {})
+    between = (jackknife_std(objects, points, size, flags, K, dist_all, kept)
+               if jackknife and len(used) >= JACKKNIFE_MIN_IMAGES else {})
     std = {k: max(v, between.get(k, 0.0)) for k, v in std_formal.items()}
     # JSON has no inf: None where the images do not fix a parameter.
     std, between = ({k: v if math.isfinite(v) else None for k, v in d.items()} for d in (std, between))
