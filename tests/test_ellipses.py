@@ -41,6 +41,25 @@ def test_edge_fit_alone_is_close_and_refinement_is_closer():
     assert np.abs(da_g).mean() < np.abs(da_e).mean()
 
 
+@pytest.mark.parametrize("refine", ["grey", "none"])
+def test_reported_centre_std_matches_the_errors(refine):
+    """``center_std_px`` against the true errors over 6 rendered plates (180 circles): the RMS of error / std
+    is 1 within what 360 ratios know (about 4%) and the spread of scenes (measured: grey 1.02-1.08, edge
+    fit 0.96-1.07; the edge fit's points taken as independent would give 2.1)."""
+    z = []
+    for k in range(6):
+        img, truth = seed_plate(tilt_deg=8.0 * k, polarity="bright" if k % 2 else "dark", noise=1.0,
+                                blur=0.6 + 0.04 * k, seed=40 + k, background=20 if k % 2 else 200,
+                                foreground=200 if k % 2 else 20)
+        found = find_ellipses(img, refine=refine)
+        dc, _, k_true = errors(found, truth)
+        tc = np.array([c["ellipse_px"]["center"] for c in truth["circles"]])
+        err = np.array([f["center"] for f in found]) - tc[k_true]
+        z.append(err / np.array([f["center_std_px"] for f in found]))
+    rms = np.sqrt(np.mean(np.concatenate(z) ** 2))
+    assert 0.85 < rms < 1.2, rms
+
+
 def test_distortion_and_camera_give_the_image_plane_conic():
     img, truth = seed_plate(kappa1=4e-4, sx=1.02)
     cam = camera_from_dict(truth["camera"])

@@ -5,7 +5,7 @@ import pytest
 from hypothesis import assume, given
 from hypothesis import strategies as st
 
-from circlepose.fit import _residuals_jacobian, fit_ellipse, taubin_conic
+from circlepose.fit import _residuals_jacobian, correlated_covariance, fit_ellipse, taubin_conic
 from circlepose.conics import conic_to_ellipse
 
 
@@ -74,6 +74,39 @@ def test_noisy_fit_reaches_the_kcr_bound(arc_deg):
     # Within 15% of the bound (300 trials: the RMS itself is known to ~4%), and the reported sds agree.
     assert np.all(rms <= 1.15 * kcr[:4]), (rms, kcr)
     np.testing.assert_allclose(np.mean(sds, axis=0), kcr[:4], rtol=0.1)
+
+
+@pytest.mark.parametrize("a, b, arc_deg", [(40.0, 25.0, 360), (9.0, 6.0, 360), (40.0, 25.0, 120)])
+def test_correlated_points_get_the_covariance_of_their_correlation(a, b, arc_deg):
+    """Noise along the normal, correlated along the curve as white noise smoothed by a Gaussian of 1.2 px
+    (as edge points from a filtered image are): the fits' spread matches `correlated_covariance`, while
+    the independent-point covariance is about 2x small; a vanishing correlation gives that one back."""
+    rng = np.random.default_rng(3)
+    ell, th, sigma = 1.2, 0.3, 0.05
+    t = np.linspace(0, np.radians(arc_deg), int(1.3 * a * np.radians(arc_deg)), endpoint=arc_deg < 360)
+    truth = ellipse_points(100, 50, a, b, th, t)
+    q = np.array([100, 50, a, b, th])
+    d, J = _residuals_jacobian(truth, q)
+    normal = -J[:, :2]  # d(distance)/d(centre) is minus the outward normal
+    D2 = np.sum((truth[:, None] - truth[None]) ** 2, axis=2)
+    L = np.linalg.cholesky(np.exp(-D2 / (4 * ell**2)) + 1e-9 * np.eye(len(t)))
+    errs, sd_corr, sd_white = [], [], []
+    for _ in range(300):
+        p = truth + (sigma * L @ rng.normal(size=len(t)))[:, None] * normal
+        fit = fit_ellipse(p, initial=q, correlation_px=ell)
+        white = fit_ellipse(p, initial=q)
+        errs.append(fit.params[:4] - q[:4])
+        sd_corr.append(np.sqrt(np.diag(fit.cov)[:4]))
+        sd_white.append(np.sqrt(np.diag(white.cov)[:4]))
+    rms = np.sqrt(np.mean(np.square(errs), axis=0))
+    # 300 trials know the RMS to about 4%.
+    np.testing.assert_allclose(np.mean(sd_corr, axis=0), rms, rtol=0.15)
+    assert np.all(np.mean(sd_white, axis=0) < 0.7 * rms)
+    px, py = np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1])
+    # (The same up to the Jacobian's point: fit_ellipse's is from before its last step, taken unevaluated.)
+    scale = np.sqrt(np.outer(np.diag(white.cov), np.diag(white.cov)))
+    np.testing.assert_allclose(correlated_covariance(px, py, white.params, white.residuals, white.weights, 1e-4)
+                               / scale, white.cov / scale, atol=0.02)
 
 
 def test_robust_fit_ignores_outliers():

@@ -187,6 +187,10 @@ def gradient_edge_core(gx, gy, mask, sign, band, min_fraction):
 
 
 SIGMA_GRAD, BAND, MIN_FRACTION = 1.0, 3, 0.25  # `gradient_edges`' defaults, which the image stage uses
+# The points' errors are correlated along the edge (`fit.correlated_covariance`) as white noise smoothed by
+# the gradient filter along it. With that, the centres' errors over their std have RMS 0.96-1.07 on rendered
+# frames (bench_ellipses.py's, noise 0.3-4, blur 0.3-1.5 px; 220-385 circles each); as independent points, 2.1.
+CORRELATION_PX = SIGMA_GRAD
 
 
 def gradient_edges(roi, mask, polarity, sigma_grad=SIGMA_GRAD, band=BAND, min_fraction=MIN_FRACTION,

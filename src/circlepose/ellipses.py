@@ -17,11 +17,11 @@ import numba
 import numpy as np
 
 from .detect import DetectParams, detect_blobs
-from .edges import (BAND, MIN_FRACTION, SIGMA_GRAD, blur_from_widths, curvature_shift, gaussian_kernels,
-                    gradient_edge_core, gradient_edges, gradient_roi, image_blur, image_gradient,
+from .edges import (BAND, CORRELATION_PX, MIN_FRACTION, SIGMA_GRAD, blur_from_widths, curvature_shift,
+                    gaussian_kernels, gradient_edge_core, gradient_edges, gradient_roi, image_blur, image_gradient,
                     moment_arc_correction, moment_edges)
 from .conics import ellipse_params_to_conic, transform_conic
-from .fit import MIN_POINTS, fit_core, fit_ellipse, fit_ok, fit_result
+from .fit import MIN_POINTS, correlated_covariance, fit_core, fit_ellipse, fit_ok, fit_result
 from .refine import clip_levels, grey_fit_image, refine_grey
 
 __all__ = ["ImageError", "as_grey_image", "find_ellipses", "linear_image", "read_image"]
@@ -92,7 +92,7 @@ def _std_or_none(variances):
     return [math.sqrt(v) if math.isfinite(v) and v >= 0 else None for v in map(float, variances)]
 
 
-def _image_plane_fit(img, camera, pts, fit_px, cand, blur_px, refine, clip):
+def _image_plane_fit(img, camera, pts, fit_px, cand, blur_px, refine, clip, correlation_px):
     """The conic on the image plane, in the seed's order: undistort, then fit.
 
     The fit happens in "ideal pixels", ``H_px_from_image`` applied to the
@@ -107,12 +107,18 @@ def _image_plane_fit(img, camera, pts, fit_px, cand, blur_px, refine, clip):
         xy = camera.pixel_to_image(uv)
         return xy @ H[:2, :2].T + H[:2, 2]
 
-    fit = fit_ellipse(ideal(pts), initial=fit_px.params)
+    xy = ideal(pts)
+    fit = fit_ellipse(xy, initial=fit_px.params)
+    grey = None
     if fit and refine == "grey":
         grey, _ = refine_grey(img, fit, cand.inside_level, cand.outside_level, blur_px, coords=ideal,
                               box_fit=fit_px, clip=clip)
-        if grey:
-            fit = grey
+    if grey:
+        fit = grey
+    elif fit and correlation_px > 0:  # the edge fit is the answer: its covariance with the edge points' correlation
+        fit = dataclasses.replace(fit, cov=correlated_covariance(
+            np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1]), fit.params, fit.residuals, fit.weights,
+            correlation_px))
     if not fit:
         return {"error_image": fit.reason}
     return {"conic_image": transform_conic(fit.conic, Hinv).tolist(),
@@ -128,7 +134,10 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
     Returns a list of dicts: ``center`` (u, v), ``semi_axes`` (a >= b),
     ``angle_deg``, ``conic_px``, ``edge_points``, ``fit_rms_px`` (the edge
     points' RMS distance to the edge fit), ``grey_rms`` (grey levels, when refined),
-    ``center_std_px``, ``polarity``, ``contrast``, ``blur_px`` (the edge's
+    ``center_std_px`` (from the final fit's covariance: the grey-level fit's
+    sandwich, or the edge fit's with its points' correlation, `fit.correlated_covariance`;
+    ``edges="moment"`` takes its points as independent, which on rendered
+    frames is 0.8-2.6x off), ``polarity``, ``contrast``, ``blur_px`` (the edge's
     total blur, optics and pixel), and with a
     camera ``conic_image`` (fitted to the undistorted image-plane points)
     and ``ellipse_ideal``, the same ellipse in the camera's ideal pixels
@@ -205,10 +214,12 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
     nan = np.full(8, np.nan)
     if px.shape[0] < MIN_POINTS:
         return 1, start, np.full((5, 5), np.nan), np.zeros(0), px, py, blur, np.nan, nan
-    q, cov, d, _ = fit_core(px, py, start, False, 50)
-    if correct and math.isfinite(sigma) and fit_ok(q):
+    smoothing = 0.0 if grey else CORRELATION_PX  # (the edge fit's covariance is only needed without the grey one)
+    refit = correct and math.isfinite(sigma)
+    q, cov, d, _ = fit_core(px, py, start, False, 50, 0.0 if refit else smoothing)
+    if refit and fit_ok(q):
         curvature_shift(px, py, q, sigma)
-        q, cov, d, _ = fit_core(px, py, q, False, 50)
+        q, cov, d, _ = fit_core(px, py, q, False, 50, smoothing)
     if not fit_ok(q):
         return 2, q, cov, d, px, py, blur, np.nan, nan
     edge_rms = math.sqrt(d @ d / d.shape[0])
@@ -225,6 +236,7 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
         g, g_cov, r, status = grey_fit_image(light, seed, inside, outside, blur, 4.0, lo, hi)
         if status == 0:
             return 0, g[:5].copy(), g_cov, r, px, py, blur, edge_rms, g
+        cov = correlated_covariance(px, py, q, d, np.ones(d.shape[0]), CORRELATION_PX)
     return 0, q, cov, d, px, py, blur, edge_rms, nan
 
 
@@ -283,5 +295,6 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip):
     rec.update({"fit_rms_px": edge_rms, "grey_rms": grey_rms, "center_std_px": _std_or_none((cov[0, 0], cov[1, 1])),
                 "blur_px": _finite_or_none(blur)})
     if camera is not None:
-        rec.update(_image_plane_fit(img, camera, pts, fit, cand, edge_blur, refine, clip))
+        rec.update(_image_plane_fit(img, camera, pts, fit, cand, edge_blur, refine, clip,
+                                    0.0 if edges == "moment" else CORRELATION_PX))
     return rec

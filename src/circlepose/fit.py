@@ -29,7 +29,9 @@ Method
    valley, restarts along its worst-determined direction (`fit_core`).
 
 The covariance is ``s^2 (J^T W J)^-1`` at the solution, ``s^2`` the weighted
-residual variance with ``N - 5`` degrees of freedom.
+residual variance with ``N - 5`` degrees of freedom; for edge points whose
+errors are correlated along the curve (they share the pixels of a filter),
+the sandwich with that correlation (`correlated_covariance`).
 """
 
 from __future__ import annotations
@@ -44,7 +46,7 @@ import scipy.linalg
 
 from .conics import conic_to_ellipse, ellipse_params_to_conic
 
-__all__ = ["EllipseFit", "fit_ellipse", "taubin_conic"]
+__all__ = ["EllipseFit", "correlated_covariance", "fit_ellipse", "taubin_conic"]
 
 MIN_POINTS = 6
 
@@ -487,8 +489,9 @@ def _loss(d, k):
 
 
 @numba.njit(cache=True)
-def fit_core(px, py, q0, robust, max_iter):
-    """Compiled `fit_ellipse` from a start ``q0``: ``(q, cov, d, w)``, canonical, ``cov = s^2 (J^T W J)^-1``.
+def fit_core(px, py, q0, robust, max_iter, smoothing_px=0.0):
+    """Compiled `fit_ellipse` from a start ``q0``: ``(q, cov, d, w)``, canonical, ``cov = s^2 (J^T W J)^-1``,
+    or with ``smoothing_px > 0`` `correlated_covariance`.
 
     On a short arc the orthogonal-distance objective is a long, flat, curved
     valley with several local minima: from Taubin's start, on a 90-degree
@@ -523,8 +526,129 @@ def fit_core(px, py, q0, robust, max_iter):
                 best, q, w, d, J = c2, q2, w2, d2, J2
         s2 = _weighted_normal(J, w, d, H, g) / max(n - 5, 1)
         cov = covariance(H, s2)
+    if smoothing_px > 0 and fit_ok(q):
+        cov = _sandwich(px, py, q, J, w, H, s2 * max(n - 5, 1), smoothing_px)
     q, cov = canonical(q, cov)
     return q, cov, d, w
+
+
+CORRELATION_CUTOFF = 4.0  # `correlated_covariance`'s pairs: within this many smoothing sigmas
+
+
+@numba.njit(cache=True, inline="always")
+def exp_neg_half(z2):
+    """``exp(-z2 / 2)``, relative error < 5e-8 (clamped at ``z2 = 80``: 4e-18).
+
+    As ``exp(-w / 32)^32``, the inner exp a degree-9 Taylor polynomial on
+    ``w / 32 < 1.25``: written out because libm's exp is a call, which keeps
+    a loop from vectorising.
+    """
+    w = min(0.5 * z2, 40.0) * (-1.0 / 32.0)
+    p = 1.0 + w * (1.0 + w * (1 / 2 + w * (1 / 6 + w * (1 / 24 + w * (1 / 120 + w * (1 / 720 + w * (
+        1 / 5040 + w * (1 / 40320 + w * (1 / 362880)))))))))
+    p *= p
+    p *= p
+    p *= p
+    p *= p
+    return p * p
+
+
+@numba.njit(cache=True, fastmath=FAST)
+def _lag_products(X, Y, U, k, inv2, T, weight):
+    """``T_a += weight rho_a U_b``, ``T_b += weight rho_a U_a`` for the pairs ``(a, b = a + k mod n)`` of the
+    points ``(X, Y)``, ``rho = exp(-|p_a - p_b|^2 inv2 / 2)``; ``U, T``: (5, n)."""
+    n = X.shape[0]
+    rho = np.empty(n)
+    for a in range(n - k):
+        rho[a] = (X[a] - X[a + k]) ** 2 + (Y[a] - Y[a + k]) ** 2
+    for a in range(n - k, n):
+        rho[a] = (X[a] - X[a + k - n]) ** 2 + (Y[a] - Y[a + k - n]) ** 2
+    for a in range(n):
+        rho[a] = weight * exp_neg_half(rho[a] * inv2)
+    ahead = np.empty(n)  # rho_a U_b, gathered apart from T so that no loop reads what it writes
+    for m in range(5):
+        Um, Tm = U[m], T[m]
+        for a in range(n - k):
+            ahead[a] = rho[a] * Um[a + k]
+            Tm[a + k] += rho[a] * Um[a]
+        for a in range(n - k, n):
+            ahead[a] = rho[a] * Um[a + k - n]
+            Tm[a + k - n] += rho[a] * Um[a]
+        for a in range(n):
+            Tm[a] += ahead[a]
+
+
+@numba.njit(cache=True)
+def _correlation_products(px, py, q, U, smoothing_px):
+    """``U^T P U`` (`correlated_covariance`), ``U`` (n, 5)."""
+    n = px.shape[0]
+    # In order round the centre (a pseudo-angle, monotone in the angle and cheaper than atan2).
+    order = np.empty(n)
+    for a in range(n):
+        dx, dy = px[a] - q[0], py[a] - q[1]
+        t = dy / (abs(dx) + abs(dy) + 1e-300)
+        order[a] = (t if dy >= 0 else 4.0 + t) if dx >= 0 else 2.0 - t
+    order = np.argsort(order)
+    X, Y = px[order], py[order]
+    Us = np.empty((5, n))
+    for a in range(n):
+        for m in range(5):
+            Us[m, a] = U[order[a], m]
+    cut = CORRELATION_CUTOFF * smoothing_px
+    lags = n  # every pair, on an ellipse that bends within the cutoff
+    if min(q[2], q[3]) ** 2 / max(q[2], q[3]) > cut:
+        lags = 0
+        for a in range(n):  # the longest run of points after a point and within the cutoff of it
+            k, b = 1, a + 1 if a + 1 < n else 0
+            while k < n and (X[a] - X[b]) ** 2 + (Y[a] - Y[b]) ** 2 <= cut * cut:
+                k += 1
+                b = b + 1 if b + 1 < n else 0
+            lags = max(lags, k - 1)
+    T = Us.copy()  # P U
+    inv2 = 1.0 / (2.0 * smoothing_px * smoothing_px)  # exp(-r^2 / (4 s^2)) = exp_neg_half(r^2 inv2)
+    top = (n - 1) // 2  # lags beyond it would count pairs twice
+    for k in range(1, min(lags, top) + 1):
+        _lag_products(X, Y, Us, k, inv2, T, 1.0)
+    if lags > top and n % 2 == 0:  # the window holds every pair: the middle lag pairs each point twice
+        _lag_products(X, Y, Us, n // 2, inv2, T, 0.5)
+    M = Us @ T.T
+    return 0.5 * (M + M.T)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def correlated_covariance(px, py, q, d, w, smoothing_px):
+    """The fit's covariance when the points' errors are correlated along the curve as white noise smoothed
+    by a Gaussian of ``smoothing_px`` would be; ``q`` canonical (`fit_core`'s), ``d, w`` its residuals and weights.
+
+    ``s^2 H^-1 M H^-1``, ``M = U^T P U``, ``U = W J``, ``H = J^T W J``, with
+    ``P_ij = exp(-|p_i - p_j|^2 / (4 smoothing_px^2))``, the correlation of
+    such noise at two points ``|p_i - p_j|`` apart, and ``s^2 = d^T W d / (n -
+    tr(H^-1 M))`` (the fit takes up ``tr(H^-1 M)`` of the noise's variance,
+    not 5: on a small ellipse, a third of it). ``P`` is positive
+    definite (Bochner: a Gaussian of the distance), so the result is too.
+    Pairs more than ``CORRELATION_CUTOFF smoothing_px`` apart (``P < 0.02``,
+    0.5% of the variance) are left out: with the points in order round the
+    ellipse, those further apart in that order than the longest run within
+    that distance (unless the ellipse bends within it: then all pairs).
+    """
+    n = px.shape[0]
+    dd, J = np.empty(n), np.empty((n, 5))
+    fc, fs = np.empty(n), np.empty(n)
+    _resid_jac(px, py, q, dd, J, fc, fs, True, fc, fs)
+    H, g = np.empty((5, 5)), np.empty(5)
+    return _sandwich(px, py, q, J, w, H, _weighted_normal(J, w, d, H, g), smoothing_px)
+
+
+@numba.njit(cache=True)
+def _sandwich(px, py, q, J, w, H, cost, smoothing_px):
+    """`correlated_covariance` from the Jacobian, weights, ``H`` and the cost ``d^T W d``."""
+    Hi = covariance(H, 1.0)
+    if not np.isfinite(Hi[0, 0]):
+        return Hi
+    M = _correlation_products(px, py, q, J * w.reshape(-1, 1), smoothing_px)
+    # The fit absorbs tr(H^-1 M) of the noise's n, not 5: correlated noise is mostly the smooth kind.
+    s2 = cost / max(px.shape[0] - np.trace(Hi @ M), 1.0)
+    return Hi @ M @ Hi * s2
 
 
 def _from_conic(conic):
@@ -532,11 +656,15 @@ def _from_conic(conic):
     return np.array([e.center[0], e.center[1], e.semi_axes[0], e.semi_axes[1], np.radians(e.angle_deg)])
 
 
-def fit_ellipse(points, robust: bool = False, max_iter: int = 50, initial=None) -> EllipseFit:
+def fit_ellipse(points, robust: bool = False, max_iter: int = 50, initial=None,
+                correlation_px: float = 0.0) -> EllipseFit:
     """Fit an ellipse to edge points (see the module's contract).
 
     ``initial`` ``(xc, yc, a, b, angle_rad)`` replaces Taubin's start when a
-    good one is known (a blob's moments, a previous fit).
+    good one is known (a blob's moments, a previous fit). ``correlation_px``:
+    when the points' errors are correlated along the curve as white noise
+    smoothed by a Gaussian of this sigma (edge points from a filtered image),
+    the covariance says so (`correlated_covariance`); 0: independent points.
 
     Examples
     --------
@@ -563,7 +691,8 @@ def fit_ellipse(points, robust: bool = False, max_iter: int = 50, initial=None) 
             return EllipseFit(n_points=len(p), reason="the points do not determine a conic (collinear or coincident)")
     if not np.isfinite(q).all():
         return EllipseFit(n_points=len(p), reason="the points do not lie on an ellipse (algebraic fit is not one)")
-    q, cov, d, w = fit_core(np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1]), q, robust, max_iter)
+    px, py = np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1])
+    q, cov, d, w = fit_core(px, py, q, robust, max_iter, float(correlation_px))
     return fit_result(q, cov, d, w)
 
 

@@ -53,8 +53,8 @@ import math
 import numba
 import numpy as np
 
-from .fit import (FAST, EllipseFit, at_foot, canonical, covariance, damped_step, feet, fit_result, newton_step, settled,
-                  to_frame)
+from .fit import (FAST, EllipseFit, at_foot, canonical, covariance, damped_step, exp_neg_half, feet, fit_result,
+                  newton_step, settled, to_frame)
 
 __all__ = ["clip_levels", "refine_grey"]
 
@@ -64,20 +64,9 @@ _SQRT_HALF = math.sqrt(0.5)
 
 @numba.njit(cache=True, inline="always")
 def _gauss(z):
-    """``exp(-z^2 / 2)``, relative error < 5e-8 (clamped at ``z^2 = 80``: 4e-18).
-
-    As ``exp(-w / 32)^32``, the inner exp a degree-9 Taylor polynomial on
-    ``w / 32 < 1.25``: written out because libm's exp is a call that keeps the
-    grey-level fit's loop over pixels from vectorising (5x slower).
-    """
-    w = min(0.5 * z * z, 40.0) * (-1.0 / 32.0)
-    p = 1.0 + w * (1.0 + w * (1 / 2 + w * (1 / 6 + w * (1 / 24 + w * (1 / 120 + w * (1 / 720 + w * (
-        1 / 5040 + w * (1 / 40320 + w * (1 / 362880)))))))))
-    p *= p
-    p *= p
-    p *= p
-    p *= p
-    return p * p
+    """``exp(-z^2 / 2)`` (`fit.exp_neg_half`: libm's exp is a call that keeps the grey-level fit's loop over
+    pixels from vectorising, 5x slower)."""
+    return exp_neg_half(z * z)
 
 
 @numba.njit(cache=True, inline="always")
