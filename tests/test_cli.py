@@ -171,6 +171,30 @@ def test_simulate_then_ellipses(tmp_path, capsys):
     assert "gamma must be a finite number > 0" in capsys.readouterr().err
 
 
+def test_ellipses_overlay(tmp_path, capsys):
+    import cv2
+
+    from circlepose.simulate import render
+
+    scene = {"camera": {"model": "opencv", "width": 160, "height": 120,
+                        "K": [[300, 0, 79.5], [0, 300, 59.5], [0, 0, 1]], "dist": [0] * 5},
+             "target": {"circles": [{"center": [0, 0, 100], "radius": 10}]}}
+    img = tmp_path / "img.png"
+    cv2.imwrite(str(img), render(scene)[0])
+    ov = tmp_path / "found.png"
+    assert main(["ellipses", str(img), "--overlay", str(ov)]) == 0
+    capsys.readouterr()
+    drawn = cv2.imread(str(ov))
+    assert drawn.shape == (120, 160, 3)
+    green = (drawn[..., 1] > 150) & (drawn[..., 0] < 100) & (drawn[..., 2] < 100)
+    v, u = np.nonzero(green)
+    # On the fitted ellipse: 30 px round the centre.
+    np.testing.assert_allclose(np.median(np.hypot(u - 79.5, v - 59.5)), 30, atol=1.0)
+    assert main(["ellipses", str(img), "--overlay", str(tmp_path / "no-such-dir" / "x.png")]) == 2
+    err = capsys.readouterr().err
+    assert "cannot write" in err and len(err.strip().splitlines()) == 1
+
+
 @pytest.mark.parametrize("setup,msg", [("missing", "no such file"), ("corrupt", "corrupt"), ("badcam", "camera file")])
 def test_ellipses_bad_input(tmp_path, capsys, setup, msg):
     img = tmp_path / "x.png"

@@ -223,6 +223,13 @@ def cmd_ellipses(args) -> dict:
                               gamma=args.gamma)
     except ImageError as e:
         raise UsageError(str(e)) from None
+    if args.overlay:
+        from .ellipses import overlay
+
+        try:
+            overlay(img, found, args.overlay)
+        except OSError as e:
+            raise UsageError(str(e)) from None
     return {"image": args.image, "ellipses": found}
 
 
@@ -360,6 +367,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--refine", choices=("grey", "none"), default="grey",
                     help="fit the ellipse to the grey levels (default; most accurate) or stop at the edge fit")
     sp.add_argument("--out", metavar="FILE", help="write the JSON here instead of stdout")
+    sp.add_argument("--overlay", metavar="OUT.png", help="draw the fitted ellipses, their centres and indices")
     sp.set_defaults(func=cmd_ellipses)
 
     sp = sub.add_parser("locate", help="every circle's (or sphere's) 3-D pose in an image (the seed's whole system)")

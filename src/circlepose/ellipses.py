@@ -24,7 +24,8 @@ from .conics import ellipse_params_to_conic, transform_conic
 from .fit import MIN_POINTS, correlated_covariance, fit_core, fit_ellipse, fit_ok, fit_result
 from .refine import clip_levels, grey_fit_image, refine_grey
 
-__all__ = ["ImageError", "as_grey_image", "find_ellipses", "linear_image", "read_image"]
+__all__ = ["ImageError", "as_grey_image", "draw_ellipse", "find_ellipses", "grey_canvas", "linear_image", "overlay",
+           "read_image"]
 
 
 class ImageError(ValueError):
@@ -298,3 +299,40 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip):
         rec.update(_image_plane_fit(img, camera, pts, fit, cand, edge_blur, refine, clip,
                                     0.0 if edges == "moment" else CORRELATION_PX))
     return rec
+
+
+def grey_canvas(image) -> np.ndarray:
+    """A BGR 8-bit copy of an image to draw on (other types stretched to 0-255)."""
+    import cv2
+
+    img = np.asarray(image)
+    if img.dtype != np.uint8:
+        img = cv2.normalize(img.astype(np.float64), None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    return cv2.cvtColor(img, cv2.COLOR_GRAY2BGR) if img.ndim == 2 else img.copy()
+
+
+def draw_ellipse(canvas, center, semi_axes, angle_deg, colour=(0, 200, 0), label=None) -> None:
+    """An ellipse (drawn at 1/16 px), a cross at its centre and an optional label, on ``canvas`` in place."""
+    import cv2
+
+    S = 16
+    cv2.ellipse(canvas, tuple(int(round(x * S)) for x in center), tuple(int(round(x * S)) for x in semi_axes),
+                angle_deg, 0, 360, colour, 1, cv2.LINE_AA, 4)
+    cv2.drawMarker(canvas, tuple(int(round(x)) for x in center), (0, 0, 255), cv2.MARKER_CROSS, 6, 1)
+    if label is not None:
+        r = 0.8 * semi_axes[0]
+        cv2.putText(canvas, str(label), (int(center[0] + r), int(center[1] - r)), cv2.FONT_HERSHEY_SIMPLEX, 0.35,
+                    (255, 255, 0), 1, cv2.LINE_AA)
+
+
+def overlay(image, found, path) -> None:
+    """Draw what `find_ellipses` found (each fitted ellipse, its centre and its index in the list) and write
+    it to ``path``; raises OSError when it cannot."""
+    import cv2
+
+    canvas = grey_canvas(image)
+    for k, e in enumerate(found):
+        if "error" not in e:
+            draw_ellipse(canvas, e["center"], e["semi_axes"], e["angle_deg"], label=k)
+    if not cv2.imwrite(str(path), canvas):
+        raise OSError(f"cannot write {path}")

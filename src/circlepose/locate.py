@@ -38,7 +38,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .conics import conic_to_ellipse
-from .ellipses import find_ellipses
+from .ellipses import draw_ellipse, find_ellipses, grey_canvas
 from .pose.uncertainty import angle_std_deg, pose_covariance
 from .pose import circle_pose, sphere_center, two_view_pose
 
@@ -409,10 +409,7 @@ def _two_view(found, conics, camera, second, shift, polarity):
 
 def overlay(image, camera, result, path) -> None:
     """Draw what `locate` found: ellipses, centres, chosen normals as arrows, ids."""
-    img = np.asarray(image)
-    if img.dtype != np.uint8:
-        img = cv2.normalize(img.astype(np.float64), None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
-    canvas = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR) if img.ndim == 2 else img.copy()
+    canvas = grey_canvas(image)
     S = 16  # subpixel drawing: coordinates in 1/16 px
 
     def px(p_cam):
@@ -422,10 +419,7 @@ def overlay(image, camera, result, path) -> None:
     items = result.get("circles", result.get("spheres", []))
     for k, c in enumerate(items):
         e = c["ellipse"]
-        center = tuple(int(round(x * S)) for x in e["center"])
-        axes = tuple(int(round(x * S)) for x in e["semi_axes"])
-        cv2.ellipse(canvas, center, axes, e["angle_deg"], 0, 360, (0, 200, 0), 1, cv2.LINE_AA, 4)
-        cv2.drawMarker(canvas, tuple(int(round(x)) for x in e["center"]), (0, 0, 255), cv2.MARKER_CROSS, 6, 1)
+        draw_ellipse(canvas, e["center"], e["semi_axes"], e["angle_deg"], label=c.get("id", k))
         sols = c.get("solutions", [])
         for j, sol in enumerate(sols):
             chosen = c.get("chosen") == j
@@ -436,9 +430,6 @@ def overlay(image, camera, result, path) -> None:
             tip = ctr + 2.0 * np.linalg.norm(ctr) * 0.02 * np.array(sol["normal"])
             if tip[2] > 0:
                 cv2.arrowedLine(canvas, px(ctr), px(tip), colour, 1, cv2.LINE_AA, 4, 0.2)
-        label = str(c.get("id", k))
-        cv2.putText(canvas, label, (int(e["center"][0] + e["semi_axes"][0] * 0.8), int(e["center"][1] - e["semi_axes"][0] * 0.8)),
-                    cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 0), 1, cv2.LINE_AA)
     if not cv2.imwrite(str(path), canvas):
         raise OSError(f"cannot write {path}")
 
