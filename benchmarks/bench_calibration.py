@@ -155,20 +155,26 @@ def std_check(cal, splits=6):
     size = (cal.camera.width, cal.camera.height)
     extent = grid_extent(load_target(TARGET).center)
     z = {"formal": [], "jackknife": []}
+    z_shear = {"formal": [], "jackknife": []}
     for _ in range(splits):
         order = rng.permutation(len(cal.used))
-        halves = []
+        halves, sheared = [], []
         for part in (order[:7], order[7:14]):
             objs, pts = [cal.object_points[k] for k in part], [cal.image_points[k] for k in part]
             _, _, (_, K, d, _, _, std_int, _, _) = shaped_bundle(objs, pts, size, 0, (), extent)
             value = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
             jk = jackknife_std(objs, pts, size, 0, K, d, [0, 1, 2, 3])
             halves.append((value, std_int.ravel()[:4], np.array([jk[k] for k in ("fx", "fy", "cx", "cy")])))
-        (v1, f1, j1), (v2, f2, j2) = halves
-        z["formal"].append((v1 - v2) / np.hypot(f1, f2))
-        z["jackknife"].append((v1 - v2) / np.hypot(j1, j2))
-    print(f"honesty of the std (fx, fy, cx, cy from two disjoint sets of 7 photographs, {splits} splits): RMS of "
-          "difference / std, " + ", ".join(f"{k} {np.sqrt(np.mean(np.square(v))):.2f}" for k, v in z.items()))
+            shape, shape_std, (_, K, d, *_) = shaped_bundle(objs, pts, size, 0, ("shear",), extent)
+            jk = jackknife_std(None, pts, size, 0, K, d, [0], (objs, ("shear",), extent, shape, shape_std))
+            sheared.append((shape[0], shape_std["target_shear"], jk["target_shear"]))
+        for zz, ((v1, f1, j1), (v2, f2, j2)) in ((z, halves), (z_shear, sheared)):
+            zz["formal"].append((v1 - v2) / np.hypot(f1, f2))
+            zz["jackknife"].append((v1 - v2) / np.hypot(j1, j2))
+    print(f"honesty of the std (from two disjoint sets of 7 photographs, {splits} splits): RMS of difference / std, "
+          "fx, fy, cx, cy: " + ", ".join(f"{k} {np.sqrt(np.mean(np.square(v))):.2f}" for k, v in z.items())
+          + "; the skew (--target-shear): "
+          + ", ".join(f"{k} {np.sqrt(np.mean(np.square(v))):.2f}" for k, v in z_shear.items()))
 
 
 def replica(cal, noise=(3.0, 8.0)):

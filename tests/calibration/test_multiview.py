@@ -7,7 +7,8 @@ import cv2
 import numpy as np
 import pytest
 
-from circlepose.calibration.multiview import calibrate_images, deformed, ellipse_centre_bias, grid_extent
+from circlepose.calibration.multiview import (calibrate_images, deformed, ellipse_centre_bias, grid_extent,
+                                             jackknife_std, shaped_bundle)
 from circlepose.cli import main
 from circlepose.target import load_target
 from tests.shared_data import shared_path
@@ -58,6 +59,10 @@ def test_rct_printed_skew_and_bow():
     assert 0.003 < abs(shape["target_shear"]) < 0.0065 and cal.rms_px < 0.156
     assert 0.3 < abs(shape["target_warp_x"]) < 0.65 and 0.45 < abs(shape["target_warp_y"]) < 0.85
     assert 520 < cal.camera.K[0, 0] < 535 and abs(cal.camera.K[1, 2] - 226.1) < 8
+    # The shape, too, varies more over the photographs than the formal deviations say: measured 5.3x (shear),
+    # 3.3x and 2.5x (bow); two disjoint sets of 7 photographs differ by 3.5 formal deviations of the shear RMS.
+    for k in shape:
+        assert cal.std_jackknife[k] > 2 * cal.std_formal[k] and cal.std[k] == cal.std_jackknife[k], k
 
 
 def test_cli_calibrate_images(tmp_path, capsys):
@@ -182,6 +187,24 @@ def test_rendered_target_shear():
     assert abs(cal.camera.K[0, 0] - 540.0) < 4 * cal.std["fx"] and cal.to_dict()["target_shear"] == shear
     square = calibrate_images(_rendered_views(5), load_target(TARGET), target_shape=("shear",))
     assert abs(square.target_shape["target_shear"]) < 4 * square.std["target_shear"]
+    # White noise alone: the jackknife's deviation of the skew agrees with the formal one within what 5 views allow.
+    assert 0.25 < cal.std_jackknife["target_shear"] / cal.std_formal["target_shear"] < 4
+
+
+def test_shape_jackknife_steps_like_full_refits():
+    """The jackknife of the shape takes one Newton step of each left-out profile from the full fit: its
+    deviations within 20% of those of the full refits of the shape (measured here: 0.93-1.04; on the rct
+    photographs 0.5% below for the skew, 1-5% for the bow)."""
+    views = _rendered_views(5, shape=(0.004, 0.5, -0.8))
+    cal = calibrate_images(views, load_target(TARGET), target_shape=("shear", "warp"), handedness="back")
+    size, extent = (640, 480), grid_extent(load_target(TARGET).center)
+    objs, pts = cal.object_points, cal.image_points
+    start = np.array([cal.target_shape[k] for k in ("target_shear", "target_warp_x", "target_warp_y")])
+    full = np.array([shaped_bundle([o for j, o in enumerate(objs) if j != i], [p for j, p in enumerate(pts) if j != i],
+                                   size, 0, ("shear", "warp"), extent, start=start)[0] for i in range(len(objs))])
+    full_std = np.sqrt((len(full) - 1) / len(full) * np.sum((full - full.mean(axis=0)) ** 2, axis=0))
+    for k, name in enumerate(("target_shear", "target_warp_x", "target_warp_y")):
+        assert abs(cal.std_jackknife[name] / full_std[k] - 1) < 0.2, (name, cal.std_jackknife[name], full_std[k])
 
 
 def test_rendered_target_warp():
@@ -196,6 +219,7 @@ def test_rendered_target_warp():
     plain = calibrate_images(views, load_target(TARGET))
     for name, value in zip(("target_shear", "target_warp_x", "target_warp_y"), truth):
         assert abs(cal.target_shape[name] - value) < 4 * cal.std[name], (name, cal.target_shape[name], cal.std[name])
+        assert 0.25 < cal.std_jackknife[name] / cal.std_formal[name] < 4, name
     assert abs(cal.camera.K[0, 0] - 540.0) < 4 * cal.std["fx"] and abs(cal.camera.K[1, 2] - 238.0) < 4 * cal.std["cy"]
     assert cal.rms_px < 0.01 and plain.rms_px > 10 * cal.rms_px
     with pytest.raises(ValueError, match="unknown target shape terms"):

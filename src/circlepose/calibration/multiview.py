@@ -6,10 +6,10 @@ Input: grey images of a target (a `target.Target`: ids, centres, radii on
 the plane z = 0), their size. Output: an `OpenCVCamera`, the RMS
 reprojection error in pixels (OpenCV's definition: the square root of the
 mean squared residual length), per-image RMS and target poses, and the
-intrinsics' standard deviations: the larger of the bundle adjustment's
-formal ones and the jackknife over the images (`jackknife_std`), which
-sees the errors an image's dots share (5-13x the formal figure on the rct
-photographs).
+standard deviations of the intrinsics (and of the target's shape, when
+fitted): the larger of the bundle adjustment's formal ones and the
+jackknife over the images (`jackknife_std`), which sees the errors an
+image's dots share (5-13x the formal figure on the rct photographs).
 
 Method
 ------
@@ -84,7 +84,7 @@ class MultiViewCalibration:
     rms_px: float
     per_image_rms_px: list
     poses: list  # per used image: {"image": i, "rvec": [...], "tvec": [...]}
-    std: dict  # the larger of std_formal and std_jackknife (the target shape's: formal)
+    std: dict  # the larger of std_formal and std_jackknife
     used: list  # indices of the images used
     skipped: dict = field(default_factory=dict)  # image index -> why
     n_dots: int = 0
@@ -276,6 +276,40 @@ def shaped_bundle(flat, points, size, flags, terms, extent, start=None):
     return _fit_shape(flat, points, size, flags, terms, extent, start, guess)
 
 
+def _shape_index(terms):
+    """Which of ``(shear, warp_x, warp_y)`` the shape ``terms`` (of `TARGET_TERMS`) fit."""
+    return [0] * ("shear" in terms) + [1, 2] * ("warp" in terms)
+
+
+def _shape_steps(idx, extent):
+    """The profile's widest difference steps: a shear of 1e-3, a bow of 1e-3 of the grid (target units)."""
+    return np.array([1e-3, 1e-3 * extent[2], 1e-3 * extent[3]])[idx]
+
+
+def _bundle_at(flat, points, size, flags, idx, x, extent, guess):
+    """`_bundle` of the target deformed to the shape terms ``idx`` at ``x``."""
+    shape = np.zeros(3)
+    shape[idx] = x
+    return _bundle([deformed(o, shape, extent) for o in flat], points, size, flags, guess)
+
+
+def _profile_derivatives(S, x, h, fun, hessian=True):
+    """Central differences of the profile ``S`` at ``x`` (``fun = S(x)``) with steps ``h``: ``(g, H)``, from
+    ``2 m`` evaluations, and ``2 m (m - 1)`` more for ``H``'s off-diagonal terms (``hessian="diagonal"``: 0)."""
+    m = len(x)
+    E = np.diag(h)
+    fp, fm = np.array([S(x + E[i]) for i in range(m)]), np.array([S(x - E[i]) for i in range(m)])
+    g = (fp - fm) / (2 * h)
+    H = np.diag((fp - 2 * fun + fm) / h**2)
+    if hessian == "diagonal":
+        return g, H
+    for i in range(m):
+        for j in range(i):
+            H[i, j] = H[j, i] = (S(x + E[i] + E[j]) - S(x + E[i] - E[j]) - S(x - E[i] + E[j])
+                                 + S(x - E[i] - E[j])) / (4 * h[i] * h[j])
+    return g, H
+
+
 def _fit_shape(objects, points, size, flags, terms, extent, start, guess):
     """The target's shape (`deformed`) that minimises the bundle adjustment's residuals: ``(shape, std,
     results)``, ``results`` the bundle adjustment's there.
@@ -293,29 +327,20 @@ def _fit_shape(objects, points, size, flags, terms, extent, start, guess):
     ``guess``: the flat target's ``(K, dist)``, which a bowed one needs (`_bundle`).
     """
     n = sum(len(q) for q in points)
-    idx = [0] * ("shear" in terms) + [1, 2] * ("warp" in terms)
+    idx = _shape_index(terms)
     results = {}  # shape -> the bundle adjustment there: the one at the minimum is the answer's
 
     def S(x):
-        shape = np.zeros(3)
-        shape[idx] = x
-        results[tuple(x)] = _bundle([deformed(o, shape, extent) for o in objects], points, size, flags, guess)
+        results[tuple(x)] = _bundle_at(objects, points, size, flags, idx, x, extent, guess)
         return results[tuple(x)][0] ** 2 * n
 
-    h0 = np.array([1e-3, 1e-3 * extent[2], 1e-3 * extent[3]])[idx]  # shear, and the bow in target units
+    h0 = _shape_steps(idx, extent)
     m = len(idx)
     dof = 2 * n - 6 * len(points) - 4 - len(_fitted_terms(flags)) - m
     x = np.zeros(m) if start is None else np.asarray(start, dtype=float)[idx]
     fun, h, std = S(x), h0, np.full(m, np.inf)
     for _ in range(10):
-        E = np.diag(h)
-        fp, fm = np.array([S(x + E[i]) for i in range(m)]), np.array([S(x - E[i]) for i in range(m)])
-        g = (fp - fm) / (2 * h)
-        H = np.diag((fp - 2 * fun + fm) / h**2)
-        for i in range(m):
-            for j in range(i):
-                H[i, j] = H[j, i] = (S(x + E[i] + E[j]) - S(x + E[i] - E[j]) - S(x - E[i] + E[j])
-                                     + S(x - E[i] - E[j])) / (4 * h[i] * h[j])
+        g, H = _profile_derivatives(S, x, h, fun)
         if not np.all(np.linalg.eigvalsh(H) > 0):
             break
         cov = 2 * fun / dof * np.linalg.inv(H)
@@ -392,12 +417,14 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
     dist_all, dist = dist, dist.ravel()[:max(5, *(k + 1 for k in fitted))]
     kept = [0, 1, 2, 3, *(k + 4 for k in fitted)]
     std_formal = {_INTRINSICS[k]: float(std_int.ravel()[k]) for k in kept}
-    between = (jackknife_std(objects, points, size, flags, K, dist_all, kept)
+    std_formal.update({k: math.inf if v is None else v for k, v in shape_std.items()})
+    between = (jackknife_std(objects, points, size, flags, K, dist_all, kept,
+                             (flat, shape_terms, extent, shape, shape_std) if shape_terms else None)
                if jackknife and len(used) >= JACKKNIFE_MIN_IMAGES else {})
     std = {k: max(v, between.get(k, 0.0)) for k, v in std_formal.items()}
     # JSON has no inf: None where the images do not fix a parameter.
-    std, between = ({k: v if math.isfinite(v) else None for k, v in d.items()} for d in (std, between))
-    std.update(shape_std)
+    std, std_formal, between = ({k: v if math.isfinite(v) else None for k, v in d.items()}
+                                for d in (std, std_formal, between))
     cam = OpenCVCamera(width=size[0], height=size[1], K=K, dist=dist, gamma=gamma)
     poses = [{"image": i, "rvec": r.ravel().tolist(), "tvec": t.ravel().tolist()}
              for i, r, t in zip(used, rvecs, tvecs)]
@@ -412,7 +439,7 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
 JACKKNIFE_MIN_IMAGES = 5  # each calibration left with 4 images at least
 
 
-def jackknife_std(objects, points, size, flags, K, dist, kept):
+def jackknife_std(objects, points, size, flags, K, dist, kept, shape_fit=None):
     """The intrinsics' standard deviations from their spread over the calibrations that leave one image
     out (the jackknife, ``sqrt((n - 1) / n sum (theta_i - theta_mean)^2)``), from the full calibration, with
     the same target points, measured centres and target shape.
@@ -424,19 +451,65 @@ def jackknife_std(objects, points, size, flags, K, dist, kept):
     11-13x for the principal point. The jackknife sees that spread; with
     white noise alone the two agree to within what a few views allow
     (`tests/calibration/test_multiview.py`).
+
+    ``shape_fit``: ``(flat, terms, extent, shape, shape_std)`` when the
+    target's shape was fitted (`shaped_bundle`: its flat points, terms,
+    extent, shape and formal deviations). Each calibration that leaves an
+    image out then refits the shape too, by one Newton step of its profile
+    from the full calibration's shape (the profile is nearly quadratic,
+    `_fit_shape`): the gradient and the curvature's diagonal by central
+    differences (``2 m + 1`` calibrations for ``m`` terms), its correlations
+    the full profile's; the shape terms' deviations come too (on the rct set
+    the skew's is 5x its formal one; two halves of the set differ by 3.5
+    formal deviations). Without a positive curvature the shape stays fixed
+    and its deviations are left out.
     """
-    n = len(objects)
-    est = np.empty((n, len(kept)))
+    n = len(points)
+    if shape_fit is not None:
+        flat, terms, extent, shape, shape_std = shape_fit
+        idx = _shape_index(terms)
+        x, h0 = np.asarray(shape, dtype=float)[idx], _shape_steps(idx, extent)
+        formal = np.array([shape_std.get(_SHAPE_NAMES[k]) or np.inf for k in idx])
+        h = np.clip(3 * formal, 1e-4 * h0, h0)  # as `_fit_shape`'s last differences
+        n_all = sum(len(q) for q in points)
+
+        def S_all(y):
+            return _bundle_at(flat, points, size, flags, idx, y, extent, (K, dist))[0] ** 2 * n_all
+
+        try:
+            _, H = _profile_derivatives(S_all, x, h, S_all(x))
+        except cv2.error:
+            H = np.zeros((len(idx), len(idx)))
+        if not np.all(np.linalg.eigvalsh(H) > 0):
+            objects, shape_fit, idx = [deformed(o, shape, extent) for o in flat], None, []
+    else:
+        idx = []
+    names = [_INTRINSICS[k] for k in kept] + [_SHAPE_NAMES[k] for k in idx]
+    est = np.empty((n, len(names)))
     for j in range(n):
         rest = [i for i in range(n) if i != j]
+        pts = [points[i] for i in rest]
         try:
-            _, Kj, dj, *_ = _bundle([objects[i] for i in rest], [points[i] for i in rest], size, flags,
-                                    guess=(K, dist))
+            if shape_fit is None:
+                _, Kj, dj, *_ = _bundle([objects[i] for i in rest], pts, size, flags, guess=(K, dist))
+                xj = np.zeros(0)
+            else:
+                fl, n_rest = [flat[i] for i in rest], sum(len(q) for q in pts)
+
+                def S(y):
+                    return _bundle_at(fl, pts, size, flags, idx, y, extent, (K, dist))[0] ** 2 * n_rest
+
+                g, Hj = _profile_derivatives(S, x, h, S(x), hessian="diagonal")
+                if not np.all(np.diag(Hj) > 0):
+                    Hj = H * (n_rest / n_all)
+                d = np.sqrt(np.diag(Hj) / np.diag(H))
+                xj = x - np.linalg.solve(H * np.outer(d, d), g)
+                _, Kj, dj, *_ = _bundle_at(fl, pts, size, flags, idx, xj, extent, (K, dist))
         except cv2.error:  # without this image the views do not fix the camera: not even a spread
-            return {_INTRINSICS[k]: math.inf for k in kept}
-        est[j] = np.concatenate([[Kj[0, 0], Kj[1, 1], Kj[0, 2], Kj[1, 2]], dj.ravel()])[kept]
+            return {k: math.inf for k in names}
+        est[j] = np.concatenate([np.concatenate([[Kj[0, 0], Kj[1, 1], Kj[0, 2], Kj[1, 2]], dj.ravel()])[kept], xj])
     spread = np.sqrt((n - 1) / n * np.sum((est - est.mean(axis=0)) ** 2, axis=0))
-    return {_INTRINSICS[k]: float(v) for k, v in zip(kept, spread)}
+    return {k: float(v) for k, v in zip(names, spread)}
 
 
 def overlay_calibration(image, points, projected, path, gain=50.0) -> None:
