@@ -139,8 +139,9 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
     sandwich, or the edge fit's with its points' correlation, `fit.correlated_covariance`;
     ``edges="moment"`` takes its points as independent, which on rendered
     frames is 0.8-2.6x off: no model gives its errors' correlation, and the
-    residuals' own (tried) are 3-5x optimistic on dots 10 px across), ``polarity``, ``contrast``, ``blur_px`` (the edge's
-    total blur, optics and pixel), and with a
+    residuals' own (tried) are 3-5x optimistic on dots 10 px across),
+    ``polarity``, ``contrast``, ``blur_px`` (the edge's total blur, optics
+    and pixel), and with a
     camera ``conic_image`` (fitted to the undistorted image-plane points)
     and ``ellipse_ideal``, the same ellipse in the camera's ideal pixels
     (``H_px_from_image`` of the image plane) with ``cov``, the covariance of
