@@ -103,7 +103,7 @@ def main():
         t = time.perf_counter()
         c = calibrate_images(images, load_target(TARGET), target_shape=terms)
         row(f"circlepose {flag}", c.rms_px, c.camera.K, c.camera.dist, len(c.used), c.n_dots, time.perf_counter() - t)
-        print("  shape (formal std; signs by each one's target axes): OpenCV's centres "
+        print("  shape (std: the larger of formal and jackknife; signs by each one's target axes): OpenCV's centres "
               f"{np.round(s3, 5).tolist()}, circlepose's " +
               ", ".join(f"{k} {v:+.5f} +- {c.std[k]:.5f}" for k, v in c.target_shape.items()))
     held_out(c)

@@ -60,6 +60,31 @@ def test_reported_centre_std_matches_the_errors(refine):
     assert 0.85 < rms < 1.2, rms
 
 
+@pytest.mark.parametrize("polarity", ["dark", "bright"])
+def test_dense_dots_keep_out_of_each_others_fit(polarity):
+    """9 px dots 4 px apart (the seed's plate at 5 m): the grey-level band round each dot would hold its
+    neighbours' edges. They are left out: semi-axes within 0.005 px on average, no bias, and the residual at
+    the noise (measured: 0.0033 px, -0.0004 px; with them in: -0.061 px and residuals of 18 grey levels)."""
+    bg, fg = (200, 20) if polarity == "dark" else (20, 200)
+    img, truth = seed_plate(tilt_deg=20.0, polarity=polarity, noise=1.0, blur=0.7, seed=5, background=bg,
+                            foreground=fg, T=(-92.5, -74.0, 5000.0))
+    found = find_ellipses(img)
+    assert len(found) == 30 and all("error" not in f for f in found)
+    dc, da, _ = errors(found, truth)
+    assert np.abs(da).mean() < 0.005 and abs(da.mean()) < 0.002 and dc.mean() < 0.006
+    assert np.median([f["grey_rms"] for f in found]) < 1.3
+    # And on the image plane, through a camera (its pixels mapped, its neighbours' left out the same way):
+    # 0.01 px is about 1.5e-4 mm here.
+    cam = camera_from_dict(truth["camera"])
+    true_axes = {tuple(np.round(c["ellipse_px"]["center"], 1)): conic_to_ellipse(np.array(c["conic_image"])).semi_axes
+                 for c in truth["circles"]}
+    keys = np.array(list(true_axes))
+    err = [conic_to_ellipse(np.array(f["conic_image"])).semi_axes
+           - true_axes[tuple(keys[np.argmin(np.linalg.norm(keys - f["center"], axis=1))])]
+           for f in find_ellipses(img, camera=cam)]
+    assert np.abs(err).mean() < 1.5e-4 and abs(np.mean(err)) < 1e-4
+
+
 def test_distortion_and_camera_give_the_image_plane_conic():
     img, truth = seed_plate(kappa1=4e-4, sx=1.02)
     cam = camera_from_dict(truth["camera"])

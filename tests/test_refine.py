@@ -61,7 +61,7 @@ def _against_converged(img, polarity, grow):
             q5[2:4] += 0.5 * (f["blur_px"] ** 2 + 1.0) * q5[2:4] / q5[3:1:-1] ** 2
         box, half, s0, _ = _band_box(q5, *img.shape, f["blur_px"], 4.0)
         q0 = np.array([*q5, cand.outside_level, cand.inside_level - cand.outside_level, s0])
-        px, py, vals = _image_band(light, box, q5, half)
+        px, py, vals = _image_band(light, box, q5, half, np.zeros((0, 5)), 0.0)
         q, cov, _, status = grey_solve(px, py, vals, q0, 0.0, 255.0)
         if status:
             continue

@@ -93,7 +93,7 @@ def _std_or_none(variances):
     return [math.sqrt(v) if math.isfinite(v) and v >= 0 else None for v in map(float, variances)]
 
 
-def _image_plane_fit(img, camera, pts, fit_px, cand, blur_px, refine, clip, correlation_px):
+def _image_plane_fit(img, camera, pts, fit_px, cand, blur_px, refine, clip, others, correlation_px):
     """The conic on the image plane, in the seed's order: undistort, then fit.
 
     The fit happens in "ideal pixels", ``H_px_from_image`` applied to the
@@ -113,7 +113,7 @@ def _image_plane_fit(img, camera, pts, fit_px, cand, blur_px, refine, clip, corr
     grey = None
     if fit and refine == "grey":
         grey, _ = refine_grey(img, fit, cand.inside_level, cand.outside_level, blur_px, coords=ideal,
-                              box_fit=fit_px, clip=clip)
+                              box_fit=fit_px, clip=clip, others=others)
     if grey:
         fit = grey
     elif fit and correlation_px > 0:  # the edge fit is the answer: its covariance with the edge points' correlation
@@ -171,16 +171,33 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
         gamma = camera.gamma if camera is not None else 1.0
     light = linear_image(img, gamma, clip[1])
     out = []
-    for cand in detect_blobs(stored if stored.dtype in (np.uint8, np.uint16) else img, params):
+    cands = detect_blobs(stored if stored.dtype in (np.uint8, np.uint16) else img, params)
+    for cand, others in zip(cands, _neighbours(cands)):
         if light is not img:
             inside, outside = linear_image(np.array([cand.inside_level, cand.outside_level]), gamma, clip[1])
             cand = dataclasses.replace(cand, inside_level=float(inside), outside_level=float(outside))
         try:
-            out.append(_one_candidate(light, cand, camera, correct_bias, refine, edges, clip))
+            out.append(_one_candidate(light, cand, camera, correct_bias, refine, edges, clip, others))
         except (ValueError, ArithmeticError, np.linalg.LinAlgError) as e:  # one bad blob never stops the rest
             out.append({"polarity": cand.polarity, "contrast": cand.contrast, "edge_points": 0,
                         "error": f"fit failed: {e}"})
     return out
+
+
+NEIGHBOUR_GAP_PX = 20.0  # blobs whose moments ellipses are further apart keep out of each other's grey-level fit
+
+
+def _neighbours(cands):
+    """For each candidate, the moments ellipses (m, 5) of the others within `NEIGHBOUR_GAP_PX` of it (by their
+    centres less their major semi-axes): the grey-level fit leaves their light out (`refine.refine_grey`).
+    A dense grid's dots (gaps under the band's width) otherwise pull each other's edges: on 9 px dots 4 px
+    apart the semi-axes came out 0.06 px short."""
+    if not cands:
+        return []
+    q = np.array([[*c.centroid, *c.axes, c.angle_rad] for c in cands], dtype=np.float64)
+    d = np.hypot(q[:, None, 0] - q[None, :, 0], q[:, None, 1] - q[None, :, 1]) - q[:, None, 2] - q[None, :, 2]
+    np.fill_diagonal(d, np.inf)
+    return [np.ascontiguousarray(q[row < NEIGHBOUR_GAP_PX]) for row in d]
 
 
 def _like_the_blob(q, cand):
@@ -196,7 +213,7 @@ def _like_the_blob(q, cand):
 
 
 @numba.njit(cache=True)
-def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, correct, grey, lo, hi):
+def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, correct, grey, lo, hi, others):
     """One blob's gradient (`edges.gradient_roi` over ``roi`` with the kernels ``g0, g1``), gradient edges,
     edge fit, curvature correction and refit (``correct``) and grey-level fit (``grey``), compiled, since
     per-blob Python calls cost more than their arithmetic: `edges.gradient_edges`,
@@ -236,14 +253,14 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
             a2, b2 = q[2] * q[2], q[3] * q[3]
             seed[2] += 0.5 * sigma * sigma * q[2] / b2
             seed[3] += 0.5 * sigma * sigma * q[3] / a2
-        g, g_cov, r, status = grey_fit_image(light, seed, inside, outside, blur, 4.0, lo, hi)
+        g, g_cov, r, status = grey_fit_image(light, seed, inside, outside, blur, 4.0, lo, hi, others)
         if status == 0:
             return 0, g[:5].copy(), g_cov, r, px, py, blur, edge_rms, g
         cov = correlated_covariance(px, py, q, d, np.ones(d.shape[0]), CORRELATION_PX)
     return 0, q, cov, d, px, py, blur, edge_rms, nan
 
 
-def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip):
+def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others):
     """One blob to one ellipse record (see `find_ellipses`)."""
     v0, v1, u0, u1 = cand.roi
     start = np.array([*cand.centroid, *cand.axes, cand.angle_rad])  # the blob's moments ellipse
@@ -262,7 +279,7 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip):
             fit = fit_ellipse(pts, initial=fit.params)
         edge_rms = fit.rms if fit else None
         if fit and refine == "grey":
-            grey, extra = refine_grey(img, fit, cand.inside_level, cand.outside_level, blur, clip=clip)
+            grey, extra = refine_grey(img, fit, cand.inside_level, cand.outside_level, blur, clip=clip, others=others)
             if grey:
                 fit, grey_rms, blur, rec["contrast"] = grey, grey.rms, extra["blur_px"], abs(extra["contrast"])
         reason, cov = fit.reason, fit.cov
@@ -274,7 +291,7 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip):
         correct = correct_bias and (refine == "none" or camera is not None)
         status, q, cov, res, px, py, edge_blur, edge_rms, g = _gradient_chain(
             img, cand.roi, *gaussian_kernels(SIGMA_GRAD), cand.label_mask, 1.0 if cand.polarity == "dark" else -1.0,
-            start, cand.inside_level, cand.outside_level, correct, refine == "grey", *clip)
+            start, cand.inside_level, cand.outside_level, correct, refine == "grey", *clip, others)
         n_edges = len(px)
         # No `EllipseFit` unless the camera's fit needs one: it costs more than the record.
         reason = (f"need at least {MIN_POINTS} points, got {n_edges}" if status == 1
@@ -298,7 +315,7 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip):
     rec.update({"fit_rms_px": edge_rms, "grey_rms": grey_rms, "center_std_px": _std_or_none((cov[0, 0], cov[1, 1])),
                 "blur_px": _finite_or_none(blur)})
     if camera is not None:
-        rec.update(_image_plane_fit(img, camera, pts, fit, cand, edge_blur, refine, clip,
+        rec.update(_image_plane_fit(img, camera, pts, fit, cand, edge_blur, refine, clip, others,
                                     0.0 if edges == "moment" else CORRELATION_PX))
     return rec
 

@@ -34,6 +34,12 @@ most) that. Fitting them as if unclipped moves the edge by a quarter pixel
 on a background 25% over the top or dots 30% under the black (measured on
 rendered plates; clipped, the error stays within 0.005 px).
 
+A dense grid's dots can lie closer than the band is wide: then the band
+holds a neighbour's edge, which the model has not got. The neighbours'
+pixels, out to `NEIGHBOUR_SIGMAS` blur sigmas past their moments ellipses,
+stay out (``others``; on 9 px dots 4 px apart the semi-axes came out 0.06
+px short with them in, and the residuals at 18 grey levels, not the noise's 1).
+
 The whole fit is compiled (`grey_solve`), and each model evaluation costs no
 trigonometry and no library call, so that its loop over pixels vectorises:
 the feet move as rotations (`fit.feet`), one polynomial ``exp`` gives both
@@ -327,9 +333,30 @@ def _band_pixels(px, py, vals, q, half):
     return px[keep], py[keep], vals[keep]
 
 
+@numba.njit(cache=True, inline="always")
+def _near_or_inside(x, y, xc, yc, ia2, ib2, ct, st, reach):
+    """Whether ``(x, y)`` is inside the ellipse or within ``reach`` of it (Sampson's distance, which is
+    short of the true one outside: it errs toward "near")."""
+    u, v = to_frame(x, y, xc, yc, ct, st)
+    F = u * u * ia2 + v * v * ib2 - 1.0
+    return F <= 0.0 or F * F <= 4.0 * reach * reach * (u * u * ia2 * ia2 + v * v * ib2 * ib2)
+
+
 @numba.njit(cache=True, fastmath=FAST)
-def _image_band(img, box, q, half):
-    """`_band_pixels` of the image pixels in ``box = (u0, u1, v0, v1)`` (inclusive), their centres at integers.
+def _clear_of(keep, x0, y, others, reach):
+    """``keep[j] &= `` pixel ``(x0 + j, y)`` is not `_near_or_inside` any ellipse of ``others`` (m, 5)."""
+    for k in range(others.shape[0]):
+        o = others[k]
+        ct, st = math.cos(o[4]), math.sin(o[4])
+        ia2, ib2 = 1.0 / o[2] ** 2, 1.0 / o[3] ** 2
+        for j in range(keep.shape[0]):
+            keep[j] = keep[j] and not _near_or_inside(x0 + j, y, o[0], o[1], ia2, ib2, ct, st, reach)
+
+
+@numba.njit(cache=True, fastmath=FAST)
+def _image_band(img, box, q, half, others, reach):
+    """`_band_pixels` of the image pixels in ``box = (u0, u1, v0, v1)`` (inclusive), their centres at integers,
+    less those in or within ``reach`` of the neighbouring blobs' ellipses ``others`` (m, 5).
 
     Row by row: the test for every pixel of the row first (a loop that
     vectorises), then the chosen ones copied out.
@@ -345,6 +372,8 @@ def _image_band(img, box, q, half):
     for y in range(v0, v1 + 1):
         for j in range(w):
             keep[j] = _in_band(u0 + j, y, q[0], q[1], ia2, ib2, ct, st, half)
+        if others.shape[0]:
+            _clear_of(keep, u0, y, others, reach)
         for j in range(w):
             if keep[j]:
                 px[k], py[k], vals[k] = u0 + j, y, img[y, u0 + j]
@@ -390,16 +419,37 @@ def _band_box(q_box, H, W, blur_px, band_sigmas):
     return (u0, u1, v0, v1), half, s0, 0 if u1 > u0 and v1 > v0 else 4
 
 
+NEIGHBOUR_SIGMAS = 3.0  # a neighbouring blob's edge is left out to this many blur sigmas (0.13% of its contrast)
+
+
 @numba.njit(cache=True)
-def grey_fit_image(img, q5, inside_level, outside_level, blur_px, band_sigmas, lo, hi):
+def neighbour_reach(s0):
+    """How far from a neighbouring blob's ellipse its light reaches, for blur ``s0`` (and half a pixel)."""
+    return NEIGHBOUR_SIGMAS * s0 + 0.5
+
+
+@numba.njit(cache=True)
+def grey_fit_image(img, q5, inside_level, outside_level, blur_px, band_sigmas, lo, hi, others):
     """The grey-level fit of the ellipse ``q5`` on the image's own pixels (`refine_grey` without ``coords``),
-    compiled for the image stage's chain: ``(q, cov, residuals, status)`` as `grey_solve`."""
+    compiled for the image stage's chain: ``(q, cov, residuals, status)`` as `grey_solve`; ``others``:
+    the neighbouring blobs' ellipses (m, 5), whose pixels stay out."""
     box, half, s0, status = _band_box(q5, img.shape[0], img.shape[1], blur_px, band_sigmas)
     q0 = np.array([q5[0], q5[1], q5[2], q5[3], q5[4], outside_level, inside_level - outside_level, s0])
     if status:
         return q0, np.full((5, 5), np.inf), np.zeros(0), status
-    px, py, vals = _image_band(img, box, q5, half)
+    px, py, vals = _image_band(img, box, q5, half, _reaching(others, q5, half, s0), neighbour_reach(s0))
     return grey_solve(px, py, vals, q0, lo, hi)
+
+
+@numba.njit(cache=True)
+def _reaching(others, q5, half, s0):
+    """Those of the ellipses ``others`` (m, 5) whose light may reach the band (``half`` wide) round ``q5``."""
+    reach = max(q5[2], q5[3]) + half + neighbour_reach(s0)
+    keep = np.zeros(others.shape[0], np.bool_)
+    for k in range(others.shape[0]):
+        o = others[k]
+        keep[k] = math.hypot(o[0] - q5[0], o[1] - q5[1]) - max(o[2], o[3]) < reach
+    return others[keep]
 
 
 def clip_levels(dtype) -> tuple:
@@ -410,7 +460,7 @@ def clip_levels(dtype) -> tuple:
 
 
 def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=4.0, coords=None, box_fit=None,
-                clip=None):
+                clip=None, others=None):
     """Refine an edge fit on the grey levels; returns ``(EllipseFit, {"background", "contrast", "blur_px"})``.
 
     ``coords``, if given, maps pixel centres ``(N, 2)`` to the coordinates the
@@ -418,22 +468,32 @@ def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=4.
     image is an exact ellipse); then ``box_fit``, the ellipse in pixels, says
     which pixels to look at. ``clip``: ``(black, top)``, the levels where the
     camera clipped (default: `clip_levels` of the image's dtype); pixels there
-    constrain the model from one side only.
+    constrain the model from one side only. ``others``: the ellipses (m, 5),
+    in pixels, of neighbouring blobs: their pixels and their blurred edges'
+    (`neighbour_reach`) stay out of the fit.
     """
     img = np.asarray(image)
     q5 = fit.params
     lo, hi = clip_levels(img.dtype) if clip is None else clip
+    others = np.zeros((0, 5)) if others is None else np.asarray(others, dtype=np.float64).reshape(-1, 5)
     if coords is None:
-        q, cov, r, status = grey_fit_image(img, q5, inside_level, outside_level, float(blur_px), band_sigmas, lo, hi)
+        q, cov, r, status = grey_fit_image(img, q5, inside_level, outside_level, float(blur_px), band_sigmas, lo, hi,
+                                           others)
     else:
         (u0, u1, v0, v1), half, s0, status = _band_box((box_fit or fit).params, *img.shape, float(blur_px),
                                                        band_sigmas)
         status = status or (0 if np.isfinite(q5).all() else 3)
         if not status:
+            clear = np.ones((v1 - v0 + 1, u1 - u0 + 1), np.bool_)
+            others = _reaching(others, (box_fit or fit).params, half, s0)
+            if len(others):
+                for y in range(v0, v1 + 1):
+                    _clear_of(clear[y - v0], float(u0), float(y), others, neighbour_reach(s0))
             vv, uu = np.mgrid[v0:v1 + 1, u0:u1 + 1]
-            mapped = coords(np.stack([uu.ravel(), vv.ravel()], axis=1).astype(np.float64))
+            uu, vv = uu[clear], vv[clear]
+            mapped = coords(np.stack([uu, vv], axis=1).astype(np.float64))
             px, py, vals = _band_pixels(np.ascontiguousarray(mapped[:, 0]), np.ascontiguousarray(mapped[:, 1]),
-                                        img[v0:v1 + 1, u0:u1 + 1].astype(np.float64).ravel(), q5, half)
+                                        img[vv, uu].astype(np.float64), q5, half)
             q0 = np.array([*q5, outside_level, inside_level - outside_level, s0])
             q, cov, r, status = grey_solve(px, py, vals, q0, lo, hi)
     if status:
