@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from circlepose.calibration.multiview import (calibrate_images, deformed, ellipse_centre_bias, grid_extent,
-                                             jackknife_std, shaped_bundle)
+                                             shaped_bundle)
 from circlepose.cli import main
 from circlepose.target import load_target
 from tests.shared_data import shared_path
@@ -49,12 +49,17 @@ def test_rct_photographs():
         assert cal.std[k] == max(cal.std_formal[k], cal.std_jackknife[k])
 
 
+@functools.lru_cache(maxsize=1)
+def _rct_shaped():
+    imgs = [cv2.imread(str(shared_path(f"rct-10x10/images/{k}.png")), cv2.IMREAD_GRAYSCALE) for k in range(15)]
+    return calibrate_images(imgs, load_target(TARGET), target_shape=("shear", "warp"))
+
+
 def test_rct_printed_skew_and_bow():
     """The rct card's columns lean and it bows: measured shear 0.0049 (0.28 degrees; OpenCV's centres give
     0.0050), bow 0.47 and 0.66 mm at the middle (OpenCV's: 0.48, 0.66), the RMS 0.178 -> 0.150 px, fx 542.5 ->
     528.3 (OpenCV's centres: 527.9)."""
-    imgs = [cv2.imread(str(shared_path(f"rct-10x10/images/{k}.png")), cv2.IMREAD_GRAYSCALE) for k in range(15)]
-    cal = calibrate_images(imgs, load_target(TARGET), target_shape=("shear", "warp"))
+    cal = _rct_shaped()
     shape = cal.target_shape
     assert 0.003 < abs(shape["target_shear"]) < 0.0065 and cal.rms_px < 0.156
     assert 0.3 < abs(shape["target_warp_x"]) < 0.65 and 0.45 < abs(shape["target_warp_y"]) < 0.85
@@ -192,19 +197,20 @@ def test_rendered_target_shear():
 
 
 def test_shape_jackknife_steps_like_full_refits():
-    """The jackknife of the shape takes one Newton step of each left-out profile from the full fit: its
-    deviations within 20% of those of the full refits of the shape (measured here: 0.93-1.04; on the rct
-    photographs 0.5% below for the skew, 1-5% for the bow)."""
-    views = _rendered_views(5, shape=(0.004, 0.5, -0.8))
-    cal = calibrate_images(views, load_target(TARGET), target_shape=("shear", "warp"), handedness="back")
+    """The jackknife of the shape takes one Newton step of each left-out profile from the full fit: on the
+    rct photographs its deviations are within 10% of those of the full refits of the shape (measured: 0.5%
+    below for the skew, 1-5% for the bow). (Rendered views leave too small a spread, 3e-6 in the skew, for
+    the refits' own convergence not to blur it.)"""
+    cal = _rct_shaped()
     size, extent = (640, 480), grid_extent(load_target(TARGET).center)
     objs, pts = cal.object_points, cal.image_points
-    start = np.array([cal.target_shape[k] for k in ("target_shear", "target_warp_x", "target_warp_y")])
+    names = ("target_shear", "target_warp_x", "target_warp_y")
+    start = np.array([cal.target_shape[k] for k in names])
     full = np.array([shaped_bundle([o for j, o in enumerate(objs) if j != i], [p for j, p in enumerate(pts) if j != i],
                                    size, 0, ("shear", "warp"), extent, start=start)[0] for i in range(len(objs))])
     full_std = np.sqrt((len(full) - 1) / len(full) * np.sum((full - full.mean(axis=0)) ** 2, axis=0))
-    for k, name in enumerate(("target_shear", "target_warp_x", "target_warp_y")):
-        assert abs(cal.std_jackknife[name] / full_std[k] - 1) < 0.2, (name, cal.std_jackknife[name], full_std[k])
+    for k, name in enumerate(names):
+        assert abs(cal.std_jackknife[name] / full_std[k] - 1) < 0.1, (name, cal.std_jackknife[name], full_std[k])
 
 
 def test_rendered_target_warp():
