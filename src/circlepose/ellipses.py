@@ -172,7 +172,8 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
     light = linear_image(img, gamma, clip[1])
     out = []
     cands = detect_blobs(stored if stored.dtype in (np.uint8, np.uint16) else img, params)
-    for cand, others in zip(cands, _neighbours(cands)):
+    # (Only the grey-level fit needs the neighbours.)
+    for cand, others in zip(cands, _neighbours(cands) if refine == "grey" else [np.zeros((0, 5))] * len(cands)):
         if light is not img:
             inside, outside = linear_image(np.array([cand.inside_level, cand.outside_level]), gamma, clip[1])
             cand = dataclasses.replace(cand, inside_level=float(inside), outside_level=float(outside))
@@ -194,10 +195,13 @@ def _neighbours(cands):
     apart the semi-axes came out 0.06 px short."""
     if not cands:
         return []
-    q = np.array([[*c.centroid, *c.axes, c.angle_rad] for c in cands], dtype=np.float64)
+    q = np.column_stack([np.array([c.centroid for c in cands]), np.array([c.axes for c in cands]),
+                         np.array([c.angle_rad for c in cands])]).astype(np.float64)
     d = np.hypot(q[:, None, 0] - q[None, :, 0], q[:, None, 1] - q[None, :, 1]) - q[:, None, 2] - q[None, :, 2]
     np.fill_diagonal(d, np.inf)
-    return [np.ascontiguousarray(q[row < NEIGHBOUR_GAP_PX]) for row in d]
+    near = d < NEIGHBOUR_GAP_PX
+    none = np.zeros((0, 5))
+    return [q[row] if has else none for row, has in zip(near, near.any(axis=1))]
 
 
 def _like_the_blob(q, cand):
