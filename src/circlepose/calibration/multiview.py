@@ -64,7 +64,7 @@ import numpy as np
 
 from ..camera import DIST_NAMES, OpenCVCamera
 from ..detect import DetectParams
-from ..ellipses import find_ellipses
+from ..ellipses import find_ellipses, grey_canvas
 from ..forward import ellipse_center_shift, projected_ellipses
 from ..grid import GridError, find_grid
 
@@ -515,8 +515,7 @@ def jackknife_std(objects, points, size, flags, K, dist, kept, shape_fit=None):
 def overlay_calibration(image, points, projected, path, gain=50.0) -> None:
     """Draw one calibration image's dots: measured centres (green), the calibrated projections (red),
     and their residuals magnified ``gain`` times (yellow), so a pattern in them shows."""
-    img = np.asarray(image)
-    canvas = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR) if img.ndim == 2 else img.copy()
+    canvas = grey_canvas(image)
     S = 16  # subpixel drawing: coordinates in 1/16 px
     for p, q in zip(np.asarray(points), np.asarray(projected)):
         a = tuple(int(round(x * S)) for x in p)
