@@ -8,8 +8,10 @@ both polarities, tilts 0-50 degrees) with PSF sigma 0.6-0.8 px, contrast
 pixel ellipses are exact. For each method: mean |centre error|, mean
 |semi-axis error| and mean signed semi-axis error (bias), in pixels, and the
 median time per frame on one thread, and the ratio to OpenCV's in the same
-run. Then the default's time by stage, and on the same frames padded to 4x
-the area (the same circles: only the per-frame detection should grow).
+run. Then whether each circle's reported ``center_std_px`` is honest (the
+RMS of error / std: 1 if so), the default's time by stage, and on the same
+frames padded to 4x the area (the same circles: only the per-frame detection
+should grow).
 Methods:
 - circlepose.find_ellipses (detection + subpixel edges + fit);
 - OpenCV: Otsu threshold, findContours, fitEllipse (pixel-level contours);
@@ -92,7 +94,7 @@ def main():
         import skimage  # noqa: F401
     except ImportError:
         del methods["skimage"], times["skimage"]
-    frames = []
+    frames, truths = [], []
     for i in range(args.frames):
         pol = "bright" if i % 2 else "dark"
         contrast = rng.uniform(150, 190)
@@ -100,6 +102,7 @@ def main():
         img, truth = seed_plate(tilt_deg=rng.uniform(0, 50), polarity=pol, blur=rng.uniform(0.6, 0.8), noise=1.0,
                                 seed=i, background=bg, foreground=fg, T=(-92.5, -74.0, rng.uniform(500, 1000)))
         frames.append((img, pol))
+        truths.append(truth)
         runs = {"circlepose": lambda: [(f["center"], f["semi_axes"]) for f in find_ellipses(img, polarity=pol)],
                 "circlepose-edges": lambda: [(f["center"], f["semi_axes"]) for f in find_ellipses(img, polarity=pol, refine="none")],
                 "circlepose-moment": lambda: [(f["center"], f["semi_axes"]) for f in
@@ -125,7 +128,24 @@ def main():
         t = statistics.median(times[name])
         print(f"{name:<12} {len(dc):>8} {dc.mean():>13.4f} {np.abs(da).mean():>13.4f} {da.mean():>11.4f} "
               f"{1e3 * t:>9.2f} {t / t_cv:>9.1f}x")
+    std_honesty(frames, truths)
     stage_times(frames, t_cv)
+
+
+def std_honesty(frames, truths):
+    """Whether ``center_std_px`` is honest: the RMS of (error / std) over the frames' circles, 1 if so."""
+    print(f"\n{'center_std_px honesty':<22} {'RMS error / std (x, y)':>24}")
+    for name, kw in (("default", {}), ("edge fit only", {"refine": "none"})):
+        z = []
+        for (img, pol), truth in zip(frames, truths):
+            found = [f for f in find_ellipses(img, polarity=pol, **kw) if "error" not in f]
+            tc = np.array([c["ellipse_px"]["center"] for c in truth["circles"]])
+            fc = np.array([f["center"] for f in found])
+            err = fc - tc[match(fc, tc)]
+            near = np.linalg.norm(err, axis=1) < 2.0
+            z.append(err[near] / np.array([f["center_std_px"] for f in found])[near])
+        rms = np.sqrt(np.mean(np.concatenate(z) ** 2, axis=0))
+        print(f"{name:<22} {rms[0]:>12.2f} {rms[1]:>11.2f}")
 
 
 def _best(f, repeats=5):
