@@ -85,6 +85,21 @@ def test_dense_dots_keep_out_of_each_others_fit(polarity):
     assert np.abs(err).mean() < 1.5e-4 and abs(np.mean(err)) < 1e-4
 
 
+def test_neighbours_are_the_blobs_beside_not_round():
+    """A card round a dot is its background, not a neighbour whose light stays out; dots beside it are."""
+    from types import SimpleNamespace
+
+    from circlepose.ellipses import _neighbours
+
+    def blob(u, v, a, b, t=0.0):
+        return SimpleNamespace(centroid=np.array([u, v]), axes=np.array([a, b]), angle_rad=t)
+
+    card, dot, beside, far = blob(100, 100, 60, 40, 0.3), blob(100, 100, 5, 5), blob(112, 100, 5, 5), blob(400, 100, 5, 5)
+    found = [[tuple(o[:2]) for o in others] for others in _neighbours([card, dot, beside, far])]
+    assert found == [[(100, 100), (112, 100)], [(112, 100)], [(100, 100)], []]
+    assert _neighbours([]) == []
+
+
 def test_distortion_and_camera_give_the_image_plane_conic():
     img, truth = seed_plate(kappa1=4e-4, sx=1.02)
     cam = camera_from_dict(truth["camera"])

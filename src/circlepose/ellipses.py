@@ -190,16 +190,22 @@ NEIGHBOUR_GAP_PX = 20.0  # blobs whose moments ellipses are further apart keep o
 
 def _neighbours(cands):
     """For each candidate, the moments ellipses (m, 5) of the others within `NEIGHBOUR_GAP_PX` of it (by their
-    centres less their major semi-axes): the grey-level fit leaves their light out (`refine.refine_grey`).
+    centres less their major semi-axes) and not round it: the grey-level fit leaves their light out
+    (`refine.refine_grey`).
     A dense grid's dots (gaps under the band's width) otherwise pull each other's edges: on 9 px dots 4 px
     apart the semi-axes came out 0.06 px short."""
     if not cands:
         return []
     q = np.column_stack([np.array([c.centroid for c in cands]), np.array([c.axes for c in cands]),
                          np.array([c.angle_rad for c in cands])]).astype(np.float64)
-    d = np.hypot(q[:, None, 0] - q[None, :, 0], q[:, None, 1] - q[None, :, 1]) - q[:, None, 2] - q[None, :, 2]
-    np.fill_diagonal(d, np.inf)
-    near = d < NEIGHBOUR_GAP_PX
+    dx, dy = q[:, None, 0] - q[None, :, 0], q[:, None, 1] - q[None, :, 1]  # [i, j]: from j's centre to i's
+    near = np.hypot(dx, dy) - q[:, None, 2] - q[None, :, 2] < NEIGHBOUR_GAP_PX
+    # A blob round this one (the card a dot is printed on) is its background, not a neighbour.
+    c, s = np.cos(q[None, :, 4]), np.sin(q[None, :, 4])
+    around = ((((c * dx + s * dy) / q[None, :, 2]) ** 2 + ((c * dy - s * dx) / q[None, :, 3]) ** 2 <= 1)
+              & (q[None, :, 2] > q[:, None, 2]))
+    near &= ~around
+    np.fill_diagonal(near, False)
     none = np.zeros((0, 5))
     return [q[row] if has else none for row, has in zip(near, near.any(axis=1))]
 
