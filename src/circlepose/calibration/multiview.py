@@ -460,7 +460,7 @@ def jackknife_std(objects, points, size, flags, K, dist, kept, shape_fit=None):
     `_fit_shape`): the gradient and the curvature's diagonal by central
     differences (``2 m + 1`` calibrations for ``m`` terms), its correlations
     the full profile's; the shape terms' deviations come too (on the rct set
-    the skew's is 5x its formal one; two halves of the set differ by 3.5
+    the skew's is 6x its formal one; two halves of the set differ by 3.5
     formal deviations). Without a positive curvature the shape stays fixed
     and its deviations are left out.
     """
