@@ -64,7 +64,7 @@ def test_rct_printed_skew_and_bow():
     assert 0.003 < abs(shape["target_shear"]) < 0.0065 and cal.rms_px < 0.156
     assert 0.3 < abs(shape["target_warp_x"]) < 0.65 and 0.45 < abs(shape["target_warp_y"]) < 0.85
     assert 520 < cal.camera.K[0, 0] < 535 and abs(cal.camera.K[1, 2] - 226.1) < 8
-    # The shape, too, varies more over the photographs than the formal deviations say: measured 5.9x (shear),
+    # The shape, too, varies more over the photographs than the formal deviations say: measured 6.0x (shear),
     # 3.3x and 2.5x (bow); two disjoint sets of 7 photographs differ by 3.5 formal deviations of the shear RMS.
     for k in shape:
         assert cal.std_jackknife[k] > 2 * cal.std_formal[k] and cal.std[k] == cal.std_jackknife[k], k
