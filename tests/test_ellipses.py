@@ -94,7 +94,8 @@ def test_neighbours_are_the_blobs_beside_not_round():
     def blob(u, v, a, b, t=0.0):
         return SimpleNamespace(centroid=np.array([u, v]), axes=np.array([a, b]), angle_rad=t)
 
-    card, dot, beside, far = blob(100, 100, 60, 40, 0.3), blob(100, 100, 5, 5), blob(112, 100, 5, 5), blob(400, 100, 5, 5)
+    card, dot = blob(100, 100, 60, 40, 0.3), blob(100, 100, 5, 5)
+    beside, far = blob(112, 100, 5, 5), blob(400, 100, 5, 5)
     found = [[tuple(o[:2]) for o in others] for others in _neighbours([card, dot, beside, far])]
     assert found == [[(100, 100), (112, 100)], [(112, 100)], [(100, 100)], []]
     assert _neighbours([]) == []
