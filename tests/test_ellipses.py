@@ -87,12 +87,13 @@ def test_dense_dots_keep_out_of_each_others_fit(polarity):
 
 def test_neighbours_are_the_blobs_beside_not_round():
     """A card round a dot is its background, not a neighbour whose light stays out; dots beside it are."""
-    from types import SimpleNamespace
-
+    from circlepose.detect import Candidate
     from circlepose.ellipses import _neighbours
 
     def blob(u, v, a, b, t=0.0):
-        return SimpleNamespace(centroid=np.array([u, v]), axes=np.array([a, b]), angle_rad=t)
+        return Candidate(label_mask=np.zeros((1, 1), bool), roi=(0, 1, 0, 1), area=np.pi * a * b,
+                         centroid=np.array([u, v], float), axes=np.array([a, b], float), angle_rad=t,
+                         polarity="dark", inside_level=20.0, outside_level=200.0)
 
     card, dot = blob(100, 100, 60, 40, 0.3), blob(100, 100, 5, 5)
     beside, far = blob(112, 100, 5, 5), blob(400, 100, 5, 5)

@@ -64,6 +64,11 @@ class Candidate:
     def contrast(self):
         return abs(self.outside_level - self.inside_level)
 
+    @property
+    def ellipse(self) -> np.ndarray:
+        """The moments ellipse ``(xc, yc, a, b, angle_rad)``."""
+        return np.array([*self.centroid, *self.axes, self.angle_rad], dtype=np.float64)
+
 
 def _local_threshold(img, window):
     """Mid-level and spread of the local grey envelopes (dilation, erosion) over ``window``.

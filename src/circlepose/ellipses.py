@@ -196,8 +196,7 @@ def _neighbours(cands):
     apart the semi-axes came out 0.06 px short."""
     if not cands:
         return []
-    q = np.column_stack([np.array([c.centroid for c in cands]), np.array([c.axes for c in cands]),
-                         np.array([c.angle_rad for c in cands])]).astype(np.float64)
+    q = np.array([c.ellipse for c in cands])
     dx, dy = q[:, None, 0] - q[None, :, 0], q[:, None, 1] - q[None, :, 1]  # [i, j]: from j's centre to i's
     near = np.hypot(dx, dy) - q[:, None, 2] - q[None, :, 2] < NEIGHBOUR_GAP_PX
     # A blob round this one (the card a dot is printed on) is its background, not a neighbour.
@@ -273,7 +272,7 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
 def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others):
     """One blob to one ellipse record (see `find_ellipses`)."""
     v0, v1, u0, u1 = cand.roi
-    start = np.array([*cand.centroid, *cand.axes, cand.angle_rad])  # the blob's moments ellipse
+    start = cand.ellipse
     rec = {"polarity": cand.polarity, "contrast": cand.contrast}
     grey_rms = None
     if edges == "moment":  # the seed's kind, at the gradient maxima's pixels

@@ -509,8 +509,8 @@ def fit_core(px, py, q0, robust, max_iter, smoothing_px=0.0):
     q, w, d, J = _lm(px, py, q0.copy(), robust, max_iter)
     H, g = np.empty((5, 5)), np.empty(5)
     n = px.shape[0]
-    s2 = _weighted_normal(J, w, d, H, g) / max(n - 5, 1)
-    cov = covariance(H, s2)
+    cost = _weighted_normal(J, w, d, H, g)
+    cov = covariance(H, cost / max(n - 5, 1))
     if np.isfinite(cov[0, 0]) and math.sqrt(cov[0, 0] + cov[1, 1]) > VALLEY * min(q[2], q[3]):
         k = 1.345 * 1.4826 * np.median(np.abs(d)) if robust else np.inf
         best = _loss(d, k)
@@ -524,10 +524,10 @@ def fit_core(px, py, q0, robust, max_iter, smoothing_px=0.0):
             c2 = _loss(d2, k)
             if fit_ok(q2) and c2 < best:
                 best, q, w, d, J = c2, q2, w2, d2, J2
-        s2 = _weighted_normal(J, w, d, H, g) / max(n - 5, 1)
-        cov = covariance(H, s2)
+        cost = _weighted_normal(J, w, d, H, g)
+        cov = covariance(H, cost / max(n - 5, 1))
     if smoothing_px > 0 and fit_ok(q):
-        cov = _sandwich(px, py, q, J, w, H, s2 * max(n - 5, 1), smoothing_px)
+        cov = _sandwich(px, py, q, J, w, H, cost, smoothing_px)
     q, cov = canonical(q, cov)
     return q, cov, d, w
 

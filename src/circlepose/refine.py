@@ -318,9 +318,16 @@ def _in_band(x, y, xc, yc, ia2, ib2, ct, st, half):
     By the first-order (Sampson) distance ``|F| / |grad F|``, squared: exact
     enough to choose pixels; the exact foot points are then needed for those alone.
     """
+    F, g2 = _sampson_terms(x, y, xc, yc, ia2, ib2, ct, st)
+    return F * F <= 4.0 * half * half * g2
+
+
+@numba.njit(cache=True, inline="always")
+def _sampson_terms(x, y, xc, yc, ia2, ib2, ct, st):
+    """``F = u^2 / a^2 + v^2 / b^2 - 1`` at ``(x, y)`` and a quarter of ``|grad F|^2``: Sampson's distance
+    is ``|F| / (2 sqrt(g2))``."""
     u, v = to_frame(x, y, xc, yc, ct, st)
-    F = u * u * ia2 + v * v * ib2 - 1.0
-    return F * F <= 4.0 * half * half * (u * u * ia2 * ia2 + v * v * ib2 * ib2)
+    return u * u * ia2 + v * v * ib2 - 1.0, u * u * ia2 * ia2 + v * v * ib2 * ib2
 
 
 @numba.njit(cache=True)
@@ -337,9 +344,8 @@ def _band_pixels(px, py, vals, q, half):
 def _near_or_inside(x, y, xc, yc, ia2, ib2, ct, st, reach):
     """Whether ``(x, y)`` is inside the ellipse or within ``reach`` of it (Sampson's distance, which is
     short of the true one outside: it errs toward "near")."""
-    u, v = to_frame(x, y, xc, yc, ct, st)
-    F = u * u * ia2 + v * v * ib2 - 1.0
-    return F <= 0.0 or F * F <= 4.0 * reach * reach * (u * u * ia2 * ia2 + v * v * ib2 * ib2)
+    F, g2 = _sampson_terms(x, y, xc, yc, ia2, ib2, ct, st)
+    return F <= 0.0 or F * F <= 4.0 * reach * reach * g2
 
 
 @numba.njit(cache=True, fastmath=FAST)
@@ -351,6 +357,16 @@ def _clear_of(keep, x0, y, others, reach):
         ia2, ib2 = 1.0 / o[2] ** 2, 1.0 / o[3] ** 2
         for j in range(keep.shape[0]):
             keep[j] = keep[j] and not _near_or_inside(x0 + j, y, o[0], o[1], ia2, ib2, ct, st, reach)
+
+
+@numba.njit(cache=True)
+def _clear_box(box, others, reach):
+    """The pixels of ``box = (u0, u1, v0, v1)`` (inclusive) that `_clear_of` keeps, as a mask."""
+    u0, u1, v0, v1 = box
+    clear = np.ones((v1 - v0 + 1, u1 - u0 + 1), np.bool_)
+    for y in range(v0, v1 + 1):
+        _clear_of(clear[y - v0], u0, y, others, reach)
+    return clear
 
 
 @numba.njit(cache=True, fastmath=FAST)
@@ -484,11 +500,8 @@ def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=4.
                                                        band_sigmas)
         status = status or (0 if np.isfinite(q5).all() else 3)
         if not status:
-            clear = np.ones((v1 - v0 + 1, u1 - u0 + 1), np.bool_)
-            others = _reaching(others, (box_fit or fit).params, half, s0)
-            if len(others):
-                for y in range(v0, v1 + 1):
-                    _clear_of(clear[y - v0], float(u0), float(y), others, neighbour_reach(s0))
+            clear = _clear_box((u0, u1, v0, v1), _reaching(others, (box_fit or fit).params, half, s0),
+                               neighbour_reach(s0))
             vv, uu = np.mgrid[v0:v1 + 1, u0:u1 + 1]
             uu, vv = uu[clear], vv[clear]
             mapped = coords(np.stack([uu, vv], axis=1).astype(np.float64))
