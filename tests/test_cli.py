@@ -211,3 +211,27 @@ def test_ellipses_bad_input(tmp_path, capsys, setup, msg):
     assert main(args) == 2
     err = capsys.readouterr().err
     assert msg in err and len(err.strip().splitlines()) == 1
+
+
+def test_compile_notice_once_on_a_terminal_never_on_a_pipe():
+    import io
+
+    import numba
+    from numba.core import event
+
+    from circlepose.cli import COMPILE_NOTICE, say_when_compiling
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    assert say_when_compiling(io.StringIO()) is None
+    term = Terminal()
+    notice = say_when_compiling(term)
+    try:
+        assert term.getvalue() == ""  # nothing until numba compiles
+        numba.njit(lambda x: x + 1)(1)  # fresh functions: not in any cache
+        numba.njit(lambda x: x * 2)(1.0)
+    finally:
+        event.unregister("numba:compile", notice)
+    assert term.getvalue() == COMPILE_NOTICE + "\n"

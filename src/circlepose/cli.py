@@ -460,6 +460,36 @@ def _emit(result, out_path):
         sys.stdout.write(text + "\n")
 
 
+COMPILE_NOTICE = ("circlepose: compiling its kernels for this machine, once (a minute or two; "
+                  "later runs start at once) ...")
+
+
+def say_when_compiling(stream=None):
+    """On a terminal, one line on ``stream`` (stderr) when numba starts compiling: the first run after an
+    install compiles the image stage for a minute or more (numba's cache in ``__pycache__`` serves later
+    runs), and a silent minute looks like a hang. numba's ``numba:compile`` event fires only on a cache
+    miss. Returns the registered listener (None off a terminal: pipes stay clean, as with progress)."""
+    stream = stream or sys.stderr
+    if not stream.isatty():
+        return None
+    from numba.core import event
+
+    class Notice(event.Listener):
+        said = False
+
+        def on_start(self, ev):
+            if not self.said:
+                self.said = True
+                print(COMPILE_NOTICE, file=stream, flush=True)
+
+        def on_end(self, ev):
+            pass
+
+    notice = Notice()
+    event.register("numba:compile", notice)
+    return notice
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     try:
@@ -471,7 +501,14 @@ def main(argv=None) -> int:
             return 0
         if args.command is None:
             raise UsageError("no command given (see 'circlepose --help')")
-        result = args.func(args)
+        notice = say_when_compiling()
+        try:
+            result = args.func(args)
+        finally:
+            if notice is not None:
+                from numba.core import event
+
+                event.unregister("numba:compile", notice)
         # simulate's --out names the image it wrote; its summary goes to stdout.
         _emit(result, None if getattr(args, "_out_is_image", False) else getattr(args, "out", None))
         return 0
