@@ -85,6 +85,18 @@ def test_dense_dots_keep_out_of_each_others_fit(polarity):
     assert np.abs(err).mean() < 1.5e-4 and abs(np.mean(err)) < 1e-4
 
 
+def test_blurry_dots_keep_out_of_neighbours_further_away():
+    """At a blur of 5 px the band and a neighbour's light reach 36 px: dots 40 px across 20 px apart still
+    keep out of each other's fit (measured: 0.013 px; with only gaps under 20 px left out, -0.23 px)."""
+    img, truth = seed_plate(tilt_deg=20.0, polarity="dark", noise=1.0, blur=5.0, seed=5, background=200,
+                            foreground=20, T=(-92.5, -74.0, 1100.0))
+    found = find_ellipses(img)
+    assert len(found) == 30 and all("error" not in f for f in found)
+    _, da, _ = errors(found, truth)
+    assert np.abs(da).mean() < 0.03
+    assert np.median([f["grey_rms"] for f in found]) < 1.3
+
+
 def test_neighbours_are_the_blobs_beside_not_round():
     """A card round a dot is its background, not a neighbour whose light stays out; dots beside it are."""
     from circlepose.detect import Candidate
@@ -98,7 +110,9 @@ def test_neighbours_are_the_blobs_beside_not_round():
     card, dot = blob(100, 100, 60, 40, 0.3), blob(100, 100, 5, 5)
     beside, far = blob(112, 100, 5, 5), blob(400, 100, 5, 5)
     found = [[tuple(o[:2]) for o in others] for others in _neighbours([card, dot, beside, far])]
-    assert found == [[(100, 100), (112, 100)], [(112, 100)], [(100, 100)], []]
+    # How far "near" reaches grows with the blob (the blur it may have): the card's reaches the far dot,
+    # 235 px away, within 7 of its minor semi-axes; the small dots' reach 36 px.
+    assert found == [[(100, 100), (112, 100), (400, 100)], [(112, 100)], [(100, 100)], []]
     assert _neighbours([]) == []
 
 

@@ -22,7 +22,7 @@ from .edges import (BAND, CORRELATION_PX, MIN_FRACTION, SIGMA_GRAD, blur_from_wi
                     moment_arc_correction, moment_edges)
 from .conics import ellipse_params_to_conic, transform_conic
 from .fit import MIN_POINTS, correlated_covariance, fit_core, fit_ellipse, fit_ok, fit_result
-from .refine import clip_levels, grey_fit_image, refine_grey
+from .refine import BAND_SIGMAS, NEIGHBOUR_SIGMAS, clip_levels, grey_fit_image, refine_grey
 
 __all__ = ["ImageError", "as_grey_image", "draw_ellipse", "find_ellipses", "grey_canvas", "linear_image", "overlay",
            "read_image"]
@@ -185,20 +185,25 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
     return out
 
 
-NEIGHBOUR_GAP_PX = 20.0  # blobs whose moments ellipses are further apart keep out of each other's grey-level fit
+NEIGHBOUR_GAP_PX = 20.0  # the least gap (between moments ellipses) at which blobs keep out of each other's fit
 
 
 def _neighbours(cands):
-    """For each candidate, the moments ellipses (m, 5) of the others within `NEIGHBOUR_GAP_PX` of it (by their
-    centres less their major semi-axes) and not round it: the grey-level fit leaves their light out
-    (`refine.refine_grey`).
+    """For each candidate, the moments ellipses (m, 5) of the others near it and not round it: the grey-level
+    fit leaves their light out (`refine.refine_grey`, which keeps those its band reaches).
     A dense grid's dots (gaps under the band's width) otherwise pull each other's edges: on 9 px dots 4 px
-    apart the semi-axes came out 0.06 px short."""
+    apart the semi-axes came out 0.06 px short.
+
+    Near: a gap (centres less major semi-axes) under `NEIGHBOUR_GAP_PX` or under the band and a neighbour's
+    light (`refine.BAND_SIGMAS` + `refine.NEIGHBOUR_SIGMAS` blur sigmas, 1 px) at a blur of the blob's minor
+    semi-axis: the blur is not measured yet, and a blurrier dot has no core left. (With 20 px alone, dots
+    40 px across 20 px apart at blur 3.5 px came out 0.011 px off, 0.003 with all; at blur 5, 0.23 px.)"""
     if not cands:
         return []
     q = np.array([c.ellipse for c in cands])
     dx, dy = q[:, None, 0] - q[None, :, 0], q[:, None, 1] - q[None, :, 1]  # [i, j]: from j's centre to i's
-    near = np.hypot(dx, dy) - q[:, None, 2] - q[None, :, 2] < NEIGHBOUR_GAP_PX
+    reach = np.maximum(NEIGHBOUR_GAP_PX, (BAND_SIGMAS + NEIGHBOUR_SIGMAS) * q[:, 3] + 1.0)
+    near = np.hypot(dx, dy) - q[:, None, 2] - q[None, :, 2] < reach[:, None]
     # A blob round this one (the card a dot is printed on) is its background, not a neighbour.
     c, s = np.cos(q[None, :, 4]), np.sin(q[None, :, 4])
     around = ((((c * dx + s * dy) / q[None, :, 2]) ** 2 + ((c * dy - s * dx) / q[None, :, 3]) ** 2 <= 1)
@@ -262,7 +267,7 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
             a2, b2 = q[2] * q[2], q[3] * q[3]
             seed[2] += 0.5 * sigma * sigma * q[2] / b2
             seed[3] += 0.5 * sigma * sigma * q[3] / a2
-        g, g_cov, r, status = grey_fit_image(light, seed, inside, outside, blur, 4.0, lo, hi, others)
+        g, g_cov, r, status = grey_fit_image(light, seed, inside, outside, blur, BAND_SIGMAS, lo, hi, others)
         if status == 0:
             return 0, g[:5].copy(), g_cov, r, px, py, blur, edge_rms, g
         cov = correlated_covariance(px, py, q, d, np.ones(d.shape[0]), CORRELATION_PX)

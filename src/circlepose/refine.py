@@ -436,6 +436,7 @@ def _band_box(q_box, H, W, blur_px, band_sigmas):
 
 
 NEIGHBOUR_SIGMAS = 3.0  # a neighbouring blob's edge is left out to this many blur sigmas (0.13% of its contrast)
+BAND_SIGMAS = 4.0  # the band's half width, in blur sigmas (`refine_grey`'s default)
 
 
 @numba.njit(cache=True)
@@ -475,7 +476,7 @@ def clip_levels(dtype) -> tuple:
     return (0.0, float(np.iinfo(dtype).max)) if dtype.kind in "ui" else (-np.inf, np.inf)
 
 
-def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=4.0, coords=None, box_fit=None,
+def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=BAND_SIGMAS, coords=None, box_fit=None,
                 clip=None, others=None):
     """Refine an edge fit on the grey levels; returns ``(EllipseFit, {"background", "contrast", "blur_px"})``.
 
