@@ -5,7 +5,7 @@ import pytest
 from hypothesis import assume, given
 from hypothesis import strategies as st
 
-from circlepose.fit import _residuals_jacobian, correlated_covariance, fit_ellipse, taubin_conic
+from circlepose.fit import _residuals_jacobian, correlated_covariance, fit_ellipse, nearest_foot, taubin_conic
 from circlepose.conics import conic_to_ellipse
 
 
@@ -117,6 +117,66 @@ def test_robust_fit_ignores_outliers():
     assert np.linalg.norm(robust.center) < 0.05 < np.linalg.norm(plain.center) + 0.05
     assert np.abs(robust.semi_axes - [30, 20]).max() < 0.05
     assert robust.weights.min() < 0.5
+
+
+def _sampled_distance(u, v, a, b, n=20001):
+    """The least distance from ``(u, v)`` to 20001 points of ``(a cos t, b sin t)``: no point of the ellipse is
+    nearer than the true distance, which is within half the samples' spacing (1.6e-3 at a = 10) of this."""
+    t = np.linspace(0, 2 * np.pi, n)
+    return np.hypot(a * np.cos(t) - u, b * np.sin(t) - v).min()
+
+
+# Points pushed toward the singular cases: on and near the axes (down to subnormal offsets), at the centre,
+# inside the evolute of eccentric ellipses, near circles.
+_coordinate = st.one_of(st.floats(-3, 3), st.sampled_from([0.0, 1e-12, -1e-12, 1e-7, 5e-324]), st.floats(-1e-3, 1e-3))
+
+
+@given(st.floats(0.5, 30), st.one_of(st.floats(0.05, 1.0), st.floats(0.999, 1.0), st.just(1.0)), st.booleans(),
+       _coordinate, _coordinate)
+def test_nearest_foot_is_the_nearest_point(a, ratio, swap, u, v):
+    """For any point, a foot where the offset is normal to the ellipse and no nearer point among dense
+    samples: inside the evolute of an eccentric ellipse Newton's method on the angle alone found other
+    normals' feet, up to 18 px further."""
+    b = a * ratio
+    a, b = (b, a) if swap else (a, b)
+    u, v = u * max(a, b), v * max(a, b)
+    c, s = nearest_foot(u, v, a, b)
+    assert abs(c * c + s * s - 1) < 1e-12
+    du, dv = u - a * c, v - b * s
+    assert abs(-du * a * s + dv * b * c) <= 1e-9 * max(a, b) ** 2  # the offset is normal to the tangent
+    assert np.hypot(du, dv) <= _sampled_distance(u, v, a, b) + 1e-12 * max(a, b)
+
+
+def test_residuals_inside_an_eccentric_ellipse_are_the_nearest_distances():
+    """Every point of a grid over a 20 x 6 px ellipse, turned (the fits' residuals): the signed distance to
+    the nearest point, outside positive."""
+    a, b = 10.0, 3.0
+    u, v = np.meshgrid(np.linspace(-15, 15, 61), np.linspace(-8, 8, 41))
+    p = np.stack([u.ravel(), v.ravel()], axis=1)
+    d, J = _residuals_jacobian(p @ np.array([[0.8, 0.6], [-0.6, 0.8]]) + [40, 30], [40, 30, a, b, np.arctan2(0.6, 0.8)])
+    ref = np.array([_sampled_distance(x, y, a, b) for x, y in p])
+    inside = (p[:, 0] / a) ** 2 + (p[:, 1] / b) ** 2 < 1
+    assert np.all(np.abs(d) <= ref + 1e-12) and np.all(np.abs(d) >= ref - 2e-3)
+    off = np.abs(d) > 1e-9  # (not on the ellipse)
+    assert np.all(np.sign(d[off]) == np.where(inside[off], -1, 1))
+    assert np.isfinite(J).all()
+
+
+def test_robust_fit_with_outliers_inside_an_eccentric_ellipse():
+    """A fifth of the points deep inside a 40 x 4-12 px ellipse, near its major axis (a hole's far wall, a
+    glint): their residuals, which decide their weights, are the nearest distances, so the fit keeps to the
+    rim (measured: centre within 0.07 px in 300 trials; with other normals' feet, 90% within 0.32 px and
+    the worst 0.97 px off)."""
+    rng = np.random.default_rng(0)
+    worst = 0.0
+    for _ in range(40):
+        a, b, th = 20.0, rng.uniform(2, 6), rng.uniform(0, np.pi)
+        p = ellipse_points(0, 0, a, b, 0.0, rng.uniform(0, 2 * np.pi, 120)) + rng.normal(0, 0.05, (120, 2))
+        p[:24] = np.stack([rng.uniform(-15, 15, 24), rng.uniform(-0.5, 0.5, 24)], axis=1)
+        p = p @ np.array([[np.cos(th), np.sin(th)], [-np.sin(th), np.cos(th)]]) + [100, 50]
+        f = fit_ellipse(p, robust=True)
+        worst = max(worst, np.hypot(*(f.center - [100, 50])))
+    assert worst < 0.12
 
 
 def test_failures_are_falsy_with_a_reason():

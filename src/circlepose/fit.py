@@ -123,20 +123,16 @@ def _sampson_foot(u, v, a, b):
 
 
 @numba.njit(cache=True, inline="always")
-def foot_point(u, v, a, b, c, s, cold):
-    """The foot of ``(u, v)`` on the axis-aligned ellipse ``(a cos t, b sin t)``, as ``(cos t, sin t)``.
-
-    Newton's method on the derivative of half the squared distance, from
-    ``(c, s)`` or, when ``cold``, from the first-order foot. The steps are
-    applied as rotations, with cos and sin of a small step to 4th order
-    (error < 1e-11), so a warm start (the last iteration's foot, which an LM
-    step barely moves) costs no trigonometry. Newton converges
-    quadratically: after a step below 1e-3 rad the foot is good to ~1e-6
-    rad, and the distance, stationary in the foot, to ~rho 1e-12.
+def foot_point(u, v, a, b):
+    """A foot of ``(u, v)`` on the axis-aligned ellipse ``(a cos t, b sin t)``, as ``(cos t, sin t, converged)``:
+    Newton's method on the derivative of half the squared distance, from the first-order foot (a
+    stationary point of the distance, not always the nearest: see `nearest_foot`). Newton converges
+    quadratically: after a step below 1e-3 rad the foot is good to ~1e-6 rad, and the distance,
+    stationary in the foot, to ~rho 1e-12.
     """
-    if cold:
-        c, s = _sampson_foot(u, v, a, b)
+    c, s = _sampson_foot(u, v, a, b)
     ab2 = a * a - b * b
+    converged = False
     for _ in range(12):
         g = ab2 * s * c - u * a * s + v * b * c
         h = ab2 * (c * c - s * s) - u * a * c - v * b * s
@@ -150,14 +146,70 @@ def foot_point(u, v, a, b, c, s, cold):
             cs, sn = math.cos(step), math.sin(step)
         c, s = c * cs + s * sn, s * cs - c * sn
         if abs(step) < 1e-3:
+            converged = True
             break
+    nrm = 1.0 / math.sqrt(c * c + s * s)
+    return c * nrm, s * nrm, converged
+
+
+@numba.njit(cache=True)
+def nearest_foot(u, v, a, b):
+    """The nearest point to ``(u, v)`` of the axis-aligned ellipse ``(a cos t, b sin t)``, as ``(cos t, sin t)``,
+    for any point (Eberly, "Distance from a point to an ellipse", 2013).
+
+    Inside the ellipse's evolute (the astroid ``(a |u|)^(2/3) + (b |v|)^(2/3) = |a^2 - b^2|^(2/3)``) four
+    normals pass through the point, and Newton's method on the angle (`foot_point`, `_turn`) from the
+    first-order foot may settle on one that is not the nearest (18 px off inside a 20 x 6 px ellipse),
+    also just outside the evolute's cusps; `feet` tries Newton first, which is cheaper.
+
+    Here, with ``a >= b`` and the point in the first quadrant, the nearest point is
+    ``(a^2 u / (t + a^2), b^2 v / (t + b^2))`` at the one root ``t > -b^2`` of
+    ``F(t) = (a u / (t + a^2))^2 + (b v / (t + b^2))^2 - 1``, which is convex and decreasing there:
+    Newton from ``t = max(a u - a^2, b v - b^2)`` (where ``F >= 0``) rises to it without overshooting
+    (at most 14 steps, 2 on average, over points to 3 semi-axes away). The other normals' feet have
+    ``t < -b^2``, so they lie in other quadrants: a foot in the point's quadrant is the nearest. On the
+    major axis (``v = 0``) inside the evolute, the nearest points are off the axis,
+    ``x = a^2 u / (a^2 - b^2)``.
+    """
+    swap = b > a
+    if swap:
+        u, v, a, b = v, u, b, a
+    x0, y0 = abs(u), abs(v)
+    if y0 < 1e-250 * b:  # on the axis to any precision (and 1 / tau below would overflow)
+        y0 = 0.0
+    a2, b2, e2 = a * a, b * b, (a - b) * (a + b)
+    if y0 > 0 and x0 > 0:
+        # In tau = t + b^2: near the major axis inside the evolute t + b^2 is tiny and t would lose it.
+        # Each term of F is 1 at one end of the start: F >= 0 there.
+        tau = max(a * x0 - e2, b * y0)
+        for _ in range(100):
+            p, r = a * x0 / (tau + e2), b * y0 / tau
+            f = p * p + r * r - 1.0
+            df = -2.0 * (p * p / (tau + e2) + r * r / tau)
+            tau_new = tau - f / df
+            if not tau_new > tau:  # converged to rounding (Newton never overshoots here)
+                break
+            tau = tau_new
+        x, y = a2 * x0 / (tau + e2), b2 * y0 / tau
+    elif y0 > 0:  # on the minor axis
+        x, y = 0.0, b
+    elif x0 * a < e2:  # on the major axis, inside the evolute (the centre included)
+        x = a2 * x0 / e2
+        x, y = x, b * math.sqrt(max(1.0 - (x / a) ** 2, 0.0))
+    else:
+        x, y = a, 0.0
+    x, y = math.copysign(x, u), math.copysign(y, v)
+    c, s = (y / b, x / a) if swap else (x / a, y / b)
     nrm = 1.0 / math.sqrt(c * c + s * s)
     return c * nrm, s * nrm
 
 
 @numba.njit(cache=True, inline="always")
 def _turn(u, v, a, b, c, s):
-    """One of `foot_point`'s Newton steps with no branch, so that loops over points vectorise: ``(c, s, step)``.
+    """A Newton step on the derivative of half the squared distance from ``(u, v)`` to the ellipse
+    ``(a cos t, b sin t)``, from the foot ``(c, s) = (cos t, sin t)``, with no branch, so that loops over
+    points vectorise: ``(c, s, step)``. The step is applied as a rotation, with cos and sin to 4th order, so
+    a warm start (the last iteration's foot, which an LM step barely moves) costs no trigonometry.
 
     The rotation is cut at 0.1 rad (where the 4th-order cos and sin are
     still good to 1e-7: a slightly short step); ``step`` is the uncut one
@@ -182,14 +234,18 @@ FAST = {"nsz", "arcp", "contract", "afn", "reassoc"}
 
 @numba.njit(cache=True, error_model="numpy", fastmath=FAST)
 def feet(px, py, q, fc, fs, cold, fc_out, fs_out):
-    """Each point's `foot_point` on the ellipse ``q`` into ``(fc_out, fs_out)``, from ``(fc, fs)`` or, when
-    ``cold``, from the first-order foot (the two pairs may be the same arrays).
+    """Each point's nearest point on the ellipse ``q`` (its foot, as ``(cos t, sin t)``) into ``(fc_out,
+    fs_out)``, from ``(fc, fs)`` or, when ``cold``, from the first-order foot (the two pairs may be the same
+    arrays).
 
     Vectorised: every point takes a fixed number of branch-free Newton steps
     (`_turn`: one from a warm start, which an LM step leaves within 1e-3 rad
     of its new foot; three cold), and only the few whose last step was still
-    above 1e-3 rad go through `foot_point`'s loop. Written by hand because
-    the grey-level fit's cost is this loop over every pixel of the band.
+    above 1e-3 rad, or whose foot is not in the point's quadrant (another
+    normal's, not the nearest, `nearest_foot`), or on an axis, go through
+    `foot_point`'s loop, and from there, if its foot fails those tests too,
+    to `nearest_foot`. Written by hand because the grey-level fit's cost is
+    this loop over every pixel of the band.
     """
     xc, yc, a, b = q[0], q[1], q[2], q[3]
     ct, st = math.cos(q[4]), math.sin(q[4])
@@ -203,17 +259,20 @@ def feet(px, py, q, fc, fs, cold, fc_out, fs_out):
             c, s, _ = _turn(u, v, a, b, c, s)
             c, s, step = _turn(u, v, a, b, c, s)
             fc_out[i], fs_out[i] = c, s
-            loose[i] = not abs(step) <= 1e-3
+            loose[i] = (not abs(step) <= 1e-3) | (c * u < 0) | (s * v < 0) | (u * v == 0)  # (no branch: it vectorises)
     else:
         for i in range(n):
             u, v = to_frame(px[i], py[i], xc, yc, ct, st)
             c, s, step = _turn(u, v, a, b, fc[i], fs[i])
             fc_out[i], fs_out[i] = c, s
-            loose[i] = not abs(step) <= 1e-3
+            loose[i] = (not abs(step) <= 1e-3) | (c * u < 0) | (s * v < 0) | (u * v == 0)  # (no branch: it vectorises)
     for i in range(n):
         if loose[i]:
             u, v = to_frame(px[i], py[i], xc, yc, ct, st)
-            fc_out[i], fs_out[i] = foot_point(u, v, a, b, 1.0, 0.0, True)
+            c, s, converged = foot_point(u, v, a, b)
+            if not (converged and c * u >= 0 and s * v >= 0 and u * v != 0):
+                c, s = nearest_foot(u, v, a, b)
+            fc_out[i], fs_out[i] = c, s
 
 
 @numba.njit(cache=True, inline="always")
