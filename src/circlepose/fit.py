@@ -195,7 +195,7 @@ def nearest_foot(u, v, a, b):
         x, y = 0.0, b
     elif x0 * a < e2:  # on the major axis, inside the evolute (the centre included)
         x = a2 * x0 / e2
-        x, y = x, b * math.sqrt(max(1.0 - (x / a) ** 2, 0.0))
+        y = b * math.sqrt(max(1.0 - (x / a) ** 2, 0.0))
     else:
         x, y = a, 0.0
     x, y = math.copysign(x, u), math.copysign(y, v)
