@@ -5,7 +5,8 @@ import pytest
 from hypothesis import assume, given
 from hypothesis import strategies as st
 
-from circlepose.fit import _residuals_jacobian, correlated_covariance, fit_ellipse, nearest_foot, taubin_conic
+from circlepose.fit import (_residuals_jacobian, correlated_covariance, fit_ellipse, fit_ellipses, nearest_foot,
+                            taubin_conic)
 from circlepose.conics import conic_to_ellipse
 
 
@@ -177,6 +178,30 @@ def test_robust_fit_with_outliers_inside_an_eccentric_ellipse():
         f = fit_ellipse(p, robust=True)
         worst = max(worst, np.hypot(*(f.center - [100, 50])))
     assert worst < 0.12
+
+
+def test_batched_fits_are_the_single_fits():
+    """`fit_ellipses` (Taubin's starts in one batch) gives each set's `fit_ellipse`, including a set with a
+    non-finite point and one on a line; `taubin_conic` batched gives each set's conic."""
+    rng = np.random.default_rng(3)
+    sets = np.array([ellipse_points(*rng.uniform(-300, 300, 2), *rng.uniform(2, 60, 2), rng.uniform(0, np.pi),
+                                    rng.uniform(0, 1) + np.linspace(0, rng.uniform(2, 2 * np.pi), 40))
+                     + rng.normal(0, 0.05, (40, 2)) for _ in range(20)])
+    sets[4, 7] = np.nan
+    sets[9] = np.stack([np.arange(40.0), 2 * np.arange(40.0)], axis=1)
+    batched = fit_ellipses(sets)
+    for got, want in zip(batched, (fit_ellipse(p) for p in sets)):
+        assert bool(got) == bool(want) and got.reason == want.reason and got.n_points == want.n_points
+        if want:
+            np.testing.assert_allclose(got.params, want.params, rtol=1e-9, atol=1e-9)
+    assert not batched[9] and batched[4].n_points == 39
+    conics = taubin_conic(np.delete(sets, [4, 9], axis=0))
+    for c, p in zip(conics, np.delete(sets, [4, 9], axis=0)):
+        one = taubin_conic(p)
+        assert min(np.abs(c - one).max(), np.abs(c + one).max()) < 1e-12
+    assert np.isnan(taubin_conic(sets[[9]])).all()
+    with pytest.raises(ValueError):
+        fit_ellipses(sets[0])
 
 
 def test_failures_are_falsy_with_a_reason():

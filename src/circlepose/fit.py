@@ -42,11 +42,10 @@ import math
 
 import numba
 import numpy as np
-import scipy.linalg
 
 from .conics import conic_to_ellipse, ellipse_params_to_conic
 
-__all__ = ["EllipseFit", "correlated_covariance", "fit_ellipse", "taubin_conic"]
+__all__ = ["EllipseFit", "correlated_covariance", "fit_ellipse", "fit_ellipses", "taubin_conic"]
 
 MIN_POINTS = 6
 
@@ -74,36 +73,50 @@ class EllipseFit:
 
 
 def taubin_conic(points) -> np.ndarray:
-    """Taubin's algebraic fit: unit-norm conic coefficients in the points' coordinates."""
-    p = np.asarray(points, dtype=float)
-    mean = p.mean(axis=0)
-    scale = np.sqrt(np.mean(np.sum((p - mean) ** 2, axis=1)) / 2.0)
-    if not scale > 0:
-        raise np.linalg.LinAlgError("all points coincide")
-    x, y = ((p - mean) / scale).T
-    Z = np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], axis=1)
-    M = Z.T @ Z / len(x)
+    """Taubin's algebraic fit: unit-norm conic coefficients ``(..., 6)`` of points ``(..., N, 2)``, in the
+    points' coordinates; for one set ``(N, 2)``, raises `numpy.linalg.LinAlgError` when they determine no
+    conic (coincident or collinear), and in a batch such a set's row is NaN."""
+    with np.errstate(divide="ignore", invalid="ignore"):  # (degenerate sets come out NaN)
+        c = _taubin(np.asarray(points, dtype=float))
+    if c.ndim == 1 and not np.isfinite(c).all():
+        raise np.linalg.LinAlgError("the points determine no conic (coincident or collinear)")
+    return c
+
+
+def _taubin(p):
+    mean = p.mean(axis=-2, keepdims=True)
+    scale = np.sqrt(np.mean(np.sum((p - mean) ** 2, axis=-1), axis=-1) / 2.0)[..., None, None]
+    xy = (p - mean) / scale
+    x, y = xy[..., 0], xy[..., 1]
+    one, zero = np.ones_like(x), np.zeros_like(x)
+    Z = np.stack([x * x, x * y, y * y, x, y, one], axis=-1)
+    M = np.swapaxes(Z, -1, -2) @ Z / x.shape[-1]
     # Taubin's N: mean of the gradients' outer products (the constant term has none).
-    Nm = np.zeros((6, 6))
-    gx = np.stack([2 * x, y, np.zeros_like(x), np.ones_like(x), np.zeros_like(x)], axis=1)
-    gy = np.stack([np.zeros_like(x), x, 2 * y, np.zeros_like(x), np.ones_like(x)], axis=1)
-    Nm[:5, :5] = (gx.T @ gx + gy.T @ gy) / len(x)
-    # Eliminate the constant term F = -m12 . theta1 / m22, then a symmetric-definite problem.
-    m22 = M[5, 5]
-    Mr = M[:5, :5] - np.outer(M[:5, 5], M[5, :5]) / m22
-    w, V = scipy.linalg.eigh(Mr, Nm[:5, :5])
-    t1 = V[:, 0]
-    theta = np.append(t1, -M[5, :5] @ t1 / m22)
+    gx = np.stack([2 * x, y, zero, one, zero], axis=-1)
+    gy = np.stack([zero, x, 2 * y, zero, one], axis=-1)
+    Nm = (np.swapaxes(gx, -1, -2) @ gx + np.swapaxes(gy, -1, -2) @ gy) / x.shape[-1]
+    # Eliminate the constant term F = -m12 . theta1 / m22, then the symmetric-definite problem Mr t = l Nm t,
+    # whitened by Nm's eigenvectors (batched; a singular Nm, from collinear points, gives NaN, not an error).
+    m22 = M[..., 5, 5, None, None]
+    Mr = M[..., :5, :5] - M[..., :5, 5, None] * M[..., None, 5, :5] / m22
+    good = np.isfinite(Mr).all(axis=(-1, -2)) & np.isfinite(Nm).all(axis=(-1, -2))
+    Nm = np.where(good[..., None, None], Nm, np.eye(5))
+    w, U = np.linalg.eigh(Nm)
+    good &= w[..., 0] > 1e-12 * w[..., -1]
+    W = U / np.sqrt(np.where(w > 0, w, 1.0))[..., None, :]
+    S = np.swapaxes(W, -1, -2) @ np.where(good[..., None, None], Mr, np.eye(5)) @ W
+    t1 = (W @ np.linalg.eigh(0.5 * (S + np.swapaxes(S, -1, -2)))[1][..., :, :1])[..., 0]
+    F = -np.sum(M[..., 5, :5] * t1, axis=-1) / m22[..., 0, 0]
     # Undo the normalisation: x_n = (x - mx)/s.
-    A, B, C, D, E, F = theta
-    mx, my = mean
-    s = scale
+    A, B, C, D, E = np.moveaxis(t1, -1, 0)
+    mx, my, s = mean[..., 0, 0], mean[..., 0, 1], scale[..., 0, 0]
     A2, B2, C2 = A / s**2, B / s**2, C / s**2
     D2 = D / s - 2 * A2 * mx - B2 * my
     E2 = E / s - 2 * C2 * my - B2 * mx
     F2 = F + A2 * mx * mx + B2 * mx * my + C2 * my * my - D / s * mx - E / s * my
-    c = np.array([A2, B2, C2, D2, E2, F2])
-    return c / np.linalg.norm(c)
+    c = np.stack([A2, B2, C2, D2, E2, F2], axis=-1)
+    c = np.where((good & (s > 0))[..., None], c / np.linalg.norm(c, axis=-1, keepdims=True), np.nan)
+    return c
 
 
 @numba.njit(cache=True, inline="always")
@@ -711,8 +724,9 @@ def _sandwich(px, py, q, J, w, H, cost, smoothing_px):
 
 
 def _from_conic(conic):
+    """``(..., 5)`` ellipse parameters of conics ``(..., 6)`` (NaN where one is no real ellipse)."""
     e = conic_to_ellipse(conic)
-    return np.array([e.center[0], e.center[1], e.semi_axes[0], e.semi_axes[1], np.radians(e.angle_deg)])
+    return np.concatenate([e.center, e.semi_axes, np.radians(e.angle_deg)[..., None]], axis=-1)
 
 
 def fit_ellipse(points, robust: bool = False, max_iter: int = 50, initial=None,
@@ -748,11 +762,29 @@ def fit_ellipse(points, robust: bool = False, max_iter: int = 50, initial=None,
             q = _from_conic(taubin_conic(p))
         except (np.linalg.LinAlgError, ValueError):
             return EllipseFit(n_points=len(p), reason="the points do not determine a conic (collinear or coincident)")
+    return _fit_from(p, q, robust, max_iter, correlation_px)
+
+
+def _fit_from(p, q, robust, max_iter, correlation_px):
     if not np.isfinite(q).all():
         return EllipseFit(n_points=len(p), reason="the points do not lie on an ellipse (algebraic fit is not one)")
     px, py = np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1])
     q, cov, d, w = fit_core(px, py, q, robust, max_iter, float(correlation_px))
     return fit_result(q, cov, d, w)
+
+
+def fit_ellipses(points, robust: bool = False, max_iter: int = 50) -> list[EllipseFit]:
+    """`fit_ellipse` of each of ``M`` point sets ``(M, N, 2)``, with Taubin's starts in one batch: set by set,
+    their numpy calls cost several times the compiled fit (100 rims of 48 points: 4 ms, against 32)."""
+    p = np.asarray(points, dtype=float)
+    if p.ndim != 3 or p.shape[2] != 2:
+        raise ValueError(f"points must have shape (M, N, 2), got {p.shape}")
+    if p.shape[1] < MIN_POINTS:
+        return [fit_ellipse(r, robust, max_iter) for r in p]
+    conics = taubin_conic(np.where(np.isfinite(p).all(axis=(1, 2))[:, None, None], p, np.nan))
+    # (A set with non-finite points, or none that determine a conic, has a NaN conic: fitted alone, it says why.)
+    return [_fit_from(r, q, robust, max_iter, 0.0) if np.isfinite(c).all() else fit_ellipse(r, robust, max_iter)
+            for r, q, c in zip(p, _from_conic(conics), conics)]
 
 
 @numba.njit(cache=True)

@@ -79,12 +79,12 @@ def projected_ellipses(project, centers, radii, n=48, normals=None):
     `project` maps ``(M, 3)`` points of that frame to ``(M, 2)`` pixels through the
     whole camera (perspective and distortion); each ellipse is fitted to ``n`` projected rim points.
     """
-    from .fit import fit_ellipse
+    from .fit import fit_ellipses
 
     centers = np.asarray(centers, dtype=float)
     rim = circle_rim(centers, [0.0, 0.0, 1.0] if normals is None else normals, radii, n)
     rim_px = np.asarray(project(rim.reshape(-1, 3))).reshape(-1, n, 2)
-    return [fit_ellipse(r) for r in rim_px], np.asarray(project(centers)).reshape(-1, 2)
+    return fit_ellipses(rim_px), np.asarray(project(centers)).reshape(-1, 2)
 
 
 def ellipse_center_shift(project, centers, radii, n=48, normals=None) -> np.ndarray:
