@@ -12,7 +12,7 @@ def test_threshold_masks_are_opencvs_resize_and_comparisons(shape):
     comparisons, bit for bit."""
     img, _ = seed_plate(tilt_deg=25.0, noise=1.0)
     img = np.ascontiguousarray(img[:shape[0], :shape[1]])
-    mid, spread = _local_threshold(img, 97)
+    mid, spread = _local_threshold(img, 97, 12.0)
     dark, bright = _threshold_masks(img, mid, spread, 12.0, True, True)
     H, W = img.shape
     thr = cv2.resize(mid, (W, H), interpolation=cv2.INTER_LINEAR)
@@ -50,3 +50,22 @@ def test_auto_finds_what_each_polarity_finds(polarity):
     for a, b in zip(alone, auto):
         assert a.roi == b.roi and np.array_equal(a.label_mask, b.label_mask) and a.inside_level == b.inside_level
         assert a.label_mask.shape == (a.roi[1] - a.roi[0], a.roi[3] - a.roi[2]) and a.label_mask.any()
+
+
+@pytest.mark.parametrize("polarity", ["dark", "bright"])
+def test_a_dot_nearly_as_wide_as_the_frame_is_found_whole(polarity):
+    """A dot 450 px across in a 480 px frame (a pupil or a rim in close-up) is wider than the threshold's
+    window (97 px): inside, where the window sees no contrast, the wider fallback's threshold holds, so it
+    comes out whole, not as a ring (before: nothing found)."""
+    from circlepose.ellipses import find_ellipses
+
+    bg, fg = (200, 20) if polarity == "dark" else (20, 200)
+    img, truth = seed_plate(tilt_deg=20.0, polarity=polarity, noise=1.0, blur=0.7, seed=1, background=bg,
+                            foreground=fg, T=(0.0, 0.0, 100.6),
+                            target={"grid": {"rows": 1, "cols": 1, "pitch": 37.0, "radius": 12.5}})
+    cands = detect_blobs(img, DetectParams(polarity=polarity))
+    true = truth["circles"][0]["ellipse_px"]
+    assert len(cands) == 1 and cands[0].area > 0.99 * np.pi * np.prod(true["semi_axes"])
+    (found,) = find_ellipses(img, polarity=polarity)
+    assert np.abs(np.subtract(found["center"], true["center"])).max() < 0.005
+    assert np.abs(np.subtract(found["semi_axes"], true["semi_axes"])).max() < 0.005

@@ -9,9 +9,10 @@ polarity, contrast), in raster order of their centroids.
 Method
 ------
 The threshold is local: the mid-level between a grey dilation and erosion
-of the image over a window wider than the largest blob (``window``), so a
-dot in a dim corner is cut at its own contrast (real photographs have
-vignetting and shading). Connected components (8-connected) of each
+of the image over a window (``window``), so a dot in a dim corner is cut at
+its own contrast (real photographs have vignetting and shading). Where that
+window sees no contrast (inside a blob wider than it, or flat background),
+a window `FALLBACK_SCALE` times wider gives the threshold. Connected components (8-connected) of each
 polarity are kept when their area, their moments ellipse (axis ratio, fill
 ratio ``area / (pi a b)``, close to 1 for an ellipse) and their contrast
 (to a ring around them) pass the limits; blobs touching the image border
@@ -70,7 +71,10 @@ class Candidate:
         return np.array([*self.centroid, *self.axes, self.angle_rad], dtype=np.float64)
 
 
-def _local_threshold(img, window):
+FALLBACK_SCALE = 4  # where the window sees no contrast, the threshold comes from a window this many times wider
+
+
+def _local_threshold(img, window, min_contrast):
     """Mid-level and spread of the local grey envelopes (dilation, erosion) over ``window``.
 
     The envelopes are smooth at the window's scale, so they are formed on a
@@ -78,19 +82,37 @@ def _local_threshold(img, window):
     envelopes), and brought back by linear interpolation: 20x cheaper than
     at full resolution, and on bigger frames (whose default window is wider)
     no costlier a pixel. Returned on the coarse grid, for `_threshold_masks`.
+
+    Where the spread is under ``min_contrast`` (flat background, or the
+    inside of a blob wider than the window, which would come out as a ring)
+    the envelopes over `FALLBACK_SCALE` times the window take over, formed on
+    a grid as much coarser, so that they cost a few percent more: a dot 240
+    px across in a 300 px frame (window 61) is found whole.
     """
     f = max(4, window // 24)
     pool = np.ones((f, f), np.uint8)
     k = cv2.getStructuringElement(cv2.MORPH_RECT, (max(3, window // f) | 1,) * 2)
+    s = max(window / (4 * f), 1.0)
     # Pooled in the image's own type (8- and 16-bit: 4x faster than float32; max and min commute with the
     # conversion), then in float32, where the blur does not round.
-    hi = cv2.dilate(cv2.dilate(img, pool)[::f, ::f].astype(np.float32), k)
-    lo = cv2.erode(cv2.erode(img, pool)[::f, ::f].astype(np.float32), k)
-    # Smooth the envelopes so the threshold does not follow single blobs.
-    s = max(window / (4 * f), 1.0)
-    hi, lo = cv2.GaussianBlur(hi, (0, 0), s), cv2.GaussianBlur(lo, (0, 0), s)
-    # Linear interpolation commutes with the sums: combine on the coarse grid.
-    return 0.5 * (hi + lo), hi - lo
+    hi0, lo0 = cv2.dilate(img, pool)[::f, ::f], cv2.erode(img, pool)[::f, ::f]
+
+    def envelopes(hi, lo):
+        # Smoothed so the threshold does not follow single blobs. Linear interpolation commutes with the
+        # sums: combined on the coarse grid.
+        hi = cv2.GaussianBlur(cv2.dilate(hi.astype(np.float32), k), (0, 0), s)
+        lo = cv2.GaussianBlur(cv2.erode(lo.astype(np.float32), k), (0, 0), s)
+        return 0.5 * (hi + lo), hi - lo
+
+    mid, spread = envelopes(hi0, lo0)
+    flat = spread < min_contrast
+    if flat.any():  # the wider window: the same kernel on a grid FALLBACK_SCALE times coarser
+        m = FALLBACK_SCALE
+        pool2 = np.ones((m, m), np.uint8)
+        mid2, spread2 = (cv2.resize(a, (mid.shape[1], mid.shape[0]), interpolation=cv2.INTER_LINEAR) for a in
+                         envelopes(cv2.dilate(hi0, pool2)[::m, ::m], cv2.erode(lo0, pool2)[::m, ::m]))
+        mid, spread = np.where(flat, mid2, mid), np.where(flat, spread2, spread)
+    return mid, spread
 
 
 @numba.njit(cache=True, inline="always")
@@ -318,7 +340,8 @@ def detect_blobs(image, params: DetectParams = DetectParams()) -> list[Candidate
     window = params.window or int(max(31, min(H, W) // 5)) | 1
     polarities = ("dark", "bright") if params.polarity == "auto" else (params.polarity,)
     by_polarity = dict(zip(("dark", "bright"), _threshold_masks(
-        img, *_local_threshold(img, window), float(params.min_contrast), "dark" in polarities, "bright" in polarities)))
+        img, *_local_threshold(img, window, float(params.min_contrast)), float(params.min_contrast), "dark" in polarities,
+        "bright" in polarities)))
     max_area = params.max_area if params.max_area is not None else float(H * W)
     limits = (float(params.min_area), float(max_area), bool(params.include_border), float(params.margin),
               float(params.min_axis_ratio), float(params.fill_tolerance), float(params.min_contrast))
