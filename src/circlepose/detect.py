@@ -12,11 +12,11 @@ The threshold is local: the mid-level between a grey dilation and erosion
 of the image over a window (``window``), so a dot in a dim corner is cut at
 its own contrast (real photographs have vignetting and shading). Where that
 window sees no contrast (inside a blob wider than it, or flat background),
-a window `FALLBACK_SCALE` times wider gives the threshold. Connected components (8-connected) of each
-polarity are kept when their area, their moments ellipse (axis ratio, fill
-ratio ``area / (pi a b)``, close to 1 for an ellipse) and their contrast
-(to a ring around them) pass the limits; blobs touching the image border
-are left out unless asked.
+a window `FALLBACK_SCALE` times wider gives the threshold. Connected
+components (8-connected) of each polarity are kept when their area, their
+moments ellipse (axis ratio, fill ratio ``area / (pi a b)``, close to 1 for
+an ellipse) and their contrast (to a ring around them) pass the limits;
+blobs touching the image border are left out unless asked.
 """
 
 from __future__ import annotations

@@ -25,7 +25,7 @@ from .fit import MIN_POINTS, correlated_covariance, fit_core, fit_ellipse, fit_o
 from .refine import BAND_SIGMAS, NEIGHBOUR_SIGMAS, clip_levels, grey_fit_image, refine_grey
 
 __all__ = ["ImageError", "as_grey_image", "draw_ellipse", "find_ellipses", "grey_canvas", "linear_image", "overlay",
-           "read_image"]
+           "read_image", "save_picture"]
 
 
 class ImageError(ValueError):
@@ -210,8 +210,7 @@ def _neighbours(cands):
               & (q[None, :, 2] > q[:, None, 2]))
     near &= ~around
     np.fill_diagonal(near, False)
-    none = np.zeros((0, 5))
-    return [q[row] if has else none for row, has in zip(near, near.any(axis=1))]
+    return [q[row] for row in near]
 
 
 def _like_the_blob(q, cand):
@@ -361,11 +360,16 @@ def draw_ellipse(canvas, center, semi_axes, angle_deg, colour=(0, 200, 0), label
 def overlay(image, found, path) -> None:
     """Draw what `find_ellipses` found (each fitted ellipse, its centre and its index in the list) and write
     it to ``path``; raises OSError when it cannot."""
-    import cv2
-
     canvas = grey_canvas(image)
     for k, e in enumerate(found):
         if "error" not in e:
             draw_ellipse(canvas, e["center"], e["semi_axes"], e["angle_deg"], label=k)
+    save_picture(canvas, path)
+
+
+def save_picture(canvas, path) -> None:
+    """Write a drawing to ``path`` (its extension says the format); raises OSError when it cannot."""
+    import cv2
+
     if not cv2.imwrite(str(path), canvas):
         raise OSError(f"cannot write {path}")

@@ -105,7 +105,7 @@ def _taubin(p):
     good &= w[..., 0] > 1e-12 * w[..., -1]
     W = U / np.sqrt(np.where(w > 0, w, 1.0))[..., None, :]
     S = np.swapaxes(W, -1, -2) @ np.where(good[..., None, None], Mr, np.eye(5)) @ W
-    t1 = (W @ np.linalg.eigh(0.5 * (S + np.swapaxes(S, -1, -2)))[1][..., :, :1])[..., 0]
+    t1 = (W @ np.linalg.eigh(S)[1][..., :, :1])[..., 0]
     F = -np.sum(M[..., 5, :5] * t1, axis=-1) / m22[..., 0, 0]
     # Undo the normalisation: x_n = (x - mx)/s.
     A, B, C, D, E = np.moveaxis(t1, -1, 0)
@@ -241,6 +241,13 @@ def _turn(u, v, a, b, c, s):
     return c * nrm, s * nrm, step
 
 
+@numba.njit(cache=True, inline="always")
+def _off_quadrant(c, s, u, v):
+    """Whether the foot ``(c, s)`` of ``(u, v)`` may not be its nearest (`nearest_foot`): outside the point's
+    quadrant, or the point on an axis. Branch-free, so that loops over points vectorise."""
+    return (c * u < 0) | (s * v < 0) | (u * v == 0)
+
+
 # Fast-math without "no infinities / no NaNs", so that the checks for them still hold.
 FAST = {"nsz", "arcp", "contract", "afn", "reassoc"}
 
@@ -272,18 +279,18 @@ def feet(px, py, q, fc, fs, cold, fc_out, fs_out):
             c, s, _ = _turn(u, v, a, b, c, s)
             c, s, step = _turn(u, v, a, b, c, s)
             fc_out[i], fs_out[i] = c, s
-            loose[i] = (not abs(step) <= 1e-3) | (c * u < 0) | (s * v < 0) | (u * v == 0)  # (no branch: it vectorises)
+            loose[i] = (not abs(step) <= 1e-3) | _off_quadrant(c, s, u, v)
     else:
         for i in range(n):
             u, v = to_frame(px[i], py[i], xc, yc, ct, st)
             c, s, step = _turn(u, v, a, b, fc[i], fs[i])
             fc_out[i], fs_out[i] = c, s
-            loose[i] = (not abs(step) <= 1e-3) | (c * u < 0) | (s * v < 0) | (u * v == 0)  # (no branch: it vectorises)
+            loose[i] = (not abs(step) <= 1e-3) | _off_quadrant(c, s, u, v)
     for i in range(n):
         if loose[i]:
             u, v = to_frame(px[i], py[i], xc, yc, ct, st)
             c, s, converged = foot_point(u, v, a, b)
-            if not (converged and c * u >= 0 and s * v >= 0 and u * v != 0):
+            if not converged or _off_quadrant(c, s, u, v):
                 c, s = nearest_foot(u, v, a, b)
             fc_out[i], fs_out[i] = c, s
 

@@ -38,7 +38,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .conics import conic_to_ellipse
-from .ellipses import draw_ellipse, find_ellipses, grey_canvas
+from .ellipses import draw_ellipse, find_ellipses, grey_canvas, save_picture
 from .pose.uncertainty import angle_std_deg, pose_covariance
 from .pose import circle_pose, sphere_center, two_view_pose
 
@@ -430,8 +430,7 @@ def overlay(image, camera, result, path) -> None:
             tip = ctr + 2.0 * np.linalg.norm(ctr) * 0.02 * np.array(sol["normal"])
             if tip[2] > 0:
                 cv2.arrowedLine(canvas, px(ctr), px(tip), colour, 1, cv2.LINE_AA, 4, 0.2)
-    if not cv2.imwrite(str(path), canvas):
-        raise OSError(f"cannot write {path}")
+    save_picture(canvas, path)
 
 
 CSV_COLUMNS = ["id", "u", "v", "a", "b", "angle_deg", "solution", "chosen", "x", "y", "z", "nx", "ny", "nz",

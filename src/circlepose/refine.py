@@ -497,12 +497,11 @@ def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=BA
         q, cov, r, status = grey_fit_image(img, q5, inside_level, outside_level, float(blur_px), band_sigmas, lo, hi,
                                            others)
     else:
-        (u0, u1, v0, v1), half, s0, status = _band_box((box_fit or fit).params, *img.shape, float(blur_px),
-                                                       band_sigmas)
+        q_box = (box_fit or fit).params
+        (u0, u1, v0, v1), half, s0, status = _band_box(q_box, *img.shape, float(blur_px), band_sigmas)
         status = status or (0 if np.isfinite(q5).all() else 3)
         if not status:
-            clear = _clear_box((u0, u1, v0, v1), _reaching(others, (box_fit or fit).params, half, s0),
-                               neighbour_reach(s0))
+            clear = _clear_box((u0, u1, v0, v1), _reaching(others, q_box, half, s0), neighbour_reach(s0))
             vv, uu = np.mgrid[v0:v1 + 1, u0:u1 + 1]
             uu, vv = uu[clear], vv[clear]
             mapped = coords(np.stack([uu, vv], axis=1).astype(np.float64))

@@ -64,7 +64,7 @@ import numpy as np
 
 from ..camera import DIST_NAMES, OpenCVCamera
 from ..detect import DetectParams
-from ..ellipses import find_ellipses, grey_canvas
+from ..ellipses import find_ellipses, grey_canvas, save_picture
 from ..forward import ellipse_center_shift, projected_ellipses
 from ..grid import GridError, find_grid
 
@@ -293,6 +293,20 @@ def _bundle_at(flat, points, size, flags, idx, x, extent, guess):
     return _bundle([deformed(o, shape, extent) for o in flat], points, size, flags, guess)
 
 
+def _profile(flat, points, size, flags, idx, extent, guess, results=None):
+    """The profile ``S(x)``: the squared residuals' sum of the bundle adjustment at the shape terms ``idx``
+    at ``x`` (`_bundle_at`); each one's result goes to ``results[tuple(x)]`` when given."""
+    n = sum(len(q) for q in points)
+
+    def S(x):
+        r = _bundle_at(flat, points, size, flags, idx, x, extent, guess)
+        if results is not None:
+            results[tuple(x)] = r
+        return r[0] ** 2 * n
+
+    return S
+
+
 def _profile_derivatives(S, x, h, fun, hessian=True):
     """Central differences of the profile ``S`` at ``x`` (``fun = S(x)``) with steps ``h``: ``(g, H)``, from
     ``2 m`` evaluations, and ``2 m (m - 1)`` more for ``H``'s off-diagonal terms (``hessian="diagonal"``: 0)."""
@@ -329,11 +343,7 @@ def _fit_shape(objects, points, size, flags, terms, extent, start, guess):
     n = sum(len(q) for q in points)
     idx = _shape_index(terms)
     results = {}  # shape -> the bundle adjustment there: the one at the minimum is the answer's
-
-    def S(x):
-        results[tuple(x)] = _bundle_at(objects, points, size, flags, idx, x, extent, guess)
-        return results[tuple(x)][0] ** 2 * n
-
+    S = _profile(objects, points, size, flags, idx, extent, guess, results)
     h0 = _shape_steps(idx, extent)
     m = len(idx)
     dof = 2 * n - 6 * len(points) - 4 - len(_fitted_terms(flags)) - m
@@ -472,10 +482,7 @@ def jackknife_std(objects, points, size, flags, K, dist, kept, shape_fit=None):
         formal = np.array([shape_std.get(_SHAPE_NAMES[k]) or np.inf for k in idx])
         h = np.clip(3 * formal, 1e-4 * h0, h0)  # as `_fit_shape`'s last differences
         n_all = sum(len(q) for q in points)
-
-        def S_all(y):
-            return _bundle_at(flat, points, size, flags, idx, y, extent, (K, dist))[0] ** 2 * n_all
-
+        S_all = _profile(flat, points, size, flags, idx, extent, (K, dist))
         try:
             _, H = _profile_derivatives(S_all, x, h, S_all(x))
         except cv2.error:
@@ -495,10 +502,7 @@ def jackknife_std(objects, points, size, flags, K, dist, kept, shape_fit=None):
                 xj = np.zeros(0)
             else:
                 fl, n_rest = [flat[i] for i in rest], sum(len(q) for q in pts)
-
-                def S(y):
-                    return _bundle_at(fl, pts, size, flags, idx, y, extent, (K, dist))[0] ** 2 * n_rest
-
+                S = _profile(fl, pts, size, flags, idx, extent, (K, dist))
                 g, Hj = _profile_derivatives(S, x, h, S(x), hessian="diagonal")
                 if not np.all(np.diag(Hj) > 0):
                     Hj = H * (n_rest / n_all)
@@ -524,5 +528,4 @@ def overlay_calibration(image, points, projected, path, gain=50.0) -> None:
         cv2.circle(canvas, tuple(int(round(x * S)) for x in q), 3 * S, (0, 0, 255), 1, cv2.LINE_AA, 4)
         cv2.drawMarker(canvas, tuple(int(round(x)) for x in p), (0, 200, 0), cv2.MARKER_CROSS, 5, 1)
     cv2.putText(canvas, f"residuals x{gain:g}", (8, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 220, 255), 1, cv2.LINE_AA)
-    if not cv2.imwrite(str(path), canvas):
-        raise OSError(f"cannot write {path}")
+    save_picture(canvas, path)
