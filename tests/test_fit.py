@@ -5,8 +5,8 @@ import pytest
 from hypothesis import assume, given
 from hypothesis import strategies as st
 
-from circlepose.fit import (_residuals_jacobian, correlated_covariance, fit_ellipse, fit_ellipses, nearest_foot,
-                            taubin_conic)
+from circlepose.fit import (_residuals_jacobian, correlated_covariance, covariance, fit_ellipse, fit_ellipses,
+                            nearest_foot, taubin_conic)
 from circlepose.conics import conic_to_ellipse
 
 
@@ -202,6 +202,33 @@ def test_batched_fits_are_the_single_fits():
     assert np.isnan(taubin_conic(sets[[9]])).all()
     with pytest.raises(ValueError):
         fit_ellipses(sets[0])
+
+
+@given(st.sampled_from([2, 3, 5, 8]), st.integers(0, 6), st.floats(0, 12), st.integers(0, 2**32 - 1))
+def test_covariance_is_the_inverse_in_any_units(m, extra, spread, seed):
+    """`covariance` against numpy's inverse of the matrix scaled to a unit diagonal (which has the scaled
+    condition's error, not the units'), over parameters whose scales span up to e^12."""
+    rng = np.random.default_rng(seed)
+    X = rng.normal(size=(m + extra, m)) * np.exp(rng.uniform(-spread / 2, spread / 2, size=m))
+    H = X.T @ X
+    d = 1 / np.sqrt(np.diag(H))
+    Hs = H * np.outer(d, d)
+    cond = np.linalg.cond(Hs)
+    assume(cond < 1e10)
+    C = covariance(H, 2.5)
+    scale = np.sqrt(np.outer(np.diag(C), np.diag(C)))
+    np.testing.assert_array_less(np.abs(C - 2.5 * np.linalg.inv(Hs) * np.outer(d, d)) / scale, 1e-14 * cond)
+    np.testing.assert_array_equal(C, C.T)
+
+
+def test_covariance_of_a_singular_matrix_is_inf():
+    rng = np.random.default_rng(3)
+    X = rng.normal(size=(20, 4))
+    for bad in (X[:, :1] + X[:, 1:2], 1e-9 * X[:, :1] + X[:, 1:2], np.zeros((20, 1))):  # dependent, nearly, none
+        Xb = np.hstack([X, bad])
+        assert np.isinf(covariance(Xb.T @ Xb, 1.0)).all()
+    assert np.isinf(covariance(np.full((5, 5), np.nan), 1.0)).all()
+    assert np.isfinite(covariance(X.T @ X, 1.0)).all()
 
 
 def test_failures_are_falsy_with_a_reason():

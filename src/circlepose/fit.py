@@ -339,9 +339,10 @@ def _residuals_jacobian(p, q):
 
 
 @numba.njit(cache=True)
-def cholesky(A):
+def cholesky(A, min_pivot=1e-300):
     """The lower Cholesky factor of the small symmetric ``A``, or an empty (0, 0) array when ``A`` is not
-    positive definite. Written out, as is `cholesky_solve`: LAPACK's call costs several times the
+    positive definite (a pivot, the square of a diagonal element of the factor, at most ``min_pivot``).
+    Written out, as is `cholesky_solve`: LAPACK's call costs several times the
     arithmetic of the 5 x 5 and 8 x 8 systems inside the compiled fits."""
     m = A.shape[0]
     L = A.copy()
@@ -349,7 +350,7 @@ def cholesky(A):
         d = L[j, j]
         for k in range(j):
             d -= L[j, k] * L[j, k]
-        if not d > 1e-300:
+        if not d > min_pivot:
             return np.empty((0, 0))
         d = math.sqrt(d)
         L[j, j] = d
@@ -466,11 +467,43 @@ def canonical(q, cov):
 
 @numba.njit(cache=True)
 def covariance(H, s2):
-    """``s2 H^-1`` for the symmetric normal matrix ``H``, by its eigendecomposition; all ``inf`` when ``H`` is singular."""
-    w, V = np.linalg.eigh(H)
-    if not w[0] > 1e-14 * abs(w[-1]):
-        return np.full(H.shape, np.inf)
-    return (V / w) @ V.T * s2
+    """``s2 H^-1`` for the symmetric normal matrix ``H``; all ``inf`` when ``H`` is singular: a diagonal
+    not positive, or a pivot below 1e-14 in the Cholesky factor of ``H`` scaled to a unit diagonal (then that
+    matrix's smallest eigenvalue is below 1e-14 too: a parameter the data do not fix, in any units).
+
+    By Cholesky (LAPACK's dpotrf and dpotri), written out: a LAPACK call
+    costs about 3 us on the fits' 5 x 5 and 8 x 8 matrices, ten times the
+    arithmetic, and the image stage inverts several per blob.
+    """
+    m = H.shape[0]
+    d = np.empty(m)
+    for i in range(m):
+        if not (H[i, i] > 0 and math.isfinite(H[i, i])):
+            return np.full((m, m), np.inf)
+        d[i] = 1.0 / math.sqrt(H[i, i])
+    S = np.empty((m, m))
+    for i in range(m):
+        for j in range(m):
+            S[i, j] = H[i, j] * d[i] * d[j]
+    L = cholesky(S, 1e-14)
+    if L.shape[0] == 0:
+        return np.full((m, m), np.inf)
+    Li = np.zeros((m, m))  # L^-1, lower triangular
+    for j in range(m):
+        Li[j, j] = 1.0 / L[j, j]
+        for i in range(j + 1, m):
+            acc = 0.0
+            for k in range(j, i):
+                acc += L[i, k] * Li[k, j]
+            Li[i, j] = -acc / L[i, i]
+    out = np.empty((m, m))
+    for i in range(m):
+        for j in range(i + 1):
+            acc = 0.0
+            for k in range(i, m):
+                acc += Li[k, i] * Li[k, j]
+            out[i, j] = out[j, i] = acc * d[i] * d[j] * s2
+    return out
 
 
 @numba.njit(cache=True, fastmath=FAST)
