@@ -1,7 +1,9 @@
-"""The grey-level fit: clipped (saturated) backgrounds and crushed blacks."""
+"""The grey-level fit: clipped (saturated) backgrounds and crushed blacks, settled steps, the band of pixels."""
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from circlepose.ellipses import find_ellipses
 from tests.scenes import match, seed_plate
@@ -118,3 +120,36 @@ def test_real_photographs_fits_end_near_the_converged_fit():
     assert compared >= 95  # the grid's 100 dots, less those at the border
     assert worst <= 0.1, worst
     assert worst_std <= 0.03, worst_std
+
+
+@given(st.floats(1, 60), st.one_of(st.floats(0.05, 1), st.just(1.0)), st.one_of(st.floats(0, np.pi), st.just(0.0),
+       st.just(np.pi / 2)), st.floats(0.5, 8), st.floats(-0.5, 0.5), st.floats(-0.5, 0.5), st.booleans())
+def test_the_band_is_every_pixel_the_test_keeps(a, ratio, angle, half, du, dv, neighbour):
+    """`_image_band` looks only between two ellipses: the same pixels, in the same order, as the test on the
+    whole box."""
+    from circlepose.refine import _image_band
+    q = np.array([100.0 + du, 100.0 + dv, a, a * ratio, angle])
+    others = np.array([[100.0 + a, 100.0, 5.0, 3.0, 0.3]]) if neighbour else np.zeros((0, 5))
+    reach = 2.0
+    img = np.arange(200 * 200, dtype=np.float32).reshape(200, 200)
+    r = int(a + half + 2)
+    box = (100 - r, 100 + r, 100 - r, 100 + r)
+    px, py, vals = _image_band(img, box, q, half, others, reach)
+    yy, xx = np.mgrid[box[2]:box[3] + 1, box[0]:box[1] + 1]
+
+    def sampson(x, y, e):
+        c, s = np.cos(e[4]), np.sin(e[4])
+        u, v = c * (x - e[0]) + s * (y - e[1]), -s * (x - e[0]) + c * (y - e[1])
+        return u * u / e[2] ** 2 + v * v / e[3] ** 2 - 1, u * u / e[2] ** 4 + v * v / e[3] ** 4
+
+    F, g2 = sampson(xx, yy, q)
+    keep = F * F <= 4 * half * half * g2
+    for o in others:
+        Fo, go = sampson(xx, yy, o)
+        keep &= ~((Fo <= 0) | (Fo * Fo <= 4 * reach * reach * go))
+    # (float rounding may flip a pixel exactly on the test's boundary)
+    assert abs(len(px) - keep.sum()) <= 2
+    expected = set(zip(xx[keep].tolist(), yy[keep].tolist()))
+    assert len(expected ^ set(zip(px.tolist(), py.tolist()))) <= 2
+    assert np.array_equal(vals, img[py.astype(int), px.astype(int)])
+    assert np.all(np.diff(py * 1000 + px) > 0)  # row by row, left to right

@@ -369,13 +369,29 @@ def _clear_box(box, others, reach):
     return clear
 
 
+@numba.njit(cache=True, inline="always")
+def _row_span(dy, Axx, Axy, Ayy, r2):
+    """Where the row at ``dy`` from the centre meets ``Axx dx^2 + 2 Axy dx dy + Ayy dy^2 <= r2``: ``(lo, hi)``
+    in ``dx``, or ``lo > hi`` when it does not."""
+    disc = (Axy * Axy - Axx * Ayy) * dy * dy + Axx * r2
+    if not disc >= 0:
+        return 1.0, -1.0
+    root = math.sqrt(disc)
+    return (-Axy * dy - root) / Axx, (-Axy * dy + root) / Axx
+
+
 @numba.njit(cache=True, fastmath=FAST)
 def _image_band(img, box, q, half, others, reach):
     """`_band_pixels` of the image pixels in ``box = (u0, u1, v0, v1)`` (inclusive), their centres at integers,
     less those in or within ``reach`` of the neighbouring blobs' ellipses ``others`` (m, 5).
 
-    Row by row: the test for every pixel of the row first (a loop that
-    vectorises), then the chosen ones copied out.
+    Only where the test can pass: with ``rho^2 = u^2 / a^2 + v^2 / b^2`` and
+    ``b <= a``, Sampson's ``|rho^2 - 1| <= 2 half |grad F| / 2`` and
+    ``|grad F| / 2 <= rho / b`` give ``rho_in <= rho <= rho_out``,
+    ``rho = sqrt(1 + (half / b)^2) -+ half / b``: each row's span between
+    those ellipses, a third of the box on a circle (the same pixels, in the
+    same order). Row by row: the test for every pixel of the spans first (a
+    loop that vectorises), then the chosen ones copied out.
     """
     u0, u1, v0, v1 = box
     w = u1 - u0 + 1
@@ -384,17 +400,37 @@ def _image_band(img, box, q, half, others, reach):
     keep = np.empty(w, np.bool_)
     ct, st = math.cos(q[4]), math.sin(q[4])
     ia2, ib2 = 1.0 / q[2] ** 2, 1.0 / q[3] ** 2
-    k = 0
+    # rho^2 = Axx dx^2 + 2 Axy dx dy + Ayy dy^2 in the image's offsets from the centre
+    Axx, Axy, Ayy = ct * ct * ia2 + st * st * ib2, ct * st * (ia2 - ib2), st * st * ia2 + ct * ct * ib2
+    k = half / min(q[2], q[3])
+    r_out2 = (math.sqrt(1.0 + k * k) + k) ** 2 * (1.0 + 1e-9) + 1e-9  # (widened past rounding)
+    r_in2 = (math.sqrt(1.0 + k * k) - k) ** 2 * (1.0 - 1e-9) - 1e-9
+    n = 0
     for y in range(v0, v1 + 1):
-        for j in range(w):
-            keep[j] = _in_band(u0 + j, y, q[0], q[1], ia2, ib2, ct, st, half)
-        if others.shape[0]:
-            _clear_of(keep, u0, y, others, reach)
-        for j in range(w):
-            if keep[j]:
-                px[k], py[k], vals[k] = u0 + j, y, img[y, u0 + j]
-                k += 1
-    return px[:k], py[:k], vals[:k]
+        dy = y - q[1]
+        lo, hi = _row_span(dy, Axx, Axy, Ayy, r_out2)
+        if lo > hi:
+            continue
+        a0, a1 = max(math.ceil(q[0] + lo), u0), min(math.floor(q[0] + hi), u1)  # the outer span, pixels
+        ilo, ihi = _row_span(dy, Axx, Axy, Ayy, r_in2)
+        b0, b1 = a1 + 1, a1  # the inner span left out (empty unless the row meets the inner ellipse)
+        if ilo < ihi:
+            b0, b1 = max(math.floor(q[0] + ilo) + 1, a0), min(math.ceil(q[0] + ihi) - 1, a1)
+            if b0 > b1:
+                b0, b1 = a1 + 1, a1
+        for x0, x1 in ((a0, b0 - 1), (b1 + 1, a1)):
+            if x0 > x1:
+                continue
+            seg = keep[:x1 - x0 + 1]
+            for j in range(seg.shape[0]):
+                seg[j] = _in_band(x0 + j, y, q[0], q[1], ia2, ib2, ct, st, half)
+            if others.shape[0]:
+                _clear_of(seg, x0, y, others, reach)
+            for j in range(seg.shape[0]):
+                if seg[j]:
+                    px[n], py[n], vals[n] = x0 + j, y, img[y, x0 + j]
+                    n += 1
+    return px[:n], py[:n], vals[:n]
 
 
 _REASONS = ("", "too few pixels around the ellipse for the grey-level fit", "grey-level fit did not converge",
