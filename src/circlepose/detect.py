@@ -78,10 +78,12 @@ def _local_threshold(img, window, min_contrast):
     """Mid-level and spread of the local grey envelopes (dilation, erosion) over ``window``.
 
     The envelopes are smooth at the window's scale, so they are formed on a
-    coarser image, 4x or a 24th of the window (max/min pooling keeps them
-    envelopes), and brought back by linear interpolation: 20x cheaper than
+    coarser image, 4x or a 12th of the window (max/min pooling keeps them
+    envelopes), and brought back by linear interpolation: 40x cheaper than
     at full resolution, and on bigger frames (whose default window is wider)
-    no costlier a pixel. Returned on the coarse grid, for `_threshold_masks`.
+    no costlier a pixel. (A 24th, as before, cost twice as much at 640 x 480
+    for the same ellipses to 1e-9 px.) Returned on the coarse grid, for
+    `_threshold_masks`.
 
     Where the spread is under ``min_contrast`` (flat background, or the
     inside of a blob wider than the window, which would come out as a ring)
@@ -89,7 +91,7 @@ def _local_threshold(img, window, min_contrast):
     a grid as much coarser, so that they cost a few percent more: a dot 240
     px across in a 300 px frame (window 61) is found whole.
     """
-    f = max(4, window // 24)
+    f = max(4, window // 12)
     pool = np.ones((f, f), np.uint8)
     k = cv2.getStructuringElement(cv2.MORPH_RECT, (max(3, window // f) | 1,) * 2)
     s = max(window / (4 * f), 1.0)
