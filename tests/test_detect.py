@@ -1,8 +1,10 @@
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
-from circlepose.detect import DetectParams, _component_boxes, _local_threshold, _threshold_masks, detect_blobs
+from circlepose.detect import DetectParams, _component_boxes, _local_threshold, _median, _threshold_masks, detect_blobs
 from tests.scenes import seed_plate
 
 
@@ -69,3 +71,13 @@ def test_a_dot_nearly_as_wide_as_the_frame_is_found_whole(polarity):
     (found,) = find_ellipses(img, polarity=polarity)
     assert np.abs(np.subtract(found["center"], true["center"])).max() < 0.005
     assert np.abs(np.subtract(found["semi_axes"], true["semi_axes"])).max() < 0.005
+
+
+@given(st.sampled_from([256, 65536]), st.integers(1, 900), st.sampled_from([2, 10, 256, 65536]), st.booleans(),
+       st.integers(0, 2**32 - 1))
+def test_the_counting_median_is_numpys(levels, n, spread, saturated, seed):
+    x = np.random.default_rng(seed).integers(0, min(spread, levels), size=n).astype(float)
+    if saturated:
+        x[::2] = levels - 1
+    assert _median(x, levels) == np.median(x)
+    assert np.isnan(_median(x[:0], levels))

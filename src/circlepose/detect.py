@@ -224,7 +224,7 @@ def _component_boxes(labels, mask, n):
 
 
 @numba.njit(cache=True)
-def _blob_stats(img, labels, core, near, k, V0, V1, U0, U1):
+def _blob_stats(img, labels, core, near, k, V0, V1, U0, U1, levels):
     """Centroid and second central moments of component ``k``, its inside and outside levels, and its
     pixels in the box (a bool mask).
 
@@ -288,16 +288,54 @@ def _blob_stats(img, labels, core, near, k, V0, V1, U0, U1):
                 if hit:
                     ring[nr] = img[Y, X]
                     nr += 1
-    inside = np.median(inner[:nc]) if nc else np.nan
-    outside = np.median(ring[:nr]) if nr else np.nan
-    return cu + U0, cv + V0, suu / n - cu * cu, suv / n - cu * cv, svv / n - cv * cv, inside, outside, mine
+    return (cu + U0, cv + V0, suu / n - cu * cu, suv / n - cu * cv, svv / n - cv * cv, _median(inner[:nc], levels),
+            _median(ring[:nr], levels), mine)
+
+
+@numba.njit(cache=True)
+def _kth(x, k, levels):
+    """The ``k``-th smallest (from 0) of ``x``, integers in ``[0, levels)`` (256 or 65536), by counting its
+    high byte, then its low byte among those in the high byte's bin (a radix select)."""
+    shift = 8 if levels > 256 else 0
+    counts = np.zeros(256, np.int64)
+    for v in x:
+        counts[int(v) >> shift] += 1
+    hb = 0
+    while k >= counts[hb]:
+        k -= counts[hb]
+        hb += 1
+    if shift == 0:
+        return float(hb)
+    counts[:] = 0
+    for v in x:
+        iv = int(v)
+        if iv >> 8 == hb:
+            counts[iv & 255] += 1
+    lb = 0
+    while k >= counts[lb]:
+        k -= counts[lb]
+        lb += 1
+    return float(hb << 8 | lb)
+
+
+@numba.njit(cache=True)
+def _median(x, levels):
+    """``np.median(x)`` (NaN when empty); for an 8- or 16-bit image's levels (``levels`` 256, 65536; 0 for
+    others) by counting (`_kth`): the selection of np.median cost a third of the blobs' statistics."""
+    n = x.shape[0]
+    if n == 0:
+        return np.nan
+    if levels == 0:
+        return np.median(x)
+    lo = _kth(x, (n - 1) // 2, levels)
+    return lo if n % 2 else 0.5 * (lo + _kth(x, n // 2, levels))
 
 
 @numba.njit(cache=True)
 def _select(img, mask, labels, core, near, n, p):
     """The components that pass the limits ``p`` (see `detect_blobs`): rows of
     ``(label, V0, V1, U0, U1, area, cu, cv, a, b, angle, inside, outside)``, and their masks in their boxes."""
-    min_area, max_area, include_border, margin, min_axis_ratio, fill_tolerance, min_contrast = p
+    min_area, max_area, include_border, margin, min_axis_ratio, fill_tolerance, min_contrast, levels = p
     H, W = labels.shape
     stats = _component_boxes(labels, mask, n)
     out = np.empty((n, 13))
@@ -311,7 +349,7 @@ def _select(img, mask, labels, core, near, n, p):
             continue
         mg = int(margin)
         V0, V1, U0, U1 = max(v0 - mg, 0), min(v0 + h + mg, H), max(u0 - mg, 0), min(u0 + w + mg, W)
-        cu, cv, cuu, cuv, cvv, inside, outside, mine = _blob_stats(img, labels, core, near, k, V0, V1, U0, U1)
+        cu, cv, cuu, cuv, cvv, inside, outside, mine = _blob_stats(img, labels, core, near, k, V0, V1, U0, U1, levels)
         if not np.isfinite(inside + outside):  # no core or no ring
             continue
         # The moments ellipse (a pixel's own extent adds 1/12), by the closed-form 2 x 2 eigenvalues.
@@ -346,7 +384,8 @@ def detect_blobs(image, params: DetectParams = DetectParams()) -> list[Candidate
         "bright" in polarities)))
     max_area = params.max_area if params.max_area is not None else float(H * W)
     limits = (float(params.min_area), float(max_area), bool(params.include_border), float(params.margin),
-              float(params.min_axis_ratio), float(params.fill_tolerance), float(params.min_contrast))
+              float(params.min_axis_ratio), float(params.fill_tolerance), float(params.min_contrast),
+              {np.dtype(np.uint8): 256, np.dtype(np.uint16): 65536}.get(img.dtype, 0))
     out = []
     for pol in polarities:
         mask = by_polarity[pol]
