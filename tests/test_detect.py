@@ -4,7 +4,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from circlepose.detect import DetectParams, _component_boxes, _local_threshold, _median, _threshold_masks, detect_blobs
+from circlepose.detect import (DetectParams, _component_boxes, _local_threshold, _median, _pool, _threshold_masks,
+                              detect_blobs)
 from tests.scenes import seed_plate
 
 
@@ -81,3 +82,14 @@ def test_the_counting_median_is_numpys(levels, n, spread, saturated, seed):
         x[::2] = levels - 1
     assert _median(x, levels) == np.median(x)
     assert np.isnan(_median(x[:0], levels))
+
+
+@given(st.integers(1, 200), st.integers(1, 200), st.integers(1, 20), st.sampled_from([np.uint8, np.uint16, np.float32]),
+       st.integers(0, 2**32 - 1))
+def test_pooling_is_opencvs_subsampled_filters(H, W, f, dtype, seed):
+    img = (np.random.default_rng(seed).random((H, W)) * 250).astype(dtype)
+    hi, lo = _pool(img, f)
+    k = np.ones((f, f), np.uint8)
+    assert hi.dtype == img.dtype
+    np.testing.assert_array_equal(hi, cv2.dilate(img, k)[::f, ::f])
+    np.testing.assert_array_equal(lo, cv2.erode(img, k)[::f, ::f])

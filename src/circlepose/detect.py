@@ -92,12 +92,11 @@ def _local_threshold(img, window, min_contrast):
     px across in a 300 px frame (window 61) is found whole.
     """
     f = max(4, window // 12)
-    pool = np.ones((f, f), np.uint8)
     k = cv2.getStructuringElement(cv2.MORPH_RECT, (max(3, window // f) | 1,) * 2)
     s = max(window / (4 * f), 1.0)
-    # Pooled in the image's own type (8- and 16-bit: 4x faster than float32; max and min commute with the
-    # conversion), then in float32, where the blur does not round.
-    hi0, lo0 = cv2.dilate(img, pool)[::f, ::f], cv2.erode(img, pool)[::f, ::f]
+    # Pooled in the image's own type (max and min commute with the conversion), then in float32, where the
+    # blur does not round.
+    hi0, lo0 = _pool(img, f)
 
     def envelopes(hi, lo):
         # Smoothed so the threshold does not follow single blobs. Linear interpolation commutes with the
@@ -115,6 +114,34 @@ def _local_threshold(img, window, min_contrast):
                          envelopes(cv2.dilate(hi0, pool2)[::m, ::m], cv2.erode(lo0, pool2)[::m, ::m]))
         mid, spread = np.where(flat, mid2, mid), np.where(flat, spread2, spread)
     return mid, spread
+
+
+@numba.njit(cache=True)
+def _pool(img, f):
+    """``cv2.dilate(img, ones((f, f)))[::f, ::f]`` and the same erosion, in one pass: the maximum and minimum
+    of the ``f x f`` windows (rows and columns ``[k f - f // 2, k f - f // 2 + f)``, clipped to the image)
+    that the subsampled outputs see. OpenCV's filters compute every pixel's, and 1 in ``f^2`` is kept:
+    3x (640 x 480) to 4x (1280 x 960) slower."""
+    H, W = img.shape
+    h, w = -(-H // f), -(-W // f)
+    hi, lo = np.empty((h, w), img.dtype), np.empty((h, w), img.dtype)
+    col_hi, col_lo = np.empty(W, img.dtype), np.empty(W, img.dtype)
+    for i in range(h):
+        r0, r1 = max(i * f - f // 2, 0), min(i * f - f // 2 + f, H)
+        col_hi[:] = img[r0]
+        col_lo[:] = img[r0]
+        for r in range(r0 + 1, r1):  # down the band of rows: a loop across the columns, which vectorises
+            row = img[r]
+            for x in range(W):
+                col_hi[x] = max(col_hi[x], row[x])
+                col_lo[x] = min(col_lo[x], row[x])
+        for j in range(w):
+            c0, c1 = max(j * f - f // 2, 0), min(j * f - f // 2 + f, W)
+            a, b = col_hi[c0], col_lo[c0]
+            for x in range(c0 + 1, c1):
+                a, b = max(a, col_hi[x]), min(b, col_lo[x])
+            hi[i, j], lo[i, j] = a, b
+    return hi, lo
 
 
 @numba.njit(cache=True, inline="always")
