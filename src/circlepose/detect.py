@@ -251,7 +251,7 @@ def _component_boxes(labels, mask, n):
 
 
 @numba.njit(cache=True)
-def _blob_stats(img, labels, core, near, k, V0, V1, U0, U1, levels):
+def _blob_stats(img, labels, k, V0, V1, U0, U1, levels):
     """Centroid and second central moments of component ``k``, its inside and outside levels, and its
     pixels in the box (a bool mask).
 
@@ -259,24 +259,25 @@ def _blob_stats(img, labels, core, near, k, V0, V1, U0, U1, levels):
     core); outside: the median of the unlabelled pixels within 2 pixels
     (Chebyshev) of it (the ring); for blobs over 400 pixels, on every other
     row and column, which still leaves a hundred samples or more for each
-    median. NaN levels when either set is empty. ``core`` and ``near``: the
-    whole mask eroded by the 3 x 3 square and dilated by the 5 x 5 (OpenCV,
-    once a frame); a component's core is exactly its pixels in ``core``,
-    and a ``near`` pixel is in its ring when one of its 5 x 5 is the
-    component's (all of them, with no other component within 2 pixels of
-    the box). Compiled: per-blob numpy calls cost more than labelling the
-    frame.
+    median. NaN levels when either set is empty. The core and the ring come
+    from the blob's own pixels, eroded by the 3 x 3 square and dilated by
+    the 5 x 5 in its box (a mask pixel next to the blob is the blob's: they
+    are 8-connected), so the cost follows the blobs, not the frame (OpenCV's
+    filters on the whole mask took 0.1 ms at 640 x 480, 0.5 at 1280 x 960).
+    Compiled: per-blob numpy calls cost more than labelling the frame.
     """
-    H, W = labels.shape
     h, w = V1 - V0, U1 - U0
     mine = np.empty((h, w), np.bool_)
+    padded = np.zeros((h + 4, w + 4), np.uint8)  # mine, 2 pixels of nothing round it
     # The moments' sums in integers: exact, and no chain of dependent float adds to wait on.
     n, su, sv, suu, suv, svv = 0, 0, 0, 0, 0, 0
     for y in range(h):
         rn, ru, ruu = 0, 0, 0
+        row = padded[y + 2]
         for x in range(w):
             m = labels[V0 + y, U0 + x] == k
             mine[y, x] = m
+            row[x + 2] = m
             f = np.int64(m)
             rn += f
             ru += f * x
@@ -289,13 +290,18 @@ def _blob_stats(img, labels, core, near, k, V0, V1, U0, U1, levels):
         svv += rn * y * y
     n, su, sv, suu, suv, svv = float(n), float(su), float(sv), float(suu), float(suv), float(svv)
     cu, cv = su / n, sv / n
-    # With no other component within 2 pixels of the box, every near pixel in it is near this one.
-    others = 0
-    for Y in range(max(V0 - 2, 0), min(V1 + 2, H)):
-        for X in range(max(U0 - 2, 0), min(U1 + 2, W)):
-            lab = labels[Y, X]
-            others += (lab != 0) & (lab != k)
-    alone = others == 0
+    # Along the rows (any of 5, all of 3), then down the columns: branch-free loops, which vectorise.
+    any5, all3 = np.empty((h + 4, w), np.uint8), np.empty((h + 4, w), np.uint8)
+    for y in range(h + 4):
+        p = padded[y]
+        for x in range(w):
+            any5[y, x] = p[x] | p[x + 1] | p[x + 2] | p[x + 3] | p[x + 4]
+            all3[y, x] = p[x + 1] & p[x + 2] & p[x + 3]
+    near, core = np.empty((h, w), np.uint8), np.empty((h, w), np.uint8)
+    for y in range(h):
+        for x in range(w):
+            near[y, x] = any5[y, x] | any5[y + 1, x] | any5[y + 2, x] | any5[y + 3, x] | any5[y + 4, x]
+            core[y, x] = all3[y + 1, x] & all3[y + 2, x] & all3[y + 3, x]
     stride = 2 if n > 400 else 1
     inner = np.empty(h * w)
     ring = np.empty(h * w)
@@ -303,18 +309,12 @@ def _blob_stats(img, labels, core, near, k, V0, V1, U0, U1, levels):
     for y in range(0, h, stride):
         for x in range(0, w, stride):
             Y, X = V0 + y, U0 + x
-            if mine[y, x]:
-                if core[Y, X]:
-                    inner[nc] = img[Y, X]
-                    nc += 1
-            elif near[Y, X] and labels[Y, X] == 0:
-                hit = alone
-                for yy in range(max(Y - 2, 0), min(Y + 3, H) if not alone else 0):
-                    for xx in range(max(X - 2, 0), min(X + 3, W)):
-                        hit |= labels[yy, xx] == k
-                if hit:
-                    ring[nr] = img[Y, X]
-                    nr += 1
+            if core[y, x]:
+                inner[nc] = img[Y, X]
+                nc += 1
+            elif near[y, x] and not mine[y, x] and labels[Y, X] == 0:
+                ring[nr] = img[Y, X]
+                nr += 1
     return (cu + U0, cv + V0, suu / n - cu * cu, suv / n - cu * cv, svv / n - cv * cv, _median(inner[:nc], levels),
             _median(ring[:nr], levels), mine)
 
@@ -359,7 +359,7 @@ def _median(x, levels):
 
 
 @numba.njit(cache=True)
-def _select(img, mask, labels, core, near, n, p):
+def _select(img, mask, labels, n, p):
     """The components that pass the limits ``p`` (see `detect_blobs`): rows of
     ``(label, V0, V1, U0, U1, area, cu, cv, a, b, angle, inside, outside)``, and their masks in their boxes."""
     min_area, max_area, include_border, margin, min_axis_ratio, fill_tolerance, min_contrast, levels = p
@@ -376,7 +376,7 @@ def _select(img, mask, labels, core, near, n, p):
             continue
         mg = int(margin)
         V0, V1, U0, U1 = max(v0 - mg, 0), min(v0 + h + mg, H), max(u0 - mg, 0), min(u0 + w + mg, W)
-        cu, cv, cuu, cuv, cvv, inside, outside, mine = _blob_stats(img, labels, core, near, k, V0, V1, U0, U1, levels)
+        cu, cv, cuu, cuv, cvv, inside, outside, mine = _blob_stats(img, labels, k, V0, V1, U0, U1, levels)
         if not np.isfinite(inside + outside):  # no core or no ring
             continue
         # The moments ellipse (a pixel's own extent adds 1/12), by the closed-form 2 x 2 eigenvalues.
@@ -393,10 +393,6 @@ def _select(img, mask, labels, core, near, n, p):
         masks.append(mine)
         m += 1
     return out[:m], masks[1:]
-
-
-_SQUARE3 = np.ones((3, 3), np.uint8)
-_SQUARE5 = np.ones((5, 5), np.uint8)
 
 
 def detect_blobs(image, params: DetectParams = DetectParams()) -> list[Candidate]:
@@ -417,10 +413,7 @@ def detect_blobs(image, params: DetectParams = DetectParams()) -> list[Candidate
     for pol in polarities:
         mask = by_polarity[pol]
         n, labels = cv2.connectedComponents(mask, connectivity=8)
-        # Out of the frame counts as outside the blobs (as a blob's own box does).
-        core = cv2.erode(mask, _SQUARE3, borderType=cv2.BORDER_CONSTANT, borderValue=0)
-        near = cv2.dilate(mask, _SQUARE5, borderType=cv2.BORDER_CONSTANT, borderValue=0)
-        rows, masks = _select(img, mask, labels, core, near, n, limits)
+        rows, masks = _select(img, mask, labels, n, limits)
         for (k, V0, V1, U0, U1, area, cu, cv, a, b, angle, inside, outside), mine in zip(rows, masks):
             out.append(Candidate(mine, (int(V0), int(V1), int(U0), int(U1)), area, np.array([cu, cv]),
                                  np.array([a, b]), angle, pol, inside, outside))
