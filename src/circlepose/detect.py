@@ -23,6 +23,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import functools
 import math
 
 import cv2
@@ -65,7 +66,7 @@ class Candidate:
     def contrast(self):
         return abs(self.outside_level - self.inside_level)
 
-    @property
+    @functools.cached_property
     def ellipse(self) -> np.ndarray:
         """The moments ellipse ``(xc, yc, a, b, angle_rad)``."""
         return np.array([*self.centroid, *self.axes, self.angle_rad], dtype=np.float64)

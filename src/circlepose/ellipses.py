@@ -201,16 +201,26 @@ def _neighbours(cands):
     if not cands:
         return []
     q = np.array([c.ellipse for c in cands])
-    dx, dy = q[:, None, 0] - q[None, :, 0], q[:, None, 1] - q[None, :, 1]  # [i, j]: from j's centre to i's
-    reach = np.maximum(NEIGHBOUR_GAP_PX, (BAND_SIGMAS + NEIGHBOUR_SIGMAS) * q[:, 3] + 1.0)
-    near = np.hypot(dx, dy) - q[:, None, 2] - q[None, :, 2] < reach[:, None]
-    # A blob round this one (the card a dot is printed on) is its background, not a neighbour.
-    c, s = np.cos(q[None, :, 4]), np.sin(q[None, :, 4])
-    around = ((((c * dx + s * dy) / q[None, :, 2]) ** 2 + ((c * dy - s * dx) / q[None, :, 3]) ** 2 <= 1)
-              & (q[None, :, 2] > q[:, None, 2]))
-    near &= ~around
-    np.fill_diagonal(near, False)
-    return [q[row] for row in near]
+    return [q[row] for row in _near(q)]
+
+
+@numba.njit(cache=True)
+def _near(q):
+    """`_neighbours`' test for every pair of the moments ellipses ``q`` (n, 5): ``near[i, j]``, j near i.
+    Compiled: as numpy's pairwise arrays it cost 0.1 ms for 30 blobs, a fiftieth of the image stage."""
+    n = q.shape[0]
+    near = np.zeros((n, n), np.bool_)
+    for i in range(n):
+        reach = max(NEIGHBOUR_GAP_PX, (BAND_SIGMAS + NEIGHBOUR_SIGMAS) * q[i, 3] + 1.0)
+        for j in range(n):
+            dx, dy = q[i, 0] - q[j, 0], q[i, 1] - q[j, 1]  # from j's centre to i's
+            if j == i or not math.hypot(dx, dy) - q[i, 2] - q[j, 2] < reach:
+                continue
+            # A blob round this one (the card a dot is printed on) is its background, not a neighbour.
+            c, s = math.cos(q[j, 4]), math.sin(q[j, 4])
+            around = ((c * dx + s * dy) / q[j, 2]) ** 2 + ((c * dy - s * dx) / q[j, 3]) ** 2 <= 1 and q[j, 2] > q[i, 2]
+            near[i, j] = not around
+    return near
 
 
 def _like_the_blob(q, cand):
