@@ -359,16 +359,6 @@ def _clear_of(keep, x0, y, others, reach):
             keep[j] = keep[j] and not _near_or_inside(x0 + j, y, o[0], o[1], ia2, ib2, ct, st, reach)
 
 
-@numba.njit(cache=True)
-def _clear_box(box, others, reach):
-    """The pixels of ``box = (u0, u1, v0, v1)`` (inclusive) that `_clear_of` keeps, as a mask."""
-    u0, u1, v0, v1 = box
-    clear = np.ones((v1 - v0 + 1, u1 - u0 + 1), np.bool_)
-    for y in range(v0, v1 + 1):
-        _clear_of(clear[y - v0], u0, y, others, reach)
-    return clear
-
-
 @numba.njit(cache=True, inline="always")
 def _row_span(dy, Axx, Axy, Ayy, r2):
     """Where the row at ``dy`` from the centre meets ``Axx dx^2 + 2 Axy dx dy + Ayy dy^2 <= r2``: ``(lo, hi)``
@@ -463,12 +453,20 @@ def _band_box(q_box, H, W, blur_px, band_sigmas):
     band's half width, the blur to start from and a status (`_REASONS`: 3, 4 when there is no box)."""
     s0 = max(blur_px if math.isfinite(blur_px) else 1.0, 0.3)
     half = band_sigmas * s0 + 0.5
-    bx, by, ba = q_box[0], q_box[1], max(q_box[2], q_box[3])
-    if not (np.all(np.isfinite(q_box)) and ba < max(H, W)):
+    if not (np.all(np.isfinite(q_box)) and max(q_box[2], q_box[3]) < max(H, W)):
         return (0, 0, 0, 0), half, s0, 3
+    box, status = _box_around(q_box, H, W, half)
+    return box, half, s0, status
+
+
+@numba.njit(cache=True)
+def _box_around(q, H, W, half):
+    """The pixel box ``(u0, u1, v0, v1)`` (inclusive) that holds the ellipse ``q`` and ``half`` (and a pixel)
+    round it, clipped to the image, and a status (`_REASONS`: 4 when nothing is left)."""
+    bx, by, ba = q[0], q[1], max(q[2], q[3])
     u0, u1 = max(math.floor(bx - ba - half - 1), 0), min(math.ceil(bx + ba + half + 1), W - 1)
     v0, v1 = max(math.floor(by - ba - half - 1), 0), min(math.ceil(by + ba + half + 1), H - 1)
-    return (u0, u1, v0, v1), half, s0, 0 if u1 > u0 and v1 > v0 else 4
+    return (u0, u1, v0, v1), 0 if u1 > u0 and v1 > v0 else 4
 
 
 NEIGHBOUR_SIGMAS = 3.0  # a neighbouring blob's edge is left out to this many blur sigmas (0.13% of its contrast)
@@ -534,15 +532,22 @@ def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=BA
                                            others)
     else:
         q_box = (box_fit or fit).params
-        (u0, u1, v0, v1), half, s0, status = _band_box(q_box, *img.shape, float(blur_px), band_sigmas)
+        _, half, s0, status = _band_box(q_box, *img.shape, float(blur_px), band_sigmas)
         status = status or (0 if np.isfinite(q5).all() else 3)
         if not status:
-            clear = _clear_box((u0, u1, v0, v1), _reaching(others, q_box, half, s0), neighbour_reach(s0))
-            vv, uu = np.mgrid[v0:v1 + 1, u0:u1 + 1]
-            uu, vv = uu[clear], vv[clear]
-            mapped = coords(np.stack([uu, vv], axis=1).astype(np.float64))
-            px, py, vals = _band_pixels(np.ascontiguousarray(mapped[:, 0]), np.ascontiguousarray(mapped[:, 1]),
-                                        img[vv, uu].astype(np.float64), q5, half)
+            # Only pixels near the band, in pixels, go through ``coords`` (the undistortion is the costly part):
+            # ``half`` over the map's smallest local scale, and a pixel for the two ellipses' difference.
+            c = q_box[:2]
+            m = coords(np.array([c, c + (1.0, 0.0), c + (0.0, 1.0)]))
+            scale = np.linalg.svd(m[1:] - m[0], compute_uv=False)[-1]
+            half_px = min(half / scale + 1.0, max(img.shape)) if scale > 0 else 0.0
+            box, status = _box_around(q_box, *img.shape, half_px) if scale > 0 else (None, 3)
+        if not status:
+            u, v, vals = _image_band(img, box, q_box, half_px, _reaching(others, q_box, half_px, s0),
+                                     neighbour_reach(s0))
+            mapped = coords(np.stack([u, v], axis=1))
+            px, py, vals = _band_pixels(np.ascontiguousarray(mapped[:, 0]), np.ascontiguousarray(mapped[:, 1]), vals,
+                                        q5, half)
             q0 = np.array([*q5, outside_level, inside_level - outside_level, s0])
             q, cov, r, status = grey_solve(px, py, vals, q0, lo, hi)
     if status:
