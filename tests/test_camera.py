@@ -28,6 +28,17 @@ def test_tsai_round_trip_whole_frame(kappa1):
     assert np.all(np.abs(again - xy) <= 1e-12 * np.maximum(np.abs(xy), 1e-3))
 
 
+@pytest.mark.parametrize("cam", [TsaiCamera(kappa1=4e-4, **SEED_LIKE), TsaiCamera(kappa1=-1.5e-3, **SEED_LIKE),
+                                 OpenCVCamera(K=np.array([[530.0, 0.3, 320.0], [0, 528.0, 240.0], [0, 0, 1]]),
+                                              dist=np.array([-0.2, 0.05, 0.001, -0.001, 0.01]))])
+def test_ideal_pixels_are_the_image_plane_in_pixels(cam):
+    uv = frame_grid(cam)
+    H = cam.H_px_from_image
+    xy = cam.pixel_to_image(uv)
+    np.testing.assert_allclose(cam.pixel_to_ideal(uv), xy @ H[:2, :2].T + H[:2, 2], rtol=0, atol=1e-9)
+    assert cam.pixel_to_ideal(uv.reshape(3, -1, 2)).shape == (3, uv.shape[0] // 3, 2)
+
+
 def test_tsai_equations_as_design_says():
     cam = TsaiCamera(kappa1=4e-4, **SEED_LIKE)
     u, v = 100.0, 50.0

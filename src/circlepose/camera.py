@@ -220,7 +220,15 @@ class _Posed:
         xy = self.focal * Xc[..., :2] / np.where(front, z, 1.0)
         return np.where(front, self.image_to_pixel(xy), np.nan)
 
-    # Subclasses define ``focal`` (the image plane's z), pixel_to_image, image_to_pixel.
+    def pixel_to_ideal(self, uv) -> np.ndarray:
+        """Pixels to "ideal pixels": `H_px_from_image` of the undistorted image plane (`pixel_to_image`), where
+        the image of a circle is an exact ellipse in pixel-sized units."""
+        xy = self.pixel_to_image(uv)
+        H = self.H_px_from_image
+        x, y = xy[..., 0], xy[..., 1]
+        return np.stack([H[0, 0] * x + H[0, 1] * y + H[0, 2], H[1, 0] * x + H[1, 1] * y + H[1, 2]], axis=-1)
+
+    # Subclasses define ``focal`` (the image plane's z), pixel_to_image, image_to_pixel, H_px_from_image.
 
 
 @dataclass(frozen=True, eq=False)  # arrays inside: compare to_dict() instead
@@ -282,7 +290,18 @@ class TsaiCamera(_Posed):
     def pixel_to_image(self, uv) -> np.ndarray:
         """Undistorted image-plane coordinates (mm, plane ``z = f``) of pixels."""
         d = self.pixel_to_distorted(uv)
-        return d * (1.0 + self.kappa1 * np.sum(d * d, axis=-1, keepdims=True))
+        x, y = d[..., :1], d[..., 1:]
+        return d * (1.0 + self.kappa1 * (x * x + y * y))  # (np.sum over the last axis of 2 is 3x slower)
+
+    def pixel_to_ideal(self, uv) -> np.ndarray:
+        """`_Posed.pixel_to_ideal` in one step: the distortion is radial about ``(Cx, Cy)`` in the sensor's
+        units, and `H_px_from_image` is their scaling to pixels, so the ideal pixel is
+        ``C + (uv - C) (1 + kappa1 r^2)``."""
+        uv = _points(uv, 2, "pixels")
+        du, dv = uv[..., 0] - self.Cx, uv[..., 1] - self.Cy
+        xd, yd = du * (self.dpx / self.sx), dv * self.dy
+        g = 1.0 + self.kappa1 * (xd * xd + yd * yd)
+        return np.stack([self.Cx + du * g, self.Cy + dv * g], axis=-1)
 
     def image_to_distorted(self, XYu) -> np.ndarray:
         XYu = _points(XYu, 2, "image points")

@@ -64,9 +64,14 @@ def conic_to_matrix(coeffs) -> np.ndarray:
     c = np.asarray(coeffs, dtype=float)
     if c.shape[-1:] != (6,):
         raise ValueError(f"conic coefficients must have shape (..., 6), got {c.shape}")
-    A, B, C, D, E, F = np.moveaxis(c, -1, 0)
-    rows = [[A, B / 2, D / 2], [B / 2, C, E / 2], [D / 2, E / 2, F]]
-    return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
+    return c[..., _MATRIX_INDEX] * _MATRIX_SCALE  # (one gather: the image stage converts one conic per blob)
+
+
+# [[A, B/2, D/2], [B/2, C, E/2], [D/2, E/2, F]] from (A, B, C, D, E, F), and back from the upper triangle
+_MATRIX_INDEX = np.array([[0, 1, 3], [1, 2, 4], [3, 4, 5]])
+_MATRIX_SCALE = np.array([[1.0, 0.5, 0.5], [0.5, 1.0, 0.5], [0.5, 0.5, 1.0]])
+_UPPER = (np.array([0, 0, 1, 0, 1, 2]), np.array([0, 1, 1, 2, 2, 2]))
+_UPPER_SCALE = np.array([1.0, 2.0, 1.0, 2.0, 2.0, 1.0])
 
 
 def matrix_to_conic(M) -> np.ndarray:
@@ -75,10 +80,7 @@ def matrix_to_conic(M) -> np.ndarray:
     if M.shape[-2:] != (3, 3):
         raise ValueError(f"conic matrices must have shape (..., 3, 3), got {M.shape}")
     S = 0.5 * (M + np.swapaxes(M, -1, -2))
-    return np.stack(
-        [S[..., 0, 0], 2 * S[..., 0, 1], S[..., 1, 1], 2 * S[..., 0, 2], 2 * S[..., 1, 2], S[..., 2, 2]],
-        axis=-1,
-    )
+    return S[..., _UPPER[0], _UPPER[1]] * _UPPER_SCALE
 
 
 def as_conic_coefficients(conics) -> np.ndarray:

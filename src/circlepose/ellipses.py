@@ -101,13 +101,8 @@ def _image_plane_fit(img, camera, pts, fit_px, cand, blur_px, refine, clip, othe
     and the pixel-sized noise and blur of the grey-level model still hold;
     ``H^-1`` carries the result to the image plane.
     """
-    H = camera.H_px_from_image
-    Hinv = np.linalg.inv(H)
-
-    def ideal(uv):
-        xy = camera.pixel_to_image(uv)
-        return xy @ H[:2, :2].T + H[:2, 2]
-
+    Hinv = np.linalg.inv(camera.H_px_from_image)
+    ideal = camera.pixel_to_ideal
     xy = ideal(pts)
     fit = fit_ellipse(xy, initial=fit_px.params)
     grey = None
