@@ -82,9 +82,9 @@ def _local_threshold(img, window, min_contrast):
     coarser image, 4x or a 12th of the window (max/min pooling keeps them
     envelopes), and brought back by linear interpolation: 40x cheaper than
     at full resolution, and on bigger frames (whose default window is wider)
-    no costlier a pixel. (A 24th, as before, cost twice as much at 640 x 480
-    for the same ellipses to 1e-9 px.) Returned on the coarse grid, for
-    `_threshold_masks`.
+    no costlier a pixel. (A 24th, as before, cost twice as much at 640 x 480;
+    the blobs are the same, their fitted ellipses within 1e-7 px.) Returned
+    on the coarse grid, for `_threshold_masks`.
 
     Where the spread is under ``min_contrast`` (flat background, or the
     inside of a blob wider than the window, which would come out as a ring)
@@ -122,7 +122,7 @@ def _pool(img, f):
     """``cv2.dilate(img, ones((f, f)))[::f, ::f]`` and the same erosion, in one pass: the maximum and minimum
     of the ``f x f`` windows (rows and columns ``[k f - f // 2, k f - f // 2 + f)``, clipped to the image)
     that the subsampled outputs see. OpenCV's filters compute every pixel's, and 1 in ``f^2`` is kept:
-    3x (640 x 480) to 4x (1280 x 960) slower."""
+    1.3x (640 x 480) to 3.2x (1280 x 960) slower."""
     H, W = img.shape
     h, w = -(-H // f), -(-W // f)
     hi, lo = np.empty((h, w), img.dtype), np.empty((h, w), img.dtype)
