@@ -539,7 +539,10 @@ def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=BA
             # ``half`` over the map's smallest local scale, and a pixel for the two ellipses' difference.
             c = q_box[:2]
             m = coords(np.array([c, c + (1.0, 0.0), c + (0.0, 1.0)]))
-            scale = np.linalg.svd(m[1:] - m[0], compute_uv=False)[-1]
+            (a, b), (e, d) = (m[1:] - m[0]).tolist()
+            big = math.sqrt(0.5 * (a * a + b * b + e * e + d * d + math.hypot(a * a + b * b - e * e - d * d,
+                                                                                2 * (a * e + b * d))))
+            scale = abs(a * d - b * e) / big if big > 0 else 0.0  # the smallest singular value: det / the largest
             half_px = min(half / scale + 1.0, max(img.shape)) if scale > 0 else 0.0
             box, status = _box_around(q_box, *img.shape, half_px) if scale > 0 else (None, 3)
         if not status:
