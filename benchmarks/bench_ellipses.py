@@ -9,7 +9,8 @@ pixel ellipses are exact. For each method: mean |centre error|, mean
 |semi-axis error| and mean signed semi-axis error (bias), in pixels, and the
 median time per frame on one thread, and the ratio to OpenCV's in the same
 run. Then whether each circle's reported ``center_std_px`` is honest (the
-RMS of error / std: 1 if so), the default's time by stage, and on the same
+RMS of error / std: 1 if so), the default's time by stage and with the
+scene's camera (`circlepose locate`'s path), and on the same
 frames padded to 4x the area (the same circles: only the per-frame detection
 should grow).
 Methods:
@@ -33,6 +34,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+from circlepose.camera_file import camera_from_dict  # noqa: E402
 from circlepose.detect import DetectParams, detect_blobs  # noqa: E402
 from circlepose.ellipses import find_ellipses  # noqa: E402
 from tests.scenes import match, seed_plate  # noqa: E402
@@ -129,7 +131,7 @@ def main():
         print(f"{name:<12} {len(dc):>8} {dc.mean():>13.4f} {np.abs(da).mean():>13.4f} {da.mean():>11.4f} "
               f"{1e3 * t:>9.2f} {t / t_cv:>9.1f}x")
     std_honesty(frames, truths)
-    stage_times(frames, t_cv)
+    stage_times(frames, [camera_from_dict(t["camera"]) for t in truths], t_cv)
 
 
 def std_honesty(frames, truths):
@@ -158,15 +160,18 @@ def _best(f, repeats=5):
     return min(ts)
 
 
-def stage_times(frames, t_cv):
-    """The default pipeline's time by stage, and its growth with the frame's area alone."""
+def stage_times(frames, cameras, t_cv):
+    """The default pipeline's time by stage, with the camera (the fit again on the undistorted image plane, as
+    `circlepose locate` does), and its growth with the frame's area alone."""
     rows = {"detection": [], "+ edges and edge fit": [], "+ grey-level fit (default)": [],
-            "default, frame padded to 4x area": [], "opencv, frame padded to 4x area": []}
-    for img, pol in frames:
+            "default, with the camera": [], "default, frame padded to 4x area": [],
+            "opencv, frame padded to 4x area": []}
+    for (img, pol), cam in zip(frames, cameras):
         big = np.pad(img, ((0, img.shape[0]), (0, img.shape[1])), mode="edge")
         rows["detection"].append(_best(lambda: detect_blobs(img, DetectParams(polarity=pol))))
         rows["+ edges and edge fit"].append(_best(lambda: find_ellipses(img, polarity=pol, refine="none")))
         rows["+ grey-level fit (default)"].append(_best(lambda: find_ellipses(img, polarity=pol)))
+        rows["default, with the camera"].append(_best(lambda: find_ellipses(img, camera=cam, polarity=pol)))
         rows["default, frame padded to 4x area"].append(_best(lambda: find_ellipses(big, polarity=pol)))
         rows["opencv, frame padded to 4x area"].append(_best(lambda: opencv_pipeline(big, pol)))
     print(f"\n{'stage (cumulative)':<34} {'ms/frame':>9} {'vs opencv':>10}")
