@@ -260,7 +260,8 @@ def feet(px, py, q, fc, fs, cold, fc_out, fs_out):
 
     Vectorised: every point takes a fixed number of branch-free Newton steps
     (`_turn`: one from a warm start, which an LM step leaves within 1e-3 rad
-    of its new foot; three cold), and only the few whose last step was still
+    of its new foot; two cold, which leave every pixel of the bench's bands
+    within that: a third, as before, cost 1.5x the feet), and only the few whose last step was still
     above 1e-3 rad, or whose foot is not in the point's quadrant (another
     normal's, not the nearest, `nearest_foot`), or on an axis, go through
     `foot_point`'s loop, and from there, if its foot fails those tests too,
@@ -275,7 +276,6 @@ def feet(px, py, q, fc, fs, cold, fc_out, fs_out):
         for i in range(n):
             u, v = to_frame(px[i], py[i], xc, yc, ct, st)
             c, s = _sampson_foot(u, v, a, b)
-            c, s, _ = _turn(u, v, a, b, c, s)
             c, s, _ = _turn(u, v, a, b, c, s)
             c, s, step = _turn(u, v, a, b, c, s)
             fc_out[i], fs_out[i] = c, s
