@@ -261,11 +261,11 @@ def feet(px, py, q, fc, fs, cold, fc_out, fs_out):
     Vectorised: every point takes a fixed number of branch-free Newton steps
     (`_turn`: one from a warm start, which an LM step leaves within 1e-3 rad
     of its new foot; two cold, which leave every pixel of the bench's bands
-    within that: a third, as before, cost 1.5x the feet), and only the few whose last step was still
-    above 1e-3 rad, or whose foot is not in the point's quadrant (another
-    normal's, not the nearest, `nearest_foot`), or on an axis, go through
-    `foot_point`'s loop, and from there, if its foot fails those tests too,
-    to `nearest_foot`. Written by hand because the grey-level fit's cost is
+    within that: a third, as before, cost 1.5x the feet), and only the few
+    whose last step was still above 1e-3 rad, or whose foot is not in the
+    point's quadrant (another normal's, not the nearest, `nearest_foot`), or
+    on an axis, go through `foot_point`'s loop, and from there, if its foot
+    fails those tests too, to `nearest_foot`. Written by hand because the grey-level fit's cost is
     this loop over every pixel of the band.
     """
     xc, yc, a, b = q[0], q[1], q[2], q[3]
