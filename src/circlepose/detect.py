@@ -110,9 +110,8 @@ def _local_threshold(img, window, min_contrast):
     flat = spread < min_contrast
     if flat.any():  # the wider window: the same kernel on a grid FALLBACK_SCALE times coarser
         m = FALLBACK_SCALE
-        pool2 = np.ones((m, m), np.uint8)
         mid2, spread2 = (cv2.resize(a, (mid.shape[1], mid.shape[0]), interpolation=cv2.INTER_LINEAR) for a in
-                         envelopes(cv2.dilate(hi0, pool2)[::m, ::m], cv2.erode(lo0, pool2)[::m, ::m]))
+                         envelopes(_pool(hi0, m)[0], _pool(lo0, m)[1]))
         mid, spread = np.where(flat, mid2, mid), np.where(flat, spread2, spread)
     return mid, spread
 

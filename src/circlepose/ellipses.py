@@ -20,7 +20,7 @@ from .detect import DetectParams, detect_blobs
 from .edges import (BAND, CORRELATION_PX, MIN_FRACTION, SIGMA_GRAD, blur_from_widths, curvature_shift,
                     gaussian_kernels, gradient_edge_core, gradient_edges, gradient_roi, image_blur, image_gradient,
                     moment_arc_correction, moment_edges)
-from .conics import conic_to_matrix, ellipse_params_to_conic, matrix_to_conic, normalize_conic
+from .conics import ellipse_params_to_conic, transform_conic
 from .fit import MIN_POINTS, correlated_covariance, fit_core, fit_ellipse, fit_ok, fit_result
 from .refine import BAND_SIGMAS, NEIGHBOUR_SIGMAS, clip_levels, grey_fit_image, refine_grey
 
@@ -116,8 +116,7 @@ def _image_plane_fit(img, camera, pts, fit_px, cand, blur_px, refine, clip, othe
             correlation_px))
     if not fit:
         return {"error_image": fit.reason}
-    K = camera.H_px_from_image  # ideal pixels from the image plane: the conic there is K^T M K
-    return {"conic_image": normalize_conic(matrix_to_conic(K.T @ conic_to_matrix(fit.conic) @ K)).tolist(),
+    return {"conic_image": transform_conic(fit.conic, np.linalg.inv(camera.H_px_from_image)).tolist(),
             "ellipse_ideal": {"center": fit.center.tolist(), "semi_axes": fit.semi_axes.tolist(),
                               "angle_deg": fit.angle_deg, "cov": np.where(np.isfinite(fit.cov), fit.cov, -1.0).tolist()}}
 

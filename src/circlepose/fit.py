@@ -265,8 +265,8 @@ def feet(px, py, q, fc, fs, cold, fc_out, fs_out):
     whose last step was still above 1e-3 rad, or whose foot is not in the
     point's quadrant (another normal's, not the nearest, `nearest_foot`), or
     on an axis, go through `foot_point`'s loop, and from there, if its foot
-    fails those tests too, to `nearest_foot`. Written by hand because the grey-level fit's cost is
-    this loop over every pixel of the band.
+    fails those tests too, to `nearest_foot`. Written by hand because the
+    grey-level fit's cost is this loop over every pixel of the band.
     """
     xc, yc, a, b = q[0], q[1], q[2], q[3]
     ct, st = math.cos(q[4]), math.sin(q[4])

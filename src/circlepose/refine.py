@@ -543,8 +543,11 @@ def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=BA
             big = math.sqrt(0.5 * (a * a + b * b + e * e + d * d + math.hypot(a * a + b * b - e * e - d * d,
                                                                                 2 * (a * e + b * d))))
             scale = abs(a * d - b * e) / big if big > 0 else 0.0  # the smallest singular value: det / the largest
-            half_px = min(half / scale + 1.0, max(img.shape)) if scale > 0 else 0.0
-            box, status = _box_around(q_box, *img.shape, half_px) if scale > 0 else (None, 3)
+            if not scale > 0:  # (NaN too: the map fails at the centre)
+                status = 3
+            else:
+                half_px = min(half / scale + 1.0, max(img.shape))
+                box, status = _box_around(q_box, *img.shape, half_px)
         if not status:
             u, v, vals = _image_band(img, box, q_box, half_px, _reaching(others, q_box, half_px, s0),
                                      neighbour_reach(s0))
