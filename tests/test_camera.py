@@ -30,7 +30,10 @@ def test_tsai_round_trip_whole_frame(kappa1):
 
 @pytest.mark.parametrize("cam", [TsaiCamera(kappa1=4e-4, **SEED_LIKE), TsaiCamera(kappa1=-1.5e-3, **SEED_LIKE),
                                  OpenCVCamera(K=np.array([[530.0, 0.3, 320.0], [0, 528.0, 240.0], [0, 0, 1]]),
-                                              dist=np.array([-0.2, 0.05, 0.001, -0.001, 0.01]))])
+                                              dist=np.array([-0.2, 0.05, 0.001, -0.001, 0.01])),
+                                 OpenCVCamera(K=np.array([[530.0, 0.3, 320.0], [0, 528.0, 240.0], [0, 0, 1]]),
+                                              dist=np.array([-0.2, 0.05, 0.001, -0.001, 0.01, 0.02, -0.01, 0.003,
+                                                             0.001, -5e-4, 8e-4, 2e-4, 0.01, -0.02]))])
 def test_ideal_pixels_are_the_image_plane_in_pixels(cam):
     uv = frame_grid(cam)
     H = cam.H_px_from_image

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 
 from circlepose.camera_file import camera_from_dict
-from circlepose.conics import conic_to_ellipse
+from circlepose.conics import conic_to_ellipse, transform_conic
 from circlepose.ellipses import ImageError, find_ellipses
 from circlepose.simulate import render
-from tests.scenes import match, seed_plate
+from tests.scenes import match, rot_x, seed_plate
 
 
 def errors(found, truth):
@@ -129,6 +129,28 @@ def test_distortion_and_camera_give_the_image_plane_conic():
         # Image-plane mm: 0.01 px is ~1.5e-4 mm here.
         assert np.linalg.norm(e.center - et.center) < 3e-4
         assert np.abs(e.semi_axes - et.semi_axes).max() < 3e-4
+
+
+def test_opencvs_whole_distortion_model_gives_the_image_plane_conic():
+    """Through OpenCV's rational, thin-prism and tilted-sensor terms, which move the ellipses up to 3.4 px:
+    the image-plane conics within 0.003 px (measured: 0.0013 mean, 0.003 at most, in ideal pixels)."""
+    dist = [-0.5, 0.3, 0.002, -0.001, 0.1, 0.05, -0.02, 0.01, 0.002, -0.001, 0.0015, 0.0005, 0.01, -0.015]
+    img, truth = seed_plate(camera={"model": "opencv", "width": 640, "height": 480, "dist": dist,
+                                    "K": [[1818.0, 0.0, 321.0], [0.0, 1863.0, 238.0], [0.0, 0.0, 1.0]],
+                                    "R": rot_x(30.0), "T": [-92.5, -74.0, 864.0]})
+    cam = camera_from_dict(truth["camera"])
+    found = find_ellipses(img, camera=cam)
+    assert len(found) == 30
+    true = [conic_to_ellipse(transform_conic(np.array(c["conic_image"]), cam.K)) for c in truth["circles"]]
+    err, moved = [], []
+    for f in found:
+        e = conic_to_ellipse(transform_conic(np.array(f["conic_image"]), cam.K))
+        np.testing.assert_allclose(e.center, f["ellipse_ideal"]["center"], atol=1e-9)
+        t = min(true, key=lambda t: np.linalg.norm(t.center - e.center))
+        err.append([*(e.center - t.center), *(e.semi_axes - t.semi_axes)])
+        moved.append(np.linalg.norm(e.center - f["center"]))
+    assert max(moved) > 3.0
+    assert np.abs(err).mean() < 0.003 and np.abs(err).max() < 0.01
 
 
 def test_border_blobs_left_out_unless_asked():

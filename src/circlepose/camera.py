@@ -37,7 +37,8 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["CameraError", "DIST_NAMES", "OpenCVCamera", "TsaiCamera", "check_rotation", "tilt_matrix"]
+__all__ = ["CameraError", "DIST_NAMES", "OpenCVCamera", "TsaiCamera", "check_rotation", "ideal_pixels",
+           "tilt_matrix"]
 
 
 class CameraError(ValueError):
@@ -170,6 +171,44 @@ def _opencv_distort(xy, d, out):
             out[i, 0], out[i, 1], _, _, _, _ = _residual_jacobian(xy[i, 0], xy[i, 1], 0.0, 0.0, d, False)
 
 
+_TSAI, _OPENCV = 0.0, 1.0  # `ideal_map`'s first number
+
+
+@numba.njit(cache=True, error_model="numpy", inline="always")
+def _opencv_ideal(m, u, v, full):
+    """One pixel through OpenCV's model to ideal pixels (`ideal_pixels`' ``m``)."""
+    fx, s, cx, fy, cy = m[1], m[2], m[3], m[4], m[5]
+    yd = (v - cy) / fy
+    xd = (u - cx - s * yd) / fx
+    if m[8]:  # the sensor's tilt undone exactly
+        t = m[23:32]
+        w = t[6] * xd + t[7] * yd + t[8]
+        xd, yd = (t[0] * xd + t[1] * yd + t[2]) / w, (t[3] * xd + t[4] * yd + t[5]) / w
+    x, y = _undistort_point(xd, yd, m[9:23], m[6], full)
+    return fx * x + s * y + cx, fy * y + cy
+
+
+@numba.njit(cache=True, error_model="numpy")
+def ideal_pixels(m, u, v):
+    """Pixels ``(u, v)`` to ideal pixels (`_Posed.pixel_to_ideal`) by a camera's ``m = ideal_map``; NaN where
+    the undistortion fails. Compiled, so that the image stage's per-blob chain can call it."""
+    x, y = np.empty(u.shape[0]), np.empty(u.shape[0])
+    if m[0] == _TSAI:
+        cx, cy, sx, sy, k = m[1], m[2], m[3], m[4], m[5]
+        for i in range(u.shape[0]):
+            du, dv = u[i] - cx, v[i] - cy
+            xd, yd = du * sx, dv * sy
+            g = 1.0 + k * (xd * xd + yd * yd)
+            x[i], y[i] = cx + du * g, cy + dv * g
+    elif m[7]:  # (one loop per OpenCV model, each with a constant ``full``, as `_opencv_undistort`)
+        for i in range(u.shape[0]):
+            x[i], y[i] = _opencv_ideal(m, u[i], v[i], True)
+    else:
+        for i in range(u.shape[0]):
+            x[i], y[i] = _opencv_ideal(m, u[i], v[i], False)
+    return x, y
+
+
 def _homography(M, xy):
     """Points ``(..., 2)`` through the homography ``M``: ``[x', y', 1] ~ M [x, y, 1]``."""
     h = xy @ M[:, :2].T + M[:, 2]
@@ -222,13 +261,14 @@ class _Posed:
 
     def pixel_to_ideal(self, uv) -> np.ndarray:
         """Pixels to "ideal pixels": `H_px_from_image` of the undistorted image plane (`pixel_to_image`), where
-        the image of a circle is an exact ellipse in pixel-sized units."""
-        xy = self.pixel_to_image(uv)
-        H = self.H_px_from_image
-        x, y = xy[..., 0], xy[..., 1]
-        return np.stack([H[0, 0] * x + H[0, 1] * y + H[0, 2], H[1, 0] * x + H[1, 1] * y + H[1, 2]], axis=-1)
+        the image of a circle is an exact ellipse in pixel-sized units (`ideal_pixels` of `ideal_map`)."""
+        uv = _points(uv, 2, "pixels")
+        flat = uv.reshape(-1, 2)
+        x, y = ideal_pixels(self.ideal_map, np.ascontiguousarray(flat[:, 0]), np.ascontiguousarray(flat[:, 1]))
+        return np.stack([x, y], axis=-1).reshape(uv.shape)
 
-    # Subclasses define ``focal`` (the image plane's z), pixel_to_image, image_to_pixel, H_px_from_image.
+    # Subclasses define ``focal`` (the image plane's z), pixel_to_image, image_to_pixel, H_px_from_image,
+    # ideal_map.
 
 
 @dataclass(frozen=True, eq=False)  # arrays inside: compare to_dict() instead
@@ -293,15 +333,11 @@ class TsaiCamera(_Posed):
         x, y = d[..., :1], d[..., 1:]
         return d * (1.0 + self.kappa1 * (x * x + y * y))  # (np.sum over the last axis of 2 is 3x slower)
 
-    def pixel_to_ideal(self, uv) -> np.ndarray:
-        """`_Posed.pixel_to_ideal` in one step: the distortion is radial about ``(Cx, Cy)`` in the sensor's
-        units, and `H_px_from_image` is their scaling to pixels, so the ideal pixel is
-        ``C + (uv - C) (1 + kappa1 r^2)``."""
-        uv = _points(uv, 2, "pixels")
-        du, dv = uv[..., 0] - self.Cx, uv[..., 1] - self.Cy
-        xd, yd = du * (self.dpx / self.sx), dv * self.dy
-        g = 1.0 + self.kappa1 * (xd * xd + yd * yd)
-        return np.stack([self.Cx + du * g, self.Cy + dv * g], axis=-1)
+    @functools.cached_property
+    def ideal_map(self) -> np.ndarray:
+        """`ideal_pixels`' parameters: the distortion is radial about ``(Cx, Cy)`` in the sensor's units, and
+        `H_px_from_image` is their scaling to pixels, so the ideal pixel is ``C + (uv - C) (1 + kappa1 r^2)``."""
+        return np.array([_TSAI, self.Cx, self.Cy, self.dpx / self.sx, self.dy, self.kappa1])
 
     def image_to_distorted(self, XYu) -> np.ndarray:
         XYu = _points(XYu, 2, "image points")
@@ -428,6 +464,14 @@ class OpenCVCamera(_Posed):
         out = np.empty_like(flat)
         _opencv_undistort(flat, self._d14, self.r2_fold, out)
         return out.reshape(xyd.shape)
+
+    @functools.cached_property
+    def ideal_map(self) -> np.ndarray:
+        """`ideal_pixels`' parameters: ``K``, the fold, the model, the 14 coefficients, the inverse tilt."""
+        d, K = self._d14, self.K
+        tilt = np.eye(3) if self._tilt is None else self._tilt[1]
+        return np.concatenate([[_OPENCV, K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2], self.r2_fold,
+                                float(np.any(d[5:12] != 0.0)), float(self._tilt is not None)], d, tilt.ravel()])
 
     @property
     def H_px_from_image(self) -> np.ndarray:

@@ -20,9 +20,10 @@ from .detect import DetectParams, detect_blobs
 from .edges import (BAND, CORRELATION_PX, MIN_FRACTION, SIGMA_GRAD, blur_from_widths, curvature_shift,
                     gaussian_kernels, gradient_edge_core, gradient_edges, gradient_roi, image_blur, image_gradient,
                     moment_arc_correction, moment_edges)
-from .conics import ellipse_params_to_conic, transform_conic
-from .fit import MIN_POINTS, correlated_covariance, fit_core, fit_ellipse, fit_ok, fit_result
-from .refine import BAND_SIGMAS, NEIGHBOUR_SIGMAS, clip_levels, grey_fit_image, refine_grey
+from .conics import ellipse_params_to_conic, ellipse_to_conic, transform_conic
+from .camera import ideal_pixels
+from .fit import MIN_POINTS, correlated_covariance, fit_core, fit_ellipse, fit_ok
+from .refine import BAND_SIGMAS, NEIGHBOUR_SIGMAS, clip_levels, grey_fit_ideal, grey_fit_image, refine_grey
 
 __all__ = ["ImageError", "as_grey_image", "draw_ellipse", "find_ellipses", "grey_canvas", "linear_image", "overlay",
            "read_image", "save_picture"]
@@ -93,32 +94,46 @@ def _std_or_none(variances):
     return [math.sqrt(v) if math.isfinite(v) and v >= 0 else None for v in map(float, variances)]
 
 
-def _image_plane_fit(img, camera, pts, fit_px, cand, blur_px, refine, clip, others, correlation_px):
-    """The conic on the image plane, in the seed's order: undistort, then fit.
+def _image_plane_fit(img, camera, px, py, q_px, cand, blur_px, refine, clip, others, correlation_px):
+    """The conic on the image plane, in the seed's order: undistort the edge points ``(px, py)``, then fit,
+    from ``q_px``, their fit in pixels (`_ideal_chain`).
 
     The fit happens in "ideal pixels", ``H_px_from_image`` applied to the
     undistorted image plane, where the image of a circle is an exact ellipse
     and the pixel-sized noise and blur of the grey-level model still hold;
     ``H^-1`` carries the result to the image plane.
     """
-    ideal = camera.pixel_to_ideal
-    xy = ideal(pts)
-    fit = fit_ellipse(xy, initial=fit_px.params)
-    grey = None
-    if fit and refine == "grey":
-        grey, _ = refine_grey(img, fit, cand.inside_level, cand.outside_level, blur_px, coords=ideal,
-                              box_fit=fit_px, clip=clip, others=others)
+    status, n, q, cov = _ideal_chain(img, camera.ideal_map, px, py, q_px, cand.inside_level, cand.outside_level,
+                                     blur_px, refine == "grey", *clip, others, correlation_px)
+    if status:
+        return {"error_image": f"need at least {MIN_POINTS} points, got {n}" if status == 1 else "the fit diverged"}
+    return {"conic_image": None,  # (`_image_conics`)
+            "ellipse_ideal": {"center": q[:2].tolist(), "semi_axes": q[2:4].tolist(), "angle_deg": math.degrees(q[4]),
+                              "cov": np.where(np.isfinite(cov), cov, -1.0).tolist()}}
+
+
+@numba.njit(cache=True)
+def _ideal_chain(light, m, px, py, q_px, inside, outside, blur_px, grey, lo, hi, others, correlation_px):
+    """`_image_plane_fit`'s arithmetic, compiled (as numpy calls it cost twice the fits): the edge points
+    through the camera's ``m`` (`camera.ideal_pixels`; those where it fails left out), `fit.fit_core` from
+    ``q_px``, then `refine.grey_fit_ideal` (``grey``), or the edge fit's covariance with the points'
+    correlation when there is no grey-level fit. Returns ``(status, n, q, cov)``: ``status`` 0, or 1 (``n``
+    points, too few) or 2 (the edge fit diverged)."""
+    x, y = ideal_pixels(m, px, py)
+    keep = np.isfinite(x) & np.isfinite(y)
+    x, y = x[keep], y[keep]
+    if x.shape[0] < MIN_POINTS:
+        return 1, x.shape[0], q_px, np.full((5, 5), np.nan)
+    q, cov, d, w = fit_core(x, y, q_px, False, 50)
+    if not fit_ok(q):
+        return 2, x.shape[0], q, cov
     if grey:
-        fit = grey
-    elif fit and correlation_px > 0:  # the edge fit is the answer: its covariance with the edge points' correlation
-        fit = dataclasses.replace(fit, cov=correlated_covariance(
-            np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1]), fit.params, fit.residuals, fit.weights,
-            correlation_px))
-    if not fit:
-        return {"error_image": fit.reason}
-    return {"conic_image": transform_conic(fit.conic, np.linalg.inv(camera.H_px_from_image)).tolist(),
-            "ellipse_ideal": {"center": fit.center.tolist(), "semi_axes": fit.semi_axes.tolist(),
-                              "angle_deg": fit.angle_deg, "cov": np.where(np.isfinite(fit.cov), fit.cov, -1.0).tolist()}}
+        g, g_cov, _, status = grey_fit_ideal(light, m, q, q_px, inside, outside, blur_px, BAND_SIGMAS, lo, hi, others)
+        if status == 0:
+            return 0, x.shape[0], g[:5].copy(), g_cov
+    if correlation_px > 0:  # (at the final ellipse: `fit_core`'s own is at its last step's start)
+        cov = correlated_covariance(x, y, q, d, w, correlation_px)
+    return 0, x.shape[0], q, cov
 
 
 def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectParams | None = None,
@@ -176,7 +191,21 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
         except (ValueError, ArithmeticError, np.linalg.LinAlgError) as e:  # one bad blob never stops the rest
             out.append({"polarity": cand.polarity, "contrast": cand.contrast, "edge_points": 0,
                         "error": f"fit failed: {e}"})
+    if camera is not None:
+        _image_conics(out, camera)
     return out
+
+
+def _image_conics(out, camera):
+    """Each record's ``conic_image``, its ``ellipse_ideal`` on the image plane: all in one batch, since
+    the numpy calls for one conic cost 70 us, a third of the camera's share of the image stage."""
+    recs = [r for r in out if "ellipse_ideal" in r]
+    if recs:
+        e = [r["ellipse_ideal"] for r in recs]
+        conics = transform_conic(ellipse_to_conic([x["center"] for x in e], [x["semi_axes"] for x in e],
+                                                  [x["angle_deg"] for x in e]), np.linalg.inv(camera.H_px_from_image))
+        for r, c in zip(recs, conics.tolist()):
+            r["conic_image"] = c
 
 
 NEIGHBOUR_GAP_PX = 20.0  # the least gap (between moments ellipses) at which blobs keep out of each other's fit
@@ -303,6 +332,7 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
         if fit:
             q = [*fit.center.tolist(), *fit.semi_axes.tolist()]
             geometry = (q[:2], q[2:], fit.angle_deg, fit.conic.tolist())
+            px, py, q_px = np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1]), fit.params
     else:
         # The grey-level fit models the blur itself: the corrected edge fit is only needed without it.
         correct = correct_bias and (refine == "none" or camera is not None)
@@ -319,8 +349,7 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
         if not reason:
             xc, yc, a, b, t = q[:5].tolist()
             geometry = ([xc, yc], [a, b], math.degrees(t), ellipse_params_to_conic(q).tolist())
-            if camera is not None:
-                pts, fit = np.stack([px, py], axis=1), fit_result(q, cov, res, np.ones(len(res)))
+            q_px = q
     rec["edge_points"] = n_edges
     if not reason and not _like_the_blob(q, cand):
         reason = (f"the edge points do not close an ellipse like the blob's (fitted {q[2]:.3g} x {q[3]:.3g} px, "
@@ -332,7 +361,7 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
     rec.update({"fit_rms_px": edge_rms, "grey_rms": grey_rms, "center_std_px": _std_or_none((cov[0, 0], cov[1, 1])),
                 "blur_px": _finite_or_none(blur)})
     if camera is not None:
-        rec.update(_image_plane_fit(img, camera, pts, fit, cand, edge_blur, refine, clip, others,
+        rec.update(_image_plane_fit(img, camera, px, py, q_px, cand, edge_blur, refine, clip, others,
                                     0.0 if edges == "moment" else CORRELATION_PX))
     return rec
 

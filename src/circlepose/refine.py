@@ -59,6 +59,7 @@ import math
 import numba
 import numpy as np
 
+from .camera import ideal_pixels
 from .fit import (FAST, EllipseFit, at_foot, canonical, covariance, damped_step, exp_neg_half, feet, fit_result,
                   newton_step, settled, to_frame)
 
@@ -481,7 +482,7 @@ def neighbour_reach(s0):
 
 @numba.njit(cache=True)
 def grey_fit_image(img, q5, inside_level, outside_level, blur_px, band_sigmas, lo, hi, others):
-    """The grey-level fit of the ellipse ``q5`` on the image's own pixels (`refine_grey` without ``coords``),
+    """The grey-level fit of the ellipse ``q5`` on the image's own pixels (`refine_grey`'s),
     compiled for the image stage's chain: ``(q, cov, residuals, status)`` as `grey_solve`; ``others``:
     the neighbouring blobs' ellipses (m, 5), whose pixels stay out."""
     box, half, s0, status = _band_box(q5, img.shape[0], img.shape[1], blur_px, band_sigmas)
@@ -489,6 +490,36 @@ def grey_fit_image(img, q5, inside_level, outside_level, blur_px, band_sigmas, l
     if status:
         return q0, np.full((5, 5), np.inf), np.zeros(0), status
     px, py, vals = _image_band(img, box, q5, half, _reaching(others, q5, half, s0), neighbour_reach(s0))
+    return grey_solve(px, py, vals, q0, lo, hi)
+
+
+@numba.njit(cache=True)
+def grey_fit_ideal(img, m, q5, q_box, inside_level, outside_level, blur_px, band_sigmas, lo, hi, others):
+    """The grey-level fit of the ellipse ``q5`` in a camera's ideal pixels (``m``: its `camera.ideal_map`) on
+    the image pixels near ``q_box``, the ellipse in pixels: ``(q, cov, residuals, status)`` as `grey_solve`.
+
+    Only pixels near the band go through the undistortion, the costly part: ``half`` over the map's smallest
+    local scale, and a pixel for the two ellipses' difference."""
+    box, half, s0, status = _band_box(q_box, img.shape[0], img.shape[1], blur_px, band_sigmas)
+    q0 = np.array([q5[0], q5[1], q5[2], q5[3], q5[4], outside_level, inside_level - outside_level, s0])
+    fail = np.full((5, 5), np.inf)
+    if status or not np.all(np.isfinite(q5)):
+        return q0, fail, np.zeros(0), status or 3
+    cu, cv = np.array([q_box[0], q_box[0] + 1.0, q_box[0]]), np.array([q_box[1], q_box[1], q_box[1] + 1.0])
+    x, y = ideal_pixels(m, cu, cv)
+    a, b, e, d = x[1] - x[0], y[1] - y[0], x[2] - x[0], y[2] - y[0]
+    big = math.sqrt(0.5 * (a * a + b * b + e * e + d * d + math.hypot(a * a + b * b - e * e - d * d,
+                                                                        2 * (a * e + b * d))))
+    scale = abs(a * d - b * e) / big if big > 0 else 0.0  # the smallest singular value: det / the largest
+    if not scale > 0:  # (NaN too: the map fails at the centre)
+        return q0, fail, np.zeros(0), 3
+    half_px = min(half / scale + 1.0, max(img.shape[0], img.shape[1]))
+    box, status = _box_around(q_box, img.shape[0], img.shape[1], half_px)
+    if status:
+        return q0, fail, np.zeros(0), status
+    u, v, vals = _image_band(img, box, q_box, half_px, _reaching(others, q_box, half_px, s0), neighbour_reach(s0))
+    x, y = ideal_pixels(m, u, v)
+    px, py, vals = _band_pixels(x, y, vals, q5, half)
     return grey_solve(px, py, vals, q0, lo, hi)
 
 
@@ -510,52 +541,20 @@ def clip_levels(dtype) -> tuple:
     return (0.0, float(np.iinfo(dtype).max)) if dtype.kind in "ui" else (-np.inf, np.inf)
 
 
-def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=BAND_SIGMAS, coords=None, box_fit=None,
-                clip=None, others=None):
+def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=BAND_SIGMAS, clip=None, others=None):
     """Refine an edge fit on the grey levels; returns ``(EllipseFit, {"background", "contrast", "blur_px"})``.
 
-    ``coords``, if given, maps pixel centres ``(N, 2)`` to the coordinates the
-    ellipse ``fit`` lives in (e.g. undistorted "ideal" pixels, where a circle's
-    image is an exact ellipse); then ``box_fit``, the ellipse in pixels, says
-    which pixels to look at. ``clip``: ``(black, top)``, the levels where the
-    camera clipped (default: `clip_levels` of the image's dtype); pixels there
-    constrain the model from one side only. ``others``: the ellipses (m, 5),
-    in pixels, of neighbouring blobs: their pixels and their blurred edges'
-    (`neighbour_reach`) stay out of the fit.
+    ``clip``: ``(black, top)``, the levels where the camera clipped (default:
+    `clip_levels` of the image's dtype); pixels there constrain the model
+    from one side only. ``others``: the ellipses (m, 5) of neighbouring
+    blobs: their pixels and their blurred edges' (`neighbour_reach`) stay
+    out of the fit. (In a camera's undistorted pixels: `grey_fit_ideal`.)
     """
     img = np.asarray(image)
-    q5 = fit.params
     lo, hi = clip_levels(img.dtype) if clip is None else clip
     others = np.zeros((0, 5)) if others is None else np.asarray(others, dtype=np.float64).reshape(-1, 5)
-    if coords is None:
-        q, cov, r, status = grey_fit_image(img, q5, inside_level, outside_level, float(blur_px), band_sigmas, lo, hi,
-                                           others)
-    else:
-        q_box = (box_fit or fit).params
-        _, half, s0, status = _band_box(q_box, *img.shape, float(blur_px), band_sigmas)
-        status = status or (0 if np.isfinite(q5).all() else 3)
-        if not status:
-            # Only pixels near the band, in pixels, go through ``coords`` (the undistortion is the costly part):
-            # ``half`` over the map's smallest local scale, and a pixel for the two ellipses' difference.
-            c = q_box[:2]
-            m = coords(np.array([c, c + (1.0, 0.0), c + (0.0, 1.0)]))
-            (a, b), (e, d) = (m[1:] - m[0]).tolist()
-            big = math.sqrt(0.5 * (a * a + b * b + e * e + d * d + math.hypot(a * a + b * b - e * e - d * d,
-                                                                                2 * (a * e + b * d))))
-            scale = abs(a * d - b * e) / big if big > 0 else 0.0  # the smallest singular value: det / the largest
-            if not scale > 0:  # (NaN too: the map fails at the centre)
-                status = 3
-            else:
-                half_px = min(half / scale + 1.0, max(img.shape))
-                box, status = _box_around(q_box, *img.shape, half_px)
-        if not status:
-            u, v, vals = _image_band(img, box, q_box, half_px, _reaching(others, q_box, half_px, s0),
-                                     neighbour_reach(s0))
-            mapped = coords(np.stack([u, v], axis=1))
-            px, py, vals = _band_pixels(np.ascontiguousarray(mapped[:, 0]), np.ascontiguousarray(mapped[:, 1]), vals,
-                                        q5, half)
-            q0 = np.array([*q5, outside_level, inside_level - outside_level, s0])
-            q, cov, r, status = grey_solve(px, py, vals, q0, lo, hi)
+    q, cov, r, status = grey_fit_image(img, fit.params, inside_level, outside_level, float(blur_px), band_sigmas,
+                                       lo, hi, others)
     if status:
         return EllipseFit(reason=_REASONS[status]), {}
     extra = {"background": float(q[5]), "contrast": float(q[6]), "blur_px": float(q[7])}
