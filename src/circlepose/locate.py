@@ -58,11 +58,9 @@ def _choose_coplanar(normals, valid, centers, radius):
     if not len(cands):
         return [None] * len(normals), None, None
     cos_tol = np.cos(np.radians(COPLANAR_TOL_DEG))
-    best, best_votes = None, -1
-    for c in cands:
-        votes = np.sum(np.any((normals @ c > cos_tol) & valid, axis=1))
-        if votes > best_votes:
-            best, best_votes = c, votes
+    # Each candidate's votes: the circles with a solution within the tolerance of it (the first of the most).
+    votes = ((np.einsum("nja,ma->njm", normals, cands) > cos_tol) & valid[..., None]).any(axis=1).sum(axis=0)
+    best = cands[np.argmax(votes)]
     for _ in range(2):  # vote, then refine the common normal on its inliers
         dots = np.where(valid, normals @ best, -2.0)
         k = np.argmax(dots, axis=1)

@@ -51,21 +51,26 @@ def pose_covariance(q, cov, H_image_from_q, focal, radius, nominal=None):
     nominal = _poses(q, Hinv, focal, radius) if nominal is None else nominal
     sd = np.sqrt(np.clip(np.diagonal(cov, axis1=1, axis2=2), 0, np.inf))
     steps = np.where(np.isfinite(sd) & (sd > 0), 1e-4 * sd, 1e-7)
-    Jc = np.zeros((len(q), 2, 3, 5))
-    Jn = np.zeros((len(q), 2, 3, 5))
+    n = len(q)
+    Jc = np.zeros((n, 2, 3, 5))
+    Jn = np.zeros((n, 2, 3, 5))
+    # All ten perturbed sets in one batch (`circle_pose` is vectorised; ten calls cost 3x as much).
+    dq = np.zeros((5, n, 5))
+    dq[np.arange(5), :, np.arange(5)] = steps.T
+    focal10, radius10 = (np.tile(np.broadcast_to(np.asarray(v, dtype=float), (n,)), 10) for v in (focal, radius))
+    both = _poses(np.concatenate([q + dq, q - dq]).reshape(10 * n, 5), Hinv, focal10, radius10)
     for k in range(5):
-        dq = np.zeros_like(q)
-        dq[:, k] = steps[:, k]
-        plus, minus = _poses(q + dq, Hinv, focal, radius), _poses(q - dq, Hinv, focal, radius)
-        for side, sign in ((plus, 1.0), (minus, -1.0)):
+        for part, sign in ((k, 1.0), (5 + k, -1.0)):
+            rows = slice(part * n, (part + 1) * n)
+            center, normal, valid = both.center[rows], both.normal[rows], both.valid[rows]
             # Match each nominal solution to the nearer perturbed one.
-            same = np.abs(np.einsum("nja,nja->nj", nominal.normal, side.normal))
-            swap = np.abs(np.einsum("nja,nja->nj", nominal.normal, side.normal[:, ::-1]))
-            order = np.where((swap > same).any(axis=1) & side.valid.all(axis=1), 1, 0)
-            c = np.where(order[:, None, None] == 1, side.center[:, ::-1], side.center)
-            n = np.where(order[:, None, None] == 1, side.normal[:, ::-1], side.normal)
+            same = np.abs(np.einsum("nja,nja->nj", nominal.normal, normal))
+            swap = np.abs(np.einsum("nja,nja->nj", nominal.normal, normal[:, ::-1]))
+            order = np.where((swap > same).any(axis=1) & valid.all(axis=1), 1, 0)
+            c = np.where(order[:, None, None] == 1, center[:, ::-1], center)
+            m = np.where(order[:, None, None] == 1, normal[:, ::-1], normal)
             Jc[..., k] += sign * c / (2 * steps[:, k, None, None])
-            Jn[..., k] += sign * n / (2 * steps[:, k, None, None])
+            Jn[..., k] += sign * m / (2 * steps[:, k, None, None])
     with np.errstate(invalid="ignore"):
         center_cov = np.einsum("njak,nkl,njbl->njab", Jc, cov, Jc)
         normal_cov = np.einsum("njak,nkl,njbl->njab", Jn, cov, Jn)
