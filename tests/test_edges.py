@@ -22,3 +22,28 @@ def test_gradient_is_opencvs_separable_filter(roi):
     # float32 sums in another order: rounding only (the values reach ~150)
     np.testing.assert_allclose(gx, ref_x[v0:v1, u0:u1], atol=1e-4, rtol=0)
     np.testing.assert_allclose(gy, ref_y[v0:v1, u0:u1], atol=1e-4, rtol=0)
+
+
+@pytest.mark.parametrize("x0", [20.3, 20.0, 19.75])
+def test_moment_edges_on_a_straight_step(x0):
+    """Tabatabai-Mitchell on a vertical step at ``x0``, pixels covering it by area: the step's two-level model
+    does not hold for the pixel astride it, so the edges miss by up to 0.13 px (measured), except where the
+    window is symmetric about the step; the normal points from dark to bright."""
+    from circlepose.edges import moment_edges
+
+    cover = np.clip(np.arange(40.0) + 0.5 - x0, 0, 1)
+    e = moment_edges(np.tile(50 + 150 * cover, (30, 1)), [[20, 15], [19, 18], [21, 10]])
+    assert np.abs(e.points[:, 0] - x0).max() < 0.15 and np.array_equal(e.points[:, 1], [15, 18, 10])
+    if x0 == 20.0:
+        assert abs(e.points[0, 0] - x0) < 1e-12
+    np.testing.assert_allclose(e.direction, [[1, 0]] * 3, atol=1e-12)
+    np.testing.assert_allclose(e.magnitude, 150, rtol=0.12)
+
+
+def test_moment_edges_in_a_flat_window():
+    """No edge (a flat window, as beyond a clipped border): the pixel itself, no normal, no contrast."""
+    from circlepose.edges import moment_edges
+
+    e = moment_edges(np.full((20, 20), 7.0), [[5, 5], [25, 3]])
+    assert np.array_equal(e.points, [[5, 5], [25, 3]])
+    assert not e.direction.any() and not e.magnitude.any()

@@ -452,33 +452,58 @@ def moment_edges(roi, at_uv) -> EdgePoints:
     (dark to bright) and the contrast ``h2 - h1`` as the magnitude.
     """
     I = np.asarray(roi, dtype=np.float64)
-    uv = np.asarray(at_uv, dtype=int)
-    H, W = I.shape
-    cols = np.clip(uv[:, :1] + _WX.astype(int), 0, W - 1)
-    rows = np.clip(uv[:, 1:] + _WY.astype(int), 0, H - 1)
-    v = I[rows, cols]  # (N, K) window values
-    m1 = v @ _WW
-    m2 = (v * v) @ _WW
-    m3 = (v * v * v) @ _WW
-    sd = np.sqrt(np.maximum(m2 - m1 * m1, 1e-30))
-    skew = (m3 + 2 * m1**3 - 3 * m1 * m2) / sd**3
-    p1 = 0.5 * (1 + skew * np.sqrt(1.0 / (4.0 + skew * skew)))  # dark fraction
-    contrast = sd / np.sqrt(np.maximum(p1 * (1 - p1), 1e-12))
-    mx = (v - m1[:, None]) @ (_WW * _WX)
-    my = (v - m1[:, None]) @ (_WW * _WY)
-    nn = np.hypot(mx, my)
-    n = np.stack([mx, my], axis=1) / np.where(nn > 0, nn, 1.0)[:, None]
-    # Line at signed distance rho along n with dark area p1 pi R^2:
-    # the segment beyond it, R^2 acos(rho/R) - rho sqrt(R^2 - rho^2), is (1 - p1) pi R^2.
-    R = _MOMENT_RADIUS
-    target = (1 - p1) * np.pi * R * R
-    rho = np.zeros(len(p1))
-    for _ in range(30):
-        root = np.sqrt(np.maximum(R * R - rho * rho, 1e-12))
-        f = R * R * np.arccos(np.clip(rho / R, -1, 1)) - rho * root - target
-        rho = np.clip(rho + f / (2 * root), -0.999 * R, 0.999 * R)
-    pts = uv + rho[:, None] * n
+    uv = np.asarray(at_uv, dtype=np.int64).reshape(-1, 2)
+    pts, n, contrast = _moment_core(I, uv, _WX.astype(np.int64), _WY.astype(np.int64), _WW, _MOMENT_RADIUS)
     return EdgePoints(pts, n, contrast, float("nan"))
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _moment_core(I, uv, wx, wy, ww, R):
+    """`moment_edges` at each pixel ``uv`` (N, 2) with the window's offsets ``wx, wy`` and weights ``ww``:
+    ``(points, normals, contrasts)``; a flat window (no edge) gives its pixel, a zero normal and contrast.
+    Compiled: as numpy arrays of (N, K) window values and a 30-step Newton loop for all points it cost
+    1 ms a blob, 60% of the moment path."""
+    H, W = I.shape
+    N, K = uv.shape[0], ww.shape[0]
+    pts, nrm, contrast = np.empty((N, 2)), np.empty((N, 2)), np.empty(N)
+    v = np.empty(K)
+    for i in range(N):
+        m1 = m2 = m3 = 0.0
+        for k in range(K):
+            x = I[min(max(uv[i, 1] + wy[k], 0), H - 1), min(max(uv[i, 0] + wx[k], 0), W - 1)]
+            v[k] = x
+            m1 += x * ww[k]
+            m2 += x * x * ww[k]
+            m3 += x * x * x * ww[k]
+        mx = my = 0.0
+        for k in range(K):
+            mx += (v[k] - m1) * ww[k] * wx[k]
+            my += (v[k] - m1) * ww[k] * wy[k]
+        sd = math.sqrt(max(m2 - m1 * m1, 1e-30))
+        if sd <= 1e-9 * (1.0 + abs(m1)):  # a flat window, no edge (beyond the image, clipped): the pixel itself
+            pts[i, 0], pts[i, 1] = uv[i, 0], uv[i, 1]
+            nrm[i, 0] = nrm[i, 1] = contrast[i] = 0.0
+            continue
+        skew = (m3 + 2 * m1 ** 3 - 3 * m1 * m2) / sd ** 3
+        p1 = 0.5 * (1 + skew * math.sqrt(1.0 / (4.0 + skew * skew)))  # dark fraction
+        contrast[i] = sd / math.sqrt(max(p1 * (1 - p1), 1e-12))
+        nn = math.hypot(mx, my)
+        nx, ny = (mx / nn, my / nn) if nn > 0 else (mx, my)
+        # Line at signed distance rho along n with dark area p1 pi R^2:
+        # the segment beyond it, R^2 acos(rho/R) - rho sqrt(R^2 - rho^2), is (1 - p1) pi R^2.
+        target = (1 - p1) * math.pi * R * R
+        rho = 0.0
+        for _ in range(30):
+            root = math.sqrt(max(R * R - rho * rho, 1e-12))
+            f = R * R * math.acos(min(max(rho / R, -1.0), 1.0)) - rho * root - target
+            new = min(max(rho + f / (2 * root), -0.999 * R), 0.999 * R)
+            done = abs(new - rho) <= 1e-15 * R
+            rho = new
+            if done:
+                break
+        pts[i, 0], pts[i, 1] = uv[i, 0] + rho * nx, uv[i, 1] + rho * ny
+        nrm[i, 0], nrm[i, 1] = nx, ny
+    return pts, nrm, contrast
 
 
 def moment_arc_correction(points, fit, at_uv):
