@@ -4,6 +4,8 @@ import json
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from circlepose.camera_file import camera_from_dict
 from circlepose.cli import main
@@ -248,3 +250,29 @@ def test_known_target_on_a_real_photograph(tmp_path, capsys):
         key = tuple(np.round(c["ellipse"]["center"]))
         if c["id"] is not None and ids.get(key) is not None:
             assert ids[key] == 10 * (c["id"] % 10) + c["id"] // 10
+
+
+@given(n=st.integers(0, 40), spread=st.sampled_from([0.0, 1e-9, 0.01, 1.0, 30.0]),
+       reach_scale=st.sampled_from([0.0, 1e-6, 0.05, 1.0, 100.0]), seed=st.integers(0, 2**31))
+@settings(max_examples=150)
+def test_the_grid_lookup_is_the_nearest_neighbour(n, spread, reach_scale, seed):
+    """`_nearest_within` (the target search's lookup) against scipy's KD-tree: the nearest point wherever it is
+    within the reach, none elsewhere; coincident points, zero reach, queries far off or NaN."""
+    from scipy.spatial import cKDTree
+
+    from circlepose.locate import _nearest_within
+
+    rng = np.random.default_rng(seed)
+    pts = rng.normal(0, spread, (n, 2)) + rng.choice([0.0, 5.0])
+    q = np.concatenate([rng.normal(0, max(spread, 1e-3) * 2, (60, 2)), [[np.nan, 0.0], [1e12, -1e12]]])
+    reach = rng.uniform(0, 1, len(q)) * reach_scale
+    d, k = _nearest_within(pts, q, reach)
+    if n == 0:
+        assert np.isinf(d).all() and (k == 0).all()
+        return
+    dd, kk = cKDTree(pts).query(np.nan_to_num(q, nan=1e300))
+    within = dd < reach
+    assert np.array_equal(np.isfinite(d), within) and np.all(k[~within] == n)
+    np.testing.assert_allclose(d[within], dd[within], rtol=1e-12)
+    # The same distance (ties between coincident points may pick either).
+    np.testing.assert_allclose(np.linalg.norm(pts[k[within]] - q[within], axis=1), dd[within], rtol=1e-12)

@@ -33,9 +33,11 @@ World-frame poses use the camera file's ``R``, ``T`` (``X_cam = R X_world + T``)
 
 from __future__ import annotations
 
+import math
+
 import cv2
+import numba
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .conics import conic_to_ellipse
 from .ellipses import draw_ellipse, find_ellipses, grey_canvas, save_picture
@@ -79,12 +81,13 @@ def _choose_coplanar(normals, valid, centers, radius):
 
 
 def _kabsch(src, dst):
-    """R, t minimising |R src + t - dst| (rows are points)."""
-    cs, cd = src.mean(axis=0), dst.mean(axis=0)
-    U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ D @ U.T
-    return R, cd - R @ cs
+    """R, t minimising |R src + t - dst| (rows are points, ``(..., N, 3)``: batched over the leading axes)."""
+    cs, cd = src.mean(axis=-2, keepdims=True), dst.mean(axis=-2, keepdims=True)
+    U, _, Vt = np.linalg.svd(np.swapaxes(src - cs, -1, -2) @ (dst - cd))
+    V, Ut = np.swapaxes(Vt, -1, -2), np.swapaxes(U, -1, -2)
+    V[..., :, 2] *= np.sign(np.linalg.det(V @ Ut))[..., None]  # V diag(1, 1, det) U^T: a rotation, not a reflection
+    R = V @ Ut
+    return R, (cd - cs @ np.swapaxes(R, -1, -2))[..., 0, :]
 
 
 def _pnp(X, rays, R, t):
@@ -103,7 +106,7 @@ def _grow(tc, rays, R, t, spacing, rounds=10):
     degrees off and a dot's own distance a few percent, which puts the far
     side of a grid a whole spacing from its dots. Each round pairs the target
     circles whose projection falls within ``0.4 spacing`` of a detected
-    circle's (``rays``: each detected circle's ``(x / z, y / z)``) and refits
+    circle's (``rays`` (n, 2): each detected circle's ``(x / z, y / z)``) and refits
     the pose to those image positions (``cv2.solvePnP`` from the current
     pose), so the match grows outward from the pair and no circle's noisy
     depth enters.
@@ -112,9 +115,8 @@ def _grow(tc, rays, R, t, spacing, rounds=10):
         pred = tc @ R.T + t
         if not np.all(pred[:, 2] > 0):
             break
-        dd = np.linalg.norm(pred[:, None, :2] / pred[:, None, 2:] - rays[None], axis=2)
-        k = np.argmin(dd, axis=1)
-        near = dd[np.arange(len(tc)), k] < 0.4 * spacing / pred[:, 2]
+        d, k = _nearest_within(rays, np.ascontiguousarray(pred[:, :2] / pred[:, 2:]), 0.4 * spacing / pred[:, 2])
+        near = np.isfinite(d)
         if near.sum() < 4:
             break
         refit = _pnp(tc[near], rays[k[near]], R, t)
@@ -148,6 +150,53 @@ def _refit_pose(X_target, c_cam, R, t):
     return (R3, t3) if miss(R3, t3) <= 2 * miss(*refit) else refit
 
 
+@numba.njit(cache=True)
+def _nearest_within(pts, q, reach):
+    """For each query point ``q[m]`` (m, 2), the nearest of ``pts`` (n, 2) if it lies within ``reach[m]``:
+    ``(distance, index)``, ``(inf, n)`` where none does.
+
+    By a grid of cells as wide as the largest reach (so that the 3 x 3 cells round a query hold every point
+    within it), written out: the target search asks this of about a million points, which scipy's KD-tree
+    answers in 250 ns each, a fifth of a second an image.
+    """
+    n, m = pts.shape[0], q.shape[0]
+    dist, idx = np.full(m, np.inf), np.full(m, n)
+    if n == 0 or m == 0:
+        return dist, idx
+    x0, y0 = pts[:, 0].min(), pts[:, 1].min()
+    span = max(pts[:, 0].max() - x0, pts[:, 1].max() - y0)
+    cell = max(reach.max(), span / 1000.0, 1e-300)  # (at most a million cells)
+    nx, ny = int((pts[:, 0].max() - x0) / cell) + 1, int((pts[:, 1].max() - y0) / cell) + 1
+    # The points sorted by cell: cell c holds order[start[c]:start[c + 1]].
+    cid = np.empty(n, np.int64)
+    for i in range(n):
+        cid[i] = int((pts[i, 1] - y0) / cell) * nx + int((pts[i, 0] - x0) / cell)
+    order = np.argsort(cid, kind="mergesort")
+    start = np.zeros(nx * ny + 1, np.int64)
+    for i in range(n):
+        start[cid[i] + 1] += 1
+    for c in range(nx * ny):
+        start[c + 1] += start[c]
+    for j in range(m):
+        fx, fy = (q[j, 0] - x0) / cell, (q[j, 1] - y0) / cell
+        if not (-1.0 <= fx < nx + 1 and -1.0 <= fy < ny + 1):  # beyond the cells next to the grid (NaN too)
+            continue
+        cx, cy = int(math.floor(fx)), int(math.floor(fy))
+        best, bi = reach[j] * reach[j], n
+        for gy in range(max(cy - 1, 0), min(cy + 2, ny)):
+            for gx in range(max(cx - 1, 0), min(cx + 2, nx)):
+                c = gy * nx + gx
+                for o in range(start[c], start[c + 1]):
+                    i = order[o]
+                    dx, dy = pts[i, 0] - q[j, 0], pts[i, 1] - q[j, 1]
+                    d2 = dx * dx + dy * dy
+                    if d2 < best:
+                        best, bi = d2, i
+        if bi < n:
+            dist[j], idx[j] = math.sqrt(best), bi
+    return dist, idx
+
+
 def _match_target(target, centers, normals, valid, prefer=None, sizes=None, facing=-1.0):
     """Ids of the detected circles from the target's layout, with no pose known.
 
@@ -178,19 +227,24 @@ def _match_target(target, centers, normals, valid, prefer=None, sizes=None, faci
     rays = np.full((n, 2), 1e9)  # far from everything where no solution is valid
     for i in np.nonzero(ok)[0]:
         rays[i] = np.mean([centers[i, s, :2] / centers[i, s, 2] for s in range(2) if valid[i, s]], axis=0)
-    tree = cKDTree(rays[ok])
+    rays_ok = np.ascontiguousarray(rays[ok])
     size_ok = None if sizes is None else np.asarray(sizes, dtype=float)[ok]
 
-    def score(R, t, spacing):
-        """How many target circles project within a quarter spacing of a detected one (of their size)."""
-        pred = tc @ R.T + t
-        if not np.all(pred[:, 2] > 0):
-            return -1
-        near, k = tree.query(pred[:, :2] / pred[:, 2:])
-        hit = near < 0.25 * spacing / pred[:, 2]
+    def scores(R, t, spacing):
+        """How many target circles project within a quarter spacing of a detected one (of their size), for
+        poses ``R`` (m, 3, 3), ``t`` (m, 3) at spacings (m,): all at once (one at a time, the search took
+        1.7 s on a 10 x 10 grid; `_nearest_within`). -1 where some target circle is behind the camera."""
+        pred = tc @ np.swapaxes(R, -1, -2) + t[:, None]
+        z = pred[..., 2]
+        front = np.all(z > 0, axis=1)
+        z = np.where(z > 0, z, 1.0)
+        reach = 0.25 * np.asarray(spacing)[:, None] / z
+        near, k = _nearest_within(rays_ok, (pred[..., :2] / z[..., None]).reshape(-1, 2), reach.ravel())
+        hit = (near < reach.ravel()).reshape(z.shape)
+        k = np.minimum(k, len(rays_ok) - 1).reshape(z.shape)
         if sizes is not None:
-            hit &= np.abs(np.log(size_ok[k] * pred[:, 2] / target.radius)) < np.log(1.3)
-        return int(np.sum(hit))
+            hit &= np.abs(np.log(size_ok[k] * z / target.radius)) < np.log(1.3)
+        return np.where(front, hit.sum(axis=1), -1)
 
     rays3 = np.c_[rays, np.ones(n)]
     t_dist = np.linalg.norm(tc[:, None] - tc[None], axis=2)
@@ -198,7 +252,7 @@ def _match_target(target, centers, normals, valid, prefer=None, sizes=None, faci
     # dozen is plenty (each is tried against every target pair) and keeps the search to a fraction of a second.
     middle = np.median(rays[ok], axis=0)
     seeds = [i for i in np.argsort(np.linalg.norm(rays - middle, axis=1)) if ok[i]][:12]
-    hyps = []  # (score, R, t, spacing)
+    srcs, dsts, spacings = [], [], []  # each hypothesis' point triples and the pair's spacing
     for i in seeds:
         for si in range(2):
             if not valid[i, si]:
@@ -215,15 +269,21 @@ def _match_target(target, centers, normals, valid, prefer=None, sizes=None, faci
             dist = gap[j]
             if not np.isfinite(dist):
                 continue
-            for a, b in zip(*np.nonzero(np.abs(t_dist - dist) <= 0.15 * dist)):
-                # Pose from the two centres and the normal, the detected ones scaled (along their rays, so
-                # that the image stays) to the target pair's spacing: depths from small dots' sizes are
-                # some percent off, which a rigid fit would turn into a rotation.
-                L = t_dist[a, b]
-                src = np.array([tc[a], tc[b], tc[a] + tn[a] * L])
-                dst = np.array([ci, on_plane[j], ci + facing * ni * dist]) * (L / dist)
-                R, t = _kabsch(src, dst)
-                hyps.append((score(R, t, dist), R, t, dist))
+            a, b = np.nonzero(np.abs(t_dist - dist) <= 0.15 * dist)
+            if not len(a):
+                continue
+            # Pose from the two centres and the normal, the detected ones scaled (along their rays, so
+            # that the image stays) to the target pair's spacing: depths from small dots' sizes are
+            # some percent off, which a rigid fit would turn into a rotation.
+            L = t_dist[a, b][:, None, None]
+            srcs.append(np.stack([tc[a], tc[b], tc[a] + tn[a] * L[:, 0]], axis=1))
+            dsts.append(np.array([ci, on_plane[j], ci + facing * ni * dist]) * (L / dist))
+            spacings.append(np.full(len(a), dist))
+    hyps = []  # (score, R, t, spacing)
+    if srcs:
+        R_all, t_all = _kabsch(np.concatenate(srcs), np.concatenate(dsts))
+        dist_all = np.concatenate(spacings)
+        hyps = list(zip(scores(R_all, t_all, dist_all).tolist(), R_all, t_all, dist_all.tolist()))
     # The best dozen distinct hypotheses, each grown to all it explains and scored again: a hypothesis
     # from one pair sees only the circles near it, where a symmetric grid's turns look alike.
     grown, seen = [], []
@@ -234,8 +294,8 @@ def _match_target(target, centers, normals, valid, prefer=None, sizes=None, faci
         if any(np.mean(np.linalg.norm(pred - p, axis=1)) < 0.5 * dist for p in seen):
             continue
         seen.append(pred)
-        R, t = _grow(tc, rays, R, t, dist)
-        grown.append((score(R, t, dist), R, t, dist))
+        R, t = _grow(tc, rays_ok, R, t, dist)
+        grown.append((int(scores(R[None], t[None], [dist])[0]), R, t, dist))
     if not grown:
         return [-1] * n, [None] * n, None, None, False
     top = max(g[0] for g in grown)
