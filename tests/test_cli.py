@@ -195,6 +195,46 @@ def test_ellipses_overlay(tmp_path, capsys):
     assert "cannot write" in err and len(err.strip().splitlines()) == 1
 
 
+def test_ellipses_and_locate_on_several_images(tmp_path, capsys):
+    """Several images: {"results": [...]} in order; a bad one gets its error there and on stderr, the others go
+    on, and the exit code is 2; overlays go to a directory; locate's CSV gains an image column."""
+    import cv2
+
+    from circlepose.simulate import render
+
+    cam = {"model": "opencv", "width": 160, "height": 120, "K": [[300, 0, 79.5], [0, 300, 59.5], [0, 0, 1]],
+           "dist": [0] * 5}
+    paths = []
+    for k, radius in enumerate((10, 6)):
+        img = tmp_path / f"img{k}.png"
+        cv2.imwrite(str(img), render({"camera": cam, "target": {"circles": [{"center": [0, 0, 100],
+                                                                              "radius": radius}]}})[0])
+        paths.append(str(img))
+    flat = tmp_path / "flat.png"
+    cv2.imwrite(str(flat), np.full((120, 160), 90, np.uint8))
+    args = [paths[0], str(tmp_path / "missing.png"), paths[1], str(flat)]
+    assert main(["ellipses", *args, "--overlay", str(tmp_path / "ov")]) == 2
+    out, err = capsys.readouterr()
+    res = json.loads(out)["results"]
+    assert [r["image"] for r in res] == args
+    np.testing.assert_allclose([r["ellipses"][0]["semi_axes"][0] for r in (res[0], res[2])], [30, 18], atol=0.05)
+    assert "no such file" in res[1]["error"] and "constant" in res[3]["error"]
+    assert len(err.strip().splitlines()) == 2 and "missing.png" in err and "flat.png" in err
+    assert sorted(p.name for p in (tmp_path / "ov").iterdir()) == ["img0.overlay.png", "img1.overlay.png"]
+    # The same images one at a time give the same ellipses.
+    assert main(["ellipses", paths[1]]) == 0
+    assert json.loads(capsys.readouterr().out)["ellipses"] == res[2]["ellipses"]
+
+    cam_path = tmp_path / "cam.json"
+    cam_path.write_text(json.dumps(cam))
+    assert main(["locate", *paths, "--camera", str(cam_path), "--radius", "10", "--format", "csv"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[0].startswith("image,id,u,v,") and list(dict.fromkeys(r.split(",")[0] for r in lines[1:])) == paths
+    assert main(["locate", *paths, "--camera", str(cam_path), "--radius", "3", "--second", paths[0],
+                 "--shift", "5"]) == 2
+    assert "--second goes with one IMAGE" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("setup,msg", [("missing", "no such file"), ("corrupt", "corrupt"), ("badcam", "camera file")])
 def test_ellipses_bad_input(tmp_path, capsys, setup, msg):
     img = tmp_path / "x.png"

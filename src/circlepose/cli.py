@@ -212,30 +212,62 @@ def _check_size(camera, img, name="image"):
                          f"{camera.width} x {camera.height}")
 
 
-def cmd_ellipses(args) -> dict:
-    from .ellipses import ImageError, find_ellipses
+def _each_image(paths, one, overlay):
+    """``one(path, overlay_path)`` for each image. One image: its result, and its error ends the command.
+    Several (an extension of DESIGN.md's one-image contract): ``{"results": [...]}`` in order, a failed
+    image's entry ``{"image": path, "error": why}`` (also said on stderr, and the exit code is 2 once all
+    are done), its overlay ``DIR/STEM.overlay.png`` in the directory ``overlay``; progress on a terminal.
+    Returns ``(result, failed)``."""
+    import os
+
+    if len(paths) == 1:
+        return one(paths[0], overlay), False
+    if overlay:
+        try:
+            os.makedirs(overlay, exist_ok=True)
+        except OSError as e:
+            raise UsageError(f"cannot write overlays to {overlay}: {e.strerror}") from None
+    results, failed = [], False
+    for k, path in enumerate(paths):
+        if sys.stderr.isatty():
+            print(f"circlepose: [{k + 1}/{len(paths)}] {path}", file=sys.stderr, flush=True)
+        stem = os.path.splitext(os.path.basename(path))[0]
+        try:
+            results.append(one(path, os.path.join(overlay, f"{stem}.overlay.png") if overlay else None))
+        except UsageError as e:
+            why = str(e) if path in str(e) else f"{path}: {e}"
+            print(f"circlepose: error: {why}", file=sys.stderr)
+            results.append({"image": path, "error": why})
+            failed = True
+    return {"results": results}, failed
+
+
+def cmd_ellipses(args):
+    from .ellipses import ImageError, find_ellipses, overlay
 
     camera = _load_camera_arg(args.camera) if args.camera else None
-    img = _read_image_arg(args.image)
-    _check_size(camera, img)
-    try:
-        found = find_ellipses(img, camera=camera, polarity=args.polarity, edges=args.edges, refine=args.refine,
-                              gamma=args.gamma)
-    except ImageError as e:
-        raise UsageError(str(e)) from None
-    if args.overlay:
-        from .ellipses import overlay
 
+    def one(path, overlay_path):
+        img = _read_image_arg(path)
+        _check_size(camera, img)
         try:
-            overlay(img, found, args.overlay)
-        except OSError as e:
+            found = find_ellipses(img, camera=camera, polarity=args.polarity, edges=args.edges,
+                                  refine=args.refine, gamma=args.gamma)
+        except ImageError as e:
             raise UsageError(str(e)) from None
-    return {"image": args.image, "ellipses": found}
+        if overlay_path:
+            try:
+                overlay(img, found, overlay_path)
+            except OSError as e:
+                raise UsageError(str(e)) from None
+        return {"image": path, "ellipses": found}
+
+    return _each_image(args.image, one, args.overlay)
 
 
 def cmd_locate(args):
     from .ellipses import ImageError
-    from .locate import locate, overlay, to_csv
+    from .locate import CSV_COLUMNS, locate, overlay, to_csv
 
     camera = _load_camera_arg(args.camera)
     if args.gamma is not None:
@@ -253,22 +285,48 @@ def cmd_locate(args):
     target = _load_target_arg(args.target) if args.target is not None else None
     if args.sphere and (args.second is not None or args.coplanar):
         raise UsageError("--sphere does not combine with --second or --coplanar")
-    img = _read_image_arg(args.image)
+    if args.second is not None and len(args.image) > 1:
+        raise UsageError("--second goes with one IMAGE")
     img2 = _read_image_arg(args.second) if args.second is not None else None
-    _check_size(camera, img)
     _check_size(camera, img2, "second image")
-    try:
-        result = locate(img, camera, args.radius, coplanar=args.coplanar, second=img2, shift=args.shift,
-                        sphere=args.sphere, polarity=args.polarity, target=target, handedness=args.handedness)
-    except ImageError as e:
-        raise UsageError(str(e)) from None
-    result = {"image": args.image, **result}
-    if args.overlay:
+
+    def one(path, overlay_path):
+        img = _read_image_arg(path)
+        _check_size(camera, img)
         try:
-            overlay(img, camera, result, args.overlay)
-        except OSError as e:
+            result = locate(img, camera, args.radius, coplanar=args.coplanar, second=img2, shift=args.shift,
+                            sphere=args.sphere, polarity=args.polarity, target=target, handedness=args.handedness)
+        except ImageError as e:
             raise UsageError(str(e)) from None
-    return to_csv(result) if args.format == "csv" else result
+        result = {"image": path, **result}
+        if overlay_path:
+            try:
+                overlay(img, camera, result, overlay_path)
+            except OSError as e:
+                raise UsageError(str(e)) from None
+        return result
+
+    result, failed = _each_image(args.image, one, args.overlay)
+    if args.format != "csv":
+        return result, failed
+    if len(args.image) == 1:
+        return to_csv(result), failed
+    # Several images: their rows one after another, the image first.
+    rows = [f"image,{','.join(CSV_COLUMNS)}"]
+    for r in result["results"]:
+        if "error" not in r:
+            rows += [f"{_csv_cell(r['image'])},{line}" for line in to_csv(r).splitlines()[1:]]
+    return "\n".join(rows), failed
+
+
+def _csv_cell(text):
+    """``text`` as one CSV field (quoted where it holds a comma, a quote or a line break)."""
+    import csv
+    import io
+
+    buf = io.StringIO()
+    csv.writer(buf, lineterminator="").writerow([text])
+    return buf.getvalue()
 
 
 def cmd_simulate(args) -> dict:
@@ -357,7 +415,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp.set_defaults(func=cmd_pose2)
 
     sp = sub.add_parser("ellipses", help="the image stage: subpixel ellipses of circular features in an image")
-    sp.add_argument("image", metavar="IMAGE")
+    sp.add_argument("image", metavar="IMAGE", nargs="+",
+                    help="one image, or several: then {\"results\": [...]}, one per image, and --overlay is a DIR")
     sp.add_argument("--camera", metavar="CAM.json", help="undistort edge points and add conic_image (image plane)")
     sp.add_argument("--polarity", choices=("auto", "dark", "bright"), default="auto",
                     help="dark blobs on light, bright on dark, or both (default)")
@@ -367,11 +426,14 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--refine", choices=("grey", "none"), default="grey",
                     help="fit the ellipse to the grey levels (default; most accurate) or stop at the edge fit")
     sp.add_argument("--out", metavar="FILE", help="write the JSON here instead of stdout")
-    sp.add_argument("--overlay", metavar="OUT.png", help="draw the fitted ellipses, their centres and indices")
+    sp.add_argument("--overlay", metavar="OUT.png",
+                    help="draw the fitted ellipses, their centres and indices (several images: a directory)")
     sp.set_defaults(func=cmd_ellipses)
 
     sp = sub.add_parser("locate", help="every circle's (or sphere's) 3-D pose in an image (the seed's whole system)")
-    sp.add_argument("image", metavar="IMAGE")
+    sp.add_argument("image", metavar="IMAGE", nargs="+",
+                    help="one image, or several: then {\"results\": [...]}, one per image (CSV: an image column), "
+                         "and --overlay is a DIR")
     sp.add_argument("--camera", metavar="CAM.json", required=True)
     sp.add_argument("--radius", type=_positive("radius"), help="circle (or sphere) radius, in the world's unit")
     sp.add_argument("--coplanar", action="store_true", help="all circles on one plane: resolves the two-fold ambiguity")
@@ -384,7 +446,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--sphere", action="store_true", help="locate spheres of --radius instead of circles")
     sp.add_argument("--polarity", choices=("auto", "dark", "bright"), default="auto")
     sp.add_argument("--gamma", type=_positive("gamma"), help=GAMMA_HELP)
-    sp.add_argument("--overlay", metavar="OUT.png", help="draw what was found")
+    sp.add_argument("--overlay", metavar="OUT.png", help="draw what was found (several images: a directory)")
     sp.add_argument("--format", choices=("json", "csv"), default="json")
     sp.add_argument("--out", metavar="FILE", help="write the result here instead of stdout")
     sp.set_defaults(func=cmd_locate)
@@ -509,9 +571,10 @@ def main(argv=None) -> int:
                 from numba.core import event
 
                 event.unregister("numba:compile", notice)
+        result, failed = result if args.func in (cmd_ellipses, cmd_locate) else (result, False)
         # simulate's --out names the image it wrote; its summary goes to stdout.
         _emit(result, None if getattr(args, "_out_is_image", False) else getattr(args, "out", None))
-        return 0
+        return EXIT_BAD_INPUT if failed else 0
     except UsageError as e:
         print(f"circlepose: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
