@@ -124,7 +124,7 @@ def _ideal_chain(light, m, px, py, q_px, inside, outside, blur_px, grey, lo, hi,
     x, y = x[keep], y[keep]
     if x.shape[0] < MIN_POINTS:
         return 1, x.shape[0], q_px, np.full((5, 5), np.nan)
-    q, cov, d, w = fit_core(x, y, q_px, False, 50)
+    q, cov, d, w = fit_core(x, y, q_px, False, 50, 0.0)  # (all arguments: an omitted one compiles it again)
     if not fit_ok(q):
         return 2, x.shape[0], q, cov
     if grey:
