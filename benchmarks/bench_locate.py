@@ -8,21 +8,29 @@ The seed's set-up (25 mm holes on a 37 mm pitch at 864 mm, 25 mm lens, sx =
 camera. Prints the mean normal error and mean centre error against the
 truth, beside what each fit's own covariance predicts (`normal_std_deg`,
 `center_std`): the measured RMS should match the predicted one, and the
-predicted mean is the information the image holds.
+predicted mean is the information the image holds. Then the time per frame
+(best of 3, one thread) of the image stage with the camera, of `locate
+--coplanar` and of `locate --target` (the plate's 6 x 5 grid), in the same run.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import sys
+import time
 
-import numpy as np
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from circlepose.camera_file import camera_from_dict  # noqa: E402
+from circlepose.ellipses import find_ellipses  # noqa: E402
 from circlepose.locate import locate  # noqa: E402
+from circlepose.target import target_from_dict  # noqa: E402
 from tests.scenes import seed_plate  # noqa: E402
 
 
@@ -31,12 +39,19 @@ def main():
     ap.add_argument("--plates", type=int, default=12)
     args = ap.parse_args()
     ang, pred, cerr, cpred = [], [], [], []
+    times = {"image stage, with the camera": [], "locate --coplanar": [], "locate --target": []}
     for k in range(args.plates):
         pol = "bright" if k % 2 else "dark"
         bg, fg = (20, 210) if pol == "bright" else (210, 20)
         img, truth = seed_plate(kappa1=4e-4, sx=1.02, polarity=pol, noise=1.0, blur=0.6, seed=20 + k,
                                 background=bg, foreground=fg)
-        res = locate(img, camera_from_dict(truth["camera"]), 12.5, coplanar=True)
+        cam = camera_from_dict(truth["camera"])
+        res = locate(img, cam, 12.5, coplanar=True)
+        grid = target_from_dict({"grid": {"rows": 5, "cols": 6, "pitch": 37.0, "radius": 12.5}})
+        for name, run in zip(times, (lambda: find_ellipses(img, camera=cam, polarity=pol),
+                                     lambda: locate(img, cam, 12.5, coplanar=True, polarity=pol),
+                                     lambda: locate(img, cam, None, target=grid, polarity=pol))):
+            times[name].append(_best(run))
         true_c = np.array([c["center_cam"] for c in truth["circles"]])
         true_n = np.array([c["normal_cam"] for c in truth["circles"]])
         for c in res["circles"]:
@@ -54,6 +69,19 @@ def main():
     print(f"centre: mean error {np.linalg.norm(cerr, axis=1).mean():.4f} mm; RMS x, y, z "
           f"{np.sqrt(np.mean(cerr**2, axis=0)).round(4).tolist()} mm, predicted "
           f"{np.sqrt(np.mean(cpred**2, axis=0)).round(4).tolist()} mm")
+    t0 = statistics.median(times["image stage, with the camera"])
+    print(f"{'time per frame (median of plates)':<36} {'ms':>8} {'vs image stage':>15}")
+    for name, ts in times.items():
+        print(f"{name:<36} {statistics.median(ts):8.2f} {statistics.median(ts) / t0:14.2f}x")
+
+
+def _best(run, repeat=3):
+    ts = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        run()
+        ts.append(time.perf_counter() - t)
+    return min(ts) * 1e3
 
 
 if __name__ == "__main__":
