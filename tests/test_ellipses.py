@@ -286,3 +286,29 @@ def test_real_photographs_with_a_camera_never_raise():
         img = cv2.imread(str(shared_path(f"rct-10x10/images/{k}.png")), cv2.IMREAD_GRAYSCALE)
         found = find_ellipses(img, camera=cam, polarity="dark")
         assert sum("conic_image" in f for f in found) >= 90
+
+
+def test_a_misfitting_edge_is_said_not_hidden():
+    """Dots with a glow inside their edge (a wide second blur, as the laparoscope's against their clipped
+    background): the grey-level model's single Gaussian misfits, its centre leaves the edge fit's, and the
+    record says so; the same dots without the glow have no warning (measured: none of 300 bench circles)."""
+    W, H = 320, 160
+    cam = {"model": "opencv", "width": W, "height": H, "K": [[400, 0, (W - 1) / 2], [0, 400, (H - 1) / 2], [0, 0, 1]],
+           "dist": [0] * 5}
+    circles = [{"center": [x, 0, 100], "radius": 5} for x in (-20, 0, 20)]
+    img, _ = render({"camera": cam, "target": {"circles": circles}, "blur_px": 0.7, "noise": 1.0, "seed": 3,
+                     "background": 200, "foreground": 40})
+    assert not any("warning" in f for f in find_ellipses(img))
+    # The glow: a tenth of the contrast spread 8 px, off-centre in each dot (as a lens's veiling glare is).
+    import cv2
+
+    dark = (img < 120).astype(np.float32)
+    glow = cv2.GaussianBlur(dark, (0, 0), 8.0)
+    glow = np.roll(glow, 6, axis=1)
+    lit = np.clip(img.astype(np.float32) + 60.0 * glow * dark, 0, 255).astype(np.uint8)
+    found, edge = find_ellipses(lit), find_ellipses(lit, refine="none")
+    # Measured: the grey-level centres 0.19 px off, 7 std; the edge fit's within 0.02 px.
+    assert len(found) == 3 and all("understates the error" in f.get("warning", "") for f in found)
+    true_u = np.sort([f["center"][0] for f in find_ellipses(img)])
+    assert np.all(np.abs(np.sort([f["center"][0] for f in found]) - true_u) > 0.1)
+    assert np.all(np.abs(np.sort([f["center"][0] for f in edge]) - true_u) < 0.05)

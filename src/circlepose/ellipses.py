@@ -155,7 +155,9 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
     and ``ellipse_ideal``, the same ellipse in the camera's ideal pixels
     (``H_px_from_image`` of the image plane) with ``cov``, the covariance of
     ``(xc, yc, a, b, angle_rad)`` (-1 where it is unknown);
-    a candidate whose fit failed has ``error`` instead of the geometry.
+    a candidate whose fit failed has ``error`` instead of the geometry, and
+    one whose grey-level and edge fits disagree beyond their errors has a
+    ``warning`` (`_fits_apart`: the edge is not the model's blurred step).
 
     A float image whose levels lie in [0, 1] is taken as such (the
     detection's ``min_contrast`` is in levels of 255).
@@ -266,10 +268,11 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
     `fit.fit_ellipse` from the blob's moments ellipse ``start``, `edges.curvature_correction`,
     `refine.refine_grey`.
 
-    Returns ``(status, q, cov, residuals, px, py, blur_px, edge_rms, q_grey)``: ``status`` 0, or 1 (too few
-    edge points) or 2 (the edge fit diverged); ``q, cov, residuals`` the final fit's (the grey-level fit's
-    unless it failed, and then ``q_grey`` is NaN); ``(px, py)`` the edge points in the image; ``blur_px``
-    the edges' (`edges.EdgePoints.image_blur_px`).
+    Returns ``(status, q, cov, residuals, px, py, blur_px, edge_rms, q_grey, apart)``: ``status`` 0, or 1
+    (too few edge points) or 2 (the edge fit diverged); ``q, cov, residuals`` the final fit's (the
+    grey-level fit's unless it failed, and then ``q_grey`` is NaN); ``(px, py)`` the edge points in the
+    image; ``blur_px`` the edges' (`edges.EdgePoints.image_blur_px`); ``apart`` `_fits_apart`'s (NaN
+    without a grey-level fit).
     """
     v0, v1, u0, u1 = roi
     gx, gy = gradient_roi(light, v0, v1, u0, u1, g0, g1)
@@ -278,8 +281,9 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
     blur = image_blur(sigma, SIGMA_GRAD)
     px, py = pts[:, 0] + u0, pts[:, 1] + v0
     nan = np.full(8, np.nan)
+    apart = (np.nan, np.nan)
     if px.shape[0] < MIN_POINTS:
-        return 1, start, np.full((5, 5), np.nan), np.zeros(0), px, py, blur, np.nan, nan
+        return 1, start, np.full((5, 5), np.nan), np.zeros(0), px, py, blur, np.nan, nan, apart
     smoothing = 0.0 if grey else CORRELATION_PX  # (the edge fit's covariance is only needed without the grey one)
     refit = correct and math.isfinite(sigma)
     q, cov, d, _ = fit_core(px, py, start, False, 50, 0.0 if refit else smoothing)
@@ -287,7 +291,7 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
         curvature_shift(px, py, q, sigma)
         q, cov, d, _ = fit_core(px, py, q, False, 50, smoothing)
     if not fit_ok(q):
-        return 2, q, cov, d, px, py, blur, np.nan, nan
+        return 2, q, cov, d, px, py, blur, np.nan, nan, apart
     edge_rms = math.sqrt(d @ d / d.shape[0])
     if grey:
         seed = q.copy()
@@ -301,9 +305,32 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
             seed[3] += 0.5 * sigma * sigma * q[3] / a2
         g, g_cov, r, status = grey_fit_image(light, seed, inside, outside, blur, BAND_SIGMAS, lo, hi, others)
         if status == 0:
-            return 0, g[:5].copy(), g_cov, r, px, py, blur, edge_rms, g
+            return 0, g[:5].copy(), g_cov, r, px, py, blur, edge_rms, g, _fits_apart(px, py, q, cov, d, g, g_cov)
         cov = correlated_covariance(px, py, q, d, np.ones(d.shape[0]), CORRELATION_PX)
-    return 0, q, cov, d, px, py, blur, edge_rms, nan
+    return 0, q, cov, d, px, py, blur, edge_rms, nan, apart
+
+
+FITS_APART_STD = 4.0  # `_fits_apart`'s limit for a warning
+
+
+@numba.njit(cache=True)
+def _fits_apart(px, py, q, cov, d, g, g_cov):
+    """How far the grey-level fit's centre ``g`` lies from the edge fit's ``q``: ``(px, in standard
+    deviations)``, the two fits' errors taken as independent. The edge fit's centre is unbiased without its
+    curvature correction (the shift is symmetric about the centre), so where the edge's profile is the
+    model's blurred step the two agree (measured: at most 1.6 std on bench_ellipses.py's 300 circles, 3.0
+    on rendered plates at noise 0.3-4 and blur 0.4-3 px, 2.8 on the 1503 rct dots). On the laparoscope's
+    (a background clipped at 255, a sharp edge with a glow inside) they are 2.4-7.9 std apart, median,
+    0.46-1.19 px: the grey-level model misfits there, and its std says nothing of that.
+    ``cov``: the edge fit's for independent points, which is cheap and smaller than the correlated one
+    (`fit.correlated_covariance`), which is computed only when that decides."""
+    dx, dy = g[0] - q[0], g[1] - q[1]
+    dist = math.hypot(dx, dy)
+    grey_var = g_cov[0, 0] + g_cov[1, 1]
+    if dist * dist <= FITS_APART_STD ** 2 * (grey_var + cov[0, 0] + cov[1, 1]):
+        return dist, dist / math.sqrt(grey_var + cov[0, 0] + cov[1, 1])  # (at least the true ratio: below the limit)
+    c = correlated_covariance(px, py, q, d, np.ones(d.shape[0]), CORRELATION_PX)
+    return dist, dist / math.sqrt(grey_var + c[0, 0] + c[1, 1])
 
 
 def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others):
@@ -336,7 +363,7 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
     else:
         # The grey-level fit models the blur itself: the corrected edge fit is only needed without it.
         correct = correct_bias and (refine == "none" or camera is not None)
-        status, q, cov, res, px, py, edge_blur, edge_rms, g = _gradient_chain(
+        status, q, cov, res, px, py, edge_blur, edge_rms, g, (apart_px, apart_std) = _gradient_chain(
             img, cand.roi, *gaussian_kernels(SIGMA_GRAD), cand.label_mask, 1.0 if cand.polarity == "dark" else -1.0,
             start, cand.inside_level, cand.outside_level, correct, refine == "grey", *clip, others)
         n_edges = len(px)
@@ -346,6 +373,10 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
         edge_rms, blur = _finite_or_none(edge_rms), edge_blur
         if not math.isnan(g[0]):
             grey_rms, blur, rec["contrast"] = math.sqrt(float(res @ res) / len(res)), float(g[7]), float(abs(g[6]))
+            if apart_std > FITS_APART_STD:
+                rec["warning"] = (f"the grey-level fit's centre is {apart_px:.2g} px ({apart_std:.2g} std) from the "
+                                  "edge fit's: the edge is not a blurred step (glare, texture?), and center_std_px "
+                                  "understates the error")
         if not reason:
             xc, yc, a, b, t = q[:5].tolist()
             geometry = ([xc, yc], [a, b], math.degrees(t), ellipse_params_to_conic(q).tolist())

@@ -416,7 +416,8 @@ def _pose_std(found, camera, radius, pose):
 
 def _ellipse_part(f):
     return {"ellipse": {"center": f["center"], "semi_axes": f["semi_axes"], "angle_deg": f["angle_deg"]},
-            "conic_px": f["conic_px"], "edge_points": f["edge_points"], "fit_rms_px": f["fit_rms_px"]}
+            "conic_px": f["conic_px"], "edge_points": f["edge_points"], "fit_rms_px": f["fit_rms_px"],
+            **({"warning": f["warning"]} if "warning" in f else {})}
 
 
 def _two_view(found, conics, camera, second, shift, polarity):
