@@ -288,7 +288,7 @@ def test_real_photographs_with_a_camera_never_raise():
         assert sum("conic_image" in f for f in found) >= 90
 
 
-def test_a_misfitting_edge_is_said_not_hidden():
+def test_a_misfitting_edge_is_said_not_hidden(tmp_path):
     """Dots with a glow inside their edge (a wide second blur, as the laparoscope's against their clipped
     background): the grey-level model's single Gaussian misfits, its centre leaves the edge fit's, and the
     record says so; the same dots without the glow have no warning (measured: none of 300 bench circles)."""
@@ -312,3 +312,13 @@ def test_a_misfitting_edge_is_said_not_hidden():
     true_u = np.sort([f["center"][0] for f in find_ellipses(img)])
     assert np.all(np.abs(np.sort([f["center"][0] for f in found]) - true_u) > 0.1)
     assert np.all(np.abs(np.sort([f["center"][0] for f in edge]) - true_u) < 0.05)
+    # The overlay draws them magenta, the clean ones green.
+    from circlepose.ellipses import overlay
+
+    for image, warned in ((lit, True), (img, False)):
+        path = tmp_path / "found.png"
+        overlay(image, find_ellipses(image), path)
+        drawn = cv2.imread(str(path)).astype(int)
+        magenta = (drawn[..., 0] > 200) & (drawn[..., 2] > 200) & (drawn[..., 1] < 80)
+        green = (drawn[..., 1] > 150) & (drawn[..., 0] < 100) & (drawn[..., 2] < 100)
+        assert (magenta.sum() > 100, green.sum() > 100) == (warned, not warned)

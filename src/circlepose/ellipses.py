@@ -421,13 +421,18 @@ def draw_ellipse(canvas, center, semi_axes, angle_deg, colour=(0, 200, 0), label
                     (255, 255, 0), 1, cv2.LINE_AA)
 
 
+WARNING_COLOUR = (255, 0, 255)  # magenta (BGR): an ellipse whose record has a ``warning``
+
+
 def overlay(image, found, path) -> None:
-    """Draw what `find_ellipses` found (each fitted ellipse, its centre and its index in the list) and write
-    it to ``path``; raises OSError when it cannot."""
+    """Draw what `find_ellipses` found (each fitted ellipse, green, or magenta where its record has a
+    ``warning``, its centre and its index in the list) and write it to ``path``; raises OSError when it
+    cannot."""
     canvas = grey_canvas(image)
     for k, e in enumerate(found):
         if "error" not in e:
-            draw_ellipse(canvas, e["center"], e["semi_axes"], e["angle_deg"], label=k)
+            draw_ellipse(canvas, e["center"], e["semi_axes"], e["angle_deg"], label=k,
+                         **({"colour": WARNING_COLOUR} if "warning" in e else {}))
     save_picture(canvas, path)
 
 

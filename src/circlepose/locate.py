@@ -40,7 +40,7 @@ import numba
 import numpy as np
 
 from .conics import conic_to_ellipse
-from .ellipses import draw_ellipse, find_ellipses, grey_canvas, save_picture
+from .ellipses import WARNING_COLOUR, draw_ellipse, find_ellipses, grey_canvas, save_picture
 from .pose.uncertainty import angle_std_deg, pose_covariance
 from .pose import circle_pose, sphere_center, two_view_pose
 
@@ -467,7 +467,8 @@ def _two_view(found, conics, camera, second, shift, polarity):
 
 
 def overlay(image, camera, result, path) -> None:
-    """Draw what `locate` found: ellipses, centres, chosen normals as arrows, ids."""
+    """Draw what `locate` found: ellipses (magenta where a record has a ``warning``), centres, chosen normals
+    as arrows, ids."""
     canvas = grey_canvas(image)
     S = 16  # subpixel drawing: coordinates in 1/16 px
 
@@ -478,7 +479,8 @@ def overlay(image, camera, result, path) -> None:
     items = result.get("circles", result.get("spheres", []))
     for k, c in enumerate(items):
         e = c["ellipse"]
-        draw_ellipse(canvas, e["center"], e["semi_axes"], e["angle_deg"], label=c.get("id", k))
+        draw_ellipse(canvas, e["center"], e["semi_axes"], e["angle_deg"], label=c.get("id", k),
+                     **({"colour": WARNING_COLOUR} if "warning" in c else {}))
         sols = c.get("solutions", [])
         for j, sol in enumerate(sols):
             chosen = c.get("chosen") == j
