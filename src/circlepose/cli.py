@@ -212,22 +212,23 @@ def _check_size(camera, img, name="image"):
                          f"{camera.width} x {camera.height}")
 
 
-def _each_image(paths, one, overlay):
-    """``one(path, overlay_path)`` for each image. One image: its result, and its error ends the command.
-    Several (an extension of DESIGN.md's one-image contract): ``{"results": [...]}`` in order, a failed
-    image's entry ``{"image": path, "error": why}`` (also said on stderr, and the exit code is 2 once all
-    are done), its overlay ``DIR/STEM.overlay.png`` in the directory ``overlay``; progress on a terminal.
-    Returns ``(result, failed)``."""
+def _each_image(args, one):
+    """``one(path, overlay_path)`` for each of ``args.image``. One image: its result, and its error ends the
+    command. Several (an extension of DESIGN.md's one-image contract): ``{"results": [...]}`` in order, a
+    failed image's entry ``{"image": path, "error": why}`` (also said on stderr, and ``args._failed`` makes
+    the exit code 2 once all are done), its overlay ``DIR/STEM.overlay.png`` in the directory
+    ``args.overlay``; progress on a terminal."""
     import os
 
+    paths, overlay = args.image, args.overlay
     if len(paths) == 1:
-        return one(paths[0], overlay), False
+        return one(paths[0], overlay)
     if overlay:
         try:
             os.makedirs(overlay, exist_ok=True)
         except OSError as e:
             raise UsageError(f"cannot write overlays to {overlay}: {e.strerror}") from None
-    results, failed = [], False
+    results = []
     for k, path in enumerate(paths):
         if sys.stderr.isatty():
             print(f"circlepose: [{k + 1}/{len(paths)}] {path}", file=sys.stderr, flush=True)
@@ -238,8 +239,8 @@ def _each_image(paths, one, overlay):
             why = str(e) if path in str(e) else f"{path}: {e}"
             print(f"circlepose: error: {why}", file=sys.stderr)
             results.append({"image": path, "error": why})
-            failed = True
-    return {"results": results}, failed
+            args._failed = True
+    return {"results": results}
 
 
 def cmd_ellipses(args):
@@ -262,12 +263,12 @@ def cmd_ellipses(args):
                 raise UsageError(str(e)) from None
         return {"image": path, "ellipses": found}
 
-    return _each_image(args.image, one, args.overlay)
+    return _each_image(args, one)
 
 
 def cmd_locate(args):
     from .ellipses import ImageError
-    from .locate import CSV_COLUMNS, locate, overlay, to_csv
+    from .locate import locate, overlay, to_csv
 
     camera = _load_camera_arg(args.camera)
     if args.gamma is not None:
@@ -306,27 +307,8 @@ def cmd_locate(args):
                 raise UsageError(str(e)) from None
         return result
 
-    result, failed = _each_image(args.image, one, args.overlay)
-    if args.format != "csv":
-        return result, failed
-    if len(args.image) == 1:
-        return to_csv(result), failed
-    # Several images: their rows one after another, the image first.
-    rows = [f"image,{','.join(CSV_COLUMNS)}"]
-    for r in result["results"]:
-        if "error" not in r:
-            rows += [f"{_csv_cell(r['image'])},{line}" for line in to_csv(r).splitlines()[1:]]
-    return "\n".join(rows), failed
-
-
-def _csv_cell(text):
-    """``text`` as one CSV field (quoted where it holds a comma, a quote or a line break)."""
-    import csv
-    import io
-
-    buf = io.StringIO()
-    csv.writer(buf, lineterminator="").writerow([text])
-    return buf.getvalue()
+    result = _each_image(args, one)
+    return to_csv(result) if args.format == "csv" else result
 
 
 def cmd_simulate(args) -> dict:
@@ -571,10 +553,9 @@ def main(argv=None) -> int:
                 from numba.core import event
 
                 event.unregister("numba:compile", notice)
-        result, failed = result if args.func in (cmd_ellipses, cmd_locate) else (result, False)
         # simulate's --out names the image it wrote; its summary goes to stdout.
         _emit(result, None if getattr(args, "_out_is_image", False) else getattr(args, "out", None))
-        return EXIT_BAD_INPUT if failed else 0
+        return EXIT_BAD_INPUT if getattr(args, "_failed", False) else 0  # (`_each_image`)
     except UsageError as e:
         print(f"circlepose: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -432,7 +432,7 @@ def _window(radius, S=32):
     sy, sx = np.meshgrid(sub, sub, indexing="ij")
     w = ((ox[..., None, None] + sx) ** 2 + (oy[..., None, None] + sy) ** 2 <= radius * radius).mean(axis=(2, 3))
     keep = w > 0
-    return ox[keep].astype(float), oy[keep].astype(float), w[keep] / w[keep].sum()
+    return ox[keep].astype(np.int64), oy[keep].astype(np.int64), w[keep] / w[keep].sum()
 
 
 _MOMENT_RADIUS = 3.5
@@ -453,7 +453,7 @@ def moment_edges(roi, at_uv) -> EdgePoints:
     """
     I = np.asarray(roi, dtype=np.float64)
     uv = np.asarray(at_uv, dtype=np.int64).reshape(-1, 2)
-    pts, n, contrast = _moment_core(I, uv, _WX.astype(np.int64), _WY.astype(np.int64), _WW, _MOMENT_RADIUS)
+    pts, n, contrast = _moment_core(I, uv, _WX, _WY, _WW, _MOMENT_RADIUS)
     return EdgePoints(pts, n, contrast, float("nan"))
 
 

@@ -359,7 +359,8 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
         if fit:
             q = [*fit.center.tolist(), *fit.semi_axes.tolist()]
             geometry = (q[:2], q[2:], fit.angle_deg, fit.conic.tolist())
-            px, py, q_px = np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1]), fit.params
+            if camera is not None:
+                px, py, q_px = np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1]), fit.params
     else:
         # The grey-level fit models the blur itself: the corrected edge fit is only needed without it.
         correct = correct_bias and (refine == "none" or camera is not None)

@@ -499,29 +499,38 @@ CSV_COLUMNS = ["id", "u", "v", "a", "b", "angle_deg", "solution", "chosen", "x",
 
 
 def to_csv(result) -> str:
-    """One row per solution (and one empty row for a circle without any)."""
+    """One row per solution (and one empty row for a circle without any); for several images'
+    ``{"results": [...]}``, their rows one after another, an ``image`` column first (failed images: none)."""
     import csv
     import io
 
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(CSV_COLUMNS)
+    batch = "results" in result
+    w.writerow(["image"] * batch + CSV_COLUMNS)
+    for r in result["results"] if batch else [result]:
+        if "error" not in r:
+            for row in _csv_rows(r):
+                w.writerow([r["image"]] * batch + row)
+    return buf.getvalue().rstrip("\n")
+
+
+def _csv_rows(result):
     items = result.get("circles", result.get("spheres", []))
     for k, c in enumerate(items):
         e = c["ellipse"]
         head = [k, *e["center"], *e["semi_axes"], e["angle_deg"]]
         if "solutions" not in c:  # a sphere
-            w.writerow(head + [0, 1] + (c["center"] or [""] * 3) + [""] * 3 + (c["center_world"] or [""] * 3)
-                       + [""] * 8)
+            yield (head + [0, 1] + (c["center"] or [""] * 3) + [""] * 3 + (c["center_world"] or [""] * 3)
+                   + [""] * 8)
             continue
         if not c["solutions"]:
-            w.writerow(head + [""] * (len(CSV_COLUMNS) - len(head)))
+            yield head + [""] * (len(CSV_COLUMNS) - len(head))
         for j, sol in enumerate(c["solutions"]):
             chosen = c["chosen"] == j
             world = (c["center_world"] or [""] * 3) + (c["normal_world"] or [""] * 3) if chosen else [""] * 6
             std = (sol.get("center_std") or [""] * 3) + [sol.get("normal_std_deg", "") or ""]
-            w.writerow(head + [j, int(chosen)] + sol["center"] + sol["normal"] + world + [c.get("radius", "")] + std)
-    return buf.getvalue().rstrip("\n")
+            yield head + [j, int(chosen)] + sol["center"] + sol["normal"] + world + [c.get("radius", "")] + std
 
 
 def _with_target(found, conics, camera, target, radius, facing):
