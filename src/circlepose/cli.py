@@ -160,6 +160,8 @@ def cmd_calibrate_tsai(args) -> dict:
         raise UsageError(f"sensor file {args.sensor} must hold a JSON object")
     if (args.points is None) == (args.image is None) or (args.image is not None) != (args.target is not None):
         raise UsageError("give either POINTS.txt, or --image IMAGE with --target T.json")
+    if args.fit_plates and args.image is None:
+        raise UsageError("--fit-plates needs --image and --target (the plates are the target file's)")
     try:
         sensor = Sensor.from_dict(sensor_dict)
         if args.image is None:
@@ -168,7 +170,7 @@ def cmd_calibrate_tsai(args) -> dict:
         from .calibration.from_image import calibrate_tsai_image
 
         res = calibrate_tsai_image(_read_image_arg(args.image), _load_target_arg(args.target), sensor,
-                                   method=args.method, gamma=args.gamma)
+                                   method=args.method, gamma=args.gamma, fit_plates=args.fit_plates)
     except CalibrationError as e:
         raise UsageError(str(e)) from None
     out = res.calibration.to_dict()
@@ -176,6 +178,8 @@ def cmd_calibrate_tsai(args) -> dict:
     out["dots"] = [{"id": int(i), "pixel": [float(u), float(v)]} for i, (u, v) in zip(res.ids, res.pixels)]
     # A symmetric target (e.g. two equal plates folded) fits equally well with its ids relabelled.
     out["ids_ambiguous"] = bool(res.runner_up_ratio < 1.05)
+    if res.plates:
+        out["plates"] = [p.to_dict() for p in res.plates]
     return out
 
 
@@ -450,6 +454,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="width, height, dx, dy, Ncx, Nfx (optional Cx, Cy nominal centre; sx for coplanar)")
     cp.add_argument("--gamma", type=_positive("gamma"), default=1.0,
                     help="with --image: the image's tone curve, light = (stored / top)^gamma (default 1, linear)")
+    cp.add_argument("--fit-plates", action="store_true",
+                    help="with --image: a folded target's fold is not known; fit each plate's pose (but the one of the "
+                         "target's first dot) with the camera, and print the corrections as \"plates\"")
     cp.add_argument("--method", choices=("auto", "noncoplanar", "coplanar"), default="auto",
                     help="auto: coplanar when the points are on a plane (default)")
     cp.add_argument("--out", metavar="FILE", help="write the camera file here instead of stdout")

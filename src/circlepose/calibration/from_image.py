@@ -24,6 +24,11 @@ Ellipse centres are not projected circle centres (opencv issue 7312): once
 a calibration gives the poses, each dot's image-plane shift between the two
 (`forward.ellipse_center_shift`, with each circle's own normal) is added to
 its ellipse centre and the camera is calibrated again (``passes`` times).
+
+A folded card is not folded at the angle its file says: with ``fit_plates``
+each plate's pose but the first dot's is fitted with the camera
+(`tsai_planes`), from the labelling the nominal fold found, and the centre
+shifts use the fitted plates.
 """
 
 from __future__ import annotations
@@ -39,6 +44,7 @@ from ..forward import ellipse_center_shift
 from ..grid import GridError, find_grid
 from .multiview import GRID_PARAMS
 from .tsai import CalibrationError, Sensor, TsaiCalibration, calibrate_tsai
+from .tsai_planes import refine_plate_poses
 
 __all__ = ["ImageCalibration", "calibrate_tsai_image", "plane_lattices"]
 
@@ -49,6 +55,8 @@ class ImageCalibration:
     ids: np.ndarray  # (M,) target ids of the matched dots
     pixels: np.ndarray  # (M, 2) their bias-corrected centres
     runner_up_ratio: float  # second-best hypothesis' RMS / the best's (inf when there was one)
+    world: np.ndarray | None = None  # (M, 3) the matched dots' centres, with the plates' poses when fitted
+    plates: tuple = ()  # `tsai_planes.PlatePose` of each plate but the reference, when fitted
 
 
 def _steps(s):
@@ -117,20 +125,26 @@ def _orientations(table):
 
 
 def _correspondences(target, lattices, image_tables, ellipses):
-    """World points, ellipse centres, ids, normals and radii of the dots matched by one labelling."""
+    """World points, ellipse centres, ids, normals, radii and plates (the lattice's index) of the dots matched
+    by one labelling."""
     t_idx = np.concatenate([t[i >= 0] for (_, t), i in zip(lattices, image_tables)])
+    plate = np.concatenate([np.full(np.count_nonzero(i >= 0), k) for k, i in enumerate(image_tables)])
     e_idx = np.concatenate([i[i >= 0] for i in image_tables])
     pixels = np.array([ellipses[k]["center"] for k in e_idx])
-    return target.center[t_idx], pixels, target.ids[t_idx], target.normal[t_idx], target.radius[t_idx]
+    return target.center[t_idx], pixels, target.ids[t_idx], target.normal[t_idx], target.radius[t_idx], plate
 
 
 def calibrate_tsai_image(image, target, sensor: Sensor, method: str = "auto", passes: int = 2,
-                         min_fraction: float = 0.95, gamma: float = 1.0) -> ImageCalibration:
+                         min_fraction: float = 0.95, gamma: float = 1.0, fit_plates: bool = False) -> ImageCalibration:
     """Calibrate from one image of the target (see the module's contract); raises `CalibrationError`.
 
     ``gamma``: the image's tone curve (`ellipses.linear_image`); the camera carries it.
+    ``fit_plates``: a folded target's fold is not known; the pose of each plate but the first dot's is fitted
+    with the camera (`tsai_planes.refine_plate_poses`), after the labelling found with the nominal one.
     """
     lattices = plane_lattices(target)
+    if fit_plates and len(lattices) < 2:
+        raise CalibrationError("fitting the plates' poses needs a target on two plates at least")
     ellipses = find_ellipses(image, params=GRID_PARAMS, gamma=gamma)
     shapes = [t.shape for _, t in lattices]
     try:
@@ -144,24 +158,33 @@ def calibrate_tsai_image(image, target, sensor: Sensor, method: str = "auto", pa
         hypotheses += [list(flips) for flips in itertools.product(*[_orientations(tables[p]) for p in perm])]
     results = []
     for h in hypotheses:
-        world, pixels, ids, normals, radii = _correspondences(target, lattices, h, ellipses)
+        world, pixels, ids, normals, radii, plate = _correspondences(target, lattices, h, ellipses)
         try:
             cal = calibrate_tsai(world, pixels, sensor, method=method)
         except CalibrationError:
             continue
-        results.append((cal.rms_px, cal, world, pixels, ids, normals, radii))
+        results.append((cal.rms_px, cal, world, pixels, ids, normals, radii, plate))
     if not results:
         raise CalibrationError("no assignment of the image's dots to the target gives a calibration")
     rms = np.array([r[0] for r in results])
     # Among equally good labellings (a symmetric target), the first: find_grid's own orientation.
     best = int(np.flatnonzero(rms <= rms.min() * (1 + 1e-6))[0])
-    _, cal, world, pixels, ids, normals, radii = results[best]
+    _, cal, world, pixels, ids, normals, radii, plate = results[best]
     others = np.delete(rms, best)
     runner_up = float(others.min() / rms[best]) if len(others) else np.inf
     measured = pixels
-    for _ in range(passes):
-        shift = ellipse_center_shift(cal.camera.project, world, radii, normals=normals)
-        pixels = measured + shift
-        cal = calibrate_tsai(world, pixels, sensor, method=method)
+    poses = []
+    reference = next(k for k, (_, t) in enumerate(lattices) if (t == 0).any())  # the target's first dot's plate
+    fitted_world, fitted_normals = world, normals
+    for k in range(passes + 1):
+        if k:
+            shift = ellipse_center_shift(cal.camera.project, fitted_world, radii, normals=fitted_normals)
+            pixels = measured + shift
+            cal = calibrate_tsai(world, pixels, sensor, method=method) if not fit_plates else cal
+        if fit_plates:
+            cal, fitted_world, poses = refine_plate_poses(cal, world, pixels, plate, sensor, reference, poses, normals)
+            fitted_normals = normals.copy()
+            for p in poses:
+                fitted_normals[plate == p.plate] = normals[plate == p.plate] @ p.R.T
     cal = dataclasses.replace(cal, camera=dataclasses.replace(cal.camera, gamma=gamma))
-    return ImageCalibration(cal, ids, pixels, runner_up)
+    return ImageCalibration(cal, ids, pixels, runner_up, fitted_world, tuple(poses))

@@ -218,6 +218,11 @@ def _camera(p, sensor, sx_fixed):
                       dx=sensor.dx, dy=sensor.dy, Ncx=sensor.Ncx, Nfx=sensor.Nfx, R=R, T=p[3:6])
 
 
+def camera_parameters(cam) -> np.ndarray:
+    """`_camera`'s inverse: the parameter vector (`_NAMES`) of a `TsaiCamera`."""
+    return np.concatenate([Rotation.from_matrix(cam.R).as_rotvec(), cam.T, [cam.f, cam.kappa1, cam.Cx, cam.Cy, cam.sx]])
+
+
 def _residuals(p, sensor, sx_fixed, world, pixels):
     if p[6] <= 0 or not np.all(np.isfinite(p)) or (sx_fixed is None and p[10] <= 0):
         return np.full(pixels.size, 1e6)
