@@ -78,6 +78,16 @@ def test_cli_calibrate_tsai_from_an_image(tmp_path, capsys):
     assert "gamma" not in out
     assert main(args + ["--gamma", "2.2"]) == 0  # the camera file says how its images are to be decoded
     assert json.loads(capsys.readouterr().out)["gamma"] == 2.2
+    assert main(args + ["--fit-plates"]) == 0  # the file's fold is the truth here: the correction is within its std
+    (plate,) = json.loads(capsys.readouterr().out)["plates"]
+    assert plate["normal_nominal"] == [1.0, 0.0, 0.0] and np.allclose(plate["normal"], [1, 0, 0], atol=0.05)
+    assert all(abs(r) < 4 * s for r, s in zip(plate["rotvec_deg"], plate["rotvec_std_deg"]))
+    flat = [{**c, "center": [c["center"][0], c["center"][1], 0.0], "normal": [0, 0, 1]} for c in circles[:30]]
+    (tmp_path / "flat.json").write_text(json.dumps({"circles": flat}))
+    assert main(args[:5] + [str(tmp_path / "flat.json")] + args[6:] + ["--fit-plates"]) == 2
+    assert "two plates" in capsys.readouterr().err
+    assert main(["calibrate", "tsai", "p.txt", "--sensor", str(tmp_path / "s.json"), "--fit-plates"]) == 2
+    assert "--fit-plates needs --image" in capsys.readouterr().err
     assert main(args[:4] + args[6:]) == 2  # --image without --target
     assert "--target" in capsys.readouterr().err
     assert main(["calibrate", "tsai", "--sensor", str(tmp_path / "s.json")]) == 2
@@ -134,3 +144,49 @@ def test_flat_square_grid_is_calibrated_and_its_symmetry_said():
     assert abs(cal.camera.f - 16.0) < 4 * cal.std["f"] and abs(cal.camera.kappa1 - 5e-4) < 4 * cal.std["kappa1"]
     # A square grid fits as well turned by 90 degrees: the ids are not fixed by the image.
     assert res.runner_up_ratio < 1.001
+
+
+def test_a_fold_unlike_the_files_is_fitted_from_the_image():
+    """A rendered folded card opened 6 degrees wider than the file's, plate B moved 1 mm (the camera rolled 30
+    degrees: a fold along an image axis is Sturm and Maybank's critical case, `tests/calibration/test_tsai_planes.py`)."""
+    from scipy.spatial.transform import Rotation
+
+    nominal = folded(rows_b=4)
+    turn = Rotation.from_euler("y", -6.0, degrees=True).as_matrix()
+    true = [{**c, "center": (turn @ c["center"] + [1.0, 0, 0]).tolist(), "normal": (turn @ c["normal"]).tolist()}
+            if c["normal"] == [1, 0, 0] else c for c in nominal]
+    R, T = look_at(np.array([420.0, 40.0, 420.0]), np.array([60.0, 40.0, 60.0]))
+    roll = Rotation.from_euler("z", 30.0, degrees=True).as_matrix()
+    cam = {"model": "tsai", "f": 16.0, "kappa1": 5e-4, "sx": 1.02, "Cx": 318.0, "Cy": 243.0, **SENSOR,
+           "R": (roll @ R).tolist(), "T": (roll @ T).tolist()}
+    img, _ = render({"camera": cam, "target": {"circles": true}, "polarity": "dark", "background": 200,
+                     "foreground": 30, "blur_px": 0.7, "noise": 1.0, "seed": 3})
+    target = target_from_dict({"circles": nominal})
+    plain = calibrate_tsai_image(img, target, Sensor(**SENSOR))
+    res = calibrate_tsai_image(img, target, Sensor(**SENSOR), fit_plates=True)
+    cal = res.calibration
+    # Measured: 0.47 px with the file's fold, 0.0024 px with the plates fitted.
+    assert plain.calibration.rms_px > 0.3 and cal.rms_px < 0.01 and len(res.ids) == len(nominal)
+    for k in ("f", "kappa1", "sx", "Cx", "Cy"):
+        assert abs(getattr(cal.camera, k) - cam[k]) < 4 * cal.std[k], k
+    (pose,) = res.plates
+    assert abs(np.degrees(pose.rotvec[1]) + 6.0) < 4 * np.degrees(pose.rotvec_std[1]) < 0.1
+    truth = np.array([c["center"] for c in true])[res.ids]
+    assert np.abs(res.world - truth).max() < 0.05  # mm, on a 100 mm target
+
+
+@pytest.mark.parametrize("side", ["left", "right"])
+def test_the_laparoscopes_fold_is_not_the_files(side):
+    """niftycal-laparoscope noncoplanar/: model-1.txt folds the card at 90 degrees; fitted, the second plate is
+    turned 23 degrees from that, the same in both images of the stereo pair, which see the same card."""
+    img = cv2.imread(str(shared_path(f"niftycal-laparoscope/noncoplanar/{side}.png")), cv2.IMREAD_GRAYSCALE)
+    m = np.loadtxt(shared_path("niftycal-laparoscope/noncoplanar/model-1.txt"))
+    circles = [{"id": int(i), "center": [x, y, z], "radius": 1.0, "normal": [0, 0, 1] if i < 70 else [1, 0, 0]}
+               for i, x, y, z in m]
+    sensor = Sensor(width=1920, height=540, dx=0.003, dy=0.006, Ncx=1920, Nfx=1920)
+    res = calibrate_tsai_image(img, target_from_dict({"circles": circles}), sensor, fit_plates=True)
+    # Measured: 7.3 and 7.7 px with the file's fold; 1.96 and 2.02 px fitted; turned 23.4 and 23.6 degrees
+    # (std 5.7 and 3.4: the fold runs down the image, near the critical case), mostly about the fold.
+    assert res.calibration.rms_px < 2.5
+    (pose,) = res.plates
+    assert 21.0 < np.degrees(np.linalg.norm(pose.rotvec)) < 26.0 and abs(pose.rotvec[1]) > 0.9 * np.linalg.norm(pose.rotvec)

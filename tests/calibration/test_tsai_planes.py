@@ -67,7 +67,7 @@ def test_the_standard_deviations_are_honest():
 def test_a_fold_along_an_image_axis_is_said_to_be_weak():
     """Sturm and Maybank's critical configuration: with the aspect ratio (``sx``) unknown, plates whose common
     line is parallel to an image axis leave the turn about it and ``sx f`` nearly one unknown. Measured: the
-    turn's std 4.7 degrees with the fold along the image's y axis, 0.1 with the camera rolled by 30 degrees."""
+    turn's std 4.7 degrees with the fold along the image's y axis, 0.13 with the camera rolled by 30 degrees."""
     sd = {}
     for roll in (0.0, 30.0):
         world, plate, true, pixels = fold_scene(8.0, [1.5, 0.0, -1.0], roll_deg=roll)

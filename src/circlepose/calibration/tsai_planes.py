@@ -20,14 +20,19 @@ J)^-1))``.
 
 Why: a folded card is never folded at the angle its file says. On the
 laparoscope's folded target (`../shared/data/niftycal-laparoscope/`) the
-file's 90 degrees leave 7.3 px RMS; the plates come out 17 degrees wider and
-2 mm along, and the RMS 2.0 px, as OpenCV's ``calibrateCamera`` gets with
-each plate a view of its own and the same one-term distortion.
+file's 90 degrees leave 7.3 px RMS; fitted, the second plate is turned 23
+degrees from the file's (the same in both images of the stereo pair) and
+the RMS is 1.96 px, what OpenCV's ``calibrateCamera`` gets with each plate a
+view of its own and the same one-term distortion.
 
-Preconditions: two plates at least, at a clear angle (plates nearly parallel
-leave the camera's focal length and the plates' distance one unknown: the
-standard deviations say so); each plate's correction is determined by its own
-dots, so a plate needs three of them at least, off a line.
+Preconditions: two plates at least, at a clear angle; three dots a plate at
+least, off a line. With the aspect ratio ``sx`` unknown, as in Tsai's
+non-coplanar method, plates whose common line (the fold) is parallel to an
+image axis are Sturm and Maybank's critical configuration (1999): the turn
+about the fold and ``sx f`` become nearly one unknown (rendered: the turn's
+std 4.7 degrees with the fold along the image's y axis, 0.13 with the camera
+rolled 30 degrees). The standard deviations say so; hold the camera so that
+the fold runs across the image at a slant.
 """
 
 from __future__ import annotations
