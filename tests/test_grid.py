@@ -77,3 +77,29 @@ def test_laparoscope_coplanar_grid_matches_niftycal_ids(side):
     d = np.linalg.norm(g.centers[ref[:, 0].astype(int)] - ref[:, 1:], axis=1)
     # Another program's detector, not ground truth: measured median 1.1-1.4 px, max 3.6 px.
     assert np.median(d) < 2.0 and d.max() < 5.0
+
+
+def test_a_double_step_beside_a_gap_is_not_the_lattice():
+    """Two plates side by side, as a fold's are, their columns closing up in perspective (steps growing 8% and
+    6% a column), with a gap as wide as two of the second plate's steps. At the gap's edge the gap and the
+    double step beyond it repeat each other better than any dot's own steps do, and the lattice grown from
+    there took every other column of both plates."""
+    def columns(x0, step, growth):
+        return x0 + np.concatenate([[0], np.cumsum(step * growth ** np.arange(5))])
+
+    xa = columns(100.0, 30.0, 1.08)
+    xb = columns(0.0, 28.0, 1.06)
+    xb += xa[-1] + xb[2]
+    a = [(x, 100 + 42.0 * r) for r in range(5) for x in xa]
+    b = [(x, 100 + 42.0 * r) for r in range(4) for x in xb]
+    ellipses = [{"center": list(p), "semi_axes": [8.0, 8.0]} for p in a + b]
+    found = 0
+    for rows, plate in ((5, a), (4, b)):  # the lattice grows from the most regular dot, on either plate
+        try:
+            g = find_grid(ellipses, rows, 6, (480, 640), marked=False)
+        except GridError as e:
+            assert "the lattice found is 6 x" in str(e)  # the other plate's, whole
+            continue
+        assert sorted(map(tuple, g.centers.tolist())) == sorted(plate)
+        found += 1
+    assert found == 1

@@ -55,13 +55,19 @@ class Grid:
 
 
 def _lattice_steps(centres, tree, i, k=9):
-    """The two shortest non-parallel steps at dot ``i`` that its neighbours repeat on both sides, or None."""
+    """The two shortest non-parallel steps at dot ``i`` that its neighbours repeat on both sides, or None.
+
+    A step with a dot halfway along it on either side is two steps of a finer lattice, not one: beside a
+    fold or a gap (two plates' columns) a double step can repeat as well as the lattice's own.
+    """
     d, nn = tree.query(centres[i], k=min(k, len(centres)))
     vecs = centres[nn[1:]] - centres[i]
     dd = d[1:]
     cos = vecs @ vecs.T / np.outer(dd, dd)
+    halfway, _ = tree.query(centres[i] + 0.5 * vecs)
+    whole = halfway > 0.25 * dd
     pairs = sorted(((max(dd[a], dd[b]), a, b) for a in range(len(dd)) for b in range(a + 1, len(dd))
-                    if cos[a, b] < -0.95 and max(dd[a], dd[b]) < 1.3 * min(dd[a], dd[b])))
+                    if cos[a, b] < -0.95 and max(dd[a], dd[b]) < 1.3 * min(dd[a], dd[b]) and whole[a] and whole[b]))
     if not pairs:
         return None
     _, a, b = pairs[0]

@@ -146,13 +146,16 @@ def test_flat_square_grid_is_calibrated_and_its_symmetry_said():
     assert res.runner_up_ratio < 1.001
 
 
-def test_a_fold_unlike_the_files_is_fitted_from_the_image():
-    """A rendered folded card opened 6 degrees wider than the file's, plate B moved 1 mm (the camera rolled 30
-    degrees: a fold along an image axis is Sturm and Maybank's critical case, `tests/calibration/test_tsai_planes.py`)."""
+@pytest.mark.parametrize("turn_deg", [-6.0, 6.0])
+def test_a_fold_unlike_the_files_is_fitted_from_the_image(turn_deg):
+    """A rendered folded card opened (closed) 6 degrees from the file's, plate B moved 1 mm (the camera rolled 30
+    degrees: a fold along an image axis is Sturm and Maybank's critical case, `tests/calibration/test_tsai_planes.py`).
+    Closed, the gap at the fold is two of plate B's steps wide, which once grew a lattice of every other column
+    (`tests/test_grid.py`)."""
     from scipy.spatial.transform import Rotation
 
     nominal = folded(rows_b=4)
-    turn = Rotation.from_euler("y", -6.0, degrees=True).as_matrix()
+    turn = Rotation.from_euler("y", turn_deg, degrees=True).as_matrix()
     true = [{**c, "center": (turn @ c["center"] + [1.0, 0, 0]).tolist(), "normal": (turn @ c["normal"]).tolist()}
             if c["normal"] == [1, 0, 0] else c for c in nominal]
     R, T = look_at(np.array([420.0, 40.0, 420.0]), np.array([60.0, 40.0, 60.0]))
@@ -165,12 +168,12 @@ def test_a_fold_unlike_the_files_is_fitted_from_the_image():
     plain = calibrate_tsai_image(img, target, Sensor(**SENSOR))
     res = calibrate_tsai_image(img, target, Sensor(**SENSOR), fit_plates=True)
     cal = res.calibration
-    # Measured: 0.47 px with the file's fold, 0.0024 px with the plates fitted.
+    # Measured: 0.47 and 1.75 px with the file's fold, 0.0024 and 0.0025 px with the plates fitted.
     assert plain.calibration.rms_px > 0.3 and cal.rms_px < 0.01 and len(res.ids) == len(nominal)
     for k in ("f", "kappa1", "sx", "Cx", "Cy"):
         assert abs(getattr(cal.camera, k) - cam[k]) < 4 * cal.std[k], k
     (pose,) = res.plates
-    assert abs(np.degrees(pose.rotvec[1]) + 6.0) < 4 * np.degrees(pose.rotvec_std[1]) < 0.1
+    assert abs(np.degrees(pose.rotvec[1]) - turn_deg) < 4 * np.degrees(pose.rotvec_std[1]) < 0.1
     truth = np.array([c["center"] for c in true])[res.ids]
     assert np.abs(res.world - truth).max() < 0.05  # mm, on a 100 mm target
 
