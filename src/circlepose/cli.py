@@ -160,8 +160,8 @@ def cmd_calibrate_tsai(args) -> dict:
         raise UsageError(f"sensor file {args.sensor} must hold a JSON object")
     if (args.points is None) == (args.image is None) or (args.image is not None) != (args.target is not None):
         raise UsageError("give either POINTS.txt, or --image IMAGE with --target T.json")
-    if args.fit_plates and args.image is None:
-        raise UsageError("--fit-plates needs --image and --target (the plates are the target file's)")
+    if (args.fit_plates or args.overlay) and args.image is None:
+        raise UsageError("--fit-plates and --overlay need --image and --target")
     try:
         sensor = Sensor.from_dict(sensor_dict)
         if args.image is None:
@@ -173,6 +173,8 @@ def cmd_calibrate_tsai(args) -> dict:
                                    method=args.method, gamma=args.gamma, fit_plates=args.fit_plates)
     except CalibrationError as e:
         raise UsageError(str(e)) from None
+    if args.overlay:
+        _tsai_overlay(args, res)
     out = res.calibration.to_dict()
     out["image"] = args.image
     out["dots"] = [{"id": int(i), "pixel": [float(u), float(v)]} for i, (u, v) in zip(res.ids, res.pixels)]
@@ -181,6 +183,23 @@ def cmd_calibrate_tsai(args) -> dict:
     if res.plates:
         out["plates"] = [p.to_dict() for p in res.plates]
     return out
+
+
+def _tsai_overlay(args, res):
+    """`calibrate tsai --image --overlay`: the dots, their ids and the residuals, magnified so that the largest
+    draws about 40 px (1, 2 or 5 times a power of ten, at most 1000)."""
+    import numpy as np
+
+    from .calibration.multiview import overlay_calibration
+
+    projected = res.calibration.camera.project(res.world)
+    reach = 40.0 / max(float(np.max(np.linalg.norm(res.pixels - projected, axis=1))), 1e-12)
+    gain = max([1.0] + [m * 10.0**k for k in range(4) for m in (1, 2, 5) if m * 10.0**k <= min(reach, 1000.0)])
+    try:
+        overlay_calibration(_read_image_arg(args.image), res.pixels, projected, args.overlay, gain=gain,
+                            labels=res.ids.tolist())
+    except OSError as e:
+        raise UsageError(f"cannot write the overlay {args.overlay}: {e}") from None
 
 
 def _read_image_arg(path):
@@ -457,6 +476,8 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--fit-plates", action="store_true",
                     help="with --image: a folded target's fold is not known; fit each plate's pose (but the one of the "
                          "target's first dot) with the camera, and print the corrections as \"plates\"")
+    cp.add_argument("--overlay", metavar="OUT.png",
+                    help="with --image: draw the dots, their ids, the calibrated projections and the residuals")
     cp.add_argument("--method", choices=("auto", "noncoplanar", "coplanar"), default="auto",
                     help="auto: coplanar when the points are on a plane (default)")
     cp.add_argument("--out", metavar="FILE", help="write the camera file here instead of stdout")

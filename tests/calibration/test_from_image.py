@@ -87,7 +87,13 @@ def test_cli_calibrate_tsai_from_an_image(tmp_path, capsys):
     assert main(args[:5] + [str(tmp_path / "flat.json")] + args[6:] + ["--fit-plates"]) == 2
     assert "two plates" in capsys.readouterr().err
     assert main(["calibrate", "tsai", "p.txt", "--sensor", str(tmp_path / "s.json"), "--fit-plates"]) == 2
-    assert "--fit-plates needs --image" in capsys.readouterr().err
+    assert "need --image" in capsys.readouterr().err
+    assert main(args + ["--overlay", str(tmp_path / "fold.overlay.png")]) == 0  # the dots, ids, residuals
+    drawn = cv2.imread(str(tmp_path / "fold.overlay.png"))
+    assert drawn.shape == (*img.shape, 3) and (np.abs(drawn.astype(int) - img[..., None]).max(axis=2) > 60).sum() > 1000
+    capsys.readouterr()
+    assert main(args + ["--overlay", str(tmp_path / "no" / "such" / "dir.png")]) == 2
+    assert "cannot write the overlay" in capsys.readouterr().err
     assert main(args[:4] + args[6:]) == 2  # --image without --target
     assert "--target" in capsys.readouterr().err
     assert main(["calibrate", "tsai", "--sensor", str(tmp_path / "s.json")]) == 2

@@ -516,12 +516,16 @@ def jackknife_std(objects, points, size, flags, K, dist, kept, shape_fit=None):
     return {k: float(v) for k, v in zip(names, spread)}
 
 
-def overlay_calibration(image, points, projected, path, gain=50.0) -> None:
+def overlay_calibration(image, points, projected, path, gain=50.0, labels=None) -> None:
     """Draw one calibration image's dots: measured centres (green), the calibrated projections (red),
-    and their residuals magnified ``gain`` times (yellow), so a pattern in them shows."""
+    and their residuals magnified ``gain`` times (yellow), so a pattern in them shows; ``labels`` (the dots'
+    ids), if given, beside them."""
     canvas = grey_canvas(image)
     S = 16  # subpixel drawing: coordinates in 1/16 px
-    for p, q in zip(np.asarray(points), np.asarray(projected)):
+    for k, (p, q) in enumerate(zip(np.asarray(points), np.asarray(projected))):
+        if labels is not None:
+            cv2.putText(canvas, str(labels[k]), (int(p[0]) + 4, int(p[1]) - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.3,
+                        (255, 255, 0), 1, cv2.LINE_AA)
         a = tuple(int(round(x * S)) for x in p)
         b = tuple(int(round(x * S)) for x in p + gain * (p - q))
         cv2.line(canvas, a, b, (0, 220, 255), 1, cv2.LINE_AA, 4)
