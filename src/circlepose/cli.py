@@ -182,6 +182,10 @@ def cmd_calibrate_tsai(args) -> dict:
     out["ids_ambiguous"] = bool(res.runner_up_ratio < 1.05)
     if res.plates:
         out["plates"] = [p.to_dict() for p in res.plates]
+    if res.fold_suspect:
+        print(f"circlepose: warning: rms {res.calibration.rms_px:.3g} px with the target file's plates, "
+              f"{res.plates_fitted_rms_px:.3g} px with their poses fitted: is the card folded otherwise than its "
+              "file says? (--fit-plates)", file=sys.stderr)
     return out
 
 

@@ -56,6 +56,7 @@ def test_folded_target_recovers_the_camera(rows_b):
     assert cal.rms_px < 0.01  # measured 0.0023 px
     for k in ("f", "kappa1", "sx", "Cx", "Cy"):
         assert abs(getattr(cal.camera, k) - true[k]) < 4 * cal.std[k], k
+    assert not res.fold_suspect and res.plates_fitted_rms_px <= cal.rms_px  # folded as its file says
     if rows_b == 4:  # unequal plates: one labelling fits, and it is the truth
         assert res.runner_up_ratio > 10
         uv = cal.camera.project(np.array([c["center"] for c in circles])[res.ids])
@@ -73,8 +74,10 @@ def test_cli_calibrate_tsai_from_an_image(tmp_path, capsys):
     args = ["calibrate", "tsai", "--image", str(tmp_path / "fold.png"), "--target", str(tmp_path / "t.json"),
             "--sensor", str(tmp_path / "s.json")]
     assert main(args) == 0
-    out = json.loads(capsys.readouterr().out)
+    cap = capsys.readouterr()
+    out = json.loads(cap.out)
     assert out["rms_px"] < 0.01 and len(out["dots"]) == len(circles) and out["ids_ambiguous"] is False
+    assert "warning" not in cap.err  # folded as its file says
     assert "gamma" not in out
     assert main(args + ["--gamma", "2.2"]) == 0  # the camera file says how its images are to be decoded
     assert json.loads(capsys.readouterr().out)["gamma"] == 2.2
@@ -94,6 +97,10 @@ def test_cli_calibrate_tsai_from_an_image(tmp_path, capsys):
     capsys.readouterr()
     assert main(args + ["--overlay", str(tmp_path / "no" / "such" / "dir.png")]) == 2
     assert "cannot write the overlay" in capsys.readouterr().err
+    refolded, _, _, _ = render_refolded(6.0)  # a card folded otherwise than its file says: the CLI says so
+    cv2.imwrite(str(tmp_path / "refolded.png"), refolded)
+    assert main([*args[:3], str(tmp_path / "refolded.png"), *args[4:]]) == 0
+    assert "--fit-plates" in capsys.readouterr().err
     assert main(args[:4] + args[6:]) == 2  # --image without --target
     assert "--target" in capsys.readouterr().err
     assert main(["calibrate", "tsai", "--sensor", str(tmp_path / "s.json")]) == 2
@@ -152,12 +159,10 @@ def test_flat_square_grid_is_calibrated_and_its_symmetry_said():
     assert res.runner_up_ratio < 1.001
 
 
-@pytest.mark.parametrize("turn_deg", [-6.0, 6.0])
-def test_a_fold_unlike_the_files_is_fitted_from_the_image(turn_deg):
-    """A rendered folded card opened (closed) 6 degrees from the file's, plate B moved 1 mm (the camera rolled 30
-    degrees: a fold along an image axis is Sturm and Maybank's critical case, `tests/calibration/test_tsai_planes.py`).
-    Closed, the gap at the fold is two of plate B's steps wide, which once grew a lattice of every other column
-    (`tests/test_grid.py`)."""
+def render_refolded(turn_deg):
+    """The folded card (`folded`, plates of 5 and 4 rows) with plate B turned ``turn_deg`` about the fold and
+    moved 1 mm, seen by the camera of `render_folded` rolled 30 degrees; returns the image, the file's
+    circles, the true ones and the camera."""
     from scipy.spatial.transform import Rotation
 
     nominal = folded(rows_b=4)
@@ -170,8 +175,19 @@ def test_a_fold_unlike_the_files_is_fitted_from_the_image(turn_deg):
            "R": (roll @ R).tolist(), "T": (roll @ T).tolist()}
     img, _ = render({"camera": cam, "target": {"circles": true}, "polarity": "dark", "background": 200,
                      "foreground": 30, "blur_px": 0.7, "noise": 1.0, "seed": 3})
+    return img, nominal, true, cam
+
+
+@pytest.mark.parametrize("turn_deg", [-6.0, 6.0])
+def test_a_fold_unlike_the_files_is_fitted_from_the_image(turn_deg):
+    """A rendered folded card opened (closed) 6 degrees from the file's, plate B moved 1 mm (the camera rolled 30
+    degrees: a fold along an image axis is Sturm and Maybank's critical case, `tests/calibration/test_tsai_planes.py`).
+    Closed, the gap at the fold is two of plate B's steps wide, which once grew a lattice of every other column
+    (`tests/test_grid.py`)."""
+    img, nominal, true, cam = render_refolded(turn_deg)
     target = target_from_dict({"circles": nominal})
     plain = calibrate_tsai_image(img, target, Sensor(**SENSOR))
+    assert plain.fold_suspect
     res = calibrate_tsai_image(img, target, Sensor(**SENSOR), fit_plates=True)
     cal = res.calibration
     # Measured: 0.47 and 1.75 px with the file's fold, 0.0024 and 0.0025 px with the plates fitted.
@@ -193,7 +209,10 @@ def test_the_laparoscopes_fold_is_not_the_files(side):
     circles = [{"id": int(i), "center": [x, y, z], "radius": 1.0, "normal": [0, 0, 1] if i < 70 else [1, 0, 0]}
                for i, x, y, z in m]
     sensor = Sensor(width=1920, height=540, dx=0.003, dy=0.006, Ncx=1920, Nfx=1920)
+    plain = calibrate_tsai_image(img, target_from_dict({"circles": circles}), sensor)
+    assert plain.fold_suspect and plain.calibration.rms_px > 3 * plain.plates_fitted_rms_px  # and the CLI says so
     res = calibrate_tsai_image(img, target_from_dict({"circles": circles}), sensor, fit_plates=True)
+    assert abs(res.calibration.rms_px - plain.plates_fitted_rms_px) < 0.05  # (the centres' shift with the fit)
     # Measured: 7.3 and 7.7 px with the file's fold; 1.96 and 2.02 px fitted; turned 23.4 and 23.6 degrees
     # (std 5.7 and 3.4: the fold runs down the image, near the critical case), mostly about the fold.
     assert res.calibration.rms_px < 2.5

@@ -57,6 +57,23 @@ class ImageCalibration:
     runner_up_ratio: float  # second-best hypothesis' RMS / the best's (inf when there was one)
     world: np.ndarray | None = None  # (M, 3) the matched dots' centres, with the plates' poses when fitted
     plates: tuple = ()  # `tsai_planes.PlatePose` of each plate but the reference, when fitted
+    # Several plates, not fitted: the RMS with them fitted, and whether that fits significantly better (`_fold_test`)
+    plates_fitted_rms_px: float | None = None
+    fold_suspect: bool = False
+
+
+FOLD_F = 20.0  # `_fold_test`'s limit
+
+
+def _fold_test(cal, fitted, n_moving):
+    """Whether fitting the plates' poses (``6 n_moving`` more parameters) lowers the squared residuals beyond
+    what chance does: the F statistic ``((S0 - S1) / q) / (S1 / (2N - p - q))`` over `FOLD_F` (far beyond
+    its 0.1% point, about 4, since a mild misfit of the camera model raises it too). Measured: 2.2-2.3 on
+    rendered cards folded as their file says, 555 and 590 on the laparoscope's two images."""
+    n, q = 2 * len(cal.residuals_px), 6 * n_moving
+    s0, s1 = float(np.sum(cal.residuals_px**2)), float(np.sum(fitted.residuals_px**2))
+    dof = n - 11 - q
+    return dof > 0 and (s0 - s1) / q > FOLD_F * s1 / dof
 
 
 def _steps(s):
@@ -187,4 +204,11 @@ def calibrate_tsai_image(image, target, sensor: Sensor, method: str = "auto", pa
             for p in poses:
                 fitted_normals[plate == p.plate] = normals[plate == p.plate] @ p.R.T
     cal = dataclasses.replace(cal, camera=dataclasses.replace(cal.camera, gamma=gamma))
-    return ImageCalibration(cal, ids, pixels, runner_up, fitted_world, tuple(poses))
+    alt, suspect = None, False
+    if not fit_plates and len(lattices) > 1 and cal.method == "noncoplanar":
+        try:
+            fitted, _, moved = refine_plate_poses(cal, world, pixels, plate, sensor, reference)
+            alt, suspect = fitted.rms_px, _fold_test(cal, fitted, len(moved))
+        except CalibrationError:
+            pass
+    return ImageCalibration(cal, ids, pixels, runner_up, fitted_world, tuple(poses), alt, suspect)
