@@ -276,3 +276,29 @@ def test_the_grid_lookup_is_the_nearest_neighbour(n, spread, reach_scale, seed):
     np.testing.assert_allclose(d[within], dd[within], rtol=1e-12)
     # The same distance (ties between coincident points may pick either).
     np.testing.assert_allclose(np.linalg.norm(pts[k[within]] - q[within], axis=1), dd[within], rtol=1e-12)
+
+
+def test_the_target_pose_fit_reaches_its_minimum():
+    """`locate._pnp` (cv2.solvePnP on the circles' directions) lands on the least-squares minimum of its cost,
+    scipy's to 1e-5 mm: on the rays themselves solvePnP stopped 0.46 mm short at 864 mm."""
+    import cv2
+    from scipy.optimize import least_squares
+
+    from circlepose.locate import _pnp
+
+    rng = np.random.default_rng(1)
+    X = np.array([[37.0 * c, 37.0 * r, 0.0] for r in range(5) for c in range(6)])
+    R = cv2.Rodrigues(np.array([0.3, -0.2, 0.1]))[0]
+    t = np.array([-92.5, -74.0, 864.0])
+    p = X @ R.T + t
+    rays = p[:, :2] / p[:, 2:] + rng.normal(0, 1e-4, (len(X), 2))
+
+    def resid(q):
+        p = X @ cv2.Rodrigues(q[:3])[0].T + q[3:]
+        return (p[:, :2] / p[:, 2:] - rays).ravel()
+
+    start_R, start_t = cv2.Rodrigues(np.array([0.32, -0.17, 0.12]))[0], t + [3.0, -2.0, 20.0]
+    best = least_squares(resid, np.r_[cv2.Rodrigues(R)[0].ravel(), t], method="lm", xtol=1e-15, ftol=1e-15)
+    R_fit, t_fit = _pnp(X, rays, start_R, start_t)
+    assert np.abs(t_fit - best.x[3:]).max() < 1e-5
+    assert np.linalg.norm(cv2.Rodrigues(R_fit @ cv2.Rodrigues(best.x[:3])[0].T)[0]) < 1e-8

@@ -90,11 +90,20 @@ def _kabsch(src, dst):
     return R, (cd - cs @ np.swapaxes(R, -1, -2))[..., 0, :]
 
 
+_PNP_SCALE = np.diag([1000.0, 1000.0, 1.0])
+
+
 def _pnp(X, rays, R, t):
     """The pose ``(R, t)`` refined (``cv2.solvePnP``, from ``R, t``) so that the points ``X`` project on their
-    ``rays`` (``(x / z, y / z)``); None where it fails."""
-    ok, rvec, tvec = cv2.solvePnP(X, rays, np.eye(3), None, cv2.Rodrigues(R)[0], np.array(t, dtype=float),
-                                  useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
+    ``rays`` (``(x / z, y / z)``); None where it fails.
+
+    The rays go in scaled to pixel-like units (``_PNP_SCALE`` as the camera matrix): solvePnP's
+    Levenberg-Marquardt stops on tolerances meant for pixels, and on the rays themselves (an identity
+    camera matrix) it stopped with a rendered plate's pose 0.46 mm and 0.1 degrees short of its least-squares
+    minimum at 864 mm (cost 2e-8 against 1.2e-11; any scale from 100 up reaches the minimum).
+    """
+    ok, rvec, tvec = cv2.solvePnP(X, rays * _PNP_SCALE[0, 0], _PNP_SCALE, None, cv2.Rodrigues(R)[0],
+                                  np.array(t, dtype=float), useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
     return (cv2.Rodrigues(rvec)[0], tvec.ravel()) if ok else None
 
 
