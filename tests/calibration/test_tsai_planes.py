@@ -2,6 +2,8 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from circlepose.calibration.tsai import CalibrationError, Sensor, calibrate_tsai
@@ -89,3 +91,20 @@ def test_a_plate_that_cannot_be_fitted_is_refused():
     line[np.flatnonzero(plate == 1)[:5]] = 1  # five dots of one row of plate B: on a line
     with pytest.raises(CalibrationError, match="off a line"):
         refine_plate_poses(cal, world, pixels, line, sensor)
+
+
+@settings(max_examples=25, deadline=None)
+@given(turn=st.one_of(st.floats(-15, 15), st.sampled_from([0.0, 1e-3, -1e-3])),
+       roll=st.one_of(st.floats(0, 90), st.sampled_from([0.0, 0.5, 89.5, 90.0])))
+def test_noise_free_folds_are_recovered_exactly(turn, roll):
+    """Any fold within 15 degrees of the file's, any roll of the camera, the samplers pushed to the file's own
+    fold and to folds along an image axis (roll 0 or 90: critical, `test_a_fold_along_an_image_axis_is_said_to_be_weak`):
+    without noise the fit is exact, and where the fold runs along an image axis the geometry still comes back
+    (the critical direction is flat, not singular)."""
+    world, plate, true, pixels = fold_scene(turn, [0.5, -0.3, 0.2], noise=0.0, roll_deg=roll)
+    sensor = Sensor(**SENSOR)
+    cal, fitted, (pose,) = refine_plate_poses(calibrate_tsai(world, pixels, sensor), world, pixels, plate, sensor)
+    assert cal.rms_px < 1e-5
+    assert np.isfinite(pose.rotvec).all() and np.isfinite(pose.translation).all()
+    assert np.abs(fitted - true).max() < 1e-3  # mm
+    assert abs(cal.camera.f - TRUE["f"]) < 1e-3
