@@ -124,15 +124,21 @@ def test_real_flat_plate_laparoscope():
     assert res.runner_up_ratio < 1.001
 
 
-@pytest.mark.parametrize("side", ["left", "right"])
-def test_real_folded_target_dots_are_found_as_two_lattices(side):
-    """niftycal-laparoscope noncoplanar/*.png: 2 x 70 dots on a folded card; measured: 139 found on the left
-    image (one dot merges with the card's dark edge), 138 on the right."""
+def laparoscope_fold(side):
+    """niftycal-laparoscope noncoplanar/SIDE.png, its folded card as model-1.txt has it (90 degrees; plate
+    normals per plate), and the interlaced sensor (dy = 2 dx)."""
     img = cv2.imread(str(shared_path(f"niftycal-laparoscope/noncoplanar/{side}.png")), cv2.IMREAD_GRAYSCALE)
     m = np.loadtxt(shared_path("niftycal-laparoscope/noncoplanar/model-1.txt"))
     circles = [{"id": int(i), "center": [x, y, z], "radius": 1.0, "normal": [0, 0, 1] if i < 70 else [1, 0, 0]}
                for i, x, y, z in m]
-    sensor = Sensor(width=1920, height=540, dx=0.003, dy=0.006, Ncx=1920, Nfx=1920)
+    return img, circles, Sensor(width=1920, height=540, dx=0.003, dy=0.006, Ncx=1920, Nfx=1920)
+
+
+@pytest.mark.parametrize("side", ["left", "right"])
+def test_real_folded_target_dots_are_found_as_two_lattices(side):
+    """niftycal-laparoscope noncoplanar/*.png: 2 x 70 dots on a folded card; measured: 139 found on the left
+    image (one dot merges with the card's dark edge), 138 on the right."""
+    img, circles, sensor = laparoscope_fold(side)
     res = calibrate_tsai_image(img, target_from_dict({"circles": circles}), sensor)
     assert len(res.ids) >= 138
     ref = np.loadtxt(shared_path(f"niftycal-laparoscope/noncoplanar/{side}-points-niftycal.txt"))
@@ -204,11 +210,7 @@ def test_a_fold_unlike_the_files_is_fitted_from_the_image(turn_deg):
 def test_the_laparoscopes_fold_is_not_the_files(side):
     """niftycal-laparoscope noncoplanar/: model-1.txt folds the card at 90 degrees; fitted, the second plate is
     turned 23 degrees from that, the same in both images of the stereo pair, which see the same card."""
-    img = cv2.imread(str(shared_path(f"niftycal-laparoscope/noncoplanar/{side}.png")), cv2.IMREAD_GRAYSCALE)
-    m = np.loadtxt(shared_path("niftycal-laparoscope/noncoplanar/model-1.txt"))
-    circles = [{"id": int(i), "center": [x, y, z], "radius": 1.0, "normal": [0, 0, 1] if i < 70 else [1, 0, 0]}
-               for i, x, y, z in m]
-    sensor = Sensor(width=1920, height=540, dx=0.003, dy=0.006, Ncx=1920, Nfx=1920)
+    img, circles, sensor = laparoscope_fold(side)
     plain = calibrate_tsai_image(img, target_from_dict({"circles": circles}), sensor)
     assert plain.fold_suspect and plain.calibration.rms_px > 3 * plain.plates_fitted_rms_px  # and the CLI says so
     res = calibrate_tsai_image(img, target_from_dict({"circles": circles}), sensor, fit_plates=True)

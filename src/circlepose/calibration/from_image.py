@@ -28,7 +28,9 @@ its ellipse centre and the camera is calibrated again (``passes`` times).
 A folded card is not folded at the angle its file says: with ``fit_plates``
 each plate's pose but the first dot's is fitted with the camera
 (`tsai_planes`), from the labelling the nominal fold found, and the centre
-shifts use the fitted plates.
+shifts use the fitted plates. Without it, a target of several plates is
+checked anyway: ``fold_suspect`` says when fitting them would fit far better
+than chance (`_fold_test`).
 """
 
 from __future__ import annotations
