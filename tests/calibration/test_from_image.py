@@ -145,8 +145,15 @@ def test_real_folded_target_dots_are_found_as_two_lattices(side):
     ref[:, 2] /= 2  # NiftyCal's rows are doubled
     # Every dot found is one of NiftyCal's (its detector, not ground truth): measured median 0.3-0.4 px; on the
     # right image NiftyCal's id 96 lies 4.6 px from the middle of the dot it marks.
-    d = np.linalg.norm(res.pixels[:, None] - ref[None, :, 1:], axis=2).min(axis=1)
-    assert np.median(d) < 1.0 and d.max() < 6.0
+    d = np.linalg.norm(res.pixels[:, None] - ref[None, :, 1:], axis=2)
+    assert np.median(d.min(axis=1)) < 1.0 and d.min(axis=1).max() < 6.0
+    # The ordering: each dot's id is the id NiftyCal gave the dot nearest it (measured: all of them, both
+    # images), or, the card's two plates being alike, its mirror image's across the fold (row r, column c of
+    # one plate is row r, column 9 - c of the other: the left image fits both ways).
+    theirs = ref[d.argmin(axis=1), 0].astype(int)
+    j = res.ids % 70
+    mirrored = (res.ids < 70) * 70 + 10 * (j // 10) + 9 - j % 10
+    assert np.array_equal(theirs, res.ids) or np.array_equal(theirs, mirrored)
 
 
 def test_flat_square_grid_is_calibrated_and_its_symmetry_said():
