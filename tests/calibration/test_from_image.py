@@ -84,6 +84,8 @@ def test_cli_calibrate_tsai_from_an_image(tmp_path, capsys):
     assert main(args + ["--fit-plates"]) == 0  # the file's fold is the truth here: the correction is within its std
     (plate,) = json.loads(capsys.readouterr().out)["plates"]
     assert plate["normal_nominal"] == [1.0, 0.0, 0.0] and np.allclose(plate["normal"], [1, 0, 0], atol=0.05)
+    assert plate["angle_to_reference_nominal_deg"] == 90.0
+    assert abs(plate["angle_to_reference_deg"] - 90.0) < 4 * max(plate["rotvec_std_deg"])
     assert all(abs(r) < 4 * s for r, s in zip(plate["rotvec_deg"], plate["rotvec_std_deg"]))
     flat = [{**c, "center": [c["center"][0], c["center"][1], 0.0], "normal": [0, 0, 1]} for c in circles[:30]]
     (tmp_path / "flat.json").write_text(json.dumps({"circles": flat}))
@@ -227,3 +229,6 @@ def test_the_laparoscopes_fold_is_not_the_files(side):
     assert res.calibration.rms_px < 2.5
     (pose,) = res.plates
     assert 21.0 < np.degrees(np.linalg.norm(pose.rotvec)) < 26.0 and abs(pose.rotvec[1]) > 0.9 * np.linalg.norm(pose.rotvec)
+    # The plates' normals 113.2 and 113.0 degrees apart (the file's 90): the two images agree to 0.2 degrees.
+    fold = pose.to_dict()
+    assert fold["angle_to_reference_nominal_deg"] == 90.0 and 112.0 < fold["angle_to_reference_deg"] < 114.5

@@ -59,6 +59,7 @@ class PlatePose:
     rotvec_std: np.ndarray  # (3,) radians
     translation_std: np.ndarray  # (3,)
     normal_nominal: np.ndarray | None = None  # (3,) the target file's normal of the plate, when given
+    reference_normal: np.ndarray | None = None  # (3,) and the reference plate's
 
     @property
     def R(self):
@@ -68,12 +69,21 @@ class PlatePose:
         return (np.asarray(X) - self.centroid) @ self.R.T + self.centroid + self.translation
 
     def to_dict(self) -> dict:
-        n = {} if self.normal_nominal is None else {"normal_nominal": self.normal_nominal.tolist(),
-                                                     "normal": (self.R @ self.normal_nominal).tolist()}
+        n = {}
+        if self.normal_nominal is not None:
+            fitted = self.R @ self.normal_nominal
+            n = {"normal_nominal": self.normal_nominal.tolist(), "normal": fitted.tolist()}
+            if self.reference_normal is not None:  # the fold: the angle between the plates' normals
+                n["angle_to_reference_deg"] = _angle_deg(fitted, self.reference_normal)
+                n["angle_to_reference_nominal_deg"] = _angle_deg(self.normal_nominal, self.reference_normal)
         return {"plate": self.plate, **n, "rotation_deg": float(np.degrees(np.linalg.norm(self.rotvec))),
                 "rotvec_deg": np.degrees(self.rotvec).tolist(), "rotvec_std_deg": np.degrees(self.rotvec_std).tolist(),
                 "translation": self.translation.tolist(), "translation_std": self.translation_std.tolist(),
                 "about": self.centroid.tolist()}
+
+
+def _angle_deg(a, b):
+    return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b)), np.dot(a, b))))
 
 
 def refine_plate_poses(cal: TsaiCalibration, world, pixels, plate, sensor: Sensor, reference: int | None = None,
@@ -128,7 +138,9 @@ def refine_plate_poses(cal: TsaiCalibration, world, pixels, plate, sensor: Senso
     poses = [PlatePose(int(k), centroids[k], q[n_cam + 6 * j:n_cam + 6 * j + 3].copy(),
                        q[n_cam + 6 * j + 3:n_cam + 6 * j + 6].copy(), sd[n_cam + 6 * j:n_cam + 6 * j + 3],
                        sd[n_cam + 6 * j + 3:n_cam + 6 * j + 6],
-                       None if normals is None else np.asarray(normals, float)[np.flatnonzero(plate == k)[0]])
+                       *([None, None] if normals is None else
+                         [np.asarray(normals, float)[np.flatnonzero(plate == k)[0]],
+                          np.asarray(normals, float)[np.flatnonzero(plate == reference)[0]]]))
              for j, k in enumerate(moving)]
     stage = {**cal.stage_rms_px, "plates": _rms(resid)}
     out = dataclasses.replace(cal, camera=cam, rms_px=_rms(resid), std=std, residuals_px=resid, method="noncoplanar",
