@@ -95,11 +95,13 @@ def main():
                 if kind == "noncoplanar":
                     rms, K = opencv(plate_views(world, res.pixels, res.ids), K0, flags)
                     row(case, f"opencv, {name}, plates as views", rms, K, n)
-    print("\nthe folded card's plate B, fitted (rotation about its centre, degrees; translation, mm; +- 1 std)")
+    print("\nthe folded card's plate B, fitted: the angle between the plates' normals (the file's: 90), its rotation "
+          "about its centre (degrees) and translation (mm), +- 1 std")
     for side, p in folds.items():
         rv, rs = np.degrees(p.rotvec), np.degrees(p.rotvec_std)
-        print(f"{side:<6} turn {np.linalg.norm(rv):5.1f}  rotvec " + " ".join(f"{a:6.2f} +- {s:4.2f}" for a, s in zip(rv, rs))
-              + "   t " + " ".join(f"{a:6.2f} +- {s:4.2f}" for a, s in zip(p.translation, p.translation_std)))
+        print(f"{side:<6} normals {p.to_dict()['angle_to_reference_deg']:6.2f} apart; turn {np.linalg.norm(rv):5.1f}, "
+              "rotvec " + " ".join(f"{a:6.2f} +- {s:4.2f}" for a, s in zip(rv, rs))
+              + "; t " + " ".join(f"{a:6.2f} +- {s:4.2f}" for a, s in zip(p.translation, p.translation_std)))
 
 
 if __name__ == "__main__":
