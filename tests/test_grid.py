@@ -3,6 +3,8 @@
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from circlepose.detect import DetectParams
 from circlepose.ellipses import find_ellipses
@@ -103,3 +105,69 @@ def test_a_double_step_beside_a_gap_is_not_the_lattice():
         assert sorted(map(tuple, g.centers.tolist())) == sorted(plate)
         found += 1
     assert found == 1
+
+
+def _view(points, tilt_deg, roll_deg, axis_deg, distance=None):
+    """Pixels of plane points (N, 2) in steps, centred on the origin, seen by a pinhole camera ``distance``
+    away along the optical axis (default twice their extent, or 18 steps: a small grid is seldom seen from
+    closer), f 1000 px, the plane tilted ``tilt_deg`` about an in-plane axis at ``axis_deg``, the camera
+    rolled ``roll_deg``."""
+    distance = 2.0 * max(np.ptp(points, axis=0).max(), 9.0) if distance is None else distance
+    f = 1000.0
+    from scipy.spatial.transform import Rotation
+
+    a = np.radians(axis_deg)
+    R = (Rotation.from_euler("z", roll_deg, degrees=True)
+         * Rotation.from_rotvec(np.radians(tilt_deg) * np.array([np.cos(a), np.sin(a), 0.0]))).as_matrix()
+    X = np.c_[points, np.zeros(len(points))] @ R.T + [0.0, 0.0, distance]
+    return f * X[:, :2] / X[:, 2:] + [320.0, 240.0]
+
+
+@settings(max_examples=100, deadline=None)
+@given(rows=st.integers(3, 8), cols=st.integers(3, 10), tilt=st.one_of(st.floats(0, 60), st.just(0.0)),
+       roll=st.floats(0, 360), axis=st.one_of(st.floats(0, 180), st.sampled_from([0.0, 45.0, 90.0])),
+       gap=st.one_of(st.none(), st.floats(1.6, 3.2), st.sampled_from([2.0, 3.0])))
+def test_any_view_of_a_grid_is_grown_whole(rows, cols, tilt, roll, axis, gap):
+    """A grid seen from any side at up to 60 degrees of tilt, alone or beside a second grid (``rows`` x 4, its
+    steps 10% shorter) a gap of 1.6-3.2 steps away (a fold's other plate; pushed to gaps of whole steps, where
+    a double step repeats), its dots' exact centres. Asked for either plate's shape, `find_grid` grows from
+    the most regular dot, on either plate: what it returns is a plate, whole, its ids following the plate
+    (neighbours in the table are neighbours on the plate), either way round; and one of the two it returns.
+    (3 x 1500 examples pass. From as close as the plates' own extent, up to 60 degrees, a step can differ
+    by a third from its neighbour's, the growth's tolerance, and lattices came out short or sheared.)"""
+    plates = [np.array([(c, r) for r in range(rows) for c in range(cols)], float)]
+    if gap is not None:
+        plates.append(np.array([(cols - 1 + gap + 0.9 * c, r) for r in range(rows) for c in range(4)]))
+    xy = np.concatenate(plates)
+    uv = _view(xy - xy.mean(axis=0), tilt, roll, axis)
+    ellipses = [{"center": p.tolist(), "semi_axes": [10.0, 10.0]} for p in uv]
+    first = np.cumsum([0] + [len(p) for p in plates])
+    found = 0
+    for k, n_cols in enumerate([cols, 4][:len(plates)]):
+        try:
+            g = find_grid(ellipses, rows, n_cols, (480, 640), marked=False)
+        except GridError as e:
+            assert "the lattice found is" in str(e) and len(plates) == 2  # (the other plate's)
+            continue
+        which = [j for j in range(len(plates)) if sorted(g.index.tolist()) == list(range(first[j], first[j + 1]))]
+        assert which, "not one plate's dots, whole"
+        table = xy[g.index].reshape(rows, n_cols, 2)
+        d = np.abs(np.r_[np.diff(table, axis=1).reshape(-1, 2), np.diff(table, axis=0).reshape(-1, 2)])
+        step_x = 1.0 if which[0] == 0 else 0.9  # (plate coordinates: columns along x, rows along y)
+        along_x, along_y = np.isclose(d[:, 0], step_x) & np.isclose(d[:, 1], 0), np.isclose(d[:, 0], 0) & np.isclose(d[:, 1], 1)
+        assert np.all(along_x | along_y)
+        found += 1
+    assert found
+
+
+def test_a_grid_seen_close_and_at_a_slant_is_not_sheared():
+    """8 x 7 dots seen at 60 degrees from 10 steps away: foreshortened, a diagonal to the next row's dot a
+    column over can be shorter than a column, the seed's two shortest steps are then a row and that diagonal,
+    and the lattice grown in them was the grid sheared (14 x 8 with 50 dots). It is re-indexed in the basis
+    where the dots fill the smallest box, and grown again in that basis' steps."""
+    xy = np.array([(c, r) for r in range(8) for c in range(7)], float)
+    uv = _view(xy - xy.mean(axis=0), 60.0, 0.0, 90.0, distance=10.0)
+    g = find_grid([{"center": p.tolist(), "semi_axes": [10.0, 10.0]} for p in uv], 8, 7, (480, 640), marked=False)
+    table = xy[g.index].reshape(8, 7, 2)
+    d = np.abs(np.r_[np.diff(table, axis=1).reshape(-1, 2), np.diff(table, axis=0).reshape(-1, 2)])
+    assert sorted(g.index.tolist()) == list(range(56)) and np.all(d.sum(axis=1) == 1)

@@ -58,7 +58,9 @@ def _lattice_steps(centres, tree, i, k=9):
     """The two shortest non-parallel steps at dot ``i`` that its neighbours repeat on both sides, or None.
 
     A step with a dot halfway along it on either side is two steps of a finer lattice, not one: beside a
-    fold or a gap (two plates' columns) a double step can repeat as well as the lattice's own.
+    fold or a gap (two plates' columns) a double step can repeat as well as the lattice's own. Likewise two
+    steps whose cell has a dot in its middle span two cells (at a plate's last column, seen obliquely, the
+    step to its row's neighbour is missing, and a diagonal across two columns can pair up over the gap).
     """
     d, nn = tree.query(centres[i], k=min(k, len(centres)))
     vecs = centres[nn[1:]] - centres[i]
@@ -74,7 +76,9 @@ def _lattice_steps(centres, tree, i, k=9):
     e1 = vecs[a]
     for _, a2, b2 in pairs[1:]:
         if abs(vecs[a2] @ e1) / (dd[a2] * np.linalg.norm(e1)) < 0.8:  # not parallel to e1
-            return e1, vecs[a2], max(dd[a] / dd[b], dd[b] / dd[a], dd[a2] / dd[b2], dd[b2] / dd[a2])
+            middles, _ = tree.query(centres[i] + 0.5 * np.array([e1 + vecs[a2], e1 - vecs[a2]]))
+            if np.all(middles > 0.25 * min(dd[a], dd[a2])):
+                return e1, vecs[a2], max(dd[a] / dd[b], dd[b] / dd[a], dd[a2] / dd[b2], dd[b2] / dd[a2])
     return None
 
 
@@ -93,18 +97,10 @@ def _seed(centres, tree):
     return best
 
 
-def find_grid(ellipses, rows: int, cols: int, image_shape=None, origin_hint=None, handedness="front",
-              min_fraction: float = 1.0, marked: bool | None = None) -> Grid:
-    good = [k for k, e in enumerate(ellipses) if "center" in e]
-    if len(good) < min_fraction * rows * cols:
-        raise GridError(f"found {len(good)} blobs, fewer than the grid's {rows * cols} dots")
-    c = np.array([ellipses[k]["center"] for k in good])
-    area = np.array([np.pi * ellipses[k]["semi_axes"][0] * ellipses[k]["semi_axes"][1] for k in good])
-    tree = cKDTree(c)
-    seed = _seed(c, tree)
-    if seed is None:
-        raise GridError("no dot has four neighbours in a lattice: is the grid in view?")
-    s, e1, e2 = seed
+def _grow(c, tree, area, s, e1, e2):
+    """The lattice grown from dot ``s`` with the steps ``e1, e2``: ``{(i, j): dot}``. Each dot found predicts
+    its neighbours by the steps that reached it (the perspective changes them slowly), within a third of a
+    step."""
     coord = {s: (0, 0)}
     taken = {(0, 0): s}
     steps = {s: (e1, e2)}
@@ -128,8 +124,51 @@ def find_grid(ellipses, rows: int, cols: int, image_shape=None, origin_hint=None
             new = c[j] - c[i]
             steps[j] = (new * np.sign(di) if di else a, new * np.sign(dj) if dj else b)
             queue.append(j)
-    ij = np.array(list(taken.keys()))
-    ij -= ij.min(axis=0)
+    return taken
+
+
+def _unsheared(ij):
+    """Lattice indices ``(n, 2)`` in the basis where the dots fill the smallest box, from the origin, and the
+    integer matrix ``M`` that takes them there (``ij_new = ij M^T`` less the offset).
+
+    The seed's two steps are a reduced basis of the lattice in the image, not always the grid's own: seen
+    at 57 degrees, rows 25 px apart and columns 57, the diagonal to the next row's dot one column over
+    (50 px) is shorter than a column, and the grid comes out sheared. Shears by whole steps, one axis at
+    a time, while the box shrinks, undo it.
+    """
+    def box(t):
+        return int(np.prod(np.ptp(t, axis=0) + 1))
+
+    shears = [np.array(m) for k in (-1, 1) for m in ([[1, 0], [k, 1]], [[1, k], [0, 1]])]
+    M = np.eye(2, dtype=int)
+    for _ in range(8):
+        m = min(shears, key=lambda m: box(ij @ m.T))
+        if box(ij @ m.T) >= box(ij):
+            break
+        ij, M = ij @ m.T, m @ M
+    return ij - ij.min(axis=0), M
+
+
+def find_grid(ellipses, rows: int, cols: int, image_shape=None, origin_hint=None, handedness="front",
+              min_fraction: float = 1.0, marked: bool | None = None) -> Grid:
+    good = [k for k, e in enumerate(ellipses) if "center" in e]
+    if len(good) < min_fraction * rows * cols:
+        raise GridError(f"found {len(good)} blobs, fewer than the grid's {rows * cols} dots")
+    c = np.array([ellipses[k]["center"] for k in good])
+    area = np.array([np.pi * ellipses[k]["semi_axes"][0] * ellipses[k]["semi_axes"][1] for k in good])
+    tree = cKDTree(c)
+    seed = _seed(c, tree)
+    if seed is None:
+        raise GridError("no dot has four neighbours in a lattice: is the grid in view?")
+    s, e1, e2 = seed
+    taken = _grow(c, tree, area, s, e1, e2)
+    ij, M = _unsheared(np.array(list(taken.keys())))
+    if not np.array_equal(M, np.eye(2)):  # grown in a sheared basis: again in the grid's, whose steps predict better
+        E = np.stack([e1, e2], axis=1) @ np.linalg.inv(M)
+        again = _grow(c, tree, area, s, E[:, 0], E[:, 1])
+        if len(again) >= len(taken):
+            taken = again
+            ij, _ = _unsheared(np.array(list(taken.keys())))
     n_i, n_j = ij.max(axis=0) + 1
     # A marked origin dot cut by the border or merged with clutter leaves one corner empty.
     missing_corner = None
