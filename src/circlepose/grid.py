@@ -11,11 +11,14 @@ Method
 ------
 Text, clutter and the card's edges make blobs too, so the grid is grown as
 a lattice rather than sorted: a seed dot whose neighbours repeat two steps on
-both sides starts it; each dot's neighbours are
+both sides starts it (steps of one cell: no dot halfway along them or in the
+middle of their cell); each dot's neighbours are
 looked for where its own neighbours' steps predict them (the steps follow
 the perspective as the lattice grows), within a third of a step. Blobs the
-lattice does not reach are not dots of the target. The lattice's extent
-must be ``rows`` x ``cols`` (either way round).
+lattice does not reach are not dots of the target. A lattice grown in a
+sheared basis (seen close and at a slant, a diagonal can be shorter than a
+column) is re-indexed and grown again in the grid's steps. The lattice's
+extent must be ``rows`` x ``cols`` (either way round).
 
 Which corner is the origin, and which edge from it is x: x has ``cols``
 dots; a marked origin (a dot at least twice the median area, the rct
