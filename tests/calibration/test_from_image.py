@@ -215,6 +215,23 @@ def test_a_fold_unlike_the_files_is_fitted_from_the_image(turn_deg):
     assert np.abs(res.world - truth).max() < 0.05  # mm, on a 100 mm target
 
 
+def test_a_fold_far_from_the_files_is_fitted_from_one_plate():
+    """Closed 25 degrees from the file's, the card leaves no camera in front of every dot with the file's fold
+    (Tsai's linear stage puts some behind it): each labelling starts from the reference plate alone, and of
+    those that fit alike (the other plate's pose being free, any labelling of it fits, moved) the one that
+    moves the plate least is the truth."""
+    img, nominal, true, cam = render_refolded(25.0)
+    target = target_from_dict({"circles": nominal})
+    with pytest.raises(CalibrationError, match="--fit-plates"):
+        calibrate_tsai_image(img, target, Sensor(**SENSOR))
+    res = calibrate_tsai_image(img, target, Sensor(**SENSOR), fit_plates=True)
+    (pose,) = res.plates
+    assert res.calibration.rms_px < 0.01 and len(res.ids) == len(nominal)  # measured 0.0028 px
+    assert abs(np.degrees(pose.rotvec[1]) - 25.0) < 4 * np.degrees(pose.rotvec_std[1])
+    truth = np.array([c["center"] for c in true])[res.ids]
+    assert np.abs(res.world - truth).max() < 0.05  # mm; measured 0.014
+
+
 @pytest.mark.parametrize("side", ["left", "right"])
 def test_the_laparoscopes_fold_is_not_the_files(side):
     """niftycal-laparoscope noncoplanar/: model-1.txt folds the card at 90 degrees; fitted, the second plate is

@@ -28,7 +28,10 @@ its ellipse centre and the camera is calibrated again (``passes`` times).
 A folded card is not folded at the angle its file says: with ``fit_plates``
 each plate's pose but the first dot's is fitted with the camera
 (`tsai_planes`), from the labelling the nominal fold found, and the centre
-shifts use the fitted plates. Without it, a target of several plates is
+shifts use the fitted plates. Where the nominal fold gives no camera at all
+(a card 25 degrees off), each labelling starts from its reference plate
+alone (Tsai's coplanar method), and of those that fit alike the one that
+moves the other plates least is taken. Without it, a target of several plates is
 checked anyway: ``fold_suspect`` says when fitting them would fit far better
 than chance (`_fold_test`).
 """
@@ -153,6 +156,20 @@ def _correspondences(target, lattices, image_tables, ellipses):
     return target.center[t_idx], pixels, target.ids[t_idx], target.normal[t_idx], target.radius[t_idx], plate
 
 
+def _reference_plate_camera(world, pixels, on_plate, normals, sensor):
+    """Tsai's coplanar calibration (``sx`` the sensor's) from one plate's dots, posed in the target's frame."""
+    X, n = world[on_plate], normals[on_plate][0] / np.linalg.norm(normals[on_plate][0])
+    e1 = np.cross(n, np.eye(3)[np.argmin(np.abs(n))])
+    e1 /= np.linalg.norm(e1)
+    R_target_from_plate = np.stack([e1, np.cross(n, e1), n], axis=1)
+    o = X.mean(axis=0)
+    local = (X - o) @ R_target_from_plate
+    local[:, 2] = 0.0
+    cal = calibrate_tsai(local, pixels[on_plate], sensor, method="coplanar")
+    R = cal.camera.R @ R_target_from_plate.T
+    return dataclasses.replace(cal, camera=dataclasses.replace(cal.camera, R=R, T=cal.camera.T - R @ o))
+
+
 def calibrate_tsai_image(image, target, sensor: Sensor, method: str = "auto", passes: int = 2,
                          min_fraction: float = 0.95, gamma: float = 1.0, fit_plates: bool = False) -> ImageCalibration:
     """Calibrate from one image of the target (see the module's contract); raises `CalibrationError`.
@@ -182,18 +199,36 @@ def calibrate_tsai_image(image, target, sensor: Sensor, method: str = "auto", pa
             cal = calibrate_tsai(world, pixels, sensor, method=method)
         except CalibrationError:
             continue
-        results.append((cal.rms_px, cal, world, pixels, ids, normals, radii, plate))
+        results.append((cal.rms_px, cal, world, pixels, ids, normals, radii, plate, 0.0))
+    reference = next(k for k, (_, t) in enumerate(lattices) if (t == 0).any())  # the target's first dot's plate
+    if not results and fit_plates:
+        # A fold far from the file's (25 degrees) leaves no camera in front of all the dots: start each
+        # labelling from its reference plate alone and rank them with the plates fitted. The other plates'
+        # poses being free, every labelling of them fits alike, moved elsewhere or turned half round (no
+        # fold does that: over 90 degrees is refused): of those, the one that moves the plates least.
+        for h in hypotheses:
+            world, pixels, ids, normals, radii, plate = _correspondences(target, lattices, h, ellipses)
+            try:
+                cal = _reference_plate_camera(world, pixels, plate == reference, normals, sensor)
+                cal, moved, turned = refine_plate_poses(cal, world, pixels, plate, sensor, reference, normals=normals)
+            except CalibrationError:
+                continue
+            if all(np.linalg.norm(p.rotvec) < np.pi / 2 for p in turned):
+                shift = float(np.mean(np.linalg.norm(moved - world, axis=1)))
+                results.append((cal.rms_px, cal, world, pixels, ids, normals, radii, plate, shift))
     if not results:
-        raise CalibrationError("no assignment of the image's dots to the target gives a calibration")
+        hint = " (is the card folded otherwise than its file says? --fit-plates)" if len(lattices) > 1 and not fit_plates else ""
+        raise CalibrationError(f"no assignment of the image's dots to the target gives a calibration{hint}")
     rms = np.array([r[0] for r in results])
-    # Among equally good labellings (a symmetric target), the first: find_grid's own orientation.
-    best = int(np.flatnonzero(rms <= rms.min() * (1 + 1e-6))[0])
-    _, cal, world, pixels, ids, normals, radii, plate = results[best]
+    # Among equally good labellings (a symmetric target), the one that moves the plates least (with them
+    # fitted from the reference plate), else the first: find_grid's own orientation.
+    ties = np.flatnonzero(rms <= rms.min() * (1 + 1e-6))
+    best = int(ties[np.argmin([results[k][8] for k in ties])])
+    _, cal, world, pixels, ids, normals, radii, plate, _ = results[best]
     others = np.delete(rms, best)
     runner_up = float(others.min() / rms[best]) if len(others) else np.inf
     measured = pixels
     poses = []
-    reference = next(k for k, (_, t) in enumerate(lattices) if (t == 0).any())  # the target's first dot's plate
     fitted_world, fitted_normals = world, normals
     for k in range(passes + 1):
         if k:
