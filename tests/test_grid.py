@@ -154,7 +154,8 @@ def test_any_view_of_a_grid_is_grown_whole(rows, cols, tilt, roll, axis, gap):
         table = xy[g.index].reshape(rows, n_cols, 2)
         d = np.abs(np.r_[np.diff(table, axis=1).reshape(-1, 2), np.diff(table, axis=0).reshape(-1, 2)])
         step_x = 1.0 if which[0] == 0 else 0.9  # (plate coordinates: columns along x, rows along y)
-        along_x, along_y = np.isclose(d[:, 0], step_x) & np.isclose(d[:, 1], 0), np.isclose(d[:, 0], 0) & np.isclose(d[:, 1], 1)
+        along_x = np.isclose(d[:, 0], step_x) & np.isclose(d[:, 1], 0)
+        along_y = np.isclose(d[:, 0], 0) & np.isclose(d[:, 1], 1)
         assert np.all(along_x | along_y)
         found += 1
     assert found

@@ -245,7 +245,8 @@ def test_the_laparoscopes_fold_is_not_the_files(side):
     # (std 5.7 and 3.4: the fold runs down the image, near the critical case), mostly about the fold.
     assert res.calibration.rms_px < 2.5
     (pose,) = res.plates
-    assert 21.0 < np.degrees(np.linalg.norm(pose.rotvec)) < 26.0 and abs(pose.rotvec[1]) > 0.9 * np.linalg.norm(pose.rotvec)
+    turn = np.linalg.norm(pose.rotvec)
+    assert 21.0 < np.degrees(turn) < 26.0 and abs(pose.rotvec[1]) > 0.9 * turn
     # The plates' normals 113.2 and 113.0 degrees apart (the file's 90): the two images agree to 0.2 degrees.
     fold = pose.to_dict()
     assert fold["angle_to_reference_nominal_deg"] == 90.0 and 112.0 < fold["angle_to_reference_deg"] < 114.5

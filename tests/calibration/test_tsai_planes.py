@@ -98,7 +98,8 @@ def test_a_plate_that_cannot_be_fitted_is_refused():
        roll=st.one_of(st.floats(0, 90), st.sampled_from([0.0, 0.5, 89.5, 90.0])))
 def test_noise_free_folds_are_recovered_exactly(turn, roll):
     """Any fold within 15 degrees of the file's, any roll of the camera, the samplers pushed to the file's own
-    fold and to folds along an image axis (roll 0 or 90: critical, `test_a_fold_along_an_image_axis_is_said_to_be_weak`):
+    fold and to folds along an image axis (roll 0 or 90: critical,
+    `test_a_fold_along_an_image_axis_is_said_to_be_weak`):
     without noise the fit is exact, and where the fold runs along an image axis the geometry still comes back
     (the critical direction is flat, not singular)."""
     world, plate, true, pixels = fold_scene(turn, [0.5, -0.3, 0.2], noise=0.0, roll_deg=roll)

@@ -199,7 +199,7 @@ def calibrate_tsai_image(image, target, sensor: Sensor, method: str = "auto", pa
             cal = calibrate_tsai(world, pixels, sensor, method=method)
         except CalibrationError:
             continue
-        results.append((cal.rms_px, cal, world, pixels, ids, normals, radii, plate, 0.0))
+        results.append((cal.rms_px, cal, world, pixels, ids, normals, radii, plate, 0.0, []))
     reference = next(k for k, (_, t) in enumerate(lattices) if (t == 0).any())  # the target's first dot's plate
     if not results and fit_plates:
         # A fold far from the file's (25 degrees) leaves no camera in front of all the dots: start each
@@ -214,21 +214,21 @@ def calibrate_tsai_image(image, target, sensor: Sensor, method: str = "auto", pa
             except CalibrationError:
                 continue
             if all(np.linalg.norm(p.rotvec) < np.pi / 2 for p in turned):
-                shift = float(np.mean(np.linalg.norm(moved - world, axis=1)))
-                results.append((cal.rms_px, cal, world, pixels, ids, normals, radii, plate, shift))
+                moved_mm = float(np.mean(np.linalg.norm(moved - world, axis=1)))
+                results.append((cal.rms_px, cal, world, pixels, ids, normals, radii, plate, moved_mm, turned))
     if not results:
-        hint = " (is the card folded otherwise than its file says? --fit-plates)" if len(lattices) > 1 and not fit_plates else ""
+        hint = (" (is the card folded otherwise than its file says? --fit-plates)"
+                if len(lattices) > 1 and not fit_plates else "")
         raise CalibrationError(f"no assignment of the image's dots to the target gives a calibration{hint}")
     rms = np.array([r[0] for r in results])
     # Among equally good labellings (a symmetric target), the one that moves the plates least (with them
     # fitted from the reference plate), else the first: find_grid's own orientation.
     ties = np.flatnonzero(rms <= rms.min() * (1 + 1e-6))
     best = int(ties[np.argmin([results[k][8] for k in ties])])
-    _, cal, world, pixels, ids, normals, radii, plate, _ = results[best]
+    _, cal, world, pixels, ids, normals, radii, plate, _, poses = results[best]
     others = np.delete(rms, best)
     runner_up = float(others.min() / rms[best]) if len(others) else np.inf
     measured = pixels
-    poses = []
     fitted_world, fitted_normals = world, normals
     for k in range(passes + 1):
         if k:
