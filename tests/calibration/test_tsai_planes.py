@@ -86,6 +86,8 @@ def test_a_plate_that_cannot_be_fitted_is_refused():
     cal = calibrate_tsai(world, pixels, sensor)
     with pytest.raises(CalibrationError, match="two plates"):
         refine_plate_poses(cal, world, pixels, np.zeros(len(world), int), sensor)
+    with pytest.raises(CalibrationError, match="reference plate 2 has no dots"):
+        refine_plate_poses(cal, world, pixels, plate, sensor, reference=2)
     line = plate.copy()
     line[:] = 0
     line[np.flatnonzero(plate == 1)[:5]] = 1  # five dots of one row of plate B: on a line
@@ -109,3 +111,19 @@ def test_noise_free_folds_are_recovered_exactly(turn, roll):
     assert np.isfinite(pose.rotvec).all() and np.isfinite(pose.translation).all()
     assert np.abs(fitted - true).max() < 1e-3  # mm
     assert abs(cal.camera.f - TRUE["f"]) < 1e-3
+
+
+def test_an_infinite_std_is_null_in_json():
+    """A singular fit's standard deviations are infinite; JSON has no infinity (the command line's output must
+    parse anywhere)."""
+    import dataclasses
+    import json
+
+    world, plate, _, pixels = fold_scene(8.0, [1.5, 0.0, -1.0])
+    sensor = Sensor(**SENSOR)
+    cal, _, (pose,) = refine_plate_poses(calibrate_tsai(world, pixels, sensor), world, pixels, plate, sensor)
+    pose = dataclasses.replace(pose, rotvec_std=np.array([np.inf, 0.1, 0.1]))
+    cal = dataclasses.replace(cal, std={**cal.std, "f": np.inf})
+    out = json.loads(json.dumps({"cal": cal.to_dict(), "plate": pose.to_dict()}, allow_nan=False))
+    assert out["cal"]["std"]["f"] is None and out["cal"]["std"]["Cx"] > 0
+    assert out["plate"]["rotvec_std_deg"][0] is None and out["plate"]["rotvec_std_deg"][1] > 0

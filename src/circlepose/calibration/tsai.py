@@ -102,8 +102,10 @@ class TsaiCalibration:
     stage_rms_px: dict = field(default_factory=dict)  # rms after each stage
 
     def to_dict(self) -> dict:
+        # (A singular fit's std is infinite: null in JSON, which has no infinity.)
+        std = {k: v if np.isfinite(v) else None for k, v in self.std.items()}
         return {**self.camera.to_dict(), "rms_px": self.rms_px, "method": self.method,
-                "std": self.std, "stage_rms_px": self.stage_rms_px, "n_points": len(self.residuals_px)}
+                "std": std, "stage_rms_px": self.stage_rms_px, "n_points": len(self.residuals_px)}
 
 
 def read_willson_points(path):

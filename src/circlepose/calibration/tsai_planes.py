@@ -77,9 +77,14 @@ class PlatePose:
                 n["angle_to_reference_deg"] = _angle_deg(fitted, self.reference_normal)
                 n["angle_to_reference_nominal_deg"] = _angle_deg(self.normal_nominal, self.reference_normal)
         return {"plate": self.plate, **n, "rotation_deg": float(np.degrees(np.linalg.norm(self.rotvec))),
-                "rotvec_deg": np.degrees(self.rotvec).tolist(), "rotvec_std_deg": np.degrees(self.rotvec_std).tolist(),
-                "translation": self.translation.tolist(), "translation_std": self.translation_std.tolist(),
+                "rotvec_deg": np.degrees(self.rotvec).tolist(), "rotvec_std_deg": _finite(np.degrees(self.rotvec_std)),
+                "translation": self.translation.tolist(), "translation_std": _finite(self.translation_std),
                 "about": self.centroid.tolist()}
+
+
+def _finite(v):
+    """For JSON: None where a standard deviation is infinite (a singular fit)."""
+    return [float(x) if np.isfinite(x) else None for x in v]
 
 
 def _angle_deg(a, b):
@@ -99,6 +104,8 @@ def refine_plate_poses(cal: TsaiCalibration, world, pixels, plate, sensor: Senso
     plates = np.unique(plate)
     reference = plate[0] if reference is None else reference
     moving = [k for k in plates if k != reference]
+    if reference not in plates:  # then nothing would hold the world frame
+        raise CalibrationError(f"the reference plate {reference} has no dots")
     if not moving:
         raise CalibrationError("fitting the plates' poses needs a target on two plates at least")
     for k in moving:
