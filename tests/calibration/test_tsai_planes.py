@@ -53,7 +53,7 @@ def test_a_wrong_fold_is_fitted_and_the_camera_recovered(turn_deg, shift):
 def test_the_standard_deviations_are_honest():
     """Over 30 noisy scenes the fitted turn's and focal length's errors over their std have RMS near 1.
 
-    Measured at noise 0.1 px: 1.1 for both. At 0.3 px the focal length's is 2.1 (1.3 with the target known):
+    Measured at noise 0.1 px: 1.10 and 1.17. At 0.3 px the focal length's is 2.1 (1.3 with the target known):
     it comes out low by one std on average, the least determined direction's nonlinearity."""
     z = []
     for seed in range(30):
