@@ -169,12 +169,13 @@ def cmd_calibrate_tsai(args) -> dict:
             return calibrate_tsai(world, pixels, sensor, method=args.method).to_dict()
         from .calibration.from_image import calibrate_tsai_image
 
-        res = calibrate_tsai_image(_read_image_arg(args.image), _load_target_arg(args.target), sensor,
-                                   method=args.method, gamma=args.gamma, fit_plates=args.fit_plates)
+        img = _read_image_arg(args.image)
+        res = calibrate_tsai_image(img, _load_target_arg(args.target), sensor, method=args.method, gamma=args.gamma,
+                                   fit_plates=args.fit_plates)
     except CalibrationError as e:
         raise UsageError(str(e)) from None
     if args.overlay:
-        _tsai_overlay(args, res)
+        _tsai_overlay(img, res, args.overlay)
     out = res.calibration.to_dict()
     out["image"] = args.image
     out["dots"] = [{"id": int(i), "pixel": [float(u), float(v)]} for i, (u, v) in zip(res.ids, res.pixels)]
@@ -189,7 +190,7 @@ def cmd_calibrate_tsai(args) -> dict:
     return out
 
 
-def _tsai_overlay(args, res):
+def _tsai_overlay(img, res, path):
     """`calibrate tsai --image --overlay`: the dots, their ids and the residuals, magnified so that the largest
     draws about 40 px (1, 2 or 5 times a power of ten, at most 1000)."""
     import numpy as np
@@ -200,10 +201,9 @@ def _tsai_overlay(args, res):
     reach = 40.0 / max(float(np.max(np.linalg.norm(res.pixels - projected, axis=1))), 1e-12)
     gain = max([1.0] + [m * 10.0**k for k in range(4) for m in (1, 2, 5) if m * 10.0**k <= min(reach, 1000.0)])
     try:
-        overlay_calibration(_read_image_arg(args.image), res.pixels, projected, args.overlay, gain=gain,
-                            labels=res.ids.tolist())
+        overlay_calibration(img, res.pixels, projected, path, gain=gain, labels=res.ids.tolist())
     except OSError as e:
-        raise UsageError(f"cannot write the overlay {args.overlay}: {e}") from None
+        raise UsageError(f"cannot write the overlay {path}: {e}") from None
 
 
 def _read_image_arg(path):

@@ -5,6 +5,7 @@ import json
 import cv2
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from circlepose.calibration.from_image import calibrate_tsai_image, plane_lattices
 from circlepose.calibration.tsai import CalibrationError, Sensor
@@ -31,10 +32,18 @@ def look_at(P, Q):
     return R, -R @ P
 
 
-def render_folded(circles, seed=3):
+INTRINSICS = {"f": 16.0, "kappa1": 5e-4, "sx": 1.02, "Cx": 318.0, "Cy": 243.0}  # the folded card's camera
+
+
+def folded_camera(roll_deg=0.0):
+    """The camera file of the Tsai camera that sees the folded card, rolled ``roll_deg`` about its axis."""
     R, T = look_at(np.array([420.0, 40.0, 420.0]), np.array([60.0, 40.0, 60.0]))
-    cam = {"model": "tsai", "f": 16.0, "kappa1": 5e-4, "sx": 1.02, "Cx": 318.0, "Cy": 243.0, **SENSOR,
-           "R": R.tolist(), "T": T.tolist()}
+    roll = Rotation.from_euler("z", roll_deg, degrees=True).as_matrix()
+    return {"model": "tsai", **INTRINSICS, **SENSOR, "R": (roll @ R).tolist(), "T": (roll @ T).tolist()}
+
+
+def render_folded(circles, seed=3, roll_deg=0.0):
+    cam = folded_camera(roll_deg)
     return render({"camera": cam, "target": {"circles": circles}, "polarity": "dark", "background": 200,
                    "foreground": 30, "blur_px": 0.7, "noise": 1.0, "seed": seed})
 
@@ -178,19 +187,12 @@ def render_refolded(turn_deg):
     """The folded card (`folded`, plates of 5 and 4 rows) with plate B turned ``turn_deg`` about the fold and
     moved 1 mm, seen by the camera of `render_folded` rolled 30 degrees; returns the image, the file's
     circles, the true ones and the camera."""
-    from scipy.spatial.transform import Rotation
-
     nominal = folded(rows_b=4)
     turn = Rotation.from_euler("y", turn_deg, degrees=True).as_matrix()
     true = [{**c, "center": (turn @ c["center"] + [1.0, 0, 0]).tolist(), "normal": (turn @ c["normal"]).tolist()}
             if c["normal"] == [1, 0, 0] else c for c in nominal]
-    R, T = look_at(np.array([420.0, 40.0, 420.0]), np.array([60.0, 40.0, 60.0]))
-    roll = Rotation.from_euler("z", 30.0, degrees=True).as_matrix()
-    cam = {"model": "tsai", "f": 16.0, "kappa1": 5e-4, "sx": 1.02, "Cx": 318.0, "Cy": 243.0, **SENSOR,
-           "R": (roll @ R).tolist(), "T": (roll @ T).tolist()}
-    img, _ = render({"camera": cam, "target": {"circles": true}, "polarity": "dark", "background": 200,
-                     "foreground": 30, "blur_px": 0.7, "noise": 1.0, "seed": 3})
-    return img, nominal, true, cam
+    img, _ = render_folded(true, roll_deg=30.0)
+    return img, nominal, true, folded_camera(30.0)
 
 
 @pytest.mark.parametrize("turn_deg", [-6.0, 6.0])

@@ -8,10 +8,9 @@ from scipy.spatial.transform import Rotation
 
 from circlepose.calibration.tsai import CalibrationError, Sensor, calibrate_tsai
 from circlepose.calibration.tsai_planes import refine_plate_poses
-from circlepose.camera import TsaiCamera
-from tests.calibration.test_from_image import SENSOR, folded, look_at
-
-TRUE = {"f": 16.0, "kappa1": 5e-4, "sx": 1.02, "Cx": 318.0, "Cy": 243.0}
+from circlepose.camera_file import camera_from_dict
+from tests.calibration.test_from_image import INTRINSICS as TRUE
+from tests.calibration.test_from_image import SENSOR, folded, folded_camera
 
 
 def fold_scene(turn_deg, shift, noise=0.05, seed=0, roll_deg=30.0):
@@ -23,9 +22,7 @@ def fold_scene(turn_deg, shift, noise=0.05, seed=0, roll_deg=30.0):
     plate = np.array([0 if c["normal"] == [0, 0, 1] else 1 for c in circles])
     true = world.copy()
     true[plate == 1] = world[plate == 1] @ Rotation.from_euler("y", turn_deg, degrees=True).as_matrix().T + shift
-    R, T = look_at(np.array([420.0, 40.0, 420.0]), np.array([60.0, 40.0, 60.0]))
-    roll = Rotation.from_euler("z", roll_deg, degrees=True).as_matrix()
-    cam = TsaiCamera(**TRUE, **SENSOR, R=roll @ R, T=roll @ T)
+    cam = camera_from_dict(folded_camera(roll_deg))
     pixels = cam.project(true) + np.random.default_rng(seed).normal(0, noise, (len(world), 2))
     return world, plate, true, pixels
 

@@ -192,30 +192,32 @@ def calibrate_tsai_image(image, target, sensor: Sensor, method: str = "auto", pa
         if any(tables[p].shape != shapes[k] for k, p in enumerate(perm)):
             continue
         hypotheses += [list(flips) for flips in itertools.product(*[_orientations(tables[p]) for p in perm])]
-    results = []
-    for h in hypotheses:
+    reference = next(k for k, (_, t) in enumerate(lattices) if (t == 0).any())  # the target's first dot's plate
+
+    def fit(h, from_plate):
+        """One labelling's ``(rms, cal, world, pixels, ids, normals, radii, plate, moved_mm, poses)``, or None.
+
+        ``from_plate``: a fold far from the file's (25 degrees) leaves no camera in front of all the dots;
+        start from the reference plate alone, with the plates fitted. The other plates' poses being free,
+        every labelling of them fits alike, moved elsewhere or turned half round (no fold does that: over 90
+        degrees is refused), and ``moved_mm`` (the plates' mean move) picks among them."""
         world, pixels, ids, normals, radii, plate = _correspondences(target, lattices, h, ellipses)
         try:
-            cal = calibrate_tsai(world, pixels, sensor, method=method)
+            if not from_plate:
+                cal = calibrate_tsai(world, pixels, sensor, method=method)
+                return cal.rms_px, cal, world, pixels, ids, normals, radii, plate, 0.0, []
+            cal = _reference_plate_camera(world, pixels, plate == reference, normals, sensor)
+            cal, moved, poses = refine_plate_poses(cal, world, pixels, plate, sensor, reference, normals=normals)
         except CalibrationError:
-            continue
-        results.append((cal.rms_px, cal, world, pixels, ids, normals, radii, plate, 0.0, []))
-    reference = next(k for k, (_, t) in enumerate(lattices) if (t == 0).any())  # the target's first dot's plate
+            return None
+        if any(np.linalg.norm(p.rotvec) >= np.pi / 2 for p in poses):
+            return None
+        moved_mm = float(np.mean(np.linalg.norm(moved - world, axis=1)))
+        return cal.rms_px, cal, world, pixels, ids, normals, radii, plate, moved_mm, poses
+
+    results = [r for h in hypotheses if (r := fit(h, False)) is not None]
     if not results and fit_plates:
-        # A fold far from the file's (25 degrees) leaves no camera in front of all the dots: start each
-        # labelling from its reference plate alone and rank them with the plates fitted. The other plates'
-        # poses being free, every labelling of them fits alike, moved elsewhere or turned half round (no
-        # fold does that: over 90 degrees is refused): of those, the one that moves the plates least.
-        for h in hypotheses:
-            world, pixels, ids, normals, radii, plate = _correspondences(target, lattices, h, ellipses)
-            try:
-                cal = _reference_plate_camera(world, pixels, plate == reference, normals, sensor)
-                cal, moved, turned = refine_plate_poses(cal, world, pixels, plate, sensor, reference, normals=normals)
-            except CalibrationError:
-                continue
-            if all(np.linalg.norm(p.rotvec) < np.pi / 2 for p in turned):
-                moved_mm = float(np.mean(np.linalg.norm(moved - world, axis=1)))
-                results.append((cal.rms_px, cal, world, pixels, ids, normals, radii, plate, moved_mm, turned))
+        results = [r for h in hypotheses if (r := fit(h, True)) is not None]
     if not results:
         hint = (" (is the card folded otherwise than its file says? --fit-plates)"
                 if len(lattices) > 1 and not fit_plates else "")
@@ -230,11 +232,11 @@ def calibrate_tsai_image(image, target, sensor: Sensor, method: str = "auto", pa
     runner_up = float(others.min() / rms[best]) if len(others) else np.inf
     measured = pixels
     fitted_world, fitted_normals = world, normals
-    for k in range(passes + 1):
+    for k in range(passes + 1):  # pass 0: the ellipse centres, calibrated above unless the plates are fitted
         if k:
-            shift = ellipse_center_shift(cal.camera.project, fitted_world, radii, normals=fitted_normals)
-            pixels = measured + shift
-            cal = calibrate_tsai(world, pixels, sensor, method=method) if not fit_plates else cal
+            pixels = measured + ellipse_center_shift(cal.camera.project, fitted_world, radii, normals=fitted_normals)
+            if not fit_plates:
+                cal = calibrate_tsai(world, pixels, sensor, method=method)
         if fit_plates:
             cal, fitted_world, poses = refine_plate_poses(cal, world, pixels, plate, sensor, reference, poses, normals)
             fitted_normals = normals.copy()

@@ -66,7 +66,7 @@ class PlatePose:
         return Rotation.from_rotvec(self.rotvec).as_matrix()
 
     def apply(self, X):
-        return (np.asarray(X) - self.centroid) @ self.R.T + self.centroid + self.translation
+        return _moved(X, self.centroid, self.rotvec, self.translation)
 
     def to_dict(self) -> dict:
         n = {}
@@ -80,6 +80,11 @@ class PlatePose:
                 "rotvec_deg": np.degrees(self.rotvec).tolist(), "rotvec_std_deg": _finite(np.degrees(self.rotvec_std)),
                 "translation": self.translation.tolist(), "translation_std": _finite(self.translation_std),
                 "about": self.centroid.tolist()}
+
+
+def _moved(X, centroid, rotvec, translation):
+    """The contract's ``X' = R(w) (X - c) + c + t``, rows of ``X`` (n, 3)."""
+    return (np.asarray(X) - centroid) @ Rotation.from_rotvec(rotvec).as_matrix().T + centroid + translation
 
 
 def _finite(v):
@@ -120,9 +125,8 @@ def refine_plate_poses(cal: TsaiCalibration, world, pixels, plate, sensor: Senso
     def corrected(q):
         X = world.copy()
         for j, k in enumerate(moving):
-            w, t = q[n_cam + 6 * j:n_cam + 6 * j + 3], q[n_cam + 6 * j + 3:n_cam + 6 * j + 6]
-            sel = plate == k
-            X[sel] = (X[sel] - centroids[k]) @ Rotation.from_rotvec(w).as_matrix().T + centroids[k] + t
+            w = q[n_cam + 6 * j:n_cam + 6 * j + 6]
+            X[plate == k] = _moved(X[plate == k], centroids[k], w[:3], w[3:])
         return X
 
     def fun(q):
