@@ -17,6 +17,7 @@ import enum
 import math
 from typing import NamedTuple
 
+import numba
 import numpy as np
 
 __all__ = [
@@ -188,12 +189,17 @@ def ellipse_to_conic(center, semi_axes, angle_deg) -> np.ndarray:
     return normalize_conic(np.stack(coeffs, axis=-1))
 
 
+_coefficients = numba.njit(cache=True, inline="always")(_ellipse_coefficients)
+
+
+@numba.njit(cache=True)
 def ellipse_params_to_conic(q) -> np.ndarray:
-    """`ellipse_to_conic` of one ellipse ``q = (xc, yc, a, b, angle_rad)``, without the array machinery
-    (the image stage calls it per blob). ``A + C = a^2 + b^2 > 0``: only the norm needs fixing."""
-    xc, yc, a, b, t = np.asarray(q, dtype=float)[:5].tolist()  # Python floats: numpy scalars' arithmetic is slower
-    c = _ellipse_coefficients(xc, yc, a, b, math.cos(t), math.sin(t))
-    return np.array(c) / math.sqrt(sum(v * v for v in c))
+    """`ellipse_to_conic` of one ellipse ``q = (xc, yc, a, b, angle_rad)``, compiled: the image stage calls it
+    per blob, where numpy's calls for one conic cost more than the blob's edge fit. ``A + C = a^2 + b^2 > 0``:
+    only the norm needs fixing."""
+    c = _coefficients(q[0], q[1], q[2], q[3], math.cos(q[4]), math.sin(q[4]))
+    norm = math.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2] + c[3] * c[3] + c[4] * c[4] + c[5] * c[5])
+    return np.array(c) / norm
 
 
 def transform_conic(coeffs, H_new_from_old) -> np.ndarray:

@@ -409,13 +409,15 @@ def detect_blobs(image, params: DetectParams = DetectParams()) -> list[Candidate
     limits = (float(params.min_area), float(max_area), bool(params.include_border), float(params.margin),
               float(params.min_axis_ratio), float(params.fill_tolerance), float(params.min_contrast),
               {np.dtype(np.uint8): 256, np.dtype(np.uint16): 65536}.get(img.dtype, 0))
-    out = []
+    found = []
     for pol in polarities:
         mask = by_polarity[pol]
         n, labels = cv2.connectedComponents(mask, connectivity=8)
         rows, masks = _select(img, mask, labels, n, limits)
-        for (k, V0, V1, U0, U1, area, cu, cv, a, b, angle, inside, outside), mine in zip(rows, masks):
-            out.append(Candidate(mine, (int(V0), int(V1), int(U0), int(U1)), area, np.array([cu, cv]),
-                                 np.array([a, b]), angle, pol, inside, outside))
-    out.sort(key=lambda c: (round(c.centroid[1]), c.centroid[0]))
+        found += ((row, mine, pol) for row, mine in zip(rows.tolist(), masks))  # (numpy scalars: 8 us a blob)
+    found.sort(key=lambda f: (round(f[0][7]), f[0][6]))  # raster order of the centroids
+    out = []
+    for (k, V0, V1, U0, U1, area, cu, cv, a, b, angle, inside, outside), mine, pol in found:
+        out.append(Candidate(mine, (int(V0), int(V1), int(U0), int(U1)), area, np.array([cu, cv]),
+                             np.array([a, b]), angle, pol, inside, outside))
     return out

@@ -225,27 +225,39 @@ def _neighbours(cands):
     40 px across 20 px apart at blur 3.5 px came out 0.011 px off, 0.003 with all; at blur 5, 0.23 px.)"""
     if not cands:
         return []
-    q = np.array([c.ellipse for c in cands])
-    return [q[row] for row in _near(q)]
+    flat, ends = _near(np.array([c.ellipse for c in cands]))
+    return [flat[i:j] for i, j in zip([0, *ends[:-1].tolist()], ends.tolist())]
 
 
 @numba.njit(cache=True)
 def _near(q):
-    """`_neighbours`' test for every pair of the moments ellipses ``q`` (n, 5): ``near[i, j]``, j near i.
-    Compiled: as numpy's pairwise arrays it cost 0.1 ms for 30 blobs, a fiftieth of the image stage."""
+    """`_neighbours`' test for every pair of the moments ellipses ``q`` (n, 5): the rows of ``q`` near each,
+    one after another (``flat``), and where each one's end (``ends``, n). Compiled: as numpy's pairwise
+    arrays and one selection a blob it cost 0.1 ms for 30 blobs, a fiftieth of the image stage."""
     n = q.shape[0]
     near = np.zeros((n, n), np.bool_)
+    ends = np.empty(n, np.int64)
+    m = 0
     for i in range(n):
         reach = max(NEIGHBOUR_GAP_PX, (BAND_SIGMAS + NEIGHBOUR_SIGMAS) * q[i, 3] + 1.0)
         for j in range(n):
             dx, dy = q[i, 0] - q[j, 0], q[i, 1] - q[j, 1]  # from j's centre to i's
-            if j == i or not math.hypot(dx, dy) - q[i, 2] - q[j, 2] < reach:
+            if j == i or not (dx * dx + dy * dy < (reach + q[i, 2] + q[j, 2]) ** 2):
                 continue
             # A blob round this one (the card a dot is printed on) is its background, not a neighbour.
             c, s = math.cos(q[j, 4]), math.sin(q[j, 4])
             around = ((c * dx + s * dy) / q[j, 2]) ** 2 + ((c * dy - s * dx) / q[j, 3]) ** 2 <= 1 and q[j, 2] > q[i, 2]
             near[i, j] = not around
-    return near
+            m += near[i, j]
+        ends[i] = m
+    flat = np.empty((m, 5))
+    m = 0
+    for i in range(n):
+        for j in range(n):
+            if near[i, j]:
+                flat[m] = q[j]
+                m += 1
+    return flat, ends
 
 
 def _like_the_blob(q, cand):
@@ -268,11 +280,11 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
     `fit.fit_ellipse` from the blob's moments ellipse ``start``, `edges.curvature_correction`,
     `refine.refine_grey`.
 
-    Returns ``(status, q, cov, residuals, px, py, blur_px, edge_rms, q_grey, apart)``: ``status`` 0, or 1
-    (too few edge points) or 2 (the edge fit diverged); ``q, cov, residuals`` the final fit's (the
-    grey-level fit's unless it failed, and then ``q_grey`` is NaN); ``(px, py)`` the edge points in the
-    image; ``blur_px`` the edges' (`edges.EdgePoints.image_blur_px`); ``apart`` `_fits_apart`'s (NaN
-    without a grey-level fit).
+    Returns ``(status, q, cov, conic, px, py, blur_px, edge_rms, q_grey, grey_rms, apart)``: ``status`` 0,
+    or 1 (too few edge points) or 2 (the edge fit diverged); ``q, cov`` the final fit's (the grey-level
+    fit's unless it failed, and then ``q_grey`` and ``grey_rms`` are NaN) and ``conic`` its
+    (`conics.ellipse_params_to_conic`); ``(px, py)`` the edge points in the image; ``blur_px`` the
+    edges' (`edges.EdgePoints.image_blur_px`); ``apart`` `_fits_apart`'s (NaN without a grey-level fit).
     """
     v0, v1, u0, u1 = roi
     gx, gy = gradient_roi(light, v0, v1, u0, u1, g0, g1)
@@ -283,7 +295,7 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
     nan = np.full(8, np.nan)
     apart = (np.nan, np.nan)
     if px.shape[0] < MIN_POINTS:
-        return 1, start, np.full((5, 5), np.nan), np.zeros(0), px, py, blur, np.nan, nan, apart
+        return 1, start, np.full((5, 5), np.nan), nan[:6], px, py, blur, np.nan, nan, np.nan, apart
     smoothing = 0.0 if grey else CORRELATION_PX  # (the edge fit's covariance is only needed without the grey one)
     refit = correct and math.isfinite(sigma)
     q, cov, d, _ = fit_core(px, py, start, False, 50, 0.0 if refit else smoothing)
@@ -291,7 +303,7 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
         curvature_shift(px, py, q, sigma)
         q, cov, d, _ = fit_core(px, py, q, False, 50, smoothing)
     if not fit_ok(q):
-        return 2, q, cov, d, px, py, blur, np.nan, nan, apart
+        return 2, q, cov, nan[:6], px, py, blur, np.nan, nan, np.nan, apart
     edge_rms = math.sqrt(d @ d / d.shape[0])
     if grey:
         seed = q.copy()
@@ -305,9 +317,10 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
             seed[3] += 0.5 * sigma * sigma * q[3] / a2
         g, g_cov, r, status = grey_fit_image(light, seed, inside, outside, blur, BAND_SIGMAS, lo, hi, others)
         if status == 0:
-            return 0, g[:5].copy(), g_cov, r, px, py, blur, edge_rms, g, _fits_apart(px, py, q, cov, d, g, g_cov)
+            return (0, g[:5].copy(), g_cov, ellipse_params_to_conic(g), px, py, blur, edge_rms, g,
+                    math.sqrt(r @ r / r.shape[0]), _fits_apart(px, py, q, cov, d, g, g_cov))
         cov = correlated_covariance(px, py, q, d, np.ones(d.shape[0]), CORRELATION_PX)
-    return 0, q, cov, d, px, py, blur, edge_rms, nan, apart
+    return 0, q, cov, ellipse_params_to_conic(q), px, py, blur, edge_rms, nan, np.nan, apart
 
 
 FITS_APART_STD = 4.0  # `_fits_apart`'s limit for a warning
@@ -364,23 +377,23 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
     else:
         # The grey-level fit models the blur itself: the corrected edge fit is only needed without it.
         correct = correct_bias and (refine == "none" or camera is not None)
-        status, q, cov, res, px, py, edge_blur, edge_rms, g, (apart_px, apart_std) = _gradient_chain(
+        status, q, cov, conic, px, py, edge_blur, edge_rms, g, g_rms, (apart_px, apart_std) = _gradient_chain(
             img, cand.roi, *gaussian_kernels(SIGMA_GRAD), cand.label_mask, 1.0 if cand.polarity == "dark" else -1.0,
             start, cand.inside_level, cand.outside_level, correct, refine == "grey", *clip, others)
         n_edges = len(px)
         # No `EllipseFit` unless the camera's fit needs one: it costs more than the record.
-        reason = (f"need at least {MIN_POINTS} points, got {n_edges}" if status == 1
-                  else "" if fit_ok(q) else "the fit diverged")
+        reason = ("" if status == 0 else f"need at least {MIN_POINTS} points, got {n_edges}" if status == 1
+                  else "the fit diverged")
         edge_rms, blur = _finite_or_none(edge_rms), edge_blur
-        if not math.isnan(g[0]):
-            grey_rms, blur, rec["contrast"] = math.sqrt(float(res @ res) / len(res)), float(g[7]), float(abs(g[6]))
+        if not math.isnan(g_rms):
+            grey_rms, blur, rec["contrast"] = g_rms, float(g[7]), float(abs(g[6]))
             if apart_std > FITS_APART_STD:
                 rec["warning"] = (f"the grey-level fit's centre is {apart_px:.2g} px ({apart_std:.2g} std) from the "
                                   "edge fit's: the edge is not a blurred step (glare, texture?), and center_std_px "
                                   "understates the error")
         if not reason:
             xc, yc, a, b, t = q[:5].tolist()
-            geometry = ([xc, yc], [a, b], math.degrees(t), ellipse_params_to_conic(q).tolist())
+            geometry = ([xc, yc], [a, b], math.degrees(t), conic.tolist())
             q_px = q
     rec["edge_points"] = n_edges
     if not reason and not _like_the_blob(q, cand):
