@@ -10,7 +10,8 @@ pixel ellipses are exact. For each method: mean |centre error|, mean
 median time per frame on one thread, and the ratio to OpenCV's in the same
 run. Then whether each circle's reported ``center_std_px`` is honest (the
 RMS of error / std: 1 if so), the default's time by stage and with the
-scene's camera (`circlepose locate`'s path), and on the same
+scene's camera (`circlepose locate`'s path), on every core (``threads=0``: the
+one-core figures are the goal's; this one is what a user with more cores gets), and on the same
 frames padded to 4x the area (the same circles: only the per-frame detection
 should grow).
 Methods:
@@ -34,6 +35,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+from circlepose._threads import thread_count  # noqa: E402
 from circlepose.camera_file import camera_from_dict  # noqa: E402
 from circlepose.detect import DetectParams, detect_blobs  # noqa: E402
 from circlepose.ellipses import find_ellipses  # noqa: E402
@@ -163,14 +165,16 @@ def _best(f, repeats=5):
 def stage_times(frames, cameras, t_cv):
     """The default pipeline's time by stage, with the camera (the fit again on the undistorted image plane, as
     `circlepose locate` does), and its growth with the frame's area alone."""
+    cores = thread_count(0)
     rows = {"detection": [], "+ edges and edge fit": [], "+ grey-level fit (default)": [],
-            "default, with the camera": [], "default, frame padded to 4x area": [],
-            "opencv, frame padded to 4x area": []}
+            f"default, {cores} threads (threads=0)": [], "default, with the camera": [],
+            "default, frame padded to 4x area": [], "opencv, frame padded to 4x area": []}
     for (img, pol), cam in zip(frames, cameras):
         big = np.pad(img, ((0, img.shape[0]), (0, img.shape[1])), mode="edge")
         rows["detection"].append(_best(lambda: detect_blobs(img, DetectParams(polarity=pol))))
         rows["+ edges and edge fit"].append(_best(lambda: find_ellipses(img, polarity=pol, refine="none")))
         rows["+ grey-level fit (default)"].append(_best(lambda: find_ellipses(img, polarity=pol)))
+        rows[f"default, {cores} threads (threads=0)"].append(_best(lambda: find_ellipses(img, polarity=pol, threads=0)))
         rows["default, with the camera"].append(_best(lambda: find_ellipses(img, camera=cam, polarity=pol)))
         rows["default, frame padded to 4x area"].append(_best(lambda: find_ellipses(big, polarity=pol)))
         rows["opencv, frame padded to 4x area"].append(_best(lambda: opencv_pipeline(big, pol)))

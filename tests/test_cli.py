@@ -230,6 +230,14 @@ def test_ellipses_and_locate_on_several_images(tmp_path, capsys):
     assert main(["locate", *paths, "--camera", str(cam_path), "--radius", "10", "--format", "csv"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     assert lines[0].startswith("image,id,u,v,") and list(dict.fromkeys(r.split(",")[0] for r in lines[1:])) == paths
+    assert main(["locate", *paths, "--camera", str(cam_path), "--radius", "10", "--format", "csv",
+                 "--threads", "2"]) == 0
+    threaded = capsys.readouterr().out.strip().splitlines()
+    assert [r.split(",")[:2] for r in threaded] == [r.split(",")[:2] for r in lines]
+    np.testing.assert_allclose([[float(x) for x in r.split(",")[2:5]] for r in threaded[1:]],
+                               [[float(x) for x in r.split(",")[2:5]] for r in lines[1:]], rtol=1e-9)
+    assert main(["locate", *paths, "--camera", str(cam_path), "--radius", "10", "--threads", "-2"]) == 2
+    assert "threads must be an integer >= 0" in capsys.readouterr().err
     assert main(["locate", *paths, "--camera", str(cam_path), "--radius", "3", "--second", paths[0],
                  "--shift", "5"]) == 2
     assert "--second goes with one IMAGE" in capsys.readouterr().err

@@ -206,6 +206,41 @@ def test_bad_images(image, msg):
         find_ellipses(image)
 
 
+def _assert_same_records(a, b):
+    """The same records: keys, strings and counts equal, numbers within 1e-9 relative (the BLAS inside may
+    round a sum otherwise on another thread)."""
+    assert type(a) is type(b) or {type(a), type(b)} <= {int, float}
+    if isinstance(a, dict):
+        assert list(a) == list(b)
+        for k in a:
+            _assert_same_records(a[k], b[k])
+    elif isinstance(a, list):
+        assert len(a) == len(b)
+        for x, y in zip(a, b):
+            _assert_same_records(x, y)
+    elif isinstance(a, float):
+        assert a == pytest.approx(b, rel=1e-9, abs=1e-300, nan_ok=True)
+    else:
+        assert a == b
+
+
+@pytest.mark.parametrize("settings", [{}, {"refine": "none"}, {"edges": "moment"}, {"camera": True}])
+def test_threads_give_the_same_records(settings):
+    img, truth = seed_plate(tilt_deg=30.0, noise=1.0)
+    if settings.get("camera"):
+        settings = {"camera": camera_from_dict(truth["camera"])}
+    one = find_ellipses(img, **settings)
+    assert len(one) == 30
+    for threads in (2, 0):  # 0: one per core
+        _assert_same_records(find_ellipses(img, threads=threads, **settings), one)
+
+
+@pytest.mark.parametrize("threads", [-1, 1.5, True, "2"])
+def test_bad_threads(threads):
+    with pytest.raises(ValueError, match="threads must be an integer >= 0"):
+        find_ellipses(np.eye(20, dtype=np.uint8), threads=threads)
+
+
 def test_bad_polarity():
     with pytest.raises(ValueError, match="polarity must be"):
         find_ellipses(np.eye(20, dtype=np.uint8), polarity="darkest")

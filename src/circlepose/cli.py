@@ -47,6 +47,20 @@ def _gamma(text):
     return "fit" if text == "fit" else _positive("gamma")(text)
 
 
+def _threads(text):
+    """``--threads``: an integer >= 0 (0: one per CPU core)."""
+    try:
+        v = int(text)
+    except ValueError:
+        v = -1
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"threads must be an integer >= 0 (0: one per CPU core), got {text!r}")
+    return v
+
+
+THREADS_HELP = "fit on this many threads (0: one per CPU core; default 1); the results are the same"
+
+
 def _number(text):
     try:
         v = float(text)
@@ -280,7 +294,7 @@ def cmd_ellipses(args):
         _check_size(camera, img)
         try:
             found = find_ellipses(img, camera=camera, polarity=args.polarity, edges=args.edges,
-                                  refine=args.refine, gamma=args.gamma)
+                                  refine=args.refine, gamma=args.gamma, threads=args.threads)
         except ImageError as e:
             raise UsageError(str(e)) from None
         if overlay_path:
@@ -323,7 +337,8 @@ def cmd_locate(args):
         _check_size(camera, img)
         try:
             result = locate(img, camera, args.radius, coplanar=args.coplanar, second=img2, shift=args.shift,
-                            sphere=args.sphere, polarity=args.polarity, target=target, handedness=args.handedness)
+                            sphere=args.sphere, polarity=args.polarity, target=target, handedness=args.handedness,
+                            threads=args.threads)
         except ImageError as e:
             raise UsageError(str(e)) from None
         result = {"image": path, **result}
@@ -358,7 +373,8 @@ def cmd_calibrate_images(args) -> dict:
         terms = [name for name in ("rational", "thin_prism", "tilted") if getattr(args, name)]
         cal = calibrate_images(images, target, handedness=args.handedness, gamma=args.gamma, log=log,
                                distortion=terms,
-                               target_shape=[n for n in ("shear", "warp") if getattr(args, f"target_{n}")])
+                               target_shape=[n for n in ("shear", "warp") if getattr(args, f"target_{n}")],
+                               threads=args.threads)
     except ValueError as e:
         raise UsageError(str(e)) from None
     if args.overlay:
@@ -437,6 +453,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--out", metavar="FILE", help="write the JSON here instead of stdout")
     sp.add_argument("--overlay", metavar="OUT.png",
                     help="draw the fitted ellipses, their centres and indices (several images: a directory)")
+    sp.add_argument("--threads", type=_threads, default=1, metavar="N", help=THREADS_HELP)
     sp.set_defaults(func=cmd_ellipses)
 
     sp = sub.add_parser("locate", help="every circle's (or sphere's) 3-D pose in an image (the seed's whole system)")
@@ -458,6 +475,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--overlay", metavar="OUT.png", help="draw what was found (several images: a directory)")
     sp.add_argument("--format", choices=("json", "csv"), default="json")
     sp.add_argument("--out", metavar="FILE", help="write the result here instead of stdout")
+    sp.add_argument("--threads", type=_threads, default=1, metavar="N", help=THREADS_HELP)
     sp.set_defaults(func=cmd_locate)
 
     sp = sub.add_parser("simulate", help="render a synthetic image of circles and spheres, with its ground truth")
@@ -511,6 +529,8 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--overlay", metavar="DIR",
                     help="write IMAGE.overlay.png per image used: dots, projections, residuals x50")
     cp.add_argument("--out", metavar="FILE", help="write the camera file here instead of stdout")
+    cp.add_argument("--threads", type=_threads, default=1, metavar="N",
+                    help="fit this many images' dots at once (0: one per CPU core; default 1); the results are the same")
     cp.set_defaults(func=cmd_calibrate_images)
 
     sp = sub.add_parser("demo", help="the seed's examples computed live beside its printed values")

@@ -116,7 +116,7 @@ def _local_threshold(img, window, min_contrast):
     return mid, spread
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _pool(img, f):
     """``cv2.dilate(img, ones((f, f)))[::f, ::f]`` and the same erosion, in one pass: the maximum and minimum
     of the ``f x f`` windows (rows and columns ``[k f - f // 2, k f - f // 2 + f)``, clipped to the image)
@@ -156,7 +156,7 @@ def _linear_source(i, scale, n):
     return j, t - j
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _threshold_masks(img, mid, spread, min_contrast, dark_too, bright_too):
     """The dark and bright masks (0 / 255): ``img`` below (above) the mid-level and the spread at least
     ``min_contrast``, both brought from the coarse grid to the pixels as OpenCV's linear resize does;
@@ -358,7 +358,7 @@ def _median(x, levels):
     return lo if n % 2 else 0.5 * (lo + _kth(x, n // 2, levels))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _select(img, mask, labels, n, p):
     """The components that pass the limits ``p`` (see `detect_blobs`): rows of
     ``(label, V0, V1, U0, U1, area, cu, cv, a, b, angle, inside, outside)``, and their masks in their boxes."""

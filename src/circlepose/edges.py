@@ -93,7 +93,7 @@ def gaussian_kernels(sigma, truncate=4.0):
     return g.astype(np.float32), (x / sigma**2 * g).astype(np.float32)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def gradient_roi(I, v0, v1, u0, u1, g0, g1):
     """``(gx, gy)`` of the float32 image ``I`` in the box ``[v0, v1) x [u0, u1)``: ``I`` correlated with the
     separable kernels ``g1 (x) g0`` and ``g0 (x) g1`` (`gaussian_kernels`), from the real pixels around
@@ -180,7 +180,7 @@ def _zone(mask, band):
     return zone
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def gradient_edge_core(gx, gy, mask, sign, band, min_fraction):
     """Compiled `gradient_edges` before the blur estimate: ``(points, directions, magnitudes, widths)``."""
     return _edge_kernel(gx, gy, _zone(mask, band), mask, sign, min_fraction)
@@ -457,7 +457,7 @@ def moment_edges(roi, at_uv) -> EdgePoints:
     return EdgePoints(pts, n, contrast, float("nan"))
 
 
-@numba.njit(cache=True, error_model="numpy")
+@numba.njit(cache=True, error_model="numpy", nogil=True)
 def _moment_core(I, uv, wx, wy, ww, R):
     """`moment_edges` at each pixel ``uv`` (N, 2) with the window's offsets ``wx, wy`` and weights ``ww``:
     ``(points, normals, contrasts)``; a flat window (no edge) gives its pixel, a zero normal and contrast.

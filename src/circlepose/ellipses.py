@@ -21,6 +21,7 @@ from .edges import (BAND, CORRELATION_PX, MIN_FRACTION, SIGMA_GRAD, blur_from_wi
                     gaussian_kernels, gradient_edge_core, gradient_edges, gradient_roi, image_blur, image_gradient,
                     moment_arc_correction, moment_edges)
 from .conics import ellipse_params_to_conic, ellipse_to_conic, transform_conic
+from ._threads import thread_count, thread_map
 from .camera import ideal_pixels
 from .fit import MIN_POINTS, correlated_covariance, fit_core, fit_ellipse, fit_ok
 from .refine import BAND_SIGMAS, NEIGHBOUR_SIGMAS, clip_levels, grey_fit_ideal, grey_fit_image, refine_grey
@@ -112,7 +113,7 @@ def _image_plane_fit(img, camera, px, py, q_px, cand, blur_px, refine, clip, oth
                               "cov": np.where(np.isfinite(cov), cov, -1.0).tolist()}}
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _ideal_chain(light, m, px, py, q_px, inside, outside, blur_px, grey, lo, hi, others, correlation_px):
     """`_image_plane_fit`'s arithmetic, compiled (as numpy calls it cost twice the fits): the edge points
     through the camera's ``m`` (`camera.ideal_pixels`; those where it fails left out), `fit.fit_core` from
@@ -138,7 +139,7 @@ def _ideal_chain(light, m, px, py, q_px, inside, outside, blur_px, grey, lo, hi,
 
 def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectParams | None = None,
                   correct_bias: bool = True, refine: str = "grey", edges: str = "gradient",
-                  gamma: float | None = None) -> list[dict]:
+                  gamma: float | None = None, threads: int = 1) -> list[dict]:
     """Detect and fit the ellipses of circular features in a grey-level image.
 
     Returns a list of dicts: ``center`` (u, v), ``semi_axes`` (a >= b),
@@ -165,6 +166,9 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
     ``gamma``: the image's tone curve (`linear_image`; default: the camera's,
     else 1, linear). Blobs are detected on the stored levels and fitted on
     the light; ``contrast`` is then in light units.
+
+    ``threads``: how many threads fit the blobs (0: one per CPU core); the
+    records are the same whatever the number.
     """
     stored = np.asarray(image)
     img = as_grey_image(stored)
@@ -181,18 +185,23 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
     if gamma is None:
         gamma = camera.gamma if camera is not None else 1.0
     light = linear_image(img, gamma, clip[1])
-    out = []
+    thread_count(threads)  # (refused before the work)
     cands = detect_blobs(stored if stored.dtype in (np.uint8, np.uint16) else img, params)
-    # (Only the grey-level fit needs the neighbours.)
-    for cand, others in zip(cands, _neighbours(cands) if refine == "grey" else [np.zeros((0, 5))] * len(cands)):
+
+    def one(cand_others):
+        cand, others = cand_others
         if light is not img:
             inside, outside = linear_image(np.array([cand.inside_level, cand.outside_level]), gamma, clip[1])
             cand = dataclasses.replace(cand, inside_level=float(inside), outside_level=float(outside))
         try:
-            out.append(_one_candidate(light, cand, camera, correct_bias, refine, edges, clip, others))
+            return _one_candidate(light, cand, camera, correct_bias, refine, edges, clip, others)
         except (ValueError, ArithmeticError, np.linalg.LinAlgError) as e:  # one bad blob never stops the rest
-            out.append({"polarity": cand.polarity, "contrast": cand.contrast, "edge_points": 0,
-                        "error": f"fit failed: {e}"})
+            return {"polarity": cand.polarity, "contrast": cand.contrast, "edge_points": 0,
+                    "error": f"fit failed: {e}"}
+
+    # (Only the grey-level fit needs the neighbours.)
+    out = thread_map(one, zip(cands, _neighbours(cands) if refine == "grey" else [np.zeros((0, 5))] * len(cands)),
+                     threads)
     if camera is not None:
         _image_conics(out, camera)
     return out
@@ -272,7 +281,7 @@ def _like_the_blob(q, cand):
     return math.hypot(q[0] - cu, q[1] - cv) <= a + 3 and q[2] <= 2 * a + 3 and q[3] >= 0.5 * b - 3
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, correct, grey, lo, hi, others):
     """One blob's gradient (`edges.gradient_roi` over ``roi`` with the kernels ``g0, g1``), gradient edges,
     edge fit, curvature correction and refit (``correct``) and grey-level fit (``grey``), compiled, since

@@ -600,7 +600,7 @@ def _loss(d, k):
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def fit_core(px, py, q0, robust, max_iter, smoothing_px=0.0):
     """Compiled `fit_ellipse` from a start ``q0``: ``(q, cov, d, w)``, canonical, ``cov = s^2 (J^T W J)^-1``,
     or with ``smoothing_px > 0`` `correlated_covariance`.

@@ -338,7 +338,7 @@ def _match_target(target, centers, normals, valid, prefer=None, sizes=None, faci
 
 
 def locate(image, camera, radius=None, *, coplanar=False, second=None, shift=None, sphere=False,
-           polarity="auto", target=None, handedness="back") -> dict:
+           polarity="auto", target=None, handedness="back", threads=1) -> dict:
     """Locate every circle (or sphere) in an image; the `circlepose locate` result as a dict.
 
     ``target`` (a `target.Target`) matches the circles to its ids, chooses each
@@ -348,11 +348,11 @@ def locate(image, camera, radius=None, *, coplanar=False, second=None, shift=Non
     from the target is used (``radius`` may be None). ``handedness``: whether
     the target's normals (its +z) point toward the camera (``"front"``, as
     `calibrate images` has it by default) or away (``"back"``, the default);
-    it decides how a mirror-symmetric layout is labelled.
+    it decides how a mirror-symmetric layout is labelled. ``threads``: `ellipses.find_ellipses`'.
     """
     if handedness not in ("front", "back"):
         raise ValueError(f"handedness must be 'front' or 'back', got {handedness!r}")
-    found = [f for f in find_ellipses(image, camera=camera, polarity=polarity) if "conic_image" in f]
+    found = [f for f in find_ellipses(image, camera=camera, polarity=polarity, threads=threads) if "conic_image" in f]
     out = []
     if sphere:
         if not found:
@@ -372,7 +372,7 @@ def locate(image, camera, radius=None, *, coplanar=False, second=None, shift=Non
     if target is not None:
         return _with_target(found, conics, camera, target, radius, 1.0 if handedness == "front" else -1.0)
     if second is not None:
-        return {"circles": _two_view(found, conics, camera, second, shift, polarity)}
+        return {"circles": _two_view(found, conics, camera, second, shift, polarity, threads)}
     pose = circle_pose(conics, camera.focal, radius)
     std = _pose_std(found, camera, radius, pose)
     chosen = [None] * len(found)
@@ -429,8 +429,8 @@ def _ellipse_part(f):
             **({"warning": f["warning"]} if "warning" in f else {})}
 
 
-def _two_view(found, conics, camera, second, shift, polarity):
-    found2 = [f for f in find_ellipses(second, camera=camera, polarity=polarity) if "conic_image" in f]
+def _two_view(found, conics, camera, second, shift, polarity, threads):
+    found2 = [f for f in find_ellipses(second, camera=camera, polarity=polarity, threads=threads) if "conic_image" in f]
     out = []
     if not found2:
         for f in found:

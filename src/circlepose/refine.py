@@ -480,7 +480,7 @@ def neighbour_reach(s0):
     return NEIGHBOUR_SIGMAS * s0 + 0.5
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def grey_fit_image(img, q5, inside_level, outside_level, blur_px, band_sigmas, lo, hi, others):
     """The grey-level fit of the ellipse ``q5`` on the image's own pixels (`refine_grey`'s),
     compiled for the image stage's chain: ``(q, cov, residuals, status)`` as `grey_solve`; ``others``:

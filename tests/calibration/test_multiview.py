@@ -77,6 +77,11 @@ def test_cli_calibrate_images(tmp_path, capsys):
                  "--overlay", str(tmp_path / "ov")]) == 0
     cam = json.loads(out.read_text())
     assert cam["model"] == "opencv" and cam["rms_px"] < 0.3 and len(cam["images_used"]) == 5
+    assert main(["calibrate", "images", *paths, "--target", TARGET, "--out", str(tmp_path / "cam2.json"),
+                 "--threads", "2"]) == 0
+    cam2 = json.loads((tmp_path / "cam2.json").read_text())
+    np.testing.assert_allclose(cam2["K"], cam["K"], rtol=1e-9)
+    assert cam2["rms_px"] == pytest.approx(cam["rms_px"], rel=1e-9)
     pictures = sorted(p.name for p in (tmp_path / "ov").iterdir())
     assert pictures == [f"{k}.overlay.png" for k in (3, 6, 7, 8, 9)]
     assert cv2.imread(str(tmp_path / "ov" / "3.overlay.png")).shape == (480, 640, 3)

@@ -62,6 +62,7 @@ import math
 import cv2
 import numpy as np
 
+from .._threads import thread_map
 from ..camera import DIST_NAMES, OpenCVCamera
 from ..detect import DetectParams
 from ..ellipses import find_ellipses, grey_canvas, save_picture
@@ -134,7 +135,7 @@ def _dot_sizes(ellipses, centers):
     return np.where(d[np.arange(len(k)), k] < 1.0, np.array([np.mean(e["semi_axes"]) for e in el])[k], np.nan)
 
 
-def fit_gamma(images, centers, predicted, start=1.0, log=None, found=None):
+def fit_gamma(images, centers, predicted, start=1.0, log=None, found=None, threads=1):
     """The tone curve's exponent at which the dots are as big as the camera predicts: ``(gamma, std, ellipses)``.
 
     ``centers``, ``predicted``: per image, the dots' measured centres (M, 2)
@@ -147,13 +148,14 @@ def fit_gamma(images, centers, predicted, start=1.0, log=None, found=None):
     focus, poses and the rest of the image formation differ, so the dots'
     scatter alone, ten times smaller, would overstate the precision), and
     never below the median's own. ``ellipses``: the images' ellipses at that
-    gamma. Raises ``ValueError`` when no gamma in [0.25, 6] makes the sizes agree.
+    gamma. Raises ``ValueError`` when no gamma in [0.25, 6] makes the sizes agree. ``threads``: as
+    `calibrate_images`'.
     """
     image_of = np.concatenate([np.full(len(p), k) for k, p in enumerate(predicted)])
     pred = np.concatenate(predicted)
 
     def excess(g, found=None):  # median relative size error, the per-dot ratios, the ellipses
-        found = found or [find_ellipses(im, params=GRID_PARAMS, gamma=g) for im in images]
+        found = found or thread_map(lambda im: find_ellipses(im, params=GRID_PARAMS, gamma=g), images, threads)
         q = np.concatenate([_dot_sizes(el, c) for el, c in zip(found, centers)]) / pred
         return float(np.nanmedian(q)) - 1.0, q, found
 
@@ -177,7 +179,7 @@ def fit_gamma(images, centers, predicted, start=1.0, log=None, found=None):
 
 
 def calibrate_images(images, target, passes: int = 3, handedness: str = "front", log=None,
-                     gamma: float | str = 1.0, distortion=(), target_shape=()) -> MultiViewCalibration:
+                     gamma: float | str = 1.0, distortion=(), target_shape=(), threads: int = 1) -> MultiViewCalibration:
     """Calibrate from images of a planar grid ``target`` (see the module's contract).
 
     ``gamma``: the images' tone curve (`ellipses.linear_image`), or ``"fit"``
@@ -187,6 +189,7 @@ def calibrate_images(images, target, passes: int = 3, handedness: str = "front",
     ``"thin_prism"``: s1-s4, ``"tilted"``: the sensor's tilt). ``target_shape``:
     also fit the printed grid's ``"shear"`` (skew) and ``"warp"`` (bow),
     `deformed`, `shaped_bundle`; the poses are then the deformed target's.
+    ``threads``: how many images have their dots fitted at once (0: one per CPU core).
     """
     flags = 0
     for name in distortion:
@@ -201,12 +204,10 @@ def calibrate_images(images, target, passes: int = 3, handedness: str = "front",
     if np.ptp(target.center[:, 2]) > 0:
         raise ValueError("multi-view calibration needs a planar target (z = 0)")
     size = (images[0].shape[1], images[0].shape[0]) if len(images) else (0, 0)
-    found, skipped = {}, {}
-    for i, img in enumerate(images):
-        if (img.shape[1], img.shape[0]) != size:
-            skipped[i] = "image size differs from the first image's"
-        else:
-            found[i] = find_ellipses(img, params=GRID_PARAMS, gamma=g0)
+    sized = [i for i, img in enumerate(images) if (img.shape[1], img.shape[0]) == size]
+    skipped = {i: "image size differs from the first image's" for i in sorted(set(range(len(images))) - set(sized))}
+    found = dict(zip(sized, thread_map(lambda i: find_ellipses(images[i], params=GRID_PARAMS, gamma=g0), sized,
+                                       threads)))
     # When the light is fitted, this first calibration only starts it: no jackknife of its deviations.
     cal, (K, dist, rvecs, tvecs, measured, objects, radii) = _calibrate(found, skipped, size, target, passes,
                                                                        handedness, log, g0, flags, tuple(target_shape),
@@ -216,7 +217,7 @@ def calibrate_images(images, target, passes: int = 3, handedness: str = "front",
     sizes = [[np.mean(f.semi_axes) for f in projected_ellipses(_projector(K, dist, r, t), o, rr)[0]]
              for r, t, o, rr in zip(rvecs, tvecs, objects, radii)]
     g, g_std, refound = fit_gamma([images[i] for i in cal.used], measured, sizes, log=log,
-                                  found=[found[i] for i in cal.used])
+                                  found=[found[i] for i in cal.used], threads=threads)
     # The light moves the centres a little too (it weighs the pixels differently): calibrate again in it,
     # from the ellipses the search ended on.
     if log:
