@@ -1,8 +1,10 @@
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from circlepose.edges import gaussian_kernels, image_gradient
+from circlepose.edges import gaussian_kernels, image_gradient, unique_pixels
 
 
 @pytest.mark.parametrize("roi", [(100, 173, 200, 269), (0, 40, 0, 50), (440, 480, 600, 640), (10, 30, 10, 30),
@@ -47,3 +49,15 @@ def test_moment_edges_in_a_flat_window():
     e = moment_edges(np.full((20, 20), 7.0), [[5, 5], [25, 3]])
     assert np.array_equal(e.points, [[5, 5], [25, 3]])
     assert not e.direction.any() and not e.magnitude.any()
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.floats(-1e4, 1e4), st.floats(-1e4, 1e4)), max_size=40),
+       st.floats(0.01, 30.0), st.integers(0, 3))
+def test_unique_pixels_is_numpys_unique_rows(points, spread, copies):
+    # Clustered (many points to one pixel, pushed to half-integers, where rint rounds to even) or spread out.
+    p = np.array(points, dtype=float).reshape(-1, 2)
+    p = np.concatenate([p, *[np.round(p * 2 / spread) / 2 for _ in range(copies)]]) if len(p) else p
+    expected = np.unique(np.rint(p).astype(int), axis=0) if len(p) else np.zeros((0, 2), int)
+    got = unique_pixels(p)
+    assert got.shape == expected.shape and (got == expected).all()

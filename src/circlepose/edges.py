@@ -59,7 +59,8 @@ import numpy as np
 
 from .fit import at_foot, to_frame
 
-__all__ = ["EdgePoints", "curvature_correction", "gradient_edges", "moment_edges", "moment_arc_correction"]
+__all__ = ["EdgePoints", "curvature_correction", "gradient_edges", "moment_edges", "moment_arc_correction",
+           "unique_pixels"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -437,6 +438,19 @@ def _window(radius, S=32):
 
 _MOMENT_RADIUS = 3.5
 _WX, _WY, _WW = _window(_MOMENT_RADIUS)
+
+
+def unique_pixels(points) -> np.ndarray:
+    """``np.unique(np.rint(points).astype(int), axis=0)``: the pixels (N, 2) nearest ``points``, once each, in
+    the same order (by column, then row), through one integer key a pixel (np.unique along an axis sorts
+    the rows as records: 90 us of a blob's 0.5 ms on the seed's detector path)."""
+    p = np.rint(np.asarray(points, dtype=np.float64)).astype(np.int64).reshape(-1, 2)
+    if not len(p):
+        return p
+    lo = p.min(axis=0)
+    rows = int(p[:, 1].max() - lo[1]) + 1
+    key = np.unique((p[:, 0] - lo[0]) * rows + (p[:, 1] - lo[1]))
+    return np.stack([key // rows + lo[0], key % rows + lo[1]], axis=1)
 
 
 def moment_edges(roi, at_uv) -> EdgePoints:

@@ -19,7 +19,7 @@ import numpy as np
 from .detect import DetectParams, detect_blobs
 from .edges import (BAND, CORRELATION_PX, MIN_FRACTION, SIGMA_GRAD, blur_from_widths, curvature_shift,
                     gaussian_kernels, gradient_edge_core, gradient_edges, gradient_roi, image_blur, image_gradient,
-                    moment_arc_correction, moment_edges)
+                    moment_arc_correction, moment_edges, unique_pixels)
 from .conics import ellipse_params_to_conic, ellipse_to_conic, transform_conic
 from ._threads import thread_count, thread_map
 from .camera import ideal_pixels
@@ -365,7 +365,7 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
         e = gradient_edges(img[v0:v1, u0:u1], cand.label_mask, cand.polarity,
                            gradient=image_gradient(img, roi=cand.roi))
         blur = edge_blur = e.image_blur_px
-        at = np.unique(np.rint(e.points).astype(int), axis=0)
+        at = unique_pixels(e.points)
         pts = moment_edges(img[v0:v1, u0:u1], at).points + [u0, v0]
         n_edges = len(pts)
         fit = fit_ellipse(pts, initial=start)
