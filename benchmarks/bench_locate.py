@@ -11,6 +11,9 @@ truth, beside what each fit's own covariance predicts (`normal_std_deg`,
 predicted mean is the information the image holds. Then the time per frame
 (best of 3, one thread) of the image stage with the camera, of `locate
 --coplanar` and of `locate --target` (the plate's 6 x 5 grid), in the same run.
+Then `locate --target` on big grids (10 x 12 to 30 x 40 dots, 1920 x 1200,
+tilted 25 degrees): its time, the peak of the memory numpy holds during it
+(tracemalloc), and how many detected dots got their true ids.
 """
 
 from __future__ import annotations
@@ -73,6 +76,39 @@ def main():
     print(f"{'time per frame (median of plates)':<36} {'ms':>8} {'vs image stage':>15}")
     for name, ts in times.items():
         print(f"{name:<36} {statistics.median(ts):8.2f} {statistics.median(ts) / t0:14.2f}x")
+    big_grids()
+
+
+def big_grids():
+    """`locate --target` on grids of 120 to 1200 dots (`locate.SAMPLE_CIRCLES`: the pose hypotheses of a target
+    of more than 100 circles are scored first on a sample of them)."""
+    import tracemalloc
+
+    import cv2
+
+    from circlepose.simulate import render
+
+    print(f"\n{'locate --target, big grid':<26} {'s':>6} {'peak MB':>8} {'ids right':>10}")
+    for rows, cols in ((10, 12), (20, 25), (30, 40)):
+        pitch, f, W, H = 10.0, 1400.0, 1920, 1200
+        R = cv2.Rodrigues(np.array([0.35, -0.25, 0.1]))[0]
+        T = np.array([0, 0, f * max(rows, cols) * pitch / (0.8 * W)]) - R @ [(cols - 1) * pitch / 2,
+                                                                             (rows - 1) * pitch / 2, 0]
+        cam = {"model": "opencv", "width": W, "height": H, "K": [[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]],
+               "dist": [0] * 5, "R": R.tolist(), "T": T.tolist()}
+        grid = {"grid": {"rows": rows, "cols": cols, "pitch": pitch, "radius": 3.0}}
+        img, truth = render({"camera": cam, "target": grid, "supersample": 4})
+        camera, target = camera_from_dict(cam), target_from_dict(grid)
+        seconds = _best(lambda: locate(img, camera, None, target=target), repeat=1) / 1e3
+        tracemalloc.start()
+        res = locate(img, camera, None, target=target)
+        peak = tracemalloc.get_traced_memory()[1] / 2**20
+        tracemalloc.stop()
+        true = {c["id"]: c["ellipse_px"]["center"] for c in truth["circles"]}
+        right = sum(c["id"] is not None and np.linalg.norm(np.subtract(c["ellipse"]["center"], true[c["id"]])) < 0.5
+                    for c in res["circles"])
+        name, found = f"{rows} x {cols} ({len(true)} in view)", f"{right}/{len(res['circles'])}"
+        print(f"{name:<26} {seconds:6.2f} {peak:8.0f} {found:>10}")
 
 
 def _best(run, repeat=3):

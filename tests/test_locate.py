@@ -302,3 +302,27 @@ def test_the_target_pose_fit_reaches_its_minimum():
     R_fit, t_fit = _pnp(X, rays, start_R, start_t)
     assert np.abs(t_fit - best.x[3:]).max() < 1e-5
     assert np.linalg.norm(cv2.Rodrigues(R_fit @ cv2.Rodrigues(best.x[:3])[0].T)[0]) < 1e-8
+
+
+def test_a_big_grid_is_labelled_from_a_sample_of_its_circles():
+    """A target of more circles than `locate.SAMPLE_CIRCLES`: each pose hypothesis is scored first on a sample
+    spread over the target, then the best in full (all in full, 30 x 40 dots took 32 s and 9.7 GB;
+    `benchmarks/bench_locate.py`). On a periodic grid a hypothesis shifted by a step differs from the right
+    one only at the grid's edges, which a sample round the hypothesis' pair does not see: every id right."""
+    import cv2
+
+    from circlepose.locate import SAMPLE_CIRCLES
+    from circlepose.target import target_from_dict
+
+    rows, cols, pitch = 12, 14, 10.0
+    R = cv2.Rodrigues(np.array([0.35, -0.25, 0.1]))[0]
+    T = np.array([0, 0, 160.0]) - R @ [(cols - 1) * pitch / 2, (rows - 1) * pitch / 2, 0]
+    cam = {"model": "opencv", "width": 800, "height": 600, "K": [[700.0, 0, 400], [0, 700.0, 300], [0, 0, 1]],
+           "dist": [0] * 5, "R": R.tolist(), "T": T.tolist()}
+    grid = {"grid": {"rows": rows, "cols": cols, "pitch": pitch, "radius": 3.0}}
+    img, truth = render({"camera": cam, "target": grid, "supersample": 4})
+    res = locate(img, camera_from_dict(cam), None, target=target_from_dict(grid))
+    true = {c["id"]: c["ellipse_px"]["center"] for c in truth["circles"]}
+    assert len(true) > SAMPLE_CIRCLES and len(res["circles"]) >= 0.9 * len(true)
+    for c in res["circles"]:
+        assert c["id"] is not None and np.linalg.norm(np.subtract(c["ellipse"]["center"], true[c["id"]])) < 0.5

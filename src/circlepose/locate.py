@@ -206,6 +206,23 @@ def _nearest_within(pts, q, reach):
     return dist, idx
 
 
+SCORE_BLOCK = 1 << 18  # `_match_target`'s projections scored at once (memory: about 100 bytes each)
+SAMPLE_CIRCLES = 100  # targets with more circles score each pose hypothesis first on this many of them,
+SAMPLE_BEST = 1000  # then this many best in full
+
+
+def _spread(points, k):
+    """Indices of ``k`` of ``points`` (n, 3) spread over them: farthest-point sampling, from the point farthest
+    from the first, so that the layout's extremes are in (where a labelling shifted by a step differs)."""
+    d = np.linalg.norm(points - points[0], axis=1)
+    chosen = [int(np.argmax(d))]
+    d = np.linalg.norm(points - points[chosen[0]], axis=1)
+    for _ in range(k - 1):
+        chosen.append(int(np.argmax(d)))
+        d = np.minimum(d, np.linalg.norm(points - points[chosen[-1]], axis=1))
+    return np.array(chosen)
+
+
 def _match_target(target, centers, normals, valid, prefer=None, sizes=None, facing=-1.0):
     """Ids of the detected circles from the target's layout, with no pose known.
 
@@ -239,21 +256,29 @@ def _match_target(target, centers, normals, valid, prefer=None, sizes=None, faci
     rays_ok = np.ascontiguousarray(rays[ok])
     size_ok = None if sizes is None else np.asarray(sizes, dtype=float)[ok]
 
-    def scores(R, t, spacing):
+    def scores(R, t, spacing, subset=None):
         """How many target circles project within a quarter spacing of a detected one (of their size), for
-        poses ``R`` (m, 3, 3), ``t`` (m, 3) at spacings (m,): all at once (one at a time, the search took
-        1.7 s on a 10 x 10 grid; `_nearest_within`). -1 where some target circle is behind the camera."""
-        pred = tc @ np.swapaxes(R, -1, -2) + t[:, None]
-        z = pred[..., 2]
-        front = np.all(z > 0, axis=1)
-        z = np.where(z > 0, z, 1.0)
-        reach = 0.25 * np.asarray(spacing)[:, None] / z
-        near, k = _nearest_within(rays_ok, (pred[..., :2] / z[..., None]).reshape(-1, 2), reach.ravel())
-        hit = (near < reach.ravel()).reshape(z.shape)
-        k = np.minimum(k, len(rays_ok) - 1).reshape(z.shape)
-        if sizes is not None:
-            hit &= np.abs(np.log(size_ok[k] * z / target.radius)) < np.log(1.3)
-        return np.where(front, hit.sum(axis=1), -1)
+        poses ``R`` (m, 3, 3), ``t`` (m, 3) at spacings (m,): many at once (one at a time, the search took
+        1.7 s on a 10 x 10 grid; `_nearest_within`), in blocks of about `SCORE_BLOCK` projections. -1 where
+        some target circle is behind the camera. ``subset`` (k,): only those target circles."""
+        spacing = np.asarray(spacing, dtype=float)
+        out = np.empty(len(R), np.int64)
+        which = slice(None) if subset is None else subset
+        step = max(1, SCORE_BLOCK // len(tc[which]))
+        for s in range(0, len(R), step):
+            part = slice(s, s + step)
+            pred = tc[which] @ np.swapaxes(R[part], -1, -2) + t[part, None]
+            z = pred[..., 2]
+            front = np.all(z > 0, axis=1)
+            z = np.where(z > 0, z, 1.0)
+            reach = 0.25 * spacing[part, None] / z
+            near, k = _nearest_within(rays_ok, (pred[..., :2] / z[..., None]).reshape(-1, 2), reach.ravel())
+            hit = (near < reach.ravel()).reshape(z.shape)
+            k = np.minimum(k, len(rays_ok) - 1).reshape(z.shape)
+            if sizes is not None:
+                hit &= np.abs(np.log(size_ok[k] * z / target.radius[which])) < np.log(1.3)
+            out[part] = np.where(front, hit.sum(axis=1), -1)
+        return out
 
     rays3 = np.c_[rays, np.ones(n)]
     t_dist = np.linalg.norm(tc[:, None] - tc[None], axis=2)
@@ -292,7 +317,17 @@ def _match_target(target, centers, normals, valid, prefer=None, sizes=None, faci
     if srcs:
         R_all, t_all = _kabsch(np.concatenate(srcs), np.concatenate(dsts))
         dist_all = np.concatenate(spacings)
-        hyps = list(zip(scores(R_all, t_all, dist_all).tolist(), R_all, t_all, dist_all.tolist()))
+        if len(tc) > SAMPLE_CIRCLES:
+            # A big target: every hypothesis scored first on circles spread over the whole target (on a
+            # periodic grid, a hypothesis shifted by a step differs from the right one only at the target's
+            # edges: a sample of the circles round its pair cannot tell them apart), and the best in full.
+            first = scores(R_all, t_all, dist_all, _spread(tc, SAMPLE_CIRCLES))
+            full = np.full(len(first), -1)
+            leaders = np.argsort(-first, kind="stable")[:SAMPLE_BEST]
+            full[leaders] = scores(R_all[leaders], t_all[leaders], dist_all[leaders])
+        else:
+            full = scores(R_all, t_all, dist_all)
+        hyps = list(zip(full.tolist(), R_all, t_all, dist_all.tolist()))
     # The best dozen distinct hypotheses, each grown to all it explains and scored again: a hypothesis
     # from one pair sees only the circles near it, where a symmetric grid's turns look alike.
     grown, seen = [], []
