@@ -235,3 +235,24 @@ def test_rendered_target_warp():
     assert cal.rms_px < 0.01 and plain.rms_px > 10 * cal.rms_px
     with pytest.raises(ValueError, match="unknown target shape terms"):
         calibrate_images(views, load_target(TARGET), target_shape=("bend",))
+
+
+def test_a_plain_grid_seen_close_is_not_taken_for_a_marked_one():
+    """A grid without a marked origin, seen from 115 mm across its 110 x 80 mm: the dots nearest the camera
+    have 2.2-2.8x the median area, which find_grid's sizes alone take for the rct target's big dot (and then
+    refused the view: "the big dot is not at a corner"). The target file says there is none."""
+    from circlepose.simulate import render
+    from circlepose.target import target_from_dict
+
+    rows, cols, pitch = 9, 12, 10.0
+    grid = {"grid": {"rows": rows, "cols": cols, "pitch": pitch, "radius": 3.0}}
+    images = []
+    for rvec in [(0.6, 0.0, 0.05), (-0.6, 0.0, -0.05), (0.0, 0.6, 0.1), (0.0, -0.6, 0.0)]:
+        R = cv2.Rodrigues(np.array(rvec))[0]
+        T = np.array([0, 0, 115.0]) - R @ [(cols - 1) * pitch / 2, (rows - 1) * pitch / 2, 0]
+        cam = {"model": "opencv", "width": 640, "height": 480, "K": [[450.0, 0, 322.0], [0, 450.0, 238.0], [0, 0, 1]],
+               "dist": [0.0] * 5, "R": R.tolist(), "T": T.tolist()}
+        images.append(render({"camera": cam, "target": grid, "supersample": 4, "noise": 1.0})[0])
+    cal = calibrate_images(images, target_from_dict(grid))
+    assert cal.used == [0, 1, 2, 3] and cal.rms_px < 0.01  # measured 0.0025 px
+    np.testing.assert_allclose(cal.camera.K[[0, 1, 0, 1], [0, 1, 2, 2]], [450, 450, 322, 238], atol=0.1)

@@ -389,11 +389,14 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
     order = np.lexsort((target.center[:, 0], target.center[:, 1]))  # row by row, x along columns
     obj_all = target.center[order].astype(np.float64)
     rad_all = target.radius[order].astype(np.float64)
+    # Whether a dot marks the origin (the rct target's big one) is the target file's to say: in an image,
+    # perspective can make the near dots twice the area of the others (a wide grid seen close).
+    marked = bool(rad_all.max() > 1.5 * np.median(rad_all))
     skipped = dict(skipped)
     measured, objects, radii, used = [], [], [], []
     for i, el in found.items():
         try:
-            g = find_grid(el, rows, cols, (size[1], size[0]), handedness=handedness, min_fraction=0.9)
+            g = find_grid(el, rows, cols, (size[1], size[0]), handedness=handedness, min_fraction=0.9, marked=marked)
         except GridError as e:
             skipped[i] = str(e)
             continue
