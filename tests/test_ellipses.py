@@ -231,7 +231,7 @@ def test_threads_give_the_same_records(settings):
         settings = {"camera": camera_from_dict(truth["camera"])}
     one = find_ellipses(img, **settings)
     assert len(one) == 30
-    for threads in (2, 0):  # 0: one per core
+    for threads in (2, 0, np.int64(3)):  # 0: one per core
         _assert_same_records(find_ellipses(img, threads=threads, **settings), one)
 
 

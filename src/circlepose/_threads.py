@@ -5,16 +5,22 @@ left in Python (the records) still takes turns."""
 from __future__ import annotations
 
 import functools
+import operator
 import os
 from concurrent.futures import ThreadPoolExecutor
 
 
 def thread_count(threads) -> int:
-    """``threads`` as a count: a positive integer as it is, 0 one per CPU core this process may use."""
-    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 0:
+    """``threads`` as a count: a positive integer (numpy's too) as it is, 0 one per CPU core this process
+    may use."""
+    try:
+        n = operator.index(threads) if not isinstance(threads, bool) else -1
+    except TypeError:
+        n = -1
+    if n < 0:
         raise ValueError(f"threads must be an integer >= 0 (0: one per CPU core), got {threads!r}")
-    if threads:
-        return threads
+    if n:
+        return n
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
