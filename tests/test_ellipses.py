@@ -2,6 +2,8 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from circlepose.camera_file import camera_from_dict
 from circlepose.conics import conic_to_ellipse, transform_conic
@@ -114,6 +116,29 @@ def test_neighbours_are_the_blobs_beside_not_round():
     # 235 px away, within 7 of its minor semi-axes; the small dots' reach 36 px.
     assert found == [[(100, 100), (112, 100), (400, 100)], [(112, 100)], [(100, 100)], []]
     assert _neighbours([]) == []
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(1, 40), st.sampled_from([2.0, 20.0, 300.0]), st.booleans(), st.integers(0, 2**32 - 1))
+def test_neighbours_from_a_kd_tree_are_those_of_all_pairs(n, scale, card, seed):
+    """Beyond `ALL_PAIRS_UP_TO` blobs the pairs to test come from a KD-tree search of each blob's reach: the same
+    neighbours, in the same order, as testing every pair. Blobs from 1 to 300 px, a card round some."""
+    from types import SimpleNamespace
+
+    import circlepose.ellipses as E
+
+    rng = np.random.default_rng(seed)
+    a = np.exp(rng.uniform(0, np.log(scale), n))
+    q = np.stack([rng.uniform(0, 400, n), rng.uniform(0, 300, n), a, a * rng.uniform(0.15, 1, n),
+                  rng.uniform(-np.pi / 2, np.pi / 2, n)], axis=1)
+    if card:
+        q[0] = [200, 150, 300, 200, 0.1]
+    cands = [SimpleNamespace(ellipse=row) for row in q]
+    every = E._neighbours(cands)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(E, "ALL_PAIRS_UP_TO", 0)
+        searched = E._neighbours(cands)
+    assert len(every) == len(searched) and all(np.array_equal(x, y) for x, y in zip(every, searched))
 
 
 def test_distortion_and_camera_give_the_image_plane_conic():

@@ -530,7 +530,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="write IMAGE.overlay.png per image used: dots, projections, residuals x50")
     cp.add_argument("--out", metavar="FILE", help="write the camera file here instead of stdout")
     cp.add_argument("--threads", type=_threads, default=1, metavar="N",
-                    help="fit this many images' dots at once (0: one per CPU core; default 1); the results are the same")
+                    help="fit this many images' dots at once (0: one per CPU core; default 1); the results are "
+                         "the same")
     cp.set_defaults(func=cmd_calibrate_images)
 
     sp = sub.add_parser("demo", help="the seed's examples computed live beside its printed values")

@@ -11,6 +11,7 @@ gives an empty list.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 
 import numba
@@ -234,39 +235,56 @@ def _neighbours(cands):
     40 px across 20 px apart at blur 3.5 px came out 0.011 px off, 0.003 with all; at blur 5, 0.23 px.)"""
     if not cands:
         return []
-    flat, ends = _near(np.array([c.ellipse for c in cands]))
+    q = np.array([c.ellipse for c in cands])
+    flat, ends = _near(q, *_pairs_to_test(q))
     return [flat[i:j] for i, j in zip([0, *ends[:-1].tolist()], ends.tolist())]
 
 
+ALL_PAIRS_UP_TO = 1000  # blobs; beyond, `_pairs_to_test` asks a KD-tree
+
+
+def _pairs_to_test(q):
+    """The pairs ``(I, J)`` of the moments ellipses ``q`` (n, 5) that may be near (`_near`), sorted by ``I``
+    then ``J``: all of them for a few blobs; for many, those within the reach of the pair's blob of larger
+    major semi-axis ``a`` (a near pair's gap is under max(20, 7 b + 1) + a + a', with b <= a and a' <= a),
+    each blob's found by a KD-tree search of its own reach (all pairs cost n^2 bytes and a third of the
+    image stage at 20000 blobs)."""
+    n = len(q)
+    if n <= ALL_PAIRS_UP_TO:
+        return np.repeat(np.arange(n), n), np.tile(np.arange(n), n)
+    from scipy.spatial import cKDTree
+
+    radius = (np.maximum(NEIGHBOUR_GAP_PX, (BAND_SIGMAS + NEIGHBOUR_SIGMAS) * q[:, 2] + 1.0) + 2 * q[:, 2]) * (1 + 1e-9)
+    found = cKDTree(q[:, :2]).query_ball_point(q[:, :2], radius)
+    counts = np.fromiter(map(len, found), np.int64, n)
+    a, b = np.repeat(np.arange(n), counts), np.fromiter(itertools.chain.from_iterable(found), np.int64, counts.sum())
+    pairs = np.unique(np.concatenate([a * n + b, b * n + a]))  # both ways round
+    return pairs // n, pairs % n
+
+
 @numba.njit(cache=True)
-def _near(q):
-    """`_neighbours`' test for every pair of the moments ellipses ``q`` (n, 5): the rows of ``q`` near each,
-    one after another (``flat``), and where each one's end (``ends``, n). Compiled: as numpy's pairwise
-    arrays and one selection a blob it cost 0.1 ms for 30 blobs, a fiftieth of the image stage."""
+def _near(q, I, J):
+    """`_neighbours`' test of the pairs ``(I[k], J[k])`` of the moments ellipses ``q`` (n, 5), sorted by ``I``:
+    the rows of ``q`` near each blob, one after another (``flat``), and where each one's end (``ends``, n)."""
     n = q.shape[0]
-    near = np.zeros((n, n), np.bool_)
+    flat = np.empty((I.shape[0], 5))
     ends = np.empty(n, np.int64)
-    m = 0
+    m = k = 0
     for i in range(n):
         reach = max(NEIGHBOUR_GAP_PX, (BAND_SIGMAS + NEIGHBOUR_SIGMAS) * q[i, 3] + 1.0)
-        for j in range(n):
+        while k < I.shape[0] and I[k] == i:
+            j = J[k]
+            k += 1
             dx, dy = q[i, 0] - q[j, 0], q[i, 1] - q[j, 1]  # from j's centre to i's
             if j == i or not (dx * dx + dy * dy < (reach + q[i, 2] + q[j, 2]) ** 2):
                 continue
             # A blob round this one (the card a dot is printed on) is its background, not a neighbour.
             c, s = math.cos(q[j, 4]), math.sin(q[j, 4])
-            around = ((c * dx + s * dy) / q[j, 2]) ** 2 + ((c * dy - s * dx) / q[j, 3]) ** 2 <= 1 and q[j, 2] > q[i, 2]
-            near[i, j] = not around
-            m += near[i, j]
-        ends[i] = m
-    flat = np.empty((m, 5))
-    m = 0
-    for i in range(n):
-        for j in range(n):
-            if near[i, j]:
+            if not (((c * dx + s * dy) / q[j, 2]) ** 2 + ((c * dy - s * dx) / q[j, 3]) ** 2 <= 1 and q[j, 2] > q[i, 2]):
                 flat[m] = q[j]
                 m += 1
-    return flat, ends
+        ends[i] = m
+    return flat[:m], ends
 
 
 def _like_the_blob(q, cand):

@@ -179,7 +179,8 @@ def fit_gamma(images, centers, predicted, start=1.0, log=None, found=None, threa
 
 
 def calibrate_images(images, target, passes: int = 3, handedness: str = "front", log=None,
-                     gamma: float | str = 1.0, distortion=(), target_shape=(), threads: int = 1) -> MultiViewCalibration:
+                     gamma: float | str = 1.0, distortion=(), target_shape=(),
+                     threads: int = 1) -> MultiViewCalibration:
     """Calibrate from images of a planar grid ``target`` (see the module's contract).
 
     ``gamma``: the images' tone curve (`ellipses.linear_image`), or ``"fit"``
