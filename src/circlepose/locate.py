@@ -132,7 +132,9 @@ def _grow(tc, rays, R, t, spacing, rounds=10):
         if refit is None:
             break
         R2, t2 = refit
-        done = np.allclose(R2, R, atol=1e-10) and np.allclose(t2, t, atol=1e-10 * np.linalg.norm(t))
+        # np.allclose's test (its rtol 1e-5 decides), written out: the call cost a tenth of the target search.
+        done = bool(np.all(np.abs(R2 - R) <= 1e-10 + 1e-5 * np.abs(R))
+                    and np.all(np.abs(t2 - t) <= 1e-10 * np.linalg.norm(t) + 1e-5 * np.abs(t)))
         R, t = R2, t2
         if done:
             break
