@@ -1,9 +1,17 @@
-"""Reading a JSON file (scene, target, sensor) with one clear error line for each way it can fail."""
+"""JSON: reading a file (scene, target, sensor) with one clear error line for each way it can fail, and
+writing numbers that JSON can hold."""
 
 from __future__ import annotations
 
 import json
+import math
 import os
+
+
+def finite_or_none(x):
+    """``x`` as a float, or None where it is infinite or NaN (a singular fit's standard deviation): JSON has no
+    infinity, and strict parsers refuse ``Infinity``."""
+    return float(x) if math.isfinite(x) else None
 
 
 def read_json(path, what: str, error: type[Exception]):

@@ -48,14 +48,15 @@ def _gamma(text):
 
 
 def _threads(text):
-    """``--threads``: an integer >= 0 (0: one per CPU core)."""
+    """``--threads``: an integer >= 0 (0: one per CPU core), as `_threads.thread_count` takes it."""
+    from ._threads import thread_count
+
     try:
-        v = int(text)
+        thread_count(int(text))
     except ValueError:
-        v = -1
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"threads must be an integer >= 0 (0: one per CPU core), got {text!r}")
-    return v
+        raise argparse.ArgumentTypeError(f"threads must be an integer >= 0 (0: one per CPU core), "
+                                         f"got {text!r}") from None
+    return int(text)
 
 
 THREADS_HELP = "fit on this many threads (0: one per CPU core; default 1); the results are the same"

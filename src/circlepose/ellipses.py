@@ -22,6 +22,7 @@ from .edges import (BAND, CORRELATION_PX, MIN_FRACTION, SIGMA_GRAD, blur_from_wi
                     gaussian_kernels, gradient_edge_core, gradient_edges, gradient_roi, image_blur, image_gradient,
                     moment_arc_correction, moment_edges, unique_pixels)
 from .conics import ellipse_params_to_conic, ellipse_to_conic, transform_conic
+from ._json import finite_or_none
 from ._threads import thread_count, thread_map
 from .camera import ideal_pixels
 from .fit import MIN_POINTS, correlated_covariance, fit_core, fit_ellipse, fit_ok
@@ -85,10 +86,6 @@ def read_image(path) -> np.ndarray:
     if img.ndim == 3:
         img = cv2.cvtColor(img[..., :3], cv2.COLOR_BGR2GRAY)
     return img
-
-
-def _finite_or_none(x):
-    return float(x) if math.isfinite(x) else None
 
 
 def _std_or_none(variances):
@@ -240,7 +237,7 @@ def _neighbours(cands):
     return [flat[i:j] for i, j in zip([0, *ends[:-1].tolist()], ends.tolist())]
 
 
-ALL_PAIRS_UP_TO = 1000  # blobs; beyond, `_pairs_to_test` asks a KD-tree
+ALL_PAIRS_UP_TO = 1000  # blobs; beyond, `_pairs_to_test` asks a KD-tree (the two cost alike there: 6.4, 7.4 ms)
 
 
 def _pairs_to_test(q):
@@ -411,7 +408,7 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
         # No `EllipseFit` unless the camera's fit needs one: it costs more than the record.
         reason = ("" if status == 0 else f"need at least {MIN_POINTS} points, got {n_edges}" if status == 1
                   else "the fit diverged")
-        edge_rms, blur = _finite_or_none(edge_rms), edge_blur
+        edge_rms, blur = finite_or_none(edge_rms), edge_blur
         if not math.isnan(g_rms):
             grey_rms, blur, rec["contrast"] = g_rms, float(g[7]), float(abs(g[6]))
             if apart_std > FITS_APART_STD:
@@ -431,7 +428,7 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
         return rec
     rec.update(zip(("center", "semi_axes", "angle_deg", "conic_px"), geometry))
     rec.update({"fit_rms_px": edge_rms, "grey_rms": grey_rms, "center_std_px": _std_or_none((cov[0, 0], cov[1, 1])),
-                "blur_px": _finite_or_none(blur)})
+                "blur_px": finite_or_none(blur)})
     if camera is not None:
         rec.update(_image_plane_fit(img, camera, px, py, q_px, cand, edge_blur, refine, clip, others,
                                     0.0 if edges == "moment" else CORRELATION_PX))

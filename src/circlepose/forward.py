@@ -59,14 +59,20 @@ def sphere_conic(center_cam, radius, focal) -> np.ndarray:
     return cone_to_conic(Q, focal)
 
 
+def plane_axes(normals):
+    """Two unit axes ``(u, v)``, each ``(M, 3)``, in the planes of unit ``normals`` (M, 3), with ``(u, v, n)``
+    right-handed: ``u`` across x (across y where the normal is near x)."""
+    nrm = np.asarray(normals, dtype=float)
+    u = np.cross(nrm, np.where(np.abs(nrm[:, :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]]))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    return u, np.cross(nrm, u)
+
+
 def circle_rim(centers, normals, radii, n):
     """``n`` points evenly round each circle (centre, unit normal, radius), ``(M, n, 3)`` in the circles' frame."""
     centers = np.atleast_2d(np.asarray(centers, dtype=float))
-    nrm = np.broadcast_to(np.asarray(normals, dtype=float), centers.shape)
     radii = np.broadcast_to(np.asarray(radii, dtype=float), (len(centers),))
-    u = np.cross(nrm, np.where(np.abs(nrm[:, :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]]))
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    v = np.cross(nrm, u)
+    u, v = plane_axes(np.broadcast_to(np.asarray(normals, dtype=float), centers.shape))
     t = np.linspace(0, 2 * np.pi, n, endpoint=False)[None, :, None]
     return centers[:, None] + radii[:, None, None] * (np.cos(t) * u[:, None] + np.sin(t) * v[:, None])
 

@@ -265,11 +265,11 @@ def _match_target(target, centers, normals, valid, prefer=None, sizes=None, faci
         some target circle is behind the camera. ``subset`` (k,): only those target circles."""
         spacing = np.asarray(spacing, dtype=float)
         out = np.empty(len(R), np.int64)
-        which = slice(None) if subset is None else subset
-        step = max(1, SCORE_BLOCK // len(tc[which]))
+        pts, radius = (tc, target.radius) if subset is None else (tc[subset], target.radius[subset])
+        step = max(1, SCORE_BLOCK // len(pts))
         for s in range(0, len(R), step):
             part = slice(s, s + step)
-            pred = tc[which] @ np.swapaxes(R[part], -1, -2) + t[part, None]
+            pred = pts @ np.swapaxes(R[part], -1, -2) + t[part, None]
             z = pred[..., 2]
             front = np.all(z > 0, axis=1)
             z = np.where(z > 0, z, 1.0)
@@ -278,7 +278,7 @@ def _match_target(target, centers, normals, valid, prefer=None, sizes=None, faci
             hit = (near < reach.ravel()).reshape(z.shape)
             k = np.minimum(k, len(rays_ok) - 1).reshape(z.shape)
             if sizes is not None:
-                hit &= np.abs(np.log(size_ok[k] * z / target.radius[which])) < np.log(1.3)
+                hit &= np.abs(np.log(size_ok[k] * z / radius)) < np.log(1.3)
             out[part] = np.where(front, hit.sum(axis=1), -1)
         return out
 

@@ -45,7 +45,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..ellipses import find_ellipses
-from ..forward import ellipse_center_shift
+from ..forward import ellipse_center_shift, plane_axes
 from ..grid import GridError, find_grid
 from .multiview import GRID_PARAMS
 from .tsai import CalibrationError, Sensor, TsaiCalibration, calibrate_tsai
@@ -158,10 +158,8 @@ def _correspondences(target, lattices, image_tables, ellipses):
 
 def _reference_plate_camera(world, pixels, on_plate, normals, sensor):
     """Tsai's coplanar calibration (``sx`` the sensor's) from one plate's dots, posed in the target's frame."""
-    X, n = world[on_plate], normals[on_plate][0] / np.linalg.norm(normals[on_plate][0])
-    e1 = np.cross(n, np.eye(3)[np.argmin(np.abs(n))])
-    e1 /= np.linalg.norm(e1)
-    R_target_from_plate = np.stack([e1, np.cross(n, e1), n], axis=1)
+    X, n = world[on_plate], normals[on_plate][:1] / np.linalg.norm(normals[on_plate][0])
+    R_target_from_plate = np.concatenate([*plane_axes(n), n]).T
     o = X.mean(axis=0)
     local = (X - o) @ R_target_from_plate
     local[:, 2] = 0.0
@@ -246,8 +244,8 @@ def calibrate_tsai_image(image, target, sensor: Sensor, method: str = "auto", pa
     alt, suspect = None, False
     if not fit_plates and len(lattices) > 1 and cal.method == "noncoplanar":
         try:
-            fitted, _, moved = refine_plate_poses(cal, world, pixels, plate, sensor, reference)
-            alt, suspect = fitted.rms_px, _fold_test(cal, fitted, len(moved))
+            fitted, _, fitted_poses = refine_plate_poses(cal, world, pixels, plate, sensor, reference)
+            alt, suspect = fitted.rms_px, _fold_test(cal, fitted, len(fitted_poses))
         except CalibrationError:
             pass
     return ImageCalibration(cal, ids, pixels, runner_up, fitted_world, tuple(poses), alt, suspect)

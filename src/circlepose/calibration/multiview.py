@@ -62,6 +62,7 @@ import math
 import cv2
 import numpy as np
 
+from .._json import finite_or_none
 from .._threads import thread_map
 from ..camera import DIST_NAMES, OpenCVCamera
 from ..detect import DetectParams
@@ -374,7 +375,7 @@ def _fit_shape(objects, points, size, flags, terms, extent, start, guess):
         h = h_next
     shape = np.zeros(3)
     shape[idx] = x
-    std = {_SHAPE_NAMES[k]: float(v) if np.isfinite(v) else None for k, v in zip(idx, std)}  # JSON: no inf
+    std = {_SHAPE_NAMES[k]: finite_or_none(v) for k, v in zip(idx, std)}
     return shape, std, results[tuple(x)]
 
 
@@ -437,9 +438,8 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
                              (flat, shape_terms, extent, shape, shape_std) if shape_terms else None)
                if jackknife and len(used) >= JACKKNIFE_MIN_IMAGES else {})
     std = {k: max(v, between.get(k, 0.0)) for k, v in std_formal.items()}
-    # JSON has no inf: None where the images do not fix a parameter.
-    std, std_formal, between = ({k: v if math.isfinite(v) else None for k, v in d.items()}
-                                for d in (std, std_formal, between))
+    # None where the images do not fix a parameter.
+    std, std_formal, between = ({k: finite_or_none(v) for k, v in d.items()} for d in (std, std_formal, between))
     cam = OpenCVCamera(width=size[0], height=size[1], K=K, dist=dist, gamma=gamma)
     poses = [{"image": i, "rvec": r.ravel().tolist(), "tvec": t.ravel().tolist()}
              for i, r, t in zip(used, rvecs, tvecs)]

@@ -45,6 +45,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
+from .._json import finite_or_none
 from ..camera import TsaiCamera
 
 __all__ = ["CalibrationError", "Sensor", "TsaiCalibration", "calibrate_tsai", "read_willson_points"]
@@ -102,10 +103,9 @@ class TsaiCalibration:
     stage_rms_px: dict = field(default_factory=dict)  # rms after each stage
 
     def to_dict(self) -> dict:
-        # (A singular fit's std is infinite: null in JSON, which has no infinity.)
-        std = {k: v if np.isfinite(v) else None for k, v in self.std.items()}
         return {**self.camera.to_dict(), "rms_px": self.rms_px, "method": self.method,
-                "std": std, "stage_rms_px": self.stage_rms_px, "n_points": len(self.residuals_px)}
+                "std": {k: finite_or_none(v) for k, v in self.std.items()}, "stage_rms_px": self.stage_rms_px,
+                "n_points": len(self.residuals_px)}
 
 
 def read_willson_points(path):

@@ -44,6 +44,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
+from .._json import finite_or_none
 from .tsai import _NAMES, CalibrationError, Sensor, TsaiCalibration, _camera, _residuals, _rms, camera_parameters
 
 __all__ = ["PlatePose", "refine_plate_poses"]
@@ -77,19 +78,16 @@ class PlatePose:
                 n["angle_to_reference_deg"] = _angle_deg(fitted, self.reference_normal)
                 n["angle_to_reference_nominal_deg"] = _angle_deg(self.normal_nominal, self.reference_normal)
         return {"plate": self.plate, **n, "rotation_deg": float(np.degrees(np.linalg.norm(self.rotvec))),
-                "rotvec_deg": np.degrees(self.rotvec).tolist(), "rotvec_std_deg": _finite(np.degrees(self.rotvec_std)),
-                "translation": self.translation.tolist(), "translation_std": _finite(self.translation_std),
+                "rotvec_deg": np.degrees(self.rotvec).tolist(),
+                "rotvec_std_deg": [finite_or_none(v) for v in np.degrees(self.rotvec_std)],
+                "translation": self.translation.tolist(),
+                "translation_std": [finite_or_none(v) for v in self.translation_std],
                 "about": self.centroid.tolist()}
 
 
 def _moved(X, centroid, rotvec, translation):
     """The contract's ``X' = R(w) (X - c) + c + t``, rows of ``X`` (n, 3)."""
     return (np.asarray(X) - centroid) @ Rotation.from_rotvec(rotvec).as_matrix().T + centroid + translation
-
-
-def _finite(v):
-    """For JSON: None where a standard deviation is infinite (a singular fit)."""
-    return [float(x) if np.isfinite(x) else None for x in v]
 
 
 def _angle_deg(a, b):
