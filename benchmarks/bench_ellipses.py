@@ -10,7 +10,7 @@ pixel ellipses are exact. For each method: mean |centre error|, mean
 median time per frame on one thread, and the ratio to OpenCV's in the same
 run. Then whether each circle's reported ``center_std_px`` is honest (the
 RMS of error / std: 1 if so), the default's time by stage and with the
-scene's camera (`circlepose locate`'s path), on every core (``threads=0``: the
+scene's camera (`circlepose locate`'s path) and with it distorted, on every core (``threads=0``: the
 one-core figures are the goal's; this one is what a user with more cores gets), and on the same
 frames padded to 4x the area (the same circles: only the per-frame detection
 should grow).
@@ -133,7 +133,7 @@ def main():
         print(f"{name:<12} {len(dc):>8} {dc.mean():>13.4f} {np.abs(da).mean():>13.4f} {da.mean():>11.4f} "
               f"{1e3 * t:>9.2f} {t / t_cv:>9.1f}x")
     std_honesty(frames, truths)
-    stage_times(frames, [camera_from_dict(t["camera"]) for t in truths], t_cv)
+    stage_times(frames, [t["camera"] for t in truths], t_cv)
 
 
 def std_honesty(frames, truths):
@@ -163,19 +163,23 @@ def _best(f, repeats=5):
 
 
 def stage_times(frames, cameras, t_cv):
-    """The default pipeline's time by stage, with the camera (the fit again on the undistorted image plane, as
-    `circlepose locate` does), and its growth with the frame's area alone."""
+    """The default pipeline's time by stage; with the scene's camera (`circlepose locate`'s path), which has no
+    distortion, so that its ideal pixels are the pixels; with the same camera given a distortion (the fit
+    again on the undistorted image plane; only its time is measured); and its growth with the frame's area."""
     cores = thread_count(0)
     rows = {"detection": [], "+ edges and edge fit": [], "+ grey-level fit (default)": [],
             f"default, {cores} threads (threads=0)": [], "default, with the camera": [],
-            "default, frame padded to 4x area": [], "opencv, frame padded to 4x area": []}
-    for (img, pol), cam in zip(frames, cameras):
+            "default, with a distorted camera": [], "default, frame padded to 4x area": [], "opencv, frame padded to 4x area": []}
+    for (img, pol), cam_dict in zip(frames, cameras):
+        cam, distorted = camera_from_dict(cam_dict), camera_from_dict({**cam_dict, "kappa1": 4e-4})
         big = np.pad(img, ((0, img.shape[0]), (0, img.shape[1])), mode="edge")
         rows["detection"].append(_best(lambda: detect_blobs(img, DetectParams(polarity=pol))))
         rows["+ edges and edge fit"].append(_best(lambda: find_ellipses(img, polarity=pol, refine="none")))
         rows["+ grey-level fit (default)"].append(_best(lambda: find_ellipses(img, polarity=pol)))
         rows[f"default, {cores} threads (threads=0)"].append(_best(lambda: find_ellipses(img, polarity=pol, threads=0)))
         rows["default, with the camera"].append(_best(lambda: find_ellipses(img, camera=cam, polarity=pol)))
+        rows["default, with a distorted camera"].append(_best(lambda: find_ellipses(img, camera=distorted,
+                                                                                    polarity=pol)))
         rows["default, frame padded to 4x area"].append(_best(lambda: find_ellipses(big, polarity=pol)))
         rows["opencv, frame padded to 4x area"].append(_best(lambda: opencv_pipeline(big, pol)))
     print(f"\n{'stage (cumulative)':<34} {'ms/frame':>9} {'vs opencv':>10}")

@@ -156,6 +156,30 @@ def test_distortion_and_camera_give_the_image_plane_conic():
         assert np.abs(e.semi_axes - et.semi_axes).max() < 3e-4
 
 
+@pytest.mark.parametrize("model", ["tsai", "opencv"])
+@pytest.mark.parametrize("settings", [{}, {"refine": "none"}, {"edges": "moment"}])
+def test_a_camera_without_distortion_takes_the_pixel_fit_as_the_ideal_one(model, settings):
+    # Its ideal pixels are its pixels: no second fit, and the same ellipses (to 0.02 std) as through the
+    # undistortion with a distortion too small to move anything (1e-18 px at the frame's corner).
+    opencv = {"camera": {"model": "opencv", "width": 640, "height": 480, "R": rot_x(13.0), "T": [-92.5, -74.0, 1200.0],
+                         "K": [[1000.0, 0, 320.0], [0, 1000.0, 240.0], [0, 0, 1]], "dist": [0, 0, 0, 0]}}
+    img, truth = seed_plate(**({} if model == "tsai" else opencv))
+    plain = camera_from_dict(truth["camera"])
+    tiny = camera_from_dict({**truth["camera"], **({"kappa1": 1e-20} if model == "tsai" else {"dist": [1e-20, 0, 0, 0]})})
+    assert plain.distortion_free and not tiny.distortion_free
+    found, through, alone = (find_ellipses(img, camera=c, **settings) for c in (plain, tiny, None))
+    assert len(found) == len(through) == len(alone) == 30
+    for f, t, a in zip(found, through, alone):
+        assert {k: f[k] for k in a} == a  # the pixel record is the one without a camera
+        e, et = f["ellipse_ideal"], t["ellipse_ideal"]
+        assert e["center"] == f["center"] and e["semi_axes"] == f["semi_axes"]
+        std = np.sqrt(np.diag(et["cov"]))
+        np.testing.assert_allclose(np.sqrt(np.diag(e["cov"])), std, rtol=0.01)
+        assert np.abs(np.subtract([*e["center"], *e["semi_axes"]], [*et["center"], *et["semi_axes"]])
+                      / std[:4]).max() < 0.02
+        np.testing.assert_allclose(f["conic_image"], t["conic_image"], rtol=1e-5, atol=1e-12)
+
+
 def test_opencvs_whole_distortion_model_gives_the_image_plane_conic():
     """Through OpenCV's rational, thin-prism and tilted-sensor terms, which move the ellipses up to 3.4 px:
     the image-plane conics within 0.003 px (measured: 0.0013 mean, 0.003 at most, in ideal pixels)."""

@@ -268,7 +268,7 @@ class _Posed:
         return np.stack([x, y], axis=-1).reshape(uv.shape)
 
     # Subclasses define ``focal`` (the image plane's z), pixel_to_image, image_to_pixel, H_px_from_image,
-    # ideal_map.
+    # ideal_map, distortion_free (no distortion: ideal pixels are the pixels).
 
 
 @dataclass(frozen=True, eq=False)  # arrays inside: compare to_dict() instead
@@ -312,6 +312,10 @@ class TsaiCamera(_Posed):
     @property
     def dpx(self) -> float:
         return self.dx * self.Ncx / self.Nfx
+
+    @property
+    def distortion_free(self) -> bool:
+        return self.kappa1 == 0.0
 
     def pixel_to_distorted(self, uv) -> np.ndarray:
         """Distorted sensor coordinates ``(Xd, Yd)`` in mm."""
@@ -402,6 +406,10 @@ class OpenCVCamera(_Posed):
         self._check_pose()
 
     focal = 1.0
+
+    @property
+    def distortion_free(self) -> bool:
+        return not np.any(self.dist)  # (the sensor's tilt is in it too)
 
     # Derived once (the camera is frozen): undistortion needs all three on every call.
     @functools.cached_property

@@ -106,7 +106,13 @@ def _image_plane_fit(img, camera, px, py, q_px, cand, blur_px, refine, clip, oth
                                      blur_px, refine == "grey", *clip, others, correlation_px)
     if status:
         return {"error_image": f"need at least {MIN_POINTS} points, got {n}" if status == 1 else "the fit diverged"}
-    return {"conic_image": None,  # (`_image_conics`)
+    return _ideal_record(q, cov)
+
+
+def _ideal_record(q, cov):
+    """A record's ``ellipse_ideal`` (and the place of its ``conic_image``, `_image_conics`') from the ellipse
+    ``q`` in ideal pixels and its covariance."""
+    return {"conic_image": None,
             "ellipse_ideal": {"center": q[:2].tolist(), "semi_axes": q[2:4].tolist(), "angle_deg": math.degrees(q[4]),
                               "cov": np.where(np.isfinite(cov), cov, -1.0).tolist()}}
 
@@ -153,7 +159,8 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
     camera ``conic_image`` (fitted to the undistorted image-plane points)
     and ``ellipse_ideal``, the same ellipse in the camera's ideal pixels
     (``H_px_from_image`` of the image plane) with ``cov``, the covariance of
-    ``(xc, yc, a, b, angle_rad)`` (-1 where it is unknown);
+    ``(xc, yc, a, b, angle_rad)`` (-1 where it is unknown; a camera without
+    distortion has ideal pixels that are the pixels, and the pixel fit's);
     a candidate whose fit failed has ``error`` instead of the geometry, and
     one whose grey-level and edge fits disagree beyond their errors has a
     ``warning`` (`_fits_apart`: the edge is not the model's blurred step).
@@ -375,6 +382,7 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
     v0, v1, u0, u1 = cand.roi
     start = cand.ellipse
     rec = {"polarity": cand.polarity, "contrast": cand.contrast}
+    undistort = camera is not None and not camera.distortion_free  # (else the pixel fit is the ideal one)
     grey_rms = None
     if edges == "moment":  # the seed's kind, at the gradient maxima's pixels
         e = gradient_edges(img[v0:v1, u0:u1], cand.label_mask, cand.polarity,
@@ -396,11 +404,11 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
         if fit:
             q = [*fit.center.tolist(), *fit.semi_axes.tolist()]
             geometry = (q[:2], q[2:], fit.angle_deg, fit.conic.tolist())
-            if camera is not None:
-                px, py, q_px = np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1]), fit.params
+            px, py, q_px = pts[:, 0], pts[:, 1], fit.params
     else:
-        # The grey-level fit models the blur itself: the corrected edge fit is only needed without it.
-        correct = correct_bias and (refine == "none" or camera is not None)
+        # The grey-level fit models the blur itself: the corrected edge fit is only needed without it, or to
+        # seed the fit in ideal pixels.
+        correct = correct_bias and (refine == "none" or undistort)
         status, q, cov, conic, px, py, edge_blur, edge_rms, g, g_rms, (apart_px, apart_std) = _gradient_chain(
             img, cand.roi, *gaussian_kernels(SIGMA_GRAD), cand.label_mask, 1.0 if cand.polarity == "dark" else -1.0,
             start, cand.inside_level, cand.outside_level, correct, refine == "grey", *clip, others)
@@ -429,9 +437,11 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
     rec.update(zip(("center", "semi_axes", "angle_deg", "conic_px"), geometry))
     rec.update({"fit_rms_px": edge_rms, "grey_rms": grey_rms, "center_std_px": _std_or_none((cov[0, 0], cov[1, 1])),
                 "blur_px": finite_or_none(blur)})
-    if camera is not None:
-        rec.update(_image_plane_fit(img, camera, px, py, q_px, cand, edge_blur, refine, clip, others,
-                                    0.0 if edges == "moment" else CORRELATION_PX))
+    if undistort:
+        rec.update(_image_plane_fit(img, camera, np.ascontiguousarray(px), np.ascontiguousarray(py), q_px, cand,
+                                    edge_blur, refine, clip, others, 0.0 if edges == "moment" else CORRELATION_PX))
+    elif camera is not None:  # ideal pixels are the pixels: the fit there would be this one again
+        rec.update(_ideal_record(np.asarray(q_px), cov))
     return rec
 
 
