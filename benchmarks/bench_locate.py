@@ -10,7 +10,8 @@ truth, beside what each fit's own covariance predicts (`normal_std_deg`,
 `center_std`): the measured RMS should match the predicted one, and the
 predicted mean is the information the image holds. Then the time per frame
 (best of 3, one thread) of the image stage with the camera, of `locate
---coplanar` and of `locate --target` (the plate's 6 x 5 grid), in the same run.
+--coplanar` and of `locate --target` (the plate's 6 x 5 grid), in the same run;
+the same for `locate --target` on the 15 rct photographs (../shared/data).
 Then `locate --target` on big grids (10 x 12 to 30 x 40 dots, 1920 x 1200,
 tilted 25 degrees): its time, the peak of the memory numpy holds during it
 (tracemalloc), and how many detected dots got their true ids.
@@ -33,7 +34,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from circlepose.camera_file import camera_from_dict  # noqa: E402
 from circlepose.ellipses import find_ellipses  # noqa: E402
 from circlepose.locate import locate  # noqa: E402
-from circlepose.target import target_from_dict  # noqa: E402
+from circlepose.target import load_target, target_from_dict  # noqa: E402
 from tests.scenes import seed_plate  # noqa: E402
 
 
@@ -76,7 +77,35 @@ def main():
     print(f"{'time per frame (median of plates)':<36} {'ms':>8} {'vs image stage':>15}")
     for name, ts in times.items():
         print(f"{name:<36} {statistics.median(ts):8.2f} {statistics.median(ts) / t0:14.2f}x")
+    real_photographs()
     big_grids()
+
+
+def real_photographs():
+    """`locate --target` on the 15 rct photographs (10 x 10 dots, 9 px across, clutter), with the camera that
+    `calibrate images` gives them (tests/test_locate.py's), beside the image stage alone."""
+    import glob
+
+    import cv2
+
+    from tests.test_locate import RCT_CAMERA
+
+    data = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "rct-10x10", "images")
+    paths = sorted(glob.glob(os.path.join(data, "*.png")))
+    if not paths:
+        print(f"\n(no rct photographs at {data}: skipped)")
+        return
+    cam = camera_from_dict(RCT_CAMERA)
+    target = load_target(os.path.join(os.path.dirname(__file__), "..", "examples", "rct-10x10-target.json"))
+    times = {"image stage, with the camera": [], "locate --target": []}
+    for p in paths:
+        img = cv2.imread(p, cv2.IMREAD_GRAYSCALE)
+        times["image stage, with the camera"].append(_best(lambda: find_ellipses(img, camera=cam)))
+        times["locate --target"].append(_best(lambda: locate(img, cam, None, target=target)))
+    t0 = statistics.median(times["image stage, with the camera"])
+    print(f"\n{f'rct photographs ({len(paths)}), median':<36} {'ms':>8} {'vs image stage':>15}")
+    for name, ts in times.items():
+        print(f"{name:<36} {statistics.median(ts):8.2f} {statistics.median(ts) / t0:14.2f}x")
 
 
 def big_grids():

@@ -1,6 +1,7 @@
 """`locate` end to end on rendered images with known poses; the command line's contract and errors."""
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -11,6 +12,7 @@ from circlepose.camera_file import camera_from_dict
 from circlepose.cli import main
 from circlepose.locate import locate
 from circlepose.simulate import render
+from circlepose.target import target_from_dict
 from tests.scenes import seed_plate
 
 
@@ -75,6 +77,22 @@ def test_coplanar_outliers_are_reported_not_forced():
     for c in flagged:
         assert min(np.linalg.norm(np.array(c["ellipse"]["center"]) - o) for o in odd) < 1.0
         assert c["chosen"] is None and c["center_world"] is None
+
+
+@pytest.mark.parametrize("tilt", [0.0, 40.0, 65.0, 70.0])
+def test_a_folded_target_is_labelled_at_steep_views(tilt):
+    """Two halves of a 6 x 5 grid at 30 degrees to each other. At 65 degrees and beyond, the image foreshortens
+    the grid so that wrong poses put two target circles on one detected circle: counted once each, they do not
+    outscore the right pose (which they did, labelling 1 dot in 28 right; at 60 degrees, also with the
+    hypotheses' poses from `_kabsch` of their non-congruent triples)."""
+    circles = [{"id": i, "center": [37.0 * (i % 6), 37.0 * (i // 6), 0.0 if i % 6 < 3 else 22.2 * (i % 6 - 2.5)],
+                "radius": 12.5, **({"normal": [-0.5, 0.0, math.sqrt(0.75)]} if i % 6 >= 3 else {})} for i in range(30)]
+    img, truth = seed_plate(tilt_deg=tilt, kappa1=4e-4, target={"circles": circles})
+    res = locate(img, camera_from_dict(truth["camera"]), target=target_from_dict({"circles": circles}))
+    true = {c["id"]: c["center_world"] for c in truth["circles"]}
+    assert len(res["circles"]) >= 27 and res["target_pose"]["matched"] == len(res["circles"])
+    for c in res["circles"]:
+        assert np.linalg.norm(np.subtract(c["center_world"], true[c["id"]])) < 1.0
 
 
 @pytest.mark.parametrize("tilt", [0.0, 25.0])
@@ -312,7 +330,6 @@ def test_a_big_grid_is_labelled_from_a_sample_of_its_circles():
     import cv2
 
     from circlepose.locate import SAMPLE_CIRCLES
-    from circlepose.target import target_from_dict
 
     rows, cols, pitch = 12, 14, 10.0
     R = cv2.Rodrigues(np.array([0.35, -0.25, 0.1]))[0]

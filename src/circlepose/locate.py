@@ -90,6 +90,24 @@ def _kabsch(src, dst):
     return R, (cd - cs @ np.swapaxes(R, -1, -2))[..., 0, :]
 
 
+def _triple_pose(src, dst):
+    """R, t carrying each point triple ``src`` (m, 3, 3) (rows ``p0, p1, p2``) onto ``dst``'s: ``p0`` onto
+    ``p0``, the direction to ``p1`` onto its, and the triple's plane onto its. Where the triples are
+    congruent (a hypothesis of `_match_target` on a plane of the target) that is `_kabsch`'s exact fit,
+    without a batched SVD's 3 us a triple; NaN where ``p0, p1, p2`` are collinear."""
+    def frames(p):  # columns: e1 toward p1, e2, e3 toward p2, orthonormal and right-handed
+        e1 = p[:, 1] - p[:, 0]
+        e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+        e3 = p[:, 2] - p[:, 0]
+        e3 -= np.sum(e3 * e1, axis=1, keepdims=True) * e1
+        e3 /= np.linalg.norm(e3, axis=1, keepdims=True)
+        return np.stack([e1, np.cross(e3, e1), e3], axis=-1)
+
+    with np.errstate(invalid="ignore", divide="ignore"):
+        R = frames(dst) @ np.swapaxes(frames(src), -1, -2)
+    return R, dst[:, 0] - np.einsum("mij,mj->mi", R, src[:, 0])
+
+
 _PNP_SCALE = np.diag([1000.0, 1000.0, 1.0])
 
 
@@ -120,6 +138,7 @@ def _grow(tc, rays, R, t, spacing, rounds=10):
     pose), so the match grows outward from the pair and no circle's noisy
     depth enters.
     """
+    pairs = None
     for _ in range(rounds):
         pred = tc @ R.T + t
         if not np.all(pred[:, 2] > 0):
@@ -128,6 +147,9 @@ def _grow(tc, rays, R, t, spacing, rounds=10):
         near = np.isfinite(d)
         if near.sum() < 4:
             break
+        if pairs is not None and np.array_equal(np.where(near, k, -1), pairs):
+            break  # the same pairs as the last refit's, whose minimum this is
+        pairs = np.where(near, k, -1)
         refit = _pnp(tc[near], rays[k[near]], R, t)
         if refit is None:
             break
@@ -162,23 +184,14 @@ def _refit_pose(X_target, c_cam, R, t):
 
 
 @numba.njit(cache=True)
-def _nearest_within(pts, q, reach):
-    """For each query point ``q[m]`` (m, 2), the nearest of ``pts`` (n, 2) if it lies within ``reach[m]``:
-    ``(distance, index)``, ``(inf, n)`` where none does.
-
-    By a grid of cells as wide as the largest reach (so that the 3 x 3 cells round a query hold every point
-    within it), written out: the target search asks this of about a million points, which scipy's KD-tree
-    answers in 250 ns each, a fifth of a second an image.
-    """
-    n, m = pts.shape[0], q.shape[0]
-    dist, idx = np.full(m, np.inf), np.full(m, n)
-    if n == 0 or m == 0:
-        return dist, idx
+def _cell_grid(pts, cell):
+    """The points ``pts`` (n, 2), n > 0, sorted into square cells of side ``cell`` (at most a million), row by
+    row: ``(x0, y0, cell, nx, ny, order, start)``, cell ``c`` holding ``order[start[c]:start[c + 1]]``."""
+    n = pts.shape[0]
     x0, y0 = pts[:, 0].min(), pts[:, 1].min()
     span = max(pts[:, 0].max() - x0, pts[:, 1].max() - y0)
-    cell = max(reach.max(), span / 1000.0, 1e-300)  # (at most a million cells)
+    cell = max(cell, span / 1000.0, 1e-300)
     nx, ny = int((pts[:, 0].max() - x0) / cell) + 1, int((pts[:, 1].max() - y0) / cell) + 1
-    # The points sorted by cell: cell c holds order[start[c]:start[c + 1]].
     cid = np.empty(n, np.int64)
     for i in range(n):
         cid[i] = int((pts[i, 1] - y0) / cell) * nx + int((pts[i, 0] - x0) / cell)
@@ -188,27 +201,105 @@ def _nearest_within(pts, q, reach):
         start[cid[i] + 1] += 1
     for c in range(nx * ny):
         start[c + 1] += start[c]
+    return x0, y0, cell, nx, ny, order, start
+
+
+@numba.njit(cache=True, inline="always")
+def _nearest_in(grid, pts, x, y, reach):
+    """The nearest of ``pts`` to ``(x, y)`` if within ``reach``: ``(squared distance, index)``, or
+    ``(reach^2, n)``; from the cells of ``grid`` (`_cell_grid`) that the square of side ``2 reach`` round it
+    meets."""
+    x0, y0, cell, nx, ny, order, start = grid
+    best, bi = reach * reach, pts.shape[0]
+    lo_x, hi_x = (x - reach - x0) / cell, (x + reach - x0) / cell
+    lo_y, hi_y = (y - reach - y0) / cell, (y + reach - y0) / cell
+    if not (hi_x >= 0 and lo_x < nx and hi_y >= 0 and lo_y < ny):  # off the grid (NaN too)
+        return best, bi
+    gx0, gx1 = int(lo_x) if lo_x > 0 else 0, int(hi_x) if hi_x < nx else nx - 1
+    gy0, gy1 = int(lo_y) if lo_y > 0 else 0, int(hi_y) if hi_y < ny else ny - 1
+    for gy in range(gy0, gy1 + 1):
+        for o in range(start[gy * nx + gx0], start[gy * nx + gx1 + 1]):  # (a row's cells are consecutive)
+            i = order[o]
+            dx, dy = pts[i, 0] - x, pts[i, 1] - y
+            d2 = dx * dx + dy * dy
+            if d2 < best:
+                best, bi = d2, i
+    return best, bi
+
+
+@numba.njit(cache=True)
+def _nearest_within(pts, q, reach):
+    """For each query point ``q[m]`` (m, 2), the nearest of ``pts`` (n, 2) if it lies within ``reach[m]``:
+    ``(distance, index)``, ``(inf, n)`` where none does.
+
+    By a grid of cells as wide as the largest reach (`_cell_grid`), written out: scipy's KD-tree answers in
+    250 ns a query, which the target search (`_score_poses`) asks about a million times an image.
+    """
+    n, m = pts.shape[0], q.shape[0]
+    dist, idx = np.full(m, np.inf), np.full(m, n)
+    if n == 0 or m == 0:
+        return dist, idx
+    grid = _cell_grid(pts, reach.max())
     for j in range(m):
-        fx, fy = (q[j, 0] - x0) / cell, (q[j, 1] - y0) / cell
-        if not (-1.0 <= fx < nx + 1 and -1.0 <= fy < ny + 1):  # beyond the cells next to the grid (NaN too)
-            continue
-        cx, cy = int(math.floor(fx)), int(math.floor(fy))
-        best, bi = reach[j] * reach[j], n
-        for gy in range(max(cy - 1, 0), min(cy + 2, ny)):
-            for gx in range(max(cx - 1, 0), min(cx + 2, nx)):
-                c = gy * nx + gx
-                for o in range(start[c], start[c + 1]):
-                    i = order[o]
-                    dx, dy = pts[i, 0] - q[j, 0], pts[i, 1] - q[j, 1]
-                    d2 = dx * dx + dy * dy
-                    if d2 < best:
-                        best, bi = d2, i
-        if bi < n:
-            dist[j], idx[j] = math.sqrt(best), bi
+        d2, i = _nearest_in(grid, pts, q[j, 0], q[j, 1], reach[j])
+        if i < n:
+            dist[j], idx[j] = math.sqrt(d2), i
     return dist, idx
 
 
-SCORE_BLOCK = 1 << 18  # `_match_target`'s projections scored at once (memory: about 100 bytes each)
+SIZE_TOL = 1.3  # `_score_poses`: a projected circle's size within 30% of the detected one's
+
+
+@numba.njit(cache=True)
+def _score_poses(R, t, spacing, pts, radius, rays, sizes):
+    """How many of the target circles ``pts`` (k, 3) of ``radius`` (k,) project within a quarter ``spacing``
+    of a detected circle's ray (``rays`` (n, 2)), the nearest one, and within 30% of its angular size
+    (``sizes`` (n,); none: empty), for each pose ``R`` (m, 3, 3), ``t`` (m, 3) at ``spacing`` (m,); -1 where
+    some target circle is behind the camera. Compiled, with no (m, k) arrays: numpy's took 100 bytes per
+    projection, in blocks, and twice the time."""
+    m, k, n = R.shape[0], pts.shape[0], rays.shape[0]
+    out = np.zeros(m, np.int64)
+    u, v, z = np.empty(k), np.empty(k), np.empty(k)
+    last = np.full(n, -1)  # the last pose that counted each ray: each counts once a pose
+    # Cells of twice the median reach of a sample of the projections: a query then looks in 1 to 2 x 2 of them.
+    sample = np.empty(min(m, 64) * k)
+    ns = 0
+    for h in range(0, m, max(1, m // 64)):
+        for c in range(k):
+            zc = R[h, 2, 0] * pts[c, 0] + R[h, 2, 1] * pts[c, 1] + R[h, 2, 2] * pts[c, 2] + t[h, 2]
+            if zc > 0 and ns < sample.shape[0]:
+                sample[ns] = 0.25 * spacing[h] / zc
+                ns += 1
+    grid = _cell_grid(rays if n else np.zeros((1, 2)), 2.0 * np.median(sample[:ns]) if ns else 1.0)
+    for h in range(m):
+        front = True
+        for c in range(k):
+            p0, p1, p2 = pts[c, 0], pts[c, 1], pts[c, 2]
+            zc = R[h, 2, 0] * p0 + R[h, 2, 1] * p1 + R[h, 2, 2] * p2 + t[h, 2]
+            if not zc > 0:
+                front = False
+                break
+            z[c] = zc
+            u[c] = (R[h, 0, 0] * p0 + R[h, 0, 1] * p1 + R[h, 0, 2] * p2 + t[h, 0]) / zc
+            v[c] = (R[h, 1, 0] * p0 + R[h, 1, 1] * p1 + R[h, 1, 2] * p2 + t[h, 1]) / zc
+        if not front:
+            out[h] = -1
+            continue
+        if n == 0:
+            continue
+        count = 0
+        for c in range(k):
+            reach = 0.25 * spacing[h] / z[c]
+            d2, i = _nearest_in(grid, rays, u[c], v[c], reach)
+            if i < n and last[i] != h:
+                ratio = sizes[i] * z[c] / radius[c] if sizes.shape[0] else 1.0
+                if 1.0 / SIZE_TOL < ratio < SIZE_TOL:
+                    last[i] = h
+                    count += 1
+        out[h] = count
+    return out
+
+
 SAMPLE_CIRCLES = 100  # targets with more circles score each pose hypothesis first on this many of them,
 SAMPLE_BEST = 1000  # then this many best in full
 
@@ -230,8 +321,9 @@ def _match_target(target, centers, normals, valid, prefer=None, sizes=None, faci
 
     Every pair (detected circle, its nearest detected neighbour) against every
     target pair at the same distance gives, with each of the two solutions of
-    the first circle, a hypothesis for the target's pose; the one that puts
-    the most target circles on detected ones wins (ties, e.g. a symmetric
+    the first circle, a hypothesis for the target's pose (`_triple_pose`); the
+    one that puts the most target circles on detected ones, each detected one
+    counted once, wins (ties, e.g. a symmetric
     grid's 180-degree turn, go to the smallest ``prefer(R, t)``, e.g. the
     distance to the pose that the camera file's world frame implies), and
     grows to every circle it explains (`_grow`). A detected circle takes the
@@ -256,31 +348,15 @@ def _match_target(target, centers, normals, valid, prefer=None, sizes=None, faci
     for i in np.nonzero(ok)[0]:
         rays[i] = np.mean([centers[i, s, :2] / centers[i, s, 2] for s in range(2) if valid[i, s]], axis=0)
     rays_ok = np.ascontiguousarray(rays[ok])
-    size_ok = None if sizes is None else np.asarray(sizes, dtype=float)[ok]
+    size_ok = np.zeros(0) if sizes is None else np.ascontiguousarray(np.asarray(sizes, dtype=float)[ok])
 
     def scores(R, t, spacing, subset=None):
-        """How many target circles project within a quarter spacing of a detected one (of their size), for
-        poses ``R`` (m, 3, 3), ``t`` (m, 3) at spacings (m,): many at once (one at a time, the search took
-        1.7 s on a 10 x 10 grid; `_nearest_within`), in blocks of about `SCORE_BLOCK` projections. -1 where
-        some target circle is behind the camera. ``subset`` (k,): only those target circles."""
-        spacing = np.asarray(spacing, dtype=float)
-        out = np.empty(len(R), np.int64)
+        """`_score_poses` of the poses ``R`` (m, 3, 3), ``t`` (m, 3) at spacings (m,), on the target's circles
+        (``subset`` (k,): only those)."""
         pts, radius = (tc, target.radius) if subset is None else (tc[subset], target.radius[subset])
-        step = max(1, SCORE_BLOCK // len(pts))
-        for s in range(0, len(R), step):
-            part = slice(s, s + step)
-            pred = pts @ np.swapaxes(R[part], -1, -2) + t[part, None]
-            z = pred[..., 2]
-            front = np.all(z > 0, axis=1)
-            z = np.where(z > 0, z, 1.0)
-            reach = 0.25 * spacing[part, None] / z
-            near, k = _nearest_within(rays_ok, (pred[..., :2] / z[..., None]).reshape(-1, 2), reach.ravel())
-            hit = (near < reach.ravel()).reshape(z.shape)
-            k = np.minimum(k, len(rays_ok) - 1).reshape(z.shape)
-            if sizes is not None:
-                hit &= np.abs(np.log(size_ok[k] * z / radius)) < np.log(1.3)
-            out[part] = np.where(front, hit.sum(axis=1), -1)
-        return out
+        return _score_poses(np.ascontiguousarray(R, dtype=float), np.ascontiguousarray(t, dtype=float),
+                            np.asarray(spacing, dtype=float), np.ascontiguousarray(pts, dtype=float),
+                            np.asarray(radius, dtype=float), rays_ok, size_ok)
 
     rays3 = np.c_[rays, np.ones(n)]
     t_dist = np.linalg.norm(tc[:, None] - tc[None], axis=2)
@@ -315,9 +391,9 @@ def _match_target(target, centers, normals, valid, prefer=None, sizes=None, faci
             srcs.append(np.stack([tc[a], tc[b], tc[a] + tn[a] * L[:, 0]], axis=1))
             dsts.append(np.array([ci, on_plane[j], ci + facing * ni * dist]) * (L / dist))
             spacings.append(np.full(len(a), dist))
-    hyps = []  # (score, R, t, spacing)
+    full = np.zeros(0, np.int64)  # each hypothesis' score
     if srcs:
-        R_all, t_all = _kabsch(np.concatenate(srcs), np.concatenate(dsts))
+        R_all, t_all = _triple_pose(np.concatenate(srcs), np.concatenate(dsts))
         dist_all = np.concatenate(spacings)
         if len(tc) > SAMPLE_CIRCLES:
             # A big target: every hypothesis scored first on circles spread over the whole target (on a
@@ -329,15 +405,15 @@ def _match_target(target, centers, normals, valid, prefer=None, sizes=None, faci
             full[leaders] = scores(R_all[leaders], t_all[leaders], dist_all[leaders])
         else:
             full = scores(R_all, t_all, dist_all)
-        hyps = list(zip(full.tolist(), R_all, t_all, dist_all.tolist()))
     # The best dozen distinct hypotheses, each grown to all it explains and scored again: a hypothesis
     # from one pair sees only the circles near it, where a symmetric grid's turns look alike.
     grown, seen = [], []
-    for sc, R, t, dist in sorted(hyps, key=lambda h: -h[0]):
-        if sc < 3 or len(grown) == 12:
+    for h in np.argsort(-full, kind="stable").tolist():
+        if full[h] < 3 or len(grown) == 12:
             break
+        R, t, dist = R_all[h], t_all[h], float(dist_all[h])
         pred = tc @ R.T + t
-        if any(np.mean(np.linalg.norm(pred - p, axis=1)) < 0.5 * dist for p in seen):
+        if seen and np.min(np.mean(np.linalg.norm(pred - np.array(seen), axis=2), axis=1)) < 0.5 * dist:
             continue
         seen.append(pred)
         R, t = _grow(tc, rays_ok, R, t, dist)
