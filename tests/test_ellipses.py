@@ -342,6 +342,32 @@ def test_real_photographs_dot_counts():
         assert 3 < small < 10
 
 
+def test_no_grey_level_fit_on_an_edge_fit_unlike_its_blob():
+    """The grey-level fit starts from the edge fit, and one unlike the blob is refused: its band (clutter's
+    few edge points fit ellipses hundreds of pixels across) cost two thirds of the image stage on rct image 6,
+    and once turned a 3 x 2 px smudge into a 7 x 2 px "ellipse" 3 px away."""
+    import cv2
+
+    from circlepose.detect import DetectParams, detect_blobs
+    from circlepose.edges import SIGMA_GRAD, gaussian_kernels
+    from circlepose.ellipses import _gradient_chain, _like_the_blob, _neighbours
+    from tests.shared_data import shared_path
+
+    img = cv2.imread(str(shared_path("rct-10x10/images/6.png")), cv2.IMREAD_GRAYSCALE)
+    cands = detect_blobs(img, DetectParams())
+    light, unlike, fitted = img.astype(np.float32), 0, 0
+    for cand, others in zip(cands, _neighbours(cands)):
+        args = (light, cand.roi, *gaussian_kernels(SIGMA_GRAD), cand.label_mask, 1.0 if cand.polarity == "dark" else -1.0,
+                cand.ellipse, cand.inside_level, cand.outside_level, False)
+        status, q_edge = _gradient_chain(*args, False, 0.0, 255.0, others)[:2]
+        grey = _gradient_chain(*args, True, 0.0, 255.0, others)[8]
+        if status == 0 and not _like_the_blob(q_edge, cand.ellipse):
+            unlike += 1
+            assert np.isnan(grey).all()
+        fitted += np.isfinite(grey).all()
+    assert unlike >= 2 and fitted >= 95
+
+
 def test_real_photographs_give_no_absurd_ellipses():
     """Clutter's few edge points once fitted ellipses 6e9 px across (rct image 0): now reported as failures."""
     import cv2

@@ -291,16 +291,16 @@ def _near(q, I, J):
     return flat[:m], ends
 
 
-def _like_the_blob(q, cand):
-    """Whether a fitted ellipse ``q = (xc, yc, a, b, ...)`` is the blob's: centre within the blob's major
-    semi-axis (+3 px) of its centroid, major semi-axis at most twice the blob's (+3 px), minor at least half
-    the blob's (-3 px).
+@numba.njit(cache=True, nogil=True)
+def _like_the_blob(q, blob):
+    """Whether a fitted ellipse ``q = (xc, yc, a, b, ...)`` is the blob's, whose moments ellipse is ``blob``
+    (`detect.Candidate.ellipse`): centre within the blob's major semi-axis (+3 px) of its centroid, major
+    semi-axis at most twice the blob's (+3 px), minor at least half the blob's (-3 px).
     A border-cut half disc passes (its moments give its circle's radius as the major semi-axis, 0.53 of
     it as the minor, and a centroid 0.42 radii off the centre); a few edge points on a nearly straight
     or ragged boundary (text, clutter), which can fit an ellipse many times the image, do not."""
-    a, b = cand.axes.tolist()
-    cu, cv = cand.centroid.tolist()
-    return math.hypot(q[0] - cu, q[1] - cv) <= a + 3 and q[2] <= 2 * a + 3 and q[3] >= 0.5 * b - 3
+    a, b = blob[2], blob[3]
+    return math.hypot(q[0] - blob[0], q[1] - blob[1]) <= a + 3 and q[2] <= 2 * a + 3 and q[3] >= 0.5 * b - 3
 
 
 @numba.njit(cache=True, nogil=True)
@@ -336,7 +336,9 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
     if not fit_ok(q):
         return 2, q, cov, nan[:6], px, py, blur, np.nan, nan, np.nan, apart
     edge_rms = math.sqrt(d @ d / d.shape[0])
-    if grey:
+    # An edge fit unlike the blob is refused (`_one_candidate`): no grey-level fit on its band, which on the
+    # rct photographs' clutter, fits hundreds of pixels across, cost two thirds of the image stage.
+    if grey and _like_the_blob(q, start):
         seed = q.copy()
         if not correct and math.isfinite(sigma):
             # The uncorrected edges lie sigma^2 / (2 rho) inside: grow the seed by that much at the vertices
@@ -396,7 +398,7 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
             pts = moment_arc_correction(pts, fit, at + [u0, v0])
             fit = fit_ellipse(pts, initial=fit.params)
         edge_rms = fit.rms if fit else None
-        if fit and refine == "grey":
+        if fit and refine == "grey" and _like_the_blob(fit.params, start):
             grey, extra = refine_grey(img, fit, cand.inside_level, cand.outside_level, blur, clip=clip, others=others)
             if grey:
                 fit, grey_rms, blur, rec["contrast"] = grey, grey.rms, extra["blur_px"], abs(extra["contrast"])
@@ -428,7 +430,7 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
             geometry = ([xc, yc], [a, b], math.degrees(t), conic.tolist())
             q_px = q
     rec["edge_points"] = n_edges
-    if not reason and not _like_the_blob(q, cand):
+    if not reason and not _like_the_blob(q, start):
         reason = (f"the edge points do not close an ellipse like the blob's (fitted {q[2]:.3g} x {q[3]:.3g} px, "
                   f"the blob {cand.axes[0]:.3g} x {cand.axes[1]:.3g} px)")
     if reason:
