@@ -430,7 +430,7 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
             geometry = ([xc, yc], [a, b], math.degrees(t), conic.tolist())
             q_px = q
     rec["edge_points"] = n_edges
-    if not reason and not _like_the_blob(q, start):
+    if not reason and not _like_the_blob(q_px, start):
         reason = (f"the edge points do not close an ellipse like the blob's (fitted {q[2]:.3g} x {q[3]:.3g} px, "
                   f"the blob {cand.axes[0]:.3g} x {cand.axes[1]:.3g} px)")
     if reason:
