@@ -296,6 +296,45 @@ def test_the_grid_lookup_is_the_nearest_neighbour(n, spread, reach_scale, seed):
     np.testing.assert_allclose(np.linalg.norm(pts[k[within]] - q[within], axis=1), dd[within], rtol=1e-12)
 
 
+@given(m=st.integers(1, 30), k=st.integers(1, 25), n=st.integers(0, 40), spread=st.sampled_from([1e-4, 0.05, 0.3]),
+       sizes=st.booleans(), seed=st.integers(0, 2**31))
+@settings(max_examples=100, deadline=None)
+def test_pose_scores_count_each_detected_circle_once(m, k, n, spread, sizes, seed):
+    """`_score_poses` against a brute-force count: per pose, the target circles whose projection's nearest ray
+    lies within a quarter spacing over its depth and within 30% of its angular size, each ray counted once;
+    -1 for a pose with a circle behind the camera. Rays clustered, poses some of them behind."""
+    import cv2
+
+    from circlepose.locate import SIZE_TOL, _score_poses
+
+    rng = np.random.default_rng(seed)
+    X = rng.uniform(-100, 100, (k, 3)) * [1, 1, rng.choice([0.0, 0.3])]
+    radius = rng.uniform(5, 15, k)
+    R = np.array([cv2.Rodrigues(rng.normal(0, 0.6, 3))[0] for _ in range(m)])
+    t = np.c_[rng.normal(0, 30, (m, 2)), rng.choice([-50.0, 150.0, 400.0, 800.0], m)]
+    spacing = rng.uniform(10, 60, m)
+    rays = rng.normal(0, spread, (n, 2)) + rng.choice([0.0, spread], (n, 1))
+    size = rng.uniform(0.005, 0.1, n) if sizes else np.zeros(0)
+    got = _score_poses(R, t, spacing, X, radius, rays, size)
+    for h in range(m):
+        p = X @ R[h].T + t[h]
+        if not np.all(p[:, 2] > 0):
+            assert got[h] == -1
+            continue
+        counted = set()
+        for c in range(k):
+            if n == 0:
+                break
+            d = np.linalg.norm(rays - p[c, :2] / p[c, 2], axis=1)
+            i = int(np.argmin(d))
+            ok = d[i] < 0.25 * spacing[h] / p[c, 2]
+            if sizes:
+                ok &= 1 / SIZE_TOL < size[i] * p[c, 2] / radius[c] < SIZE_TOL
+            if ok:
+                counted.add(i)
+        assert got[h] == len(counted), (h, got[h], counted)
+
+
 def test_the_target_pose_fit_reaches_its_minimum():
     """`locate._pnp` (cv2.solvePnP on the circles' directions) lands on the least-squares minimum of its cost,
     scipy's to 1e-5 mm: on the rays themselves solvePnP stopped 0.46 mm short at 864 mm."""

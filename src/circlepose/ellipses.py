@@ -336,8 +336,8 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
     if not fit_ok(q):
         return 2, q, cov, nan[:6], px, py, blur, np.nan, nan, np.nan, apart
     edge_rms = math.sqrt(d @ d / d.shape[0])
-    # An edge fit unlike the blob is refused (`_one_candidate`): no grey-level fit on its band, which on the
-    # rct photographs' clutter, fits hundreds of pixels across, cost two thirds of the image stage.
+    # An edge fit unlike the blob is refused (`_one_candidate`), so no grey-level fit on its band: on the rct
+    # photographs' clutter such fits are hundreds of pixels across, and their bands cost two thirds of the stage.
     if grey and _like_the_blob(q, start):
         seed = q.copy()
         if not correct and math.isfinite(sigma):

@@ -256,7 +256,7 @@ def _score_poses(R, t, spacing, pts, radius, rays, sizes):
     of a detected circle's ray (``rays`` (n, 2)), the nearest one, and within 30% of its angular size
     (``sizes`` (n,); none: empty), for each pose ``R`` (m, 3, 3), ``t`` (m, 3) at ``spacing`` (m,); -1 where
     some target circle is behind the camera. Compiled, with no (m, k) arrays: numpy's took 100 bytes per
-    projection, in blocks, and twice the time."""
+    projection, in blocks, and 4x the time."""
     m, k, n = R.shape[0], pts.shape[0], rays.shape[0]
     out = np.zeros(m, np.int64)
     u, v, z = np.empty(k), np.empty(k), np.empty(k)
