@@ -398,6 +398,22 @@ def test_real_photographs_with_a_camera_never_raise():
         assert sum("conic_image" in f for f in found) >= 90
 
 
+def test_clutter_whose_grey_levels_misfit_is_said():
+    """rct image 13: bright gaps in the card's print and the carpet pass as blobs, and their grey-level fits'
+    RMS residual is 0.3-0.6 of their contrast (the dots': 0.04); each such record has a warning, no dot does."""
+    import cv2
+
+    from circlepose.ellipses import MISFIT_RMS
+    from tests.shared_data import shared_path
+
+    found = [f for f in find_ellipses(cv2.imread(str(shared_path("rct-10x10/images/13.png")), cv2.IMREAD_GRAYSCALE))
+             if "error" not in f]
+    misfit = [f for f in found if f["grey_rms"] > MISFIT_RMS * f["contrast"]]
+    assert len(misfit) >= 2 and all("misfit" in f.get("warning", "") for f in misfit)
+    dots = [f for f in found if f["polarity"] == "dark" and f["semi_axes"][1] > 3]
+    assert len(dots) >= 95 and not any("warning" in f for f in dots)
+
+
 def test_a_misfitting_edge_is_said_not_hidden(tmp_path):
     """Dots with a glow inside their edge (a wide second blur, as the laparoscope's against their clipped
     background): the grey-level model's single Gaussian misfits, its centre leaves the edge fit's, and the

@@ -162,8 +162,9 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
     ``(xc, yc, a, b, angle_rad)`` (-1 where it is unknown; a camera without
     distortion has ideal pixels that are the pixels, and the pixel fit's);
     a candidate whose fit failed has ``error`` instead of the geometry, and
-    one whose grey-level and edge fits disagree beyond their errors has a
-    ``warning`` (`_fits_apart`: the edge is not the model's blurred step).
+    one whose grey-level and edge fits disagree beyond their errors
+    (`_fits_apart`), or whose grey levels misfit the model (`MISFIT_RMS`),
+    has a ``warning``: the edge is not the model's blurred step.
 
     A float image whose levels lie in [0, 1] is taken as such (the
     detection's ``min_contrast`` is in levels of 255).
@@ -357,6 +358,10 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
 
 
 FITS_APART_STD = 4.0  # `_fits_apart`'s limit for a warning
+# A grey-level fit's RMS residual over its contrast beyond which the record has a warning. Measured: rendered
+# frames (noise 0.3-4 levels) at most 0.023; the rct dots 0.043 median, 0.08 at 99%; the laparoscope's dots,
+# under glare, at most 0.18. Beyond 0.25 on those photographs: 27 blobs, all clutter (text, carpet, the card).
+MISFIT_RMS = 0.25
 
 
 @numba.njit(cache=True)
@@ -436,6 +441,9 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
     if reason:
         rec["error"] = reason
         return rec
+    if grey_rms is not None and grey_rms > MISFIT_RMS * rec["contrast"] and "warning" not in rec:
+        rec["warning"] = (f"the grey levels misfit a blurred ellipse's edge (RMS residual {grey_rms / rec['contrast']:.2g}"
+                          " of the contrast): clutter, or a circle under glare; center_std_px understates the error")
     rec.update(zip(("center", "semi_axes", "angle_deg", "conic_px"), geometry))
     rec.update({"fit_rms_px": edge_rms, "grey_rms": grey_rms, "center_std_px": _std_or_none((cov[0, 0], cov[1, 1])),
                 "blur_px": finite_or_none(blur)})
