@@ -169,7 +169,8 @@ def stage_times(frames, cameras, t_cv):
     cores = thread_count(0)
     rows = {"detection": [], "+ edges and edge fit": [], "+ grey-level fit (default)": [],
             f"default, {cores} threads (threads=0)": [], "default, with the camera": [],
-            "default, with a distorted camera": [], "default, frame padded to 4x area": [], "opencv, frame padded to 4x area": []}
+            "default, with a distorted camera": [], "default, frame padded to 4x area": [],
+            "opencv, frame padded to 4x area": []}
     for (img, pol), cam_dict in zip(frames, cameras):
         cam, distorted = camera_from_dict(cam_dict), camera_from_dict({**cam_dict, "kappa1": 4e-4})
         big = np.pad(img, ((0, img.shape[0]), (0, img.shape[1])), mode="edge")

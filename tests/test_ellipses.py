@@ -165,7 +165,8 @@ def test_a_camera_without_distortion_takes_the_pixel_fit_as_the_ideal_one(model,
                          "K": [[1000.0, 0, 320.0], [0, 1000.0, 240.0], [0, 0, 1]], "dist": [0, 0, 0, 0]}}
     img, truth = seed_plate(**({} if model == "tsai" else opencv))
     plain = camera_from_dict(truth["camera"])
-    tiny = camera_from_dict({**truth["camera"], **({"kappa1": 1e-20} if model == "tsai" else {"dist": [1e-20, 0, 0, 0]})})
+    tiny = camera_from_dict({**truth["camera"],
+                             **({"kappa1": 1e-20} if model == "tsai" else {"dist": [1e-20, 0, 0, 0]})})
     assert plain.distortion_free and not tiny.distortion_free
     found, through, alone = (find_ellipses(img, camera=c, **settings) for c in (plain, tiny, None))
     assert len(found) == len(through) == len(alone) == 30
@@ -357,8 +358,9 @@ def test_no_grey_level_fit_on_an_edge_fit_unlike_its_blob():
     cands = detect_blobs(img, DetectParams())
     light, unlike, fitted = img.astype(np.float32), 0, 0
     for cand, others in zip(cands, _neighbours(cands)):
-        args = (light, cand.roi, *gaussian_kernels(SIGMA_GRAD), cand.label_mask, 1.0 if cand.polarity == "dark" else -1.0,
-                cand.ellipse, cand.inside_level, cand.outside_level, False)
+        sign = 1.0 if cand.polarity == "dark" else -1.0
+        args = (light, cand.roi, *gaussian_kernels(SIGMA_GRAD), cand.label_mask, sign, cand.ellipse,
+                cand.inside_level, cand.outside_level, False)
         status, q_edge = _gradient_chain(*args, False, 0.0, 255.0, others)[:2]
         grey = _gradient_chain(*args, True, 0.0, 255.0, others)[8]
         if status == 0 and not _like_the_blob(q_edge, cand.ellipse):

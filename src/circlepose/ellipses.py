@@ -442,8 +442,9 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
         rec["error"] = reason
         return rec
     if grey_rms is not None and grey_rms > MISFIT_RMS * rec["contrast"] and "warning" not in rec:
-        rec["warning"] = (f"the grey levels misfit a blurred ellipse's edge (RMS residual {grey_rms / rec['contrast']:.2g}"
-                          " of the contrast): clutter, or a circle under glare; center_std_px understates the error")
+        share = grey_rms / rec["contrast"]
+        rec["warning"] = (f"the grey levels misfit a blurred ellipse's edge (RMS residual {share:.2g} of the "
+                          "contrast): clutter, or a circle under glare; center_std_px understates the error")
     rec.update(zip(("center", "semi_axes", "angle_deg", "conic_px"), geometry))
     rec.update({"fit_rms_px": edge_rms, "grey_rms": grey_rms, "center_std_px": _std_or_none((cov[0, 0], cov[1, 1])),
                 "blur_px": finite_or_none(blur)})
