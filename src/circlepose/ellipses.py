@@ -452,7 +452,7 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
         rec.update(_image_plane_fit(img, camera, np.ascontiguousarray(px), np.ascontiguousarray(py), q_px, cand,
                                     edge_blur, refine, clip, others, 0.0 if edges == "moment" else CORRELATION_PX))
     elif camera is not None:  # ideal pixels are the pixels: the fit there would be this one again
-        rec.update(_ideal_record(np.asarray(q_px), cov))
+        rec.update(_ideal_record(q_px, cov))
     return rec
 
 

@@ -147,9 +147,9 @@ def _grow(tc, rays, R, t, spacing, rounds=10):
         near = np.isfinite(d)
         if near.sum() < 4:
             break
-        if pairs is not None and np.array_equal(np.where(near, k, -1), pairs):
+        last, pairs = pairs, np.where(near, k, -1)
+        if last is not None and np.array_equal(pairs, last):
             break  # the same pairs as the last refit's, whose minimum this is
-        pairs = np.where(near, k, -1)
         refit = _pnp(tc[near], rays[k[near]], R, t)
         if refit is None:
             break
@@ -184,13 +184,14 @@ def _refit_pose(X_target, c_cam, R, t):
 
 
 @numba.njit(cache=True)
-def _cell_grid(pts, cell):
-    """The points ``pts`` (n, 2), n > 0, sorted into square cells of side ``cell`` (at most a million), row by
-    row: ``(x0, y0, cell, nx, ny, order, start)``, cell ``c`` holding ``order[start[c]:start[c + 1]]``."""
+def _cell_grid(pts, reach):
+    """The points ``pts`` (n, 2), n > 0, sorted into square cells twice a typical query's ``reach`` wide (so that
+    such a query looks in 1 to 2 x 2 of them; at most a million cells), row by row:
+    ``(x0, y0, cell, nx, ny, order, start)``, cell ``c`` holding ``order[start[c]:start[c + 1]]``."""
     n = pts.shape[0]
     x0, y0 = pts[:, 0].min(), pts[:, 1].min()
     span = max(pts[:, 0].max() - x0, pts[:, 1].max() - y0)
-    cell = max(cell, span / 1000.0, 1e-300)
+    cell = max(2.0 * reach, span / 1000.0, 1e-300)
     nx, ny = int((pts[:, 0].max() - x0) / cell) + 1, int((pts[:, 1].max() - y0) / cell) + 1
     cid = np.empty(n, np.int64)
     for i in range(n):
@@ -232,14 +233,14 @@ def _nearest_within(pts, q, reach):
     """For each query point ``q[m]`` (m, 2), the nearest of ``pts`` (n, 2) if it lies within ``reach[m]``:
     ``(distance, index)``, ``(inf, n)`` where none does.
 
-    By a grid of cells as wide as the largest reach (`_cell_grid`), written out: scipy's KD-tree answers in
-    250 ns a query, which the target search (`_score_poses`) asks about a million times an image.
+    By a grid of cells (`_cell_grid`, `_nearest_in`), written out: scipy's KD-tree answers in 250 ns a query,
+    which the target search (`_score_poses`) asks about a million times an image.
     """
     n, m = pts.shape[0], q.shape[0]
     dist, idx = np.full(m, np.inf), np.full(m, n)
     if n == 0 or m == 0:
         return dist, idx
-    grid = _cell_grid(pts, reach.max())
+    grid = _cell_grid(pts, np.median(reach))
     for j in range(m):
         d2, i = _nearest_in(grid, pts, q[j, 0], q[j, 1], reach[j])
         if i < n:
@@ -261,16 +262,9 @@ def _score_poses(R, t, spacing, pts, radius, rays, sizes):
     out = np.zeros(m, np.int64)
     u, v, z = np.empty(k), np.empty(k), np.empty(k)
     last = np.full(n, -1)  # the last pose that counted each ray: each counts once a pose
-    # Cells of twice the median reach of a sample of the projections: a query then looks in 1 to 2 x 2 of them.
-    sample = np.empty(min(m, 64) * k)
-    ns = 0
-    for h in range(0, m, max(1, m // 64)):
-        for c in range(k):
-            zc = R[h, 2, 0] * pts[c, 0] + R[h, 2, 1] * pts[c, 1] + R[h, 2, 2] * pts[c, 2] + t[h, 2]
-            if zc > 0 and ns < sample.shape[0]:
-                sample[ns] = 0.25 * spacing[h] / zc
-                ns += 1
-    grid = _cell_grid(rays if n else np.zeros((1, 2)), 2.0 * np.median(sample[:ns]) if ns else 1.0)
+    ahead = t[:, 2] > 0  # (a typical reach: at the depth of the target's origin)
+    grid = _cell_grid(rays if n else np.zeros((1, 2)), np.median(0.25 * spacing[ahead] / t[ahead, 2]) if ahead.any()
+                      else 1.0)
     for h in range(m):
         front = True
         for c in range(k):
