@@ -122,6 +122,32 @@ def test_real_photographs_fits_end_near_the_converged_fit():
     assert worst_std <= 0.03, worst_std
 
 
+def test_a_flat_minimum_ends_the_fit_and_the_cap_is_said():
+    """rct image 11's far dots, 7 px across, whose black cores clip at 0: two end at a flat minimum (a step
+    leaves the cost unchanged to the last bit; they used to take such steps up to the cap, and were
+    then taken as converged); the third crawls to the cap along the valley that the clipped core leaves
+    (contrast and blur grow together: 335 levels against the blob's 221), and its record says so and
+    gives the edge fit."""
+    import cv2
+
+    from circlepose.ellipses import UNCONVERGED
+    from tests.shared_data import shared_path
+
+    img = cv2.imread(str(shared_path("rct-10x10/images/11.png")), cv2.IMREAD_GRAYSCALE)
+    found, edge_fits = find_ellipses(img), find_ellipses(img, refine="none", correct_bias=False)
+
+    def at(uv):
+        (k,) = [k for k, f in enumerate(found) if "center" in f and np.hypot(*np.subtract(f["center"], uv)) < 1]
+        return found[k], edge_fits[k]
+
+    for uv in ((484.0, 58.0), (496.3, 145.1)):
+        f, _ = at(uv)
+        assert f["grey_rms"] is not None and "warning" not in f
+    f, edge = at((507.4, 174.2))
+    assert f["warning"] == UNCONVERGED and f["grey_rms"] is None
+    assert f["center"] == edge["center"] and f["semi_axes"] == edge["semi_axes"]
+
+
 @given(st.floats(1, 60), st.one_of(st.floats(0.05, 1), st.just(1.0)), st.one_of(st.floats(0, np.pi), st.just(0.0),
        st.just(np.pi / 2)), st.floats(0.5, 8), st.floats(-0.5, 0.5), st.floats(-0.5, 0.5), st.booleans())
 def test_the_band_is_every_pixel_the_test_keeps(a, ratio, angle, half, du, dv, neighbour):

@@ -26,7 +26,8 @@ from ._json import finite_or_none
 from ._threads import thread_count, thread_map
 from .camera import ideal_pixels
 from .fit import MIN_POINTS, correlated_covariance, fit_core, fit_ellipse, fit_ok
-from .refine import BAND_SIGMAS, NEIGHBOUR_SIGMAS, clip_levels, grey_fit_ideal, grey_fit_image, refine_grey
+from .refine import (BAND_SIGMAS, NEIGHBOUR_SIGMAS, NOT_CONVERGED, clip_levels, grey_fit_ideal, grey_fit_image,
+                     refine_grey)
 
 __all__ = ["ImageError", "as_grey_image", "draw_ellipse", "find_ellipses", "grey_canvas", "linear_image", "overlay",
            "read_image", "save_picture"]
@@ -102,11 +103,12 @@ def _image_plane_fit(img, camera, px, py, q_px, cand, blur_px, refine, clip, oth
     and the pixel-sized noise and blur of the grey-level model still hold;
     ``H^-1`` carries the result to the image plane.
     """
-    status, n, q, cov = _ideal_chain(img, camera.ideal_map, px, py, q_px, cand.inside_level, cand.outside_level,
-                                     blur_px, refine == "grey", *clip, others, correlation_px)
+    status, n, q, cov, grey_status = _ideal_chain(img, camera.ideal_map, px, py, q_px, cand.inside_level,
+                                                  cand.outside_level, blur_px, refine == "grey", *clip, others,
+                                                  correlation_px)
     if status:
         return {"error_image": f"need at least {MIN_POINTS} points, got {n}" if status == 1 else "the fit diverged"}
-    return _ideal_record(q, cov)
+    return {**_ideal_record(q, cov), **({"warning": UNCONVERGED} if grey_status == NOT_CONVERGED else {})}
 
 
 def _ideal_record(q, cov):
@@ -122,23 +124,26 @@ def _ideal_chain(light, m, px, py, q_px, inside, outside, blur_px, grey, lo, hi,
     """`_image_plane_fit`'s arithmetic, compiled (as numpy calls it cost twice the fits): the edge points
     through the camera's ``m`` (`camera.ideal_pixels`; those where it fails left out), `fit.fit_core` from
     ``q_px``, then `refine.grey_fit_ideal` (``grey``), or the edge fit's covariance with the points'
-    correlation when there is no grey-level fit. Returns ``(status, n, q, cov)``: ``status`` 0, or 1 (``n``
-    points, too few) or 2 (the edge fit diverged)."""
+    correlation when there is no grey-level fit. Returns ``(status, n, q, cov, grey_status)``: ``status`` 0,
+    or 1 (``n`` points, too few) or 2 (the edge fit diverged); ``grey_status`` the grey-level fit's
+    (`refine._REASONS`)."""
     x, y = ideal_pixels(m, px, py)
     keep = np.isfinite(x) & np.isfinite(y)
     x, y = x[keep], y[keep]
     if x.shape[0] < MIN_POINTS:
-        return 1, x.shape[0], q_px, np.full((5, 5), np.nan)
+        return 1, x.shape[0], q_px, np.full((5, 5), np.nan), 0
     q, cov, d, w = fit_core(x, y, q_px, False, 50, 0.0)  # (all arguments: an omitted one compiles it again)
     if not fit_ok(q):
-        return 2, x.shape[0], q, cov
+        return 2, x.shape[0], q, cov, 0
+    grey_status = 0
     if grey:
-        g, g_cov, _, status = grey_fit_ideal(light, m, q, q_px, inside, outside, blur_px, BAND_SIGMAS, lo, hi, others)
-        if status == 0:
-            return 0, x.shape[0], g[:5].copy(), g_cov
+        g, g_cov, _, grey_status = grey_fit_ideal(light, m, q, q_px, inside, outside, blur_px, BAND_SIGMAS, lo, hi,
+                                                  others)
+        if grey_status == 0:
+            return 0, x.shape[0], g[:5].copy(), g_cov, 0
     if correlation_px > 0:  # (at the final ellipse: `fit_core`'s own is at its last step's start)
         cov = correlated_covariance(x, y, q, d, w, correlation_px)
-    return 0, x.shape[0], q, cov
+    return 0, x.shape[0], q, cov, grey_status
 
 
 def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectParams | None = None,
@@ -164,6 +169,7 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
     a candidate whose fit failed has ``error`` instead of the geometry, and
     one whose grey-level and edge fits disagree beyond their errors
     (`_fits_apart`), or whose grey levels misfit the model (`MISFIT_RMS`),
+    or whose grey-level fit did not converge (the edge fit is then given),
     has a ``warning``: the edge is not the model's blurred step.
 
     A float image whose levels lie in [0, 1] is taken as such (the
@@ -312,11 +318,12 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
     `fit.fit_ellipse` from the blob's moments ellipse ``start``, `edges.curvature_correction`,
     `refine.refine_grey`.
 
-    Returns ``(status, q, cov, conic, px, py, blur_px, edge_rms, q_grey, grey_rms, apart)``: ``status`` 0,
-    or 1 (too few edge points) or 2 (the edge fit diverged); ``q, cov`` the final fit's (the grey-level
-    fit's unless it failed, and then ``q_grey`` and ``grey_rms`` are NaN) and ``conic`` its
-    (`conics.ellipse_params_to_conic`); ``(px, py)`` the edge points in the image; ``blur_px`` the
-    edges' (`edges.EdgePoints.image_blur_px`); ``apart`` `_fits_apart`'s (NaN without a grey-level fit).
+    Returns ``(status, q, cov, conic, px, py, blur_px, edge_rms, q_grey, grey_rms, apart, grey_status)``:
+    ``status`` 0, or 1 (too few edge points) or 2 (the edge fit diverged); ``q, cov`` the final fit's (the
+    grey-level fit's unless it failed, and then ``q_grey`` and ``grey_rms`` are NaN, and ``grey_status``
+    says why: `refine._REASONS`) and ``conic`` its (`conics.ellipse_params_to_conic`); ``(px, py)`` the
+    edge points in the image; ``blur_px`` the edges' (`edges.EdgePoints.image_blur_px`); ``apart``
+    `_fits_apart`'s (NaN without a grey-level fit).
     """
     v0, v1, u0, u1 = roi
     gx, gy = gradient_roi(light, v0, v1, u0, u1, g0, g1)
@@ -327,7 +334,7 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
     nan = np.full(8, np.nan)
     apart = (np.nan, np.nan)
     if px.shape[0] < MIN_POINTS:
-        return 1, start, np.full((5, 5), np.nan), nan[:6], px, py, blur, np.nan, nan, np.nan, apart
+        return 1, start, np.full((5, 5), np.nan), nan[:6], px, py, blur, np.nan, nan, np.nan, apart, 0
     smoothing = 0.0 if grey else CORRELATION_PX  # (the edge fit's covariance is only needed without the grey one)
     refit = correct and math.isfinite(sigma)
     q, cov, d, _ = fit_core(px, py, start, False, 50, 0.0 if refit else smoothing)
@@ -335,10 +342,11 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
         curvature_shift(px, py, q, sigma)
         q, cov, d, _ = fit_core(px, py, q, False, 50, smoothing)
     if not fit_ok(q):
-        return 2, q, cov, nan[:6], px, py, blur, np.nan, nan, np.nan, apart
+        return 2, q, cov, nan[:6], px, py, blur, np.nan, nan, np.nan, apart, 0
     edge_rms = math.sqrt(d @ d / d.shape[0])
     # An edge fit unlike the blob is refused (`_one_candidate`), so no grey-level fit on its band: on the rct
     # photographs' clutter such fits are hundreds of pixels across, and their bands cost two thirds of the stage.
+    grey_status = 0
     if grey and _like_the_blob(q, start):
         seed = q.copy()
         if not correct and math.isfinite(sigma):
@@ -349,15 +357,17 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
             a2, b2 = q[2] * q[2], q[3] * q[3]
             seed[2] += 0.5 * sigma * sigma * q[2] / b2
             seed[3] += 0.5 * sigma * sigma * q[3] / a2
-        g, g_cov, r, status = grey_fit_image(light, seed, inside, outside, blur, BAND_SIGMAS, lo, hi, others)
-        if status == 0:
+        g, g_cov, r, grey_status = grey_fit_image(light, seed, inside, outside, blur, BAND_SIGMAS, lo, hi, others)
+        if grey_status == 0:
             return (0, g[:5].copy(), g_cov, ellipse_params_to_conic(g), px, py, blur, edge_rms, g,
-                    math.sqrt(r @ r / r.shape[0]), _fits_apart(px, py, q, cov, d, g, g_cov))
+                    math.sqrt(r @ r / r.shape[0]), _fits_apart(px, py, q, cov, d, g, g_cov), 0)
         cov = correlated_covariance(px, py, q, d, np.ones(d.shape[0]), CORRELATION_PX)
-    return 0, q, cov, ellipse_params_to_conic(q), px, py, blur, edge_rms, nan, np.nan, apart
+    return 0, q, cov, ellipse_params_to_conic(q), px, py, blur, edge_rms, nan, np.nan, apart, grey_status
 
 
 FITS_APART_STD = 4.0  # `_fits_apart`'s limit for a warning
+UNCONVERGED = ("the grey-level fit did not converge (clutter, or a circle under glare?): the geometry and "
+               "center_std_px are the edge fit's")
 # A grey-level fit's RMS residual over its contrast beyond which the record has a warning. Measured: rendered
 # frames (noise 0.3-4 levels) at most 0.023; the rct dots 0.043 median, 0.08 at 99%; the laparoscope's dots,
 # under glare, at most 0.18. Beyond 0.25 on those photographs: 27 blobs, all clutter (text, carpet, the card).
@@ -389,6 +399,7 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
     v0, v1, u0, u1 = cand.roi
     start = cand.ellipse
     rec = {"polarity": cand.polarity, "contrast": cand.contrast}
+    unconverged = False
     undistort = camera is not None and not camera.distortion_free  # (else the pixel fit is the ideal one)
     grey_rms = None
     if edges == "moment":  # the seed's kind, at the gradient maxima's pixels
@@ -407,6 +418,7 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
             grey, extra = refine_grey(img, fit, cand.inside_level, cand.outside_level, blur, clip=clip, others=others)
             if grey:
                 fit, grey_rms, blur, rec["contrast"] = grey, grey.rms, extra["blur_px"], abs(extra["contrast"])
+            unconverged = extra.get("status") == NOT_CONVERGED
         reason, cov = fit.reason, fit.cov
         if fit:
             q = [*fit.center.tolist(), *fit.semi_axes.tolist()]
@@ -416,10 +428,12 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
         # The grey-level fit models the blur itself: the corrected edge fit is only needed without it, or to
         # seed the fit in ideal pixels.
         correct = correct_bias and (refine == "none" or undistort)
-        status, q, cov, conic, px, py, edge_blur, edge_rms, g, g_rms, (apart_px, apart_std) = _gradient_chain(
-            img, cand.roi, *gaussian_kernels(SIGMA_GRAD), cand.label_mask, 1.0 if cand.polarity == "dark" else -1.0,
-            start, cand.inside_level, cand.outside_level, correct, refine == "grey", *clip, others)
+        status, q, cov, conic, px, py, edge_blur, edge_rms, g, g_rms, (apart_px, apart_std), grey_status = (
+            _gradient_chain(img, cand.roi, *gaussian_kernels(SIGMA_GRAD), cand.label_mask,
+                            1.0 if cand.polarity == "dark" else -1.0, start, cand.inside_level, cand.outside_level,
+                            correct, refine == "grey", *clip, others))
         n_edges = len(px)
+        unconverged = grey_status == NOT_CONVERGED
         # No `EllipseFit` unless the camera's fit needs one: it costs more than the record.
         reason = ("" if status == 0 else f"need at least {MIN_POINTS} points, got {n_edges}" if status == 1
                   else "the fit diverged")
@@ -441,6 +455,8 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
     if reason:
         rec["error"] = reason
         return rec
+    if unconverged:
+        rec["warning"] = UNCONVERGED
     if grey_rms is not None and grey_rms > MISFIT_RMS * rec["contrast"] and "warning" not in rec:
         share = grey_rms / rec["contrast"]
         rec["warning"] = (f"the grey levels misfit a blurred ellipse's edge (RMS residual {share:.2g} of the "
@@ -449,8 +465,11 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
     rec.update({"fit_rms_px": edge_rms, "grey_rms": grey_rms, "center_std_px": _std_or_none((cov[0, 0], cov[1, 1])),
                 "blur_px": finite_or_none(blur)})
     if undistort:
-        rec.update(_image_plane_fit(img, camera, np.ascontiguousarray(px), np.ascontiguousarray(py), q_px, cand,
-                                    edge_blur, refine, clip, others, 0.0 if edges == "moment" else CORRELATION_PX))
+        ideal = _image_plane_fit(img, camera, np.ascontiguousarray(px), np.ascontiguousarray(py), q_px, cand,
+                                 edge_blur, refine, clip, others, 0.0 if edges == "moment" else CORRELATION_PX)
+        if "warning" in rec:  # (the first one found stands)
+            ideal.pop("warning", None)
+        rec.update(ideal)
     elif camera is not None:  # ideal pixels are the pixels: the fit there would be this one again
         rec.update(_ideal_record(q_px, cov))
     return rec

@@ -210,8 +210,8 @@ def _move_residuals(J, r, step):
 
 @numba.njit(cache=True, error_model="numpy")
 def _grey_lm(px, py, vals, q, max_iter, lo, hi):
-    """Levenberg-Marquardt on the grey-level model; returns ``(q, residuals, J, J J^T)`` (the last three at
-    the last evaluated parameters).
+    """Levenberg-Marquardt on the grey-level model; returns ``(q, residuals, J, J J^T, converged)`` (the
+    middle three at the last evaluated parameters; ``converged`` False after ``max_iter`` steps).
 
     It stops once a step moves the parameters by less than 1/20 of their
     standard deviation (``step^T H step <= s^2 / 400``; the estimate's
@@ -220,7 +220,11 @@ def _grey_lm(px, py, vals, q, max_iter, lo, hi):
     (`_settled_step`), also accepted unevaluated: from the edge fit's seed,
     that is the first step, and the fit costs one model evaluation, not two
     (never where some pixel clipped). The returned residuals are then moved
-    by the step to first order.
+    by the step to first order. It also stops where no damped step lowers
+    the cost, or one leaves it unchanged to the last bit: where pixels clip,
+    a minimum can be such a flat point, and taking its steps of 1e-15
+    standard deviations used to run to the cap (8 of the rct photographs'
+    1541 fits, with bright clutter's 3-7 ms each).
     """
     n = px.shape[0]
     r, fc, fs, J = np.empty(n), np.empty(n), np.empty(n), np.empty((8, n))
@@ -243,7 +247,7 @@ def _grey_lm(px, py, vals, q, max_iter, lo, hi):
         step = _settled_step(q, H, g, cost, max(n - 8, 1)) if may_settle else np.empty(0)
         if step.shape[0]:
             _move_residuals(J, r, step)
-            return q + step, r, J, H
+            return q + step, r, J, H, True
         if J2.shape[1] != n:
             r2, fc2, fs2, J2 = np.empty(n), np.empty(n), np.empty(n), np.empty((8, n))
         improved = False
@@ -254,9 +258,11 @@ def _grey_lm(px, py, vals, q, max_iter, lo, hi):
                 lam *= 10
                 continue
             if lam <= 1e-3 and step @ (H @ step) <= tiny * cost:
-                return q2, r, J, H
+                return q2, r, J, H, True
             c2 = _grey_eval(px, py, vals, q2, fc, fs, False, r2, J2, fc2, fs2, lo, hi)
-            if c2 <= cost:
+            if c2 == cost:
+                return q, r, J, H, True
+            if c2 < cost:
                 q, cost = q2, c2
                 r, r2, J, J2 = r2, r, J2, J
                 _normal_equations(J, r, H, g)
@@ -266,8 +272,8 @@ def _grey_lm(px, py, vals, q, max_iter, lo, hi):
                 break
             lam *= 10
         if not improved:
-            break
-    return q, r, J, H
+            return q, r, J, H, True
+    return q, r, J, H, False
 
 
 @numba.njit(cache=True, fastmath=FAST)
@@ -426,6 +432,7 @@ def _image_band(img, box, q, half, others, reach):
 
 _REASONS = ("", "too few pixels around the ellipse for the grey-level fit", "grey-level fit did not converge",
             "the edge fit is not a usable start for the grey-level fit", "the ellipse is outside the image")
+NOT_CONVERGED = 2  # the status (`_REASONS`) of a fit that diverged or ran to the cap
 
 
 @numba.njit(cache=True)
@@ -441,9 +448,9 @@ def grey_solve(px, py, vals, q0, lo=-np.inf, hi=np.inf):
         return q0, np.full((5, 5), np.inf), np.zeros(n), 1
     lo = lo if vals.min() <= lo else -np.inf
     hi = hi if vals.max() >= hi else np.inf
-    q, r, J, H = _grey_lm(px, py, vals, q0, 100, lo, hi)
-    if not (np.all(np.isfinite(q)) and q[2] > 0 and q[3] > 0 and q[7] > 0):
-        return q0, np.full((5, 5), np.inf), r, 2
+    q, r, J, H, converged = _grey_lm(px, py, vals, q0, 100, lo, hi)
+    if not (converged and np.all(np.isfinite(q)) and q[2] > 0 and q[3] > 0 and q[7] > 0):
+        return q0, np.full((5, 5), np.inf), r, NOT_CONVERGED
     q, cov = canonical(q, robust_covariance(J, H, r, max(n - 8, 1)))
     return q, cov, r, 0
 
@@ -542,7 +549,8 @@ def clip_levels(dtype) -> tuple:
 
 
 def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=BAND_SIGMAS, clip=None, others=None):
-    """Refine an edge fit on the grey levels; returns ``(EllipseFit, {"background", "contrast", "blur_px"})``.
+    """Refine an edge fit on the grey levels; returns ``(EllipseFit, {"background", "contrast", "blur_px"})``,
+    or a falsy fit and ``{"status"}`` (`_REASONS`' index).
 
     ``clip``: ``(black, top)``, the levels where the camera clipped (default:
     `clip_levels` of the image's dtype); pixels there constrain the model
@@ -556,6 +564,6 @@ def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=BA
     q, cov, r, status = grey_fit_image(img, fit.params, inside_level, outside_level, float(blur_px), band_sigmas,
                                        lo, hi, others)
     if status:
-        return EllipseFit(reason=_REASONS[status]), {}
+        return EllipseFit(reason=_REASONS[status]), {"status": status}
     extra = {"background": float(q[5]), "contrast": float(q[6]), "blur_px": float(q[7])}
     return fit_result(q[:5], cov, r, np.ones(len(r))), extra
