@@ -367,7 +367,21 @@ def cmd_calibrate_images(args) -> dict:
     from .calibration.multiview import calibrate_images
 
     target = _load_target_arg(args.target)
-    images = [_read_image_arg(p) for p in args.images]
+    # An unreadable photograph is skipped like one without the grid (a batch never dies on one bad item),
+    # said on stderr, and the exit code is 2 (as `_each_image`'s).
+    unreadable, readable, images = {}, [], []
+    for path in args.images:
+        try:
+            images.append(_read_image_arg(path))
+            readable.append(path)
+        except UsageError as e:
+            unreadable[path] = str(e)
+    if unreadable and not images:
+        raise UsageError(next(iter(unreadable.values())) + ("" if len(unreadable) == 1 else
+                                                             f" (and {len(unreadable) - 1} more unreadable)"))
+    for why in unreadable.values():
+        print(f"circlepose: error: {why}", file=sys.stderr)
+    args._failed = bool(unreadable)
     try:
         # Progress on a terminal (the dots per image, each pass, the tone curve's search); pipes stay clean.
         log = (lambda msg: print(msg, file=sys.stderr, flush=True)) if sys.stderr.isatty() else None
@@ -386,7 +400,7 @@ def cmd_calibrate_images(args) -> dict:
         try:
             os.makedirs(args.overlay, exist_ok=True)
             for i, pts, proj in zip(cal.used, cal.image_points, cal.projected):
-                stem = os.path.splitext(os.path.basename(args.images[i]))[0]
+                stem = os.path.splitext(os.path.basename(readable[i]))[0]
                 overlay_calibration(images[i], pts, proj, os.path.join(args.overlay, f"{stem}.overlay.png"))
         except OSError as e:
             raise UsageError(f"cannot write overlays to {args.overlay}: {e}") from None
@@ -397,8 +411,8 @@ def cmd_calibrate_images(args) -> dict:
         except OSError as e:
             raise UsageError(f"cannot write the target to {args.target_out}: {e.strerror}") from None
     out = cal.to_dict()
-    out["images_used"] = [args.images[i] for i in cal.used]
-    out["images_skipped"] = {args.images[int(i)]: why for i, why in out["images_skipped"].items()}
+    out["images_used"] = [readable[i] for i in cal.used]
+    out["images_skipped"] = {**{readable[int(i)]: why for i, why in out["images_skipped"].items()}, **unreadable}
     return out
 
 
@@ -609,7 +623,7 @@ def main(argv=None) -> int:
                 event.unregister("numba:compile", notice)
         # simulate's --out names the image it wrote; its summary goes to stdout.
         _emit(result, None if getattr(args, "_out_is_image", False) else getattr(args, "out", None))
-        return EXIT_BAD_INPUT if getattr(args, "_failed", False) else 0  # (`_each_image`)
+        return EXIT_BAD_INPUT if getattr(args, "_failed", False) else 0  # (`_each_image`, `cmd_calibrate_images`)
     except UsageError as e:
         print(f"circlepose: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT

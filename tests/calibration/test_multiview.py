@@ -96,6 +96,23 @@ def test_cli_calibrate_images(tmp_path, capsys):
     assert "cannot read target" in capsys.readouterr().err
 
 
+def test_cli_calibrate_images_skips_an_unreadable_photograph(tmp_path, capsys):
+    """A batch never dies on one bad item: the unreadable file is skipped (and said, and the exit code is 2),
+    the others calibrate as they do alone; with none readable, one error line."""
+    paths = [str(shared_path(f"rct-10x10/images/{k}.png")) for k in (3, 6, 7)]
+    bad = tmp_path / "bad.png"
+    bad.write_text("not an image")
+    assert main(["calibrate", "images", *paths, "--target", TARGET, "--out", str(tmp_path / "alone.json")]) == 0
+    assert main(["calibrate", "images", paths[0], str(bad), *paths[1:], "--target", TARGET,
+                 "--out", str(tmp_path / "cam.json")]) == 2
+    assert capsys.readouterr().err.strip() == f"circlepose: error: cannot read image {bad}: not an image file or corrupt"
+    cam, alone = (json.loads((tmp_path / f"{name}.json").read_text()) for name in ("cam", "alone"))
+    assert cam["images_used"] == paths and list(cam["images_skipped"]) == [str(bad)]
+    assert cam["K"] == alone["K"] and cam["rms_px"] == alone["rms_px"]
+    assert main(["calibrate", "images", str(bad), str(bad), "--target", TARGET]) == 2
+    assert capsys.readouterr().err.count("\n") == 1
+
+
 def test_a_camera_the_views_without_one_cannot_fix_has_no_std(monkeypatch):
     """Where a calibration that leaves out one photograph fails, the jackknife cannot say how well the
     others fix the camera: ``std`` is None (null in the camera file), never a number."""
