@@ -401,8 +401,9 @@ def test_real_photographs_with_a_camera_never_raise():
 
 
 def test_clutter_whose_grey_levels_misfit_is_said():
-    """rct image 13: bright gaps in the card's print and the carpet pass as blobs, and their grey-level fits'
-    RMS residual is 0.3-0.6 of their contrast (the dots': 0.04); each such record has a warning, no dot does."""
+    """rct image 13: bright gaps in the card's print and the carpet pass as blobs; one's grey-level fit ends
+    with an RMS residual of 0.57 of its contrast (the dots': 0.04), and its record has a warning (three
+    others' fits leave their band, and their records say so: `test_refine`); no dot has one."""
     import cv2
 
     from circlepose.ellipses import MISFIT_RMS
@@ -410,8 +411,9 @@ def test_clutter_whose_grey_levels_misfit_is_said():
 
     found = [f for f in find_ellipses(cv2.imread(str(shared_path("rct-10x10/images/13.png")), cv2.IMREAD_GRAYSCALE))
              if "error" not in f]
-    misfit = [f for f in found if f["grey_rms"] > MISFIT_RMS * f["contrast"]]
-    assert len(misfit) >= 2 and all("misfit" in f.get("warning", "") for f in misfit)
+    misfit = [f for f in found if f["grey_rms"] is not None and f["grey_rms"] > MISFIT_RMS * f["contrast"]]
+    assert len(misfit) >= 1 and all("misfit" in f.get("warning", "") for f in misfit)
+    assert all("warning" in f for f in found if f["grey_rms"] is None)
     dots = [f for f in found if f["polarity"] == "dark" and f["semi_axes"][1] > 3]
     assert len(dots) >= 95 and not any("warning" in f for f in dots)
 

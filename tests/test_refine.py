@@ -179,3 +179,24 @@ def test_the_band_is_every_pixel_the_test_keeps(a, ratio, angle, half, du, dv, n
     assert len(expected ^ set(zip(px.tolist(), py.tolist()))) <= 2
     assert np.array_equal(vals, img[py.astype(int), px.astype(int)])
     assert np.all(np.diff(py * 1000 + px) > 0)  # row by row, left to right
+
+
+def test_a_fit_that_leaves_its_band_is_not_used():
+    """A grey-level fit whose edge moves further from the edge fit than the band of pixels it is fitted to
+    is off its data. The laparoscope's folded card (a background clipped white, a glow inside each dot's
+    edge): contrast and blur grow together and the dot at (651, 265) came out 25.6 x 19.3 px, contrast
+    1373 levels of 255; it is 19.1 x 14.5 px. rct image 2's clutter (124 x 83 px) walked to semi-axes of
+    thousands of pixels in 136 steps and was refused. Both records now give the edge fit, with a warning."""
+    import cv2
+
+    from circlepose.ellipses import UNCONVERGED
+    from tests.shared_data import shared_path
+
+    for name, uv, a_max in (("niftycal-laparoscope/noncoplanar/left.png", (651.1, 265.5), 20.0),
+                            ("rct-10x10/images/2.png", (467.4, 231.1), 130.0)):
+        img = cv2.imread(str(shared_path(name)), cv2.IMREAD_GRAYSCALE)
+        found, edge_fits = find_ellipses(img), find_ellipses(img, refine="none", correct_bias=False)
+        (k,) = [k for k, f in enumerate(edge_fits) if "center" in f and np.hypot(*np.subtract(f["center"], uv)) < 1]
+        f, edge = found[k], edge_fits[k]
+        assert f.get("warning") == UNCONVERGED and f["grey_rms"] is None, (name, f)
+        assert f["center"] == edge["center"] and f["semi_axes"] == edge["semi_axes"] and f["semi_axes"][0] < a_max

@@ -208,8 +208,16 @@ def _move_residuals(J, r, step):
             r[i] += J[m, i] * t
 
 
+@numba.njit(cache=True, inline="always")
+def _edge_move(q, q0):
+    """How far the ellipse ``q`` has moved from ``q0``: the largest of the moves of its centre and semi-axes and
+    ``|a - b| |sin(dangle)|`` (short of its edge's largest move, never beyond it)."""
+    return max(abs(q[0] - q0[0]), abs(q[1] - q0[1]), abs(q[2] - q0[2]), abs(q[3] - q0[3]),
+               abs(q[2] - q[3]) * abs(math.sin(q[4] - q0[4])))
+
+
 @numba.njit(cache=True, error_model="numpy")
-def _grey_lm(px, py, vals, q, max_iter, lo, hi):
+def _grey_lm(px, py, vals, q, max_iter, lo, hi, reach):
     """Levenberg-Marquardt on the grey-level model; returns ``(q, residuals, J, J J^T, converged)`` (the
     middle three at the last evaluated parameters; ``converged`` False after ``max_iter`` steps).
 
@@ -224,9 +232,16 @@ def _grey_lm(px, py, vals, q, max_iter, lo, hi):
     the cost, or one leaves it unchanged to the last bit: where pixels clip,
     a minimum can be such a flat point, and taking its steps of 1e-15
     standard deviations used to run to the cap (8 of the rct photographs'
-    1541 fits, with bright clutter's 3-7 ms each).
+    1541 fits, with bright clutter's 3-7 ms each). A step that takes the
+    ellipse (`_edge_move`) further than ``reach`` from the start, out of the
+    band of pixels it is fitted to, ends the fit unconverged: its edge is
+    no longer in the data (rct photograph 2's clutter, 124 x 83 px, walked
+    to semi-axes of thousands of pixels in 136 steps, 30 ms; on the
+    laparoscope's folded card, against a background clipped white, 16 dots'
+    fits grew 3.6-8.5 px too wide at contrasts of 480-2250 levels of 255).
     """
     n = px.shape[0]
+    q0 = q
     r, fc, fs, J = np.empty(n), np.empty(n), np.empty(n), np.empty((8, n))
     # The second set, for trial steps, only when the first step does not settle.
     r2, fc2, fs2, J2 = np.empty(0), np.empty(0), np.empty(0), np.empty((8, 0))
@@ -263,6 +278,8 @@ def _grey_lm(px, py, vals, q, max_iter, lo, hi):
             if c2 == cost:
                 return q, r, J, H, True
             if c2 < cost:
+                if _edge_move(q2, q0) > reach:
+                    return q2, r, J, H, False
                 q, cost = q2, c2
                 r, r2, J, J2 = r2, r, J2, J
                 _normal_equations(J, r, H, g)
@@ -432,15 +449,17 @@ def _image_band(img, box, q, half, others, reach):
 
 _REASONS = ("", "too few pixels around the ellipse for the grey-level fit", "grey-level fit did not converge",
             "the edge fit is not a usable start for the grey-level fit", "the ellipse is outside the image")
-NOT_CONVERGED = 2  # the status (`_REASONS`) of a fit that diverged or ran to the cap
+NOT_CONVERGED = 2  # the status (`_REASONS`) of a fit that diverged, left its band or ran to the cap
 
 
 @numba.njit(cache=True)
-def grey_solve(px, py, vals, q0, lo=-np.inf, hi=np.inf):
+def grey_solve(px, py, vals, q0, lo=-np.inf, hi=np.inf, reach=np.inf):
     """The grey-level fit on chosen pixels from ``q0`` (8 parameters): ``(q, cov, residuals, status)``, canonical.
 
     ``lo, hi``: the levels where the camera clips (-inf, inf: never); they
-    bind only where some pixel reached them. ``cov``: `robust_covariance`
+    bind only where some pixel reached them. ``reach``: the band's half
+    width (the pixels' greatest distance from ``q0``'s ellipse): a fit whose
+    edge moves beyond it has left its data, and has not converged. ``cov``: `robust_covariance`
     of the ellipse's five parameters. ``status`` indexes `_REASONS` (0: success).
     """
     n = px.shape[0]
@@ -448,7 +467,7 @@ def grey_solve(px, py, vals, q0, lo=-np.inf, hi=np.inf):
         return q0, np.full((5, 5), np.inf), np.zeros(n), 1
     lo = lo if vals.min() <= lo else -np.inf
     hi = hi if vals.max() >= hi else np.inf
-    q, r, J, H, converged = _grey_lm(px, py, vals, q0, 100, lo, hi)
+    q, r, J, H, converged = _grey_lm(px, py, vals, q0, 100, lo, hi, reach)
     if not (converged and np.all(np.isfinite(q)) and q[2] > 0 and q[3] > 0 and q[7] > 0):
         return q0, np.full((5, 5), np.inf), r, NOT_CONVERGED
     q, cov = canonical(q, robust_covariance(J, H, r, max(n - 8, 1)))
@@ -497,7 +516,7 @@ def grey_fit_image(img, q5, inside_level, outside_level, blur_px, band_sigmas, l
     if status:
         return q0, np.full((5, 5), np.inf), np.zeros(0), status
     px, py, vals = _image_band(img, box, q5, half, _reaching(others, q5, half, s0), neighbour_reach(s0))
-    return grey_solve(px, py, vals, q0, lo, hi)
+    return grey_solve(px, py, vals, q0, lo, hi, half)
 
 
 @numba.njit(cache=True)
@@ -527,7 +546,7 @@ def grey_fit_ideal(img, m, q5, q_box, inside_level, outside_level, blur_px, band
     u, v, vals = _image_band(img, box, q_box, half_px, _reaching(others, q_box, half_px, s0), neighbour_reach(s0))
     x, y = ideal_pixels(m, u, v)
     px, py, vals = _band_pixels(x, y, vals, q5, half)
-    return grey_solve(px, py, vals, q0, lo, hi)
+    return grey_solve(px, py, vals, q0, lo, hi, half)
 
 
 @numba.njit(cache=True)
