@@ -200,3 +200,26 @@ def test_a_fit_that_leaves_its_band_is_not_used():
         f, edge = found[k], edge_fits[k]
         assert f.get("warning") == UNCONVERGED and f["grey_rms"] is None, (name, f)
         assert f["center"] == edge["center"] and f["semi_axes"] == edge["semi_axes"] and f["semi_axes"][0] < a_max
+
+
+def test_an_edge_where_the_camera_clipped_is_not_placed_by_the_grey_levels():
+    """rct image 12's far dots, 7 px across with black cores clipped at 0: where the fit lets contrast and
+    blur grow together, its edge's mid-level sinks under the black and the edge is extrapolated. The dot
+    at (474.4, 361.2) came out with a minor semi-axis of 1.54 px at a contrast of 655 levels of 255; its
+    edge fit's is 2.41 px, its neighbours' 2.0-2.9. The record gives the edge fit, with a warning."""
+    import cv2
+
+    from circlepose.ellipses import CLIPPED
+    from tests.shared_data import shared_path
+
+    img = cv2.imread(str(shared_path("rct-10x10/images/12.png")), cv2.IMREAD_GRAYSCALE)
+    found, edge_fits = find_ellipses(img), find_ellipses(img, refine="none", correct_bias=False)
+    uv = (474.4, 361.2)
+    (k,) = [k for k, f in enumerate(edge_fits) if "center" in f and np.hypot(*np.subtract(f["center"], uv)) < 1]
+    f, edge = found[k], edge_fits[k]
+    assert f.get("warning") == CLIPPED and f["grey_rms"] is None
+    assert f["center"] == edge["center"] and f["semi_axes"] == edge["semi_axes"] and f["semi_axes"][1] > 2.2
+    # The grid's other dots there keep their grey-level fits, which do see their edges.
+    fitted = [g for g in found if "center" in g and g["grey_rms"] is not None and g["polarity"] == "dark"
+              and np.hypot(*np.subtract(g["center"], uv)) < 40]
+    assert len(fitted) >= 20 and all(2.0 < g["semi_axes"][1] < 3.0 for g in fitted)

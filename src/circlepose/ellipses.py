@@ -26,8 +26,8 @@ from ._json import finite_or_none
 from ._threads import thread_count, thread_map
 from .camera import ideal_pixels
 from .fit import MIN_POINTS, correlated_covariance, fit_core, fit_ellipse, fit_ok
-from .refine import (BAND_SIGMAS, NEIGHBOUR_SIGMAS, NOT_CONVERGED, clip_levels, grey_fit_ideal, grey_fit_image,
-                     refine_grey)
+from .refine import (BAND_SIGMAS, CLIPPED_EDGE, NEIGHBOUR_SIGMAS, NOT_CONVERGED, clip_levels, grey_fit_ideal,
+                     grey_fit_image, refine_grey)
 
 __all__ = ["ImageError", "as_grey_image", "draw_ellipse", "find_ellipses", "grey_canvas", "linear_image", "overlay",
            "read_image", "save_picture"]
@@ -108,7 +108,8 @@ def _image_plane_fit(img, camera, px, py, q_px, cand, blur_px, refine, clip, oth
                                                   correlation_px)
     if status:
         return {"error_image": f"need at least {MIN_POINTS} points, got {n}" if status == 1 else "the fit diverged"}
-    return {**_ideal_record(q, cov), **({"warning": UNCONVERGED} if grey_status == NOT_CONVERGED else {})}
+    warning = GREY_WARNINGS.get(grey_status)
+    return {**_ideal_record(q, cov), **({"warning": warning} if warning else {})}
 
 
 def _ideal_record(q, cov):
@@ -169,7 +170,8 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
     a candidate whose fit failed has ``error`` instead of the geometry, and
     one whose grey-level and edge fits disagree beyond their errors
     (`_fits_apart`), or whose grey levels misfit the model (`MISFIT_RMS`),
-    or whose grey-level fit did not converge (the edge fit is then given),
+    or whose grey-level fit did not converge or put the edge where the
+    camera clipped (the edge fit is then given),
     has a ``warning``: the edge is not the model's blurred step.
 
     A float image whose levels lie in [0, 1] is taken as such (the
@@ -368,6 +370,9 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
 FITS_APART_STD = 4.0  # `_fits_apart`'s limit for a warning
 UNCONVERGED = ("the grey-level fit did not converge (clutter, or a circle under glare?): the geometry and "
                "center_std_px are the edge fit's")
+CLIPPED = ("the grey-level fit put the edge at a level where the camera clipped, so it did not see it (a "
+           "background clipped white, a dot's black core?): the geometry and center_std_px are the edge fit's")
+GREY_WARNINGS = {NOT_CONVERGED: UNCONVERGED, CLIPPED_EDGE: CLIPPED}  # the grey-level fits' statuses that are said
 # A grey-level fit's RMS residual over its contrast beyond which the record has a warning. Measured: rendered
 # frames (noise 0.3-4 levels) at most 0.023; the rct dots 0.043 median, 0.08 at 99%; the laparoscope's dots,
 # under glare, at most 0.18. Beyond 0.25 on those photographs: 27 blobs, all clutter (text, carpet, the card).
@@ -399,7 +404,7 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
     v0, v1, u0, u1 = cand.roi
     start = cand.ellipse
     rec = {"polarity": cand.polarity, "contrast": cand.contrast}
-    unconverged = False
+    grey_status = 0
     undistort = camera is not None and not camera.distortion_free  # (else the pixel fit is the ideal one)
     grey_rms = None
     if edges == "moment":  # the seed's kind, at the gradient maxima's pixels
@@ -418,7 +423,7 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
             grey, extra = refine_grey(img, fit, cand.inside_level, cand.outside_level, blur, clip=clip, others=others)
             if grey:
                 fit, grey_rms, blur, rec["contrast"] = grey, grey.rms, extra["blur_px"], abs(extra["contrast"])
-            unconverged = extra.get("status") == NOT_CONVERGED
+            grey_status = extra.get("status", 0)
         reason, cov = fit.reason, fit.cov
         if fit:
             q = [*fit.center.tolist(), *fit.semi_axes.tolist()]
@@ -433,7 +438,6 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
                             1.0 if cand.polarity == "dark" else -1.0, start, cand.inside_level, cand.outside_level,
                             correct, refine == "grey", *clip, others))
         n_edges = len(px)
-        unconverged = grey_status == NOT_CONVERGED
         # No `EllipseFit` unless the camera's fit needs one: it costs more than the record.
         reason = ("" if status == 0 else f"need at least {MIN_POINTS} points, got {n_edges}" if status == 1
                   else "the fit diverged")
@@ -455,8 +459,8 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
     if reason:
         rec["error"] = reason
         return rec
-    if unconverged:
-        rec["warning"] = UNCONVERGED
+    if grey_status in GREY_WARNINGS:
+        rec["warning"] = GREY_WARNINGS[grey_status]
     if grey_rms is not None and grey_rms > MISFIT_RMS * rec["contrast"] and "warning" not in rec:
         share = grey_rms / rec["contrast"]
         rec["warning"] = (f"the grey levels misfit a blurred ellipse's edge (RMS residual {share:.2g} of the "

@@ -448,8 +448,10 @@ def _image_band(img, box, q, half, others, reach):
 
 
 _REASONS = ("", "too few pixels around the ellipse for the grey-level fit", "grey-level fit did not converge",
-            "the edge fit is not a usable start for the grey-level fit", "the ellipse is outside the image")
+            "the edge fit is not a usable start for the grey-level fit", "the ellipse is outside the image",
+            "the grey-level fit's edge is at a level where the camera clipped")
 NOT_CONVERGED = 2  # the status (`_REASONS`) of a fit that diverged, left its band or ran to the cap
+CLIPPED_EDGE = 5  # the status of a fit whose edge's mid-level is beyond a clip level (`grey_solve`)
 
 
 @numba.njit(cache=True)
@@ -461,6 +463,15 @@ def grey_solve(px, py, vals, q0, lo=-np.inf, hi=np.inf, reach=np.inf):
     width (the pixels' greatest distance from ``q0``'s ellipse): a fit whose
     edge moves beyond it has left its data, and has not converged. ``cov``: `robust_covariance`
     of the ellipse's five parameters. ``status`` indexes `_REASONS` (0: success).
+
+    The edge is where the light crosses ``B + C / 2``. A fit that puts that
+    level beyond a clip has not seen its edge, only the edge's tail, and
+    places it by extrapolation (`CLIPPED_EDGE`): where pixels clip, contrast
+    and blur can grow together. Measured: 7 of rct photographs 10 and 12's
+    far dots, black cores clipped, contrasts of 460-960 levels of 255 and
+    minor semi-axes of 1.3-1.7 px against the edge fit's 2.3-2.7 (their
+    neighbours' 2.0-2.5); on the laparoscope's folded card, 32 dots 1.2-4.8
+    px too wide.
     """
     n = px.shape[0]
     if n < 20:
@@ -470,6 +481,8 @@ def grey_solve(px, py, vals, q0, lo=-np.inf, hi=np.inf, reach=np.inf):
     q, r, J, H, converged = _grey_lm(px, py, vals, q0, 100, lo, hi, reach)
     if not (converged and np.all(np.isfinite(q)) and q[2] > 0 and q[3] > 0 and q[7] > 0):
         return q0, np.full((5, 5), np.inf), r, NOT_CONVERGED
+    if not lo < q[5] + 0.5 * q[6] < hi:
+        return q0, np.full((5, 5), np.inf), r, CLIPPED_EDGE
     q, cov = canonical(q, robust_covariance(J, H, r, max(n - 8, 1)))
     return q, cov, r, 0
 
