@@ -219,7 +219,8 @@ def _edge_move(q, q0):
 @numba.njit(cache=True, error_model="numpy")
 def _grey_lm(px, py, vals, q, max_iter, lo, hi, reach):
     """Levenberg-Marquardt on the grey-level model; returns ``(q, residuals, J, J J^T, converged)`` (the
-    middle three at the last evaluated parameters; ``converged`` False after ``max_iter`` steps).
+    middle three at the last evaluated parameters; ``converged`` False after ``max_iter`` steps or
+    out of its band).
 
     It stops once a step moves the parameters by less than 1/20 of their
     standard deviation (``step^T H step <= s^2 / 400``; the estimate's
@@ -461,8 +462,9 @@ def grey_solve(px, py, vals, q0, lo=-np.inf, hi=np.inf, reach=np.inf):
     ``lo, hi``: the levels where the camera clips (-inf, inf: never); they
     bind only where some pixel reached them. ``reach``: the band's half
     width (the pixels' greatest distance from ``q0``'s ellipse): a fit whose
-    edge moves beyond it has left its data, and has not converged. ``cov``: `robust_covariance`
-    of the ellipse's five parameters. ``status`` indexes `_REASONS` (0: success).
+    edge moves beyond it has left its data, and has not converged. ``cov``:
+    `robust_covariance` of the ellipse's five parameters. ``status`` indexes
+    `_REASONS` (0: success).
 
     The edge is where the light crosses ``B + C / 2``. A fit that puts that
     level beyond a clip has not seen its edge, only the edge's tail, and
@@ -470,7 +472,7 @@ def grey_solve(px, py, vals, q0, lo=-np.inf, hi=np.inf, reach=np.inf):
     and blur can grow together. Measured: 7 of rct photographs 10 and 12's
     far dots, black cores clipped, contrasts of 460-960 levels of 255 and
     minor semi-axes of 1.3-1.7 px against the edge fit's 2.3-2.7 (their
-    neighbours' 2.0-2.5); on the laparoscope's folded card, 32 dots 1.2-4.8
+    neighbours' 2.0-2.9); on the laparoscope's folded card, 32 dots 1.2-4.8
     px too wide.
     """
     n = px.shape[0]
