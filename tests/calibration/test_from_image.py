@@ -243,13 +243,13 @@ def test_the_laparoscopes_fold_is_not_the_files(side):
     assert plain.fold_suspect and plain.calibration.rms_px > 3 * plain.plates_fitted_rms_px  # and the CLI says so
     res = calibrate_tsai_image(img, target_from_dict({"circles": circles}), sensor, fit_plates=True)
     assert abs(res.calibration.rms_px - plain.plates_fitted_rms_px) < 0.05  # (the centres' shift with the fit)
-    # Measured: 7.3 and 7.7 px with the file's fold; 1.98 and 2.02 px fitted; turned 25.1 and 23.7 degrees
+    # Measured: 7.3 and 7.7 px with the file's fold; 2.00 and 2.02 px fitted; turned 25.5 and 23.7 degrees
     # (std 5.7 and 3.4: the fold runs down the image, near the critical case), mostly about the fold.
     assert res.calibration.rms_px < 2.5
     (pose,) = res.plates
     turn = np.linalg.norm(pose.rotvec)
     assert 21.0 < np.degrees(turn) < 26.0 and abs(pose.rotvec[1]) > 0.9 * turn
-    # The plates' normals 114.9 and 113.0 degrees apart (the file's 90): the two images agree to 2 degrees
+    # The plates' normals 115.2 and 113.0 degrees apart (the file's 90): the two images agree to 2.2 degrees
     # (the left's turn has a std of 5.6).
     fold = pose.to_dict()
     assert fold["angle_to_reference_nominal_deg"] == 90.0 and 112.0 < fold["angle_to_reference_deg"] < 116.0
