@@ -459,7 +459,7 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
     if reason:
         rec["error"] = reason
         return rec
-    if grey_status in GREY_WARNINGS:
+    if grey_status in GREY_WARNINGS:  # (the first warning found stands)
         rec["warning"] = GREY_WARNINGS[grey_status]
     if grey_rms is not None and grey_rms > MISFIT_RMS * rec["contrast"] and "warning" not in rec:
         share = grey_rms / rec["contrast"]

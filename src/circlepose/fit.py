@@ -409,6 +409,14 @@ def newton_step(H, g, cost, dof):
     return step, math.sqrt(s2 * lo), math.sqrt(s2 * hi)
 
 
+@numba.njit(cache=True, inline="always")
+def ellipse_move(q, dq):
+    """How far the ellipse ``q = (xc, yc, a, b, angle, ...)`` moves with the change ``dq``: the largest of the
+    moves of its centre and semi-axes and ``|a - b| |sin(dangle)|`` (short of its edge's largest move, never
+    beyond it)."""
+    return max(abs(dq[0]), abs(dq[1]), abs(dq[2]), abs(dq[3]), abs(q[2] - q[3]) * abs(math.sin(dq[4])))
+
+
 @numba.njit(cache=True)
 def settled(q, step, std, std_max, delta, L):
     """Whether the Gauss-Newton ``step`` (`newton_step`, with its ``std`` and ``std_max``) from the ellipse
@@ -557,8 +565,8 @@ def _lm(px, py, q, robust, max_iter):
         if not robust:  # (the weights would move with the step)
             step, std, std_max = newton_step(H, g, cost, max(n - 5, 1))
             a, b = max(q[2], q[3]), min(q[2], q[3])
-            if step.shape[0] and b > 0 and settled(q, step, std, std_max, max(  # bending over the smallest radius, b^2 / a
-                    abs(step[0]), abs(step[1]), abs(step[2]), abs(step[3]), (a - b) * abs(step[4])), b * b / a):
+            if step.shape[0] and b > 0 and settled(q, step, std, std_max, ellipse_move(q, step),
+                                                   b * b / a):  # bending over the smallest radius, b^2 / a
                 for i in range(n):
                     for k in range(5):
                         d[i] += J[i, k] * step[k]

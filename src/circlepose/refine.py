@@ -60,8 +60,8 @@ import numba
 import numpy as np
 
 from .camera import ideal_pixels
-from .fit import (FAST, EllipseFit, at_foot, canonical, covariance, damped_step, exp_neg_half, feet, fit_result,
-                  newton_step, settled, to_frame)
+from .fit import (FAST, EllipseFit, at_foot, canonical, covariance, damped_step, ellipse_move, exp_neg_half, feet,
+                  fit_result, newton_step, settled, to_frame)
 
 __all__ = ["clip_levels", "refine_grey"]
 
@@ -157,8 +157,7 @@ def _normal_equations(J, r, H, g):
 def _settled_step(q, H, g, cost, dof):
     """The Gauss-Newton step if it is settled (`fit.newton_step`) on the scale of the blur ``s``, else empty.
 
-    The step moves the edge by at most ``delta``: the largest of its moves
-    of the centre and semi-axes, ``(a - b) dangle``, the blur's and
+    The step moves the edge by at most ``delta``: its `fit.ellipse_move`, the blur's and
     ``s dC / C``. Measured on `benchmarks/bench_ellipses.py`'s frames: such a
     step lands within ``1.0 delta^2 / s`` of the evaluated fit's end; every
     first step from the image stage's seed settles, within 0.01 standard
@@ -169,8 +168,7 @@ def _settled_step(q, H, g, cost, dof):
     if step.shape[0] == 0:
         return step
     s = q[7]
-    delta = max(abs(step[0]), abs(step[1]), abs(step[2]), abs(step[3]), abs(q[2] - q[3]) * abs(step[4]),
-                abs(step[7]), s * abs(step[6] / q[6]))
+    delta = max(ellipse_move(q, step), abs(step[7]), s * abs(step[6] / q[6]))
     return step if settled(q, step, std, std_max, delta, s) else np.empty(0)
 
 
@@ -208,14 +206,6 @@ def _move_residuals(J, r, step):
             r[i] += J[m, i] * t
 
 
-@numba.njit(cache=True, inline="always")
-def _edge_move(q, q0):
-    """How far the ellipse ``q`` has moved from ``q0``: the largest of the moves of its centre and semi-axes and
-    ``|a - b| |sin(dangle)|`` (short of its edge's largest move, never beyond it)."""
-    return max(abs(q[0] - q0[0]), abs(q[1] - q0[1]), abs(q[2] - q0[2]), abs(q[3] - q0[3]),
-               abs(q[2] - q[3]) * abs(math.sin(q[4] - q0[4])))
-
-
 @numba.njit(cache=True, error_model="numpy")
 def _grey_lm(px, py, vals, q, max_iter, lo, hi, reach):
     """Levenberg-Marquardt on the grey-level model; returns ``(q, residuals, J, J J^T, converged)`` (the
@@ -234,7 +224,7 @@ def _grey_lm(px, py, vals, q, max_iter, lo, hi, reach):
     a minimum can be such a flat point, and taking its steps of 1e-15
     standard deviations used to run to the cap (8 of the rct photographs'
     1541 fits, with bright clutter's 3-7 ms each). A step that takes the
-    ellipse (`_edge_move`) further than ``reach`` from the start, out of the
+    ellipse (`fit.ellipse_move`) further than ``reach`` from the start, out of the
     band of pixels it is fitted to, ends the fit unconverged: its edge is
     no longer in the data (rct photograph 2's clutter, 124 x 83 px, walked
     to semi-axes of thousands of pixels in 136 steps, 30 ms; on the
@@ -279,7 +269,7 @@ def _grey_lm(px, py, vals, q, max_iter, lo, hi, reach):
             if c2 == cost:
                 return q, r, J, H, True
             if c2 < cost:
-                if _edge_move(q2, q0) > reach:
+                if ellipse_move(q0, q2 - q0) > reach:
                     return q2, r, J, H, False
                 q, cost = q2, c2
                 r, r2, J, J2 = r2, r, J2, J
