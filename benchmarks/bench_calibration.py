@@ -13,7 +13,7 @@ centres through the same profile search), with a held-out check of them
 (camera from 8 photographs, the others' RMS), and with OpenCV's
 tilted-sensor model, like for like;
 then both on a rendered replica of the same session (the calibrated camera
-and poses, white noise 3 and 8 grey levels), whose RMS is what the
+and poses, white noise 3 and 10 grey levels), whose RMS is what the
 detectors themselves leave.
 
 Then each dot's pose by the seed's method alone (`circlepose.locate` with
@@ -24,7 +24,10 @@ seed's Tables I and II report them: per photograph, the plate's tilt, how far
 the dots' normals are from their mean (mean angle), the RMS normal error the
 image noise alone predicts (`locate`'s ``normal_std_deg``), the centres'
 RMS distance from their best-fit plane and the mean error of the spacing to
-the nearest dot (25.4 mm: twice the dots' 12.7 mm diameter).
+the nearest dot (25.4 mm: twice the dots' 12.7 mm diameter). Last, the same
+on the rendered replica, whose pixels are what the fit's model says (a
+blurred step and white noise): what the method itself reaches on this
+session's dots, poses and camera.
 """
 
 from __future__ import annotations
@@ -114,11 +117,15 @@ def main():
     t = time.perf_counter()
     c = calibrate_images(images, load_target(TARGET), distortion=("tilted",))
     row("circlepose --tilted", c.rms_px, c.camera.K, c.camera.dist, len(c.used), c.n_dots, time.perf_counter() - t)
-    replica(cal)
+    rendered = replica(cal)
     print("\nPer-dot poses, images taken as linear (gamma 1):")
     dot_poses(images, cal)
     print(f"\nPer-dot poses with the fitted gamma {fitted.camera.gamma:.2f}:")
     dot_poses(images, fitted)
+    for sigma, replicas in rendered.items():
+        print(f"\nPer-dot poses on the rendered replica, white noise {sigma:g} (the same camera, poses and dots; "
+              "the plate's normal is the truth):")
+        dot_poses(replicas, cal)
 
 
 def held_out(cal, splits=6):
@@ -177,26 +184,30 @@ def std_check(cal, splits=6):
           + ", ".join(f"{k} {np.sqrt(np.mean(np.square(v))):.2f}" for k, v in z_shear.items()))
 
 
-def replica(cal, noise=(3.0, 8.0)):
+def replica(cal, noise=(3.0, 10.0)):
     """The same calibration on rendered photographs: circlepose's camera and poses, the target as specified,
-    blur 0.6 px, white noise; what is left of the real RMS is neither detector's doing."""
+    blur 0.6 px, white noise; what is left of the real RMS is neither detector's doing. Returns the
+    rendered photographs, ``{noise: {photograph: image}}``."""
     import json
 
     from circlepose.simulate import render
 
     target = json.loads(TARGET.read_text())
+    out = {}
     for sigma in noise:
-        images = []
-        for k, pose in enumerate(cal.poses):
+        images = {}
+        for k, pose in zip(cal.used, cal.poses):
             R = cv2.Rodrigues(np.array(pose["rvec"]))[0]
             cam = {**cal.camera.to_dict(), "R": R.tolist(), "T": np.ravel(pose["tvec"]).tolist()}
-            images.append(render({"camera": cam, "target": target, "polarity": "dark", "background": 250,
-                                  "foreground": 13, "blur_px": 0.6, "noise": sigma, "seed": k, "psf_oversample": 2,
-                                  "supersample": 8})[0])
-        ours = calibrate_images(images, load_target(TARGET))
-        rms, _, _, used, _ = opencv(images)
+            images[k] = render({"camera": cam, "target": target, "polarity": "dark", "background": 250,
+                                "foreground": 13, "blur_px": 0.6, "noise": sigma, "seed": k, "psf_oversample": 2,
+                                "supersample": 8})[0]
+        ours = calibrate_images(list(images.values()), load_target(TARGET))
+        rms, _, _, used, _ = opencv(list(images.values()))
         print(f"rendered replica, noise {sigma:g}: circlepose {ours.rms_px:.4f} px ({len(ours.used)} images), "
               f"OpenCV {rms:.4f} px ({len(used)} images)")
+        out[sigma] = images
+    return out
 
 
 def dot_poses(images, cal, radius=6.35, pitch=25.4):

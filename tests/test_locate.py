@@ -270,6 +270,41 @@ def test_known_target_on_a_real_photograph(tmp_path, capsys):
             assert ids[key] == 10 * (c["id"] % 10) + c["id"] // 10
 
 
+# calibrate images' poses of rct photographs 6 and 10 (rvec, tvec), 44 and 25 degrees oblique.
+RCT_POSES = {6: ([-2.3782, 0.0179, -0.0585], [-68.2, -105.0, 870.1]),
+             10: ([3.0541, -0.001, 0.6829], [137.8, 187.8, 875.5])}
+
+
+@pytest.mark.parametrize("photograph", sorted(RCT_POSES))
+def test_each_dots_normal_on_a_replica_of_a_webcam_photograph(photograph):
+    """Each dot's pose alone (no constraint) on a rendered replica of an oblique rct photograph: its camera, pose
+    and dots 7-9 px across, the card clipped white, white noise of 3 levels. The normals are within a degree
+    of the truth on average (measured: 0.36 and 0.38 degrees; the real photographs' normals scatter 5.0 and
+    3.8 degrees about their mean, `benchmarks/bench_calibration.py`), and ``normal_std_deg`` predicts their
+    spread (RMS error over RMS std, measured: 1.12 and 1.18)."""
+    import cv2
+
+    rvec, tvec = RCT_POSES[photograph]
+    camera = {**RCT_CAMERA, "R": cv2.Rodrigues(np.array(rvec))[0].tolist(), "T": tvec}
+    with open("examples/rct-10x10-target.json") as f:
+        target = json.load(f)
+    img, truth = render({"camera": camera, "target": target, "polarity": "dark", "background": 290,
+                         "foreground": 13, "blur_px": 0.8, "noise": 3.0, "seed": photograph})
+    res = locate(img, camera_from_dict(camera), 6.35, polarity="dark")
+    projected = np.array([c["projected_center_px"] for c in truth["circles"]])
+    errors, stds = [], []
+    for c in res["circles"]:
+        d = np.linalg.norm(projected - c["ellipse"]["center"], axis=1)
+        assert d.min() < 1.0  # (nothing but the target's dots)
+        true_normal = truth["circles"][np.argmin(d)]["normal_cam"]
+        best = max(c["solutions"], key=lambda s: np.dot(s["normal"], true_normal))
+        errors.append(np.degrees(np.arccos(min(np.dot(best["normal"], true_normal), 1.0))))
+        stds.append(best["normal_std_deg"])
+    assert len(errors) == 100
+    assert np.mean(errors) < 0.7
+    assert 0.8 < np.sqrt(np.mean(np.square(errors)) / np.mean(np.square(stds))) < 1.5
+
+
 @given(n=st.integers(0, 40), spread=st.sampled_from([0.0, 1e-9, 0.01, 1.0, 30.0]),
        reach_scale=st.sampled_from([0.0, 1e-6, 0.05, 1.0, 100.0]), seed=st.integers(0, 2**31))
 @settings(max_examples=150)
