@@ -248,7 +248,9 @@ def test_no_circles_gives_an_empty_list():
 
 
 @pytest.mark.parametrize("image,msg", [(np.zeros((0, 5)), "empty"), (np.full((20, 20), 7, np.uint8), "constant"),
-                                       (np.zeros((4, 4, 3)), "2-D"), (np.array([["a", "b"]]), "numeric"),
+                                       (np.zeros((4, 4, 3)), r"2-D.*colour image: convert it first"),
+                                       (np.zeros((4, 4, 2)), r"2-D \(grey levels\), got shape \(4, 4, 2\)$"),
+                                       (np.array([["a", "b"]]), "numeric"),
                                        (np.array([[0.0, np.nan], [1.0, 0.5]]), "non-finite"),
                                        (np.array([[0.0, 1e39], [1.0, 0.5]]), "float32's range")])
 def test_bad_images(image, msg):

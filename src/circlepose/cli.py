@@ -364,7 +364,7 @@ def cmd_simulate(args) -> dict:
 
 
 def cmd_calibrate_images(args) -> dict:
-    from .calibration.multiview import calibrate_images
+    from .calibration.multiview import TooFewImagesError, calibrate_images
 
     target = _load_target_arg(args.target)
     # An unreadable photograph is skipped like one without the grid (a batch never dies on one bad item),
@@ -390,6 +390,8 @@ def cmd_calibrate_images(args) -> dict:
                                distortion=terms,
                                target_shape=[n for n in ("shear", "warp") if getattr(args, f"target_{n}")],
                                threads=args.threads)
+    except TooFewImagesError as e:
+        raise UsageError(e.describe(dict(enumerate(readable)))) from None
     except ValueError as e:
         raise UsageError(str(e)) from None
     if args.overlay:

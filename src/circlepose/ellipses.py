@@ -42,7 +42,10 @@ def as_grey_image(image) -> np.ndarray:
     if a.dtype.kind not in "uif" or a.dtype == np.bool_:
         raise ImageError(f"image must be numeric, got dtype {a.dtype}")
     if a.ndim != 2:
-        raise ImageError(f"image must be 2-D (grey levels), got shape {a.shape}")
+        # (Which channels make the grey is the caller's to say: OpenCV's BGR and others' RGB weigh them apart.)
+        hint = (" (a colour image: convert it first, e.g. cv2.cvtColor(image, cv2.COLOR_BGR2GRAY))"
+                if a.ndim == 3 and a.shape[2] in (3, 4) else "")
+        raise ImageError(f"image must be 2-D (grey levels), got shape {a.shape}{hint}")
     if a.size == 0:
         raise ImageError("image is empty")
     with np.errstate(over="ignore", invalid="ignore"):  # beyond float32: inf, refused just below

@@ -113,6 +113,27 @@ def test_cli_calibrate_images_skips_an_unreadable_photograph(tmp_path, capsys):
     assert capsys.readouterr().err.count("\n") == 1
 
 
+def test_cli_calibrate_images_skips_a_blank_frame_and_says_why_too_few(tmp_path, capsys):
+    """A constant frame (a lens cap, a dropped frame) is skipped like one without the grid, not the batch's end
+    (it was: "image is constant"); too few photographs left is one line naming each skipped file and why."""
+    paths = [str(shared_path(f"rct-10x10/images/{k}.png")) for k in (3, 6, 7)]
+    blank = tmp_path / "blank.png"
+    cv2.imwrite(str(blank), np.full((480, 640), 200, np.uint8))
+    small = tmp_path / "small.png"
+    cv2.imwrite(str(small), np.zeros((240, 320), np.uint8))
+    assert main(["calibrate", "images", *paths, "--target", TARGET, "--out", str(tmp_path / "alone.json")]) == 0
+    assert main(["calibrate", "images", paths[0], str(blank), *paths[1:], "--target", TARGET,
+                 "--out", str(tmp_path / "cam.json")]) == 0
+    cam, alone = (json.loads((tmp_path / f"{name}.json").read_text()) for name in ("cam", "alone"))
+    assert cam["images_skipped"] == {str(blank): "image is constant: nothing to detect"}
+    assert cam["K"] == alone["K"] and cam["rms_px"] == alone["rms_px"]
+    capsys.readouterr()
+    assert main(["calibrate", "images", paths[0], str(blank), str(small), paths[1], "--target", TARGET]) == 2
+    assert capsys.readouterr().err == (
+        "circlepose: error: calibration needs at least 3 images in which the whole grid is found, got 2 (skipped: "
+        f"{blank}: image is constant: nothing to detect; {small}: image size differs from the first image's)\n")
+
+
 def test_a_camera_the_views_without_one_cannot_fix_has_no_std(monkeypatch):
     """Where a calibration that leaves out one photograph fails, the jackknife cannot say how well the
     others fix the camera: ``std`` is None (null in the camera file), never a number."""

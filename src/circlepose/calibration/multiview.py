@@ -66,18 +66,32 @@ from .._json import finite_or_none
 from .._threads import thread_map
 from ..camera import DIST_NAMES, OpenCVCamera
 from ..detect import DetectParams
-from ..ellipses import find_ellipses, grey_canvas, save_picture
+from ..ellipses import ImageError, find_ellipses, grey_canvas, save_picture
 from ..forward import ellipse_center_shift, projected_ellipses
 from ..grid import GridError, find_grid
 
-__all__ = ["MultiViewCalibration", "calibrate_images", "ellipse_centre_bias", "deformed", "fit_gamma", "grid_extent",
-           "jackknife_std", "shaped_bundle"]
+__all__ = ["MultiViewCalibration", "TooFewImagesError", "calibrate_images", "ellipse_centre_bias", "deformed",
+           "fit_gamma", "grid_extent", "jackknife_std", "shaped_bundle"]
 
 GRID_PARAMS = DetectParams(polarity="dark", fill_tolerance=0.3, min_contrast=8)
 DISTORTION_TERMS = {"rational": cv2.CALIB_RATIONAL_MODEL, "thin_prism": cv2.CALIB_THIN_PRISM_MODEL,
                     "tilted": cv2.CALIB_TILTED_MODEL}
 _INTRINSICS = ("fx", "fy", "cx", "cy", *DIST_NAMES)  # calibrateCameraExtended's stdDeviationsIntrinsics
 _TERM_FLAG = [0] * 5 + [cv2.CALIB_RATIONAL_MODEL] * 3 + [cv2.CALIB_THIN_PRISM_MODEL] * 4 + [cv2.CALIB_TILTED_MODEL] * 2
+
+
+class TooFewImagesError(ValueError):
+    """Fewer than 3 images in which the whole grid was found; ``skipped``: image index -> why."""
+
+    def __init__(self, n_used, skipped):
+        self.n_used, self.skipped = n_used, dict(skipped)
+        super().__init__(self.describe())
+
+    def describe(self, names=None):
+        """The message, each skipped image by its index or, given ``names`` (index -> name), by its name."""
+        why = "; ".join(f"{names[i] if names else f'image {i}'}: {r}" for i, r in sorted(self.skipped.items()))
+        return (f"calibration needs at least 3 images in which the whole grid is found, got {self.n_used}"
+                + (f" (skipped: {why})" if why else ""))
 
 
 @dataclass(frozen=True, eq=False)
@@ -205,11 +219,20 @@ def calibrate_images(images, target, passes: int = 3, handedness: str = "front",
     g0 = 1.0 if fitting else float(gamma)
     if np.ptp(target.center[:, 2]) > 0:
         raise ValueError("multi-view calibration needs a planar target (z = 0)")
-    size = (images[0].shape[1], images[0].shape[0]) if len(images) else (0, 0)
-    sized = [i for i, img in enumerate(images) if (img.shape[1], img.shape[0]) == size]
+    shapes = [np.shape(img)[:2][::-1] for img in images]
+    size = shapes[0] if len(images) else (0, 0)
+    sized = [i for i, s in enumerate(shapes) if s == size]
     skipped = {i: "image size differs from the first image's" for i in sorted(set(range(len(images))) - set(sized))}
-    found = dict(zip(sized, thread_map(lambda i: find_ellipses(images[i], params=GRID_PARAMS, gamma=g0), sized,
-                                       threads)))
+
+    def ellipses(i):
+        try:
+            return find_ellipses(images[i], params=GRID_PARAMS, gamma=g0)
+        except ImageError as e:  # (an empty or constant frame is skipped, like one without the grid)
+            return str(e)
+
+    found = dict(zip(sized, thread_map(ellipses, sized, threads)))
+    skipped.update({i: f for i, f in found.items() if isinstance(f, str)})
+    found = {i: f for i, f in found.items() if not isinstance(f, str)}
     # When the light is fitted, this first calibration only starts it: no jackknife of its deviations.
     cal, (K, dist, rvecs, tvecs, measured, objects, radii) = _calibrate(found, skipped, size, target, passes,
                                                                        handedness, log, g0, flags, tuple(target_shape),
@@ -410,7 +433,7 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
         if log:
             log(f"  image {i}: {ok.sum()} dots")
     if len(used) < 3:
-        raise ValueError(f"only {len(used)} images with a complete grid (need 3): {skipped}")
+        raise TooFewImagesError(len(used), skipped)
     flat = objects
     extent = grid_extent(obj_all)
     points = [m.copy() for m in measured]
