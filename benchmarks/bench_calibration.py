@@ -10,8 +10,9 @@ bias-corrected bundle adjustment (`calibration.multiview`). Prints the
 intrinsics, the RMS (OpenCV's definition) and the images and dots used;
 then both with the printed grid's skew and the card's bow fitted (OpenCV's
 centres through the same profile search), with a held-out check of them
-(camera from 8 photographs, the others' RMS), and with OpenCV's
-tilted-sensor model, like for like;
+(camera from 8 photographs, the others' RMS), with each dot's position
+fitted (OpenCV's ``calibrateCameraRO`` on both detectors' centres, with its
+held-out check), and with OpenCV's tilted-sensor model, like for like;
 then both on a rendered replica of the same session (the calibrated camera
 and poses, white noise 3 and 10 grey levels), whose RMS is what the
 detectors themselves leave.
@@ -110,6 +111,7 @@ def main():
               f"{np.round(s3, 5).tolist()}, circlepose's " +
               ", ".join(f"{k} {v:+.5f} +- {c.std[k]:.5f}" for k, v in c.target_shape.items()))
     held_out(c)
+    released(images, cal)
     std_check(cal)
     t = time.perf_counter()
     rms4, K4, d4, used4, _ = opencv(images, flags=cv2.CALIB_TILTED_MODEL)
@@ -151,6 +153,61 @@ def held_out(cal, splits=6):
             out.append(np.sqrt(np.mean(np.concatenate(err))))
         print("  " + " -> ".join(f"{x:.4f}" for x in out) + " px (" +
               ", ".join(f"{100 * (x / out[0] - 1):+.1f}%" for x in out[1:]) + ")")
+
+
+def released(images, cal, fixed=9, splits=3):
+    """Each dot's position fitted too: OpenCV's release-object method (``calibrateCameraRO``, the dot
+    ``fixed`` and its two ends of the grid held, the rest free in 3-D) on circlepose's bias-corrected centres
+    and on OpenCV's, like for like, on the photographs where both have all 100 dots (RO needs the same
+    points in every view); then the held-out check (a camera and card from 8 of them, the others' RMS,
+    each pose by solvePnP). (OpenCV's release-object fit is slow: 10-20 s a call here, hence 3 splits.)"""
+    size = (cal.camera.width, cal.camera.height)
+    obj = np.zeros((100, 3), np.float32)
+    obj[:, :2] = np.stack(np.divmod(np.arange(100), 10)[::-1], axis=1) * 25.4
+    ours, theirs = [], []
+    for o, p, k in zip(cal.object_points, cal.image_points, cal.used):
+        ok, c = cv2.findCirclesGrid(images[k], (10, 10), flags=cv2.CALIB_CB_SYMMETRIC_GRID)
+        if len(o) == 100 and ok:
+            order = np.lexsort((o[:, 0], o[:, 1]))  # row by row, as `obj`
+            # OpenCV's order of a symmetric grid may start at any corner: its centres are put in ours, dot by
+            # dot (the nearest, within 2 px), so that a released dot is the same dot in every view.
+            c = c.reshape(-1, 2)
+            near = np.argmin(np.linalg.norm(p[order][:, None] - c[None], axis=2), axis=1)
+            if not np.allclose(o[order], obj) or len(set(near)) < 100 or \
+                    np.linalg.norm(c[near] - p[order], axis=1).max() > 2:
+                continue
+            ours.append(p[order].astype(np.float32))
+            theirs.append(c[near])
+    print(f"each dot's position fitted (calibrateCameraRO), the {len(ours)} photographs with every dot found by both:")
+    for name, pts in (("OpenCV's centres", theirs), ("circlepose's centres", ours)):
+        # (OpenCV's default stop: 100 steps and 1e-12 give the same RMS to 1e-14, at twice its 9 s a call.)
+        rms, K, *_ = cv2.calibrateCamera([obj] * len(pts), pts, size, None, None)
+        rms_ro, K_ro, _, _, _, card = cv2.calibrateCameraRO([obj] * len(pts), pts, size, fixed, None, None)
+        moved = np.sqrt(np.mean(np.sum((card.reshape(-1, 3) - obj) ** 2, axis=1)))
+        print(f"  {name:<21} flat {rms:.4f} px (fx {K[0, 0]:.2f}) -> released {rms_ro:.4f} px "
+              f"(fx {K_ro[0, 0]:.2f}; the dots move {moved:.2f} mm RMS)")
+    rng = np.random.default_rng(1)
+    line = []
+    for _ in range(splits):
+        train = sorted(rng.choice(len(ours), 8, replace=False))
+        test = [k for k in range(len(ours)) if k not in train]
+        out = []
+        for release in (False, True):
+            objs, pts = [obj] * len(train), [ours[k] for k in train]
+            if release:
+                _, K, d, _, _, card = cv2.calibrateCameraRO(objs, pts, size, fixed, None, None)
+                card = card.reshape(-1, 3).astype(np.float64)
+            else:
+                _, K, d, _, _ = cv2.calibrateCamera(objs, pts, size, None, None)
+                card = obj.astype(np.float64)
+            err = []
+            for k in test:
+                _, r, t = cv2.solvePnP(card, ours[k].astype(np.float64), K, d)
+                err.append(np.sum((cv2.projectPoints(card, r, t, K, d)[0].reshape(-1, 2) - ours[k]) ** 2, 1))
+            out.append(np.sqrt(np.mean(np.concatenate(err))))
+        line.append(f"{out[0]:.4f} -> {out[1]:.4f} ({100 * (out[1] / out[0] - 1):+.1f}%)")
+    print(f"  held-out RMS, circlepose's centres, camera and card from 8 ({splits} splits), flat -> released: "
+          + ", ".join(line))
 
 
 def std_check(cal, splits=6):
