@@ -11,8 +11,9 @@ intrinsics, the RMS (OpenCV's definition) and the images and dots used;
 then both with the printed grid's skew and the card's bow fitted (OpenCV's
 centres through the same profile search), with a held-out check of them
 (camera from 8 photographs, the others' RMS), with each dot's position
-fitted (OpenCV's ``calibrateCameraRO`` on both detectors' centres, with its
-held-out check), and with OpenCV's tilted-sensor model, like for like;
+fitted (``--target-dots``; and OpenCV's ``calibrateCameraRO`` on both
+detectors' centres, with its held-out check), and with OpenCV's
+tilted-sensor model, like for like;
 then both on a rendered replica of the same session (the calibrated camera
 and poses, white noise 3 and 10 grey levels), whose RMS is what the
 detectors themselves leave.
@@ -99,7 +100,7 @@ def main():
         fitted.n_dots, time.perf_counter() - t)
     print(f"fitted tone curve: gamma {fitted.camera.gamma:.3f} +- {fitted.std['gamma']:.3f}")
     print("\nThe same with the printed grid's skew (--target-shear) and the card's bow (--target-warp) fitted, "
-          "and with a tilted sensor (--tilted):")
+          "with each dot's position fitted (--target-dots), and with a tilted sensor (--tilted):")
     for terms, flag in ((("shear",), "--target-shear"), (("shear", "warp"), "--target-shear --target-warp")):
         t = time.perf_counter()
         rms3, K3, d3, used3, s3 = opencv(images, shape=terms)
@@ -110,6 +111,10 @@ def main():
         print("  shape (std: the larger of formal and jackknife; signs by each one's target axes): OpenCV's centres "
               f"{np.round(s3, 5).tolist()}, circlepose's " +
               ", ".join(f"{k} {v:+.5f} +- {c.std[k]:.5f}" for k, v in c.target_shape.items()))
+    t = time.perf_counter()
+    dots = calibrate_images(images, load_target(TARGET), target_shape=("dots",))
+    row("circlepose --target-dots", dots.rms_px, dots.camera.K, dots.camera.dist, len(dots.used), dots.n_dots,
+        time.perf_counter() - t)
     held_out(c)
     released(images, cal)
     std_check(cal)

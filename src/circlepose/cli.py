@@ -388,7 +388,7 @@ def cmd_calibrate_images(args) -> dict:
         terms = [name for name in ("rational", "thin_prism", "tilted") if getattr(args, name)]
         cal = calibrate_images(images, target, handedness=args.handedness, gamma=args.gamma, log=log,
                                distortion=terms,
-                               target_shape=[n for n in ("shear", "warp") if getattr(args, f"target_{n}")],
+                               target_shape=[n for n in ("shear", "warp", "dots") if getattr(args, f"target_{n}")],
                                threads=args.threads)
     except TooFewImagesError as e:
         raise UsageError(e.describe(dict(enumerate(readable)))) from None
@@ -541,8 +541,13 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--target-warp", action="store_true",
                     help="also fit the card's bow, z = warp_x (1 - xn^2) + warp_y (1 - yn^2) across the grid "
                          "(mrcal's calobject_warp); written as 'target_warp_x', 'target_warp_y' (target units)")
+    cp.add_argument("--target-dots", action="store_true",
+                    help="also fit each dot's position (OpenCV's release-object method on the images that show "
+                         "every dot, then all images with that card); holds the skew and bow, so it goes alone; "
+                         "written as 'target_dots_moved', their RMS distance from the file's (target units)")
     cp.add_argument("--target-out", metavar="T.json",
-                    help="write the target with its fitted shape (--target-shear, --target-warp) here, for locate")
+                    help="write the target with its fitted shape (--target-shear, --target-warp, --target-dots) "
+                         "here, for locate")
     cp.add_argument("--overlay", metavar="DIR",
                     help="write IMAGE.overlay.png per image used: dots, projections, residuals x50")
     cp.add_argument("--out", metavar="FILE", help="write the camera file here instead of stdout")

@@ -155,15 +155,20 @@ def test_a_camera_the_views_without_one_cannot_fix_has_no_std(monkeypatch):
     json.dumps(cal.to_dict(), allow_nan=False)
 
 
+def _dot_offsets(amplitude, seed=5):
+    """Each of the rct target's 100 dots moved off its grid by up to ``amplitude`` along each axis."""
+    return np.random.default_rng(seed).uniform(-amplitude, amplitude, (100, 3))
+
+
 @functools.lru_cache(maxsize=4)  # several tests calibrate the same rendered views
-def _rendered_views(n=5, gamma=1.0, dist=None, shape=(0.0, 0.0, 0.0)):
+def _rendered_views(n=5, gamma=1.0, dist=None, shape=(0.0, 0.0, 0.0), offsets=0.0):
     from circlepose.simulate import render
 
     target = json.load(open(TARGET))
     centers = np.array([c["center"] for c in target["circles"]])
     # A printer's skew and a card's bow move the dots' centres (their shapes and normals by under 0.5%: left as
-    # they were).
-    for c, moved in zip(target["circles"], deformed(centers, shape, grid_extent(centers))):
+    # they were); so do `_dot_offsets` of up to ``offsets``, each dot's own.
+    for c, moved in zip(target["circles"], deformed(centers, shape, grid_extent(centers)) + _dot_offsets(offsets)):
         c["center"] = moved.tolist()
     rng = np.random.default_rng(0)
     images = []
@@ -273,6 +278,41 @@ def test_rendered_target_warp():
     assert cal.rms_px < 0.01 and plain.rms_px > 10 * cal.rms_px
     with pytest.raises(ValueError, match="unknown target shape terms"):
         calibrate_images(views, load_target(TARGET), target_shape=("bend",))
+
+
+def test_rendered_card_with_each_dot_off_its_grid(tmp_path, capsys):
+    """Every dot off the file's grid by up to 0.4 mm, in the card's plane and out of it, rendered: ``calibrate
+    images --target-dots`` puts each dot where it is (after the similarity that the release-object method's
+    gauge leaves free; measured 0.004 mm RMS), writes that card (``--target-out``) and finds the camera within
+    its uncertainty (measured: within 1.2 std; with the card held still, the principal point's std came out
+    6x too small), where the flat card leaves an RMS 130 times larger (0.335 px against 0.0026). With the skew
+    or the bow too, one error line."""
+    paths = []
+    for k, view in enumerate(_rendered_views(5, offsets=0.4)):
+        paths.append(str(tmp_path / f"{k}.png"))
+        cv2.imwrite(paths[-1], view)
+    args = ["calibrate", "images", *paths, "--target", TARGET, "--handedness", "back", "--target-dots"]
+    assert main([*args, "--target-out", str(tmp_path / "card.json"), "--out", str(tmp_path / "cam.json")]) == 0
+    cam = json.loads((tmp_path / "cam.json").read_text())
+    card = load_target(str(tmp_path / "card.json"))
+    truth = load_target(TARGET).center + _dot_offsets(0.4)
+    assert np.array_equal(card.ids, load_target(TARGET).ids)
+    # The similarity (rotation, translation, scale) that takes the fitted card nearest the truth (Umeyama).
+    a, b = card.center - card.center.mean(axis=0), truth - truth.mean(axis=0)
+    U, S, Vt = np.linalg.svd(b.T @ a)
+    D = np.diag([1, 1, np.sign(np.linalg.det(U @ Vt))])
+    left = b - np.trace(np.diag(S) @ D) / np.sum(a * a) * a @ (U @ D @ Vt).T
+    assert np.sqrt(np.mean(np.sum(left**2, axis=1))) < 0.03
+    K = np.array(cam["K"])
+    for name, got, value in (("fx", K[0, 0], 540.0), ("fy", K[1, 1], 545.0), ("cx", K[0, 2], 322.0),
+                             ("cy", K[1, 2], 238.0)):
+        assert abs(got - value) < 4 * cam["std"][name], name
+    plain = calibrate_images(_rendered_views(5, offsets=0.4), load_target(TARGET), handedness="back")
+    assert cam["rms_px"] < 0.01 and plain.rms_px > 10 * cam["rms_px"] and cam["target_dots_moved"] > 0.3
+    capsys.readouterr()
+    assert main([*args, "--target-warp"]) == 2
+    assert capsys.readouterr().err == ("circlepose: error: the target's dots fitted one by one already hold its "
+                                       "skew and bow: 'dots' goes alone\n")
 
 
 def test_a_plain_grid_seen_close_is_not_taken_for_a_marked_one():

@@ -38,7 +38,10 @@ calibration of this card is 2.6% long. They are the card's, not noise: fitted on
 photographs, they lower the other photographs' RMS by 4-12% (skew) and
 12-25% (both), in each of six splits (`benchmarks/bench_calibration.py`).
 The tilted sensor takes the RMS to 0.154 px but moves the principal point
-by 62 px, which these views cannot tell from the tilt.
+by 62 px, which these views cannot tell from the tilt. Each dot's position
+(``target_shape=("dots",)``, `released_bundle`) takes it to 0.103 px, and
+lowers the held-out photographs' RMS by 28-35%: the card is further from its
+file than skew and bow.
 
 The images' tone curve (``gamma``, `ellipses.linear_image`) moves the
 dots' edges, not their centres: a dark dot in a gamma-encoded image looks
@@ -71,7 +74,7 @@ from ..forward import ellipse_center_shift, projected_ellipses
 from ..grid import GridError, find_grid
 
 __all__ = ["MultiViewCalibration", "TooFewImagesError", "calibrate_images", "ellipse_centre_bias", "deformed",
-           "fit_gamma", "grid_extent", "jackknife_std", "shaped_bundle"]
+           "fit_gamma", "grid_extent", "jackknife_std", "released_bundle", "shaped_bundle"]
 
 GRID_PARAMS = DetectParams(polarity="dark", fill_tolerance=0.3, min_contrast=8)
 DISTORTION_TERMS = {"rational": cv2.CALIB_RATIONAL_MODEL, "thin_prism": cv2.CALIB_THIN_PRISM_MODEL,
@@ -110,12 +113,17 @@ class MultiViewCalibration:
     target_shape: dict | None = None  # when fitted: target_shear, target_warp_x, target_warp_y (`deformed`)
     std_formal: dict = field(default_factory=dict)  # the bundle adjustment's, for white noise on each dot
     std_jackknife: dict = field(default_factory=dict)  # over the images left out (`jackknife_std`; >= 5 images)
+    target_points: tuple | None = None  # with the dots fitted (`released_bundle`): (the file's points, fitted)
 
     def fitted_target(self, target):
         """``target`` with the fitted shape (`deformed`; the dots' normals left +z, within 0.5 degrees on a
         bowed card), for `locate` on the same card; ``target`` itself when no shape was fitted."""
         if not self.target_shape:
             return target
+        if self.target_points is not None:
+            index = _grid_index(self.target_points[0])
+            card = self.target_points[1][[index[tuple(q)] for q in target.center.astype(np.float64).tolist()]]
+            return dataclasses.replace(target, center=card)
         shape = [self.target_shape.get(n, 0.0) for n in _SHAPE_NAMES]
         return dataclasses.replace(target, center=deformed(target.center, shape, grid_extent(target.center)))
 
@@ -204,7 +212,8 @@ def calibrate_images(images, target, passes: int = 3, handedness: str = "front",
     p1, p2, k3``, any of `DISTORTION_TERMS` (``"rational"``: k4-k6,
     ``"thin_prism"``: s1-s4, ``"tilted"``: the sensor's tilt). ``target_shape``:
     also fit the printed grid's ``"shear"`` (skew) and ``"warp"`` (bow),
-    `deformed`, `shaped_bundle`; the poses are then the deformed target's.
+    `deformed`, `shaped_bundle`; the poses are then the deformed target's;
+    or, alone, each dot's position (``"dots"``, `released_bundle`).
     ``threads``: how many images have their dots fitted at once (0: one per CPU core).
     """
     flags = 0
@@ -213,8 +222,10 @@ def calibrate_images(images, target, passes: int = 3, handedness: str = "front",
             raise ValueError(f"unknown distortion terms {name!r} (expected any of {', '.join(DISTORTION_TERMS)})")
         flags |= DISTORTION_TERMS[name]
     for name in target_shape:
-        if name not in TARGET_TERMS:
-            raise ValueError(f"unknown target shape terms {name!r} (expected any of {', '.join(TARGET_TERMS)})")
+        if name not in (*TARGET_TERMS, "dots"):
+            raise ValueError(f"unknown target shape terms {name!r} (expected any of {', '.join(TARGET_TERMS)}, dots)")
+    if "dots" in target_shape and len(set(target_shape)) > 1:
+        raise ValueError("the target's dots fitted one by one already hold its skew and bow: 'dots' goes alone")
     fitting = gamma == "fit"
     g0 = 1.0 if fitting else float(gamma)
     if np.ptp(target.center[:, 2]) > 0:
@@ -402,6 +413,49 @@ def _fit_shape(objects, points, size, flags, terms, extent, start, guess):
     return shape, std, results[tuple(x)]
 
 
+def released_bundle(flat, points, size, flags, grid, fixed):
+    """The bundle adjustment with each dot's position fitted too: ``(card, objects, results)``, ``card`` (N, 3)
+    the dots of ``grid`` (N, 3, the target file's) where they are, ``objects`` each view's dots (``flat``, the
+    file's) on it, ``results`` `_bundle`'s on every view with that card.
+
+    OpenCV's release-object method (``calibrateCameraRO``, Strobl and
+    Hirzinger 2011: the first dot, the dot ``fixed`` and the last dot's z
+    hold the gauge) on the views that show every dot, which it needs; then
+    the bundle of all the views, the card fixed. On the rct photographs the
+    card is further from its file than skew and bow (`shaped_bundle`): a
+    card and camera from 8 of them leave the others' RMS 28-35% lower than
+    the flat card, where skew and bow gave 12-25%
+    (`benchmarks/bench_calibration.py`).
+    """
+    complete = [i for i, o in enumerate(flat) if len(o) == len(grid)]
+    if len(complete) < 3:
+        raise ValueError(f"fitting each dot needs at least 3 images that show every dot, got {len(complete)}")
+    grid32 = grid.astype(np.float32)
+    # (OpenCV's default stop: 100 steps and 1e-12 give the same RMS to 1e-14, at twice the time.)
+    _, K, d, _, _, card, std_int, *_ = cv2.calibrateCameraROExtended(
+        [grid32] * len(complete), [points[i].astype(np.float32) for i in complete], size, fixed, None, None,
+        flags=flags)
+    if card is None or len(card.reshape(-1, 3)) != len(grid):
+        raise ValueError("OpenCV's release-object calibration did not run (a grid under 3 dots?)")
+    card = card.reshape(-1, 3).astype(np.float64)
+    index = _grid_index(grid)
+    objects = [card[[index[tuple(q)] for q in o.tolist()]] for o in flat]
+    rms, K, d, rvecs, tvecs, _, std_ext, per_view = _bundle(objects, points, size, flags, guess=(K, d))
+    # The intrinsics' formal deviations are the release-object fit's, in which the card moves too: with the
+    # card held, they came out 6x too small for the principal point on rendered views.
+    return card, objects, (rms, K, d, rvecs, tvecs, std_int, std_ext, per_view)
+
+
+def _grid_index(grid):
+    """The row of each of ``grid``'s points (N, 3), by its coordinates (the target file's numbers, exactly)."""
+    return {tuple(q): k for k, q in enumerate(np.asarray(grid, dtype=np.float64).tolist())}
+
+
+def _moved(card, grid):
+    """How far the fitted dots ``card`` are from the file's ``grid``: the RMS distance, in target units."""
+    return float(np.sqrt(np.mean(np.sum((card - grid) ** 2, axis=1))))
+
+
 def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, flags=0, shape_terms=(), jackknife=True):
     """The calibration from each image's ellipses (``found``: image index -> `find_ellipses`), and
     ``(K, dist, rvecs, tvecs, measured, objects, radii)`` per used image for what follows (``objects``
@@ -438,14 +492,22 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
     extent = grid_extent(obj_all)
     points = [m.copy() for m in measured]
     shape = np.zeros(3)
+    dots = shape_terms == ("dots",)
+    card = None
     for p in range(passes):
-        shape, shape_std, (rms, K, dist, rvecs, tvecs, std_int, _, per_view) = shaped_bundle(
-            flat, points, size, flags, shape_terms, extent, start=shape)
-        objects = [deformed(o, shape, extent) for o in flat]
+        if dots:
+            card, objects, (rms, K, dist, rvecs, tvecs, std_int, _, per_view) = released_bundle(
+                flat, points, size, flags, obj_all, cols - 1)
+            shape_std = {}
+        else:
+            shape, shape_std, (rms, K, dist, rvecs, tvecs, std_int, _, per_view) = shaped_bundle(
+                flat, points, size, flags, shape_terms, extent, start=shape)
+            objects = [deformed(o, shape, extent) for o in flat]
         if log:
+            detail = (f", dots moved {_moved(card, obj_all):.3f} RMS" if dots else
+                      f", target shear {shape[0]:+.5f}, warp ({shape[1]:+.3f}, {shape[2]:+.3f})" if shape_terms else "")
             log(f"  pass {p + 1}: rms {rms:.4f} px, fx {K[0, 0]:.2f}, fy {K[1, 1]:.2f}, "
-                f"c ({K[0, 2]:.2f}, {K[1, 2]:.2f})" + (f", target shear {shape[0]:+.5f}, warp "
-                                                       f"({shape[1]:+.3f}, {shape[2]:+.3f})" if shape_terms else ""))
+                f"c ({K[0, 2]:.2f}, {K[1, 2]:.2f})" + detail)
         if p == passes - 1:
             break
         points = [m + ellipse_centre_bias(K, dist, r, t, o, rr)
@@ -458,7 +520,7 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
     std_formal = {_INTRINSICS[k]: float(std_int.ravel()[k]) for k in kept}
     std_formal.update({k: math.inf if v is None else v for k, v in shape_std.items()})
     between = (jackknife_std(objects, points, size, flags, K, dist_all, kept,
-                             (flat, shape_terms, extent, shape, shape_std) if shape_terms else None)
+                             (flat, shape_terms, extent, shape, shape_std) if shape_terms and not dots else None)
                if jackknife and len(used) >= JACKKNIFE_MIN_IMAGES else {})
     std = {k: max(v, between.get(k, 0.0)) for k, v in std_formal.items()}
     # None where the images do not fix a parameter.
@@ -470,7 +532,9 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
                                std=std, std_formal=std_formal, std_jackknife=between, used=used, skipped=skipped,
                                n_dots=int(sum(len(m) for m in measured)),
                                image_points=points, projected=projected, object_points=flat,
-                               target_shape={n: float(shape[_SHAPE_NAMES.index(n)]) for n in shape_std} or None)
+                               target_shape=({"target_dots_moved": _moved(card, obj_all)} if dots else
+                                             {n: float(shape[_SHAPE_NAMES.index(n)]) for n in shape_std} or None),
+                               target_points=None if card is None else (obj_all, card))
     return cal, (K, dist, rvecs, tvecs, measured, objects, radii)
 
 
