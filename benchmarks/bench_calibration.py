@@ -52,13 +52,14 @@ from circlepose.target import load_target  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "rct-10x10" / "images"
 TARGET = Path(__file__).resolve().parents[1] / "examples" / "rct-10x10-target.json"
+GRID = np.zeros((100, 3))  # the target's dots row by row, in OpenCV's order of a symmetric 10 x 10 grid
+GRID[:, :2] = np.stack(np.divmod(np.arange(100), 10)[::-1], axis=1) * 25.4
 
 
 def opencv(images, shape=(), flags=0):
     """findCirclesGrid + calibrateCamera; with ``shape`` terms, also the target's skew and bow (the same
     profile search as circlepose's, on OpenCV's centres). Returns ``(rms, K, dist, used, shape)``."""
-    obj = np.zeros((100, 3), np.float64)
-    obj[:, :2] = np.stack(np.divmod(np.arange(100), 10)[::-1], axis=1) * 25.4
+    obj = GRID
     ip, used = [], []
     for k, img in enumerate(images):
         ok, c = cv2.findCirclesGrid(img, (10, 10), flags=cv2.CALIB_CB_SYMMETRIC_GRID)
@@ -135,6 +136,17 @@ def main():
         dot_poses(replicas, cal)
 
 
+def held_out_rms(objects, points, K, d):
+    """The RMS reprojection error of photographs left out of a calibration ``(K, d)``: each one's pose by
+    solvePnP on its target points ``objects``, then its dots' residuals ``points``."""
+    err = []
+    for o, q in zip(objects, points):
+        o, q = np.asarray(o, dtype=np.float64), np.asarray(q, dtype=np.float64)
+        _, r, t = cv2.solvePnP(o, q, K, d)
+        err.append(np.sum((cv2.projectPoints(o, r, t, K, d)[0].reshape(-1, 2) - q) ** 2, axis=1))
+    return np.sqrt(np.mean(np.concatenate(err)))
+
+
 def held_out(cal, splits=6):
     """Whether the target's shape is real: calibrated (on circlepose's centres) on 8 of the photographs, flat,
     skewed, and skewed and bowed, the other photographs' RMS with the camera fixed (each pose by solvePnP)."""
@@ -150,12 +162,8 @@ def held_out(cal, splits=6):
         out = []
         for terms in ((), ("shear",), ("shear", "warp")):
             s, _, (_, K, d, *_) = shaped_bundle(objs, pts, size, 0, terms, extent)
-            err = []
-            for k in test:
-                o = deformed(cal.object_points[k], s, extent)
-                _, r, t = cv2.solvePnP(o, cal.image_points[k], K, d)
-                err.append(np.sum((cv2.projectPoints(o, r, t, K, d)[0].reshape(-1, 2) - cal.image_points[k]) ** 2, 1))
-            out.append(np.sqrt(np.mean(np.concatenate(err))))
+            out.append(held_out_rms([deformed(cal.object_points[k], s, extent) for k in test],
+                                    [cal.image_points[k] for k in test], K, d))
         print("  " + " -> ".join(f"{x:.4f}" for x in out) + " px (" +
               ", ".join(f"{100 * (x / out[0] - 1):+.1f}%" for x in out[1:]) + ")")
 
@@ -167,8 +175,7 @@ def released(images, cal, fixed=9, splits=3):
     points in every view); then the held-out check (a camera and card from 8 of them, the others' RMS,
     each pose by solvePnP). (OpenCV's release-object fit is slow: 10-20 s a call here, hence 3 splits.)"""
     size = (cal.camera.width, cal.camera.height)
-    obj = np.zeros((100, 3), np.float32)
-    obj[:, :2] = np.stack(np.divmod(np.arange(100), 10)[::-1], axis=1) * 25.4
+    obj = GRID.astype(np.float32)
     ours, theirs = [], []
     for o, p, k in zip(cal.object_points, cal.image_points, cal.used):
         ok, c = cv2.findCirclesGrid(images[k], (10, 10), flags=cv2.CALIB_CB_SYMMETRIC_GRID)
@@ -201,15 +208,11 @@ def released(images, cal, fixed=9, splits=3):
             objs, pts = [obj] * len(train), [ours[k] for k in train]
             if release:
                 _, K, d, _, _, card = cv2.calibrateCameraRO(objs, pts, size, fixed, None, None)
-                card = card.reshape(-1, 3).astype(np.float64)
+                card = card.reshape(-1, 3)
             else:
                 _, K, d, _, _ = cv2.calibrateCamera(objs, pts, size, None, None)
-                card = obj.astype(np.float64)
-            err = []
-            for k in test:
-                _, r, t = cv2.solvePnP(card, ours[k].astype(np.float64), K, d)
-                err.append(np.sum((cv2.projectPoints(card, r, t, K, d)[0].reshape(-1, 2) - ours[k]) ** 2, 1))
-            out.append(np.sqrt(np.mean(np.concatenate(err))))
+                card = obj
+            out.append(held_out_rms([card] * len(test), [ours[k] for k in test], K, d))
         line.append(f"{out[0]:.4f} -> {out[1]:.4f} ({100 * (out[1] / out[0] - 1):+.1f}%)")
     print(f"  held-out RMS, circlepose's centres, camera and card from 8 ({splits} splits), flat -> released: "
           + ", ".join(line))

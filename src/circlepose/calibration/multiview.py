@@ -113,7 +113,7 @@ class MultiViewCalibration:
     target_shape: dict | None = None  # when fitted: target_shear, target_warp_x, target_warp_y (`deformed`)
     std_formal: dict = field(default_factory=dict)  # the bundle adjustment's, for white noise on each dot
     std_jackknife: dict = field(default_factory=dict)  # over the images left out (`jackknife_std`; >= 5 images)
-    target_points: tuple | None = None  # with the dots fitted (`released_bundle`): (the file's points, fitted)
+    target_points: np.ndarray | None = None  # with the dots fitted (`released_bundle`): (N, 3), the target's order
 
     def fitted_target(self, target):
         """``target`` with the fitted shape (`deformed`; the dots' normals left +z, within 0.5 degrees on a
@@ -121,9 +121,9 @@ class MultiViewCalibration:
         if not self.target_shape:
             return target
         if self.target_points is not None:
-            index = _grid_index(self.target_points[0])
-            card = self.target_points[1][[index[tuple(q)] for q in target.center.astype(np.float64).tolist()]]
-            return dataclasses.replace(target, center=card)
+            if len(self.target_points) != len(target):
+                raise ValueError(f"the fitted card has {len(self.target_points)} dots, the target {len(target)}")
+            return dataclasses.replace(target, center=self.target_points.copy())
         shape = [self.target_shape.get(n, 0.0) for n in _SHAPE_NAMES]
         return dataclasses.replace(target, center=deformed(target.center, shape, grid_extent(target.center)))
 
@@ -413,21 +413,18 @@ def _fit_shape(objects, points, size, flags, terms, extent, start, guess):
     return shape, std, results[tuple(x)]
 
 
-def released_bundle(flat, points, size, flags, grid, fixed):
+def released_bundle(rows, points, size, flags, grid, fixed):
     """The bundle adjustment with each dot's position fitted too: ``(card, objects, results)``, ``card`` (N, 3)
-    the dots of ``grid`` (N, 3, the target file's) where they are, ``objects`` each view's dots (``flat``, the
-    file's) on it, ``results`` `_bundle`'s on every view with that card.
+    the dots of ``grid`` (N, 3, the target file's) where they are, ``objects`` each view's dots on it (its
+    ``rows`` of ``grid``), ``results`` `_bundle`'s on every view with that card.
 
     OpenCV's release-object method (``calibrateCameraRO``, Strobl and
     Hirzinger 2011: the first dot, the dot ``fixed`` and the last dot's z
     hold the gauge) on the views that show every dot, which it needs; then
-    the bundle of all the views, the card fixed. On the rct photographs the
-    card is further from its file than skew and bow (`shaped_bundle`): a
-    card and camera from 8 of them leave the others' RMS 28-35% lower than
-    the flat card, where skew and bow gave 12-25%
-    (`benchmarks/bench_calibration.py`).
+    the bundle of all the views, the card fixed (what it gains on the rct
+    photographs: the module's contract).
     """
-    complete = [i for i, o in enumerate(flat) if len(o) == len(grid)]
+    complete = [i for i, r in enumerate(rows) if len(r) == len(grid)]
     if len(complete) < 3:
         raise ValueError(f"fitting each dot needs at least 3 images that show every dot, got {len(complete)}")
     grid32 = grid.astype(np.float32)
@@ -438,17 +435,11 @@ def released_bundle(flat, points, size, flags, grid, fixed):
     if card is None or len(card.reshape(-1, 3)) != len(grid):
         raise ValueError("OpenCV's release-object calibration did not run (a grid under 3 dots?)")
     card = card.reshape(-1, 3).astype(np.float64)
-    index = _grid_index(grid)
-    objects = [card[[index[tuple(q)] for q in o.tolist()]] for o in flat]
+    objects = [card[r] for r in rows]
     rms, K, d, rvecs, tvecs, _, std_ext, per_view = _bundle(objects, points, size, flags, guess=(K, d))
     # The intrinsics' formal deviations are the release-object fit's, in which the card moves too: with the
     # card held, they came out 6x too small for the principal point on rendered views.
     return card, objects, (rms, K, d, rvecs, tvecs, std_int, std_ext, per_view)
-
-
-def _grid_index(grid):
-    """The row of each of ``grid``'s points (N, 3), by its coordinates (the target file's numbers, exactly)."""
-    return {tuple(q): k for k, q in enumerate(np.asarray(grid, dtype=np.float64).tolist())}
 
 
 def _moved(card, grid):
@@ -472,7 +463,7 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
     # perspective can make the near dots twice the area of the others (a wide grid seen close).
     marked = bool(rad_all.max() > 1.5 * np.median(rad_all))
     skipped = dict(skipped)
-    measured, objects, radii, used = [], [], [], []
+    measured, objects, rows_used, radii, used = [], [], [], [], []
     for i, el in found.items():
         try:
             g = find_grid(el, rows, cols, (size[1], size[0]), handedness=handedness, min_fraction=0.9, marked=marked)
@@ -482,6 +473,7 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
         ok = g.index >= 0
         measured.append(g.centers[ok].astype(np.float64))
         objects.append(obj_all[ok])
+        rows_used.append(np.flatnonzero(ok))
         radii.append(rad_all[ok])
         used.append(i)
         if log:
@@ -497,7 +489,7 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
     for p in range(passes):
         if dots:
             card, objects, (rms, K, dist, rvecs, tvecs, std_int, _, per_view) = released_bundle(
-                flat, points, size, flags, obj_all, cols - 1)
+                rows_used, points, size, flags, obj_all, cols - 1)
             shape_std = {}
         else:
             shape, shape_std, (rms, K, dist, rvecs, tvecs, std_int, _, per_view) = shaped_bundle(
@@ -534,7 +526,7 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
                                image_points=points, projected=projected, object_points=flat,
                                target_shape=({"target_dots_moved": _moved(card, obj_all)} if dots else
                                              {n: float(shape[_SHAPE_NAMES.index(n)]) for n in shape_std} or None),
-                               target_points=None if card is None else (obj_all, card))
+                               target_points=None if card is None else card[np.argsort(order)])
     return cal, (K, dist, rvecs, tvecs, measured, objects, radii)
 
 
