@@ -12,7 +12,8 @@ then both with the printed grid's skew and the card's bow fitted (OpenCV's
 centres through the same profile search), with a held-out check of them
 (camera from 8 photographs, the others' RMS), with each dot's position
 fitted (``--target-dots``; and OpenCV's ``calibrateCameraRO`` on both
-detectors' centres, with its held-out check), and with OpenCV's
+detectors' centres beside circlepose's own fit of the same, with its
+held-out check), and with OpenCV's
 tilted-sensor model, like for like;
 then both on a rendered replica of the same session (the calibrated camera
 and poses, white noise 3 and 10 grey levels), whose RMS is what the
@@ -43,6 +44,7 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
+from circlepose.calibration.dot_bundle import dot_bundle  # noqa: E402
 from circlepose.calibration.multiview import (GRID_PARAMS, calibrate_images, deformed, grid_extent,  # noqa: E402
                                              jackknife_std, shaped_bundle)
 from circlepose.ellipses import find_ellipses  # noqa: E402
@@ -168,12 +170,13 @@ def held_out(cal, splits=6):
               ", ".join(f"{100 * (x / out[0] - 1):+.1f}%" for x in out[1:]) + ")")
 
 
-def released(images, cal, fixed=9, splits=3):
+def released(images, cal, fixed=9, splits=6):
     """Each dot's position fitted too: OpenCV's release-object method (``calibrateCameraRO``, the dot
     ``fixed`` and its two ends of the grid held, the rest free in 3-D) on circlepose's bias-corrected centres
     and on OpenCV's, like for like, on the photographs where both have all 100 dots (RO needs the same
-    points in every view); then the held-out check (a camera and card from 8 of them, the others' RMS,
-    each pose by solvePnP). (OpenCV's release-object fit is slow: 10-20 s a call here, hence 3 splits.)"""
+    points in every view), beside circlepose's `dot_bundle` (the same gauge) on the same points: the same
+    minimum, and the time of each; then the held-out check (a camera and card from 8 of them by
+    `dot_bundle`, the others' RMS, each pose by solvePnP)."""
     size = (cal.camera.width, cal.camera.height)
     obj = GRID.astype(np.float32)
     ours, theirs = [], []
@@ -194,10 +197,18 @@ def released(images, cal, fixed=9, splits=3):
     for name, pts in (("OpenCV's centres", theirs), ("circlepose's centres", ours)):
         # (OpenCV's default stop: 100 steps and 1e-12 give the same RMS to 1e-14, at twice its 9 s a call.)
         rms, K, *_ = cv2.calibrateCamera([obj] * len(pts), pts, size, None, None)
+        t = time.perf_counter()
         rms_ro, K_ro, _, _, _, card = cv2.calibrateCameraRO([obj] * len(pts), pts, size, fixed, None, None)
+        t_ro = time.perf_counter() - t
         moved = np.sqrt(np.mean(np.sum((card.reshape(-1, 3) - obj) ** 2, axis=1)))
         print(f"  {name:<21} flat {rms:.4f} px (fx {K[0, 0]:.2f}) -> released {rms_ro:.4f} px "
-              f"(fx {K_ro[0, 0]:.2f}; the dots move {moved:.2f} mm RMS)")
+              f"(fx {K_ro[0, 0]:.2f}; the dots move {moved:.2f} mm RMS), {t_ro:.1f} s")
+        t = time.perf_counter()
+        b = _dot_bundle(obj, pts, size, fixed)
+        t_own = time.perf_counter() - t
+        print(f"  {'':<21} circlepose's dot_bundle {b.rms_px:.4f} px (fx {b.K[0, 0]:.2f}; its card within "
+              f"{np.abs(b.card - card.reshape(-1, 3)).max():.1e} mm of OpenCV's), {t_own:.2f} s: "
+              f"{t_ro / t_own:.0f}x faster")
     rng = np.random.default_rng(1)
     line = []
     for _ in range(splits):
@@ -207,8 +218,8 @@ def released(images, cal, fixed=9, splits=3):
         for release in (False, True):
             objs, pts = [obj] * len(train), [ours[k] for k in train]
             if release:
-                _, K, d, _, _, card = cv2.calibrateCameraRO(objs, pts, size, fixed, None, None)
-                card = card.reshape(-1, 3)
+                b = _dot_bundle(obj, pts, size, fixed)
+                K, d, card = b.K, b.dist, b.card
             else:
                 _, K, d, _, _ = cv2.calibrateCamera(objs, pts, size, None, None)
                 card = obj
@@ -216,6 +227,13 @@ def released(images, cal, fixed=9, splits=3):
         line.append(f"{out[0]:.4f} -> {out[1]:.4f} ({100 * (out[1] / out[0] - 1):+.1f}%)")
     print(f"  held-out RMS, circlepose's centres, camera and card from 8 ({splits} splits), flat -> released: "
           + ", ".join(line))
+
+
+def _dot_bundle(obj, pts, size, fixed):
+    """`dot_bundle` on views that show every dot of ``obj``, from the flat card's calibration."""
+    _, K, d, rvecs, tvecs = cv2.calibrateCamera([obj] * len(pts), pts, size, None, None)
+    rows = [np.arange(len(obj))] * len(pts)
+    return dot_bundle(rows, [p.astype(np.float64) for p in pts], K, d, rvecs, tvecs, obj, range(5), fixed)
 
 
 def std_check(cal, splits=6):

@@ -542,8 +542,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="also fit the card's bow, z = warp_x (1 - xn^2) + warp_y (1 - yn^2) across the grid "
                          "(mrcal's calobject_warp); written as 'target_warp_x', 'target_warp_y' (target units)")
     cp.add_argument("--target-dots", action="store_true",
-                    help="also fit each dot's position (OpenCV's release-object method on the images that show "
-                         "every dot, then all images with that card); holds the skew and bow, so it goes alone; "
+                    help="also fit each dot's position (in 3-D, from every image, whichever dots it shows; "
+                         "the gauge of OpenCV's release-object method); holds the skew and bow, so it goes alone; "
                          "written as 'target_dots_moved', their RMS distance from the file's (target units)")
     cp.add_argument("--target-out", metavar="T.json",
                     help="write the target with its fitted shape (--target-shear, --target-warp, --target-dots) "

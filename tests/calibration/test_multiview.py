@@ -284,9 +284,9 @@ def test_rendered_card_with_each_dot_off_its_grid(tmp_path, capsys):
     """Every dot off the file's grid by up to 0.4 mm, in the card's plane and out of it, rendered: ``calibrate
     images --target-dots`` puts each dot where it is (after the similarity that the release-object method's
     gauge leaves free; measured 0.004 mm RMS), writes that card (``--target-out``) and finds the camera within
-    its uncertainty (measured: within 1.2 std; with the card held still, the principal point's std came out
-    6x too small), where the flat card leaves an RMS 130 times larger (0.335 px against 0.0026). With the skew
-    or the bow too, one error line."""
+    its uncertainty (measured: within 0.5 std, the jackknife's, which refits the card; within 1.2 formal ones;
+    with the card held still, the principal point's std came out 6x too small), where the flat card leaves an
+    RMS 130 times larger (0.335 px against 0.0026). With the skew or the bow too, one error line."""
     paths = []
     for k, view in enumerate(_rendered_views(5, offsets=0.4)):
         paths.append(str(tmp_path / f"{k}.png"))

@@ -39,8 +39,8 @@ photographs, they lower the other photographs' RMS by 4-12% (skew) and
 12-25% (both), in each of six splits (`benchmarks/bench_calibration.py`).
 The tilted sensor takes the RMS to 0.154 px but moves the principal point
 by 62 px, which these views cannot tell from the tilt. Each dot's position
-(``target_shape=("dots",)``, `released_bundle`) takes it to 0.103 px, and
-lowers the held-out photographs' RMS by 28-35%: the card is further from its
+(``target_shape=("dots",)``, `released_bundle`) takes it to 0.101 px, and
+lowers the held-out photographs' RMS by 28-41%: the card is further from its
 file than skew and bow.
 
 The images' tone curve (``gamma``, `ellipses.linear_image`) moves the
@@ -72,6 +72,7 @@ from ..detect import DetectParams
 from ..ellipses import ImageError, find_ellipses, grey_canvas, save_picture
 from ..forward import ellipse_center_shift, projected_ellipses
 from ..grid import GridError, find_grid
+from .dot_bundle import dot_bundle
 
 __all__ = ["MultiViewCalibration", "TooFewImagesError", "calibrate_images", "ellipse_centre_bias", "deformed",
            "fit_gamma", "grid_extent", "jackknife_std", "released_bundle", "shaped_bundle"]
@@ -416,30 +417,19 @@ def _fit_shape(objects, points, size, flags, terms, extent, start, guess):
 def released_bundle(rows, points, size, flags, grid, fixed):
     """The bundle adjustment with each dot's position fitted too: ``(card, objects, results)``, ``card`` (N, 3)
     the dots of ``grid`` (N, 3, the target file's) where they are, ``objects`` each view's dots on it (its
-    ``rows`` of ``grid``), ``results`` `_bundle`'s on every view with that card.
+    ``rows`` of ``grid``), ``results`` `_bundle`'s layout: ``(rms, K, dist, rvecs, tvecs, std_intrinsics,
+    std_poses, per_view_rms)``.
 
-    OpenCV's release-object method (``calibrateCameraRO``, Strobl and
-    Hirzinger 2011: the first dot, the dot ``fixed`` and the last dot's z
-    hold the gauge) on the views that show every dot, which it needs; then
-    the bundle of all the views, the card fixed (what it gains on the rct
-    photographs: the module's contract).
+    `dot_bundle.dot_bundle` from the flat card's calibration, on every view,
+    whichever dots it shows; the gauge (the first dot, the dot ``fixed``, the
+    last dot's z) is OpenCV's release-object method's, and on views that show
+    every dot the two agree (`tests/calibration/test_dot_bundle.py`). What it
+    gains on the rct photographs: the module's contract.
     """
-    complete = [i for i, r in enumerate(rows) if len(r) == len(grid)]
-    if len(complete) < 3:
-        raise ValueError(f"fitting each dot needs at least 3 images that show every dot, got {len(complete)}")
-    grid32 = grid.astype(np.float32)
-    # (OpenCV's default stop: 100 steps and 1e-12 give the same RMS to 1e-14, at twice the time.)
-    _, K, d, _, _, card, std_int, *_ = cv2.calibrateCameraROExtended(
-        [grid32] * len(complete), [points[i].astype(np.float32) for i in complete], size, fixed, None, None,
-        flags=flags)
-    if card is None or len(card.reshape(-1, 3)) != len(grid):
-        raise ValueError("OpenCV's release-object calibration did not run (a grid under 3 dots?)")
-    card = card.reshape(-1, 3).astype(np.float64)
-    objects = [card[r] for r in rows]
-    rms, K, d, rvecs, tvecs, _, std_ext, per_view = _bundle(objects, points, size, flags, guess=(K, d))
-    # The intrinsics' formal deviations are the release-object fit's, in which the card moves too: with the
-    # card held, they came out 6x too small for the principal point on rendered views.
-    return card, objects, (rms, K, d, rvecs, tvecs, std_int, std_ext, per_view)
+    _, K, d, rvecs, tvecs, *_ = _bundle([grid[r] for r in rows], points, size, flags)
+    b = dot_bundle(rows, points, K, d, rvecs, tvecs, grid, _fitted_terms(flags), fixed)
+    return b.card, [b.card[r] for r in rows], (b.rms_px, b.K, b.dist, b.rvecs, b.tvecs, b.std_intrinsics,
+                                               b.std_poses, b.per_view_rms_px)
 
 
 def _moved(card, grid):
@@ -512,7 +502,8 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
     std_formal = {_INTRINSICS[k]: float(std_int.ravel()[k]) for k in kept}
     std_formal.update({k: math.inf if v is None else v for k, v in shape_std.items()})
     between = (jackknife_std(objects, points, size, flags, K, dist_all, kept,
-                             (flat, shape_terms, extent, shape, shape_std) if shape_terms and not dots else None)
+                             (flat, shape_terms, extent, shape, shape_std) if shape_terms and not dots else None,
+                             (rows_used, card, rvecs, tvecs, cols - 1) if dots else None)
                if jackknife and len(used) >= JACKKNIFE_MIN_IMAGES else {})
     std = {k: max(v, between.get(k, 0.0)) for k, v in std_formal.items()}
     # None where the images do not fix a parameter.
@@ -533,7 +524,7 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
 JACKKNIFE_MIN_IMAGES = 5  # each calibration left with 4 images at least
 
 
-def jackknife_std(objects, points, size, flags, K, dist, kept, shape_fit=None):
+def jackknife_std(objects, points, size, flags, K, dist, kept, shape_fit=None, dots=None):
     """The intrinsics' standard deviations from their spread over the calibrations that leave one image
     out (the jackknife, ``sqrt((n - 1) / n sum (theta_i - theta_mean)^2)``), from the full calibration, with
     the same target points, measured centres and target shape.
@@ -557,6 +548,10 @@ def jackknife_std(objects, points, size, flags, K, dist, kept, shape_fit=None):
     the skew's is 6x its formal one; two halves of the set differ by 3.5
     formal deviations). Without a positive curvature the shape stays fixed
     and its deviations are left out.
+
+    ``dots``: ``(rows, card, rvecs, tvecs, fixed)`` when each dot was fitted
+    (`released_bundle`): each calibration that leaves an image out refits the
+    card too (`dot_bundle.dot_bundle`, from the full one's card and poses).
     """
     n = len(points)
     if shape_fit is not None:
@@ -581,7 +576,12 @@ def jackknife_std(objects, points, size, flags, K, dist, kept, shape_fit=None):
         rest = [i for i in range(n) if i != j]
         pts = [points[i] for i in rest]
         try:
-            if shape_fit is None:
+            if dots is not None:
+                rows, card, rvecs, tvecs, fixed = dots
+                b = dot_bundle([rows[i] for i in rest], pts, K, dist, [rvecs[i] for i in rest],
+                               [tvecs[i] for i in rest], card, _fitted_terms(flags), fixed)
+                Kj, dj, xj = b.K, b.dist, np.zeros(0)
+            elif shape_fit is None:
                 _, Kj, dj, *_ = _bundle([objects[i] for i in rest], pts, size, flags, guess=(K, dist))
                 xj = np.zeros(0)
             else:
@@ -593,7 +593,7 @@ def jackknife_std(objects, points, size, flags, K, dist, kept, shape_fit=None):
                 d = np.sqrt(np.diag(Hj) / np.diag(H))
                 xj = x - np.linalg.solve(H * np.outer(d, d), g)
                 _, Kj, dj, *_ = _bundle_at(fl, pts, size, flags, idx, xj, extent, (K, dist))
-        except cv2.error:  # without this image the views do not fix the camera: not even a spread
+        except (cv2.error, ValueError):  # without this image the views do not fix the camera: not even a spread
             return {k: math.inf for k in names}
         est[j] = np.concatenate([np.concatenate([[Kj[0, 0], Kj[1, 1], Kj[0, 2], Kj[1, 2]], dj.ravel()])[kept], xj])
     spread = np.sqrt((n - 1) / n * np.sum((est - est.mean(axis=0)) ** 2, axis=0))

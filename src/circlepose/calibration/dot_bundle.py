@@ -1,0 +1,204 @@
+"""Bundle adjustment with each dot of the card free: the camera, every view's pose and the card, jointly.
+
+Contract
+--------
+Minimises, over the intrinsics ``(fx, fy, cx, cy)`` and the fitted terms of
+OpenCV's distortion model, every view's pose ``(rvec_i, tvec_i)`` and every
+dot ``X_j`` (N, 3) of the card::
+
+    sum_i  sum_{j in rows_i}  || p_ij - project(K, dist, R(rvec_i) X_j + tvec_i) ||^2
+
+where view ``i`` shows the dots ``rows_i``, any subset of the card (OpenCV's
+release-object method, ``calibrateCameraRO``, Strobl and Hirzinger 2011,
+needs every dot in every view). The gauge is that method's, so that the two
+give the same card where both run: the first dot, the dot ``fixed`` and
+the last dot's z stay where they start (a rotation, translation and scale
+of the card and its poses leave the residuals as they are). A dot that
+fewer than `MIN_VIEWS` views show (its image could be anywhere on its line
+of sight) stays where it starts and its images are left out, unless it is
+one of the gauge's two whole dots.
+
+Preconditions: a start near the minimum, the flat card's calibration
+(OpenCV's ``calibrateCamera``, `multiview._bundle`) with the file's card.
+
+Returns `DotBundle`: the camera, poses and card at the minimum, the RMS
+(OpenCV's definition), each view's RMS and the formal standard deviations
+of the intrinsics and the poses (white noise on each dot, the card free).
+
+Method
+------
+Levenberg-Marquardt on the normal equations, reduced to the camera and
+poses by the Schur complement of the dots' 3 x 3 blocks (each residual
+involves one dot): a 100-dot card in 15 views is a 190 x 190 system per
+step however many dots. Written out because no library solves this
+problem's structure: scipy's ``least_squares`` factors the whole
+Jacobian (2 M x (10 + 6 V + 3 N)) each step, OpenCV's release-object fit
+takes 10-20 s on the rct photographs and refuses views with dots missing.
+The Jacobians are ``cv2.projectPoints``': a dot's is the translation's
+times ``R(rvec_i)``, since it enters only through ``R X_j + t_i``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+__all__ = ["DotBundle", "MIN_VIEWS", "dot_bundle"]
+
+MIN_VIEWS = 2
+
+
+@dataclass(frozen=True, eq=False)
+class DotBundle:
+    rms_px: float
+    K: np.ndarray  # (3, 3)
+    dist: np.ndarray  # (14,) OpenCV's layout; the unfitted terms as they started
+    rvecs: list  # per view (3, 1)
+    tvecs: list  # per view (3, 1)
+    card: np.ndarray  # (N, 3)
+    std_intrinsics: np.ndarray  # (18,) as calibrateCameraExtended's: fx, fy, cx, cy, 14 terms (0 where not fitted)
+    std_poses: np.ndarray  # (V, 6) rvec, tvec
+    per_view_rms_px: np.ndarray  # (V,)
+    free: np.ndarray  # (N, 3) bool: which card coordinates moved
+    left_out: int  # images of dots seen too rarely (`MIN_VIEWS`), not in the fit or its RMS
+    iterations: int
+
+
+def _free_coordinates(rows, n, fixed):
+    """``(free, entered)``: (N, 3) bool, the card's coordinates the fit moves (not the gauge's, nor those of
+    dots seen too rarely), and (N,) bool, the dots whose images enter the fit."""
+    seen = np.bincount(np.concatenate(rows), minlength=n) if rows else np.zeros(n, int)
+    entered = seen >= MIN_VIEWS
+    free = np.repeat(entered[:, None], 3, axis=1)
+    free[0] = free[fixed] = False
+    free[n - 1, 2] = False
+    entered[[0, fixed]] = True
+    return free, entered
+
+
+def _linearise(rows, points, K, dist, rvecs, tvecs, card, terms):
+    """The residuals and the normal equations' blocks: ``(cost, per_view_sse, A, B, C, g_cam, g_dot)``.
+
+    Camera unknowns: the intrinsics (``4 + len(terms)``), then 6 per view.
+    ``A`` (P, P) their block, ``B`` (P, N, 3) theirs with the dots', ``C``
+    (N, 3, 3) the dots' own, ``g`` the gradient ``J^T e``, ``e = projected -
+    measured``.
+    """
+    ni, V, n = 4 + len(terms), len(rows), len(card)
+    P = ni + 6 * V
+    A, B = np.zeros((P, P)), np.zeros((P, n, 3))
+    C, g_cam, g_dot = np.zeros((n, 3, 3)), np.zeros(P), np.zeros((n, 3))
+    sse = np.zeros(V)
+    cols = [6, 7, 8, 9, *(10 + k for k in terms)]  # projectPoints' jacobian: rvec, tvec, f, c, 14 terms
+    for i, (r, p) in enumerate(zip(rows, points)):
+        proj, J = cv2.projectPoints(card[r], rvecs[i], tvecs[i], K, dist)
+        e = (proj.reshape(-1, 2) - p).ravel()
+        sse[i] = e @ e
+        Jc = np.concatenate([J[:, cols], J[:, :6]], axis=1)  # intrinsics, then this view's pose
+        Jx = (J[:, 3:6] @ cv2.Rodrigues(rvecs[i])[0]).reshape(-1, 2, 3)  # d(projection) / d(dot), per dot
+        at = np.r_[0:ni, ni + 6 * i:ni + 6 * i + 6]
+        A[np.ix_(at, at)] += Jc.T @ Jc
+        g_cam[at] += Jc.T @ e
+        Jc2 = Jc.reshape(-1, 2, Jc.shape[1])
+        B[at[:, None], r[None, :]] += np.einsum("mkp,mkd->pmd", Jc2, Jx)  # (each dot once per view)
+        C[r] += np.einsum("mkd,mke->mde", Jx, Jx)
+        g_dot[r] += np.einsum("mkd,mk->md", Jx, e.reshape(-1, 2))
+    return float(sse.sum()), sse, A, B, C, g_cam, g_dot
+
+
+def _solve(A, B, C, g_cam, g_dot, free, lam):
+    """The damped Gauss-Newton step ``(d_cam, d_dot)`` (``H d = -g``, ``H``'s diagonal times ``1 + lam``), the
+    dots eliminated (Schur complement); held coordinates get no step. Also ``S^-1``, the camera block of
+    ``H^-1`` (undamped when ``lam = 0``)."""
+    B = B * free[None]
+    C = C * (free[:, :, None] & free[:, None, :]) + np.eye(3) * ~free[:, :, None]  # held: identity, no coupling
+    g_dot = g_dot * free
+    A = A + lam * np.diag(np.diag(A))
+    C = C + lam * (C * np.eye(3))
+    Cinv = np.linalg.inv(C)
+    BCi = np.einsum("pnd,nde->pne", B, Cinv)
+    S = A - np.einsum("pne,qne->pq", BCi, B)
+    S_inv = np.linalg.inv(S)
+    d_cam = -S_inv @ (g_cam - np.einsum("pne,ne->p", BCi, g_dot))
+    d_dot = -np.einsum("nde,ne->nd", Cinv, g_dot + np.einsum("pnd,p->nd", B, d_cam)) * free
+    return d_cam, d_dot, S_inv
+
+
+def _stepped(K, dist, rvecs, tvecs, card, d_cam, d_dot, terms):
+    """The unknowns after the step ``(d_cam, d_dot)`` (`_solve`'s), as new arrays."""
+    ni = 4 + len(terms)
+    K, dist = K.copy(), dist.copy()
+    K[0, 0] += d_cam[0]
+    K[1, 1] += d_cam[1]
+    K[0, 2] += d_cam[2]
+    K[1, 2] += d_cam[3]
+    dist[terms] += d_cam[4:ni]
+    poses = d_cam[ni:].reshape(-1, 6)
+    return (K, dist, [r + s[:3, None] for r, s in zip(rvecs, poses)], [t + s[3:, None] for t, s in zip(tvecs, poses)],
+            card + d_dot)
+
+
+def dot_bundle(rows, points, K, dist, rvecs, tvecs, card, terms, fixed, max_iter=100, tol=1e-12) -> DotBundle:
+    """See the module's contract. ``rows``: per view, the indices (M_i,) of its dots in ``card`` (N, 3, the
+    start); ``points`` (M_i, 2) their images; ``K, dist, rvecs, tvecs``: the start (``dist`` in any of
+    OpenCV's layouts); ``terms``: which of its 14 distortion terms to fit; ``fixed``: the gauge's second dot
+    (``1 <= fixed <= N - 2``). Stops when a step lowers the cost by less than ``tol`` of it."""
+    rows = [np.asarray(r, dtype=np.int64) for r in rows]
+    points = [np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in points]
+    card = np.array(card, dtype=np.float64)
+    n = len(card)
+    if not 1 <= fixed <= n - 2:
+        raise ValueError(f"the gauge's fixed dot must be in 1..{n - 2}, got {fixed}")
+    if len(rows) != len(points) or any(len(r) != len(p) for r, p in zip(rows, points)):
+        raise ValueError("each view needs one image point per dot it shows")
+    terms = np.asarray(terms, dtype=np.int64)
+    K = np.array(K, dtype=np.float64)
+    d = np.ravel(dist).astype(np.float64)
+    dist = np.zeros(14)
+    dist[:len(d)] = d
+    rvecs = [np.asarray(r, dtype=np.float64).reshape(3, 1) for r in rvecs]
+    tvecs = [np.asarray(t, dtype=np.float64).reshape(3, 1) for t in tvecs]
+    free, entered = _free_coordinates(rows, n, fixed)
+    keep = [entered[r] for r in rows]
+    rows, points = [r[k] for r, k in zip(rows, keep)], [p[k] for p, k in zip(points, keep)]
+    try:
+        state, cost, sse, blocks, it = _minimise(rows, points, (K, dist, rvecs, tvecs, card), terms, free, max_iter,
+                                                 tol)
+        *_, S_inv = _solve(*blocks, free, 0.0)
+    except np.linalg.LinAlgError:
+        raise ValueError("these views do not fix the camera and each dot (too few, or all alike?)") from None
+    K, dist, rvecs, tvecs, card = state
+    m = sum(len(r) for r in rows)
+    dof = 2 * m - (len(S_inv) + int(free.sum()))
+    var = np.diag(S_inv) * (cost / dof if dof > 0 else np.inf)
+    ni = 4 + len(terms)
+    std_int = np.zeros(18)
+    std_int[:4] = np.sqrt(var[:4])
+    std_int[4 + terms] = np.sqrt(var[4:ni])
+    return DotBundle(rms_px=float(np.sqrt(cost / m)), K=K, dist=dist, rvecs=rvecs, tvecs=tvecs, card=card,
+                     std_intrinsics=std_int, std_poses=np.sqrt(var[ni:]).reshape(-1, 6),
+                     per_view_rms_px=np.sqrt(sse / np.array([len(r) for r in rows])), free=free,
+                     left_out=int(sum(len(k) - k.sum() for k in keep)), iterations=it)
+
+
+def _minimise(rows, points, state, terms, free, max_iter, tol):
+    """Levenberg-Marquardt from ``state``: ``(state, cost, per_view_sse, blocks, iterations)`` at the end,
+    ``blocks`` `_linearise`'s there."""
+    cost, sse, *blocks = _linearise(rows, points, *state, terms)
+    lam, it = 1e-6, 0
+    for it in range(1, max_iter + 1):
+        d_cam, d_dot, _ = _solve(*blocks, free, lam)
+        trial = _stepped(*state, d_cam, d_dot, terms)
+        t_cost, t_sse, *t_blocks = _linearise(rows, points, *trial, terms)
+        if t_cost < cost:
+            done = cost - t_cost < tol * cost
+            state, cost, sse, blocks, lam = trial, t_cost, t_sse, t_blocks, max(lam / 10, 1e-12)
+            if done:
+                break
+        else:
+            lam *= 10
+            if lam > 1e8:  # no step lowers it: at the minimum to rounding
+                break
+    return state, cost, sse, blocks, it

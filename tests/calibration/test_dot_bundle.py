@@ -1,0 +1,115 @@
+"""The bundle adjustment with each dot free: OpenCV's release-object method where both run, the truth on
+synthetic views (some dots missing), the deviations' honesty."""
+
+import cv2
+import numpy as np
+import pytest
+
+from circlepose.calibration.dot_bundle import MIN_VIEWS, dot_bundle
+
+K_TRUE = np.array([[540.0, 0, 322], [0, 545, 238], [0, 0, 1]])
+DIST_TRUE = np.array([-0.1, 0.05, 0.001, -0.001, 0.0])
+SIZE = (640, 480)
+ROWS, COLS, PITCH = 6, 7, 20.0
+GRID = np.array([(x * PITCH, y * PITCH, 0.0) for y in range(ROWS) for x in range(COLS)])
+FIXED = COLS - 1  # the first row's last dot, as `multiview` holds it
+
+
+def _views(n_views, seed, noise=0.0, offsets=0.4):
+    """A card whose dots are off the grid by up to ``offsets`` in each axis, its images from ``n_views``
+    poses tilted 0.2-0.6 rad, with white ``noise`` (px): ``(card, rvecs, tvecs, points)``."""
+    rng = np.random.default_rng(seed)
+    card = GRID + rng.uniform(-offsets, offsets, GRID.shape)
+    mid = GRID.mean(axis=0)
+    rvecs, tvecs, points = [], [], []
+    for k in range(n_views):
+        axis = np.array([np.cos(k * 2.4), np.sin(k * 2.4), 0.1 * rng.normal()])
+        rvec = (0.2 + 0.4 * (k % 3) / 2) * axis / np.linalg.norm(axis)
+        tvec = np.array([0, 0, 260.0]) - cv2.Rodrigues(rvec)[0] @ mid
+        p = cv2.projectPoints(card, rvec, tvec, K_TRUE, DIST_TRUE)[0].reshape(-1, 2)
+        rvecs.append(rvec)
+        tvecs.append(tvec)
+        points.append(p + rng.normal(0, noise, p.shape))
+    return card, rvecs, tvecs, points
+
+
+def _flat_start(rows, points):
+    """OpenCV's flat-card calibration, the contract's start."""
+    _, K, d, rvecs, tvecs = cv2.calibrateCamera([GRID[r].astype(np.float32) for r in rows],
+                                                [p.astype(np.float32) for p in points], SIZE, None, None)
+    return K, d, rvecs, tvecs
+
+
+def _similar(a, b):
+    """``a`` (N, 3) moved by the similarity (rotation, translation, scale) that takes it nearest ``b`` (Umeyama)."""
+    a0, b0 = a - a.mean(axis=0), b - b.mean(axis=0)
+    U, S, Vt = np.linalg.svd(b0.T @ a0)
+    D = np.diag([1, 1, np.sign(np.linalg.det(U @ Vt))])
+    return np.trace(np.diag(S) @ D) / np.sum(a0 * a0) * a0 @ (U @ D @ Vt).T + b.mean(axis=0)
+
+
+def test_the_same_minimum_as_opencvs_release_object_method():
+    """On views that show every dot, OpenCV's ``calibrateCameraRO`` (the same gauge) and `dot_bundle` reach
+    the same camera, card and formal deviations (measured: fx within 1e-6 px, the card within 1e-5 mm)."""
+    _, _, _, points = _views(6, seed=1, noise=0.05)
+    points = [p.astype(np.float32).astype(np.float64) for p in points]  # what OpenCV sees
+    rows = [np.arange(len(GRID))] * len(points)
+    rms, K, d, _, _, card, std, *_ = cv2.calibrateCameraROExtended(
+        [GRID.astype(np.float32)] * len(points), [p.astype(np.float32) for p in points], SIZE, FIXED, None, None)
+    b = dot_bundle(rows, points, *_flat_start(rows, points), GRID, range(5), FIXED)
+    assert b.rms_px == pytest.approx(rms, rel=1e-6)
+    np.testing.assert_allclose(b.K, K, atol=1e-3)
+    np.testing.assert_allclose(b.dist[:5], d.ravel()[:5], atol=1e-5)
+    np.testing.assert_allclose(b.card, card.reshape(-1, 3), atol=1e-3)
+    np.testing.assert_allclose(b.std_intrinsics[:9], std.ravel()[:9], rtol=1e-3)
+
+
+def test_the_truth_from_views_with_dots_missing():
+    """Without noise, from views that each miss some dots (which OpenCV's method refuses): the camera exactly
+    and the card up to the similarity the gauge leaves; a dot fewer than `MIN_VIEWS` views show stays put,
+    its images left out."""
+    card, _, _, points = _views(8, seed=2)
+    rng = np.random.default_rng(3)
+    rows = [np.sort(rng.choice(len(GRID), len(GRID) - 6, replace=False)) for _ in points]
+    rare = 20
+    rows = [r[r != rare] if k else np.union1d(r, [rare]) for k, r in enumerate(rows)]  # in one view only
+    points = [p[r] for p, r in zip(points, rows)]
+    b = dot_bundle(rows, points, *_flat_start(rows, points), GRID, range(5), FIXED)
+    assert b.rms_px < 1e-6 and b.per_view_rms_px.max() < 1e-6 and b.left_out == 1
+    np.testing.assert_allclose(b.K, K_TRUE, atol=1e-6)
+    np.testing.assert_allclose(b.dist[:5], DIST_TRUE, atol=1e-9)
+    seen = np.ones(len(GRID), bool)
+    seen[rare] = False
+    np.testing.assert_allclose(_similar(b.card[seen], card[seen]), card[seen], atol=1e-6)
+    assert not b.free[rare].any() and np.array_equal(b.card[rare], GRID[rare])
+    assert b.free.sum() == 3 * (len(GRID) - 3) - 1  # the gauge: two dots and a depth held
+
+
+def test_formal_deviations_are_honest_for_white_noise():
+    """Over 60 noisy sets of 12 views (0.1 px), the intrinsics' errors over their formal deviations have an
+    RMS near 1 (measured over 150 sets: 0.99-1.14; flat card and flat fit 0.90-1.02; from 6 views 1.04-1.32,
+    where each dot's 3 unknowns have 12 coordinates: the first-order deviations fall short), and the card
+    comes back to about 0.1 mm after the similarity."""
+    z, card_err = [], []
+    for seed in range(60):
+        card, _, _, points = _views(12, seed=10 + seed, noise=0.1)
+        rows = [np.arange(len(GRID))] * len(points)
+        b = dot_bundle(rows, points, *_flat_start(rows, points), GRID, range(5), FIXED)
+        z.append((b.K[[0, 1, 0, 1], [0, 1, 2, 2]] - K_TRUE[[0, 1, 0, 1], [0, 1, 2, 2]]) / b.std_intrinsics[:4])
+        card_err.append(np.sqrt(np.mean(np.sum((_similar(b.card, card) - card) ** 2, axis=1))))
+    rms_z = np.sqrt(np.mean(np.square(z), axis=0))
+    assert np.all((rms_z > 0.7) & (rms_z < 1.4)), rms_z
+    assert np.median(card_err) < 0.2
+
+
+def test_bad_input():
+    _, _, _, points = _views(3, seed=4)
+    rows = [np.arange(len(GRID))] * 3
+    start = _flat_start(rows, points)
+    with pytest.raises(ValueError, match="fixed dot"):
+        dot_bundle(rows, points, *start, GRID, range(5), 0)
+    with pytest.raises(ValueError, match="one image point per dot"):
+        dot_bundle(rows, [p[:-1] for p in points], *start, GRID, range(5), FIXED)
+    with pytest.raises(ValueError, match="do not fix the camera"):  # one view: the card could be anything
+        dot_bundle(rows[:1] * 2, points[:1] * 2, start[0], start[1], start[2][:1] * 2, start[3][:1] * 2, GRID,
+                   range(5), FIXED)
