@@ -209,31 +209,35 @@ def released(images, cal, fixed=9, splits=6):
         print(f"  {'':<21} circlepose's dot_bundle {b.rms_px:.4f} px (fx {b.K[0, 0]:.2f}; its card within "
               f"{np.abs(b.card - card.reshape(-1, 3)).max():.1e} mm of OpenCV's), {t_own:.2f} s: "
               f"{t_ro / t_own:.0f}x faster")
+    # Whether the principal point's move (20 px, with the card released) is the photographs' or the free card's:
+    # the same held-out check with it held where the flat card puts it.
     rng = np.random.default_rng(1)
-    line = []
+    lines = []
     for _ in range(splits):
         train = sorted(rng.choice(len(ours), 8, replace=False))
         test = [k for k in range(len(ours)) if k not in train]
-        out = []
-        for release in (False, True):
-            objs, pts = [obj] * len(train), [ours[k] for k in train]
-            if release:
-                b = _dot_bundle(obj, pts, size, fixed)
-                K, d, card = b.K, b.dist, b.card
-            else:
-                _, K, d, _, _ = cv2.calibrateCamera(objs, pts, size, None, None)
-                card = obj
-            out.append(held_out_rms([card] * len(test), [ours[k] for k in test], K, d))
-        line.append(f"{out[0]:.4f} -> {out[1]:.4f} ({100 * (out[1] / out[0] - 1):+.1f}%)")
-    print(f"  held-out RMS, circlepose's centres, camera and card from 8 ({splits} splits), flat -> released: "
-          + ", ".join(line))
+        pts = [ours[k] for k in train]
+        _, K, d, _, _ = cv2.calibrateCamera([obj] * len(train), pts, size, None, None)
+        out, c = [held_out_rms([obj] * len(test), [ours[k] for k in test], K, d)], [K[:2, 2]]
+        for held in (False, True):
+            b = _dot_bundle(obj, pts, size, fixed, hold_centre=held)
+            out.append(held_out_rms([b.card] * len(test), [ours[k] for k in test], b.K, b.dist))
+            c.append(b.K[:2, 2])
+        lines.append(f"    {out[0]:.4f} -> {out[1]:.4f} ({100 * (out[1] / out[0] - 1):+.1f}%), c held {out[2]:.4f} "
+                     f"({100 * (out[2] / out[0] - 1):+.1f}%); c flat ({c[0][0]:.1f}, {c[0][1]:.1f}), released "
+                     f"({c[1][0]:.1f}, {c[1][1]:.1f})")
+    print(f"  held-out RMS, circlepose's centres, camera and card from 8 ({splits} splits), flat -> released, and "
+          "released with the principal point c held at the flat card's:")
+    print("\n".join(lines))
 
 
-def _dot_bundle(obj, pts, size, fixed):
-    """`dot_bundle` on views that show every dot of ``obj``, from the flat card's calibration."""
+def _dot_bundle(obj, pts, size, fixed, hold_centre=False):
+    """`dot_bundle` on views that show every dot of ``obj``, from the flat card's calibration (``hold_centre``:
+    its principal point held)."""
     _, K, d, rvecs, tvecs = cv2.calibrateCamera([obj] * len(pts), pts, size, None, None)
     rows = [np.arange(len(obj))] * len(pts)
-    return dot_bundle(rows, [p.astype(np.float64) for p in pts], K, d, rvecs, tvecs, obj, range(5), fixed)
+    return dot_bundle(rows, [p.astype(np.float64) for p in pts], K, d, rvecs, tvecs, obj, range(5), fixed,
+                      intrinsics=(0, 1) if hold_centre else (0, 1, 2, 3))
 
 
 def std_check(cal, splits=6):

@@ -113,3 +113,15 @@ def test_bad_input():
     with pytest.raises(ValueError, match="do not fix the camera"):  # one view: the card could be anything
         dot_bundle(rows[:1] * 2, points[:1] * 2, start[0], start[1], start[2][:1] * 2, start[3][:1] * 2, GRID,
                    range(5), FIXED)
+
+
+def test_held_principal_point():
+    """``intrinsics=(0, 1)`` holds cx, cy where the start has them: the truth's when started there (then
+    the rest is the truth, without noise), and with no deviation."""
+    card, _, _, points = _views(6, seed=5)
+    rows = [np.arange(len(GRID))] * len(points)
+    K, d, rvecs, tvecs = _flat_start(rows, points)
+    K[:2, 2] = K_TRUE[:2, 2]
+    b = dot_bundle(rows, points, K, d, rvecs, tvecs, GRID, range(5), FIXED, intrinsics=(0, 1))
+    assert b.rms_px < 1e-6 and np.array_equal(b.K[:2, 2], K_TRUE[:2, 2]) and np.all(b.std_intrinsics[2:4] == 0)
+    np.testing.assert_allclose(b.K, K_TRUE, atol=1e-6)

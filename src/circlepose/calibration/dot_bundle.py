@@ -2,8 +2,8 @@
 
 Contract
 --------
-Minimises, over the intrinsics ``(fx, fy, cx, cy)`` and the fitted terms of
-OpenCV's distortion model, every view's pose ``(rvec_i, tvec_i)`` and every
+Minimises, over the intrinsics ``(fx, fy, cx, cy)`` (or those of them
+asked for) and the fitted terms of OpenCV's distortion model, every view's pose ``(rvec_i, tvec_i)`` and every
 dot ``X_j`` (N, 3) of the card::
 
     sum_i  sum_{j in rows_i}  || p_ij - project(K, dist, R(rvec_i) X_j + tvec_i) ||^2
@@ -78,20 +78,23 @@ def _free_coordinates(rows, n, fixed):
     return free, entered
 
 
-def _linearise(rows, points, K, dist, rvecs, tvecs, card, terms):
+_FOCAL_CENTRE = ((0, 0), (1, 1), (0, 2), (1, 2))  # fx, fy, cx, cy in K
+
+
+def _linearise(rows, points, K, dist, rvecs, tvecs, card, intrinsics, terms):
     """The residuals and the normal equations' blocks: ``(cost, per_view_sse, A, B, C, g_cam, g_dot)``.
 
-    Camera unknowns: the intrinsics (``4 + len(terms)``), then 6 per view.
+    Camera unknowns: the intrinsics (``len(intrinsics) + len(terms)``), then 6 per view.
     ``A`` (P, P) their block, ``B`` (P, N, 3) theirs with the dots', ``C``
     (N, 3, 3) the dots' own, ``g`` the gradient ``J^T e``, ``e = projected -
     measured``.
     """
-    ni, V, n = 4 + len(terms), len(rows), len(card)
+    ni, V, n = len(intrinsics) + len(terms), len(rows), len(card)
     P = ni + 6 * V
     A, B = np.zeros((P, P)), np.zeros((P, n, 3))
     C, g_cam, g_dot = np.zeros((n, 3, 3)), np.zeros(P), np.zeros((n, 3))
     sse = np.zeros(V)
-    cols = [6, 7, 8, 9, *(10 + k for k in terms)]  # projectPoints' jacobian: rvec, tvec, f, c, 14 terms
+    cols = [*(6 + k for k in intrinsics), *(10 + k for k in terms)]  # projectPoints': rvec, tvec, f, c, 14 terms
     for i, (r, p) in enumerate(zip(rows, points)):
         proj, J = cv2.projectPoints(card[r], rvecs[i], tvecs[i], K, dist)
         e = (proj.reshape(-1, 2) - p).ravel()
@@ -126,25 +129,25 @@ def _solve(A, B, C, g_cam, g_dot, free, lam):
     return d_cam, d_dot, S_inv
 
 
-def _stepped(K, dist, rvecs, tvecs, card, d_cam, d_dot, terms):
+def _stepped(K, dist, rvecs, tvecs, card, d_cam, d_dot, intrinsics, terms):
     """The unknowns after the step ``(d_cam, d_dot)`` (`_solve`'s), as new arrays."""
-    ni = 4 + len(terms)
+    nk, ni = len(intrinsics), len(intrinsics) + len(terms)
     K, dist = K.copy(), dist.copy()
-    K[0, 0] += d_cam[0]
-    K[1, 1] += d_cam[1]
-    K[0, 2] += d_cam[2]
-    K[1, 2] += d_cam[3]
-    dist[terms] += d_cam[4:ni]
+    for k, step in zip(intrinsics, d_cam):
+        K[_FOCAL_CENTRE[k]] += step
+    dist[terms] += d_cam[nk:ni]
     poses = d_cam[ni:].reshape(-1, 6)
     return (K, dist, [r + s[:3, None] for r, s in zip(rvecs, poses)], [t + s[3:, None] for t, s in zip(tvecs, poses)],
             card + d_dot)
 
 
-def dot_bundle(rows, points, K, dist, rvecs, tvecs, card, terms, fixed, max_iter=100, tol=1e-12) -> DotBundle:
+def dot_bundle(rows, points, K, dist, rvecs, tvecs, card, terms, fixed, intrinsics=(0, 1, 2, 3), max_iter=100,
+               tol=1e-12) -> DotBundle:
     """See the module's contract. ``rows``: per view, the indices (M_i,) of its dots in ``card`` (N, 3, the
     start); ``points`` (M_i, 2) their images; ``K, dist, rvecs, tvecs``: the start (``dist`` in any of
     OpenCV's layouts); ``terms``: which of its 14 distortion terms to fit; ``fixed``: the gauge's second dot
-    (``1 <= fixed <= N - 2``). Stops when a step lowers the cost by less than ``tol`` of it."""
+    (``1 <= fixed <= N - 2``); ``intrinsics``: which of ``(fx, fy, cx, cy)`` to fit (0-3; the others stay as
+    ``K`` has them, and their deviations are 0). Stops when a step lowers the cost by less than ``tol`` of it."""
     rows = [np.asarray(r, dtype=np.int64) for r in rows]
     points = [np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in points]
     card = np.array(card, dtype=np.float64)
@@ -153,7 +156,7 @@ def dot_bundle(rows, points, K, dist, rvecs, tvecs, card, terms, fixed, max_iter
         raise ValueError(f"the gauge's fixed dot must be in 1..{n - 2}, got {fixed}")
     if len(rows) != len(points) or any(len(r) != len(p) for r, p in zip(rows, points)):
         raise ValueError("each view needs one image point per dot it shows")
-    terms = np.asarray(terms, dtype=np.int64)
+    terms, intrinsics = np.asarray(terms, dtype=np.int64), np.asarray(intrinsics, dtype=np.int64)
     K = np.array(K, dtype=np.float64)
     d = np.ravel(dist).astype(np.float64)
     dist = np.zeros(14)
@@ -164,8 +167,8 @@ def dot_bundle(rows, points, K, dist, rvecs, tvecs, card, terms, fixed, max_iter
     keep = [entered[r] for r in rows]
     rows, points = [r[k] for r, k in zip(rows, keep)], [p[k] for p, k in zip(points, keep)]
     try:
-        state, cost, sse, blocks, it = _minimise(rows, points, (K, dist, rvecs, tvecs, card), terms, free, max_iter,
-                                                 tol)
+        state, cost, sse, blocks, it = _minimise(rows, points, (K, dist, rvecs, tvecs, card), intrinsics, terms,
+                                                 free, max_iter, tol)
         *_, S_inv = _solve(*blocks, free, 0.0)
     except np.linalg.LinAlgError:
         raise ValueError("these views do not fix the camera and each dot (too few, or all alike?)") from None
@@ -173,25 +176,25 @@ def dot_bundle(rows, points, K, dist, rvecs, tvecs, card, terms, fixed, max_iter
     m = sum(len(r) for r in rows)
     dof = 2 * m - (len(S_inv) + int(free.sum()))
     var = np.diag(S_inv) * (cost / dof if dof > 0 else np.inf)
-    ni = 4 + len(terms)
+    nk, ni = len(intrinsics), len(intrinsics) + len(terms)
     std_int = np.zeros(18)
-    std_int[:4] = np.sqrt(var[:4])
-    std_int[4 + terms] = np.sqrt(var[4:ni])
+    std_int[intrinsics] = np.sqrt(var[:nk])
+    std_int[4 + terms] = np.sqrt(var[nk:ni])
     return DotBundle(rms_px=float(np.sqrt(cost / m)), K=K, dist=dist, rvecs=rvecs, tvecs=tvecs, card=card,
                      std_intrinsics=std_int, std_poses=np.sqrt(var[ni:]).reshape(-1, 6),
                      per_view_rms_px=np.sqrt(sse / np.array([len(r) for r in rows])), free=free,
                      left_out=int(sum(len(k) - k.sum() for k in keep)), iterations=it)
 
 
-def _minimise(rows, points, state, terms, free, max_iter, tol):
+def _minimise(rows, points, state, intrinsics, terms, free, max_iter, tol):
     """Levenberg-Marquardt from ``state``: ``(state, cost, per_view_sse, blocks, iterations)`` at the end,
     ``blocks`` `_linearise`'s there."""
-    cost, sse, *blocks = _linearise(rows, points, *state, terms)
+    cost, sse, *blocks = _linearise(rows, points, *state, intrinsics, terms)
     lam, it = 1e-6, 0
     for it in range(1, max_iter + 1):
         d_cam, d_dot, _ = _solve(*blocks, free, lam)
-        trial = _stepped(*state, d_cam, d_dot, terms)
-        t_cost, t_sse, *t_blocks = _linearise(rows, points, *trial, terms)
+        trial = _stepped(*state, d_cam, d_dot, intrinsics, terms)
+        t_cost, t_sse, *t_blocks = _linearise(rows, points, *trial, intrinsics, terms)
         if t_cost < cost:
             done = cost - t_cost < tol * cost
             state, cost, sse, blocks, lam = trial, t_cost, t_sse, t_blocks, max(lam / 10, 1e-12)

@@ -41,7 +41,8 @@ The tilted sensor takes the RMS to 0.154 px but moves the principal point
 by 62 px, which these views cannot tell from the tilt. Each dot's position
 (``target_shape=("dots",)``, `released_bundle`) takes it to 0.101 px, and
 lowers the held-out photographs' RMS by 28-41%: the card is further from its
-file than skew and bow.
+file than skew and bow. It moves the principal point by 20 px, and held
+out, the moved one predicts better (by 1-6% in RMS, in each of 6 splits).
 
 The images' tone curve (``gamma``, `ellipses.linear_image`) moves the
 dots' edges, not their centres: a dark dot in a gamma-encoded image looks
