@@ -4,6 +4,8 @@ synthetic views (some dots missing), the deviations' honesty."""
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from circlepose.calibration.dot_bundle import MIN_VIEWS, dot_bundle
 
@@ -50,7 +52,8 @@ def _similar(a, b):
 
 def test_the_same_minimum_as_opencvs_release_object_method():
     """On views that show every dot, OpenCV's ``calibrateCameraRO`` (the same gauge) and `dot_bundle` reach
-    the same camera, card and formal deviations (measured: fx within 1e-6 px, the card within 1e-5 mm)."""
+    the same camera, card and formal deviations: within a thousandth of the deviations (measured: 5e-5 at
+    most, where `dot_bundle` stops; the card within 2e-5 mm)."""
     _, _, _, points = _views(6, seed=1, noise=0.05)
     points = [p.astype(np.float32).astype(np.float64) for p in points]  # what OpenCV sees
     rows = [np.arange(len(GRID))] * len(points)
@@ -58,8 +61,9 @@ def test_the_same_minimum_as_opencvs_release_object_method():
         [GRID.astype(np.float32)] * len(points), [p.astype(np.float32) for p in points], SIZE, FIXED, None, None)
     b = dot_bundle(rows, points, *_flat_start(rows, points), GRID, range(5), FIXED)
     assert b.rms_px == pytest.approx(rms, rel=1e-6)
-    np.testing.assert_allclose(b.K, K, atol=1e-3)
-    np.testing.assert_allclose(b.dist[:5], d.ravel()[:5], atol=1e-5)
+    ours = np.r_[b.K[[0, 1, 0, 1], [0, 1, 2, 2]], b.dist[:5]]
+    theirs = np.r_[K[[0, 1, 0, 1], [0, 1, 2, 2]], d.ravel()[:5]]
+    assert np.all(np.abs(ours - theirs) < 1e-3 * std.ravel()[:9])
     np.testing.assert_allclose(b.card, card.reshape(-1, 3), atol=1e-3)
     np.testing.assert_allclose(b.std_intrinsics[:9], std.ravel()[:9], rtol=1e-3)
 
@@ -77,7 +81,7 @@ def test_the_truth_from_views_with_dots_missing():
     b = dot_bundle(rows, points, *_flat_start(rows, points), GRID, range(5), FIXED)
     assert b.rms_px < 1e-6 and b.per_view_rms_px.max() < 1e-6 and b.left_out == 1
     np.testing.assert_allclose(b.K, K_TRUE, atol=1e-6)
-    np.testing.assert_allclose(b.dist[:5], DIST_TRUE, atol=1e-9)
+    np.testing.assert_allclose(b.dist[:5], DIST_TRUE, atol=1e-7)
     seen = np.ones(len(GRID), bool)
     seen[rare] = False
     np.testing.assert_allclose(_similar(b.card[seen], card[seen]), card[seen], atol=1e-6)
@@ -125,3 +129,32 @@ def test_held_principal_point():
     b = dot_bundle(rows, points, K, d, rvecs, tvecs, GRID, range(5), FIXED, intrinsics=(0, 1))
     assert b.rms_px < 1e-6 and np.array_equal(b.K[:2, 2], K_TRUE[:2, 2]) and np.all(b.std_intrinsics[2:4] == 0)
     np.testing.assert_allclose(b.K, K_TRUE, atol=1e-6)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.floats(-3.5, -0.2), st.integers(3, 8), st.integers(0, 2**31))
+def test_nearly_head_on_views_are_refused_or_honest(log_tilt, n_views, seed):
+    """Views tilted 10^-3.5 to 0.6 rad (head-on, where a free card's depths and the focal length trade off,
+    is the singular case), 0.05 px of noise: a clear refusal (``ValueError``), or not converged (said), or a
+    camera within 6 of its deviations (infinite where the views do not fix it) of the truth, nothing NaN."""
+    rng = np.random.default_rng(seed)
+    card = GRID + rng.uniform(-0.4, 0.4, GRID.shape)
+    rvecs, tvecs, points = [], [], []
+    for k in range(n_views):
+        turn = rng.uniform(0, 2 * np.pi)
+        rvec = 10**log_tilt * rng.uniform(0.5, 1.0) * np.array([np.cos(turn), np.sin(turn), 0.0])
+        tvec = np.array([0, 0, 260.0]) - cv2.Rodrigues(rvec)[0] @ GRID.mean(axis=0)
+        p = cv2.projectPoints(card, rvec, tvec, K_TRUE, DIST_TRUE)[0].reshape(-1, 2)
+        points.append(p + rng.normal(0, 0.05, p.shape))
+    rows = [np.arange(len(GRID))] * n_views
+    try:
+        start = _flat_start(rows, points)
+        b = dot_bundle(rows, points, *start, GRID, range(5), FIXED)
+    except (ValueError, cv2.error):
+        return
+    if not b.converged:
+        return
+    got, std = b.K[[0, 1, 0, 1], [0, 1, 2, 2]], b.std_intrinsics[:4]
+    assert np.all(np.isfinite(got)) and np.all(np.isfinite(b.card)) and np.isfinite(b.rms_px)
+    assert not np.isnan(b.std_intrinsics).any() and not np.isnan(b.std_poses).any()
+    assert np.all(np.abs(got - K_TRUE[[0, 1, 0, 1], [0, 1, 2, 2]]) <= 6 * std + 1e-6), (got, std)

@@ -3,8 +3,8 @@
 Contract
 --------
 Minimises, over the intrinsics ``(fx, fy, cx, cy)`` (or those of them
-asked for) and the fitted terms of OpenCV's distortion model, every view's pose ``(rvec_i, tvec_i)`` and every
-dot ``X_j`` (N, 3) of the card::
+asked for) and the fitted terms of OpenCV's distortion model, every view's
+pose ``(rvec_i, tvec_i)`` and every dot ``X_j`` (N, 3) of the card::
 
     sum_i  sum_{j in rows_i}  || p_ij - project(K, dist, R(rvec_i) X_j + tvec_i) ||^2
 
@@ -23,7 +23,11 @@ Preconditions: a start near the minimum, the flat card's calibration
 
 Returns `DotBundle`: the camera, poses and card at the minimum, the RMS
 (OpenCV's definition), each view's RMS and the formal standard deviations
-of the intrinsics and the poses (white noise on each dot, the card free).
+of the intrinsics and the poses (white noise on each dot, the card free;
+infinite where the views do not fix them), and whether it converged: views
+that hardly fix the card and the camera together (all within about 0.1 rad
+of head-on, on rendered 42-dot cards at 0.05 px of noise) leave a valley
+too flat to reach the minimum of in `dot_bundle`'s ``max_iter`` steps.
 
 Method
 ------
@@ -33,9 +37,12 @@ involves one dot): a 100-dot card in 15 views is a 190 x 190 system per
 step however many dots. Written out because no library solves this
 problem's structure: scipy's ``least_squares`` factors the whole
 Jacobian (2 M x (10 + 6 V + 3 N)) each step, OpenCV's release-object fit
-takes 10-20 s on the rct photographs and refuses views with dots missing.
-The Jacobians are ``cv2.projectPoints``': a dot's is the translation's
-times ``R(rvec_i)``, since it enters only through ``R X_j + t_i``.
+takes 10-30 s on the rct photographs (this, 0.1-0.2 s) and refuses views
+with dots missing. The Jacobians are ``cv2.projectPoints``': a dot's is
+the translation's times ``R(rvec_i)``, since it enters only through
+``R X_j + t_i``. The damping follows Nielsen's rule (the step's gain over
+its model's); it stops when a step lowers the squared residuals by under
+``tol`` of their variance per degree of freedom.
 """
 
 from __future__ import annotations
@@ -64,6 +71,7 @@ class DotBundle:
     free: np.ndarray  # (N, 3) bool: which card coordinates moved
     left_out: int  # images of dots seen too rarely (`MIN_VIEWS`), not in the fit or its RMS
     iterations: int
+    converged: bool  # False: stopped at max_iter (views that hardly fix the card and the camera together)
 
 
 def _free_coordinates(rows, n, fixed):
@@ -113,20 +121,27 @@ def _linearise(rows, points, K, dist, rvecs, tvecs, card, intrinsics, terms):
 
 def _solve(A, B, C, g_cam, g_dot, free, lam):
     """The damped Gauss-Newton step ``(d_cam, d_dot)`` (``H d = -g``, ``H``'s diagonal times ``1 + lam``), the
-    dots eliminated (Schur complement); held coordinates get no step. Also ``S^-1``, the camera block of
-    ``H^-1`` (undamped when ``lam = 0``)."""
+    dots eliminated (Schur complement); held coordinates get no step. Also the reduction of the squared
+    residuals' sum that the step's quadratic model predicts, and ``S^-1``, the camera block of ``H^-1``
+    (undamped when ``lam = 0``)."""
     B = B * free[None]
     C = C * (free[:, :, None] & free[:, None, :]) + np.eye(3) * ~free[:, :, None]  # held: identity, no coupling
     g_dot = g_dot * free
-    A = A + lam * np.diag(np.diag(A))
+    diag_A, diag_C = np.diag(A).copy(), np.diagonal(C, axis1=1, axis2=2) * free
+    A = A + lam * np.diag(diag_A)
     C = C + lam * (C * np.eye(3))
     Cinv = np.linalg.inv(C)
     BCi = np.einsum("pnd,nde->pne", B, Cinv)
     S = A - np.einsum("pne,qne->pq", BCi, B)
-    S_inv = np.linalg.inv(S)
+    # Inverted with its diagonal scaled to 1: its unknowns' units (px, rad, mm) spread it over 1e12 unscaled,
+    # and on nearly head-on views the unscaled steps were too inexact to converge.
+    s = 1.0 / np.sqrt(np.diag(S))
+    S_inv = np.linalg.inv(S * np.outer(s, s)) * np.outer(s, s)
     d_cam = -S_inv @ (g_cam - np.einsum("pne,ne->p", BCi, g_dot))
     d_dot = -np.einsum("nde,ne->nd", Cinv, g_dot + np.einsum("pnd,p->nd", B, d_cam)) * free
-    return d_cam, d_dot, S_inv
+    # (For F = e^T e: F(h) ~ F + 2 g^T h + h^T H h, and the damped step has H h = -g - lam diag(H) h.)
+    predicted = -(g_cam @ d_cam + np.sum(g_dot * d_dot)) + lam * (diag_A @ d_cam**2 + np.sum(diag_C * d_dot**2))
+    return d_cam, d_dot, predicted, S_inv
 
 
 def _stepped(K, dist, rvecs, tvecs, card, d_cam, d_dot, intrinsics, terms):
@@ -141,13 +156,15 @@ def _stepped(K, dist, rvecs, tvecs, card, d_cam, d_dot, intrinsics, terms):
             card + d_dot)
 
 
-def dot_bundle(rows, points, K, dist, rvecs, tvecs, card, terms, fixed, intrinsics=(0, 1, 2, 3), max_iter=100,
-               tol=1e-12) -> DotBundle:
+def dot_bundle(rows, points, K, dist, rvecs, tvecs, card, terms, fixed, intrinsics=(0, 1, 2, 3), max_iter=300,
+               tol=1e-6) -> DotBundle:
     """See the module's contract. ``rows``: per view, the indices (M_i,) of its dots in ``card`` (N, 3, the
     start); ``points`` (M_i, 2) their images; ``K, dist, rvecs, tvecs``: the start (``dist`` in any of
     OpenCV's layouts); ``terms``: which of its 14 distortion terms to fit; ``fixed``: the gauge's second dot
     (``1 <= fixed <= N - 2``); ``intrinsics``: which of ``(fx, fy, cx, cy)`` to fit (0-3; the others stay as
-    ``K`` has them, and their deviations are 0). Stops when a step lowers the cost by less than ``tol`` of it."""
+    ``K`` has them, and their deviations are 0). Stops when a step lowers the cost by less than ``tol`` of the
+    residuals' variance per degree of freedom (the unknowns then within about ``sqrt(tol)`` of their
+    deviations of the minimum)."""
     rows = [np.asarray(r, dtype=np.int64) for r in rows]
     points = [np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in points]
     card = np.array(card, dtype=np.float64)
@@ -167,8 +184,8 @@ def dot_bundle(rows, points, K, dist, rvecs, tvecs, card, terms, fixed, intrinsi
     keep = [entered[r] for r in rows]
     rows, points = [r[k] for r, k in zip(rows, keep)], [p[k] for p, k in zip(points, keep)]
     try:
-        state, cost, sse, blocks, it = _minimise(rows, points, (K, dist, rvecs, tvecs, card), intrinsics, terms,
-                                                 free, max_iter, tol)
+        state, cost, sse, blocks, it, converged = _minimise(rows, points, (K, dist, rvecs, tvecs, card), intrinsics,
+                                                            terms, free, max_iter, tol)
         *_, S_inv = _solve(*blocks, free, 0.0)
     except np.linalg.LinAlgError:
         raise ValueError("these views do not fix the camera and each dot (too few, or all alike?)") from None
@@ -176,32 +193,43 @@ def dot_bundle(rows, points, K, dist, rvecs, tvecs, card, terms, fixed, intrinsi
     m = sum(len(r) for r in rows)
     dof = 2 * m - (len(S_inv) + int(free.sum()))
     var = np.diag(S_inv) * (cost / dof if dof > 0 else np.inf)
+    with np.errstate(invalid="ignore"):  # (a variance rounded below zero: views that hardly fix it, inf)
+        std = np.where(var >= 0, np.sqrt(np.abs(var)), np.inf)
     nk, ni = len(intrinsics), len(intrinsics) + len(terms)
     std_int = np.zeros(18)
-    std_int[intrinsics] = np.sqrt(var[:nk])
-    std_int[4 + terms] = np.sqrt(var[nk:ni])
+    std_int[intrinsics] = std[:nk]
+    std_int[4 + terms] = std[nk:ni]
     return DotBundle(rms_px=float(np.sqrt(cost / m)), K=K, dist=dist, rvecs=rvecs, tvecs=tvecs, card=card,
-                     std_intrinsics=std_int, std_poses=np.sqrt(var[ni:]).reshape(-1, 6),
+                     std_intrinsics=std_int, std_poses=std[ni:].reshape(-1, 6),
                      per_view_rms_px=np.sqrt(sse / np.array([len(r) for r in rows])), free=free,
-                     left_out=int(sum(len(k) - k.sum() for k in keep)), iterations=it)
+                     left_out=int(sum(len(k) - k.sum() for k in keep)), iterations=it,
+                     converged=converged)
 
 
 def _minimise(rows, points, state, intrinsics, terms, free, max_iter, tol):
-    """Levenberg-Marquardt from ``state``: ``(state, cost, per_view_sse, blocks, iterations)`` at the end,
-    ``blocks`` `_linearise`'s there."""
+    """Levenberg-Marquardt from ``state``: ``(state, cost, per_view_sse, blocks, iterations, converged)`` at
+    the end, ``blocks`` `_linearise`'s there."""
     cost, sse, *blocks = _linearise(rows, points, *state, intrinsics, terms)
-    lam, it = 1e-6, 0
+    n_res = sum(2 * len(r) for r in rows)
+    dof = max(n_res - len(blocks[0]) - int(free.sum()), 1)
+    floor = 1e-18 * n_res  # residuals of 1e-9 px: exact data, at the minimum
+    lam, nu = 1e-6, 2.0
     for it in range(1, max_iter + 1):
-        d_cam, d_dot, _ = _solve(*blocks, free, lam)
+        d_cam, d_dot, predicted, _ = _solve(*blocks, free, lam)
         trial = _stepped(*state, d_cam, d_dot, intrinsics, terms)
         t_cost, t_sse, *t_blocks = _linearise(rows, points, *trial, intrinsics, terms)
         if t_cost < cost:
-            done = cost - t_cost < tol * cost
-            state, cost, sse, blocks, lam = trial, t_cost, t_sse, t_blocks, max(lam / 10, 1e-12)
+            done = cost - t_cost < tol * t_cost / dof or t_cost < floor
+            # Nielsen's damping update, from how well the model predicted the step: with lam / 10 at each
+            # success, steps alternately overshot and recovered along the nearly degenerate directions of
+            # views seen almost head-on (100 steps, not converged, at 0.1 rad of tilt).
+            rho = (cost - t_cost) / predicted if predicted > 0 else 1.0
+            lam, nu = lam * max(1 / 3, 1 - (2 * rho - 1) ** 3), 2.0
+            state, cost, sse, blocks = trial, t_cost, t_sse, t_blocks
             if done:
-                break
+                return state, cost, sse, blocks, it, True
         else:
-            lam *= 10
+            lam, nu = lam * nu, 2 * nu
             if lam > 1e8:  # no step lowers it: at the minimum to rounding
-                break
-    return state, cost, sse, blocks, it
+                return state, cost, sse, blocks, it, True
+    return state, cost, sse, blocks, max_iter, False

@@ -428,9 +428,17 @@ def released_bundle(rows, points, size, flags, grid, fixed):
     gains on the rct photographs: the module's contract.
     """
     _, K, d, rvecs, tvecs, *_ = _bundle([grid[r] for r in rows], points, size, flags)
-    b = dot_bundle(rows, points, K, d, rvecs, tvecs, grid, _fitted_terms(flags), fixed)
+    b = _converged(dot_bundle(rows, points, K, d, rvecs, tvecs, grid, _fitted_terms(flags), fixed))
     return b.card, [b.card[r] for r in rows], (b.rms_px, b.K, b.dist, b.rvecs, b.tvecs, b.std_intrinsics,
                                                b.std_poses, b.per_view_rms_px)
+
+
+def _converged(b):
+    """`dot_bundle`'s result ``b``, or ``ValueError`` when it did not converge."""
+    if not b.converged:
+        raise ValueError(f"fitting each dot did not converge in {b.iterations} steps: these images hardly fix the "
+                         "card and the camera together (all seen nearly head-on?)")
+    return b
 
 
 def _moved(card, grid):
@@ -579,8 +587,8 @@ def jackknife_std(objects, points, size, flags, K, dist, kept, shape_fit=None, d
         try:
             if dots is not None:
                 rows, card, rvecs, tvecs, fixed = dots
-                b = dot_bundle([rows[i] for i in rest], pts, K, dist, [rvecs[i] for i in rest],
-                               [tvecs[i] for i in rest], card, _fitted_terms(flags), fixed)
+                b = _converged(dot_bundle([rows[i] for i in rest], pts, K, dist, [rvecs[i] for i in rest],
+                                          [tvecs[i] for i in rest], card, _fitted_terms(flags), fixed))
                 Kj, dj, xj = b.K, b.dist, np.zeros(0)
             elif shape_fit is None:
                 _, Kj, dj, *_ = _bundle([objects[i] for i in rest], pts, size, flags, guess=(K, dist))
