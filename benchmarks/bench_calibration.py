@@ -46,7 +46,7 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
 from circlepose.calibration.dot_bundle import dot_bundle  # noqa: E402
 from circlepose.calibration.multiview import (GRID_PARAMS, calibrate_images, deformed, grid_extent,  # noqa: E402
-                                             jackknife_std, shaped_bundle)
+                                             jackknife_std, released_bundle, shaped_bundle)
 from circlepose.ellipses import find_ellipses  # noqa: E402
 from circlepose.grid import find_grid  # noqa: E402
 from circlepose.locate import locate  # noqa: E402
@@ -244,16 +244,26 @@ def std_check(cal, splits=6):
     """Whether the reported standard deviations are honest: the intrinsics from two disjoint sets of 7
     photographs (circlepose's centres, flat target) differ by ``d``; ``d / sqrt(std_1^2 + std_2^2)`` should
     have an RMS near 1 (below it: conservative). For the bundle adjustment's formal deviations and for the
-    jackknife over the photographs (`jackknife_std`), which ``calibrate images`` reports as ``std``."""
+    jackknife over the photographs (`jackknife_std`), which ``calibrate images`` reports as ``std``; the same
+    with each dot fitted (`released_bundle`, whose jackknife refits the card)."""
     rng = np.random.default_rng(1)
     size = (cal.camera.width, cal.camera.height)
     extent = grid_extent(load_target(TARGET).center)
     z = {"formal": [], "jackknife": []}
     z_shear = {"formal": [], "jackknife": []}
+    z_dots = {"formal": [], "jackknife": []}
+    index = {tuple(p): k for k, p in enumerate(GRID.tolist())}
     for _ in range(splits):
         order = rng.permutation(len(cal.used))
-        halves, sheared = [], []
+        halves, sheared, released_halves = [], [], []
         for part in (order[:7], order[7:14]):
+            rows = [np.array([index[tuple(p)] for p in cal.object_points[k].tolist()]) for k in part]
+            card, objs, (_, K, d, rvecs, tvecs, std_int, _, _) = released_bundle(
+                rows, [cal.image_points[k] for k in part], size, 0, GRID, 9)
+            jk = jackknife_std(objs, [cal.image_points[k] for k in part], size, 0, K, d, [0, 1, 2, 3], None,
+                               (rows, card, rvecs, tvecs, 9))
+            released_halves.append((np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]]), std_int.ravel()[:4],
+                                    np.array([jk[k] for k in ("fx", "fy", "cx", "cy")])))
             objs, pts = [cal.object_points[k] for k in part], [cal.image_points[k] for k in part]
             _, _, (_, K, d, _, _, std_int, _, _) = shaped_bundle(objs, pts, size, 0, (), extent)
             value = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
@@ -262,13 +272,15 @@ def std_check(cal, splits=6):
             shape, shape_std, (_, K, d, *_) = shaped_bundle(objs, pts, size, 0, ("shear",), extent)
             jk = jackknife_std(None, pts, size, 0, K, d, [0], (objs, ("shear",), extent, shape, shape_std))
             sheared.append((shape[0], shape_std["target_shear"], jk["target_shear"]))
-        for zz, ((v1, f1, j1), (v2, f2, j2)) in ((z, halves), (z_shear, sheared)):
+        for zz, ((v1, f1, j1), (v2, f2, j2)) in ((z, halves), (z_shear, sheared), (z_dots, released_halves)):
             zz["formal"].append((v1 - v2) / np.hypot(f1, f2))
             zz["jackknife"].append((v1 - v2) / np.hypot(j1, j2))
     print(f"honesty of the std (from two disjoint sets of 7 photographs, {splits} splits): RMS of difference / std, "
           "fx, fy, cx, cy: " + ", ".join(f"{k} {np.sqrt(np.mean(np.square(v))):.2f}" for k, v in z.items())
           + "; the skew (--target-shear): "
-          + ", ".join(f"{k} {np.sqrt(np.mean(np.square(v))):.2f}" for k, v in z_shear.items()))
+          + ", ".join(f"{k} {np.sqrt(np.mean(np.square(v))):.2f}" for k, v in z_shear.items())
+          + "; fx, fy, cx, cy with each dot fitted (--target-dots): "
+          + ", ".join(f"{k} {np.sqrt(np.mean(np.square(v))):.2f}" for k, v in z_dots.items()))
 
 
 def replica(cal, noise=(3.0, 10.0)):
