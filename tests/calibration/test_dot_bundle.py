@@ -8,6 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from circlepose.calibration.dot_bundle import MIN_VIEWS, dot_bundle
+from tests.geometry import similar
 
 K_TRUE = np.array([[540.0, 0, 322], [0, 545, 238], [0, 0, 1]])
 DIST_TRUE = np.array([-0.1, 0.05, 0.001, -0.001, 0.0])
@@ -40,14 +41,6 @@ def _flat_start(rows, points):
     _, K, d, rvecs, tvecs = cv2.calibrateCamera([GRID[r].astype(np.float32) for r in rows],
                                                 [p.astype(np.float32) for p in points], SIZE, None, None)
     return K, d, rvecs, tvecs
-
-
-def _similar(a, b):
-    """``a`` (N, 3) moved by the similarity (rotation, translation, scale) that takes it nearest ``b`` (Umeyama)."""
-    a0, b0 = a - a.mean(axis=0), b - b.mean(axis=0)
-    U, S, Vt = np.linalg.svd(b0.T @ a0)
-    D = np.diag([1, 1, np.sign(np.linalg.det(U @ Vt))])
-    return np.trace(np.diag(S) @ D) / np.sum(a0 * a0) * a0 @ (U @ D @ Vt).T + b.mean(axis=0)
 
 
 def test_the_same_minimum_as_opencvs_release_object_method():
@@ -84,7 +77,7 @@ def test_the_truth_from_views_with_dots_missing():
     np.testing.assert_allclose(b.dist[:5], DIST_TRUE, atol=1e-7)
     seen = np.ones(len(GRID), bool)
     seen[rare] = False
-    np.testing.assert_allclose(_similar(b.card[seen], card[seen]), card[seen], atol=1e-6)
+    np.testing.assert_allclose(similar(b.card[seen], card[seen]), card[seen], atol=1e-6)
     assert not b.free[rare].any() and np.array_equal(b.card[rare], GRID[rare])
     assert b.free.sum() == 3 * (len(GRID) - 3) - 1  # the gauge: two dots and a depth held
 
@@ -100,7 +93,7 @@ def test_formal_deviations_are_honest_for_white_noise():
         rows = [np.arange(len(GRID))] * len(points)
         b = dot_bundle(rows, points, *_flat_start(rows, points), GRID, range(5), FIXED)
         z.append((b.K[[0, 1, 0, 1], [0, 1, 2, 2]] - K_TRUE[[0, 1, 0, 1], [0, 1, 2, 2]]) / b.std_intrinsics[:4])
-        card_err.append(np.sqrt(np.mean(np.sum((_similar(b.card, card) - card) ** 2, axis=1))))
+        card_err.append(np.sqrt(np.mean(np.sum((similar(b.card, card) - card) ** 2, axis=1))))
     rms_z = np.sqrt(np.mean(np.square(z), axis=0))
     assert np.all((rms_z > 0.7) & (rms_z < 1.4)), rms_z
     assert np.median(card_err) < 0.2

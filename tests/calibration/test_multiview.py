@@ -11,6 +11,7 @@ from circlepose.calibration.multiview import (calibrate_images, deformed, ellips
                                              shaped_bundle)
 from circlepose.cli import main
 from circlepose.target import load_target
+from tests.geometry import similar
 from tests.shared_data import shared_path
 
 TARGET = "examples/rct-10x10-target.json"
@@ -280,6 +281,11 @@ def test_rendered_target_warp():
         calibrate_images(views, load_target(TARGET), target_shape=("bend",))
 
 
+def _card_error(card, truth):
+    """The RMS distance of a fitted card's dots from the truth's, after the similarity that its gauge leaves."""
+    return np.sqrt(np.mean(np.sum((similar(card, truth) - truth) ** 2, axis=1)))
+
+
 def test_rendered_card_with_each_dot_off_its_grid(tmp_path, capsys):
     """Every dot off the file's grid by up to 0.4 mm, in the card's plane and out of it, rendered: ``calibrate
     images --target-dots`` puts each dot where it is (after the similarity that the release-object method's
@@ -297,12 +303,7 @@ def test_rendered_card_with_each_dot_off_its_grid(tmp_path, capsys):
     card = load_target(str(tmp_path / "card.json"))
     truth = load_target(TARGET).center + _dot_offsets(0.4)
     assert np.array_equal(card.ids, load_target(TARGET).ids)
-    # The similarity (rotation, translation, scale) that takes the fitted card nearest the truth (Umeyama).
-    a, b = card.center - card.center.mean(axis=0), truth - truth.mean(axis=0)
-    U, S, Vt = np.linalg.svd(b.T @ a)
-    D = np.diag([1, 1, np.sign(np.linalg.det(U @ Vt))])
-    left = b - np.trace(np.diag(S) @ D) / np.sum(a * a) * a @ (U @ D @ Vt).T
-    assert np.sqrt(np.mean(np.sum(left**2, axis=1))) < 0.03
+    assert _card_error(card.center, truth) < 0.03
     K = np.array(cam["K"])
     for name, got, value in (("fx", K[0, 0], 540.0), ("fy", K[1, 1], 545.0), ("cx", K[0, 2], 322.0),
                              ("cy", K[1, 2], 238.0)):
@@ -313,6 +314,29 @@ def test_rendered_card_with_each_dot_off_its_grid(tmp_path, capsys):
     assert main([*args, "--target-warp"]) == 2
     assert capsys.readouterr().err == ("circlepose: error: the target's dots fitted one by one already hold its "
                                        "skew and bow: 'dots' goes alone\n")
+
+
+def test_each_dot_fitted_from_views_with_dots_hidden():
+    """Four dots hidden in each of three of five views (painted over with the card's white), so that only
+    two views show every dot (OpenCV's release-object method needs three that do): every view is used,
+    the card still comes back to hundredths of a mm and the camera within its uncertainty (measured: the
+    card 0.007 mm, 0.004 with every dot seen; the camera within 0.5 std, 1.2 formal ones)."""
+    from circlepose.ellipses import find_ellipses
+
+    views = [v.copy() for v in _rendered_views(5, offsets=0.4)]
+    for view in views[1:4]:
+        el = [e for e in find_ellipses(view, polarity="dark") if "center" in e and e["semi_axes"][0] < 12]
+        c = np.array([e["center"] for e in el])
+        for k in np.argsort(np.linalg.norm(c - c.mean(axis=0), axis=1))[:4]:
+            cv2.circle(view, tuple(int(round(x)) for x in c[k]), int(2 * el[k]["semi_axes"][0]), 200, -1)
+    target = load_target(TARGET)
+    cal = calibrate_images(views, target, handedness="back", target_shape=("dots",))
+    assert cal.used == list(range(5)) and cal.n_dots == 5 * len(target) - 12
+    assert _card_error(cal.fitted_target(target).center, target.center + _dot_offsets(0.4)) < 0.03
+    K = cal.camera.K
+    for name, got, value in (("fx", K[0, 0], 540.0), ("fy", K[1, 1], 545.0), ("cx", K[0, 2], 322.0),
+                             ("cy", K[1, 2], 238.0)):
+        assert abs(got - value) < 4 * cal.std[name], name
 
 
 def test_a_plain_grid_seen_close_is_not_taken_for_a_marked_one():
