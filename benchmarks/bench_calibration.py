@@ -11,9 +11,10 @@ intrinsics, the RMS (OpenCV's definition) and the images and dots used;
 then both with the printed grid's skew and the card's bow fitted (OpenCV's
 centres through the same profile search), with a held-out check of them
 (camera from 8 photographs, the others' RMS), with each dot's position
-fitted (``--target-dots``; and OpenCV's ``calibrateCameraRO`` on both
-detectors' centres beside circlepose's own fit of the same, with its
-held-out check), and with OpenCV's
+fitted (``--target-dots``, also with ``--gamma fit``; and OpenCV's
+``calibrateCameraRO`` on both detectors' centres, circlepose's in the
+light as stored and as fitted, beside circlepose's own fit of the same,
+with its held-out check), and with OpenCV's
 tilted-sensor model, like for like;
 then both on a rendered replica of the same session (the calibrated camera
 and poses, white noise 3 and 10 grey levels), whose RMS is what the
@@ -118,8 +119,12 @@ def main():
     dots = calibrate_images(images, load_target(TARGET), target_shape=("dots",))
     row("circlepose --target-dots", dots.rms_px, dots.camera.K, dots.camera.dist, len(dots.used), dots.n_dots,
         time.perf_counter() - t)
+    t = time.perf_counter()
+    dots = calibrate_images(images, load_target(TARGET), target_shape=("dots",), gamma="fit")
+    row("circlepose --target-dots --gamma fit", dots.rms_px, dots.camera.K, dots.camera.dist, len(dots.used),
+        dots.n_dots, time.perf_counter() - t)
     held_out(c)
-    released(images, cal)
+    released(images, cal, fitted)
     std_check(cal)
     t = time.perf_counter()
     rms4, K4, d4, used4, _ = opencv(images, flags=cv2.CALIB_TILTED_MODEL)
@@ -170,43 +175,52 @@ def held_out(cal, splits=6):
               ", ".join(f"{100 * (x / out[0] - 1):+.1f}%" for x in out[1:]) + ")")
 
 
-def released(images, cal, fixed=9, splits=6):
-    """Each dot's position fitted too: OpenCV's release-object method (``calibrateCameraRO``, the dot
-    ``fixed`` and its two ends of the grid held, the rest free in 3-D) on circlepose's bias-corrected centres
-    and on OpenCV's, like for like, on the photographs where both have all 100 dots (RO needs the same
-    points in every view), beside circlepose's `dot_bundle` (the same gauge) on the same points: the same
-    minimum, and the time of each; then the held-out check (a camera and card from 8 of them by
-    `dot_bundle`, the others' RMS, each pose by solvePnP)."""
-    size = (cal.camera.width, cal.camera.height)
-    obj = GRID.astype(np.float32)
-    ours, theirs = [], []
+def _complete_views(images, cal):
+    """``{photograph: (circlepose's centres, OpenCV's)}``, both (100, 2) in `GRID`'s order, for the photographs
+    where both find every dot."""
+    out = {}
     for o, p, k in zip(cal.object_points, cal.image_points, cal.used):
         ok, c = cv2.findCirclesGrid(images[k], (10, 10), flags=cv2.CALIB_CB_SYMMETRIC_GRID)
         if len(o) == 100 and ok:
-            order = np.lexsort((o[:, 0], o[:, 1]))  # row by row, as `obj`
+            order = np.lexsort((o[:, 0], o[:, 1]))  # row by row, as `GRID`
             # OpenCV's order of a symmetric grid may start at any corner: its centres are put in ours, dot by
             # dot (the nearest, within 2 px), so that a released dot is the same dot in every view.
             c = c.reshape(-1, 2)
             near = np.argmin(np.linalg.norm(p[order][:, None] - c[None], axis=2), axis=1)
-            if not np.allclose(o[order], obj) or len(set(near)) < 100 or \
-                    np.linalg.norm(c[near] - p[order], axis=1).max() > 2:
-                continue
-            ours.append(p[order].astype(np.float32))
-            theirs.append(c[near])
+            if np.allclose(o[order], GRID) and len(set(near)) == 100 and \
+                    np.linalg.norm(c[near] - p[order], axis=1).max() <= 2:
+                out[k] = (p[order].astype(np.float32), c[near])
+    return out
+
+
+def released(images, cal, fitted, fixed=9, splits=6):
+    """Each dot's position fitted too: OpenCV's release-object method (``calibrateCameraRO``, the dot
+    ``fixed`` and its two ends of the grid held, the rest free in 3-D) on circlepose's bias-corrected centres
+    (in the light as stored, ``cal``, and in the fitted tone curve's, ``fitted``) and on OpenCV's, like for
+    like, on the photographs where all have all 100 dots (RO needs the same points in every view), beside
+    circlepose's `dot_bundle` (the same gauge) on the same points: the same minimum, and the time of each;
+    then the held-out check (a camera and card from 8 of them by `dot_bundle`, the others' RMS, each pose by
+    solvePnP)."""
+    size = (cal.camera.width, cal.camera.height)
+    obj = GRID.astype(np.float32)
+    views, views_g = _complete_views(images, cal), _complete_views(images, fitted)
+    both = sorted(set(views) & set(views_g))
+    ours, theirs, ours_g = ([v[k][j] for k in both] for v, j in ((views, 0), (views, 1), (views_g, 0)))
     print(f"each dot's position fitted (calibrateCameraRO), the {len(ours)} photographs with every dot found by both:")
-    for name, pts in (("OpenCV's centres", theirs), ("circlepose's centres", ours)):
+    for name, pts in (("OpenCV's centres", theirs), ("circlepose's centres", ours),
+                      (f"circlepose's, gamma {fitted.camera.gamma:.2f}", ours_g)):
         # (OpenCV's default stop: 100 steps and 1e-12 give the same RMS to 1e-14, at twice its 9 s a call.)
         rms, K, *_ = cv2.calibrateCamera([obj] * len(pts), pts, size, None, None)
         t = time.perf_counter()
         rms_ro, K_ro, _, _, _, card = cv2.calibrateCameraRO([obj] * len(pts), pts, size, fixed, None, None)
         t_ro = time.perf_counter() - t
         moved = np.sqrt(np.mean(np.sum((card.reshape(-1, 3) - obj) ** 2, axis=1)))
-        print(f"  {name:<21} flat {rms:.4f} px (fx {K[0, 0]:.2f}) -> released {rms_ro:.4f} px "
+        print(f"  {name:<26} flat {rms:.4f} px (fx {K[0, 0]:.2f}) -> released {rms_ro:.4f} px "
               f"(fx {K_ro[0, 0]:.2f}; the dots move {moved:.2f} mm RMS), {t_ro:.1f} s")
         t = time.perf_counter()
         b = _dot_bundle(obj, pts, size, fixed)
         t_own = time.perf_counter() - t
-        print(f"  {'':<21} circlepose's dot_bundle {b.rms_px:.4f} px (fx {b.K[0, 0]:.2f}; its card within "
+        print(f"  {'':<26} circlepose's dot_bundle {b.rms_px:.4f} px (fx {b.K[0, 0]:.2f}; its card within "
               f"{np.abs(b.card - card.reshape(-1, 3)).max():.1e} mm of OpenCV's), {t_own:.2f} s: "
               f"{t_ro / t_own:.0f}x faster")
     # Whether the principal point's move (20 px, with the card released) is the photographs' or the free card's:

@@ -133,8 +133,8 @@ def _solve(A, B, C, g_cam, g_dot, free, lam):
     Cinv = np.linalg.inv(C)
     BCi = np.einsum("pnd,nde->pne", B, Cinv)
     S = A - np.einsum("pne,qne->pq", BCi, B)
-    # Inverted with its diagonal scaled to 1: its unknowns' units (px, rad, mm) spread it over 1e12 unscaled,
-    # and on nearly head-on views the unscaled steps were too inexact to converge.
+    # Inverted with its diagonal scaled to 1: its unknowns' units (px, rad, mm) spread the diagonal over
+    # decades. (On the views tried the steps came out the same unscaled.)
     s = 1.0 / np.sqrt(np.diag(S))
     S_inv = np.linalg.inv(S * np.outer(s, s)) * np.outer(s, s)
     d_cam = -S_inv @ (g_cam - np.einsum("pne,ne->p", BCi, g_dot))
