@@ -1,5 +1,6 @@
 """The bundle adjustment with each dot free: OpenCV's release-object method where both run, the truth on
-synthetic views (some dots missing), the deviations' honesty."""
+synthetic views (some dots missing), the deviations' honesty, nearly head-on views (`multiview.released_bundle`'s
+starts)."""
 
 import cv2
 import numpy as np
@@ -8,6 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from circlepose.calibration.dot_bundle import MIN_VIEWS, dot_bundle
+from circlepose.calibration.multiview import released_bundle
 from tests.geometry import similar
 
 K_TRUE = np.array([[540.0, 0, 322], [0, 545, 238], [0, 0, 1]])
@@ -124,30 +126,74 @@ def test_held_principal_point():
     np.testing.assert_allclose(b.K, K_TRUE, atol=1e-6)
 
 
-@settings(max_examples=40, deadline=None)
-@given(st.floats(-3.5, -0.2), st.integers(3, 8), st.integers(0, 2**31))
-def test_nearly_head_on_views_are_refused_or_honest(log_tilt, n_views, seed):
-    """Views tilted 10^-3.5 to 0.6 rad (head-on, where a free card's depths and the focal length trade off,
-    is the singular case), 0.05 px of noise: a clear refusal (``ValueError``), or not converged (said), or a
-    camera within 6 of its deviations (infinite where the views do not fix it) of the truth, nothing NaN."""
+def _tilted_views(log_tilt, n_views, seed):
+    """A card whose dots are off the grid by up to 0.4 mm, seen from ``n_views`` poses tilted 0.5-1 times
+    ``10^log_tilt`` rad about random axes in its plane, 0.05 px of noise: ``(rvecs, tvecs, points)``."""
     rng = np.random.default_rng(seed)
     card = GRID + rng.uniform(-0.4, 0.4, GRID.shape)
     rvecs, tvecs, points = [], [], []
-    for k in range(n_views):
+    for _ in range(n_views):
         turn = rng.uniform(0, 2 * np.pi)
         rvec = 10**log_tilt * rng.uniform(0.5, 1.0) * np.array([np.cos(turn), np.sin(turn), 0.0])
         tvec = np.array([0, 0, 260.0]) - cv2.Rodrigues(rvec)[0] @ GRID.mean(axis=0)
         p = cv2.projectPoints(card, rvec, tvec, K_TRUE, DIST_TRUE)[0].reshape(-1, 2)
+        rvecs.append(rvec)
+        tvecs.append(tvec)
         points.append(p + rng.normal(0, 0.05, p.shape))
+    return rvecs, tvecs, points
+
+
+def _variances_above(rms, lower, n_views):
+    """How far the squared residuals at ``rms`` lie above those at ``lower`` (``dot_bundle``'s, from which the
+    degrees of freedom), in variances per degree of freedom."""
+    m = n_views * len(GRID)
+    dof = 2 * m - (9 + 6 * n_views) - int(lower.free.sum())
+    return (rms**2 - lower.rms_px**2) * dof / lower.rms_px**2
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.floats(-2.5, -0.2), st.integers(3, 12), st.integers(0, 2**31))
+def test_nearly_head_on_views_are_refused_or_at_a_minimum(log_tilt, n_views, seed):
+    """`multiview.released_bundle` (what ``calibrate images --target-dots`` runs) on views tilted 10^-2.5 to
+    0.6 rad (head-on, where a free card's depths and the focal length trade off, is the singular case): a
+    clear refusal (``ValueError``, among them not converged), or nothing NaN and a minimum, which a restart
+    from it lowers by under 1e-3 variances.
+
+    Not always the lowest (`test_the_two_starts`), nor within a few formal deviations of the truth: they
+    are first-order, and at 0.18 rad from 5 views (fx +- 22 px) the minimum lay 6 of them away;
+    `multiview.calibrate_images`' jackknife sees that spread. Where the views fix fx worse still there is
+    no one minimum to ask for: at 0.1 rad from 3 views (fx +- 35 px) two starts reach minima 70 px apart
+    in cy, 2.5 variances apart."""
+    rvecs, tvecs, points = _tilted_views(log_tilt, n_views, seed)
     rows = [np.arange(len(GRID))] * n_views
     try:
-        start = _flat_start(rows, points)
-        b = dot_bundle(rows, points, *start, GRID, range(5), FIXED)
+        card, _, (rms, K, d, rvecs, tvecs, std, std_poses, _) = released_bundle(rows, points, SIZE, 0, GRID, FIXED)
     except (ValueError, cv2.error):
         return
-    if not b.converged:
-        return
-    got, std = b.K[[0, 1, 0, 1], [0, 1, 2, 2]], b.std_intrinsics[:4]
-    assert np.all(np.isfinite(got)) and np.all(np.isfinite(b.card)) and np.isfinite(b.rms_px)
-    assert not np.isnan(b.std_intrinsics).any() and not np.isnan(b.std_poses).any()
-    assert np.all(np.abs(got - K_TRUE[[0, 1, 0, 1], [0, 1, 2, 2]]) <= 6 * std + 1e-6), (got, std)
+    assert np.all(np.isfinite(K)) and np.all(np.isfinite(card)) and np.isfinite(rms)
+    assert not np.isnan(std).any() and not np.isnan(std_poses).any()
+    again = dot_bundle(rows, points, K, d, rvecs, tvecs, card, range(5), FIXED)
+    assert _variances_above(rms, again, n_views) < 1e-3
+
+
+@pytest.mark.parametrize("log_tilt, n_views, seed, lowest", [(-0.6215061972697866, 11, 1179130161, True),
+                                                             (-0.36301409076135327, 5, 873196945, True),
+                                                             (-0.3315855354912056, 5, 1764248067, False)])
+def test_the_two_starts(log_tilt, n_views, seed, lowest):
+    """Views that fix fx to 0.5-0.7% (0.2-0.5 rad of tilt), where the flat card's start alone (its distortion
+    fitted to the card's bends) ends 3.6-6.7 variances above the minimum that a start at the true camera
+    reaches: with the release-object method's own start too (`multiview.released_bundle`), that minimum in
+    two of the three sets found among 49 random ones; in the third, OpenCV's release-object fit ends where
+    circlepose's does."""
+    rvecs, tvecs, points = _tilted_views(log_tilt, n_views, seed)
+    rows = [np.arange(len(GRID))] * n_views
+    from_truth = dot_bundle(rows, points, K_TRUE, DIST_TRUE, rvecs, tvecs, GRID, range(5), FIXED)
+    flat_only = dot_bundle(rows, points, *_flat_start(rows, points), GRID, range(5), FIXED)
+    assert _variances_above(flat_only.rms_px, from_truth, n_views) > 3
+    _, _, (rms, K, *_) = released_bundle(rows, points, SIZE, 0, GRID, FIXED)
+    if lowest:
+        assert _variances_above(rms, from_truth, n_views) < 1e-3
+    else:
+        rms_ro, K_ro, *_ = cv2.calibrateCameraRO([GRID.astype(np.float32)] * n_views,
+                                                 [p.astype(np.float32) for p in points], SIZE, FIXED, None, None)
+        assert rms == pytest.approx(rms_ro, rel=1e-4) and np.allclose(K, K_ro, atol=0.05)

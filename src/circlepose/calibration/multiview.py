@@ -42,7 +42,7 @@ by 62 px, which these views cannot tell from the tilt. Each dot's position
 (``target_shape=("dots",)``, `released_bundle`) takes it to 0.101 px, and
 lowers the held-out photographs' RMS by 28-41%: the card is further from its
 file than skew and bow. It moves the principal point by 20 px, and held
-out, the moved one predicts better (by 1-6% in RMS, in each of 6 splits).
+out, the moved one predicts better (by 2-10% in RMS, in each of 6 splits).
 
 The images' tone curve (``gamma``, `ellipses.linear_image`) moves the
 dots' edges, not their centres: a dark dot in a gamma-encoded image looks
@@ -421,14 +421,25 @@ def released_bundle(rows, points, size, flags, grid, fixed):
     ``rows`` of ``grid``), ``results`` `_bundle`'s layout: ``(rms, K, dist, rvecs, tvecs, std_intrinsics,
     std_poses, per_view_rms)``.
 
-    `dot_bundle.dot_bundle` from the flat card's calibration, on every view,
-    whichever dots it shows; the gauge (the first dot, the dot ``fixed``, the
-    last dot's z) is OpenCV's release-object method's, and on views that show
-    every dot the two agree (`tests/calibration/test_dot_bundle.py`). What it
-    gains on the rct photographs: the module's contract.
+    `dot_bundle.dot_bundle` on every view, whichever dots it shows, from two
+    starts, keeping the lower minimum: the flat card's calibration, and the
+    release-object method's own (Zhang's homography camera, no distortion,
+    each pose by solvePnP). Each alone lands, now and then, in a minimum
+    that the other's beats by a few variances: the flat card's distortion,
+    fitted to the card's bends, in 3 of 49 rendered sets of 5-11 views tilted
+    0.2-0.5 rad. The gauge (the first dot, the dot ``fixed``, the last dot's
+    z) is OpenCV's release-object method's, and on views that show every dot
+    the two agree (`tests/calibration/test_dot_bundle.py`). What it gains on
+    the rct photographs: the module's contract.
     """
-    _, K, d, rvecs, tvecs, *_ = _bundle([grid[r] for r in rows], points, size, flags)
-    b = _converged(dot_bundle(rows, points, K, d, rvecs, tvecs, grid, _fitted_terms(flags), fixed))
+    objects = [grid[r] for r in rows]
+    _, K, d, rvecs, tvecs, *_ = _bundle(objects, points, size, flags)
+    K0 = cv2.initCameraMatrix2D([o.astype(np.float32) for o in objects], [p.astype(np.float32) for p in points], size)
+    poses0 = [cv2.solvePnP(o, p, K0, None)[1:] for o, p in zip(objects, points)]
+    fits = [dot_bundle(rows, points, *start, grid, _fitted_terms(flags), fixed)
+            for start in ((K, d, rvecs, tvecs), (K0, np.zeros(5), *zip(*poses0)))]
+    b = min((f for f in fits if f.converged), key=lambda f: f.rms_px, default=fits[0])
+    b = _converged(b)
     return b.card, [b.card[r] for r in rows], (b.rms_px, b.K, b.dist, b.rvecs, b.tvecs, b.std_intrinsics,
                                                b.std_poses, b.per_view_rms_px)
 
