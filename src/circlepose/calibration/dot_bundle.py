@@ -18,8 +18,9 @@ fewer than `MIN_VIEWS` views show (its image could be anywhere on its line
 of sight) stays where it starts and its images are left out, unless it is
 one of the gauge's two whole dots.
 
-Preconditions: a start near the minimum, the flat card's calibration
-(OpenCV's ``calibrateCamera``, `multiview._bundle`) with the file's card.
+Preconditions: a start in the minimum's basin. Views that fix the camera
+can still leave more than one minimum (`multiview.released_bundle` starts
+from the flat card's calibration and from Zhang's, and keeps the lower).
 
 Returns `DotBundle`: the camera, poses and card at the minimum, the RMS
 (OpenCV's definition), each view's RMS and the formal standard deviations
