@@ -39,7 +39,7 @@ def _views(n_views, seed, noise=0.0, offsets=0.4):
 
 
 def _flat_start(rows, points):
-    """OpenCV's flat-card calibration, the contract's start."""
+    """OpenCV's flat-card calibration: one of `multiview.released_bundle`'s starts."""
     _, K, d, rvecs, tvecs = cv2.calibrateCamera([GRID[r].astype(np.float32) for r in rows],
                                                 [p.astype(np.float32) for p in points], SIZE, None, None)
     return K, d, rvecs, tvecs
