@@ -19,15 +19,6 @@ def rotate_about(axis, angle, v):
     return v * np.cos(angle) + np.cross(axis, v) * np.sin(angle) + axis * np.dot(axis, v) * (1 - np.cos(angle))
 
 
-def similar(a, b):
-    """``a`` (N, 3) moved by the similarity (rotation, translation, scale) that takes it nearest ``b`` (Umeyama):
-    a card fitted in a gauge of its own against the truth."""
-    a0, b0 = a - a.mean(axis=0), b - b.mean(axis=0)
-    U, S, Vt = np.linalg.svd(b0.T @ a0)
-    D = np.diag([1, 1, np.sign(np.linalg.det(U @ Vt))])
-    return np.trace(np.diag(S) @ D) / np.sum(a0 * a0) * a0 @ (U @ D @ Vt).T + b.mean(axis=0)
-
-
 def circle_scene(field_deg, azimuth_deg, distance, tilt_deg, tilt_dir_deg):
     """Centre at `distance` along a ray `field_deg` off the optical axis; normal tilted
     `tilt_deg` from the line of sight (0 = head-on), facing the camera."""

@@ -404,6 +404,10 @@ def cmd_calibrate_images(args) -> dict:
             for i, pts, proj in zip(cal.used, cal.image_points, cal.projected):
                 stem = os.path.splitext(os.path.basename(readable[i]))[0]
                 overlay_calibration(images[i], pts, proj, os.path.join(args.overlay, f"{stem}.overlay.png"))
+            if cal.target_points is not None:  # (--target-dots) how the card departs from the file's grid
+                from .calibration.multiview import overlay_card
+
+                overlay_card(cal.target_points, target.center, os.path.join(args.overlay, "card.png"))
         except OSError as e:
             raise UsageError(f"cannot write overlays to {args.overlay}: {e}") from None
     if args.target_out:
@@ -549,7 +553,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="write the target with its fitted shape (--target-shear, --target-warp, --target-dots) "
                          "here, for locate")
     cp.add_argument("--overlay", metavar="DIR",
-                    help="write IMAGE.overlay.png per image used: dots, projections, residuals x50")
+                    help="write IMAGE.overlay.png per image used: dots, projections, residuals x50; with "
+                         "--target-dots also card.png, how the fitted card departs from the file's grid")
     cp.add_argument("--out", metavar="FILE", help="write the camera file here instead of stdout")
     cp.add_argument("--threads", type=_threads, default=1, metavar="N",
                     help="fit this many images' dots at once (0: one per CPU core; default 1); the results are "

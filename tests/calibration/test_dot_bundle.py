@@ -9,8 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from circlepose.calibration.dot_bundle import MIN_VIEWS, dot_bundle
-from circlepose.calibration.multiview import released_bundle
-from tests.geometry import similar
+from circlepose.calibration.multiview import aligned, released_bundle
 
 K_TRUE = np.array([[540.0, 0, 322], [0, 545, 238], [0, 0, 1]])
 DIST_TRUE = np.array([-0.1, 0.05, 0.001, -0.001, 0.0])
@@ -79,7 +78,7 @@ def test_the_truth_from_views_with_dots_missing():
     np.testing.assert_allclose(b.dist[:5], DIST_TRUE, atol=1e-7)
     seen = np.ones(len(GRID), bool)
     seen[rare] = False
-    np.testing.assert_allclose(similar(b.card[seen], card[seen]), card[seen], atol=1e-6)
+    np.testing.assert_allclose(aligned(b.card[seen], card[seen]), card[seen], atol=1e-6)
     assert not b.free[rare].any() and np.array_equal(b.card[rare], GRID[rare])
     assert b.free.sum() == 3 * (len(GRID) - 3) - 1  # the gauge: two dots and a depth held
 
@@ -95,7 +94,7 @@ def test_formal_deviations_are_honest_for_white_noise():
         rows = [np.arange(len(GRID))] * len(points)
         b = dot_bundle(rows, points, *_flat_start(rows, points), GRID, range(5), FIXED)
         z.append((b.K[[0, 1, 0, 1], [0, 1, 2, 2]] - K_TRUE[[0, 1, 0, 1], [0, 1, 2, 2]]) / b.std_intrinsics[:4])
-        card_err.append(np.sqrt(np.mean(np.sum((similar(b.card, card) - card) ** 2, axis=1))))
+        card_err.append(np.sqrt(np.mean(np.sum((aligned(b.card, card) - card) ** 2, axis=1))))
     rms_z = np.sqrt(np.mean(np.square(z), axis=0))
     assert np.all((rms_z > 0.7) & (rms_z < 1.4)), rms_z
     assert np.median(card_err) < 0.2

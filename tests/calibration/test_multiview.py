@@ -7,11 +7,10 @@ import cv2
 import numpy as np
 import pytest
 
-from circlepose.calibration.multiview import (calibrate_images, deformed, ellipse_centre_bias, grid_extent,
+from circlepose.calibration.multiview import (aligned, calibrate_images, deformed, ellipse_centre_bias, grid_extent,
                                              shaped_bundle)
 from circlepose.cli import main
 from circlepose.target import load_target
-from tests.geometry import similar
 from tests.shared_data import shared_path
 
 TARGET = "examples/rct-10x10-target.json"
@@ -281,9 +280,19 @@ def test_rendered_target_warp():
         calibrate_images(views, load_target(TARGET), target_shape=("bend",))
 
 
+def test_aligned_undoes_a_similarity():
+    rng = np.random.default_rng(0)
+    points = rng.normal(0, 50, (30, 3))
+    R = cv2.Rodrigues(np.array([0.3, -1.2, 2.0]))[0]
+    moved = 0.7 * points @ R.T + [10.0, -3.0, 400.0]
+    np.testing.assert_allclose(aligned(moved, points), points, atol=1e-9)
+    mirrored = points * [1, 1, -1]  # a reflection is not a similarity: the best rotation leaves a residual
+    assert np.abs(aligned(mirrored, points) - points).max() > 1
+
+
 def _card_error(card, truth):
     """The RMS distance of a fitted card's dots from the truth's, after the similarity that its gauge leaves."""
-    return np.sqrt(np.mean(np.sum((similar(card, truth) - truth) ** 2, axis=1)))
+    return np.sqrt(np.mean(np.sum((aligned(card, truth) - truth) ** 2, axis=1)))
 
 
 def test_rendered_card_with_each_dot_off_its_grid(tmp_path, capsys):
@@ -298,7 +307,10 @@ def test_rendered_card_with_each_dot_off_its_grid(tmp_path, capsys):
         paths.append(str(tmp_path / f"{k}.png"))
         cv2.imwrite(paths[-1], view)
     args = ["calibrate", "images", *paths, "--target", TARGET, "--handedness", "back", "--target-dots"]
-    assert main([*args, "--target-out", str(tmp_path / "card.json"), "--out", str(tmp_path / "cam.json")]) == 0
+    assert main([*args, "--target-out", str(tmp_path / "card.json"), "--out", str(tmp_path / "cam.json"),
+                 "--overlay", str(tmp_path / "overlays")]) == 0
+    picture = cv2.imread(str(tmp_path / "overlays" / "card.png"))
+    assert picture is not None and picture.shape[1] == 640 and picture.min() < 100  # drawn, not blank
     cam = json.loads((tmp_path / "cam.json").read_text())
     card = load_target(str(tmp_path / "card.json"))
     truth = load_target(TARGET).center + _dot_offsets(0.4)

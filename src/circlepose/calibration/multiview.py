@@ -75,8 +75,8 @@ from ..forward import ellipse_center_shift, projected_ellipses
 from ..grid import GridError, find_grid
 from .dot_bundle import dot_bundle
 
-__all__ = ["MultiViewCalibration", "TooFewImagesError", "calibrate_images", "ellipse_centre_bias", "deformed",
-           "fit_gamma", "grid_extent", "jackknife_std", "released_bundle", "shaped_bundle"]
+__all__ = ["MultiViewCalibration", "TooFewImagesError", "aligned", "calibrate_images", "ellipse_centre_bias",
+           "deformed", "fit_gamma", "grid_extent", "jackknife_std", "overlay_card", "released_bundle", "shaped_bundle"]
 
 GRID_PARAMS = DetectParams(polarity="dark", fill_tolerance=0.3, min_contrast=8)
 DISTORTION_TERMS = {"rational": cv2.CALIB_RATIONAL_MODEL, "thin_prism": cv2.CALIB_THIN_PRISM_MODEL,
@@ -636,4 +636,44 @@ def overlay_calibration(image, points, projected, path, gain=50.0, labels=None) 
         cv2.circle(canvas, tuple(int(round(x * S)) for x in q), 3 * S, (0, 0, 255), 1, cv2.LINE_AA, 4)
         cv2.drawMarker(canvas, tuple(int(round(x)) for x in p), (0, 200, 0), cv2.MARKER_CROSS, 5, 1)
     cv2.putText(canvas, f"residuals x{gain:g}", (8, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 220, 255), 1, cv2.LINE_AA)
+    save_picture(canvas, path)
+
+
+def aligned(points, reference):
+    """``points`` (N, 3) moved by the similarity (rotation, translation, scale) that takes them nearest
+    ``reference`` (N, 3) in least squares (Umeyama 1991): a card fitted in a gauge of its own, made
+    comparable with the file's or the truth's."""
+    a0, b0 = points - points.mean(axis=0), reference - reference.mean(axis=0)
+    U, S, Vt = np.linalg.svd(b0.T @ a0)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])  # a rotation, not a reflection
+    return np.trace(np.diag(S) @ D) / np.sum(a0 * a0) * a0 @ (U @ D @ Vt).T + reference.mean(axis=0)
+
+
+def overlay_card(card, grid, path, size=640) -> None:
+    """Draw how a fitted card (`released_bundle`'s ``card``, N x 3) departs from the file's ``grid`` (N x 3,
+    planar) once `aligned` to it: each dot at its file place, an arrow to where it is in the card's plane
+    (magnified so that the longest is a third of the dots' spacing) and its depth off the plane as the
+    dot's colour (blue below, red above); written to ``path`` (raises OSError when it cannot)."""
+    moved = aligned(card, grid) - grid
+    lo, hi = grid[:, :2].min(axis=0), grid[:, :2].max(axis=0)
+    margin, scale = 50, (size - 100) / max(float(np.max(hi - lo)), 1e-12)
+    h = int(round((hi - lo)[1] * scale)) + 2 * margin + 30
+    canvas = np.full((h, size, 3), 255, np.uint8)
+    pitch = np.median(np.sort(np.linalg.norm(grid[:, None, :2] - grid[None, :, :2], axis=2), axis=1)[:, 1])
+    shift = np.linalg.norm(moved[:, :2], axis=1)
+    gain = pitch / 3 / max(float(shift.max()), 1e-12)
+    depth = max(float(np.abs(moved[:, 2]).max()), 1e-12)
+    S = 16  # subpixel drawing: coordinates in 1/16 px
+    for g, m in zip(grid, moved):
+        at = (g[:2] - lo) * scale + margin
+        t = m[2] / depth  # -1 (blue) .. 1 (red), BGR
+        colour = (int(255 * min(1, 1 - t)), int(255 * (1 - abs(t))), int(255 * min(1, 1 + t)))
+        cv2.circle(canvas, tuple(int(round(x * S)) for x in at), int(0.15 * pitch * scale * S), colour, -1,
+                   cv2.LINE_AA, 4)
+        cv2.arrowedLine(canvas, tuple(int(round(x * S)) for x in at),
+                        tuple(int(round(x * S)) for x in at + gain * m[:2] * scale), (0, 0, 0), 1, cv2.LINE_AA, 4,
+                        0.2)
+    cv2.putText(canvas, f"in-plane x{gain:.3g} (longest {shift.max():.3g}); depth -{depth:.3g} (blue) .. "
+                f"+{depth:.3g} (red), target units, after the best similarity", (8, h - 12),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
     save_picture(canvas, path)
