@@ -397,7 +397,7 @@ def cmd_calibrate_images(args) -> dict:
     if args.overlay:
         import os
 
-        from .calibration.multiview import overlay_calibration
+        from .calibration.multiview import overlay_calibration, overlay_card
 
         try:
             os.makedirs(args.overlay, exist_ok=True)
@@ -405,8 +405,6 @@ def cmd_calibrate_images(args) -> dict:
                 stem = os.path.splitext(os.path.basename(readable[i]))[0]
                 overlay_calibration(images[i], pts, proj, os.path.join(args.overlay, f"{stem}.overlay.png"))
             if cal.target_points is not None:  # (--target-dots) how the card departs from the file's grid
-                from .calibration.multiview import overlay_card
-
                 overlay_card(cal.target_points, target.center, os.path.join(args.overlay, "card.png"))
         except OSError as e:
             raise UsageError(f"cannot write overlays to {args.overlay}: {e}") from None

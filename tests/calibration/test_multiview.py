@@ -295,6 +295,12 @@ def _card_error(card, truth):
     return np.sqrt(np.mean(np.sum((aligned(card, truth) - truth) ** 2, axis=1)))
 
 
+def _assert_rendered_camera(K, std):
+    """`_rendered_views`' camera (`RENDER_K`) found within 4 of the reported deviations ``std``."""
+    for name, (i, j) in (("fx", (0, 0)), ("fy", (1, 1)), ("cx", (0, 2)), ("cy", (1, 2))):
+        assert abs(K[i, j] - RENDER_K[i][j]) < 4 * std[name], name
+
+
 def test_rendered_card_with_each_dot_off_its_grid(tmp_path, capsys):
     """Every dot off the file's grid by up to 0.4 mm, in the card's plane and out of it, rendered: ``calibrate
     images --target-dots`` puts each dot where it is (after the similarity that the release-object method's
@@ -316,10 +322,7 @@ def test_rendered_card_with_each_dot_off_its_grid(tmp_path, capsys):
     truth = load_target(TARGET).center + _dot_offsets(0.4)
     assert np.array_equal(card.ids, load_target(TARGET).ids)
     assert _card_error(card.center, truth) < 0.03
-    K = np.array(cam["K"])
-    for name, got, value in (("fx", K[0, 0], 540.0), ("fy", K[1, 1], 545.0), ("cx", K[0, 2], 322.0),
-                             ("cy", K[1, 2], 238.0)):
-        assert abs(got - value) < 4 * cam["std"][name], name
+    _assert_rendered_camera(np.array(cam["K"]), cam["std"])
     plain = calibrate_images(_rendered_views(5, offsets=0.4), load_target(TARGET), handedness="back")
     assert cam["rms_px"] < 0.01 and plain.rms_px > 10 * cam["rms_px"] and cam["target_dots_moved"] > 0.3
     capsys.readouterr()
@@ -345,10 +348,7 @@ def test_each_dot_fitted_from_views_with_dots_hidden():
     cal = calibrate_images(views, target, handedness="back", target_shape=("dots",))
     assert cal.used == list(range(5)) and cal.n_dots == 5 * len(target) - 12
     assert _card_error(cal.fitted_target(target).center, target.center + _dot_offsets(0.4)) < 0.03
-    K = cal.camera.K
-    for name, got, value in (("fx", K[0, 0], 540.0), ("fy", K[1, 1], 545.0), ("cx", K[0, 2], 322.0),
-                             ("cy", K[1, 2], 238.0)):
-        assert abs(got - value) < 4 * cal.std[name], name
+    _assert_rendered_camera(cal.camera.K, cal.std)
 
 
 def test_a_plain_grid_seen_close_is_not_taken_for_a_marked_one():

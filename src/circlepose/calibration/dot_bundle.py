@@ -184,15 +184,15 @@ def dot_bundle(rows, points, K, dist, rvecs, tvecs, card, terms, fixed, intrinsi
     free, entered = _free_coordinates(rows, n, fixed)
     keep = [entered[r] for r in rows]
     rows, points = [r[k] for r, k in zip(rows, keep)], [p[k] for p, k in zip(points, keep)]
+    m = sum(len(r) for r in rows)
+    dof = 2 * m - (len(intrinsics) + len(terms) + 6 * len(rows) + int(free.sum()))
     try:
         state, cost, sse, blocks, it, converged = _minimise(rows, points, (K, dist, rvecs, tvecs, card), intrinsics,
-                                                            terms, free, max_iter, tol)
+                                                            terms, free, max_iter, tol, max(dof, 1))
         *_, S_inv = _solve(*blocks, free, 0.0)
     except np.linalg.LinAlgError:
         raise ValueError("these views do not fix the camera and each dot (too few, or all alike?)") from None
     K, dist, rvecs, tvecs, card = state
-    m = sum(len(r) for r in rows)
-    dof = 2 * m - (len(S_inv) + int(free.sum()))
     var = np.diag(S_inv) * (cost / dof if dof > 0 else np.inf)
     with np.errstate(invalid="ignore"):  # (a variance rounded below zero: views that hardly fix it, inf)
         std = np.where(var >= 0, np.sqrt(np.abs(var)), np.inf)
@@ -207,13 +207,11 @@ def dot_bundle(rows, points, K, dist, rvecs, tvecs, card, terms, fixed, intrinsi
                      converged=converged)
 
 
-def _minimise(rows, points, state, intrinsics, terms, free, max_iter, tol):
+def _minimise(rows, points, state, intrinsics, terms, free, max_iter, tol, dof):
     """Levenberg-Marquardt from ``state``: ``(state, cost, per_view_sse, blocks, iterations, converged)`` at
-    the end, ``blocks`` `_linearise`'s there."""
+    the end, ``blocks`` `_linearise`'s there; ``dof`` the residuals' degrees of freedom (`dot_bundle`'s stop)."""
     cost, sse, *blocks = _linearise(rows, points, *state, intrinsics, terms)
-    n_res = sum(2 * len(r) for r in rows)
-    dof = max(n_res - len(blocks[0]) - int(free.sum()), 1)
-    floor = 1e-18 * n_res  # residuals of 1e-9 px: exact data, at the minimum
+    floor = 1e-18 * sum(2 * len(r) for r in rows)  # residuals of 1e-9 px: exact data, at the minimum
     lam, nu = 1e-6, 2.0
     for it in range(1, max_iter + 1):
         d_cam, d_dot, predicted, _ = _solve(*blocks, free, lam)

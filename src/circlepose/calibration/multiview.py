@@ -415,7 +415,7 @@ def _fit_shape(objects, points, size, flags, terms, extent, start, guess):
     return shape, std, results[tuple(x)]
 
 
-def released_bundle(rows, points, size, flags, grid, fixed):
+def released_bundle(rows, points, size, flags, grid, fixed, start=None):
     """The bundle adjustment with each dot's position fitted too: ``(card, objects, results)``, ``card`` (N, 3)
     the dots of ``grid`` (N, 3, the target file's) where they are, ``objects`` each view's dots on it (its
     ``rows`` of ``grid``), ``results`` `_bundle`'s layout: ``(rms, K, dist, rvecs, tvecs, std_intrinsics,
@@ -431,15 +431,22 @@ def released_bundle(rows, points, size, flags, grid, fixed):
     z) is OpenCV's release-object method's, and on views that show every dot
     the two agree (`tests/calibration/test_dot_bundle.py`). What it gains on
     the rct photographs: the module's contract.
+
+    ``start``: ``(K, dist, rvecs, tvecs, card)``, a solution for nearly the
+    same points (the previous pass's, `_calibrate`), the one start then.
     """
-    objects = [grid[r] for r in rows]
-    _, K, d, rvecs, tvecs, *_ = _bundle(objects, points, size, flags)
-    K0 = cv2.initCameraMatrix2D([o.astype(np.float32) for o in objects], [p.astype(np.float32) for p in points], size)
-    poses0 = [cv2.solvePnP(o, p, K0, None)[1:] for o, p in zip(objects, points)]
-    fits = [dot_bundle(rows, points, *start, grid, _fitted_terms(flags), fixed)
-            for start in ((K, d, rvecs, tvecs), (K0, np.zeros(5), *zip(*poses0)))]
-    b = min((f for f in fits if f.converged), key=lambda f: f.rms_px, default=fits[0])
-    b = _converged(b)
+    if start is not None:
+        K, d, rvecs, tvecs, card = start
+        fits = [dot_bundle(rows, points, K, d, rvecs, tvecs, card, _fitted_terms(flags), fixed)]
+    else:
+        objects = [grid[r] for r in rows]
+        _, K, d, rvecs, tvecs, *_ = _bundle(objects, points, size, flags)
+        K0 = cv2.initCameraMatrix2D([o.astype(np.float32) for o in objects], [p.astype(np.float32) for p in points],
+                                    size)
+        poses0 = [cv2.solvePnP(o, p, K0, None)[1:] for o, p in zip(objects, points)]
+        fits = [dot_bundle(rows, points, *s, grid, _fitted_terms(flags), fixed)
+                for s in ((K, d, rvecs, tvecs), (K0, np.zeros(5), *zip(*poses0)))]
+    b = _converged(min((f for f in fits if f.converged), key=lambda f: f.rms_px, default=fits[0]))
     return b.card, [b.card[r] for r in rows], (b.rms_px, b.K, b.dist, b.rvecs, b.tvecs, b.std_intrinsics,
                                                b.std_poses, b.per_view_rms_px)
 
@@ -497,9 +504,10 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
     dots = shape_terms == ("dots",)
     card = None
     for p in range(passes):
-        if dots:
+        if dots:  # (each pass after the first from the one before: the points move by hundredths of a pixel)
+            warm = None if card is None else (K, dist, rvecs, tvecs, card)
             card, objects, (rms, K, dist, rvecs, tvecs, std_int, _, per_view) = released_bundle(
-                rows_used, points, size, flags, obj_all, cols - 1)
+                rows_used, points, size, flags, obj_all, cols - 1, warm)
             shape_std = {}
         else:
             shape, shape_std, (rms, K, dist, rvecs, tvecs, std_int, _, per_view) = shaped_bundle(
