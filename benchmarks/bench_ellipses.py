@@ -10,8 +10,9 @@ pixel ellipses are exact. For each method: mean |centre error|, mean
 median time per frame on one thread, and the ratio to OpenCV's in the same
 run. Then whether each circle's reported ``center_std_px`` is honest (the
 RMS of error / std: 1 if so), the default's time by stage and with the
-scene's camera (`circlepose locate`'s path) and with it distorted, on every core (``threads=0``: the
-one-core figures are the goal's; this one is what a user with more cores gets), and on the same
+scene's camera (`circlepose locate`'s path) and with it distorted (Tsai's
+model and OpenCV's), on every core (``threads=0``: the one-core figures are
+the goal's; this one is what a user with more cores gets), and on the same
 frames padded to 4x the area (the same circles: only the per-frame detection
 should grow).
 Methods:
@@ -165,14 +166,21 @@ def _best(f, repeats=5):
 def stage_times(frames, cameras, t_cv):
     """The default pipeline's time by stage; with the scene's camera (`circlepose locate`'s path), which has no
     distortion, so that its ideal pixels are the pixels; with the same camera given a distortion (the fit
-    again on the undistorted image plane; only its time is measured); and its growth with the frame's area."""
+    again on the undistorted image plane; only its time is measured), Tsai's (closed-form undistortion) and
+    OpenCV's (Newton per pixel); and its growth with the frame's area."""
     cores = thread_count(0)
     rows = {"detection": [], "+ edges and edge fit": [], "+ grey-level fit (default)": [],
             f"default, {cores} threads (threads=0)": [], "default, with the camera": [],
-            "default, with a distorted camera": [], "default, frame padded to 4x area": [],
+            "default, with a distorted camera": [], "default, with an OpenCV-model camera": [],
+            "default, frame padded to 4x area": [],
             "opencv, frame padded to 4x area": []}
     for (img, pol), cam_dict in zip(frames, cameras):
         cam, distorted = camera_from_dict(cam_dict), camera_from_dict({**cam_dict, "kappa1": 4e-4})
+        # The same pinhole in OpenCV's model, with a typical webcam's distortion (undistorted by Newton per pixel).
+        K = [[cam_dict["f"] * cam_dict["sx"] / cam_dict["dx"], 0, cam_dict["Cx"]],
+             [0, cam_dict["f"] / cam_dict["dy"], cam_dict["Cy"]], [0, 0, 1]]
+        opencv_cam = camera_from_dict({"model": "opencv", "width": cam_dict["width"], "height": cam_dict["height"],
+                                       "K": K, "dist": [-0.1, 0.05, 1e-4, -1e-4, 0.0]})
         big = np.pad(img, ((0, img.shape[0]), (0, img.shape[1])), mode="edge")
         rows["detection"].append(_best(lambda: detect_blobs(img, DetectParams(polarity=pol))))
         rows["+ edges and edge fit"].append(_best(lambda: find_ellipses(img, polarity=pol, refine="none")))
@@ -181,12 +189,14 @@ def stage_times(frames, cameras, t_cv):
         rows["default, with the camera"].append(_best(lambda: find_ellipses(img, camera=cam, polarity=pol)))
         rows["default, with a distorted camera"].append(_best(lambda: find_ellipses(img, camera=distorted,
                                                                                     polarity=pol)))
+        rows["default, with an OpenCV-model camera"].append(_best(lambda: find_ellipses(img, camera=opencv_cam,
+                                                                                        polarity=pol)))
         rows["default, frame padded to 4x area"].append(_best(lambda: find_ellipses(big, polarity=pol)))
         rows["opencv, frame padded to 4x area"].append(_best(lambda: opencv_pipeline(big, pol)))
-    print(f"\n{'stage (cumulative)':<34} {'ms/frame':>9} {'vs opencv':>10}")
+    print(f"\n{'stage (cumulative)':<38} {'ms/frame':>9} {'vs opencv':>10}")
     for name, ts in rows.items():
         t = statistics.median(ts)
-        print(f"{name:<34} {1e3 * t:>9.2f} {t / t_cv:>9.1f}x")
+        print(f"{name:<38} {1e3 * t:>9.2f} {t / t_cv:>9.1f}x")
 
 
 if __name__ == "__main__":

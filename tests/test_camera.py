@@ -68,9 +68,15 @@ def _assert_round_trip(dist, n):
     xy = cam.pixel_to_image(uv)
     ok = np.isfinite(xy).all(axis=1)
     # A model can fold over inside the frame for strong barrel coefficients;
-    # where it does not, undistortion inverts distortion exactly.
+    # where it does not, undistortion inverts distortion to rounding (Newton stops without checking its
+    # last step where it converges quadratically: `camera._undistort_point`), and so do the ideal
+    # pixels, the image stage's path.
     assert ok.mean() > 0.5
-    assert np.abs(cam.image_to_pixel(xy[ok]) - uv[ok]).max() < 1e-9
+    assert np.abs(cam.image_to_pixel(xy[ok]) - uv[ok]).max() < 2e-12
+    ideal = cam.pixel_to_ideal(uv)
+    np.testing.assert_array_equal(np.isfinite(ideal).all(axis=1), ok)
+    back = np.linalg.solve(cam.K, np.c_[ideal[ok], np.ones(ok.sum())].T).T[:, :2]
+    assert np.abs(cam.image_to_pixel(back) - uv[ok]).max() < 2e-12
 
 
 def test_opencv_typical_full_frame():

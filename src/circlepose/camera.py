@@ -130,21 +130,32 @@ def _residual_jacobian(x, y, xd, yd, d, full):
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
 def _undistort_point(xd, yd, d, r2_fold, full):
-    """Newton from a distorted point on the full model or the plain one; NaN where it fails."""
+    """Newton from a distorted point on the full model or the plain one; NaN where it fails.
+
+    It stops at a step of rounding size or, away from the fold (``det J > 1/4``), at a step under 1e-9 from a
+    residual under 1e-8: the error after it is of the order of its square, so the evaluation that would
+    confirm it is skipped (two evaluations a point, not three, on typical lenses; the image stage with an
+    OpenCV-model camera is 15% faster).
+    """
     x, y = xd, yd
+    scale = 1.0 + abs(xd) + abs(yd)
+    fx, fy, jxx, jxy, jyx, jyy = _residual_jacobian(x, y, xd, yd, d, full)
     for _ in range(60):
-        fx, fy, jxx, jxy, jyx, jyy = _residual_jacobian(x, y, xd, yd, d, full)
         det = jxx * jyy - jxy * jyx
-        sx = (jyy * fx - jxy * fy) / det
-        sy = (jxx * fy - jyx * fx) / det
+        idet = 1.0 / det
+        sx = (jyy * fx - jxy * fy) * idet
+        sy = (jxx * fy - jyx * fx) * idet
         x -= sx
         y -= sy
-        if max(abs(sx), abs(sy)) <= 1e-15 * (1.0 + abs(x) + abs(y)):
+        step = max(abs(sx), abs(sy))
+        if step <= 1e-9 * (1.0 + abs(x) + abs(y)) and det > 0.25 and max(abs(fx), abs(fy)) <= 1e-8 * scale:
+            return (x, y) if x * x + y * y < r2_fold else (math.nan, math.nan)
+        fx, fy, jxx, jxy, jyx, jyy = _residual_jacobian(x, y, xd, yd, d, full)
+        if not step > 1e-15 * (1.0 + abs(x) + abs(y)):  # (NaN too)
             break
     # Accept only a true root on the model's own sheet, inside the first fold
     # of the radial map (strong coefficients have far roots on outer branches).
-    fx, fy, jxx, jxy, jyx, jyy = _residual_jacobian(x, y, xd, yd, d, full)
-    good = (max(abs(fx), abs(fy)) <= 1e-12 * (1.0 + abs(xd) + abs(yd)) and x * x + y * y < r2_fold
+    good = (max(abs(fx), abs(fy)) <= 1e-12 * scale and x * x + y * y < r2_fold
             and jxx * jyy - jxy * jyx > 0.0)
     return (x, y) if good else (math.nan, math.nan)
 
@@ -175,11 +186,12 @@ _TSAI, _OPENCV = 0.0, 1.0  # `ideal_map`'s first number
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
-def _opencv_ideal(m, u, v, full):
-    """One pixel through OpenCV's model to ideal pixels (`ideal_pixels`' ``m``)."""
+def _opencv_ideal(m, u, v, full, ifx, ify):
+    """One pixel through OpenCV's model to ideal pixels (`ideal_pixels`' ``m``; ``ifx, ify``: ``1 / fx, 1 / fy``,
+    as divisions cost more than the rest of a point's arithmetic)."""
     fx, s, cx, fy, cy = m[1], m[2], m[3], m[4], m[5]
-    yd = (v - cy) / fy
-    xd = (u - cx - s * yd) / fx
+    yd = (v - cy) * ify
+    xd = (u - cx - s * yd) * ifx
     if m[8]:  # the sensor's tilt undone exactly
         t = m[23:32]
         w = t[6] * xd + t[7] * yd + t[8]
@@ -201,11 +213,13 @@ def ideal_pixels(m, u, v):
             g = 1.0 + k * (xd * xd + yd * yd)
             x[i], y[i] = cx + du * g, cy + dv * g
     elif m[7]:  # (one loop per OpenCV model, each with a constant ``full``, as `_opencv_undistort`)
+        ifx, ify = 1.0 / m[1], 1.0 / m[4]
         for i in range(u.shape[0]):
-            x[i], y[i] = _opencv_ideal(m, u[i], v[i], True)
+            x[i], y[i] = _opencv_ideal(m, u[i], v[i], True, ifx, ify)
     else:
+        ifx, ify = 1.0 / m[1], 1.0 / m[4]
         for i in range(u.shape[0]):
-            x[i], y[i] = _opencv_ideal(m, u[i], v[i], False)
+            x[i], y[i] = _opencv_ideal(m, u[i], v[i], False, ifx, ify)
     return x, y
 
 
