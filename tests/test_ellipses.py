@@ -159,8 +159,9 @@ def test_distortion_and_camera_give_the_image_plane_conic():
 @pytest.mark.parametrize("model", ["tsai", "opencv"])
 @pytest.mark.parametrize("settings", [{}, {"refine": "none"}, {"edges": "moment"}])
 def test_a_camera_without_distortion_takes_the_pixel_fit_as_the_ideal_one(model, settings):
-    # Its ideal pixels are its pixels: no second fit, and the same ellipses (to 0.02 std) as through the
-    # undistortion with a distortion too small to move anything (1e-18 px at the frame's corner).
+    # Its ideal pixels are its pixels: no second fit, and the same ellipses as through the undistortion with
+    # a distortion too small to move anything (1e-18 px at the frame's corner), which starts each fit where
+    # the pixels' started (measured: 1e-11 std apart; the edge fit alone, 0.02 std).
     opencv = {"camera": {"model": "opencv", "width": 640, "height": 480, "R": rot_x(13.0), "T": [-92.5, -74.0, 1200.0],
                          "K": [[1000.0, 0, 320.0], [0, 1000.0, 240.0], [0, 0, 1]], "dist": [0, 0, 0, 0]}}
     img, truth = seed_plate(**({} if model == "tsai" else opencv))
@@ -171,13 +172,14 @@ def test_a_camera_without_distortion_takes_the_pixel_fit_as_the_ideal_one(model,
     found, through, alone = (find_ellipses(img, camera=c, **settings) for c in (plain, tiny, None))
     assert len(found) == len(through) == len(alone) == 30
     for f, t, a in zip(found, through, alone):
-        assert {k: f[k] for k in a} == a  # the pixel record is the one without a camera
+        # The pixel record is the one without a camera, through the undistortion too.
+        assert {k: f[k] for k in a} == a and {k: t[k] for k in a} == a
         e, et = f["ellipse_ideal"], t["ellipse_ideal"]
         assert e["center"] == f["center"] and e["semi_axes"] == f["semi_axes"]
         std = np.sqrt(np.diag(et["cov"]))
         np.testing.assert_allclose(np.sqrt(np.diag(e["cov"])), std, rtol=0.01)
-        assert np.abs(np.subtract([*e["center"], *e["semi_axes"]], [*et["center"], *et["semi_axes"]])
-                      / std[:4]).max() < 0.02
+        apart = np.abs(np.subtract([*e["center"], *e["semi_axes"]], [*et["center"], *et["semi_axes"]])) / std[:4]
+        assert apart.max() < (0.02 if settings else 1e-6)
         np.testing.assert_allclose(f["conic_image"], t["conic_image"], rtol=1e-5, atol=1e-12)
 
 

@@ -97,18 +97,20 @@ def _std_or_none(variances):
     return [math.sqrt(v) if math.isfinite(v) and v >= 0 else None for v in map(float, variances)]
 
 
-def _image_plane_fit(img, camera, px, py, q_px, cand, blur_px, refine, clip, others, correlation_px):
-    """The conic on the image plane, in the seed's order: undistort the edge points ``(px, py)``, then fit,
-    from ``q_px``, their fit in pixels (`_ideal_chain`).
+def _image_plane_fit(img, camera, px, py, q_px, seed, cand, blur_px, sigma, refine, correct, clip, others,
+                     correlation_px):
+    """The conic on the image plane, in the seed's order: undistort, then fit (`_ideal_chain`), from the edge
+    points ``(px, py)``, their fit ``q_px`` in pixels and the grey-level fit's start there, ``seed`` (NaN:
+    none).
 
     The fit happens in "ideal pixels", ``H_px_from_image`` applied to the
     undistorted image plane, where the image of a circle is an exact ellipse
     and the pixel-sized noise and blur of the grey-level model still hold;
     ``H^-1`` carries the result to the image plane.
     """
-    status, n, q, cov, grey_status = _ideal_chain(img, camera.ideal_map, px, py, q_px, cand.inside_level,
-                                                  cand.outside_level, blur_px, refine == "grey", *clip, others,
-                                                  correlation_px)
+    status, n, q, cov, grey_status = _ideal_chain(img, camera.ideal_map, px, py, q_px, seed, cand.inside_level,
+                                                  cand.outside_level, blur_px, sigma, refine == "grey", correct,
+                                                  *clip, others, correlation_px)
     if status:
         return {"error_image": f"need at least {MIN_POINTS} points, got {n}" if status == 1 else "the fit diverged"}
     warning = GREY_WARNINGS.get(grey_status)
@@ -123,14 +125,40 @@ def _ideal_record(q, cov):
                               "cov": np.where(np.isfinite(cov), cov, -1.0).tolist()}}
 
 
+SEED_SAMPLES = 24  # points of an ellipse in pixels that `_ideal_seed` undistorts
+
+
 @numba.njit(cache=True, nogil=True)
-def _ideal_chain(light, m, px, py, q_px, inside, outside, blur_px, grey, lo, hi, others, correlation_px):
-    """`_image_plane_fit`'s arithmetic, compiled (as numpy calls it cost twice the fits): the edge points
-    through the camera's ``m`` (`camera.ideal_pixels`; those where it fails left out), `fit.fit_core` from
-    ``q_px``, then `refine.grey_fit_ideal` (``grey``), or the edge fit's covariance with the points'
-    correlation when there is no grey-level fit. Returns ``(status, n, q, cov, grey_status)``: ``status`` 0,
-    or 1 (``n`` points, too few) or 2 (the edge fit diverged); ``grey_status`` the grey-level fit's
-    (`refine._REASONS`)."""
+def _ideal_chain(light, m, px, py, q_px, seed, inside, outside, blur_px, sigma, grey, correct, lo, hi, others,
+                 correlation_px):
+    """`_image_plane_fit`'s arithmetic, compiled (as numpy calls it cost twice the fits).
+
+    With ``grey`` and the grey-level fit's start in pixels (``seed``), `refine.grey_fit_ideal` starts from
+    that start carried to ideal pixels (`_ideal_seed`), with the same levels and blur, so that where the
+    distortion vanishes it is the fit in pixels. Its fallback, and the result without it: the edge
+    points, corrected for the blur (``correct``: `edges.curvature_shift` with ``sigma`` and a refit in
+    pixels, as the image stage does without the grey-level fit), through the camera's ``m``
+    (`camera.ideal_pixels`; those where it fails left out), `fit.fit_core` from ``q_px``, then (``grey``
+    with no ``seed``) `refine.grey_fit_ideal` from it, or the edge fit's covariance with the points'
+    correlation. Returns ``(status, n, q, cov, grey_status)``: ``status`` 0, or 1 (``n`` points, too
+    few) or 2 (the edge fit diverged); ``grey_status`` the grey-level fit's (`refine._REASONS`).
+    """
+    grey_status = 0
+    seeded = grey and np.all(np.isfinite(seed))
+    if seeded:
+        q5 = _ideal_seed(m, seed)
+        grey_status = 3  # (`refine._REASONS`: no ellipse to fit from)
+        if fit_ok(q5):
+            g, g_cov, _, grey_status = grey_fit_ideal(light, m, q5, seed, inside, outside, blur_px, BAND_SIGMAS, lo,
+                                                      hi, others)
+            if grey_status == 0:
+                return 0, px.shape[0], g[:5].copy(), g_cov, 0
+    if correct and math.isfinite(sigma) and fit_ok(q_px):
+        px, py = px.copy(), py.copy()
+        curvature_shift(px, py, q_px, sigma)
+        q_px, _, _, _ = fit_core(px, py, q_px, False, 50, 0.0)
+        if not fit_ok(q_px):
+            return 2, px.shape[0], q_px, np.full((5, 5), np.nan), 0
     x, y = ideal_pixels(m, px, py)
     keep = np.isfinite(x) & np.isfinite(y)
     x, y = x[keep], y[keep]
@@ -139,8 +167,7 @@ def _ideal_chain(light, m, px, py, q_px, inside, outside, blur_px, grey, lo, hi,
     q, cov, d, w = fit_core(x, y, q_px, False, 50, 0.0)  # (all arguments: an omitted one compiles it again)
     if not fit_ok(q):
         return 2, x.shape[0], q, cov, 0
-    grey_status = 0
-    if grey:
+    if grey and not seeded:
         g, g_cov, _, grey_status = grey_fit_ideal(light, m, q, q_px, inside, outside, blur_px, BAND_SIGMAS, lo, hi,
                                                   others)
         if grey_status == 0:
@@ -148,6 +175,24 @@ def _ideal_chain(light, m, px, py, q_px, inside, outside, blur_px, grey, lo, hi,
     if correlation_px > 0:  # (at the final ellipse: `fit_core`'s own is at its last step's start)
         cov = correlated_covariance(x, y, q, d, w, correlation_px)
     return 0, x.shape[0], q, cov, grey_status
+
+
+@numba.njit(cache=True, nogil=True)
+def _ideal_seed(m, q):
+    """The ellipse ``q`` in pixels carried to ideal pixels: the ellipse through `SEED_SAMPLES` of its points
+    undistorted (`camera.ideal_pixels`), started at its centre's image (NaN where a point's undistortion
+    fails). The image of an ellipse is an ellipse only to second order in its size; it is a start."""
+    t = np.arange(SEED_SAMPLES) * (2.0 * math.pi / SEED_SAMPLES)
+    ct, st = math.cos(q[4]), math.sin(q[4])
+    cu, su = q[2] * np.cos(t), q[3] * np.sin(t)
+    x, y = ideal_pixels(m, np.append(q[0] + cu * ct - su * st, q[0]),
+                        np.append(q[1] + cu * st + su * ct, q[1]))
+    q0 = q[:5].copy()
+    q0[0], q0[1] = x[-1], y[-1]
+    x, y = x[:-1], y[:-1]
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y)) and math.isfinite(q0[0])):
+        return np.full(5, np.nan)
+    return fit_core(x, y, q0, False, 50, 0.0)[0]
 
 
 def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectParams | None = None,
@@ -323,12 +368,14 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
     `fit.fit_ellipse` from the blob's moments ellipse ``start``, `edges.curvature_correction`,
     `refine.refine_grey`.
 
-    Returns ``(status, q, cov, conic, px, py, blur_px, edge_rms, q_grey, grey_rms, apart, grey_status)``:
+    Returns ``(status, q, cov, conic, px, py, blur_px, edge_rms, q_grey, grey_rms, apart, grey_status,
+    sigma, seed)``:
     ``status`` 0, or 1 (too few edge points) or 2 (the edge fit diverged); ``q, cov`` the final fit's (the
     grey-level fit's unless it failed, and then ``q_grey`` and ``grey_rms`` are NaN, and ``grey_status``
     says why: `refine._REASONS`) and ``conic`` its (`conics.ellipse_params_to_conic`); ``(px, py)`` the
     edge points in the image; ``blur_px`` the edges' (`edges.EdgePoints.image_blur_px`); ``apart``
-    `_fits_apart`'s (NaN without a grey-level fit).
+    `_fits_apart`'s (NaN without a grey-level fit); ``sigma`` the edges' total blur, the gradient filter's
+    with it (`edges.blur_from_widths`); ``seed`` the grey-level fit's start (NaN: none was tried).
     """
     v0, v1, u0, u1 = roi
     gx, gy = gradient_roi(light, v0, v1, u0, u1, g0, g1)
@@ -336,10 +383,10 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
     sigma = blur_from_widths(widths)
     blur = image_blur(sigma, SIGMA_GRAD)
     px, py = pts[:, 0] + u0, pts[:, 1] + v0
-    nan = np.full(8, np.nan)
+    nan, nan5 = np.full(8, np.nan), np.full(5, np.nan)
     apart = (np.nan, np.nan)
     if px.shape[0] < MIN_POINTS:
-        return 1, start, np.full((5, 5), np.nan), nan[:6], px, py, blur, np.nan, nan, np.nan, apart, 0
+        return 1, start, np.full((5, 5), np.nan), nan[:6], px, py, blur, np.nan, nan, np.nan, apart, 0, sigma, nan5
     smoothing = 0.0 if grey else CORRELATION_PX  # (the edge fit's covariance is only needed without the grey one)
     refit = correct and math.isfinite(sigma)
     q, cov, d, _ = fit_core(px, py, start, False, 50, 0.0 if refit else smoothing)
@@ -347,11 +394,12 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
         curvature_shift(px, py, q, sigma)
         q, cov, d, _ = fit_core(px, py, q, False, 50, smoothing)
     if not fit_ok(q):
-        return 2, q, cov, nan[:6], px, py, blur, np.nan, nan, np.nan, apart, 0
+        return 2, q, cov, nan[:6], px, py, blur, np.nan, nan, np.nan, apart, 0, sigma, nan5
     edge_rms = math.sqrt(d @ d / d.shape[0])
     # An edge fit unlike the blob is refused (`_one_candidate`), so no grey-level fit on its band: on the rct
     # photographs' clutter such fits are hundreds of pixels across, and their bands cost two thirds of the stage.
     grey_status = 0
+    seed = nan5
     if grey and _like_the_blob(q, start):
         seed = q.copy()
         if not correct and math.isfinite(sigma):
@@ -365,9 +413,10 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
         g, g_cov, r, grey_status = grey_fit_image(light, seed, inside, outside, blur, BAND_SIGMAS, lo, hi, others)
         if grey_status == 0:
             return (0, g[:5].copy(), g_cov, ellipse_params_to_conic(g), px, py, blur, edge_rms, g,
-                    math.sqrt(r @ r / r.shape[0]), _fits_apart(px, py, q, cov, d, g, g_cov), 0)
+                    math.sqrt(r @ r / r.shape[0]), _fits_apart(px, py, q, cov, d, g, g_cov), 0, sigma, seed)
         cov = correlated_covariance(px, py, q, d, np.ones(d.shape[0]), CORRELATION_PX)
-    return 0, q, cov, ellipse_params_to_conic(q), px, py, blur, edge_rms, nan, np.nan, apart, grey_status
+    return (0, q, cov, ellipse_params_to_conic(q), px, py, blur, edge_rms, nan, np.nan, apart, grey_status, sigma,
+            seed)
 
 
 FITS_APART_STD = 4.0  # `_fits_apart`'s limit for a warning
@@ -432,11 +481,15 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
             q = [*fit.center.tolist(), *fit.semi_axes.tolist()]
             geometry = (q[:2], q[2:], fit.angle_deg, fit.conic.tolist())
             px, py, q_px = pts[:, 0], pts[:, 1], fit.params
+        seed, sigma, correct_ideal = np.full(5, np.nan), np.nan, False  # (its points are corrected)
     else:
-        # The grey-level fit models the blur itself: the corrected edge fit is only needed without it, or to
-        # seed the fit in ideal pixels.
-        correct = correct_bias and (refine == "none" or undistort)
-        status, q, cov, conic, px, py, edge_blur, edge_rms, g, g_rms, (apart_px, apart_std), grey_status = (
+        # The grey-level fit models the blur itself: the corrected edge fit is only needed without it (in ideal
+        # pixels too, where `_ideal_chain` starts its grey-level fit where this one started, and corrects the
+        # edges itself where it falls back to them).
+        correct = correct_bias and refine == "none"
+        correct_ideal = correct_bias and not correct
+        (status, q, cov, conic, px, py, edge_blur, edge_rms, g, g_rms, (apart_px, apart_std), grey_status, sigma,
+         seed) = (
             _gradient_chain(img, cand.roi, *gaussian_kernels(SIGMA_GRAD), cand.label_mask,
                             1.0 if cand.polarity == "dark" else -1.0, start, cand.inside_level, cand.outside_level,
                             correct, refine == "grey", *clip, others))
@@ -472,8 +525,9 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
     rec.update({"fit_rms_px": edge_rms, "grey_rms": grey_rms, "center_std_px": _std_or_none((cov[0, 0], cov[1, 1])),
                 "blur_px": finite_or_none(blur)})
     if undistort:
-        ideal = _image_plane_fit(img, camera, np.ascontiguousarray(px), np.ascontiguousarray(py), q_px, cand,
-                                 edge_blur, refine, clip, others, 0.0 if edges == "moment" else CORRELATION_PX)
+        ideal = _image_plane_fit(img, camera, np.ascontiguousarray(px), np.ascontiguousarray(py), q_px, seed, cand,
+                                 edge_blur, sigma, refine, correct_ideal, clip, others,
+                                 0.0 if edges == "moment" else CORRELATION_PX)
         if "warning" in rec:  # (the first one found stands)
             ideal.pop("warning", None)
         rec.update(ideal)
