@@ -133,9 +133,8 @@ def _undistort_point(xd, yd, d, r2_fold, full):
     """Newton from a distorted point on the full model or the plain one; NaN where it fails.
 
     It stops at a step of rounding size or, away from the fold (``det J > 1/4``), at a step under 1e-9 from a
-    residual under 1e-8: the error after it is of the order of its square, so the evaluation that would
-    confirm it is skipped (two evaluations a point, not three, on typical lenses; the image stage with an
-    OpenCV-model camera is 15% faster).
+    residual under 1e-8: Newton's quadratic regime, where the error after the step is of the order of its
+    square, so the evaluation that would confirm it is skipped.
     """
     x, y = xd, yd
     scale = 1.0 + abs(xd) + abs(yd)
@@ -160,15 +159,77 @@ def _undistort_point(xd, yd, d, r2_fold, full):
     return (x, y) if good else (math.nan, math.nan)
 
 
+@numba.njit(cache=True, error_model="numpy", inline="always")
+def _newton_step(x, y, xd, yd, d, full):
+    """One Newton step toward the undistorted point of ``(xd, yd)`` from ``(x, y)``: the new point, the
+    step's and the residual's largest component, and the Jacobian's determinant."""
+    fx, fy, jxx, jxy, jyx, jyy = _residual_jacobian(x, y, xd, yd, d, full)
+    det = jxx * jyy - jxy * jyx
+    idet = 1.0 / det
+    sx = (jyy * fx - jxy * fy) * idet
+    sy = (jxx * fy - jyx * fx) * idet
+    return x - sx, y - sy, max(abs(sx), abs(sy)), max(abs(fx), abs(fy)), det
+
+
+@numba.njit(cache=True, error_model="numpy", inline="always")
+def _three_steps(xd, yd, x, y, c, r2_fold, full):
+    """Three Newton steps from ``(x, y)`` toward the undistorted point of ``(xd, yd)``, and whether the last
+    is in Newton's quadratic regime (`_undistort_point`'s test), the point then undistorted to rounding."""
+    x, y, _, _, _ = _newton_step(x, y, xd, yd, c, full)
+    x, y, _, _, _ = _newton_step(x, y, xd, yd, c, full)
+    x, y, step, res, det = _newton_step(x, y, xd, yd, c, full)
+    done = ((step <= 1e-9 * (1.0 + abs(x) + abs(y))) & (det > 0.25) & (res <= 1e-8 * (1.0 + abs(xd) + abs(yd)))
+            & (x * x + y * y < r2_fold))
+    return x, y, done
+
+
+@numba.njit(cache=True, error_model="numpy", inline="always")
+def _undistort_many_model(xd, yd, d, c, r2_fold, full, x, y):
+    """`_undistort_many` for one model (``full`` a constant; ``c``: ``d``'s first 12 as a tuple)."""
+    n = xd.shape[0]
+    done = np.empty(n, np.bool_)
+    for i in range(n):
+        x[i], y[i], done[i] = _three_steps(xd[i], yd[i], xd[i], yd[i], c, r2_fold, full)
+    if 8 * (n - np.count_nonzero(done)) > n:
+        # Many points far out on a strong lens: three more steps from where they are, again for every
+        # point (an indexed loop would be scalar), those done keeping their values.
+        for i in range(n):
+            u, v, ok = _three_steps(xd[i], yd[i], x[i], y[i], c, r2_fold, full)
+            keep = done[i]
+            x[i] = x[i] if keep else u
+            y[i] = y[i] if keep else v
+            done[i] = keep | ok
+    for i in range(n):
+        if not done[i]:
+            x[i], y[i] = _undistort_point(xd[i], yd[i], d, r2_fold, full)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _undistort_many(xd, yd, d, r2_fold, x, y):
+    """In place: ``(x, y)``, the undistorted points of ``(xd, yd)`` (NaN where that fails).
+
+    Every point first takes three Newton steps from itself, branch-free, so that the loop runs on the
+    CPU's vector lanes; where the third is in Newton's quadratic regime (`_undistort_point`'s test) the
+    point is done; where many are not, all take three more (those done keep theirs), and those still not
+    done go through `_undistort_point` (the fold's neighbourhood). The coefficients go in as a tuple: loads from ``d`` in the loop might
+    alias ``x, y`` and keep it scalar. Measured on 10^6 points: 4.6 ns a point through a webcam-like
+    lens, 9.5 over a strong lens's whole frame (14 with three rational terms), where `_undistort_point`
+    point by point takes 26-37.
+    """
+    c = (d[0], d[1], d[2], d[3], d[4], d[5], d[6], d[7], d[8], d[9], d[10], d[11])
+    if np.any(d[5:12] != 0.0):  # (one loop per model, each with a constant ``full``)
+        _undistort_many_model(xd, yd, d, c, r2_fold, True, x, y)
+    else:
+        _undistort_many_model(xd, yd, d, c, r2_fold, False, x, y)
+
+
 @numba.njit(cache=True, error_model="numpy")
 def _opencv_undistort(xyd, d, r2_fold, out):
-    # One loop per model, each with a constant ``full``: the plain model's is a quarter faster.
-    if np.any(d[5:12] != 0.0):
-        for i in range(xyd.shape[0]):
-            out[i, 0], out[i, 1] = _undistort_point(xyd[i, 0], xyd[i, 1], d, r2_fold, True)
-    else:
-        for i in range(xyd.shape[0]):
-            out[i, 0], out[i, 1] = _undistort_point(xyd[i, 0], xyd[i, 1], d, r2_fold, False)
+    """`_undistort_many` of points ``(N, 2)`` into ``out``."""
+    x, y = np.empty(xyd.shape[0]), np.empty(xyd.shape[0])
+    _undistort_many(np.ascontiguousarray(xyd[:, 0]), np.ascontiguousarray(xyd[:, 1]), d, r2_fold, x, y)
+    for i in range(xyd.shape[0]):
+        out[i, 0], out[i, 1] = x[i], y[i]
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -185,41 +246,34 @@ def _opencv_distort(xy, d, out):
 _TSAI, _OPENCV = 0.0, 1.0  # `ideal_map`'s first number
 
 
-@numba.njit(cache=True, error_model="numpy", inline="always")
-def _opencv_ideal(m, u, v, full, ifx, ify):
-    """One pixel through OpenCV's model to ideal pixels (`ideal_pixels`' ``m``; ``ifx, ify``: ``1 / fx, 1 / fy``,
-    as divisions cost more than the rest of a point's arithmetic)."""
-    fx, s, cx, fy, cy = m[1], m[2], m[3], m[4], m[5]
-    yd = (v - cy) * ify
-    xd = (u - cx - s * yd) * ifx
-    if m[8]:  # the sensor's tilt undone exactly
-        t = m[23:32]
-        w = t[6] * xd + t[7] * yd + t[8]
-        xd, yd = (t[0] * xd + t[1] * yd + t[2]) / w, (t[3] * xd + t[4] * yd + t[5]) / w
-    x, y = _undistort_point(xd, yd, m[9:23], m[6], full)
-    return fx * x + s * y + cx, fy * y + cy
-
-
 @numba.njit(cache=True, error_model="numpy")
 def ideal_pixels(m, u, v):
     """Pixels ``(u, v)`` to ideal pixels (`_Posed.pixel_to_ideal`) by a camera's ``m = ideal_map``; NaN where
     the undistortion fails. Compiled, so that the image stage's per-blob chain can call it."""
-    x, y = np.empty(u.shape[0]), np.empty(u.shape[0])
+    n = u.shape[0]
+    x, y = np.empty(n), np.empty(n)
     if m[0] == _TSAI:
         cx, cy, sx, sy, k = m[1], m[2], m[3], m[4], m[5]
-        for i in range(u.shape[0]):
+        for i in range(n):
             du, dv = u[i] - cx, v[i] - cy
             xd, yd = du * sx, dv * sy
             g = 1.0 + k * (xd * xd + yd * yd)
             x[i], y[i] = cx + du * g, cy + dv * g
-    elif m[7]:  # (one loop per OpenCV model, each with a constant ``full``, as `_opencv_undistort`)
-        ifx, ify = 1.0 / m[1], 1.0 / m[4]
-        for i in range(u.shape[0]):
-            x[i], y[i] = _opencv_ideal(m, u[i], v[i], True, ifx, ify)
-    else:
-        ifx, ify = 1.0 / m[1], 1.0 / m[4]
-        for i in range(u.shape[0]):
-            x[i], y[i] = _opencv_ideal(m, u[i], v[i], False, ifx, ify)
+        return x, y
+    fx, s, cx, fy, cy = m[1], m[2], m[3], m[4], m[5]
+    ifx, ify = 1.0 / fx, 1.0 / fy  # (a division costs more than the rest of a point's arithmetic here)
+    xd, yd = np.empty(n), np.empty(n)
+    for i in range(n):
+        yd[i] = (v[i] - cy) * ify
+        xd[i] = (u[i] - cx - s * (v[i] - cy) * ify) * ifx
+    if m[8]:  # the sensor's tilt undone exactly
+        t0, t1, t2, t3, t4, t5, t6, t7, t8 = m[23], m[24], m[25], m[26], m[27], m[28], m[29], m[30], m[31]
+        for i in range(n):
+            w = t6 * xd[i] + t7 * yd[i] + t8
+            xd[i], yd[i] = (t0 * xd[i] + t1 * yd[i] + t2) / w, (t3 * xd[i] + t4 * yd[i] + t5) / w
+    _undistort_many(xd, yd, m[9:23], m[6], x, y)
+    for i in range(n):
+        x[i], y[i] = fx * x[i] + s * y[i] + cx, fy * y[i] + cy
     return x, y
 
 
