@@ -79,6 +79,29 @@ def _assert_round_trip(dist, n):
     assert np.abs(cam.image_to_pixel(back) - uv[ok]).max() < 2e-12
 
 
+@pytest.mark.parametrize("dist", [[-0.4, 0.2, 1e-3, -2e-3, -0.05], [-0.4, 0.2, 1e-3, -2e-3, -0.05, 0.1, 0.02, -0.01]])
+def test_opencv_vector_undistortion_is_the_point_newton(dist):
+    """`camera._undistort_many`'s passes (three Newton steps for all, three more, the per-point Newton) give
+    each point's `_undistort_point` to rounding, and fail where it fails: on a strong lens's whole frame,
+    where most points need the later passes and a fifth to a third lie beyond the fold."""
+    from circlepose.camera import _three_steps, _undistort_point
+
+    cam = OpenCVCamera(K=[[350.0, 0.3, 318.0], [0, 350.0, 243.0], [0, 0, 1]], dist=dist)
+    uv = frame_grid(cam, 40)
+    yd = (uv[:, 1] - cam.K[1, 2]) / cam.K[1, 1]
+    xd = (uv[:, 0] - cam.K[0, 2] - cam.K[0, 1] * yd) / cam.K[0, 0]
+    full = len(dist) > 5
+    c = tuple(float(v) for v in cam._d14[:12])
+    first = np.array([_three_steps(a, b, a, b, c, cam.r2_fold, full)[2] for a, b in zip(xd, yd)])
+    assert np.mean(~first) > 1 / 8  # (so the second pass runs)
+    ref = np.array([_undistort_point(a, b, cam._d14, cam.r2_fold, full) for a, b in zip(xd, yd)])
+    out = cam.undistort(np.stack([xd, yd], axis=1))
+    ok = np.isfinite(ref).all(axis=1)
+    assert 0.5 < ok.mean() < 0.85
+    np.testing.assert_array_equal(np.isfinite(out).all(axis=1), ok)
+    assert np.all(np.abs(out[ok] - ref[ok]) <= 1e-14 * (1 + np.abs(ref[ok])))
+
+
 def test_opencv_typical_full_frame():
     cam = OpenCVCamera(K=[[600.0, 0, 320.0], [0, 610.0, 240.0], [0, 0, 1]], dist=[-0.3, 0.12, 0.001, -0.0005, -0.02])
     uv = frame_grid(cam)
