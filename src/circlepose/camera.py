@@ -128,13 +128,21 @@ def _residual_jacobian(x, y, xd, yd, d, full):
     return _plain_residual_jacobian(x, y, xd, yd, d)
 
 
+@numba.njit(cache=True, inline="always")
+def _quadratic(x, y, step, res, det, scale):
+    """Whether a Newton step to ``(x, y)``, ``step`` its largest component and ``res`` the residual's it
+    started from (``scale``: one plus the distorted point's coordinates' sizes), is in the quadratic regime
+    away from the fold (``det J > 1/4``): under 1e-9 from under 1e-8, so that the error left, of the order
+    of its square, is rounding."""
+    return (step <= 1e-9 * (1.0 + abs(x) + abs(y))) & (det > 0.25) & (res <= 1e-8 * scale)
+
+
 @numba.njit(cache=True, error_model="numpy", inline="always")
 def _undistort_point(xd, yd, d, r2_fold, full):
     """Newton from a distorted point on the full model or the plain one; NaN where it fails.
 
-    It stops at a step of rounding size or, away from the fold (``det J > 1/4``), at a step under 1e-9 from a
-    residual under 1e-8: Newton's quadratic regime, where the error after the step is of the order of its
-    square, so the evaluation that would confirm it is skipped.
+    It stops at a step of rounding size, or at one in the quadratic regime (`_quadratic`), whose
+    confirming evaluation is then skipped.
     """
     x, y = xd, yd
     scale = 1.0 + abs(xd) + abs(yd)
@@ -147,7 +155,7 @@ def _undistort_point(xd, yd, d, r2_fold, full):
         x -= sx
         y -= sy
         step = max(abs(sx), abs(sy))
-        if step <= 1e-9 * (1.0 + abs(x) + abs(y)) and det > 0.25 and max(abs(fx), abs(fy)) <= 1e-8 * scale:
+        if _quadratic(x, y, step, max(abs(fx), abs(fy)), det, scale):
             return (x, y) if x * x + y * y < r2_fold else (math.nan, math.nan)
         fx, fy, jxx, jxy, jyx, jyy = _residual_jacobian(x, y, xd, yd, d, full)
         if not step > 1e-15 * (1.0 + abs(x) + abs(y)):  # (NaN too)
@@ -174,13 +182,11 @@ def _newton_step(x, y, xd, yd, d, full):
 @numba.njit(cache=True, error_model="numpy", inline="always")
 def _three_steps(xd, yd, x, y, c, r2_fold, full):
     """Three Newton steps from ``(x, y)`` toward the undistorted point of ``(xd, yd)``, and whether the last
-    is in Newton's quadratic regime (`_undistort_point`'s test), the point then undistorted to rounding."""
+    is in the quadratic regime (`_quadratic`) inside the fold: the point then undistorted to rounding."""
     x, y, _, _, _ = _newton_step(x, y, xd, yd, c, full)
     x, y, _, _, _ = _newton_step(x, y, xd, yd, c, full)
     x, y, step, res, det = _newton_step(x, y, xd, yd, c, full)
-    done = ((step <= 1e-9 * (1.0 + abs(x) + abs(y))) & (det > 0.25) & (res <= 1e-8 * (1.0 + abs(xd) + abs(yd)))
-            & (x * x + y * y < r2_fold))
-    return x, y, done
+    return x, y, _quadratic(x, y, step, res, det, 1.0 + abs(xd) + abs(yd)) & (x * x + y * y < r2_fold)
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
@@ -209,12 +215,12 @@ def _undistort_many(xd, yd, d, r2_fold, x, y):
     """In place: ``(x, y)``, the undistorted points of ``(xd, yd)`` (NaN where that fails).
 
     Every point first takes three Newton steps from itself, branch-free, so that the loop runs on the
-    CPU's vector lanes; where the third is in Newton's quadratic regime (`_undistort_point`'s test) the
-    point is done; where many are not, all take three more (those done keep theirs), and those still not
-    done go through `_undistort_point` (the fold's neighbourhood). The coefficients go in as a tuple: loads from ``d`` in the loop might
-    alias ``x, y`` and keep it scalar. Measured on 10^6 points: 4.6 ns a point through a webcam-like
-    lens, 9.5 over a strong lens's whole frame (14 with three rational terms), where `_undistort_point`
-    point by point takes 26-37.
+    CPU's vector lanes; where the third is in the quadratic regime (`_quadratic`) the point is done;
+    where many are not, all take three more (those done keep theirs), and those still not done go
+    through `_undistort_point` (the fold's neighbourhood). The coefficients go in as a tuple: loads from
+    ``d`` in the loop might alias ``x, y`` and keep it scalar. Measured on 10^6 points: 4.6 ns a point
+    through a webcam-like lens, 9.5 over a strong lens's whole frame (14 with three rational terms),
+    where `_undistort_point` point by point takes 26-37.
     """
     c = (d[0], d[1], d[2], d[3], d[4], d[5], d[6], d[7], d[8], d[9], d[10], d[11])
     if np.any(d[5:12] != 0.0):  # (one loop per model, each with a constant ``full``)
