@@ -266,21 +266,30 @@ def ideal_pixels(m, u, v):
             g = 1.0 + k * (xd * xd + yd * yd)
             x[i], y[i] = cx + du * g, cy + dv * g
         return x, y
+    _opencv_pixels_to_image(m, u, v, x, y)
+    fx, s, cx, fy, cy = m[1], m[2], m[3], m[4], m[5]
+    for i in range(n):
+        x[i], y[i] = fx * x[i] + s * y[i] + cx, fy * y[i] + cy
+    return x, y
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _opencv_pixels_to_image(m, u, v, x, y):
+    """In place: ``(x, y)``, the undistorted normalised image-plane points of the pixels ``(u, v)`` through
+    OpenCV's model (``m``: its `ideal_map`): ``K^-1``, the sensor's tilt undone exactly, `_undistort_many`."""
+    n = u.shape[0]
     fx, s, cx, fy, cy = m[1], m[2], m[3], m[4], m[5]
     ifx, ify = 1.0 / fx, 1.0 / fy  # (a division costs more than the rest of a point's arithmetic here)
     xd, yd = np.empty(n), np.empty(n)
     for i in range(n):
         yd[i] = (v[i] - cy) * ify
         xd[i] = (u[i] - cx - s * (v[i] - cy) * ify) * ifx
-    if m[8]:  # the sensor's tilt undone exactly
+    if m[8]:
         t0, t1, t2, t3, t4, t5, t6, t7, t8 = m[23], m[24], m[25], m[26], m[27], m[28], m[29], m[30], m[31]
         for i in range(n):
             w = t6 * xd[i] + t7 * yd[i] + t8
             xd[i], yd[i] = (t0 * xd[i] + t1 * yd[i] + t2) / w, (t3 * xd[i] + t4 * yd[i] + t5) / w
     _undistort_many(xd, yd, m[9:23], m[6], x, y)
-    for i in range(n):
-        x[i], y[i] = fx * x[i] + s * y[i] + cx, fy * y[i] + cy
-    return x, y
 
 
 def _homography(M, xy):
@@ -563,10 +572,12 @@ class OpenCVCamera(_Posed):
     def pixel_to_image(self, uv) -> np.ndarray:
         """Undistorted normalised image-plane coordinates (plane ``z = 1``) of pixels."""
         uv = _points(uv, 2, "pixels")
-        fx, s, cx, fy, cy = self.K[0, 0], self.K[0, 1], self.K[0, 2], self.K[1, 1], self.K[1, 2]
-        yd = (uv[..., 1] - cy) / fy
-        xd = (uv[..., 0] - cx - s * yd) / fx
-        return self.undistort(np.stack([xd, yd], axis=-1))
+        flat = uv.reshape(-1, 2)
+        x, y = np.empty(len(flat)), np.empty(len(flat))
+        # Compiled whole: numpy's K^-1 and copies took twice the undistortion's time.
+        _opencv_pixels_to_image(self.ideal_map, np.ascontiguousarray(flat[:, 0]), np.ascontiguousarray(flat[:, 1]),
+                                x, y)
+        return np.stack([x, y], axis=-1).reshape(uv.shape)
 
     def image_to_pixel(self, xy) -> np.ndarray:
         d = self.distort(xy)
