@@ -189,9 +189,10 @@ def _three_steps(xd, yd, x, y, c, r2_fold, full):
     return x, y, _quadratic(x, y, step, res, det, 1.0 + abs(xd) + abs(yd)) & (x * x + y * y < r2_fold)
 
 
-@numba.njit(cache=True, error_model="numpy", inline="always")
+@numba.njit(cache=True, error_model="numpy")
 def _undistort_many_model(xd, yd, d, c, r2_fold, full, x, y):
-    """`_undistort_many` for one model (``full`` a constant; ``c``: ``d``'s first 12 as a tuple)."""
+    """`_undistort_many` for one model (``full`` a constant; ``c``: ``d``'s first 12 as a tuple). Compiled
+    on its own, not inlined into `_undistort_many` twice: 8.6 s of compiling, not 11."""
     n = xd.shape[0]
     done = np.empty(n, np.bool_)
     for i in range(n):
