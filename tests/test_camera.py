@@ -69,8 +69,8 @@ def _assert_round_trip(dist, n):
     ok = np.isfinite(xy).all(axis=1)
     # A model can fold over inside the frame for strong barrel coefficients;
     # where it does not, undistortion inverts distortion to rounding (Newton stops without checking its
-    # last step where it converges quadratically: `camera._undistort_point`), and so do the ideal
-    # pixels, the image stage's path.
+    # last step where it converges quadratically: `camera._quadratic`), and so do the ideal pixels, the
+    # image stage's path.
     assert ok.mean() > 0.5
     assert np.abs(cam.image_to_pixel(xy[ok]) - uv[ok]).max() < 2e-12
     ideal = cam.pixel_to_ideal(uv)

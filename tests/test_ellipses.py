@@ -177,7 +177,7 @@ def test_a_camera_without_distortion_takes_the_pixel_fit_as_the_ideal_one(model,
         e, et = f["ellipse_ideal"], t["ellipse_ideal"]
         assert e["center"] == f["center"] and e["semi_axes"] == f["semi_axes"]
         std = np.sqrt(np.diag(et["cov"]))
-        np.testing.assert_allclose(np.sqrt(np.diag(e["cov"])), std, rtol=0.01)
+        np.testing.assert_allclose(np.sqrt(np.diag(e["cov"])), std, rtol=0.01 if settings else 1e-6)
         apart = np.abs(np.subtract([*e["center"], *e["semi_axes"]], [*et["center"], *et["semi_axes"]])) / std[:4]
         assert apart.max() < (0.02 if settings else 1e-6)
         np.testing.assert_allclose(f["conic_image"], t["conic_image"], rtol=1e-5, atol=1e-12)
