@@ -190,22 +190,28 @@ def _three_steps(xd, yd, x, y, c, r2_fold, full):
 
 
 @numba.njit(cache=True, error_model="numpy")
+def _vector_pass(xd, yd, c, r2_fold, full, x, y, done):
+    """In place: three Newton steps (`_three_steps`) from ``(x, y)`` for each point not ``done``, branch-free
+    (every point steps; those done keep their values), so that the loop runs on the CPU's vector lanes."""
+    for i in range(xd.shape[0]):
+        u, v, ok = _three_steps(xd[i], yd[i], x[i], y[i], c, r2_fold, full)
+        keep = done[i]
+        x[i] = x[i] if keep else u
+        y[i] = y[i] if keep else v
+        done[i] = keep | ok
+
+
+@numba.njit(cache=True, error_model="numpy")
 def _undistort_many_model(xd, yd, d, c, r2_fold, full, x, y):
-    """`_undistort_many` for one model (``full`` a constant; ``c``: ``d``'s first 12 as a tuple). Compiled
-    on its own, not inlined into `_undistort_many` twice: 8.6 s of compiling, not 11."""
+    """`_undistort_many` for one model (``full`` a constant; ``c``: ``d``'s first 12 as a tuple). Its two passes
+    are one compiled loop (`_vector_pass`): 6 s of compiling, where the loops inlined took 11."""
     n = xd.shape[0]
-    done = np.empty(n, np.bool_)
+    done = np.zeros(n, np.bool_)
     for i in range(n):
-        x[i], y[i], done[i] = _three_steps(xd[i], yd[i], xd[i], yd[i], c, r2_fold, full)
-    if 8 * (n - np.count_nonzero(done)) > n:
-        # Many points far out on a strong lens: three more steps from where they are, again for every
-        # point (an indexed loop would be scalar), those done keeping their values.
-        for i in range(n):
-            u, v, ok = _three_steps(xd[i], yd[i], x[i], y[i], c, r2_fold, full)
-            keep = done[i]
-            x[i] = x[i] if keep else u
-            y[i] = y[i] if keep else v
-            done[i] = keep | ok
+        x[i], y[i] = xd[i], yd[i]
+    _vector_pass(xd, yd, c, r2_fold, full, x, y, done)
+    if 8 * (n - np.count_nonzero(done)) > n:  # many points far out on a strong lens: three more steps
+        _vector_pass(xd, yd, c, r2_fold, full, x, y, done)
     for i in range(n):
         if not done[i]:
             x[i], y[i] = _undistort_point(xd[i], yd[i], d, r2_fold, full)
@@ -215,11 +221,11 @@ def _undistort_many_model(xd, yd, d, c, r2_fold, full, x, y):
 def _undistort_many(xd, yd, d, r2_fold, x, y):
     """In place: ``(x, y)``, the undistorted points of ``(xd, yd)`` (NaN where that fails).
 
-    Every point first takes three Newton steps from itself, branch-free, so that the loop runs on the
-    CPU's vector lanes; where the third is in the quadratic regime (`_quadratic`) the point is done;
-    where many are not, all take three more (those done keep theirs), and those still not done go
-    through `_undistort_point` (the fold's neighbourhood). The coefficients go in as a tuple: loads from
-    ``d`` in the loop might alias ``x, y`` and keep it scalar. Measured on 10^6 points: 4.6 ns a point
+    Every point first takes three Newton steps from itself (`_vector_pass`); where the third is in the
+    quadratic regime (`_quadratic`) the point is done; where many are not, all take three more (those
+    done keep theirs), and those still not done go through `_undistort_point` (the fold's
+    neighbourhood). The coefficients go in as a tuple: loads from ``d`` in the loop might alias ``x, y``
+    and keep it scalar. Measured on 10^6 points: 4.6 ns a point
     through a webcam-like lens, 9.5 over a strong lens's whole frame (14 with three rational terms),
     where `_undistort_point` point by point takes 26-37.
     """
