@@ -225,9 +225,9 @@ def _undistort_many(xd, yd, d, r2_fold, x, y):
     quadratic regime (`_quadratic`) the point is done; where many are not, all take three more (those
     done keep theirs), and those still not done go through `_undistort_point` (the fold's
     neighbourhood). The coefficients go in as a tuple: loads from ``d`` in the loop might alias ``x, y``
-    and keep it scalar. Measured on 10^6 points: 4.6 ns a point
-    through a webcam-like lens, 9.5 over a strong lens's whole frame (14 with three rational terms),
-    where `_undistort_point` point by point takes 26-37.
+    and keep it scalar. Measured on 10^6 points: 5 ns a point through a webcam-like lens, 10 over a
+    strong lens's whole frame (15 with three rational terms), where `_undistort_point` point by point
+    takes 26-37.
     """
     c = (d[0], d[1], d[2], d[3], d[4], d[5], d[6], d[7], d[8], d[9], d[10], d[11])
     if np.any(d[5:12] != 0.0):  # (one loop per model, each with a constant ``full``)
