@@ -351,6 +351,27 @@ def test_each_dot_fitted_from_views_with_dots_hidden():
     _assert_rendered_camera(cal.camera.K, cal.std)
 
 
+def test_dots_that_one_view_alone_shows_are_said_and_not_counted():
+    """The same four dots hidden in four of five views: the one view that shows them cannot place them, so
+    they stay where the file puts them, out of the fit; the log says so and the count of dots used leaves
+    their images out."""
+    from circlepose.ellipses import find_ellipses
+
+    views = [v.copy() for v in _rendered_views(5)]
+    for view in views[1:]:  # the four dots nearest each view's middle, the same four in each (asserted below)
+        el = [e for e in find_ellipses(view, polarity="dark") if "center" in e and e["semi_axes"][0] < 12]
+        c = np.array([e["center"] for e in el])
+        for k in np.argsort(np.linalg.norm(c - c.mean(axis=0), axis=1))[:4]:
+            cv2.circle(view, tuple(int(round(x)) for x in c[k]), int(2 * el[k]["semi_axes"][0]), 200, -1)
+    target = load_target(TARGET)
+    lines = []
+    cal = calibrate_images(views, target, handedness="back", target_shape=("dots",), log=lines.append)
+    assert cal.used == list(range(5))
+    assert any("4 dots seen in one photograph only" in line for line in lines)
+    assert cal.n_dots == 5 * len(target) - 4 * 4 - 4
+    _assert_rendered_camera(cal.camera.K, cal.std)
+
+
 def test_a_plain_grid_seen_close_is_not_taken_for_a_marked_one():
     """A grid without a marked origin, seen from 115 mm across its 110 x 80 mm: the dots nearest the camera
     have 2.2-2.8x the median area, which find_grid's sizes alone take for the rct target's big dot (and then

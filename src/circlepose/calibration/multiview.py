@@ -73,7 +73,7 @@ from ..detect import DetectParams
 from ..ellipses import ImageError, find_ellipses, grey_canvas, save_picture
 from ..forward import ellipse_center_shift, projected_ellipses
 from ..grid import GridError, find_grid
-from .dot_bundle import dot_bundle
+from .dot_bundle import MIN_VIEWS, dot_bundle
 
 __all__ = ["MultiViewCalibration", "TooFewImagesError", "aligned", "calibrate_images", "ellipse_centre_bias",
            "deformed", "fit_gamma", "grid_extent", "jackknife_std", "overlay_card", "released_bundle", "shaped_bundle"]
@@ -503,6 +503,15 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
     shape = np.zeros(3)
     dots = shape_terms == ("dots",)
     card = None
+    left_out = 0
+    if dots:
+        # A dot that one photograph alone shows stays where the file puts it (`dot_bundle.MIN_VIEWS`): its
+        # image is not in the fit, its RMS or the count of dots used.
+        seen = np.bincount(np.concatenate(rows_used), minlength=len(obj_all))
+        left_out = int(np.sum(seen < MIN_VIEWS) - np.sum(seen == 0))
+        if left_out and log:
+            log(f"  {left_out} dot{'s' if left_out > 1 else ''} seen in one photograph only: left where the target "
+                "file puts them, out of the fit")
     for p in range(passes):
         if dots:  # (each pass after the first from the one before: the points move by hundredths of a pixel)
             warm = None if card is None else (K, dist, rvecs, tvecs, card)
@@ -541,7 +550,7 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
              for i, r, t in zip(used, rvecs, tvecs)]
     cal = MultiViewCalibration(camera=cam, rms_px=float(rms), per_image_rms_px=per_view.ravel().tolist(), poses=poses,
                                std=std, std_formal=std_formal, std_jackknife=between, used=used, skipped=skipped,
-                               n_dots=int(sum(len(m) for m in measured)),
+                               n_dots=int(sum(len(m) for m in measured)) - left_out,
                                image_points=points, projected=projected, object_points=flat,
                                target_shape=({"target_dots_moved": _moved(card, obj_all)} if dots else
                                              {n: float(shape[_SHAPE_NAMES.index(n)]) for n in shape_std} or None),
