@@ -508,10 +508,11 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
         # A dot that one photograph alone shows stays where the file puts it (`dot_bundle.MIN_VIEWS`): its
         # image is not in the fit, its RMS or the count of dots used.
         seen = np.bincount(np.concatenate(rows_used), minlength=len(obj_all))
-        left_out = int(np.sum(seen < MIN_VIEWS) - np.sum(seen == 0))
+        rare = (seen > 0) & (seen < MIN_VIEWS)
+        left_out = int(seen[rare].sum())  # (their images)
         if left_out and log:
-            log(f"  {left_out} dot{'s' if left_out > 1 else ''} seen in one photograph only: left where the target "
-                "file puts them, out of the fit")
+            log(f"  {rare.sum()} dot{'s' if rare.sum() > 1 else ''} seen in one photograph only: left where the "
+                "target file puts them, out of the fit")
     for p in range(passes):
         if dots:  # (each pass after the first from the one before: the points move by hundredths of a pixel)
             warm = None if card is None else (K, dist, rvecs, tvecs, card)
