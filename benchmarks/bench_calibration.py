@@ -272,7 +272,7 @@ def std_check(cal, splits=6):
         halves, sheared, released_halves = [], [], []
         for part in (order[:7], order[7:14]):
             rows = [np.array([index[tuple(p)] for p in cal.object_points[k].tolist()]) for k in part]
-            card, objs, (_, K, d, rvecs, tvecs, std_int, _, _) = released_bundle(
+            card, objs, (_, K, d, rvecs, tvecs, std_int, _, _), _ = released_bundle(
                 rows, [cal.image_points[k] for k in part], size, 0, GRID, 9)
             jk = jackknife_std(objs, [cal.image_points[k] for k in part], size, 0, K, d, [0, 1, 2, 3], None,
                                (rows, card, rvecs, tvecs, 9))

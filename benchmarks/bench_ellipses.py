@@ -177,10 +177,9 @@ def stage_times(frames, cameras, t_cv):
     for (img, pol), cam_dict in zip(frames, cameras):
         cam, distorted = camera_from_dict(cam_dict), camera_from_dict({**cam_dict, "kappa1": 4e-4})
         # The same pinhole in OpenCV's model, with a typical webcam's distortion (undistorted by Newton per pixel).
-        K = [[cam_dict["f"] * cam_dict["sx"] / cam_dict["dx"], 0, cam_dict["Cx"]],
-             [0, cam_dict["f"] / cam_dict["dy"], cam_dict["Cy"]], [0, 0, 1]]
-        opencv_cam = camera_from_dict({"model": "opencv", "width": cam_dict["width"], "height": cam_dict["height"],
-                                       "K": K, "dist": [-0.1, 0.05, 1e-4, -1e-4, 0.0]})
+        K = cam.H_px_from_image @ np.diag([cam.focal, cam.focal, 1.0])
+        opencv_cam = camera_from_dict({"model": "opencv", "width": cam.width, "height": cam.height, "K": K.tolist(),
+                                       "dist": [-0.1, 0.05, 1e-4, -1e-4, 0.0]})
         big = np.pad(img, ((0, img.shape[0]), (0, img.shape[1])), mode="edge")
         rows["detection"].append(_best(lambda: detect_blobs(img, DetectParams(polarity=pol))))
         rows["+ edges and edge fit"].append(_best(lambda: find_ellipses(img, polarity=pol, refine="none")))

@@ -138,36 +138,6 @@ def _quadratic(x, y, step, res, det, scale):
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
-def _undistort_point(xd, yd, d, r2_fold, full):
-    """Newton from a distorted point on the full model or the plain one; NaN where it fails.
-
-    It stops at a step of rounding size, or at one in the quadratic regime (`_quadratic`), whose
-    confirming evaluation is then skipped.
-    """
-    x, y = xd, yd
-    scale = 1.0 + abs(xd) + abs(yd)
-    fx, fy, jxx, jxy, jyx, jyy = _residual_jacobian(x, y, xd, yd, d, full)
-    for _ in range(60):
-        det = jxx * jyy - jxy * jyx
-        idet = 1.0 / det
-        sx = (jyy * fx - jxy * fy) * idet
-        sy = (jxx * fy - jyx * fx) * idet
-        x -= sx
-        y -= sy
-        step = max(abs(sx), abs(sy))
-        if _quadratic(x, y, step, max(abs(fx), abs(fy)), det, scale):
-            return (x, y) if x * x + y * y < r2_fold else (math.nan, math.nan)
-        fx, fy, jxx, jxy, jyx, jyy = _residual_jacobian(x, y, xd, yd, d, full)
-        if not step > 1e-15 * (1.0 + abs(x) + abs(y)):  # (NaN too)
-            break
-    # Accept only a true root on the model's own sheet, inside the first fold
-    # of the radial map (strong coefficients have far roots on outer branches).
-    good = (max(abs(fx), abs(fy)) <= 1e-12 * scale and x * x + y * y < r2_fold
-            and jxx * jyy - jxy * jyx > 0.0)
-    return (x, y) if good else (math.nan, math.nan)
-
-
-@numba.njit(cache=True, error_model="numpy", inline="always")
 def _newton_step(x, y, xd, yd, d, full):
     """One Newton step toward the undistorted point of ``(xd, yd)`` from ``(x, y)``: the new point, the
     step's and the residual's largest component, and the Jacobian's determinant."""
@@ -177,6 +147,29 @@ def _newton_step(x, y, xd, yd, d, full):
     sx = (jyy * fx - jxy * fy) * idet
     sy = (jxx * fy - jyx * fx) * idet
     return x - sx, y - sy, max(abs(sx), abs(sy)), max(abs(fx), abs(fy)), det
+
+
+@numba.njit(cache=True, error_model="numpy", inline="always")
+def _undistort_point(xd, yd, d, r2_fold, full):
+    """Newton from a distorted point on the full model or the plain one; NaN where it fails.
+
+    It stops at a step of rounding size, or at one in the quadratic regime (`_quadratic`), whose
+    confirming evaluation is then skipped.
+    """
+    x, y = xd, yd
+    scale = 1.0 + abs(xd) + abs(yd)
+    for _ in range(60):
+        x, y, step, res, det = _newton_step(x, y, xd, yd, d, full)
+        if _quadratic(x, y, step, res, det, scale):
+            return (x, y) if x * x + y * y < r2_fold else (math.nan, math.nan)
+        if not step > 1e-15 * (1.0 + abs(x) + abs(y)):  # (NaN too)
+            break
+    # Accept only a true root on the model's own sheet, inside the first fold
+    # of the radial map (strong coefficients have far roots on outer branches).
+    fx, fy, jxx, jxy, jyx, jyy = _residual_jacobian(x, y, xd, yd, d, full)
+    good = (max(abs(fx), abs(fy)) <= 1e-12 * scale and x * x + y * y < r2_fold
+            and jxx * jyy - jxy * jyx > 0.0)
+    return (x, y) if good else (math.nan, math.nan)
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
@@ -237,15 +230,6 @@ def _undistort_many(xd, yd, d, r2_fold, x, y):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _opencv_undistort(xyd, d, r2_fold, out):
-    """`_undistort_many` of points ``(N, 2)`` into ``out``."""
-    x, y = np.empty(xyd.shape[0]), np.empty(xyd.shape[0])
-    _undistort_many(np.ascontiguousarray(xyd[:, 0]), np.ascontiguousarray(xyd[:, 1]), d, r2_fold, x, y)
-    for i in range(xyd.shape[0]):
-        out[i, 0], out[i, 1] = x[i], y[i]
-
-
-@numba.njit(cache=True, error_model="numpy")
 def _opencv_distort(xy, d, out):
     """The distortion (before the tilt) of each point: the models' residuals at ``(xd, yd) = 0``."""
     if np.any(d[5:12] != 0.0):
@@ -291,9 +275,16 @@ def _opencv_pixels_to_image(m, u, v, x, y):
     for i in range(n):
         yd[i] = (v[i] - cy) * ify
         xd[i] = (u[i] - cx - s * (v[i] - cy) * ify) * ifx
+    _opencv_undistort(m, xd, yd, x, y)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _opencv_undistort(m, xd, yd, x, y):
+    """In place: ``(x, y)``, the undistorted normalised points of the distorted ones ``(xd, yd)`` (which the
+    sensor's tilt, undone exactly first, overwrites) through OpenCV's model (``m``: its `ideal_map`)."""
     if m[8]:
         t0, t1, t2, t3, t4, t5, t6, t7, t8 = m[23], m[24], m[25], m[26], m[27], m[28], m[29], m[30], m[31]
-        for i in range(n):
+        for i in range(xd.shape[0]):
             w = t6 * xd[i] + t7 * yd[i] + t8
             xd[i], yd[i] = (t0 * xd[i] + t1 * yd[i] + t2) / w, (t3 * xd[i] + t4 * yd[i] + t5) / w
     _undistort_many(xd, yd, m[9:23], m[6], x, y)
@@ -556,12 +547,10 @@ class OpenCVCamera(_Posed):
         xyd = _points(xyd, 2, "image points")
         if not np.any(self.dist):
             return xyd.copy()
-        flat = np.ascontiguousarray(xyd.reshape(-1, 2), dtype=np.float64)
-        if self._tilt is not None:
-            flat = np.ascontiguousarray(_homography(self._tilt[1], flat))
-        out = np.empty_like(flat)
-        _opencv_undistort(flat, self._d14, self.r2_fold, out)
-        return out.reshape(xyd.shape)
+        flat = xyd.reshape(-1, 2)
+        x, y = np.empty(len(flat)), np.empty(len(flat))
+        _opencv_undistort(self.ideal_map, flat[:, 0].copy(), flat[:, 1].copy(), x, y)
+        return np.stack([x, y], axis=-1).reshape(xyd.shape)
 
     @functools.cached_property
     def ideal_map(self) -> np.ndarray:

@@ -26,8 +26,8 @@ from ._json import finite_or_none
 from ._threads import thread_count, thread_map
 from .camera import ideal_pixels
 from .fit import MIN_POINTS, correlated_covariance, fit_core, fit_ellipse, fit_ok
-from .refine import (BAND_SIGMAS, CLIPPED_EDGE, NEIGHBOUR_SIGMAS, NOT_CONVERGED, clip_levels, grey_fit_ideal,
-                     grey_fit_image, refine_grey)
+from .refine import (BAND_SIGMAS, CLIPPED_EDGE, NEIGHBOUR_SIGMAS, NO_START, NOT_CONVERGED, clip_levels,
+                     grey_fit_ideal, grey_fit_image, refine_grey)
 
 __all__ = ["ImageError", "as_grey_image", "draw_ellipse", "find_ellipses", "grey_canvas", "linear_image", "overlay",
            "read_image", "save_picture"]
@@ -147,7 +147,7 @@ def _ideal_chain(light, m, px, py, q_px, seed, inside, outside, blur_px, sigma, 
     seeded = grey and np.all(np.isfinite(seed))
     if seeded:
         q5 = _ideal_seed(m, seed)
-        grey_status = 3  # (`refine._REASONS`: no ellipse to fit from)
+        grey_status = NO_START
         if fit_ok(q5):
             g, g_cov, _, grey_status = grey_fit_ideal(light, m, q5, seed, inside, outside, blur_px, BAND_SIGMAS, lo,
                                                       hi, others)
@@ -487,7 +487,7 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
         # pixels too, where `_ideal_chain` starts its grey-level fit where this one started, and corrects the
         # edges itself where it falls back to them).
         correct = correct_bias and refine == "none"
-        correct_ideal = correct_bias and not correct
+        correct_ideal = correct_bias and refine == "grey"
         (status, q, cov, conic, px, py, edge_blur, edge_rms, g, g_rms, (apart_px, apart_std), grey_status, sigma,
          seed) = (
             _gradient_chain(img, cand.roi, *gaussian_kernels(SIGMA_GRAD), cand.label_mask,

@@ -442,6 +442,7 @@ _REASONS = ("", "too few pixels around the ellipse for the grey-level fit", "gre
             "the edge fit is not a usable start for the grey-level fit", "the ellipse is outside the image",
             "the grey-level fit's edge is at a level where the camera clipped")
 NOT_CONVERGED = 2  # the status (`_REASONS`) of a fit that diverged, left its band or ran to the cap
+NO_START = 3  # the status of a fit with no usable start (a non-finite ellipse, or the map failing there)
 CLIPPED_EDGE = 5  # the status of a fit whose edge's mid-level is beyond a clip level (`grey_solve`)
 
 
@@ -486,7 +487,7 @@ def _band_box(q_box, H, W, blur_px, band_sigmas):
     s0 = max(blur_px if math.isfinite(blur_px) else 1.0, 0.3)
     half = band_sigmas * s0 + 0.5
     if not (np.all(np.isfinite(q_box)) and max(q_box[2], q_box[3]) < max(H, W)):
-        return (0, 0, 0, 0), half, s0, 3
+        return (0, 0, 0, 0), half, s0, NO_START
     box, status = _box_around(q_box, H, W, half)
     return box, half, s0, status
 
@@ -535,7 +536,7 @@ def grey_fit_ideal(img, m, q5, q_box, inside_level, outside_level, blur_px, band
     q0 = np.array([q5[0], q5[1], q5[2], q5[3], q5[4], outside_level, inside_level - outside_level, s0])
     fail = np.full((5, 5), np.inf)
     if status or not np.all(np.isfinite(q5)):
-        return q0, fail, np.zeros(0), status or 3
+        return q0, fail, np.zeros(0), status or NO_START
     cu, cv = np.array([q_box[0], q_box[0] + 1.0, q_box[0]]), np.array([q_box[1], q_box[1], q_box[1] + 1.0])
     x, y = ideal_pixels(m, cu, cv)
     a, b, e, d = x[1] - x[0], y[1] - y[0], x[2] - x[0], y[2] - y[0]
@@ -543,7 +544,7 @@ def grey_fit_ideal(img, m, q5, q_box, inside_level, outside_level, blur_px, band
                                                                         2 * (a * e + b * d))))
     scale = abs(a * d - b * e) / big if big > 0 else 0.0  # the smallest singular value: det / the largest
     if not scale > 0:  # (NaN too: the map fails at the centre)
-        return q0, fail, np.zeros(0), 3
+        return q0, fail, np.zeros(0), NO_START
     half_px = min(half / scale + 1.0, max(img.shape[0], img.shape[1]))
     box, status = _box_around(q_box, img.shape[0], img.shape[1], half_px)
     if status:

@@ -166,7 +166,8 @@ def test_nearly_head_on_views_are_refused_or_at_a_minimum(log_tilt, n_views, see
     rvecs, tvecs, points = _tilted_views(log_tilt, n_views, seed)
     rows = [np.arange(len(GRID))] * n_views
     try:
-        card, _, (rms, K, d, rvecs, tvecs, std, std_poses, _) = released_bundle(rows, points, SIZE, 0, GRID, FIXED)
+        card, _, (rms, K, d, rvecs, tvecs, std, std_poses, _), _ = released_bundle(rows, points, SIZE, 0, GRID,
+                                                                                   FIXED)
     except (ValueError, cv2.error):
         return
     assert np.all(np.isfinite(K)) and np.all(np.isfinite(card)) and np.isfinite(rms)
@@ -189,7 +190,7 @@ def test_the_two_starts(log_tilt, n_views, seed, lowest):
     from_truth = dot_bundle(rows, points, K_TRUE, DIST_TRUE, rvecs, tvecs, GRID, range(5), FIXED)
     flat_only = dot_bundle(rows, points, *_flat_start(rows, points), GRID, range(5), FIXED)
     assert _variances_above(flat_only.rms_px, from_truth, n_views) > 3
-    _, _, (rms, K, *_) = released_bundle(rows, points, SIZE, 0, GRID, FIXED)
+    _, _, (rms, K, *_), _ = released_bundle(rows, points, SIZE, 0, GRID, FIXED)
     if lowest:
         assert _variances_above(rms, from_truth, n_views) < 1e-3
     else:

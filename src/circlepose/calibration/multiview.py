@@ -73,7 +73,7 @@ from ..detect import DetectParams
 from ..ellipses import ImageError, find_ellipses, grey_canvas, save_picture
 from ..forward import ellipse_center_shift, projected_ellipses
 from ..grid import GridError, find_grid
-from .dot_bundle import MIN_VIEWS, dot_bundle
+from .dot_bundle import dot_bundle
 
 __all__ = ["MultiViewCalibration", "TooFewImagesError", "aligned", "calibrate_images", "ellipse_centre_bias",
            "deformed", "fit_gamma", "grid_extent", "jackknife_std", "overlay_card", "released_bundle", "shaped_bundle"]
@@ -416,10 +416,10 @@ def _fit_shape(objects, points, size, flags, terms, extent, start, guess):
 
 
 def released_bundle(rows, points, size, flags, grid, fixed, start=None):
-    """The bundle adjustment with each dot's position fitted too: ``(card, objects, results)``, ``card`` (N, 3)
-    the dots of ``grid`` (N, 3, the target file's) where they are, ``objects`` each view's dots on it (its
-    ``rows`` of ``grid``), ``results`` `_bundle`'s layout: ``(rms, K, dist, rvecs, tvecs, std_intrinsics,
-    std_poses, per_view_rms)``.
+    """The bundle adjustment with each dot's position fitted too: ``(card, objects, results, left_out)``,
+    ``card`` (N, 3) the dots of ``grid`` (N, 3, the target file's) where they are, ``objects`` each view's
+    dots on it (its ``rows`` of ``grid``), ``results`` `_bundle`'s layout: ``(rms, K, dist, rvecs, tvecs,
+    std_intrinsics, std_poses, per_view_rms)``, ``left_out`` `dot_bundle.DotBundle`'s.
 
     `dot_bundle.dot_bundle` on every view, whichever dots it shows, from two
     starts, keeping the lower minimum: the flat card's calibration, and the
@@ -448,7 +448,7 @@ def released_bundle(rows, points, size, flags, grid, fixed, start=None):
                 for s in ((K, d, rvecs, tvecs), (K0, np.zeros(5), *zip(*poses0)))]
     b = _converged(min((f for f in fits if f.converged), key=lambda f: f.rms_px, default=fits[0]))
     return b.card, [b.card[r] for r in rows], (b.rms_px, b.K, b.dist, b.rvecs, b.tvecs, b.std_intrinsics,
-                                               b.std_poses, b.per_view_rms_px)
+                                               b.std_poses, b.per_view_rms_px), b.left_out
 
 
 def _converged(b):
@@ -503,21 +503,15 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
     shape = np.zeros(3)
     dots = shape_terms == ("dots",)
     card = None
-    left_out = 0
-    if dots:
-        # A dot that one photograph alone shows stays where the file puts it (`dot_bundle.MIN_VIEWS`): its
-        # image is not in the fit, its RMS or the count of dots used.
-        seen = np.bincount(np.concatenate(rows_used), minlength=len(obj_all))
-        rare = (seen > 0) & (seen < MIN_VIEWS)
-        left_out = int(seen[rare].sum())  # (their images)
-        if left_out and log:
-            log(f"  {rare.sum()} dot{'s' if rare.sum() > 1 else ''} seen in one photograph only: left where the "
-                "target file puts them, out of the fit")
+    left_out = 0  # images of dots that one photograph alone shows: not in the fit, its RMS or the dots used
     for p in range(passes):
         if dots:  # (each pass after the first from the one before: the points move by hundredths of a pixel)
             warm = None if card is None else (K, dist, rvecs, tvecs, card)
-            card, objects, (rms, K, dist, rvecs, tvecs, std_int, _, per_view) = released_bundle(
+            card, objects, (rms, K, dist, rvecs, tvecs, std_int, _, per_view), left_out = released_bundle(
                 rows_used, points, size, flags, obj_all, cols - 1, warm)
+            if log and left_out and p == 0:  # (MIN_VIEWS 2: an image each)
+                log(f"  {left_out} dot{'s' if left_out > 1 else ''} seen in one photograph only: left where the "
+                    "target file puts them, out of the fit")
             shape_std = {}
         else:
             shape, shape_std, (rms, K, dist, rvecs, tvecs, std_int, _, per_view) = shaped_bundle(
