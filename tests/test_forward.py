@@ -49,3 +49,10 @@ def test_batched():
     batch = circle_conic(centers, normals, np.array([1.0, 2.0]), 2.0)
     for i in range(2):
         np.testing.assert_allclose(batch[i], circle_conic(centers[i], normals[i], [1.0, 2.0][i], 2.0))
+    # One focal length per row, as `circle_pose` takes them.
+    focals = np.array([2.0, 700.0])
+    for got, want in ((circle_conic(centers, normals, 1.5, focals), [circle_conic(c, n, 1.5, f) for c, n, f in
+                                                                      zip(centers, normals, focals)]),
+                      (sphere_conic(centers, 1.5, focals), [sphere_conic(c, 1.5, f) for c, f in zip(centers, focals)])):
+        assert got.shape == (2, 6)
+        np.testing.assert_allclose(got, want, rtol=1e-14)

@@ -16,9 +16,10 @@ __all__ = ["circle_conic", "circle_rim", "cone_to_conic", "ellipse_center_shift"
 
 
 def cone_to_conic(Q, focal) -> np.ndarray:
-    """Image-plane conic ``(N, 6)`` of cones ``(N, 3, 3)`` with vertex at the lens centre."""
+    """Image-plane conic ``(N, 6)`` of cones ``(N, 3, 3)`` with vertex at the lens centre; ``focal`` a float
+    or one per cone ``(N,)``."""
     Q = np.asarray(Q, dtype=float)
-    f = np.asarray(focal, dtype=float)[..., None] if np.ndim(focal) else float(focal)
+    f = np.asarray(focal, dtype=float)
     return normalize_conic(
         np.stack(
             [Q[..., 0, 0], 2 * Q[..., 0, 1], Q[..., 1, 1], 2 * f * Q[..., 0, 2], 2 * f * Q[..., 1, 2],
