@@ -319,10 +319,22 @@ def test_gamma_encoded_images_are_fitted_in_light(polarity, gamma):
 
 
 @pytest.mark.parametrize("image,gamma,msg", [(np.linspace(0, 2, 400).reshape(20, 20), 2.2, r"\[0, 1\]"),
-                                             (np.eye(20, dtype=np.uint8), -1.0, "positive")])
+                                             (np.eye(20, dtype=np.uint8), -1.0, "positive"),
+                                             (np.eye(20, dtype=np.int16) - 1, 2.2, "below 0")])
 def test_bad_gamma(image, gamma, msg):
     with pytest.raises(ImageError, match=msg):
         find_ellipses(image, gamma=gamma)
+
+
+@pytest.mark.parametrize("offset", [-1000, -50, 1000])
+def test_a_signed_image_below_0_is_fitted_as_its_levels_say(offset):
+    # A signed image's 0 is no camera's black where levels go below it (a difference of images): taken as a
+    # clip, it failed every dark dot's grey-level fit. Levels are relative, so the records are the offset's.
+    img, _ = seed_plate(tilt_deg=20.0, noise=1.0)
+    want = find_ellipses(img)
+    got = find_ellipses(img.astype(np.int32) + offset)
+    assert len(got) == len(want) == 30 and all(g["grey_rms"] is not None and "warning" not in g for g in got)
+    np.testing.assert_allclose([g["center"] for g in got], [w["center"] for w in want], atol=1e-7)
 
 
 def test_moment_edges_the_seeds_detector():

@@ -73,7 +73,9 @@ def linear_image(img, gamma, top):
         if img.min() < 0 or img.max() > 1:
             raise ImageError("a float image with a gamma other than 1 must hold levels in [0, 1]")
         top = 1.0
-    return (top * (np.maximum(img, 0) / top) ** gamma).astype(np.float32)
+    if img.min() < 0:  # (a signed image's: `refine.clip_levels`)
+        raise ImageError("an image with levels below 0 has no tone curve to decode: give gamma 1")
+    return (top * (img / top) ** gamma).astype(np.float32)
 
 
 def read_image(path) -> np.ndarray:
@@ -236,7 +238,7 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
     img = as_grey_image(stored)
     # Where an integer image clips (the grey-level fit treats its black and top as "at most" and "at least"):
     # known before the conversion to floats.
-    clip = clip_levels(stored.dtype)
+    clip = clip_levels(stored)
     if refine not in ("grey", "none") or edges not in ("gradient", "moment"):
         raise ValueError(f"refine must be 'grey' or 'none' and edges 'gradient' or 'moment', got {refine!r}, {edges!r}")
     if params is None:

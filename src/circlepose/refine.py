@@ -566,11 +566,15 @@ def _reaching(others, q5, half, s0):
     return others[keep]
 
 
-def clip_levels(dtype) -> tuple:
-    """Where a camera's image of this dtype clips, ``(black, top)``: 0 and an integer type's top level;
-    none (-inf, inf) for floats."""
-    dtype = np.dtype(dtype)
-    return (0.0, float(np.iinfo(dtype).max)) if dtype.kind in "ui" else (-np.inf, np.inf)
+def clip_levels(image) -> tuple:
+    """Where a camera's integer ``image`` clips, ``(black, top)``: 0 and its type's top level, or the type's
+    bottom where a signed image goes below 0 (a difference of images, say, whose 0 is no camera's black:
+    clipped there, every dark dot's fit failed); none (-inf, inf) for floats."""
+    a = np.asarray(image)
+    if a.dtype.kind not in "ui":
+        return -np.inf, np.inf
+    info = np.iinfo(a.dtype)
+    return (float(info.min) if a.dtype.kind == "i" and a.size and a.min() < 0 else 0.0), float(info.max)
 
 
 def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=BAND_SIGMAS, clip=None, others=None):
@@ -578,13 +582,13 @@ def refine_grey(image, fit, inside_level, outside_level, blur_px, band_sigmas=BA
     or a falsy fit and ``{"status"}`` (`_REASONS`' index).
 
     ``clip``: ``(black, top)``, the levels where the camera clipped (default:
-    `clip_levels` of the image's dtype); pixels there constrain the model
+    `clip_levels` of the image); pixels there constrain the model
     from one side only. ``others``: the ellipses (m, 5) of neighbouring
     blobs: their pixels and their blurred edges' (`neighbour_reach`) stay
     out of the fit. (In a camera's undistorted pixels: `grey_fit_ideal`.)
     """
     img = np.asarray(image)
-    lo, hi = clip_levels(img.dtype) if clip is None else clip
+    lo, hi = clip_levels(img) if clip is None else clip
     others = np.zeros((0, 5)) if others is None else np.asarray(others, dtype=np.float64).reshape(-1, 5)
     q, cov, r, status = grey_fit_image(img, fit.params, inside_level, outside_level, float(blur_px), band_sigmas,
                                        lo, hi, others)
