@@ -1,4 +1,4 @@
-"""Camera files: DESIGN.md JSON both ways, OpenCV FileStorage YAML/JSON, ROS camera_info, errors."""
+"""Camera files: DESIGN.md JSON both ways, OpenCV FileStorage YAML/XML/JSON, ROS camera_info, errors."""
 
 import json
 
@@ -106,6 +106,34 @@ def test_opencv_filestorage_json(tmp_path):
     assert load_camera(p).dist[0] == 0.1
 
 
+@pytest.mark.parametrize("ext", ["yml", "xml", "json"])
+def test_files_that_opencv_itself_writes(tmp_path, ext):
+    """What ``cv::FileStorage`` writes after ``calibrateCamera`` (OpenCV's calibration sample writes
+    ``out_camera_data.xml``), in each of its formats, by OpenCV itself."""
+    import cv2
+
+    K = np.array([[612.5, 0, 318.25], [0, 611.75, 243.5], [0, 0, 1]])
+    D = np.array([[-0.2875, 0.0921, 1.25e-3, -6.5e-4, 0.0137]])
+    p = str(tmp_path / f"out_camera_data.{ext}")
+    fs = cv2.FileStorage(p, cv2.FILE_STORAGE_WRITE)
+    for key, value in (("image_width", 640), ("image_height", 480), ("camera_matrix", K),
+                       ("distortion_coefficients", D), ("avg_reprojection_error", 0.21)):
+        fs.write(key, value)
+    fs.release()
+    cam = load_camera(p)
+    assert isinstance(cam, OpenCVCamera) and (cam.width, cam.height) == (640, 480)
+    np.testing.assert_array_equal(cam.K, K)
+    np.testing.assert_array_equal(cam.dist, D.ravel())
+
+
+def test_no_distortion_terms_is_no_distortion(tmp_path):
+    # ROS's D: [] (simulators, rectified cameras); OpenCV takes an empty distCoeffs the same way.
+    p = tmp_path / "ost.yaml"
+    p.write_text(ROS_YAML.replace("cols: 5", "cols: 0").replace("[0.01, -0.02, 0.001, 0.002, 0]", "[]"))
+    cam = load_camera(p)
+    assert cam.dist.tolist() == [0.0] * 5 and cam.distortion_free
+
+
 def test_ros_camera_info(tmp_path):
     p = tmp_path / "ost.yaml"
     p.write_text(ROS_YAML)
@@ -134,6 +162,7 @@ BAD = [
     ({**DESIGN_EXAMPLE, "R": [[1, 0, 0], [0, 1, 0], [0, 0, -1]]}, "not a rotation"),
     ({**DESIGN_EXAMPLE, "T": [0, 0, "x"]}, "'T' must be numbers"),
     ({**DESIGN_EXAMPLE, "width": 0}, "width"),
+    ({k: v for k, v in DESIGN_EXAMPLE.items() if k != "height"}, r"missing key 'height' \(or 'image_height'\)"),
     ({**DESIGN_EXAMPLE, "gamma": 0}, "gamma must be a positive number"),
     ({**DESIGN_EXAMPLE, "gamma": "srgb"}, "gamma must be a positive number"),
     ({**DESIGN_EXAMPLE, "model": "fisheye"}, "unknown camera model"),
@@ -148,6 +177,15 @@ BAD = [
 def test_bad_files(tmp_path, d, msg):
     p = tmp_path / "c.json"
     p.write_text(json.dumps(d))
+    with pytest.raises(CameraFileError, match=msg):
+        load_camera(p)
+
+
+@pytest.mark.parametrize("text,msg", [("<?xml version='1.0'?><calibration/>", "not <opencv_storage>"),
+                                      ("<?xml version='1.0'?><opencv_storage><camera_matrix", "not valid JSON, YAML or XML")])
+def test_bad_xml(tmp_path, text, msg):
+    p = tmp_path / "c.xml"
+    p.write_text(text)
     with pytest.raises(CameraFileError, match=msg):
         load_camera(p)
 

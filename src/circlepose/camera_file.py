@@ -6,15 +6,17 @@
   optional ``R``, ``T`` (absent: the world frame is the camera frame) and
   ``gamma``, the images' tone curve (light = top (stored / top)^gamma;
   absent: 1, linear images).
-- OpenCV FileStorage, YAML (``%YAML:1.0``, ``!!opencv-matrix``) or JSON, as
-  written by ``cv::FileStorage`` after ``calibrateCamera``: ``camera_matrix``
-  and ``distortion_coefficients`` (also ``image_width``, ``image_height``).
+- OpenCV FileStorage, YAML (``%YAML:1.0``, ``!!opencv-matrix``), XML or JSON,
+  as written by ``cv::FileStorage`` after ``calibrateCamera`` (OpenCV's
+  calibration sample's ``out_camera_data.xml`` too): ``camera_matrix`` and
+  ``distortion_coefficients`` (also ``image_width``, ``image_height``).
 - ROS ``camera_info`` YAML (``camera_calibration``'s output): ``camera_matrix``
   and ``distortion_coefficients`` as ``{rows, cols, data}``, ``image_width``,
   ``image_height``, ``distortion_model: plumb_bob`` or ``rational_polynomial``.
 
 Every problem is a `CameraFileError` (a ``ValueError``) naming the file and
-the key.
+the key. No distortion terms at all (ROS's ``D: []``) is a camera without
+distortion, as OpenCV takes an empty ``distCoeffs``.
 """
 
 from __future__ import annotations
@@ -64,7 +66,7 @@ def _size(d, default=None):
     for key in ("width", "height"):
         v = d.get(key, d.get(f"image_{key}", default))
         if v is None:
-            raise CameraFileError(f"missing key '{key}'")
+            raise CameraFileError(f"missing key '{key}' (or 'image_{key}'): the images' size in pixels")
         if isinstance(v, bool) or not isinstance(v, (int, float)) or v != int(v) or v <= 0:
             raise CameraFileError(f"'{key}' must be a positive integer, got {v!r}")
         out.append(int(v))
@@ -105,6 +107,8 @@ def camera_from_dict(d: dict):
                                       "rational_polynomial are)")
             K = _matrix(d[Kkey], (3, 3), Kkey)
             dist = np.asarray(d[Dkey]["data"] if isinstance(d[Dkey], dict) else d[Dkey], dtype=float).ravel()
+            if dist.size == 0:
+                dist = np.zeros(5)
             if dist.size not in (4, 5, 8, 12, 14):
                 raise CameraFileError(f"'{Dkey}' has {dist.size} terms; OpenCV's models have 4, 5, 8, 12 or 14 "
                                       "(k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4, tau_x, tau_y)")
@@ -137,8 +141,32 @@ def _opencv_yaml(text: str):
     return yaml.load("\n".join(lines), Loader=Loader)
 
 
+def _opencv_xml(text: str):
+    """Parse OpenCV FileStorage XML: ``<opencv_storage>``'s top-level nodes, a matrix (``type_id="opencv-matrix"``)
+    as ``{rows, cols, data}``, any other node's text as a number where it is one."""
+    import xml.etree.ElementTree as ET
+
+    root = ET.fromstring(text)
+    if root.tag != "opencv_storage":
+        raise ValueError(f"the root element is <{root.tag}>, not <opencv_storage>")
+
+    def value(node):
+        if node.get("type_id") == "opencv-matrix":
+            return {k: (node.findtext(k) or "").split() for k in ("rows", "cols", "data")}
+        text = (node.text or "").strip()
+        try:
+            return int(text)
+        except ValueError:
+            try:
+                return float(text)
+            except ValueError:
+                return text
+
+    return {node.tag: value(node) for node in root}
+
+
 def load_camera(path):
-    """Read a camera file (JSON or YAML, any supported layout)."""
+    """Read a camera file (JSON, YAML or OpenCV's XML, any supported layout)."""
     path = os.fspath(path)
     try:
         with open(path, encoding="utf-8") as fh:
@@ -151,10 +179,12 @@ def load_camera(path):
         if text.lstrip().startswith("{"):
             d = json.loads(text)
             d = d.get("opencv_storage", d) if isinstance(d, dict) else d
+        elif text.lstrip().startswith("<"):
+            d = _opencv_xml(text)
         else:
             d = _opencv_yaml(text)
     except Exception as e:  # json and yaml raise several unrelated types
-        raise CameraFileError(f"camera file {path} is not valid JSON or YAML: {str(e).splitlines()[0]}") from None
+        raise CameraFileError(f"camera file {path} is not valid JSON, YAML or XML: {str(e).splitlines()[0]}") from None
     try:
         return camera_from_dict(d)
     except CameraFileError as e:
