@@ -182,7 +182,8 @@ def test_bad_files(tmp_path, d, msg):
 
 
 @pytest.mark.parametrize("text,msg", [("<?xml version='1.0'?><calibration/>", "not <opencv_storage>"),
-                                      ("<?xml version='1.0'?><opencv_storage><camera_matrix", "not valid JSON, YAML or XML")])
+                                      ("<?xml version='1.0'?><opencv_storage><camera_matrix",
+                                       "not valid JSON, YAML or XML")])
 def test_bad_xml(tmp_path, text, msg):
     p = tmp_path / "c.xml"
     p.write_text(text)

@@ -49,15 +49,30 @@ def test_spheres_and_bits():
     assert img.max() > 40000 or img.min() < 5000  # foreground differs from background
 
 
-@pytest.mark.parametrize("scene,msg", [({}, "camera"), ({"camera": {"model": "x"}}, "unknown camera model"),
-                                       ({"camera": "missing.json"}, "cannot read"),
-                                       ({"camera": {"model": "opencv", "width": 10, "height": 10,
-                                                    "K": [[10, 0, 5], [0, 10, 5], [0, 0, 1]], "dist": [0] * 5},
-                                         "bit_depth": 12}, "bit_depth"),
-                                       ({"camera": {"model": "opencv", "width": 10, "height": 10,
-                                                    "K": [[10, 0, 5], [0, 10, 5], [0, 0, 1]], "dist": [0] * 5},
-                                         "gamma": -2}, "gamma")])
+SMALL_CAMERA = {"model": "opencv", "width": 10, "height": 10, "K": [[10, 0, 5], [0, 10, 5], [0, 0, 1]], "dist": [0] * 5}
+GRID = {"grid": {"rows": 2, "cols": 2, "pitch": 10, "radius": 3}}
+
+
+@pytest.mark.parametrize("scene,msg", [
+    ({}, "camera"), ({"camera": {"model": "x"}}, "unknown camera model"), ({"camera": "missing.json"}, "cannot read"),
+    ({"bit_depth": 12}, "bit_depth"), ({"gamma": -2}, "gamma"),
+    # Each of these rendered something (a sphere of radius -5, nothing at blur NaN) or raised a traceback.
+    ({"blur_px": float("nan")}, "'blur_px' must be a number >= 0, got nan"), ({"noise": -1}, "'noise'"),
+    ({"background": "white"}, "'background' must be a number"), ({"poisson_gain": 0}, "'poisson_gain'"),
+    ({"supersample": "x"}, "'supersample' must be an integer >= 1"), ({"psf_oversample": 2.5}, "'psf_oversample'"),
+    ({"seed": "abc"}, "'seed' must be an integer"),
+    ({"spheres": {"center": [0, 0, 50]}}, "'spheres' must be a list"),
+    ({"spheres": [{"radius": 5}]}, "sphere 0 must be"),
+    ({"spheres": [{"center": [0, 0, 50], "radius": -5}]}, "sphere 0's 'radius' must be a number > 0"),
+    ({"spheres": [{"center": [0, "z", 50], "radius": 5}]}, "sphere 0's 'center' must be 3 finite numbers"),
+    ({"target": GRID, "target_pose": {"R": [[1, 2], [3, 4]]}}, "target_pose 'R' must be 3 x 3"),
+    ({"target": GRID, "target_pose": {"R": [[1, 0, 0], [0, 1, 0], [0, 0, -1]]}}, "not a rotation"),
+    ({"target": GRID, "target_pose": {"T": "x"}}, "target_pose 'T' must be 3 finite numbers"),
+    ({"target": GRID, "target_pose": [0, 0, 1]}, "'target_pose' must be"),
+])
 def test_bad_scenes(scene, msg):
+    if "camera" not in scene and scene:
+        scene = {"camera": SMALL_CAMERA, **scene}
     with pytest.raises(SceneError, match=msg):
         render(scene)
 

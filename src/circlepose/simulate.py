@@ -43,7 +43,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter
 
 from ._json import read_json
-from .camera import CameraError
+from .camera import CameraError, check_rotation
 from .camera_file import CameraFileError, camera_from_dict, load_camera
 from .conics import conic_to_ellipse, transform_conic
 from .forward import circle_conic, circle_rim, sphere_conic
@@ -125,6 +125,41 @@ def _coverage(camera, inside, boundary_cam, S, shape, k=1):
     return (slice(v0, v1 + 1), slice(u0, u1 + 1)), block
 
 
+def _number(scene, key, default, ok, what, integer=False, name=None):
+    """``scene[key]`` (``default`` when absent) checked: a finite number (an integer with ``integer``) for which
+    ``ok`` holds; else a `SceneError` that says ``what`` it must be (and names it ``name``, default the key)."""
+    v = scene.get(key, default)
+    if (isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or (integer and v != int(v))
+            or not ok(v)):
+        raise SceneError(f"scene: {name or repr(key)} must be {what}, got {v!r}")
+    return int(v) if integer else float(v)
+
+
+def _vector(value, shape, what):
+    """A finite float array of ``shape`` from a scene's list, or a `SceneError` naming ``what``."""
+    try:
+        a = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        a = None
+    if a is None or a.shape != shape or not np.isfinite(a).all():
+        raise SceneError(f"scene: {what} must be {' x '.join(map(str, shape))} finite numbers, got {value!r}")
+    return a
+
+
+def _spheres(scene):
+    """The scene's spheres as ``(centre (3,), radius)`` pairs, checked."""
+    spheres = scene.get("spheres", [])
+    if not isinstance(spheres, list):
+        raise SceneError("scene: 'spheres' must be a list of {\"center\": [x, y, z], \"radius\": r}")
+    out = []
+    for i, sp in enumerate(spheres):
+        if not isinstance(sp, dict) or "center" not in sp or "radius" not in sp:
+            raise SceneError(f"scene: sphere {i} must be {{\"center\": [x, y, z], \"radius\": r}}")
+        out.append((_vector(sp["center"], (3,), f"sphere {i}'s 'center'"),
+                    _number(sp, "radius", None, lambda v: v > 0, "a number > 0", name=f"sphere {i}'s 'radius'")))
+    return out
+
+
 def _load(value, loader, from_dict, base, what):
     if isinstance(value, str):
         return loader(value if os.path.isabs(value) else os.path.join(base, value))
@@ -148,28 +183,36 @@ def render(scene: dict, base_dir: str = "."):
     if polarity not in ("dark", "bright"):
         raise SceneError("scene: 'polarity' must be 'dark' or 'bright'")
     bits = scene.get("bit_depth", 8)
-    if bits not in (8, 16):
+    if bits not in (8, 16) or isinstance(bits, bool):
         raise SceneError("scene: 'bit_depth' must be 8 or 16")
     full = 2**bits - 1
     scale = full / 255.0
-    bg = float(scene.get("background", (200 if polarity == "dark" else 15) * scale))
-    fg = float(scene.get("foreground", (15 if polarity == "dark" else 200) * scale))
-    blur = float(scene.get("blur_px", 0.7))
-    noise = float(scene.get("noise", 1.0 * scale))
-    gain = scene.get("poisson_gain")
-    S = int(scene.get("supersample", 16))
+    any_number = (lambda v: True), "a number"
+    bg = _number(scene, "background", (200 if polarity == "dark" else 15) * scale, *any_number)
+    fg = _number(scene, "foreground", (15 if polarity == "dark" else 200) * scale, *any_number)
+    blur = _number(scene, "blur_px", 0.7, lambda v: v >= 0, "a number >= 0")
+    noise = _number(scene, "noise", 1.0 * scale, lambda v: v >= 0, "a number >= 0")
+    gain = (None if scene.get("poisson_gain") is None else
+            _number(scene, "poisson_gain", None, lambda v: v > 0, "a number > 0 (or null: no shot noise)"))
+    S = _number(scene, "supersample", 16, lambda v: v >= 1, "an integer >= 1", integer=True)
     # The optics blur the light before the pixels integrate it: blur on a grid
     # k times finer, then average k x k cells into each pixel (k = 1 blurs the
     # pixel values themselves, a cruder model that is faster).
-    k = int(scene.get("psf_oversample", 4))
+    k = _number(scene, "psf_oversample", 4, lambda v: v >= 1, "an integer >= 1", integer=True)
+    seed = _number(scene, "seed", 0, lambda v: v >= 0, "an integer >= 0", integer=True)
+    spheres = _spheres(scene)
+    pose = scene.get("target_pose", {})
+    if not isinstance(pose, dict):
+        raise SceneError("scene: 'target_pose' must be {\"R\": 3 x 3, \"T\": [3]}")
+    R_w_t = _vector(pose.get("R", np.eye(3)), (3, 3), "target_pose 'R'")
+    T_w_t = _vector(pose.get("T", np.zeros(3)), (3,), "target_pose 'T'")
     try:  # the truth's camera is the one that stored the image
+        check_rotation(R_w_t, "target_pose 'R'")
         camera = dataclasses.replace(camera, gamma=scene.get("gamma", camera.gamma))
     except CameraError as e:
         raise SceneError(f"scene: {e}") from None
     gamma = camera.gamma
-    if S < 1 or k < 1 or blur < 0 or noise < 0 or (gain is not None and gain <= 0):
-        raise SceneError("scene: supersample >= 1, blur_px >= 0, noise >= 0 and poisson_gain > 0 please")
-    rng = np.random.default_rng(scene.get("seed", 0))
+    rng = np.random.default_rng(seed)
     shape = (camera.height, camera.width)
     fine = (camera.height * k, camera.width * k)
     H_px = camera.H_px_from_image
@@ -178,9 +221,6 @@ def render(scene: dict, base_dir: str = "."):
              "background": bg, "foreground": fg, "blur_px": blur, "noise": noise, "gamma": float(gamma)}
 
     if target is not None:
-        pose = scene.get("target_pose", {})
-        R_w_t = np.asarray(pose.get("R", np.eye(3)), dtype=float)
-        T_w_t = np.asarray(pose.get("T", np.zeros(3)), dtype=float)
         for i in range(len(target)):
             c_w = R_w_t @ target.center[i] + T_w_t
             n_w = R_w_t @ target.normal[i]
@@ -210,9 +250,7 @@ def render(scene: dict, base_dir: str = "."):
                 "projected_center_px": camera.project(c_w).tolist(),
                 "touches_border": bool(touches),
             })
-    for sphere_id, s in enumerate(scene.get("spheres", [])):
-        c_w = np.asarray(s["center"], dtype=float)
-        r = float(s["radius"])
+    for sphere_id, (c_w, r) in enumerate(spheres):
         c_c = camera.world_to_camera(c_w)
         d = np.linalg.norm(c_c)
         if c_c[2] <= 0 or d <= r:

@@ -16,6 +16,9 @@ from ._json import read_json
 __all__ = ["Target", "TargetError", "load_target", "target_from_dict"]
 
 
+MAX_GRID = 10**6  # circles: beyond, a grid's arrays (and every search over them) outgrow a machine's memory
+
+
 class TargetError(ValueError):
     pass
 
@@ -65,6 +68,8 @@ def target_from_dict(d) -> Target:
         rows, cols = g["rows"], g["cols"]
         if not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in (rows, cols)):
             raise TargetError("grid: 'rows' and 'cols' must be positive integers")
+        if rows * cols > MAX_GRID:
+            raise TargetError(f"grid: {rows} x {cols} circles is more than the {MAX_GRID:,} a grid may hold")
         pitch, radius = _positive(g["pitch"], "grid: 'pitch'"), _positive(g["radius"], "grid: 'radius'")
         if 2 * radius >= pitch:
             raise TargetError("grid: circles overlap (2 radius >= pitch)")
@@ -80,7 +85,10 @@ def target_from_dict(d) -> Target:
     for k, c in enumerate(circles):
         if not isinstance(c, dict) or "center" not in c or "radius" not in c:
             raise TargetError(f"circle {k}: needs 'center' and 'radius'")
-        ids.append(int(c.get("id", k)))
+        i = c.get("id", k)
+        if isinstance(i, bool) or not isinstance(i, (int, float)) or i != int(i):
+            raise TargetError(f"circle {k}: 'id' must be an integer, got {i!r}")
+        ids.append(int(i))
         centers.append(_vector(c["center"], 3, f"circle {k}: 'center'"))
         n = _vector(c.get("normal", [0, 0, 1]), 3, f"circle {k}: 'normal'")
         if np.linalg.norm(n) == 0:
