@@ -35,6 +35,21 @@ def test_ellipse_round_trip(x0, y0, a, ratio, angle):
     assert np.abs(A * x * x + B * x * y + C * y * y + D * x + E * y + F).max() < 1e-10 * scale
 
 
+@given(st.floats(-2e5, 2e5), st.floats(-2e5, 2e5), st.floats(1.0, 50), st.floats(0.1, 1.0), st.floats(0, 179.99))
+def test_a_small_ellipse_far_from_the_origin_is_one(x0, y0, a, ratio, angle):
+    """A dot in a big image's pixel coordinates (10^4-10^5 px out): its conic holds it to eps (d / b)^2, and
+    it is a real ellipse with that geometry; the rank test on the uncentred matrix called it degenerate."""
+    b = a * ratio
+    cond = ((1 + abs(x0) + abs(y0) + a) / b) ** 2 * (a / b)
+    assume(64 * np.finfo(float).eps * cond < 1e-6)
+    conic = ellipse_to_conic([x0, y0], [a, b], angle)
+    assert classify_conic(conic) == ConicKind.REAL_ELLIPSE
+    e = conic_to_ellipse(conic)
+    rtol = 1e-12 + 64 * np.finfo(float).eps * cond
+    np.testing.assert_allclose(e.center, [x0, y0], atol=rtol * (1 + abs(x0) + abs(y0) + a))
+    np.testing.assert_allclose(e.semi_axes, [a, b], rtol=rtol)
+
+
 def test_matrix_round_trip_and_batch():
     rng = np.random.default_rng(0)
     c = rng.normal(size=(4, 3, 6))

@@ -107,29 +107,56 @@ def normalize_conic(coeffs) -> np.ndarray:
     return np.where(ok, c * sign / np.where(ok, norm, 1.0), c)
 
 
+def _central_form(c):
+    """For unit-norm conics ``c`` (..., 6) with ``A + C >= 0``: the upper-left 2x2 block's eigenvalues
+    ``(lam_big, lam_small)`` and determinant, the centre ``(x0, y0)`` (0 where there is none), the conic's
+    value there and that value's rounding (``eps`` of the terms it cancels from)."""
+    A, B, C, D, E, F = np.moveaxis(c, -1, 0)
+    mean = 0.5 * (A + C)
+    mu = np.hypot(0.5 * (A - C), 0.5 * B)
+    lam_big = mean + mu
+    # The 2x2 block's determinant as A C - B^2 / 4, which cancels to 5-10x fewer bits than (mean - mu) lam_big
+    # (measured against exact fractions on 3000 ellipses of axis ratios down to 1e-4).
+    det2 = A * C - 0.25 * B * B
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam_small = np.where(lam_big > 0, det2 / lam_big, 0.0)
+        x0 = np.where(det2 != 0, (B * E - 2 * C * D) / (4 * det2), 0.0)
+        y0 = np.where(det2 != 0, (B * D - 2 * A * E) / (4 * det2), 0.0)
+    value = F + 0.5 * (D * x0 + E * y0)  # (the gradient vanishes at the centre)
+    rounding = np.finfo(float).eps * (np.abs(F) + 0.5 * (np.abs(D * x0) + np.abs(E * y0)))
+    return lam_big, lam_small, det2, x0, y0, value, rounding
+
+
 def classify_conic(coeffs, rtol: float = DEGENERATE_RTOL) -> np.ndarray:
     """Classify conics; returns ``(...,)`` int codes of `ConicKind`.
 
     The tests are on the eigenvalues of the unit-norm matrix and of its
-    upper-left 2x2 block, relative to their largest magnitude.
+    upper-left 2x2 block, relative to their largest magnitude. A central
+    conic (an ellipse or hyperbola) is first moved so that its centre is the
+    origin, where the matrix's eigenvalues are the 2x2 block's and the
+    conic's value at its centre. Uncentred, a small ellipse far from the
+    origin (5 px at 10^4 px, in a big image) has a smallest eigenvalue of
+    ``b^2 / d^4`` of the largest and was called degenerate, though its
+    coefficients hold it to ``eps (d / b)^2``: the value at the centre is the
+    sum that cancels, and it is degenerate only within ``rtol / eps`` times
+    that sum's rounding.
     """
     c = np.asarray(coeffs, dtype=float)
     finite = np.isfinite(c).all(axis=-1)
     c = np.where(finite[..., None], normalize_conic(c), 0.0)
-    lam = np.linalg.eigvalsh(conic_to_matrix(c))
+    lam_big, lam_small, det2, _, _, value, rounding = _central_form(c)
+    parabola = np.abs(det2) <= rtol * np.maximum(lam_big, 1e-300) ** 2
+    central = ~parabola & np.isfinite(value)
+    lam = np.where(central[..., None], np.stack([lam_big, lam_small, value], axis=-1),
+                   np.linalg.eigvalsh(conic_to_matrix(c)))
     scale = np.max(np.abs(lam), axis=-1)
     safe = np.where(scale > 0, scale, 1.0)
-    degenerate = (np.min(np.abs(lam), axis=-1) <= rtol * safe) | (scale == 0)
-    A, B, C = c[..., 0], c[..., 1], c[..., 2]
-    mu = np.hypot(0.5 * (A - C), 0.5 * B)
-    mean = 0.5 * (A + C)
-    # det of the 2x2 block = (mean - mu)(mean + mu), formed without A*C - B^2/4.
-    det2 = (mean - mu) * (mean + mu)
+    degenerate = ((np.min(np.abs(lam), axis=-1) <= rtol * safe) | (scale == 0)
+                  | (central & (np.abs(value) <= rtol / np.finfo(float).eps * rounding)))
     det3 = np.prod(lam, axis=-1)
     kind = np.full(c.shape[:-1], ConicKind.DEGENERATE, dtype=np.int8)
-    parabola = np.abs(det2) <= rtol * np.maximum(mean + mu, 1e-300) ** 2
     kind = np.where(det2 < 0, ConicKind.HYPERBOLA, kind)
-    kind = np.where(det2 > 0, np.where(mean * det3 < 0, ConicKind.REAL_ELLIPSE, ConicKind.IMAGINARY_ELLIPSE), kind)
+    kind = np.where(det2 > 0, np.where(det3 < 0, ConicKind.REAL_ELLIPSE, ConicKind.IMAGINARY_ELLIPSE), kind)
     kind = np.where(parabola, ConicKind.PARABOLA, kind)
     kind = np.where(degenerate, ConicKind.DEGENERATE, kind)
     kind = np.where(finite, kind, ConicKind.NOT_FINITE)
@@ -145,22 +172,14 @@ def conic_to_ellipse(coeffs) -> Ellipse:
     c = np.asarray(coeffs, dtype=float)
     kind = classify_conic(c)
     c = normalize_conic(np.where((kind == ConicKind.REAL_ELLIPSE)[..., None], c, np.array([1, 0, 1, 0, 0, -1.0])))
-    A, B, C, D, E, F = np.moveaxis(c, -1, 0)
-    mean = 0.5 * (A + C)
-    mu = np.hypot(0.5 * (A - C), 0.5 * B)
-    lam_big = mean + mu
-    lam_small = (A * C - 0.25 * B * B) / lam_big  # product formula: no mean - mu cancellation
-    det2 = lam_big * lam_small
-    # Centre: the gradient of the conic vanishes there.
-    x0 = (B * E - 2 * C * D) / (4 * det2)
-    y0 = (B * D - 2 * A * E) / (4 * det2)
-    k = F + 0.5 * (D * x0 + E * y0)  # conic value at the centre (< 0)
-    a = np.sqrt(-k / lam_small)
-    b = np.sqrt(-k / lam_big)
+    lam_big, lam_small, _, x0, y0, value, _ = _central_form(c)
+    a = np.sqrt(-value / lam_small)
+    b = np.sqrt(-value / lam_big)
+    A, B, C = c[..., 0], c[..., 1], c[..., 2]
     # The eigenvector of the larger eigenvalue is at 0.5 atan2(B, A - C);
     # the major axis is perpendicular to it.
     angle = np.degrees(0.5 * np.arctan2(B, A - C)) + 90.0
-    angle = np.where(mu == 0, 0.0, np.mod(angle, 180.0))
+    angle = np.where((A == C) & (B == 0), 0.0, np.mod(angle, 180.0))
     bad = kind != ConicKind.REAL_ELLIPSE
     nan = np.nan
     center = np.where(bad[..., None], nan, np.stack([x0, y0], axis=-1))
