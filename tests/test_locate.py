@@ -228,6 +228,22 @@ def test_cli_locate_errors(tmp_path, capsys, case, msg):
     assert msg in err and len(err.strip().splitlines()) == 1, err
 
 
+@pytest.mark.parametrize("radius", [None, 0.0, -3, float("nan"), "12.5"])
+@pytest.mark.parametrize("sphere", [False, True])
+def test_a_call_without_a_radius_is_refused_not_every_circle(radius, sphere):
+    # Each circle's record used to carry the call's error (spheres a null centre, with no reason).
+    img, truth = seed_plate()
+    with pytest.raises(ValueError, match="radius must be a finite number > 0"):
+        locate(img, camera_from_dict(truth["camera"]), radius, sphere=sphere)
+
+
+def test_an_image_not_the_cameras_size_is_refused():
+    # A crop or a resize moves the principal point: the camera's calibration no longer holds for it.
+    img, truth = seed_plate()
+    with pytest.raises(ValueError, match="image is 600 x 480 but the camera is 640 x 480"):
+        locate(img[:, :600], camera_from_dict(truth["camera"]), 12.5)
+
+
 # circlepose calibrate images on the 15 rct photographs (flat target, gamma 1), and its pose of image 6.
 RCT_CAMERA = {"model": "opencv", "width": 640, "height": 480,
               "K": [[542.5228, 0.0, 319.8603], [0.0, 543.7687, 227.1515], [0.0, 0.0, 1.0]],

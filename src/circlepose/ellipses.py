@@ -236,6 +236,10 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
     """
     stored = np.asarray(image)
     img = as_grey_image(stored)
+    if camera is not None and img.shape != (camera.height, camera.width):
+        # (The calibration holds for its own frame: a crop or a resize moves the principal point and scale.)
+        raise ImageError(f"image is {img.shape[1]} x {img.shape[0]} but the camera is {camera.width} x "
+                         f"{camera.height}: a cropped or resized image needs its own camera")
     # Where an integer image clips (the grey-level fit treats its black and top as "at most" and "at least"):
     # known before the conversion to floats.
     clip = clip_levels(stored)

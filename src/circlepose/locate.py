@@ -34,6 +34,7 @@ World-frame poses use the camera file's ``R``, ``T`` (``X_cam = R X_world + T``)
 from __future__ import annotations
 
 import math
+import numbers
 
 import cv2
 import numba
@@ -43,6 +44,7 @@ from .conics import conic_to_ellipse
 from .ellipses import WARNING_COLOUR, draw_ellipse, find_ellipses, grey_canvas, save_picture
 from .pose.uncertainty import angle_std_deg, pose_covariance
 from .pose import circle_pose, sphere_center, two_view_pose
+from .pose.cone import status_message
 
 __all__ = ["COPLANAR_TOL_DEG", "locate"]
 
@@ -444,6 +446,11 @@ def _match_target(target, centers, normals, valid, prefer=None, sizes=None, faci
     return ids, chosen, R, t, ambiguous
 
 
+def _positive(x) -> bool:
+    """Whether ``x`` is one finite real number > 0."""
+    return isinstance(x, numbers.Real) and not isinstance(x, bool) and math.isfinite(x) and x > 0
+
+
 def locate(image, camera, radius=None, *, coplanar=False, second=None, shift=None, sphere=False,
            polarity="auto", target=None, handedness="back", threads=1) -> dict:
     """Locate every circle (or sphere) in an image; the `circlepose locate` result as a dict.
@@ -459,6 +466,10 @@ def locate(image, camera, radius=None, *, coplanar=False, second=None, shift=Non
     """
     if handedness not in ("front", "back"):
         raise ValueError(f"handedness must be 'front' or 'back', got {handedness!r}")
+    if target is None and (second is None or sphere) and not _positive(radius):
+        # (Every circle's pose would carry the same error: the call's, not theirs. Two views measure the radius.)
+        raise ValueError(f"radius must be a finite number > 0 (or give a target, whose circles have theirs), "
+                         f"got {radius!r}")
     found = [f for f in find_ellipses(image, camera=camera, polarity=polarity, threads=threads) if "conic_image" in f]
     out = []
     if sphere:
@@ -471,6 +482,8 @@ def locate(image, camera, radius=None, *, coplanar=False, second=None, shift=Non
             ok = s == 0
             rec["center"] = _vec(c) if ok else None
             rec["center_world"] = _vec(camera.camera_to_world(c)) if ok else None
+            if not ok:
+                rec["error"] = status_message(s)
             out.append(rec)
         return {"spheres": out}
     if not found:
