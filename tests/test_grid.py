@@ -172,3 +172,50 @@ def test_a_grid_seen_close_and_at_a_slant_is_not_sheared():
     table = xy[g.index].reshape(8, 7, 2)
     d = np.abs(np.r_[np.diff(table, axis=1).reshape(-1, 2), np.diff(table, axis=0).reshape(-1, 2)])
     assert sorted(g.index.tolist()) == list(range(56)) and np.all(d.sum(axis=1) == 1)
+
+
+def _asymmetric_views(rows, cols, n):
+    """``n`` rendered views of OpenCV's asymmetric grid (`target`), the second ones turned a quarter, with
+    their truths."""
+    from circlepose.simulate import render
+
+    grid = {"grid": {"rows": rows, "cols": cols, "pitch": 40.0, "radius": 7.0, "asymmetric": True}}
+    middle = [(2 * cols - 1) * 10.0, (rows - 1) * 10.0, 0.0]
+    rng = np.random.default_rng(rows)
+    views = []
+    for k in range(n):
+        R = cv2.Rodrigues(rng.normal(0, 0.35, 3) + [0, 0, (k % 2) * np.pi / 2])[0]
+        T = np.array([rng.uniform(-30, 30), rng.uniform(-30, 30), rng.uniform(520, 650)]) - R @ middle
+        cam = {"model": "opencv", "width": 640, "height": 480, "K": [[620.0, 0, 318], [0, 618, 243], [0, 0, 1]],
+               "dist": [-0.12, 0.05, 0.001, -0.0008, 0], "R": R.tolist(), "T": T.tolist()}
+        views.append(render({"camera": cam, "target": grid, "supersample": 4, "noise": 1.5, "seed": k}))
+    return views
+
+
+def _ids_right(g, truth):
+    true = {c["id"]: c["projected_center_px"] for c in truth["circles"]}
+    return sum(np.linalg.norm(g.centers[i] - true[i]) < 1.5 for i in np.flatnonzero(g.index >= 0))
+
+
+def test_opencvs_asymmetric_grid_is_ordered_as_opencv_lays_it_out():
+    """OpenCV's 4 x 11 (an odd number of rows: the handedness tells the layout from its mirror image), seen
+    turned and tilted; every id on its dot, and the mirror's labelling where the handedness is the other."""
+    for img, truth in _asymmetric_views(11, 4, 4):
+        el = find_ellipses(img, params=GRID_PARAMS)
+        g = find_grid(el, 11, 4, img.shape, handedness="back", asymmetric=True)  # the target's +z from the camera
+        assert (g.index >= 0).all() and _ids_right(g, truth) == 44
+        mirror = find_grid(el, 11, 4, img.shape, handedness="front", asymmetric=True)
+        assert _ids_right(mirror, truth) == 4  # rows i and 10 - i swapped: only the middle row's ids stay
+        with pytest.raises(GridError, match="does not fill an asymmetric 4 x 9 grid's 8 x 9"):
+            find_grid(el, 9, 4, img.shape, asymmetric=True)
+
+
+def test_an_asymmetric_grid_of_even_rows_takes_its_origin_from_the_hint():
+    """With an even number of rows a half turn keeps the layout: the origin is the corner nearest the hint."""
+    for img, truth in _asymmetric_views(6, 5, 2):
+        el = find_ellipses(img, params=GRID_PARAMS)
+        at = {c["id"]: np.array(c["projected_center_px"]) for c in truth["circles"]}
+        g = find_grid(el, 6, 5, img.shape, origin_hint=at[0] + [3.0, -2.0], asymmetric=True)
+        assert _ids_right(g, truth) == 30
+        turned = find_grid(el, 6, 5, img.shape, origin_hint=at[29], asymmetric=True)
+        np.testing.assert_array_equal(turned.index, g.index[::-1])  # (id k and id 29 - k swap places)

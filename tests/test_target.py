@@ -1,9 +1,11 @@
 """Target files: the grid form and the circles form, and back; bad files refused."""
 
+import os
+
 import numpy as np
 import pytest
 
-from circlepose.target import TargetError, target_from_dict
+from circlepose.target import TargetError, grid_shape, load_target, target_from_dict
 
 
 def test_grid_to_circles_and_back():
@@ -37,3 +39,32 @@ def test_ids_as_given():
                                       {"id": 3.0, "center": [5, 0, 0], "radius": 1},
                                       {"center": [9, 0, 0], "radius": 1}]})
     assert t.ids.tolist() == [7, 3, 2]  # (absent: the circle's place in the list)
+
+
+def test_opencvs_asymmetric_grid():
+    """OpenCV's object points for CALIB_CB_ASYMMETRIC_GRID: ((2 j + i % 2) squareSize, i squareSize, 0), pitch
+    (a row's step) twice squareSize."""
+    t = target_from_dict({"grid": {"rows": 11, "cols": 4, "pitch": 40.0, "radius": 7.0, "asymmetric": True}})
+    want = [[(2 * j + i % 2) * 20.0, i * 20.0, 0.0] for i in range(11) for j in range(4)]
+    np.testing.assert_array_equal(t.center, want)
+    assert grid_shape(t) == (11, 4, True)
+    with pytest.raises(TargetError, match="overlap"):  # neighbours 40 / sqrt 2 = 28.3 apart
+        target_from_dict({"grid": {"rows": 11, "cols": 4, "pitch": 40.0, "radius": 14.5, "asymmetric": True}})
+
+
+def test_grid_shape_of_files_in_any_form():
+    rct = load_target(os.path.join(os.path.dirname(__file__), "..", "examples", "rct-10x10-target.json"))
+    assert grid_shape(rct) == (10, 10, False)  # a circles list, its origin dot twice the others
+    assert grid_shape(target_from_dict({"grid": {"rows": 3, "cols": 7, "pitch": 2.5, "radius": 0.5,
+                                                 "origin": [-4, 9, 0]}})) == (3, 7, False)
+    whole = target_from_dict({"grid": {"rows": 3, "cols": 4, "pitch": 2, "radius": 0.5}})
+    one_gone = target_from_dict({"circles": whole.to_dict()["circles"][1:]})
+    with pytest.raises(TargetError, match="no grid"):
+        grid_shape(one_gone)
+
+
+def test_grid_shape_reads_a_files_decimals():
+    # Written out with a step of 0.1 (0.30000000000000004 beside 0.3): the places, not the floats, count.
+    circles = [{"id": 3 * i + j, "center": [j * 0.1, i * 0.1 + (1e-15 if (i + j) % 2 else 0), 0], "radius": 0.02}
+               for i in range(4) for j in range(3)]
+    assert grid_shape(target_from_dict({"circles": circles})) == (4, 3, False)

@@ -33,6 +33,17 @@ requires one, ``None`` (default) decides by the sizes. For a square grid the
 handedness decides x from y: ``"front"`` makes the target's +z
 (x cross y) point toward the camera, ``"back"`` away; for a rectangle it is
 fixed by the counts and only the origin is chosen.
+
+OpenCV's asymmetric grid (``asymmetric=True``; `target`'s layout: ``cols``
+dots a row, odd rows shifted by half a step) is a square lattice turned 45
+degrees, its steps the diagonals. In ``(u, v) = (p + q, p - q)`` of a
+diagonal basis ``(p, q)`` its dots are one colour of a ``2 cols`` x ``rows``
+checkerboard, ``u + v`` even (`_checkerboard`). Of the box's turns and flips
+that keep that colour, two are left: mirror images of each other where
+``rows`` is odd (OpenCV's 4 x 11), which the handedness decides, and a half
+turn apart where it is even, which the origin's corner decides (the one
+nearest ``origin_hint``). Dots may be missing (``min_fraction``) where the
+box is whole.
 """
 
 from __future__ import annotations
@@ -152,8 +163,65 @@ def _unsheared(ij):
     return ij - ij.min(axis=0), M
 
 
+# Unimodular changes of basis with entries in {-1, 0, 1}: from the seed's two steps to a diagonal basis of an
+# asymmetric grid (seen at a slant, a row's step can be shorter than a diagonal and taken for one). Signed
+# permutations, which only relabel, first; then the shears.
+_BASES = sorted((np.array(m).reshape(2, 2) - 1 for m in np.ndindex(3, 3, 3, 3)), key=lambda m: np.abs(m).sum())
+_BASES = [m for m in _BASES if abs(round(np.linalg.det(m))) == 1]
+
+
+def _checkerboard(ab, rows, cols):
+    """The grown lattice's indices ``ab`` (n, 2) as an asymmetric grid's checkerboard cells ``(u, v)`` (n, 2), in
+    a box of ``2 cols`` x ``rows`` from 0; or None where no basis in `_BASES` gives that box."""
+    for m in _BASES:
+        pq = ab @ m.T
+        uv = np.stack([pq[:, 0] + pq[:, 1], pq[:, 0] - pq[:, 1]], axis=1)
+        uv -= uv.min(axis=0)
+        extent = tuple(uv.max(axis=0) + 1)
+        if extent == (rows, 2 * cols):
+            uv = uv[:, ::-1]
+        if tuple(uv.max(axis=0) + 1) == (2 * cols, rows):
+            return uv
+    return None
+
+
+def _asymmetric_index(uv, members, c, rows, cols, origin_hint, image_shape, handedness):
+    """Each id's dot (-1: none) from the checkerboard cells ``uv`` of the dots ``members`` (centres ``c``):
+    the box's flip that puts its dots on OpenCV's layout (``u = 2 j + i % 2``, ``v = i``), chosen by the
+    handedness (an odd number of rows) or by the origin nearest ``origin_hint`` (an even number)."""
+    w, h = 2 * cols, rows
+
+    def flipped(cells, fu, fv):  # (its own inverse)
+        return np.stack([w - 1 - cells[:, 0] if fu else cells[:, 0], h - 1 - cells[:, 1] if fv else cells[:, 1]],
+                        axis=1)
+
+    flips = [f for f in ((False, False), (True, False), (False, True), (True, True))
+             if np.all(flipped(uv, *f).sum(axis=1) % 2 == 0)]
+    H = cv2.findHomography(uv.astype(np.float64), c[members].astype(np.float64), 0)[0]
+
+    def image_of(layout_cells, f):  # where cells of the layout lie in the image, were the dots flipped by f
+        p = np.c_[flipped(np.array(layout_cells, dtype=float), *f), np.ones(len(layout_cells))] @ H.T
+        return p[:, :2] / p[:, 2:]
+
+    if rows % 2:
+        def wrong_hand(f):  # +z toward the camera ("front") needs cross(x, y) < 0 in the image (v down)
+            o, x, y = image_of([(0, 0), (1, 0), (0, 1)], f)
+            (ax, ay), (bx, by) = x - o, y - o
+            return (ax * by - ay * bx < 0) != (handedness == "front")
+        f = min(flips, key=wrong_hand)
+    else:
+        hint = np.asarray(origin_hint if origin_hint is not None else
+                          [0.0, image_shape[0] if image_shape else c[members, 1].max()], dtype=float)
+        f = min(flips, key=lambda f: np.linalg.norm(image_of([(0, 0)], f)[0] - hint))
+    cells = flipped(uv, *f)
+    index = np.full(rows * cols, -1, dtype=int)
+    i = cells[:, 1]
+    index[i * cols + (cells[:, 0] - i % 2) // 2] = members
+    return index
+
+
 def find_grid(ellipses, rows: int, cols: int, image_shape=None, origin_hint=None, handedness="front",
-              min_fraction: float = 1.0, marked: bool | None = None) -> Grid:
+              min_fraction: float = 1.0, marked: bool | None = None, asymmetric: bool = False) -> Grid:
     good = [k for k, e in enumerate(ellipses) if "center" in e]
     if len(good) < min_fraction * rows * cols:
         raise GridError(f"found {len(good)} blobs, fewer than the grid's {rows * cols} dots")
@@ -165,6 +233,17 @@ def find_grid(ellipses, rows: int, cols: int, image_shape=None, origin_hint=None
         raise GridError("no dot has four neighbours in a lattice: is the grid in view?")
     s, e1, e2 = seed
     taken = _grow(c, tree, area, s, e1, e2)
+    if asymmetric:
+        uv = _checkerboard(np.array(list(taken.keys())), rows, cols)
+        if uv is None or len(uv) < min_fraction * rows * cols:
+            what = (f"does not fill an asymmetric {cols} x {rows} grid's {2 * cols} x {rows} checkerboard"
+                    if uv is None else f"has too few of an asymmetric {cols} x {rows} grid's {rows * cols} dots")
+            raise GridError(f"the lattice found ({len(taken)} dots) {what} (occluded or cut by the image border?)")
+        members = np.array(list(taken.values()))
+        at = _asymmetric_index(uv, members, c, rows, cols, origin_hint, image_shape, handedness)
+        index = np.where(at >= 0, np.array(good)[np.maximum(at, 0)], -1)
+        centers = np.array([ellipses[k]["center"] if k >= 0 else [np.nan, np.nan] for k in index])
+        return Grid(index=index, centers=centers, marked_origin=False)
     ij, M = _unsheared(np.array(list(taken.keys())))
     if not np.array_equal(M, np.eye(2)):  # grown in a sheared basis: again in the grid's, whose steps predict better
         E = np.stack([e1, e2], axis=1) @ np.linalg.inv(M)

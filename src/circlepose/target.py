@@ -2,7 +2,12 @@
 
 ``{"circles": [{"id": 0, "center": [x, y, z], "radius": r, "normal": [..]}, ...]}``
 (normal +z unless given) or ``{"grid": {"rows", "cols", "pitch", "radius",
-"origin"}}`` (ids row by row, x along columns, y along rows).
+"origin"}}`` (ids row by row, x along columns, y along rows). A grid with
+``"asymmetric": true`` is OpenCV's asymmetric circles grid (``findCirclesGrid``'s
+``CALIB_CB_ASYMMETRIC_GRID``, its ``acircles_pattern.png`` 4 x 11): ``cols``
+dots a row ``pitch`` apart, rows ``pitch / 2`` apart, every odd row shifted by
+``pitch / 2``; dot ``(i, j)`` at ``((2 j + i % 2) pitch / 2, i pitch / 2)``,
+OpenCV's object points with ``pitch`` twice its ``squareSize``.
 """
 
 from __future__ import annotations
@@ -13,7 +18,7 @@ import numpy as np
 
 from ._json import read_json
 
-__all__ = ["Target", "TargetError", "load_target", "target_from_dict"]
+__all__ = ["Target", "TargetError", "grid_shape", "load_target", "target_from_dict"]
 
 
 MAX_GRID = 10**6  # circles: beyond, a grid's arrays (and every search over them) outgrow a machine's memory
@@ -55,6 +60,26 @@ def _positive(v, what):
     return float(v)
 
 
+def grid_shape(target: Target) -> tuple[int, int, bool]:
+    """``(rows, cols, asymmetric)`` of a target whose circles lie as a grid file's do (`target_from_dict`), at
+    any scale and origin; a `TargetError` where they do not."""
+    def cells(a):  # each coordinate's place among the distinct values (rounded: a file's decimals need not add up)
+        span = np.ptp(a)
+        if span == 0:
+            return np.zeros(len(a), int)
+        levels = np.unique(np.round((a - a.min()) / span, 9))
+        return np.rint((a - a.min()) / (span * np.median(np.diff(levels)))).astype(int)
+
+    u, v = cells(target.center[:, 0]), cells(target.center[:, 1])
+    rows, width = int(v.max()) + 1, int(u.max()) + 1
+    distinct = len(set(zip(u.tolist(), v.tolist())))
+    if rows * width == len(target) == distinct:
+        return rows, width, False
+    if width % 2 == 0 and 2 * len(target) == rows * width == 2 * distinct and np.all((u + v) % 2 == 0):
+        return rows, width // 2, True  # one colour of a checkerboard: OpenCV's asymmetric grid
+    raise TargetError("the target is no grid of rows x cols dots (nor OpenCV's asymmetric grid)")
+
+
 def target_from_dict(d) -> Target:
     if not isinstance(d, dict) or ("grid" in d) == ("circles" in d):
         raise TargetError("a target holds either 'grid' or 'circles'")
@@ -71,11 +96,16 @@ def target_from_dict(d) -> Target:
         if rows * cols > MAX_GRID:
             raise TargetError(f"grid: {rows} x {cols} circles is more than the {MAX_GRID:,} a grid may hold")
         pitch, radius = _positive(g["pitch"], "grid: 'pitch'"), _positive(g["radius"], "grid: 'radius'")
-        if 2 * radius >= pitch:
-            raise TargetError("grid: circles overlap (2 radius >= pitch)")
+        asymmetric = g.get("asymmetric", False)
+        if not isinstance(asymmetric, bool):
+            raise TargetError(f"grid: 'asymmetric' must be true or false, got {asymmetric!r}")
+        nearest = pitch / np.sqrt(2) if asymmetric else pitch
+        if 2 * radius >= nearest:
+            raise TargetError(f"grid: circles overlap (2 radius >= {'pitch / sqrt 2' if asymmetric else 'pitch'})")
         origin = _vector(g.get("origin", [0, 0, 0]), 3, "grid: 'origin'")
         r, c = np.divmod(np.arange(rows * cols), cols)
-        center = origin + np.stack([c * pitch, r * pitch, np.zeros(rows * cols)], axis=1)
+        x, y = ((2 * c + r % 2) * pitch / 2, r * pitch / 2) if asymmetric else (c * pitch, r * pitch)
+        center = origin + np.stack([x, y, np.zeros(rows * cols)], axis=1)
         return Target(np.arange(rows * cols), center, np.tile([0.0, 0.0, 1.0], (rows * cols, 1)),
                       np.full(rows * cols, radius))
     circles = d["circles"]

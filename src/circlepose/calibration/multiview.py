@@ -73,6 +73,7 @@ from ..detect import DetectParams
 from ..ellipses import ImageError, find_ellipses, grey_canvas, save_picture
 from ..forward import ellipse_center_shift, projected_ellipses
 from ..grid import GridError, find_grid
+from ..target import TargetError, grid_shape
 from .dot_bundle import dot_bundle
 
 __all__ = ["MultiViewCalibration", "TooFewImagesError", "aligned", "calibrate_images", "ellipse_centre_bias",
@@ -469,10 +470,11 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
     ``(K, dist, rvecs, tvecs, measured, objects, radii)`` per used image for what follows (``objects``
     `deformed` by the fitted shape, ``shape_terms`` of `TARGET_TERMS`). ``jackknife``: whether the
     deviations include `jackknife_std`'s."""
-    rows = int(round(np.ptp(target.center[:, 1]) / np.median(np.diff(np.unique(target.center[:, 1]))))) + 1
-    cols = int(round(np.ptp(target.center[:, 0]) / np.median(np.diff(np.unique(target.center[:, 0]))))) + 1
-    if rows * cols != len(target):
-        raise ValueError("multi-view calibration needs a rectangular grid target")
+    try:
+        rows, cols, asymmetric = grid_shape(target)
+    except TargetError:
+        raise ValueError("multi-view calibration needs a grid target (rows x cols, or OpenCV's asymmetric "
+                         "grid)") from None
     order = np.lexsort((target.center[:, 0], target.center[:, 1]))  # row by row, x along columns
     obj_all = target.center[order].astype(np.float64)
     rad_all = target.radius[order].astype(np.float64)
@@ -483,7 +485,8 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
     measured, objects, rows_used, radii, used = [], [], [], [], []
     for i, el in found.items():
         try:
-            g = find_grid(el, rows, cols, (size[1], size[0]), handedness=handedness, min_fraction=0.9, marked=marked)
+            g = find_grid(el, rows, cols, (size[1], size[0]), handedness=handedness, min_fraction=0.9, marked=marked,
+                          asymmetric=asymmetric)
         except GridError as e:
             skipped[i] = str(e)
             continue
