@@ -418,3 +418,13 @@ def test_opencvs_asymmetric_grid_calibrates():
     assert all(ok for ok, _ in found)
     rms_cv = cv2.calibrateCamera([objp] * 6, [c for _, c in found], (640, 480), None, None)[0]
     assert cal.rms_px < 0.7 * rms_cv  # measured 0.0041 against 0.0110 px on 8 such views
+
+
+def test_views_at_one_attitude_are_refused():
+    """Three copies of one photograph (or a camera that only moved sideways): Zhang's constraints coincide and
+    the pinhole is not fixed. The distortion terms still pull the fit to some minimum, with a small formal
+    deviation: on three copies of a view of OpenCV's asymmetric grid fx came out 241 +- 0.2 px for a true 620,
+    and nothing was said (of this card's view, 540.8 +- 1.3 for 540, by luck)."""
+    view = _rendered_views()[0]
+    with pytest.raises(ValueError, match="one attitude"):
+        calibrate_images([view] * 3, load_target(TARGET))

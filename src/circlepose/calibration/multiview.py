@@ -529,6 +529,11 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
             break
         points = [m + ellipse_centre_bias(K, dist, r, t, o, rr)
                   for m, r, t, o, rr in zip(measured, rvecs, tvecs, objects, radii)]
+    spread = attitude_spread_deg(rvecs)
+    if spread < MIN_ATTITUDE_SPREAD_DEG:
+        raise ValueError(f"the photographs show the target at one attitude (its normal turns by {spread:.2g} degrees "
+                         "across them): the focal lengths and principal point need views tilted differently, by 10 "
+                         "degrees or more (the same photograph twice, or a camera that only moved sideways?)")
     projected = [cv2.projectPoints(o, r, t, K, dist)[0].reshape(-1, 2) for o, r, t in zip(objects, rvecs, tvecs)]
     # OpenCV returns 14 terms whatever it fitted: keep the shortest of its layouts that holds them.
     fitted = _fitted_terms(flags)
@@ -557,6 +562,17 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
 
 
 JACKKNIFE_MIN_IMAGES = 5  # each calibration left with 4 images at least
+# Views whose target normals all lie within this of each other do not fix the pinhole (Zhang's constraints from
+# them coincide), though the distortion terms can still pull the fit to a minimum with a small formal deviation:
+# three copies of one rendered view gave fx 241 +- 0.2 px for a true 620.
+MIN_ATTITUDE_SPREAD_DEG = 2.0
+
+
+def attitude_spread_deg(rvecs) -> float:
+    """The largest angle between the target's normals in any two views (``rvecs``: each view's Rodrigues
+    vector), in degrees."""
+    n = np.array([cv2.Rodrigues(np.asarray(r, dtype=float))[0][:, 2] for r in rvecs])
+    return float(np.degrees(np.arccos(np.clip((n @ n.T).min(), -1.0, 1.0))))
 
 
 def jackknife_std(objects, points, size, flags, K, dist, kept, shape_fit=None, dots=None):
