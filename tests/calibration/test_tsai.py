@@ -149,6 +149,9 @@ def test_read_willson_points_errors(tmp_path):
         read_willson_points(p)
     with pytest.raises(CalibrationError, match="cannot read"):
         read_willson_points(tmp_path / "nope.txt")
+    p.write_text("# xw yw zw Xf Yf\n\n1 2 3 4 5\n1 2 3 nan 5\n")
+    with pytest.raises(CalibrationError, match="line 4: not a finite number"):  # (was said without its line)
+        read_willson_points(p)
 
 
 def test_single_view_coplanar_from_a_real_image():

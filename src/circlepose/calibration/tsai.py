@@ -124,6 +124,8 @@ def read_willson_points(path):
                     rows.append([float(x) for x in parts])
                 except ValueError:
                     raise CalibrationError(f"{path}, line {line_no}: not a number in {line.strip()!r}") from None
+                if not np.isfinite(rows[-1]).all():
+                    raise CalibrationError(f"{path}, line {line_no}: not a finite number in {line.strip()!r}")
     except OSError as e:
         raise CalibrationError(f"cannot read {path}: {e.strerror}") from None
     except UnicodeDecodeError:
