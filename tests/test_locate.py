@@ -112,6 +112,15 @@ def test_known_target_layout_ids_and_pose(tmp_path, capsys, tilt):
     # The world frame is the target's here: its pose in the world is the identity.
     np.testing.assert_allclose(tp["R_world_from_target"], np.eye(3), atol=1e-3)
     np.testing.assert_allclose(tp["t_world_from_target"], 0, atol=0.1)
+    # The CSV's id is the target's too (it gave each circle's place in the list), its chosen row the same pose.
+    assert main(["locate", p, "--camera", cam, "--target", str(tfile), "--format", "csv"]) == 0
+    rows = [dict(zip(lines[0].split(","), r.split(","))) for lines in [capsys.readouterr().out.splitlines()]
+            for r in lines[1:]]
+    chosen = {int(r["id"]): r for r in rows if r["chosen"] == "1"}
+    assert sorted(chosen) == list(range(30))
+    for i, r in chosen.items():
+        np.testing.assert_allclose([float(r[k]) for k in ("xw", "yw", "zw")], by_id[i]["center_world"], atol=1e-9)
+        assert res["circles"][int(r["circle"])]["id"] == i
 
 
 def test_spheres():

@@ -623,8 +623,10 @@ def overlay(image, camera, result, path) -> None:
     save_picture(canvas, path)
 
 
+# ``id``: the target's id with --target (empty where a circle matched none), else the circle's place in the list;
+# ``circle``: always that place.
 CSV_COLUMNS = ["id", "u", "v", "a", "b", "angle_deg", "solution", "chosen", "x", "y", "z", "nx", "ny", "nz",
-               "xw", "yw", "zw", "nxw", "nyw", "nzw", "radius", "x_std", "y_std", "z_std", "normal_std_deg"]
+               "xw", "yw", "zw", "nxw", "nyw", "nzw", "radius", "x_std", "y_std", "z_std", "normal_std_deg", "circle"]
 
 
 def to_csv(result) -> str:
@@ -648,18 +650,20 @@ def _csv_rows(result):
     items = result.get("circles", result.get("spheres", []))
     for k, c in enumerate(items):
         e = c["ellipse"]
-        head = [k, *e["center"], *e["semi_axes"], e["angle_deg"]]
+        # (With a target the id is its, which the list's order is not: the rows used to give the place.)
+        head = [("" if c["id"] is None else c["id"]) if "id" in c else k, *e["center"], *e["semi_axes"],
+                e["angle_deg"]]
         if "solutions" not in c:  # a sphere
             yield (head + [0, 1] + (c["center"] or [""] * 3) + [""] * 3 + (c["center_world"] or [""] * 3)
-                   + [""] * 8)
+                   + [""] * 8 + [k])
             continue
         if not c["solutions"]:
-            yield head + [""] * (len(CSV_COLUMNS) - len(head))
+            yield head + [""] * (len(CSV_COLUMNS) - len(head) - 1) + [k]
         for j, sol in enumerate(c["solutions"]):
             chosen = c["chosen"] == j
             world = (c["center_world"] or [""] * 3) + (c["normal_world"] or [""] * 3) if chosen else [""] * 6
             std = (sol.get("center_std") or [""] * 3) + [sol.get("normal_std_deg", "") or ""]
-            yield head + [j, int(chosen)] + sol["center"] + sol["normal"] + world + [c.get("radius", "")] + std
+            yield head + [j, int(chosen)] + sol["center"] + sol["normal"] + world + [c.get("radius", "")] + std + [k]
 
 
 def _with_target(found, conics, camera, target, radius, facing):
