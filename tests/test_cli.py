@@ -47,6 +47,20 @@ def test_sphere(capsys):
     np.testing.assert_allclose(json.loads(capsys.readouterr().out)["center"], [20, 25, 30], atol=1e-9)
 
 
+def test_sphere_batch_csv(tmp_path, capsys):
+    # As `pose --conics`: one result a row, in order, a bad row's error in its place.
+    f = tmp_path / "s.csv"
+    f.write_text("A,B,C,D,E,F\n" + ",".join(map(str, seed.PRINTED_SPHERE_CONIC)) + "\n1,0,-1,0,0,-1\n1,2\n"
+                 + ",".join(map(str, seed.PRINTED_SPHERE_CONIC)) + "\n")
+    assert main(["sphere", "--conics", str(f), "--focal", "3", "--radius", "5"]) == 0
+    res = json.loads(capsys.readouterr().out)["results"]
+    assert len(res) == 4 and "not an ellipse" in res[1]["error"] and "line 4" in res[2]["error"]
+    for r in (res[0], res[3]):
+        np.testing.assert_allclose(r["center"], [20, 25, 30], atol=1e-9)
+    assert main(["sphere", "--focal", "3", "--radius", "5"]) == 2
+    assert "give --conic A B C D E F or --conics FILE.csv" in capsys.readouterr().err
+
+
 def test_pose2(capsys, tmp_path):
     out = tmp_path / "o.json"
     assert main(["pose2", "--conic1", *conic_args(seed.PRINTED_CONIC1), "--conic2", *conic_args(seed.PRINTED_CONIC2),

@@ -109,32 +109,47 @@ def _read_conics_csv(path: str):
 
 
 def cmd_pose(args) -> dict:
+    from .pose import circle_pose
+
+    if args.conics is not None:
+        def solve(conics):
+            pose = circle_pose(conics, args.focal, args.radius)
+            return pose.status, lambda k: {"solutions": _solutions(pose, k)}
+
+        return _batch(args, solve)
+    try:
+        pose = circle_pose(_one_conic(args), args.focal, args.radius)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    return {"solutions": _solutions(pose)}
+
+
+def _one_conic(args):
+    if args.conic is None:
+        raise UsageError("give --conic A B C D E F or --conics FILE.csv")
     import numpy as np
 
-    from .pose import circle_pose, status_message
+    return np.array(args.conic)
 
-    if args.conics is None:
-        if args.conic is None:
-            raise UsageError("give --conic A B C D E F or --conics FILE.csv")
-        try:
-            pose = circle_pose(np.array(args.conic), args.focal, args.radius)
-        except ValueError as e:
-            raise UsageError(str(e)) from None
-        return {"solutions": _solutions(pose)}
+
+def _batch(args, solve):
+    """``{"results": [...]}`` for ``--conics FILE.csv``, one per row in order. ``solve`` (all readable rows,
+    (n, 6)) gives their statuses and the result of the k-th; a row whose status is not 0 gets ``{"error": why}``,
+    as does one that could not be read."""
+    import numpy as np
+
+    from .pose import status_message
+
     if args.conic is not None:
         raise UsageError("give --conic or --conics, not both")
     rows = _read_conics_csv(args.conics)
-    numeric = [r for r in rows if not isinstance(r, str)]
-    pose = circle_pose(np.array(numeric).reshape(-1, 6), args.focal, args.radius)
+    status, result = solve(np.array([r for r in rows if not isinstance(r, str)]).reshape(-1, 6))
     results, k = [], 0
     for r in rows:
         if isinstance(r, str):
             results.append({"error": r})
             continue
-        if pose.status[k] == 0:
-            results.append({"solutions": _solutions(pose, k)})
-        else:
-            results.append({"error": status_message(pose.status[k])})
+        results.append(result(k) if status[k] == 0 else {"error": status_message(status[k])})
         k += 1
     return {"results": results}
 
@@ -142,8 +157,14 @@ def cmd_pose(args) -> dict:
 def cmd_sphere(args) -> dict:
     from .pose import sphere_center
 
+    if args.conics is not None:
+        def solve(conics):
+            centers, status = sphere_center(conics, args.focal, args.radius, return_status=True)
+            return status, lambda k: {"center": _vec(centers[k])}
+
+        return _batch(args, solve)
     try:
-        center = sphere_center(args.conic, args.focal, args.radius)
+        center = sphere_center(_one_conic(args), args.focal, args.radius)
     except ValueError as e:
         raise UsageError(str(e)) from None
     return {"center": _vec(center)}
@@ -446,7 +467,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp.set_defaults(func=cmd_pose)
 
     sp = sub.add_parser("sphere", help="sphere centre from its image conic and known radius (seed Sec. IV)")
-    common(sp)
+    common(sp, required=False)
+    sp.add_argument("--conics", metavar="FILE.csv", help="batch: CSV with header A,B,C,D,E,F, one conic a row")
     sp.add_argument("--focal", type=_positive("focal"), required=True)
     sp.add_argument("--radius", type=_positive("radius"), required=True)
     sp.set_defaults(func=cmd_sphere)
