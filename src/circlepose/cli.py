@@ -76,11 +76,9 @@ def _vec(a) -> list[float]:
     return [float(x) for x in a]
 
 
-def _solutions(pose, k=None) -> list[dict]:
-    c = pose.center if k is None else pose.center[k]
-    n = pose.normal if k is None else pose.normal[k]
-    v = pose.valid if k is None else pose.valid[k]
-    return [{"center": _vec(c[j]), "normal": _vec(n[j])} for j in range(2) if v[j]]
+def _solutions(pose, k) -> list[dict]:
+    return [{"center": _vec(pose.center[k, j]), "normal": _vec(pose.normal[k, j])} for j in range(2)
+            if pose.valid[k, j]]
 
 
 def _read_conics_csv(path: str):
@@ -111,37 +109,39 @@ def _read_conics_csv(path: str):
 def cmd_pose(args) -> dict:
     from .pose import circle_pose
 
-    if args.conics is not None:
-        def solve(conics):
-            pose = circle_pose(conics, args.focal, args.radius)
-            return pose.status, lambda k: {"solutions": _solutions(pose, k)}
+    def solve(conics):
+        pose = circle_pose(conics, args.focal, args.radius)
+        return pose.status, lambda k: {"solutions": _solutions(pose, k)}
 
-        return _batch(args, solve)
-    try:
-        pose = circle_pose(_one_conic(args), args.focal, args.radius)
-    except ValueError as e:
-        raise UsageError(str(e)) from None
-    return {"solutions": _solutions(pose)}
+    return _one_or_batch(args, solve)
 
 
-def _one_conic(args):
-    if args.conic is None:
-        raise UsageError("give --conic A B C D E F or --conics FILE.csv")
-    import numpy as np
+def cmd_sphere(args) -> dict:
+    from .pose import sphere_center
 
-    return np.array(args.conic)
+    def solve(conics):
+        centers, status = sphere_center(conics, args.focal, args.radius, return_status=True)
+        return status, lambda k: {"center": _vec(centers[k])}
+
+    return _one_or_batch(args, solve)
 
 
-def _batch(args, solve):
-    """``{"results": [...]}`` for ``--conics FILE.csv``, one per row in order. ``solve`` (all readable rows,
-    (n, 6)) gives their statuses and the result of the k-th; a row whose status is not 0 gets ``{"error": why}``,
-    as does one that could not be read."""
+def _one_or_batch(args, solve):
+    """``--conic``'s result, or for ``--conics FILE.csv`` ``{"results": [...]}``, one per row in order.
+    ``solve`` (conics (n, 6)) gives their statuses and the result of the k-th. One conic without a result is a
+    `UsageError` that says why; in a batch, such a row, or one that could not be read, gets ``{"error": why}``."""
     import numpy as np
 
     from .pose import status_message
 
-    if args.conic is not None:
-        raise UsageError("give --conic or --conics, not both")
+    if (args.conic is None) == (args.conics is None):
+        raise UsageError("give --conic A B C D E F or --conics FILE.csv" if args.conic is None else
+                         "give --conic or --conics, not both")
+    if args.conics is None:
+        status, result = solve(np.array(args.conic, dtype=float).reshape(1, 6))
+        if status[0] != 0:
+            raise UsageError(status_message(status[0]))
+        return result(0)
     rows = _read_conics_csv(args.conics)
     status, result = solve(np.array([r for r in rows if not isinstance(r, str)]).reshape(-1, 6))
     results, k = [], 0
@@ -152,22 +152,6 @@ def _batch(args, solve):
         results.append(result(k) if status[k] == 0 else {"error": status_message(status[k])})
         k += 1
     return {"results": results}
-
-
-def cmd_sphere(args) -> dict:
-    from .pose import sphere_center
-
-    if args.conics is not None:
-        def solve(conics):
-            centers, status = sphere_center(conics, args.focal, args.radius, return_status=True)
-            return status, lambda k: {"center": _vec(centers[k])}
-
-        return _batch(args, solve)
-    try:
-        center = sphere_center(_one_conic(args), args.focal, args.radius)
-    except ValueError as e:
-        raise UsageError(str(e)) from None
-    return {"center": _vec(center)}
 
 
 def cmd_pose2(args) -> dict:
