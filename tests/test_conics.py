@@ -110,3 +110,13 @@ def test_bad_shape():
         conic_to_matrix(np.zeros(5))
     with pytest.raises(ValueError):
         matrix_to_conic(np.zeros((2, 2)))
+    for f in (classify_conic, conic_to_ellipse):  # (was "not enough values to unpack")
+        with pytest.raises(ValueError, match=r"must have shape \(\.\.\., 6\) or \(\.\.\., 3, 3\), got \(5,\)"):
+            f([1, 0, 1, 0, 0])
+
+
+def test_matrices_as_well_as_coefficients():
+    c = ellipse_to_conic([[3, -1], [10, 4]], [[5, 2], [1, 0.5]], [30, 100])
+    assert classify_conic(conic_to_matrix(c)).tolist() == classify_conic(c).tolist() == [ConicKind.REAL_ELLIPSE] * 2
+    for a, b in zip(conic_to_ellipse(conic_to_matrix(c)), conic_to_ellipse(c)):
+        np.testing.assert_array_equal(a, b)

@@ -128,7 +128,8 @@ def _central_form(c):
 
 
 def classify_conic(coeffs, rtol: float = DEGENERATE_RTOL) -> np.ndarray:
-    """Classify conics; returns ``(...,)`` int codes of `ConicKind`.
+    """Classify conics (``(..., 6)`` coefficients or ``(..., 3, 3)`` matrices); returns ``(...,)`` int codes of
+    `ConicKind`.
 
     The tests are on the eigenvalues of the unit-norm matrix and of its
     upper-left 2x2 block, relative to their largest magnitude. A central
@@ -141,7 +142,7 @@ def classify_conic(coeffs, rtol: float = DEGENERATE_RTOL) -> np.ndarray:
     sum that cancels, and it is degenerate only within ``rtol / eps`` times
     that sum's rounding.
     """
-    c = np.asarray(coeffs, dtype=float)
+    c = as_conic_coefficients(coeffs)
     finite = np.isfinite(c).all(axis=-1)
     c = np.where(finite[..., None], normalize_conic(c), 0.0)
     lam_big, lam_small, det2, _, _, value, rounding = _central_form(c)
@@ -164,12 +165,13 @@ def classify_conic(coeffs, rtol: float = DEGENERATE_RTOL) -> np.ndarray:
 
 
 def conic_to_ellipse(coeffs) -> Ellipse:
-    """Centre, semi-axes (a >= b) and major-axis angle of real ellipses.
+    """Centre, semi-axes (a >= b) and major-axis angle of real ellipses (``(..., 6)`` coefficients or
+    ``(..., 3, 3)`` matrices).
 
     Rows that are not real ellipses (see `classify_conic`) give NaN.
     A circle has angle 0.
     """
-    c = np.asarray(coeffs, dtype=float)
+    c = as_conic_coefficients(coeffs)
     kind = classify_conic(c)
     c = normalize_conic(np.where((kind == ConicKind.REAL_ELLIPSE)[..., None], c, np.array([1, 0, 1, 0, 0, -1.0])))
     lam_big, lam_small, _, x0, y0, value, _ = _central_form(c)
