@@ -177,6 +177,11 @@ def test_simulate_then_ellipses(tmp_path, capsys):
     assert main(["ellipses", str(img), "--camera", str(cam)]) == 0
     (e,) = json.loads(capsys.readouterr().out)["ellipses"]
     assert "conic_image" in e
+    assert main(["ellipses", str(img), "--camera", str(cam), "--format", "csv"]) == 0
+    head, row = capsys.readouterr().out.splitlines()
+    r = dict(zip(head.split(","), row.split(",")))
+    assert [float(r[k]) for k in ("u_ideal", "v_ideal", "a_ideal")] == [*e["ellipse_ideal"]["center"],
+                                                                        e["ellipse_ideal"]["semi_axes"][0]]
     # The rendered light is linear: decoding it as gamma 2 grows the dark dot (its edge moves out).
     assert main(["ellipses", str(img), "--gamma", "2"]) == 0
     (g,) = json.loads(capsys.readouterr().out)["ellipses"]
@@ -238,6 +243,16 @@ def test_ellipses_and_locate_on_several_images(tmp_path, capsys):
     # The same images one at a time give the same ellipses.
     assert main(["ellipses", paths[1]]) == 0
     assert json.loads(capsys.readouterr().out)["ellipses"] == res[2]["ellipses"]
+
+    # Their CSV: a row per record, the JSON's numbers, an image column; the failed images have no rows.
+    assert main(["ellipses", *args, "--format", "csv"]) == 2
+    table = [dict(zip(lines[0].split(","), r.split(","))) for lines in [capsys.readouterr()[0].splitlines()]
+             for r in lines[1:]]
+    assert [r["image"] for r in table] == [args[0], args[2]]
+    for r, rec in zip(table, (res[0], res[2])):
+        (e,) = rec["ellipses"]
+        assert [float(r[k]) for k in ("u", "v", "a", "b")] == [*e["center"], *e["semi_axes"]]
+        assert int(r["edge_points"]) == e["edge_points"] and r["note"] == "" and r["u_ideal"] == ""
 
     cam_path = tmp_path / "cam.json"
     cam_path.write_text(json.dumps(cam))

@@ -291,7 +291,7 @@ def _each_image(args, one):
 
 
 def cmd_ellipses(args):
-    from .ellipses import ImageError, find_ellipses, overlay
+    from .ellipses import ImageError, find_ellipses, overlay, to_csv
 
     camera = _load_camera_arg(args.camera) if args.camera else None
 
@@ -310,7 +310,8 @@ def cmd_ellipses(args):
                 raise UsageError(str(e)) from None
         return {"image": path, "ellipses": found}
 
-    return _each_image(args, one)
+    result = _each_image(args, one)
+    return to_csv(result) if args.format == "csv" else result
 
 
 def cmd_locate(args):
@@ -475,6 +476,9 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--gamma", type=_positive("gamma"), help=GAMMA_HELP)
     sp.add_argument("--refine", choices=("grey", "none"), default="grey",
                     help="fit the ellipse to the grey levels (default; most accurate) or stop at the edge fit")
+    sp.add_argument("--format", choices=("json", "csv"), default="json",
+                    help="csv: one row per ellipse (its warning or error in 'note'), several images' with an "
+                    "image column")
     sp.add_argument("--out", metavar="FILE", help="write the JSON here instead of stdout")
     sp.add_argument("--overlay", metavar="OUT.png",
                     help="draw the fitted ellipses, their centres and indices (several images: a directory)")

@@ -23,6 +23,7 @@ from .edges import (BAND, CORRELATION_PX, MIN_FRACTION, SIGMA_GRAD, blur_from_wi
                     moment_arc_correction, moment_edges, unique_pixels)
 from .conics import ellipse_params_to_conic, ellipse_to_conic, transform_conic
 from ._json import finite_or_none
+from ._csv import table
 from ._threads import thread_count, thread_map
 from .camera import ideal_pixels
 from .fit import MIN_POINTS, correlated_covariance, fit_core, fit_ellipse, fit_ok
@@ -540,6 +541,26 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
     elif camera is not None:  # ideal pixels are the pixels: the fit there would be this one again
         rec.update(_ideal_record(q_px, cov))
     return rec
+
+
+CSV_COLUMNS = ["index", "u", "v", "a", "b", "angle_deg", "edge_points", "fit_rms_px", "grey_rms", "u_std", "v_std",
+               "contrast", "blur_px", "polarity", "u_ideal", "v_ideal", "a_ideal", "b_ideal", "angle_ideal_deg", "note"]
+
+
+def to_csv(result) -> str:
+    """`circlepose ellipses`' records as one row each (``note``: the warning or error; ``*_ideal``: the ellipse
+    in the camera's ideal pixels, with ``--camera``); several images' one after another (`_csv.table`)."""
+    def rows(r):
+        for k, e in enumerate(r["ellipses"]):
+            ideal = e.get("ellipse_ideal")
+            geometry = [*e["center"], *e["semi_axes"], e["angle_deg"]] if "center" in e else [""] * 5
+            yield ([k, *geometry, e.get("edge_points", ""), e.get("fit_rms_px", ""), e.get("grey_rms", ""),
+                    *(e.get("center_std_px") or ["", ""]), e.get("contrast", ""), e.get("blur_px", ""),
+                    e.get("polarity", ""),
+                    *([*ideal["center"], *ideal["semi_axes"], ideal["angle_deg"]] if ideal else [""] * 5),
+                    e.get("warning", e.get("error", ""))])
+
+    return table(result, CSV_COLUMNS, rows)
 
 
 def grey_canvas(image) -> np.ndarray:

@@ -40,6 +40,7 @@ import cv2
 import numba
 import numpy as np
 
+from ._csv import table
 from .conics import conic_to_ellipse
 from .ellipses import WARNING_COLOUR, draw_ellipse, find_ellipses, grey_canvas, save_picture
 from .pose.uncertainty import angle_std_deg, pose_covariance
@@ -630,20 +631,9 @@ CSV_COLUMNS = ["id", "u", "v", "a", "b", "angle_deg", "solution", "chosen", "x",
 
 
 def to_csv(result) -> str:
-    """One row per solution (and one empty row for a circle without any); for several images'
-    ``{"results": [...]}``, their rows one after another, an ``image`` column first (failed images: none)."""
-    import csv
-    import io
-
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    batch = "results" in result
-    w.writerow(["image"] * batch + CSV_COLUMNS)
-    for r in result["results"] if batch else [result]:
-        if "error" not in r:
-            for row in _csv_rows(r):
-                w.writerow([r["image"]] * batch + row)
-    return buf.getvalue().rstrip("\n")
+    """One row per solution (and one empty row for a circle without any); several images' one after another
+    (`_csv.table`)."""
+    return table(result, CSV_COLUMNS, _csv_rows)
 
 
 def _csv_rows(result):
