@@ -274,7 +274,7 @@ def _opencv_pixels_to_image(m, u, v, x, y):
     xd, yd = np.empty(n), np.empty(n)
     for i in range(n):
         yd[i] = (v[i] - cy) * ify
-        xd[i] = (u[i] - cx - s * (v[i] - cy) * ify) * ifx
+        xd[i] = (u[i] - cx - s * yd[i]) * ifx
     _opencv_undistort(m, xd, yd, x, y)
 
 

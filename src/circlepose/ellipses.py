@@ -58,8 +58,9 @@ def as_grey_image(image) -> np.ndarray:
     return f
 
 
-def linear_image(img, gamma, top):
-    """Stored grey levels to light, ``top (img / top) ** gamma`` (``top``: the level where the camera clips).
+def linear_image(img, gamma, clip):
+    """Stored grey levels to light, ``top (img / top) ** gamma`` (``clip = (black, top)``, `refine.clip_levels`:
+    where the camera clips).
 
     The blurred-step model of the edges and the grey-level fit holds for
     light, not for gamma-encoded levels: a dark dot's edge in an sRGB image
@@ -70,11 +71,12 @@ def linear_image(img, gamma, top):
         return img
     if not (gamma > 0 and math.isfinite(gamma)):
         raise ImageError(f"gamma must be a positive number, got {gamma!r}")
+    black, top = clip
     if not math.isfinite(top):  # a float image: levels in [0, 1]
         if img.min() < 0 or img.max() > 1:
             raise ImageError("a float image with a gamma other than 1 must hold levels in [0, 1]")
         top = 1.0
-    if img.min() < 0:  # (a signed image's: `refine.clip_levels`)
+    elif black < 0:  # (an integer image's black is 0 unless it goes below: `refine.clip_levels`)
         raise ImageError("an image with levels below 0 has no tone curve to decode: give gamma 1")
     return (top * (img / top) ** gamma).astype(np.float32)
 
@@ -253,14 +255,14 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
         params = dataclasses.replace(params, min_contrast=params.min_contrast / 255)
     if gamma is None:
         gamma = camera.gamma if camera is not None else 1.0
-    light = linear_image(img, gamma, clip[1])
+    light = linear_image(img, gamma, clip)
     thread_count(threads)  # (refused before the work)
     cands = detect_blobs(stored if stored.dtype in (np.uint8, np.uint16) else img, params)
 
     def one(cand_others):
         cand, others = cand_others
         if light is not img:
-            inside, outside = linear_image(np.array([cand.inside_level, cand.outside_level]), gamma, clip[1])
+            inside, outside = linear_image(np.array([cand.inside_level, cand.outside_level]), gamma, clip)
             cand = dataclasses.replace(cand, inside_level=float(inside), outside_level=float(outside))
         try:
             return _one_candidate(light, cand, camera, correct_bias, refine, edges, clip, others)

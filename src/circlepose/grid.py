@@ -241,9 +241,7 @@ def find_grid(ellipses, rows: int, cols: int, image_shape=None, origin_hint=None
             raise GridError(f"the lattice found ({len(taken)} dots) {what} (occluded or cut by the image border?)")
         members = np.array(list(taken.values()))
         at = _asymmetric_index(uv, members, c, rows, cols, origin_hint, image_shape, handedness)
-        index = np.where(at >= 0, np.array(good)[np.maximum(at, 0)], -1)
-        centers = np.array([ellipses[k]["center"] if k >= 0 else [np.nan, np.nan] for k in index])
-        return Grid(index=index, centers=centers, marked_origin=False)
+        return _grid(ellipses, np.where(at >= 0, np.array(good)[np.maximum(at, 0)], -1), False)
     ij, M = _unsheared(np.array(list(taken.keys())))
     if not np.array_equal(M, np.eye(2)):  # grown in a sheared basis: again in the grid's, whose steps predict better
         E = np.stack([e1, e2], axis=1) @ np.linalg.inv(M)
@@ -315,5 +313,10 @@ def find_grid(ellipses, rows: int, cols: int, image_shape=None, origin_hint=None
         a, b = (i - oi) * si, (j - oj) * sj
         x, y = (a, b) if x_is_i else (b, a)
         index[y * cols + x] = good[m]
+    return _grid(ellipses, index, bool(marked))
+
+
+def _grid(ellipses, index, marked):
+    """The `Grid` of the ellipses' ``index`` by id (-1: none)."""
     centers = np.array([ellipses[k]["center"] if k >= 0 else [np.nan, np.nan] for k in index])
-    return Grid(index=index, centers=centers, marked_origin=bool(marked))
+    return Grid(index=index, centers=centers, marked_origin=marked)

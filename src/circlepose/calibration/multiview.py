@@ -520,6 +520,11 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
             shape, shape_std, (rms, K, dist, rvecs, tvecs, std_int, _, per_view) = shaped_bundle(
                 flat, points, size, flags, shape_terms, extent, start=shape)
             objects = [deformed(o, shape, extent) for o in flat]
+        if p == 0 and (spread := attitude_spread_deg(rvecs)) < MIN_ATTITUDE_SPREAD_DEG:  # (the first poses tell)
+            raise ValueError(f"the photographs show the target at one attitude (its normal turns by {spread:.2g} "
+                             "degrees across them): the focal lengths and principal point need views tilted "
+                             "differently, by 10 degrees or more (the same photograph twice, or a camera that only "
+                             "moved sideways?)")
         if log:
             detail = (f", dots moved {_moved(card, obj_all):.3f} RMS" if dots else
                       f", target shear {shape[0]:+.5f}, warp ({shape[1]:+.3f}, {shape[2]:+.3f})" if shape_terms else "")
@@ -529,11 +534,6 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
             break
         points = [m + ellipse_centre_bias(K, dist, r, t, o, rr)
                   for m, r, t, o, rr in zip(measured, rvecs, tvecs, objects, radii)]
-    spread = attitude_spread_deg(rvecs)
-    if spread < MIN_ATTITUDE_SPREAD_DEG:
-        raise ValueError(f"the photographs show the target at one attitude (its normal turns by {spread:.2g} degrees "
-                         "across them): the focal lengths and principal point need views tilted differently, by 10 "
-                         "degrees or more (the same photograph twice, or a camera that only moved sideways?)")
     projected = [cv2.projectPoints(o, r, t, K, dist)[0].reshape(-1, 2) for o, r, t in zip(objects, rvecs, tvecs)]
     # OpenCV returns 14 terms whatever it fitted: keep the shortest of its layouts that holds them.
     fitted = _fitted_terms(flags)
