@@ -72,6 +72,17 @@ def test_pose2(capsys, tmp_path):
     assert {"radius", "center", "normal"} <= set(r)
 
 
+def test_negative_numbers_in_scientific_notation_are_numbers(capsys):
+    """As numpy prints them: argparse alone takes "-1e0" for an option ("expected 6 arguments")."""
+    assert main(["pose", "--conic", "1", "0", "1", "0", "0", "-1e0", "--focal", "1", "--radius", "1"]) == 0
+    sci = json.loads(capsys.readouterr().out)
+    assert main(["pose", "--conic", "1", "0", "1", "0", "0", "-1", "--focal", "1", "--radius", "1"]) == 0
+    assert sci == json.loads(capsys.readouterr().out)
+    assert main(["pose2", "--conic1", *conic_args(seed.PRINTED_CONIC1), "--conic2", *conic_args(seed.PRINTED_CONIC2),
+                 "--focal", "1", "--shift", "-2E+1"]) == 2  # (a number: the motion's direction is what is wrong)
+    assert "no common circle" in capsys.readouterr().err
+
+
 def test_demo_runs(tmp_path):
     ov = tmp_path / "ov.png"
     code, out, err = run("demo", "--overlay", str(ov))
@@ -104,6 +115,26 @@ def test_bad_input_one_line_exit_2(args, capsys):
     assert captured.out == ""
     lines = captured.err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("circlepose: error:"), captured.err
+
+
+def test_a_picture_that_cannot_be_written_is_refused_before_the_work(tmp_path, capsys):
+    import cv2
+
+    img = tmp_path / "x.png"
+    cv2.imwrite(str(img), np.full((60, 80), 200, np.uint8))
+    cam = tmp_path / "cam.json"
+    cam.write_text(json.dumps({"model": "opencv", "width": 80, "height": 60, "K": [[100, 0, 40], [0, 100, 30], [0, 0, 1]],
+                               "dist": [0, 0, 0, 0, 0]}))
+    for args in (["ellipses", str(img), "--overlay", str(tmp_path / "o.foo")],
+                 ["locate", str(img), "--camera", str(cam), "--radius", "1", "--overlay", str(tmp_path / "o.foo")],
+                 ["demo", "--overlay", str(tmp_path / "o.foo")],  # (the replica takes 20 s: refused first)
+                 ["demo", "--quick", "--overlay", str(tmp_path / "o.png")],  # (--quick draws nothing)
+                 ["locate", str(img), "--camera", str(cam), "--radius", "1", "--second", str(img), "--shift", "0"]):
+        assert main(args) == 2, args
+        err = capsys.readouterr().err
+        assert len(err.strip().splitlines()) == 1 and ("no picture format" in err or "--quick" in err
+                                                       or "must not be 0" in err), err
+    assert not list(tmp_path.glob("o.*"))
 
 
 def test_bad_csv_header(tmp_path, capsys):
@@ -272,10 +303,13 @@ def test_ellipses_and_locate_on_several_images(tmp_path, capsys):
     assert "--second goes with one IMAGE" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("setup,msg", [("missing", "no such file"), ("corrupt", "corrupt"), ("badcam", "camera file")])
+@pytest.mark.parametrize("setup,msg", [("missing", "no such file"), ("corrupt", "corrupt"), ("badcam", "camera file"),
+                                       ("directory", "not a file")])
 def test_ellipses_bad_input(tmp_path, capsys, setup, msg):
     img = tmp_path / "x.png"
     args = ["ellipses", str(img)]
+    if setup == "directory":
+        img.mkdir()
     if setup == "corrupt":
         img.write_bytes(b"not a png")
     if setup == "badcam":

@@ -11,6 +11,7 @@ import argparse
 import csv
 import json
 import math
+import re
 import sys
 
 EXIT_BAD_INPUT = 2
@@ -21,6 +22,14 @@ class UsageError(Exception):
 
 
 class _Parser(argparse.ArgumentParser):
+    # argparse takes "-1e-05" for an option (its own matcher knows no exponent, before Python 3.14), so a
+    # conic printed by numpy, "--conic 1 0 1 0 0 -1e-05", was "expected 6 arguments".
+    _NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$|^-(inf|nan)$", re.IGNORECASE)
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = self._NEGATIVE_NUMBER
+
     def error(self, message):  # one line instead of usage + message
         raise UsageError(f"{message} (see '{self.prog} --help')")
 
@@ -182,6 +191,7 @@ def cmd_calibrate_tsai(args) -> dict:
         raise UsageError("give either POINTS.txt, or --image IMAGE with --target T.json")
     if (args.fit_plates or args.overlay) and args.image is None:
         raise UsageError("--fit-plates and --overlay need --image and --target")
+    _picture_path(args.overlay)
     try:
         sensor = Sensor.from_dict(sensor_dict)
         if args.image is None:
@@ -259,6 +269,14 @@ def _check_size(camera, img, name="image"):
                          f"{camera.width} x {camera.height}")
 
 
+def _picture_path(path):
+    """Refuse, before the work, a picture path that OpenCV has no format for (its extension)."""
+    import cv2
+
+    if path and not cv2.haveImageWriter(path):
+        raise UsageError(f"cannot write the picture {path}: no picture format for its extension (.png or .jpg, say)")
+
+
 def _each_image(args, one):
     """``one(path, overlay_path)`` for each of ``args.image``. One image: its result, and its error ends the
     command. Several (an extension of DESIGN.md's one-image contract): ``{"results": [...]}`` in order, a
@@ -269,6 +287,7 @@ def _each_image(args, one):
 
     paths, overlay = args.image, args.overlay
     if len(paths) == 1:
+        _picture_path(overlay)
         return one(paths[0], overlay)
     if overlay:
         try:
@@ -327,6 +346,8 @@ def cmd_locate(args):
         raise UsageError("--second needs --shift H (the camera's move along its +z)")
     if args.shift is not None and args.second is None:
         raise UsageError("--shift goes with --second IMAGE2")
+    if args.shift == 0:  # (else every circle's record says that the views disagree)
+        raise UsageError("--shift must not be 0: the camera moves between the two images")
     if args.radius is None and args.second is None and args.target is None:
         raise UsageError("give --radius R (or --target T.json, or --second IMAGE2 --shift H for an unknown radius)")
     if args.target is not None and (args.second is not None or args.sphere):
@@ -429,8 +450,17 @@ def cmd_calibrate_images(args) -> dict:
 def cmd_demo(args):
     from .demo import run_demo
 
-    return run_demo(as_json=args.json, overlay_path=None if args.no_overlay else args.overlay,
-                    experiment=not args.quick)
+    if args.quick and args.overlay is not None:
+        raise UsageError("--overlay pictures the Section V-B replica, which --quick skips")
+    overlay = None if args.no_overlay or args.quick else args.overlay or DEMO_OVERLAY
+    _picture_path(overlay)
+    try:
+        return run_demo(as_json=args.json, overlay_path=overlay, experiment=not args.quick)
+    except OSError as e:  # (the picture's folder cannot be made or written)
+        raise UsageError(f"cannot write the picture {overlay}: {e.strerror or e}") from None
+
+
+DEMO_OVERLAY = "demo-out/overlay.png"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -571,8 +601,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     sp = sub.add_parser("demo", help="the seed's examples computed live beside its printed values")
     sp.add_argument("--json", action="store_true", help="print JSON instead of tables")
-    sp.add_argument("--overlay", metavar="OUT.png", default="demo-out/overlay.png",
-                    help="where to save the picture of the located holes (default demo-out/overlay.png)")
+    sp.add_argument("--overlay", metavar="OUT.png",
+                    help=f"where to save the picture of the located holes (default {DEMO_OVERLAY})")
     sp.add_argument("--no-overlay", action="store_true", help="save no picture")
     sp.add_argument("--quick", action="store_true", help="only the Section V-A examples (skip the V-B replica)")
     sp.add_argument("--out", metavar="FILE", help="write the output here instead of stdout")

@@ -88,7 +88,7 @@ def read_image(path) -> np.ndarray:
     import cv2
 
     if not os.path.isfile(path):
-        raise ImageError(f"cannot read image {path}: no such file")
+        raise ImageError(f"cannot read image {path}: " + ("not a file" if os.path.exists(path) else "no such file"))
     img = cv2.imread(os.fspath(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise ImageError(f"cannot read image {path}: not an image file or corrupt")
@@ -608,5 +608,9 @@ def save_picture(canvas, path) -> None:
     """Write a drawing to ``path`` (its extension says the format); raises OSError when it cannot."""
     import cv2
 
-    if not cv2.imwrite(str(path), canvas):
+    try:
+        written = cv2.imwrite(str(path), canvas)
+    except cv2.error:  # (an extension that OpenCV writes no format for)
+        raise OSError(f"cannot write {path}: no picture format for its extension (.png or .jpg, say)") from None
+    if not written:
         raise OSError(f"cannot write {path}")

@@ -163,6 +163,9 @@ BAD = {
     "radius0": ([1, 0, 1, 0, 0, -1], 1.0, 0.0, PoseStatus.BAD_RADIUS),
     "radius_neg": ([1, 0, 1, 0, 0, -1], 1.0, -2.0, PoseStatus.BAD_RADIUS),
     "radius_inf": ([1, 0, 1, 0, 0, -1], 1.0, np.inf, PoseStatus.BAD_RADIUS),
+    # Beyond float64: the head-on one's inf * 0 was a NaN centre, the tilted one's inf - inf.
+    "overflow_head_on": ([1, 0, 1, 0, 0, -1], 10.0, 1e308, PoseStatus.OVERFLOW),
+    "overflow_tilted": ([1, 0, 1.1, 0, 0, -1], 10.0, 1e308, PoseStatus.OVERFLOW),
 }
 
 

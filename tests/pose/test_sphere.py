@@ -44,7 +44,7 @@ def test_not_the_ellipse_centre():
 
 @pytest.mark.parametrize("conic,f,r", [([1, 0, -1, 0, 0, -1], 1, 1), ([1, 0, 1, 0, 0, 1], 1, 1),
                                        ([1, 0, 1, np.nan, 0, -1], 1, 1), ([1, 0, 1, 0, 0, -1], 0, 1),
-                                       ([1, 0, 1, 0, 0, -1], 1, -1)])
+                                       ([1, 0, 1, 0, 0, -1], 1, -1), ([1, 0, 1, 0.1, 0, -1], 10, 1e308)])
 def test_bad_input(conic, f, r):
     with pytest.raises(ValueError):
         sphere_center(conic, f, r)

@@ -7,6 +7,7 @@ from hypothesis import strategies as st
 
 from circlepose import seed, two_view_pose
 from circlepose.forward import circle_conic
+from circlepose.pose import PoseStatus
 from tests.geometry import circle_scene, rotate_about, tilts, unit
 from tests.pose.test_circle import error_bound
 
@@ -66,6 +67,18 @@ def test_batch_and_bad_rows():
     p = two_view_pose(np.array([k1, bad, k1]), np.array([k2, k2, k2]), 1.0, shift=seed.SHIFT)
     assert p.valid.tolist() == [True, False, True]
     assert p.status[1] != 0 and np.all(p.center[1] == 0) and np.isfinite(p.center).all()
+
+
+def test_a_long_motion_scales_the_pose_exactly_until_it_overflows():
+    p = two_view_pose(seed.PRINTED_CONIC1, seed.PRINTED_CONIC2, 1.0, shift=20.0)
+    far = two_view_pose(seed.PRINTED_CONIC1, seed.PRINTED_CONIC2, 1.0, shift=20.0 * 2.0**1000)
+    assert far.radius == p.radius * 2.0**1000 and np.array_equal(far.center, p.center * 2.0**1000)
+    assert np.array_equal(far.normal, p.normal)
+    with pytest.raises(ValueError, match="beyond float64's range"):  # (the centre is 1.4 shifts away)
+        two_view_pose(seed.PRINTED_CONIC1, seed.PRINTED_CONIC2, 1.0, shift=1.7e308)
+    batch = two_view_pose([seed.PRINTED_CONIC1] * 2, [seed.PRINTED_CONIC2] * 2, 1.0, shift=1.7e308)
+    assert not batch.valid.any() and (batch.status == PoseStatus.OVERFLOW).all()
+    assert np.array_equal(batch.radius, [0, 0]) and not batch.center.any()
 
 
 def test_bad_motion():

@@ -40,7 +40,7 @@ Degenerate input
 ----------------
 Non-finite coefficients, ``f <= 0``, ``r <= 0``, hyperbolas, parabolas, line
 pairs (a plane through the lens centre, where the seed's method fails),
-imaginary ellipses and rank-deficient cones give no solution and a
+imaginary ellipses, rank-deficient cones and poses beyond float64's range give no solution and a
 `cone.PoseStatus` code per row; a single conic raises ``ValueError``.
 
 Accuracy
@@ -140,6 +140,9 @@ def _solve_block(a, m, o):
         good_r = math.isfinite(r) and r > 0.0
         st2, count, c0, n0, c1, n1 = circle_from_cone(q00, q01, q02, q11, q12, q22, r if good_r else 1.0)
         st = st if st != 0 else (st2 if good_r else 3)  # BAD_RADIUS
+        # A radius near float64's top overflows the scale (inf * 0 is NaN): said, never a NaN pose.
+        finite = math.isfinite(c0[0] + c0[1] + c0[2] + c1[0] + c1[1] + c1[2])
+        st = 8 if st == 0 and not finite else st  # OVERFLOW
         keep = st == 0  # a select, not a product: garbage lanes may hold NaN
         for k in range(3):
             o[k, j] = c0[k] if keep else 0.0

@@ -37,6 +37,7 @@ class PoseStatus(enum.IntEnum):
     NOT_ELLIPSE = 4
     IMAGINARY = 5
     DEGENERATE = 6
+    OVERFLOW = 8  # (7 is `two_view`'s: no consistent pair)
 
 
 MESSAGES = {
@@ -48,6 +49,7 @@ MESSAGES = {
     "a circle whose plane passes through the lens centre images as a line)",
     PoseStatus.IMAGINARY: "conic is an imaginary ellipse (no real points)",
     PoseStatus.DEGENERATE: "conic is degenerate (a single point or too ill-conditioned to invert)",
+    PoseStatus.OVERFLOW: "the pose is beyond float64's range (a radius or motion near 1e308 in these units?)",
 }
 
 

@@ -55,6 +55,8 @@ def _sphere_kernel(conics, focal, radius, center, status):
             st = 3
         lm = 0.5 * (l1 + l2)
         dist = r * math.sqrt(max((lm - l3) / -l3, 0.0))  # eq. (56)
+        if st == 0 and not math.isfinite(dist):  # (|e3| = 1: the centre is finite with it)
+            st = 8  # OVERFLOW
         for a in range(3):
             center[i, a] = dist * e3[a] if st == 0 else np.nan
         status[i] = st

@@ -41,6 +41,7 @@ first order; expect large residuals then.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -122,6 +123,10 @@ def two_view_pose(conics1, conics2, focal, *, shift=None, R_cam2_from_cam1=None,
     single = single1 and single2
     p1 = circle_pose(c1, focal, 1.0)
     p2 = circle_pose(c2, focal if focal2 is None else focal2, 1.0)
+    # The pose scales with the motion: solved for a motion of length about 1 and scaled back by a power of two
+    # (exact), so that a long one overflows only where its pose does.
+    scale = math.ldexp(1.0, math.frexp(float(np.max(np.abs(t))))[1] - 1) if np.any(t) else 1.0
+    t = t / scale
     t_norm = float(np.linalg.norm(t))
 
     # All four pairs at once: (N, i, j).
@@ -148,9 +153,15 @@ def two_view_pose(conics1, conics2, focal, *, shift=None, R_cam2_from_cam1=None,
     center1 = radius[:, None] * p1.center[rows, bi]
     center2 = (radius[:, None] * p2.center[rows, bj] - t) @ R  # R^T (r c2 - t)
     center = 0.5 * (center1 + center2)
+    with np.errstate(over="ignore"):
+        radius, center, misfit = radius * scale, center * scale, misfit * scale
+    overflow = valid & ~(np.isfinite(radius) & np.isfinite(center).all(axis=1))
+    valid &= ~overflow
+    radius = np.where(valid, radius, 0.0)
 
     status = np.where(p1.status != 0, p1.status, p2.status).astype(np.int8)
     status = np.where((status == 0) & ~valid, NO_CONSISTENT_PAIR, status).astype(np.int8)
+    status[overflow] = PoseStatus.OVERFLOW
     if t_norm == 0:
         status[:] = NO_CONSISTENT_PAIR
     zero = ~valid
