@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from circlepose.camera import OpenCVCamera, TsaiCamera
-from circlepose.camera_file import CameraFileError, load_camera, save_camera
+from circlepose.camera_file import CameraFileError, as_camera, camera_from_dict, load_camera, save_camera
 
 DESIGN_EXAMPLE = {"model": "tsai", "width": 640, "height": 480, "f": 25.0, "kappa1": 4e-4, "sx": 1.02, "Cx": 320.0,
                   "Cy": 240.0, "dx": 0.017255, "dy": 0.013415, "Ncx": 510, "Nfx": 640,
@@ -85,6 +85,29 @@ def test_pose_optional(tmp_path):
     p.write_text(json.dumps(d))
     cam = load_camera(p)
     np.testing.assert_array_equal(cam.R, np.eye(3))
+
+
+def test_a_rotation_vector_is_opencvs_rvec():
+    import cv2
+
+    rvec = [0.3, -1.2, 2.0]
+    cam = camera_from_dict({**DESIGN_EXAMPLE, "R": rvec})
+    np.testing.assert_allclose(cam.R, cv2.Rodrigues(np.array(rvec))[0], atol=1e-15)
+    with pytest.raises(CameraFileError, match="'R' must have 9 numbers"):
+        camera_from_dict({**DESIGN_EXAMPLE, "R": [1, 2, 3, 4]})
+
+
+def test_as_camera_takes_a_camera_its_dict_or_its_path(tmp_path):
+    p = tmp_path / "c.json"
+    p.write_text(json.dumps(DESIGN_EXAMPLE))
+    cam = load_camera(p)
+    assert as_camera(cam) is cam
+    for given in (DESIGN_EXAMPLE, p, str(p)):
+        assert as_camera(given).to_dict() == cam.to_dict()
+    with pytest.raises(TypeError, match="camera must be"):
+        as_camera(np.eye(3))
+    with pytest.raises(CameraFileError, match="missing key"):
+        as_camera({"model": "tsai"})
 
 
 def test_opencv_filestorage_yaml(tmp_path):

@@ -154,6 +154,7 @@ def test_distortion_and_camera_give_the_image_plane_conic():
         # Image-plane mm: 0.01 px is ~1.5e-4 mm here.
         assert np.linalg.norm(e.center - et.center) < 3e-4
         assert np.abs(e.semi_axes - et.semi_axes).max() < 3e-4
+    assert find_ellipses(img, camera=truth["camera"]) == found  # (the camera file's dict is taken too)
 
 
 @pytest.mark.parametrize("model", ["tsai", "opencv"])

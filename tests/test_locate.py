@@ -246,6 +246,16 @@ def test_a_call_without_a_radius_is_refused_not_every_circle(radius, sphere):
         locate(img, camera_from_dict(truth["camera"]), radius, sphere=sphere)
 
 
+def test_the_camera_may_be_its_files_dict_and_none_is_refused():
+    # Without a camera no ellipse has an image-plane conic: locate returned no circles and said nothing.
+    img, truth = seed_plate()
+    by_dict = locate(img, truth["camera"], 12.5, coplanar=True)
+    assert len(by_dict["circles"]) == 30
+    assert by_dict == locate(img, camera_from_dict(truth["camera"]), 12.5, coplanar=True)
+    with pytest.raises(TypeError, match="locate needs the camera"):
+        locate(img, None, 12.5)
+
+
 def test_an_image_not_the_cameras_size_is_refused():
     # A crop or a resize moves the principal point: the camera's calibration no longer holds for it.
     img, truth = seed_plate()

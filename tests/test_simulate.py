@@ -69,12 +69,31 @@ GRID = {"grid": {"rows": 2, "cols": 2, "pitch": 10, "radius": 3}}
     ({"target": GRID, "target_pose": {"R": [[1, 0, 0], [0, 1, 0], [0, 0, -1]]}}, "not a rotation"),
     ({"target": GRID, "target_pose": {"T": "x"}}, "target_pose 'T' must be 3 finite numbers"),
     ({"target": GRID, "target_pose": [0, 0, 1]}, "'target_pose' must be"),
+    # A misspelt key was ignored: the image had the default noise.
+    ({"noize": 3}, "unknown key 'noize' \\(did you mean 'noise'\\?\\)"),
+    # Refused before numpy's allocation failed (a traceback), or the machine ran out of memory.
+    ({"camera": {**SMALL_CAMERA, "width": 100000, "height": 100000}}, "needs about 3.58e\\+03 GiB"),
 ])
 def test_bad_scenes(scene, msg):
     if "camera" not in scene and scene:
         scene = {"camera": SMALL_CAMERA, **scene}
     with pytest.raises(SceneError, match=msg):
         render(scene)
+
+
+def test_notes_are_ignored_and_what_is_not_in_view_is_said(tmp_path):
+    cam = {**SMALL_CAMERA, "width": 40, "height": 40, "K": [[40, 0, 20], [0, 40, 20], [0, 0, 1]]}
+    scene = {"camera": cam, "_note": "keys with '_' are notes", "target": {"circles": [
+        {"id": 7, "center": [0, 0, 100], "radius": 10}, {"id": 8, "center": [0, 0, -100], "radius": 10},
+        {"id": 9, "center": [900, 0, 100], "radius": 10}, {"id": 10, "center": [0, 0, 100], "radius": 10,
+                                                           "normal": [1, 0, 0]}]},
+             "spheres": [{"center": [0, 0, 1], "radius": 5}, {"center": [5, 5, 100], "radius": 3}]}
+    _, truth = render(scene)
+    assert [c["id"] for c in truth["circles"]] == [7] and [s["id"] for s in truth["spheres"]] == [1]
+    assert truth["not_in_view"] == {"circles": [8, 9, 10], "spheres": [0]}  # (behind, aside, edge-on; round the lens)
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps(scene))
+    assert simulate(path, tmp_path / "s.png")["not_in_view"] == truth["not_in_view"]
 
 
 def test_gamma_encodes_the_light():

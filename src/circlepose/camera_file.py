@@ -3,7 +3,8 @@
 - circlepose JSON: ``{"model": "tsai", "f": ..., "kappa1": ..., ...}`` or
   ``{"model": "opencv", "K": 3x3, "dist": [k1, k2, p1, p2, k3], ...}`` (``dist``
   may also have OpenCV's 8, 12 or 14 terms: rational, thin prism, tilt), with
-  optional ``R``, ``T`` (absent: the world frame is the camera frame) and
+  optional ``R``, ``T`` (absent: the world frame is the camera frame; ``R``
+  may be a rotation vector, OpenCV's ``rvec``, as ``cv2.Rodrigues`` takes it) and
   ``gamma``, the images' tone curve (light = top (stored / top)^gamma;
   absent: 1, linear images).
 - OpenCV FileStorage, YAML (``%YAML:1.0``, ``!!opencv-matrix``), XML or JSON,
@@ -28,7 +29,7 @@ import numpy as np
 
 from .camera import CameraError, OpenCVCamera, TsaiCamera
 
-__all__ = ["CameraFileError", "camera_from_dict", "load_camera", "save_camera"]
+__all__ = ["CameraFileError", "as_camera", "camera_from_dict", "load_camera", "save_camera"]
 
 _TSAI_KEYS = ("f", "kappa1", "sx", "Cx", "Cy", "dx", "dy", "Ncx", "Nfx")
 
@@ -56,7 +57,12 @@ def _matrix(value, shape, key):
 
 
 def _pose(d):
-    R = _matrix(d["R"], (3, 3), "R") if "R" in d else np.eye(3)
+    if "R" in d and np.size(d["R"]) == 3:  # a rotation vector (rvec)
+        from scipy.spatial.transform import Rotation
+
+        R = Rotation.from_rotvec(_matrix(d["R"], (3,), "R")).as_matrix()
+    else:
+        R = _matrix(d["R"], (3, 3), "R") if "R" in d else np.eye(3)
     T = _matrix(d["T"], (3,), "T") if "T" in d else np.zeros(3)
     return R, T
 
@@ -189,6 +195,19 @@ def load_camera(path):
         return camera_from_dict(d)
     except CameraFileError as e:
         raise CameraFileError(f"camera file {path}: {e}") from None
+
+
+def as_camera(camera):
+    """A camera from a camera (returned as it is), a parsed camera file (a dict) or a camera file's path;
+    a `CameraFileError` for a bad file, a ``TypeError`` for anything else."""
+    if isinstance(camera, (TsaiCamera, OpenCVCamera)):
+        return camera
+    if isinstance(camera, dict):
+        return camera_from_dict(camera)
+    if isinstance(camera, (str, os.PathLike)):
+        return load_camera(camera)
+    raise TypeError(f"camera must be a TsaiCamera or OpenCVCamera, a camera file's dict or its path, got "
+                    f"{type(camera).__name__}")
 
 
 def save_camera(camera, path, **extra) -> None:

@@ -26,6 +26,7 @@ from ._json import finite_or_none
 from ._csv import table
 from ._threads import thread_count, thread_map
 from .camera import ideal_pixels
+from .camera_file import as_camera
 from .fit import MIN_POINTS, correlated_covariance, fit_core, fit_ellipse, fit_ok
 from .refine import (BAND_SIGMAS, CLIPPED_EDGE, NEIGHBOUR_SIGMAS, NO_START, NOT_CONVERGED, clip_levels,
                      grey_fit_ideal, grey_fit_image, refine_grey)
@@ -227,6 +228,8 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
     camera clipped (the edge fit is then given),
     has a ``warning``: the edge is not the model's blurred step.
 
+    ``camera``: a camera, or a camera file's dict or path (`camera_file.as_camera`).
+
     A float image whose levels lie in [0, 1] is taken as such (the
     detection's ``min_contrast`` is in levels of 255).
 
@@ -239,6 +242,7 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
     """
     stored = np.asarray(image)
     img = as_grey_image(stored)
+    camera = None if camera is None else as_camera(camera)
     if camera is not None and img.shape != (camera.height, camera.width):
         # (The calibration holds for its own frame: a crop or a resize moves the principal point and scale.)
         raise ImageError(f"image is {img.shape[1]} x {img.shape[0]} but the camera is {camera.width} x "

@@ -41,6 +41,7 @@ import numba
 import numpy as np
 
 from ._csv import table
+from .camera_file import as_camera
 from .conics import conic_to_ellipse
 from .ellipses import WARNING_COLOUR, draw_ellipse, find_ellipses, grey_canvas, save_picture
 from .pose.uncertainty import angle_std_deg, pose_covariance
@@ -464,9 +465,13 @@ def locate(image, camera, radius=None, *, coplanar=False, second=None, shift=Non
     the target's normals (its +z) point toward the camera (``"front"``, as
     `calibrate images` has it by default) or away (``"back"``, the default);
     it decides how a mirror-symmetric layout is labelled. ``threads``: `ellipses.find_ellipses`'.
+    ``camera``: a camera, or a camera file's dict or path (`camera_file.as_camera`).
     """
     if handedness not in ("front", "back"):
         raise ValueError(f"handedness must be 'front' or 'back', got {handedness!r}")
+    if camera is None:  # (without one no ellipse has an image-plane conic: the result would be empty)
+        raise TypeError("locate needs the camera (a TsaiCamera or OpenCVCamera, a camera file's dict or its path)")
+    camera = as_camera(camera)
     if target is None and (second is None or sphere) and not _positive(radius):
         # (Every circle's pose would carry the same error: the call's, not theirs. Two views measure the radius.)
         raise ValueError(f"radius must be a finite number > 0 (or give a target, whose circles have theirs), "

@@ -26,16 +26,21 @@ Scene (JSON or dict)::
 Levels, noise and blur are the light's; ``gamma`` encodes the noisy light
 last, before quantisation, as a camera's tone curve does.
 
+Other keys are refused (a misspelt one would be ignored); keys that start with
+``_`` are notes, and ignored.
+
 Ground truth: per circle its id, centre and normal (facing the camera) in
 camera and world frames, radius, ``conic_image`` (exact, on the image plane
 ``z = focal``) and ``conic_px`` (the distortion-free camera's pixel conic,
 ``H_px_from_image`` applied: the ellipse that undistorted edge points lie
-on); per sphere its centre and ``conic_image``.
+on); per sphere its centre and ``conic_image``; ``not_in_view``, the ids
+of the circles and spheres (their index) that the image does not show.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import json
 import os
 
@@ -168,12 +173,34 @@ def _load(value, loader, from_dict, base, what):
     raise SceneError(f"scene: '{what}' must be an object or a file name")
 
 
+SCENE_KEYS = ("camera", "target", "target_pose", "spheres", "polarity", "background", "foreground", "blur_px", "noise",
+              "poisson_gain", "bit_depth", "gamma", "supersample", "psf_oversample", "seed")
+
+
+def _check_memory(fine, k):
+    """Refuse, before the work, a render whose fine grid (three float64 copies of it) exceeds the machine's memory."""
+    need = 3 * 8 * fine[0] * fine[1]
+    try:
+        have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, ValueError, OSError):  # (no sysconf: Windows)
+        return
+    if need > have:
+        raise SceneError(f"scene: rendering {fine[1] // k} x {fine[0] // k} pixels at psf_oversample {k} needs about "
+                         f"{need / 2**30:.3g} GiB, more than this machine's {have / 2**30:.3g} GiB (lower "
+                         "psf_oversample, or render a smaller camera)")
+
+
 def render(scene: dict, base_dir: str = "."):
     """Render a scene; returns ``(image, truth)`` (image uint8 or uint16, truth a dict)."""
     if not isinstance(scene, dict):
         raise SceneError("a scene must be a JSON object")
     if "camera" not in scene:
         raise SceneError("scene: missing key 'camera'")
+    for key in scene:
+        if key not in SCENE_KEYS and not str(key).startswith("_"):
+            near = difflib.get_close_matches(str(key), SCENE_KEYS, 1)
+            raise SceneError(f"scene: unknown key {key!r}" + (f" (did you mean {near[0]!r}?)" if near else "") +
+                             "; keys starting with '_' are notes")
     try:
         camera = _load(scene["camera"], load_camera, camera_from_dict, base_dir, "camera")
         target = _load(scene["target"], load_target, target_from_dict, base_dir, "target") if "target" in scene else None
@@ -215,10 +242,12 @@ def render(scene: dict, base_dir: str = "."):
     rng = np.random.default_rng(seed)
     shape = (camera.height, camera.width)
     fine = (camera.height * k, camera.width * k)
+    _check_memory(fine, k)
     H_px = camera.H_px_from_image
     coverage = np.zeros(fine)
     truth = {"camera": camera.to_dict(), "image_size": [camera.width, camera.height], "circles": [], "spheres": [],
-             "background": bg, "foreground": fg, "blur_px": blur, "noise": noise, "gamma": float(gamma)}
+             "background": bg, "foreground": fg, "blur_px": blur, "noise": noise, "gamma": float(gamma),
+             "not_in_view": {"circles": [], "spheres": []}}
 
     if target is not None:
         for i in range(len(target)):
@@ -229,11 +258,10 @@ def render(scene: dict, base_dir: str = "."):
             if n_c @ c_c > 0:  # face the camera
                 n_c, n_w = -n_c, -n_w
             r = float(target.radius[i])
-            if c_c[2] <= 0:
-                continue
-            box = _coverage(camera, lambda rays: _inside_circle(rays, c_c, n_c, r), circle_rim(c_c, n_c, r, 720)[0], S,
-                            fine, k)
+            box = None if c_c[2] <= 0 else _coverage(camera, lambda rays: _inside_circle(rays, c_c, n_c, r),
+                                                     circle_rim(c_c, n_c, r, 720)[0], S, fine, k)
             if box is None or not box[1].any():
+                truth["not_in_view"]["circles"].append(int(target.ids[i]))
                 continue
             (sv, su), block = box
             coverage[sv, su] = np.maximum(coverage[sv, su], block)
@@ -253,13 +281,14 @@ def render(scene: dict, base_dir: str = "."):
     for sphere_id, (c_w, r) in enumerate(spheres):
         c_c = camera.world_to_camera(c_w)
         d = np.linalg.norm(c_c)
-        if c_c[2] <= 0 or d <= r:
-            continue
-        axis = c_c / d
-        rim_center, rim_radius = c_c * (1 - r * r / (d * d)), r * np.sqrt(d * d - r * r) / d
-        rim = circle_rim(rim_center, axis, rim_radius, 720)[0]
-        box = _coverage(camera, lambda rays: _inside_sphere(rays, c_c, r), rim, S, fine, k)
-        if box is None:
+        box = None
+        if c_c[2] > 0 and d > r:  # (else behind the camera, or round it)
+            axis = c_c / d
+            rim_center, rim_radius = c_c * (1 - r * r / (d * d)), r * np.sqrt(d * d - r * r) / d
+            rim = circle_rim(rim_center, axis, rim_radius, 720)[0]
+            box = _coverage(camera, lambda rays: _inside_sphere(rays, c_c, r), rim, S, fine, k)
+        if box is None or not box[1].any():
+            truth["not_in_view"]["spheres"].append(sphere_id)
             continue
         (sv, su), block = box
         coverage[sv, su] = np.maximum(coverage[sv, su], block)
@@ -295,5 +324,8 @@ def simulate(scene_path, out_path) -> dict:
     truth["image"] = os.fspath(out_path)
     with open(truth_path, "w", encoding="utf-8") as fh:
         json.dump(truth, fh, indent=1)
-    return {"image": os.fspath(out_path), "truth": truth_path, "circles": len(truth["circles"]),
-            "spheres": len(truth["spheres"])}
+    out = {"image": os.fspath(out_path), "truth": truth_path, "circles": len(truth["circles"]),
+           "spheres": len(truth["spheres"])}
+    if truth["not_in_view"]["circles"] or truth["not_in_view"]["spheres"]:
+        out["not_in_view"] = truth["not_in_view"]
+    return out
