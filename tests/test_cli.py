@@ -167,7 +167,10 @@ def test_calibrate_tsai_reference(tmp_path, capsys):
 
 @pytest.mark.parametrize("sensor_text,msg", [("{", "not valid JSON"), ('{"width": 576}', "missing key"),
                                              ('{"width": 576, "height": 576, "dx": -1, "dy": 0.023, "Ncx": 576, '
-                                              '"Nfx": 576}', "'dx' must be > 0")])
+                                              '"Nfx": 576}', "'dx' must be > 0"),
+                                             # (OpenCV's spelling was ignored: the centre the image's)
+                                             ('{"width": 576, "height": 576, "dx": 0.023, "dy": 0.023, "Ncx": 576, '
+                                              '"Nfx": 576, "cx": 258}', "key 'cx' should be 'Cx'")])
 def test_calibrate_tsai_bad_sensor(tmp_path, capsys, sensor_text, msg):
     sensor = tmp_path / "sensor.json"
     sensor.write_text(sensor_text)

@@ -28,10 +28,22 @@ def test_grid_to_circles_and_back():
     ({"grid": {"rows": 2, "cols": 3, "pitch": 1, "radius": 0.7}}, "circles overlap"),
     # 10^10 circles asked numpy for 75 GB.
     ({"grid": {"rows": 100000, "cols": 100000, "pitch": 1, "radius": 0.2}}, "more than the 1,000,000"),
+    # Misspelt keys were ignored: the grid stayed at the origin, symmetric; the circle faced +z.
+    ({"grid": {"rows": 2, "cols": 3, "pitch": 10, "radius": 2, "orgin": [5, 5, 0]}},
+     "grid: unknown key 'orgin' \\(did you mean 'origin'\\?\\)"),
+    ({"grid": {"rows": 2, "cols": 3, "pitch": 10, "radius": 2, "asymetric": True}}, "did you mean 'asymmetric'"),
+    ({"circles": [{"center": [0, 0, 0], "radius": 1, "normall": [1, 0, 0]}]}, "circle 0: unknown key 'normall'"),
+    ({"circles": [{"center": [0, 0, 0], "radius": 1}], "units": "mm"}, "unknown key 'units'"),
 ])
 def test_bad_targets(d, msg):
     with pytest.raises(TargetError, match=msg):
         target_from_dict(d)
+
+
+def test_keys_starting_with_an_underscore_are_notes():
+    noted = target_from_dict({"_units": "mm", "grid": {"rows": 2, "cols": 3, "pitch": 10, "radius": 2, "_by": "me"}})
+    np.testing.assert_array_equal(noted.center, target_from_dict({"grid": {"rows": 2, "cols": 3, "pitch": 10,
+                                                                           "radius": 2}}).center)
 
 
 def test_ids_as_given():

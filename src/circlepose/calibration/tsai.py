@@ -73,11 +73,18 @@ class Sensor:
 
     @classmethod
     def from_dict(cls, d: dict) -> "Sensor":
+        keys = ("width", "height", "dx", "dy", "Ncx", "Nfx", "Cx", "Cy", "sx")
+        # Other keys may be there (a Tsai camera file serves as a sensor file), but one of these in other
+        # letters is a slip: OpenCV's "cx" was ignored, and the centre taken at the image's.
+        for k in d:
+            like = [known for known in keys if str(k).lower() == known.lower() and k != known]
+            if like:
+                raise CalibrationError(f"sensor: key {k!r} should be {like[0]!r} (the names are Willson's)")
         missing = [k for k in ("width", "height", "dx", "dy", "Ncx", "Nfx") if k not in d]
         if missing:
             raise CalibrationError(f"sensor: missing key{'s' if len(missing) > 1 else ''} {', '.join(map(repr, missing))}")
         vals = {}
-        for k in ("width", "height", "dx", "dy", "Ncx", "Nfx", "Cx", "Cy", "sx"):
+        for k in keys:
             if k in d:
                 v = d[k]
                 if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
