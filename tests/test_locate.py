@@ -61,6 +61,35 @@ def test_partly_occluded_plate():
     assert dc.mean() < 0.15
 
 
+def test_coplanar_with_one_circle_chooses_nothing_and_says_why():
+    """A single circle's two solutions tie: --coplanar chose the first (here the wrong one) and said nothing.
+    Two circles already fix their plane."""
+    for n in (1, 2):
+        circles = [{"id": i, "center": [40.0 * i, 0.0, 0.0], "radius": 12.5} for i in range(n)]
+        img, truth = seed_plate(target={"circles": circles})
+        res = locate(img, camera_from_dict(truth["camera"]), 12.5, coplanar=True)
+        assert len(res["circles"]) == n
+        if n == 1:
+            assert "two planes fit" in res["warning"] and "plane" not in res
+            assert res["circles"][0]["chosen"] is None and "outlier" not in res["circles"][0]
+        else:
+            assert "warning" not in res
+            _, k = world_errors(res, truth)
+            for c, j in zip(res["circles"], k):  # each circle its right solution (the other is 20 degrees off)
+                assert np.degrees(np.arccos(np.dot(c["normal_world"], truth["circles"][j]["normal_world"]))) < 2
+            wrong = [s for s in res["circles"][0]["solutions"] if s["normal"] != res["circles"][0]["solutions"][
+                res["circles"][0]["chosen"]]["normal"]]
+            assert wrong and np.dot(wrong[0]["normal"], res["plane"]["normal"]) < np.cos(np.radians(10))
+
+
+def test_a_target_that_matches_nothing_says_so():
+    img, truth = seed_plate()
+    res = locate(img, camera_from_dict(truth["camera"]), target=target_from_dict(
+        {"grid": {"rows": 5, "cols": 6, "pitch": 37.0, "radius": 4.0}}))  # (the plate's dots are 12.5)
+    assert "target_pose" not in res and "matches none of the circles" in res["warning"]
+    assert len(res["circles"]) == 30 and all(c["outlier"] for c in res["circles"])
+
+
 def test_coplanar_outliers_are_reported_not_forced():
     circles = [{"id": i, "center": [37.0 * (i % 6), 37.0 * (i // 6), 0.0], "radius": 12.5} for i in range(30)]
     circles[7]["center"][2] = 15.0  # off the plane
@@ -174,6 +203,11 @@ def test_cli_locate_json_csv_overlay(tmp_path, capsys):
     assert main(["locate", p, "--camera", cam, "--radius", "12.5", "--format", "csv"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     assert lines[0].startswith("id,u,v,a,b") and len(lines) == 1 + 60
+    tfile = tmp_path / "t.json"
+    tfile.write_text(json.dumps({"grid": {"rows": 5, "cols": 6, "pitch": 37.0, "radius": 4.0}}))
+    assert main(["locate", p, "--camera", cam, "--target", str(tfile), "--format", "csv"]) == 0
+    err = capsys.readouterr().err  # (the CSV has no place for the result's warning)
+    assert err.startswith("circlepose: warning: ") and "matches none of the circles" in err
 
 
 def test_cli_locate_decodes_the_camera_files_gamma(tmp_path, capsys):

@@ -370,6 +370,8 @@ def cmd_locate(args):
         except ImageError as e:
             raise UsageError(str(e)) from None
         result = {"image": path, **result}
+        if "warning" in result:  # (a CSV has no place for it)
+            print(f"circlepose: warning: {path}: {result['warning']}", file=sys.stderr)
         if overlay_path:
             try:
                 overlay(img, camera, result, overlay_path)

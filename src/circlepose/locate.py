@@ -11,6 +11,8 @@ ambiguity resolved when there is information to resolve it:
   solution nearest to it. A circle with no solution within the tolerance,
   or whose centre lies off the common plane by more than ``PLANE_TOL`` of
   its radius, is reported as an outlier (``chosen: null``), not forced.
+  Where another normal has as many votes (a single circle's two solutions
+  tie), nothing is chosen and the result has a ``warning``.
 - ``second`` image with ``shift``: the seed's two views (camera moved
   ``shift`` along its +z), which also gives each circle's radius
   (`pose.two_view_pose`); circles are matched between the views by their
@@ -59,20 +61,24 @@ def _vec(a):
 
 
 def _choose_coplanar(normals, valid, centers, radius):
-    """Common normal by voting; returns (chosen index or None per circle, plane normal, plane offset)."""
+    """Common normal by voting; returns (chosen index or None per circle, plane normal, plane offset,
+    ambiguous: whether another normal has as many votes, when nothing is chosen)."""
     cands = normals[valid]
     if not len(cands):
-        return [None] * len(normals), None, None
+        return [None] * len(normals), None, None, False
     cos_tol = np.cos(np.radians(COPLANAR_TOL_DEG))
     # Each candidate's votes: the circles with a solution within the tolerance of it (the first of the most).
     votes = ((np.einsum("nja,ma->njm", normals, cands) > cos_tol) & valid[..., None]).any(axis=1).sum(axis=0)
     best = cands[np.argmax(votes)]
+    if (cands[votes == votes.max()] @ best <= cos_tol).any():
+        # Another plane as well supported: one circle (its two solutions tie), or the false solutions agreeing.
+        return [None] * len(normals), None, None, True
     for _ in range(2):  # vote, then refine the common normal on its inliers
         dots = np.where(valid, normals @ best, -2.0)
         k = np.argmax(dots, axis=1)
         ok = dots[np.arange(len(k)), k] > cos_tol
         if not ok.any():
-            return [None] * len(normals), None, None
+            return [None] * len(normals), None, None, False
         m = normals[np.arange(len(k)), k][ok].mean(axis=0)
         best = m / np.linalg.norm(m)
     chosen = [int(k[i]) if ok[i] else None for i in range(len(k))]
@@ -81,7 +87,7 @@ def _choose_coplanar(normals, valid, centers, radius):
     for i, c in enumerate(chosen):
         if c is not None and abs(centers[i, c] @ best - offset) > PLANE_TOL * radius:
             chosen[i] = None
-    return chosen, best, offset
+    return chosen, best, offset, False
 
 
 def _kabsch(src, dst):
@@ -503,8 +509,9 @@ def locate(image, camera, radius=None, *, coplanar=False, second=None, shift=Non
     std = _pose_std(found, camera, radius, pose)
     chosen = [None] * len(found)
     plane = None
+    ambiguous = False
     if coplanar:
-        chosen, n_plane, d_plane = _choose_coplanar(pose.normal, pose.valid, pose.center, radius)
+        chosen, n_plane, d_plane, ambiguous = _choose_coplanar(pose.normal, pose.valid, pose.center, radius)
         if n_plane is not None:
             plane = {"normal": _vec(n_plane), "offset": d_plane,
                      "normal_world": _vec(camera.R.T @ n_plane)}
@@ -518,7 +525,7 @@ def locate(image, camera, radius=None, *, coplanar=False, second=None, shift=Non
         if len(sols) == 1 and not coplanar:
             k = 0  # head-on: nothing to choose
         rec["chosen"] = k
-        if coplanar and k is None:
+        if coplanar and k is None and not ambiguous:
             rec["outlier"] = True
         if k is not None and pose.valid[i, k]:
             rec["center_world"] = _vec(camera.camera_to_world(pose.center[i, k]))
@@ -531,6 +538,9 @@ def locate(image, camera, radius=None, *, coplanar=False, second=None, shift=Non
     result = {"circles": out}
     if plane is not None:
         result["plane"] = plane
+    if ambiguous:
+        result["warning"] = ("--coplanar cannot choose: two planes fit the circles' solutions equally well (one "
+                             "circle, or circles whose false solutions agree); no solution is chosen")
     return result
 
 
@@ -700,4 +710,7 @@ def _with_target(found, conics, camera, target, radius, facing):
                                  "t_world_from_target": _vec(camera.R.T @ (t - camera.T)),
                                  "matched": len(matched),
                                  "ids_ambiguous": bool(ambiguous)}
+    elif out:  # (every circle an outlier, and nothing said why)
+        result["warning"] = ("the target's layout matches none of the circles found: check its pitch and radii "
+                             "against the printed target (and --handedness)")
     return result
