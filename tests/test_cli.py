@@ -137,6 +137,48 @@ def test_a_picture_that_cannot_be_written_is_refused_before_the_work(tmp_path, c
     assert not list(tmp_path.glob("o.*"))
 
 
+def test_the_blob_detections_limits_on_the_command_line(tmp_path, capsys):
+    """Blobs touching the border are left out "unless asked": the command line could not ask."""
+    import cv2
+
+    img = np.full((120, 160), 210, np.uint8)
+    for (u, v), r in (((3, 60), 12), ((50, 60), 3), ((100, 60), 14)):  # cut by the border, small (28 px), big
+        cv2.circle(img, (u, v), r, 30, -1, lineType=cv2.LINE_AA)
+    path = tmp_path / "blobs.png"
+    cv2.imwrite(str(path), cv2.GaussianBlur(img, (0, 0), 0.8))
+
+    def centres(*extra):
+        assert main(["ellipses", str(path), "--polarity", "dark", *extra]) == 0
+        return sorted(round(e["center"][0]) for e in json.loads(capsys.readouterr().out)["ellipses"] if "center" in e)
+
+    assert centres() == [50, 100]
+    assert centres("--include-border") == [3, 50, 100]
+    assert centres("--min-area", "100") == [100]
+    assert centres("--max-area", "100") == [50]
+    assert centres("--min-contrast", "250") == []
+    for bad, msg in ((["--min-area", "50", "--max-area", "10"], "max-area must be a number >= min-area"),
+                     (["--window", "1"], "window must be an integer >= 3"), (["--min-area", "-1"], "min-area")):
+        assert main(["ellipses", str(path), *bad]) == 2
+        err = capsys.readouterr().err
+        assert msg in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_conics_from_a_spreadsheet(tmp_path, capsys):
+    """Excel's "CSV UTF-8" starts with a byte-order mark, a European one puts ';' between the values, and a
+    table may carry an id: each was "the first line must be the header"."""
+    plain = tmp_path / "plain.csv"
+    plain.write_text("A,B,C,D,E,F\n1,0,1.2,0.1,0,-1\n")
+    assert main(["pose", "--conics", str(plain), "--focal", "1", "--radius", "1"]) == 0
+    want = json.loads(capsys.readouterr().out)
+    for name, data in (("bom", b"\xef\xbb\xbfA,B,C,D,E,F\r\n1,0,1.2,0.1,0,-1\r\n"),
+                       ("semicolons", b"a;b;c;d;e;f\n1;0;1.2;0.1;0;-1\n"),
+                       ("id_and_order", b"id,F,E,D,C,B,A\n7,-1,0,0.1,1.2,0,1\n")):
+        f = tmp_path / f"{name}.csv"
+        f.write_bytes(data)
+        assert main(["pose", "--conics", str(f), "--focal", "1", "--radius", "1"]) == 0, name
+        assert json.loads(capsys.readouterr().out) == want, name
+
+
 def test_bad_csv_header(tmp_path, capsys):
     f = tmp_path / "c.csv"
     f.write_text("a,b\n1,2\n")

@@ -42,6 +42,17 @@ def test_unknown_polarity_is_refused():
         DetectParams(polarity="both")
 
 
+@pytest.mark.parametrize("bad,msg", [({"min_area": -1}, "min_area must be a number >= 0"),
+                                     ({"min_area": 50, "max_area": 10}, "max_area must be a number >= min_area"),
+                                     ({"min_contrast": float("nan")}, "min_contrast"),
+                                     ({"min_axis_ratio": 2}, "in \\[0, 1\\]"), ({"window": 1}, "window must be"),
+                                     ({"window": 31.5}, "an integer"), ({"margin": -2}, "margin"),
+                                     ({"fill_tolerance": "x"}, "fill_tolerance")])
+def test_bad_limits_are_refused(bad, msg):
+    with pytest.raises(ValueError, match=msg):
+        DetectParams(**bad)
+
+
 @pytest.mark.parametrize("polarity", ["dark", "bright"])
 def test_auto_finds_what_each_polarity_finds(polarity):
     """Both masks come from one pass: "auto" must give each polarity's blobs exactly as asking for it alone."""

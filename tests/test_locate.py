@@ -288,6 +288,9 @@ def test_the_camera_may_be_its_files_dict_and_none_is_refused():
     assert by_dict == locate(img, camera_from_dict(truth["camera"]), 12.5, coplanar=True)
     with pytest.raises(TypeError, match="locate needs the camera"):
         locate(img, None, 12.5)
+    from circlepose.detect import DetectParams
+
+    assert locate(img, truth["camera"], 12.5, params=DetectParams(min_area=1e6)) == {"circles": []}
 
 
 def test_an_image_not_the_cameras_size_is_refused():

@@ -16,11 +16,13 @@ _NAMES = {
     "CirclePose": ".pose", "PoseStatus": ".pose", "TwoViewPose": ".pose", "circle_pose": ".pose",
     "sphere_center": ".pose", "two_view_pose": ".pose",
     "OpenCVCamera": ".camera", "TsaiCamera": ".camera",
-    "load_camera": ".camera_file", "save_camera": ".camera_file",
-    "find_ellipses": ".ellipses",
+    "load_camera": ".camera_file", "save_camera": ".camera_file", "camera_from_dict": ".camera_file",
+    "as_camera": ".camera_file", "load_target": ".target", "target_from_dict": ".target",
+    "find_ellipses": ".ellipses", "calibrate_images": ".calibration.multiview",
 }
+# (`locate` is `circlepose.locate.locate`: a package attribute of that name is the module once it is imported.)
 _MODULES = {"conics", "forward", "camera", "camera_file", "ellipses", "simulate", "seed", "pose", "calibration",
-            "fit", "edges", "detect", "refine", "target", "eig3"}
+            "fit", "edges", "detect", "refine", "target", "eig3", "locate", "grid"}
 
 __all__ = sorted(_NAMES) + ["conics", "forward"]
 

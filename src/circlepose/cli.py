@@ -34,14 +34,16 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(f"{message} (see '{self.prog} --help')")
 
 
-def _positive(name):
+def _positive(name, least=None):
+    """An argument's parser: a finite number > 0 (or ``>= least``)."""
     def parse(text):
         try:
             v = float(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
-        if not (math.isfinite(v) and v > 0):
-            raise argparse.ArgumentTypeError(f"{name} must be a finite number > 0, got {text!r}")
+        if not (math.isfinite(v) and (v > 0 if least is None else v >= least)):
+            bound = "> 0" if least is None else f">= {least:g}"
+            raise argparse.ArgumentTypeError(f"{name} must be a finite number {bound}, got {text!r}")
         return v
 
     return parse
@@ -68,7 +70,33 @@ def _threads(text):
     return int(text)
 
 
+CONICS_HELP = "batch: CSV with header A,B,C,D,E,F (other columns are left out), one conic a row"
 THREADS_HELP = "fit on this many threads (0: one per CPU core; default 1); the results are the same"
+
+
+def _detection_args(sp):
+    """The blob detection's limits (`detect.DetectParams`), for `ellipses` and `locate`."""
+    g = sp.add_argument_group("blob detection (defaults: detect.DetectParams)")
+    g.add_argument("--polarity", choices=("auto", "dark", "bright"), default="auto",
+                   help="dark blobs on light, bright on dark, or both (default)")
+    g.add_argument("--min-area", type=_positive("min-area", 0), metavar="PX", help="smallest blob, pixels (12)")
+    g.add_argument("--max-area", type=_positive("max-area", 0), metavar="PX", help="largest blob, pixels (none)")
+    g.add_argument("--min-contrast", type=_positive("min-contrast", 0), metavar="LEVELS",
+                   help="least contrast to the ring around a blob, in levels of 255 (12)")
+    g.add_argument("--window", type=int, metavar="PX", help="the local threshold's window (max(31, min(H, W) / 5))")
+    g.add_argument("--include-border", action="store_true", help="keep blobs that touch the image border too")
+
+
+def _detect_params(args):
+    from .detect import DetectParams
+
+    given = {k: getattr(args, k) for k in ("min_area", "max_area", "min_contrast", "window")
+             if getattr(args, k) is not None}
+    try:
+        return DetectParams(polarity=args.polarity, include_border=args.include_border, **given)
+    except ValueError as e:
+        raise UsageError(str(e).replace("_", "-")) from None
+
 
 
 def _number(text):
@@ -91,27 +119,34 @@ def _solutions(pose, k) -> list[dict]:
 
 
 def _read_conics_csv(path: str):
-    """Rows of a ``A,B,C,D,E,F`` CSV: a list of 6-lists or error strings."""
+    """Rows of a CSV whose header names the columns A, B, C, D, E, F (in any order and case; other columns,
+    an id say, are left out): a list of 6-lists or error strings. Spreadsheets' habits are taken: a UTF-8
+    byte-order mark (Excel's "CSV UTF-8"), ';' or tabs between the values."""
     try:
-        with open(path, newline="") as fh:
-            rows = list(csv.reader(fh))
+        with open(path, newline="", encoding="utf-8-sig") as fh:
+            text = fh.read()
+        first = text.split("\n", 1)[0]
+        delimiter = ";" if ";" in first and "," not in first else "\t" if "\t" in first and "," not in first else ","
+        rows = list(csv.reader(text.splitlines(), delimiter=delimiter))
     except OSError as e:
         raise UsageError(f"cannot read {path}: {e.strerror}") from None
     except (UnicodeDecodeError, csv.Error) as e:
         raise UsageError(f"{path} is not a readable CSV file: {e}") from None
-    if not rows or [h.strip().upper() for h in rows[0]] != list("ABCDEF"):
-        raise UsageError(f"{path}: the first line must be the header A,B,C,D,E,F")
+    header = [h.strip().upper() for h in rows[0]] if rows else []
+    if any(header.count(name) != 1 for name in "ABCDEF"):
+        raise UsageError(f"{path}: the first line must be a header that names the columns A,B,C,D,E,F once each")
+    cols = [header.index(name) for name in "ABCDEF"]
     out = []
     for line_no, row in enumerate(rows[1:], start=2):
         if not row or all(not x.strip() for x in row):
             continue
-        if len(row) != 6:
-            out.append(f"line {line_no}: expected 6 values, got {len(row)}")
+        if len(row) != len(header):
+            out.append(f"line {line_no}: expected {len(header)} values, as the header has, got {len(row)}")
             continue
         try:
-            out.append([float(x) for x in row])
+            out.append([float(row[c]) for c in cols])
         except ValueError:
-            out.append(f"line {line_no}: not a number in {','.join(row)!r}")
+            out.append(f"line {line_no}: not a number in {delimiter.join(row)!r}")
     return out
 
 
@@ -313,13 +348,14 @@ def cmd_ellipses(args):
     from .ellipses import ImageError, find_ellipses, overlay, to_csv
 
     camera = _load_camera_arg(args.camera) if args.camera else None
+    params = _detect_params(args)
 
     def one(path, overlay_path):
         img = _read_image_arg(path)
         _check_size(camera, img)
         try:
-            found = find_ellipses(img, camera=camera, polarity=args.polarity, edges=args.edges,
-                                  refine=args.refine, gamma=args.gamma, threads=args.threads)
+            found = find_ellipses(img, camera=camera, params=params, edges=args.edges, refine=args.refine,
+                                  gamma=args.gamma, threads=args.threads)
         except ImageError as e:
             raise UsageError(str(e)) from None
         if overlay_path:
@@ -338,6 +374,7 @@ def cmd_locate(args):
     from .locate import locate, overlay, to_csv
 
     camera = _load_camera_arg(args.camera)
+    params = _detect_params(args)
     if args.gamma is not None:
         import dataclasses
 
@@ -365,7 +402,7 @@ def cmd_locate(args):
         _check_size(camera, img)
         try:
             result = locate(img, camera, args.radius, coplanar=args.coplanar, second=img2, shift=args.shift,
-                            sphere=args.sphere, polarity=args.polarity, target=target, handedness=args.handedness,
+                            sphere=args.sphere, params=params, target=target, handedness=args.handedness,
                             threads=args.threads)
         except ImageError as e:
             raise UsageError(str(e)) from None
@@ -478,14 +515,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     sp = sub.add_parser("pose", help="circle pose from its image conic and known radius (seed Sec. III)")
     common(sp, required=False)
-    sp.add_argument("--conics", metavar="FILE.csv", help="batch: CSV with header A,B,C,D,E,F, one conic a row")
+    sp.add_argument("--conics", metavar="FILE.csv", help=CONICS_HELP)
     sp.add_argument("--focal", type=_positive("focal"), required=True, help="effective focal length (image plane z = f)")
     sp.add_argument("--radius", type=_positive("radius"), required=True, help="circle radius")
     sp.set_defaults(func=cmd_pose)
 
     sp = sub.add_parser("sphere", help="sphere centre from its image conic and known radius (seed Sec. IV)")
     common(sp, required=False)
-    sp.add_argument("--conics", metavar="FILE.csv", help="batch: CSV with header A,B,C,D,E,F, one conic a row")
+    sp.add_argument("--conics", metavar="FILE.csv", help=CONICS_HELP)
     sp.add_argument("--focal", type=_positive("focal"), required=True)
     sp.add_argument("--radius", type=_positive("radius"), required=True)
     sp.set_defaults(func=cmd_sphere)
@@ -501,8 +538,6 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("image", metavar="IMAGE", nargs="+",
                     help="one image, or several: then {\"results\": [...]}, one per image, and --overlay is a DIR")
     sp.add_argument("--camera", metavar="CAM.json", help="undistort edge points and add conic_image (image plane)")
-    sp.add_argument("--polarity", choices=("auto", "dark", "bright"), default="auto",
-                    help="dark blobs on light, bright on dark, or both (default)")
     sp.add_argument("--edges", choices=("gradient", "moment"), default="gradient",
                     help="subpixel edge detector: gradient maxima (default) or the seed's moment-preserving one")
     sp.add_argument("--gamma", type=_positive("gamma"), help=GAMMA_HELP)
@@ -515,6 +550,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--overlay", metavar="OUT.png",
                     help="draw the fitted ellipses, their centres and indices (several images: a directory)")
     sp.add_argument("--threads", type=_threads, default=1, metavar="N", help=THREADS_HELP)
+    _detection_args(sp)
     sp.set_defaults(func=cmd_ellipses)
 
     sp = sub.add_parser("locate", help="every circle's (or sphere's) 3-D pose in an image (the seed's whole system)")
@@ -531,12 +567,12 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--second", metavar="IMAGE2", help="a second image, camera moved --shift along its +z")
     sp.add_argument("--shift", type=_number, metavar="H")
     sp.add_argument("--sphere", action="store_true", help="locate spheres of --radius instead of circles")
-    sp.add_argument("--polarity", choices=("auto", "dark", "bright"), default="auto")
     sp.add_argument("--gamma", type=_positive("gamma"), help=GAMMA_HELP)
     sp.add_argument("--overlay", metavar="OUT.png", help="draw what was found (several images: a directory)")
     sp.add_argument("--format", choices=("json", "csv"), default="json")
     sp.add_argument("--out", metavar="FILE", help="write the result here instead of stdout")
     sp.add_argument("--threads", type=_threads, default=1, metavar="N", help=THREADS_HELP)
+    _detection_args(sp)
     sp.set_defaults(func=cmd_locate)
 
     sp = sub.add_parser("simulate", help="render a synthetic image of circles and spheres, with its ground truth")

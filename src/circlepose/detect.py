@@ -49,6 +49,22 @@ class DetectParams:
         if self.polarity not in ("auto", "dark", "bright"):
             raise ValueError(f"polarity must be 'auto', 'dark' or 'bright', got {self.polarity!r}")
 
+        def number(name, ok, what, integer=False):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not ok(v) or (
+                    integer and v != int(v)):
+                raise ValueError(f"{name} must be {what}, got {v!r}")
+
+        number("min_area", lambda v: v >= 0, "a number >= 0")
+        if self.max_area is not None:
+            number("max_area", lambda v: v >= self.min_area, f"a number >= min_area ({self.min_area:g}), or None")
+        number("min_axis_ratio", lambda v: 0 <= v <= 1, "a number in [0, 1]")
+        number("fill_tolerance", lambda v: v >= 0, "a number >= 0")
+        number("min_contrast", lambda v: v >= 0, "a number >= 0")
+        if self.window is not None:
+            number("window", lambda v: v >= 3, "an integer >= 3 (pixels), or None", integer=True)
+        number("margin", lambda v: v >= 0, "an integer >= 0 (pixels)", integer=True)
+
 
 @dataclass(frozen=True, eq=False)
 class Candidate:

@@ -460,7 +460,7 @@ def _positive(x) -> bool:
 
 
 def locate(image, camera, radius=None, *, coplanar=False, second=None, shift=None, sphere=False,
-           polarity="auto", target=None, handedness="back", threads=1) -> dict:
+           polarity="auto", target=None, handedness="back", threads=1, params=None) -> dict:
     """Locate every circle (or sphere) in an image; the `circlepose locate` result as a dict.
 
     ``target`` (a `target.Target`) matches the circles to its ids, chooses each
@@ -470,7 +470,8 @@ def locate(image, camera, radius=None, *, coplanar=False, second=None, shift=Non
     from the target is used (``radius`` may be None). ``handedness``: whether
     the target's normals (its +z) point toward the camera (``"front"``, as
     `calibrate images` has it by default) or away (``"back"``, the default);
-    it decides how a mirror-symmetric layout is labelled. ``threads``: `ellipses.find_ellipses`'.
+    it decides how a mirror-symmetric layout is labelled. ``threads`` and ``params`` (the blob detection's
+    `detect.DetectParams`, whose polarity then holds): `ellipses.find_ellipses`'.
     ``camera``: a camera, or a camera file's dict or path (`camera_file.as_camera`).
     """
     if handedness not in ("front", "back"):
@@ -482,7 +483,8 @@ def locate(image, camera, radius=None, *, coplanar=False, second=None, shift=Non
         # (Every circle's pose would carry the same error: the call's, not theirs. Two views measure the radius.)
         raise ValueError(f"radius must be a finite number > 0 (or give a target, whose circles have theirs), "
                          f"got {radius!r}")
-    found = [f for f in find_ellipses(image, camera=camera, polarity=polarity, threads=threads) if "conic_image" in f]
+    found = [f for f in find_ellipses(image, camera=camera, polarity=polarity, params=params, threads=threads)
+             if "conic_image" in f]
     out = []
     if sphere:
         if not found:
@@ -504,7 +506,7 @@ def locate(image, camera, radius=None, *, coplanar=False, second=None, shift=Non
     if target is not None:
         return _with_target(found, conics, camera, target, radius, 1.0 if handedness == "front" else -1.0)
     if second is not None:
-        return {"circles": _two_view(found, conics, camera, second, shift, polarity, threads)}
+        return {"circles": _two_view(found, conics, camera, second, shift, polarity, params, threads)}
     pose = circle_pose(conics, camera.focal, radius)
     std = _pose_std(found, camera, radius, pose)
     chosen = [None] * len(found)
@@ -565,8 +567,9 @@ def _ellipse_part(f):
             **({"warning": f["warning"]} if "warning" in f else {})}
 
 
-def _two_view(found, conics, camera, second, shift, polarity, threads):
-    found2 = [f for f in find_ellipses(second, camera=camera, polarity=polarity, threads=threads) if "conic_image" in f]
+def _two_view(found, conics, camera, second, shift, polarity, params, threads):
+    found2 = [f for f in find_ellipses(second, camera=camera, polarity=polarity, params=params, threads=threads)
+              if "conic_image" in f]
     out = []
     if not found2:
         for f in found:
