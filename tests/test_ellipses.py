@@ -261,6 +261,18 @@ def test_bad_images(image, msg):
         find_ellipses(image)
 
 
+def test_the_calls_polarity_goes_into_the_params():
+    """A call with both took the params' "auto": asked for dark dots, it gave the plate's bright holes."""
+    from circlepose.detect import DetectParams
+
+    img, _ = seed_plate(noise=1.0)  # bright holes
+    assert find_ellipses(img, polarity="dark", params=DetectParams(min_area=20)) == []
+    bright = find_ellipses(img, polarity="bright", params=DetectParams(min_area=20))
+    assert len(bright) == 30 and bright == find_ellipses(img, params=DetectParams(min_area=20))
+    with pytest.raises(ValueError, match="disagree"):
+        find_ellipses(img, polarity="dark", params=DetectParams(polarity="bright"))
+
+
 def _assert_same_records(a, b):
     """The same records: keys, strings and counts equal, numbers within 1e-9 relative (the BLAS inside may
     round a sum otherwise on another thread)."""

@@ -228,7 +228,8 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
     camera clipped (the edge fit is then given),
     has a ``warning``: the edge is not the model's blurred step.
 
-    ``camera``: a camera, or a camera file's dict or path (`camera_file.as_camera`).
+    ``camera``: a camera, or a camera file's dict or path (`camera_file.as_camera`). ``params``: the blob
+    detection's limits (`detect.DetectParams`), into which ``polarity``, unless "auto", goes.
 
     A float image whose levels lie in [0, 1] is taken as such (the
     detection's ``min_contrast`` is in levels of 255).
@@ -254,6 +255,10 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
         raise ValueError(f"refine must be 'grey' or 'none' and edges 'gradient' or 'moment', got {refine!r}, {edges!r}")
     if params is None:
         params = DetectParams(polarity=polarity)
+    elif polarity != "auto":  # (the call's polarity was ignored for the params')
+        if params.polarity not in ("auto", polarity):
+            raise ValueError(f"polarity {polarity!r} and params.polarity {params.polarity!r} disagree")
+        params = dataclasses.replace(params, polarity=polarity)
     if stored.dtype.kind == "f" and img.min() >= 0 and img.max() <= 1:
         # Levels in [0, 1] (scikit-image's convention for floats): the contrast limit is in 8-bit levels.
         params = dataclasses.replace(params, min_contrast=params.min_contrast / 255)
