@@ -82,6 +82,13 @@ def test_coplanar_with_one_circle_chooses_nothing_and_says_why():
             assert wrong and np.dot(wrong[0]["normal"], res["plane"]["normal"]) < np.cos(np.radians(10))
 
 
+def test_the_target_may_be_its_files_dict():
+    img, truth = seed_plate()
+    grid = {"grid": {"rows": 5, "cols": 6, "pitch": 37.0, "radius": 12.5}}
+    cam = camera_from_dict(truth["camera"])
+    assert locate(img, cam, target=grid) == locate(img, cam, target=target_from_dict(grid))
+
+
 def test_a_target_that_matches_nothing_says_so():
     img, truth = seed_plate()
     res = locate(img, camera_from_dict(truth["camera"]), target=target_from_dict(

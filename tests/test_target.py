@@ -1,11 +1,12 @@
 """Target files: the grid form and the circles form, and back; bad files refused."""
 
+import json
 import os
 
 import numpy as np
 import pytest
 
-from circlepose.target import TargetError, grid_shape, load_target, target_from_dict
+from circlepose.target import TargetError, as_target, grid_shape, load_target, target_from_dict
 
 
 def test_grid_to_circles_and_back():
@@ -80,3 +81,15 @@ def test_grid_shape_reads_a_files_decimals():
     circles = [{"id": 3 * i + j, "center": [j * 0.1, i * 0.1 + (1e-15 if (i + j) % 2 else 0), 0], "radius": 0.02}
                for i in range(4) for j in range(3)]
     assert grid_shape(target_from_dict({"circles": circles})) == (4, 3, False)
+
+
+def test_as_target_takes_a_target_its_dict_or_its_path(tmp_path):
+    d = {"grid": {"rows": 2, "cols": 3, "pitch": 10, "radius": 2}}
+    t = target_from_dict(d)
+    assert as_target(t) is t
+    p = tmp_path / "t.json"
+    p.write_text(json.dumps(d))
+    for given in (d, p, str(p)):
+        np.testing.assert_array_equal(as_target(given).center, t.center)
+    with pytest.raises(TypeError, match="target must be"):
+        as_target(3)

@@ -18,6 +18,7 @@ _NAMES = {
     "OpenCVCamera": ".camera", "TsaiCamera": ".camera",
     "load_camera": ".camera_file", "save_camera": ".camera_file", "camera_from_dict": ".camera_file",
     "as_camera": ".camera_file", "load_target": ".target", "target_from_dict": ".target",
+    "as_target": ".target",
     "find_ellipses": ".ellipses", "calibrate_images": ".calibration.multiview",
 }
 # (`locate` is `circlepose.locate.locate`: a package attribute of that name is the module once it is imported.)

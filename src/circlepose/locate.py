@@ -44,6 +44,7 @@ import numpy as np
 
 from ._csv import table
 from .camera_file import as_camera
+from .target import as_target
 from .conics import conic_to_ellipse
 from .ellipses import WARNING_COLOUR, draw_ellipse, find_ellipses, grey_canvas, save_picture
 from .pose.uncertainty import angle_std_deg, pose_covariance
@@ -463,7 +464,7 @@ def locate(image, camera, radius=None, *, coplanar=False, second=None, shift=Non
            polarity="auto", target=None, handedness="back", threads=1, params=None) -> dict:
     """Locate every circle (or sphere) in an image; the `circlepose locate` result as a dict.
 
-    ``target`` (a `target.Target`) matches the circles to its ids, chooses each
+    ``target`` (a `target.Target`, or a target file's dict or path) matches the circles to its ids, chooses each
     one's solution from the layout, and adds the target's pose
     (``R_cam_from_target``, ``t_cam_from_target``; with the camera's pose also
     ``R_world_from_target``, ``t_world_from_target``). Each circle's own radius
@@ -479,6 +480,7 @@ def locate(image, camera, radius=None, *, coplanar=False, second=None, shift=Non
     if camera is None:  # (without one no ellipse has an image-plane conic: the result would be empty)
         raise TypeError("locate needs the camera (a TsaiCamera or OpenCVCamera, a camera file's dict or its path)")
     camera = as_camera(camera)
+    target = None if target is None else as_target(target)
     if target is None and (second is None or sphere) and not _positive(radius):
         # (Every circle's pose would carry the same error: the call's, not theirs. Two views measure the radius.)
         raise ValueError(f"radius must be a finite number > 0 (or give a target, whose circles have theirs), "

@@ -16,13 +16,14 @@ silently); keys that start with ``_`` are notes, and ignored.
 from __future__ import annotations
 
 import difflib
+import os
 from dataclasses import dataclass
 
 import numpy as np
 
 from ._json import read_json
 
-__all__ = ["Target", "TargetError", "grid_shape", "load_target", "target_from_dict"]
+__all__ = ["Target", "TargetError", "as_target", "grid_shape", "load_target", "target_from_dict"]
 
 
 MAX_GRID = 10**6  # circles: beyond, a grid's arrays (and every search over them) outgrow a machine's memory
@@ -151,3 +152,15 @@ def load_target(path) -> Target:
         return target_from_dict(d)
     except TargetError as e:
         raise TargetError(f"target file {path}: {e}") from None
+
+
+def as_target(target) -> Target:
+    """A target from a `Target` (returned as it is), a target file's dict or its path; a `TargetError` for a
+    bad file, a ``TypeError`` for anything else."""
+    if isinstance(target, Target):
+        return target
+    if isinstance(target, dict):
+        return target_from_dict(target)
+    if isinstance(target, (str, os.PathLike)):
+        return load_target(target)
+    raise TypeError(f"target must be a Target, a target file's dict or its path, got {type(target).__name__}")

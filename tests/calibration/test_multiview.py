@@ -197,6 +197,25 @@ def test_rendered_views_recover_the_camera_within_its_uncertainty():
     assert cal.camera.gamma == 1.0 and "gamma" not in cal.to_dict()
 
 
+def test_images_may_be_paths_and_the_target_its_file(tmp_path):
+    """Paths were "image must be numeric" for every image, a generator a TypeError, the target file's dict an
+    AttributeError; a handedness of 'left' was taken as 'back', and passes=0 an UnboundLocalError."""
+    views = _rendered_views(4)
+    paths = []
+    for k, img in enumerate(views):
+        paths.append(str(tmp_path / f"{k}.png"))
+        cv2.imwrite(paths[-1], img)
+    by_arrays = calibrate_images(views, load_target(TARGET))
+    cal = calibrate_images(iter(paths[:2] + [str(tmp_path / "gone.png")] + paths[2:]), json.load(open(TARGET)))
+    assert cal.used == [0, 1, 3, 4] and "no such file" in cal.skipped[2]
+    np.testing.assert_array_equal(cal.camera.K, by_arrays.camera.K)
+    for bad, msg in (({"handedness": "left"}, "handedness must be"), ({"passes": 0}, "passes must be")):
+        with pytest.raises(ValueError, match=msg):
+            calibrate_images(views, TARGET, **bad)
+    with pytest.raises(TypeError, match="target must be"):
+        calibrate_images(views, [1, 2])
+
+
 @pytest.mark.parametrize("gamma", [1.0, 2.2])
 def test_rendered_views_give_their_gamma(gamma):
     # Measured: 1.0007 +- 0.0007 on linear views, 2.2003 +- 0.001 on sRGB-like ones.

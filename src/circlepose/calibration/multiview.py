@@ -62,6 +62,7 @@ import dataclasses
 from dataclasses import dataclass, field
 
 import math
+import os
 
 import cv2
 import numpy as np
@@ -70,10 +71,10 @@ from .._json import finite_or_none
 from .._threads import thread_map
 from ..camera import DIST_NAMES, OpenCVCamera
 from ..detect import DetectParams
-from ..ellipses import ImageError, find_ellipses, grey_canvas, save_picture
+from ..ellipses import ImageError, find_ellipses, grey_canvas, read_image, save_picture
 from ..forward import ellipse_center_shift, projected_ellipses
 from ..grid import GridError, find_grid
-from ..target import TargetError, grid_shape
+from ..target import TargetError, as_target, grid_shape
 from .dot_bundle import dot_bundle
 
 __all__ = ["MultiViewCalibration", "TooFewImagesError", "aligned", "calibrate_images", "ellipse_centre_bias",
@@ -204,6 +205,20 @@ def fit_gamma(images, centers, predicted, start=1.0, log=None, found=None, threa
     return math.exp(x1), float(max(spread, 1.2533 * np.std(q[ok]) / math.sqrt(ok.sum())) / abs(slope)), found
 
 
+def _arrays(images):
+    """The images as arrays, paths read (`ellipses.read_image`): ``(list, {index: why unreadable})``, None
+    in the list where a file could not be read."""
+    out, unreadable = [], {}
+    for i, img in enumerate(images):
+        if isinstance(img, (str, os.PathLike)):
+            try:
+                img = read_image(img)
+            except ImageError as e:
+                unreadable[i], img = str(e), None
+        out.append(img)
+    return out, unreadable
+
+
 def calibrate_images(images, target, passes: int = 3, handedness: str = "front", log=None,
                      gamma: float | str = 1.0, distortion=(), target_shape=(),
                      threads: int = 1) -> MultiViewCalibration:
@@ -218,7 +233,15 @@ def calibrate_images(images, target, passes: int = 3, handedness: str = "front",
     `deformed`, `shaped_bundle`; the poses are then the deformed target's;
     or, alone, each dot's position (``"dots"``, `released_bundle`).
     ``threads``: how many images have their dots fitted at once (0: one per CPU core).
+    ``images``: arrays, or image files' paths (one that cannot be read is skipped, as a frame without the
+    grid is); ``target``: a `target.Target`, or a target file's dict or path.
     """
+    if handedness not in ("front", "back"):
+        raise ValueError(f"handedness must be 'front' or 'back', got {handedness!r}")
+    if isinstance(passes, bool) or not isinstance(passes, int) or passes < 1:
+        raise ValueError(f"passes must be an integer >= 1, got {passes!r}")
+    target = as_target(target)
+    images, unreadable = _arrays(images)
     flags = 0
     for name in distortion:
         if name not in DISTORTION_TERMS:
@@ -233,10 +256,11 @@ def calibrate_images(images, target, passes: int = 3, handedness: str = "front",
     g0 = 1.0 if fitting else float(gamma)
     if np.ptp(target.center[:, 2]) > 0:
         raise ValueError("multi-view calibration needs a planar target (z = 0)")
-    shapes = [np.shape(img)[:2][::-1] for img in images]
-    size = shapes[0] if len(images) else (0, 0)
+    shapes = [None if img is None else np.shape(img)[:2][::-1] for img in images]
+    size = next((s for s in shapes if s is not None), (0, 0))
     sized = [i for i, s in enumerate(shapes) if s == size]
-    skipped = {i: "image size differs from the first image's" for i in sorted(set(range(len(images))) - set(sized))}
+    skipped = {i: unreadable.get(i, "image size differs from the first image's")
+               for i in sorted(set(range(len(images))) - set(sized))}
 
     def ellipses(i):
         try:
