@@ -209,7 +209,10 @@ def test_images_may_be_paths_and_the_target_its_file(tmp_path):
     cal = calibrate_images(iter(paths[:2] + [str(tmp_path / "gone.png")] + paths[2:]), json.load(open(TARGET)))
     assert cal.used == [0, 1, 3, 4] and "no such file" in cal.skipped[2]
     np.testing.assert_array_equal(cal.camera.K, by_arrays.camera.K)
-    for bad, msg in (({"handedness": "left"}, "handedness must be"), ({"passes": 0}, "passes must be")):
+    np.testing.assert_array_equal(calibrate_images(views, TARGET, target_shape="shear").camera.K,
+                                  calibrate_images(views, TARGET, target_shape=["shear"]).camera.K)  # (not s, h, ...)
+    for bad, msg in (({"handedness": "left"}, "handedness must be"), ({"passes": 0}, "passes must be"),
+                     ({"gamma": -1}, "gamma must be a finite number > 0 or 'fit'"), ({"gamma": "abc"}, "gamma")):
         with pytest.raises(ValueError, match=msg):
             calibrate_images(views, TARGET, **bad)
     with pytest.raises(TypeError, match="target must be"):

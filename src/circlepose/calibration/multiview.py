@@ -62,6 +62,7 @@ import dataclasses
 from dataclasses import dataclass, field
 
 import math
+import numbers
 import os
 
 import cv2
@@ -240,6 +241,12 @@ def calibrate_images(images, target, passes: int = 3, handedness: str = "front",
         raise ValueError(f"handedness must be 'front' or 'back', got {handedness!r}")
     if isinstance(passes, bool) or not isinstance(passes, int) or passes < 1:
         raise ValueError(f"passes must be an integer >= 1, got {passes!r}")
+    if not (isinstance(gamma, str) and gamma == "fit" or isinstance(gamma, numbers.Real)
+            and not isinstance(gamma, bool) and gamma > 0 and math.isfinite(gamma)):  # (else every image was skipped for it, one by one)
+        raise ValueError(f"gamma must be a finite number > 0 or 'fit', got {gamma!r}")
+    # One term may come as a string, not as its letters.
+    distortion = (distortion,) if isinstance(distortion, str) else tuple(distortion)
+    target_shape = (target_shape,) if isinstance(target_shape, str) else tuple(target_shape)
     target = as_target(target)
     images, unreadable = _arrays(images)
     flags = 0
