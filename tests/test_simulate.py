@@ -81,6 +81,18 @@ def test_bad_scenes(scene, msg):
         render(scene)
 
 
+def test_the_camera_and_target_may_be_objects():
+    from circlepose.camera_file import camera_from_dict
+    from circlepose.target import target_from_dict
+
+    scene = {"camera": {**SMALL_CAMERA, "width": 40, "height": 40, "K": [[40, 0, 20], [0, 40, 20], [0, 0, 1]]},
+             "target": {"circles": [{"id": 7, "center": [0, 0, 100], "radius": 10}]}}
+    img, truth = render(scene)
+    again, truth2 = render({**scene, "camera": camera_from_dict(scene["camera"]),
+                            "target": target_from_dict(scene["target"])})
+    assert np.array_equal(img, again) and truth2 == truth
+
+
 def test_notes_are_ignored_and_what_is_not_in_view_is_said(tmp_path):
     cam = {**SMALL_CAMERA, "width": 40, "height": 40, "K": [[40, 0, 20], [0, 40, 20], [0, 0, 1]]}
     scene = {"camera": cam, "_note": "keys with '_' are notes", "target": {"circles": [

@@ -23,6 +23,9 @@ Scene (JSON or dict)::
      "gamma": 1.0,                         # stored = top (light / top)^(1 / gamma) (default: the camera's)
      "supersample": 16, "psf_oversample": 4, "seed": 0}
 
+From Python, ``camera`` and ``target`` may also be the objects themselves
+(`camera.OpenCVCamera`, `target.Target`).
+
 Levels, noise and blur are the light's; ``gamma`` encodes the noisy light
 last, before quantisation, as a camera's tone curve does.
 
@@ -48,11 +51,11 @@ import numpy as np
 from scipy.ndimage import gaussian_filter
 
 from ._json import read_json
-from .camera import CameraError, check_rotation
+from .camera import CameraError, OpenCVCamera, TsaiCamera, check_rotation
 from .camera_file import CameraFileError, camera_from_dict, load_camera
 from .conics import conic_to_ellipse, transform_conic
 from .forward import circle_conic, circle_rim, sphere_conic
-from .target import TargetError, load_target, target_from_dict
+from .target import Target, TargetError, load_target, target_from_dict
 
 __all__ = ["SceneError", "render", "simulate"]
 
@@ -165,7 +168,9 @@ def _spheres(scene):
     return out
 
 
-def _load(value, loader, from_dict, base, what):
+def _load(value, loader, from_dict, base, what, kinds):
+    if isinstance(value, kinds):  # (from Python: the object itself)
+        return value
     if isinstance(value, str):
         return loader(value if os.path.isabs(value) else os.path.join(base, value))
     if isinstance(value, dict):
@@ -202,8 +207,9 @@ def render(scene: dict, base_dir: str = "."):
             raise SceneError(f"scene: unknown key {key!r}" + (f" (did you mean {near[0]!r}?)" if near else "") +
                              "; keys starting with '_' are notes")
     try:
-        camera = _load(scene["camera"], load_camera, camera_from_dict, base_dir, "camera")
-        target = _load(scene["target"], load_target, target_from_dict, base_dir, "target") if "target" in scene else None
+        camera = _load(scene["camera"], load_camera, camera_from_dict, base_dir, "camera", (TsaiCamera, OpenCVCamera))
+        target = (_load(scene["target"], load_target, target_from_dict, base_dir, "target", Target)
+                  if "target" in scene else None)
     except (CameraFileError, TargetError) as e:
         raise SceneError(f"scene: {e}") from None
     polarity = scene.get("polarity", "dark")
