@@ -82,6 +82,21 @@ def test_coplanar_with_one_circle_chooses_nothing_and_says_why():
             assert wrong and np.dot(wrong[0]["normal"], res["plane"]["normal"]) < np.cos(np.radians(10))
 
 
+@pytest.mark.parametrize("kw,msg", [
+    ({"sphere": True, "coplanar": True}, "sphere=True does not combine"),
+    ({"sphere": True, "target": {"grid": {"rows": 5, "cols": 6, "pitch": 37.0, "radius": 12.5}}}, "sphere=True"),
+    ({"shift": 5.0}, "second and shift go together"), ({"second": "img"}, "second and shift go together"),
+    ({"second": "img", "shift": 0.0}, "shift must be a finite number other than 0"),
+    ({"second": "img", "shift": 5.0, "coplanar": True}, "second does not combine"),
+])
+def test_options_that_do_not_combine_are_refused(kw, msg):
+    # Each was taken, the one ignored (sphere=True kept no plane, coplanar gave way to the second view).
+    img, truth = seed_plate()
+    kw = {k: img if v == "img" else v for k, v in kw.items()}
+    with pytest.raises(ValueError, match=msg):
+        locate(img, truth["camera"], 12.5, **kw)
+
+
 def test_the_target_may_be_its_files_dict():
     img, truth = seed_plate()
     grid = {"grid": {"rows": 5, "cols": 6, "pitch": 37.0, "radius": 12.5}}
@@ -248,6 +263,7 @@ def test_cli_no_circles(tmp_path, capsys):
     ("radius0", "radius must be"), ("no_radius", "give --radius"), ("missing_image", "no such file"),
     ("corrupt_image", "corrupt"), ("missing_camera", "cannot read camera file"), ("bad_camera", "camera file"),
     ("shift_alone", "--shift goes with"), ("wrong_size", "camera file says"),
+    ("second_coplanar", "--second does not combine with --coplanar"),
 ])
 def test_cli_locate_errors(tmp_path, capsys, case, msg):
     img, truth = seed_plate()
@@ -269,6 +285,8 @@ def test_cli_locate_errors(tmp_path, capsys, case, msg):
         args[3] = str(tmp_path / "c.json")
     elif case == "shift_alone":
         args += ["--shift", "10"]
+    elif case == "second_coplanar":
+        args += ["--second", p, "--shift", "10", "--coplanar"]
     elif case == "wrong_size":
         d = dict(truth["camera"], width=320)
         (tmp_path / "c.json").write_text(json.dumps(d))

@@ -392,6 +392,8 @@ def cmd_locate(args):
     target = _load_target_arg(args.target) if args.target is not None else None
     if args.sphere and (args.second is not None or args.coplanar):
         raise UsageError("--sphere does not combine with --second or --coplanar")
+    if args.second is not None and args.coplanar:
+        raise UsageError("--second does not combine with --coplanar: the two views choose the solutions")
     if args.second is not None and len(args.image) > 1:
         raise UsageError("--second goes with one IMAGE")
     img2 = _read_image_arg(args.second) if args.second is not None else None

@@ -477,6 +477,15 @@ def locate(image, camera, radius=None, *, coplanar=False, second=None, shift=Non
     """
     if handedness not in ("front", "back"):
         raise ValueError(f"handedness must be 'front' or 'back', got {handedness!r}")
+    # (Each of these was taken silently, the one ignored.)
+    if sphere and (coplanar or second is not None or target is not None):
+        raise ValueError("sphere=True does not combine with coplanar, second or target")
+    if (second is None) != (shift is None):
+        raise ValueError("second and shift go together: the second image, and the camera's move along its +z")
+    if shift is not None and not (isinstance(shift, numbers.Real) and math.isfinite(shift) and shift != 0):
+        raise ValueError(f"shift must be a finite number other than 0, got {shift!r}")
+    if second is not None and (target is not None or coplanar):
+        raise ValueError("second does not combine with target or coplanar: the two views choose the solutions")
     if camera is None:  # (without one no ellipse has an image-plane conic: the result would be empty)
         raise TypeError("locate needs the camera (a TsaiCamera or OpenCVCamera, a camera file's dict or its path)")
     camera = as_camera(camera)
