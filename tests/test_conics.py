@@ -103,6 +103,8 @@ def test_transform_keeps_points_on_conic():
     M = conic_to_matrix(new)
     qh = np.vstack([q, np.ones(20)])
     assert np.abs(np.einsum("in,ij,jn->n", qh, M, qh)).max() < 1e-12
+    with pytest.raises(ValueError, match="singular"):  # (numpy's bare LinAlgError "Singular matrix")
+        transform_conic(conic, np.diag([1.0, 1.0, 0.0]))
 
 
 def test_bad_shape():

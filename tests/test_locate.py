@@ -156,8 +156,12 @@ def test_known_target_layout_ids_and_pose(tmp_path, capsys, tilt):
     res = json.loads(capsys.readouterr().out)
     by_id = {c["id"]: c for c in res["circles"]}
     assert sorted(by_id) == list(range(30))
+    z = []  # each chosen normal's error over its reported std (with --target there was none)
     for c in truth["circles"]:
         assert np.linalg.norm(np.array(by_id[c["id"]]["center_world"]) - c["center_world"]) < 0.5
+        sol = by_id[c["id"]]["solutions"][by_id[c["id"]]["chosen"]]
+        z.append(np.degrees(np.arccos(min(np.dot(sol["normal"], c["normal_cam"]), 1.0))) / sol["normal_std_deg"])
+    assert 0.7 < np.sqrt(np.mean(np.square(z))) < 1.4  # measured 1.05 and 1.03
     tp = res["target_pose"]
     assert tp["matched"] == 30
     # The world frame is the target's here: its pose in the world is the identity.

@@ -234,5 +234,8 @@ def transform_conic(coeffs, H_new_from_old) -> np.ndarray:
     H = np.asarray(H_new_from_old, dtype=float)
     if H.shape[-2:] != (3, 3):
         raise ValueError(f"H must have shape (..., 3, 3), got {H.shape}")
-    Hinv = np.linalg.inv(H)
+    try:
+        Hinv = np.linalg.inv(H)
+    except np.linalg.LinAlgError:
+        raise ValueError("H_new_from_old is singular: it maps the plane onto a line or a point") from None
     return normalize_conic(matrix_to_conic(np.swapaxes(Hinv, -1, -2) @ M @ Hinv))

@@ -698,6 +698,7 @@ def _with_target(found, conics, camera, target, radius, facing):
     ids, chosen, R, t, ambiguous = _match_target(target, pose.center, pose.normal, pose.valid,
                                                  prefer=prefer if has_pose else None, sizes=sizes, facing=facing)
     row_of = {int(k): i for i, k in enumerate(target.ids)}
+    c_std, n_std = _pose_std(found, camera, r, pose)
     out, matched = [], []  # matched: (target row, chosen centre) per matched circle
     for i, f in enumerate(found):
         rec = _ellipse_part(f)
@@ -705,8 +706,9 @@ def _with_target(found, conics, camera, target, radius, facing):
         k = chosen[i]
         # A matched circle's poses scale with its own radius from the layout.
         scale = float(target.radius[row_of[ids[i]]]) / r if k is not None and ids[i] >= 0 else 1.0
-        rec["solutions"] = [{"center": _vec(scale * pose.center[i, j]), "normal": _vec(pose.normal[i, j])}
-                            for j in range(2) if pose.valid[i, j]]
+        rec["solutions"] = [{"center": _vec(scale * pose.center[i, j]), "normal": _vec(pose.normal[i, j]),
+                             "center_std": None if c_std[i][j] is None else [scale * s for s in c_std[i][j]],
+                             "normal_std_deg": n_std[i][j]} for j in range(2) if pose.valid[i, j]]
         if k is not None and ids[i] >= 0:
             rec["chosen"] = int(pose.valid[i, :k].sum())  # its place among the valid solutions listed
             matched.append((row_of[ids[i]], scale * pose.center[i, k]))
