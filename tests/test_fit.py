@@ -238,6 +238,25 @@ def test_failures_are_falsy_with_a_reason():
     assert not f and f.reason
     with pytest.raises(ValueError):
         fit_ellipse(np.zeros((5, 3)))
+    t = np.linspace(0, 2 * np.pi, 50, endpoint=False)
+    few = fit_ellipse(np.repeat(ellipse_points(10, 20, 5, 3, 0.0, t[:3]), 10, axis=0))
+    assert not few and few.reason == "need at least 6 distinct points, got 3"  # (it was a fit, to nothing)
+    with pytest.raises(ValueError, match="initial must be 5 finite numbers"):  # (a LinAlgError about infs)
+        fit_ellipse(ellipse_points(10, 20, 5, 3, 0.0, t), initial=[1, 2])
+
+
+@given(st.sampled_from([1e-150, 1e-8, 1.0, 1e8, 1e150]), st.sampled_from([0.0, 1e4, 1e8, 1e12]),
+       st.floats(0, np.pi), st.sampled_from([90, 180, 360]))
+def test_the_fit_holds_at_any_scale_and_far_from_the_origin(scale, offset, th, arc_deg):
+    """A 5 x 3 ellipse 1e8 from the origin was "not an ellipse": Taubin's start was read off its conic's
+    coefficients in the points' coordinates, which hold it to eps (1e8 / 3)^2, not in the normalised ones."""
+    assume(offset <= 1e10 * scale)  # (beyond, float64 points no longer draw an ellipse)
+    t = np.radians(np.linspace(0, arc_deg, 60, endpoint=arc_deg < 360))
+    truth = np.array([10 * scale + offset, 20 * scale + offset, 5 * scale, 3 * scale])
+    f = fit_ellipse(ellipse_points(*truth[:2], *truth[2:], th, t))
+    # The points themselves hold the ellipse to eps (offset / 3 scale) of its size.
+    tol = 1e-9 + 1e-15 * offset / scale
+    assert f and np.abs(f.params[:4] - truth).max() <= tol * 5 * scale, (f.reason, f.params, truth)
 
 
 @pytest.mark.parametrize("arc_deg,sigma", [(120, 0.1), (120, 0.2), (180, 0.1), (180, 0.2)])

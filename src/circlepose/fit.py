@@ -77,13 +77,40 @@ def taubin_conic(points) -> np.ndarray:
     points' coordinates; for one set ``(N, 2)``, raises `numpy.linalg.LinAlgError` when they determine no
     conic (coincident or collinear), and in a batch such a set's row is NaN."""
     with np.errstate(divide="ignore", invalid="ignore"):  # (degenerate sets come out NaN)
-        c = _taubin(np.asarray(points, dtype=float))
+        t1, F, mean, scale = _taubin(np.asarray(points, dtype=float))
+        # Undo the normalisation: x_n = (x - mx)/s.
+        A, B, C, D, E = np.moveaxis(t1, -1, 0)
+        mx, my, s = mean[..., 0, 0], mean[..., 0, 1], scale[..., 0, 0]
+        A2, B2, C2 = A / s**2, B / s**2, C / s**2
+        D2 = D / s - 2 * A2 * mx - B2 * my
+        E2 = E / s - 2 * C2 * my - B2 * mx
+        F2 = F + A2 * mx * mx + B2 * mx * my + C2 * my * my - D / s * mx - E / s * my
+        c = np.stack([A2, B2, C2, D2, E2, F2], axis=-1)
+        c = c / np.linalg.norm(c, axis=-1, keepdims=True)
     if c.ndim == 1 and not np.isfinite(c).all():
         raise np.linalg.LinAlgError("the points determine no conic (coincident or collinear)")
     return c
 
 
+def taubin_start(points) -> np.ndarray:
+    """Taubin's fit as ellipse parameters ``(..., 5)`` ``(xc, yc, a, b, angle_rad)``, NaN where it is no
+    ellipse (or the points determine no conic).
+
+    Read off in the normalised coordinates and carried back (a shift and a
+    scale), not from `taubin_conic`'s coefficients in the points' own:
+    those of a 5 px ellipse 10^8 px from the origin hold it to eps (10^8 / 5)^2,
+    which classified it as no ellipse.
+    """
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1, F, mean, scale = _taubin(np.asarray(points, dtype=float))
+        q = _from_conic(np.concatenate([t1, F[..., None]], axis=-1))
+    s = scale[..., 0, 0, None]
+    return np.concatenate([mean[..., 0, :] + s * q[..., :2], s * q[..., 2:4], q[..., 4:]], axis=-1)
+
+
 def _taubin(p):
+    """Taubin's conic of the points ``(..., N, 2)`` in normalised coordinates, ``x_n = (x - mean) / scale``:
+    ``(A..E (..., 5), F (...,), mean (..., 1, 2), scale (..., 1, 1))``, NaN where they determine none."""
     mean = p.mean(axis=-2, keepdims=True)
     scale = np.sqrt(np.mean(np.sum((p - mean) ** 2, axis=-1), axis=-1) / 2.0)[..., None, None]
     xy = (p - mean) / scale
@@ -107,16 +134,8 @@ def _taubin(p):
     S = np.swapaxes(W, -1, -2) @ np.where(good[..., None, None], Mr, np.eye(5)) @ W
     t1 = (W @ np.linalg.eigh(S)[1][..., :, :1])[..., 0]
     F = -np.sum(M[..., 5, :5] * t1, axis=-1) / m22[..., 0, 0]
-    # Undo the normalisation: x_n = (x - mx)/s.
-    A, B, C, D, E = np.moveaxis(t1, -1, 0)
-    mx, my, s = mean[..., 0, 0], mean[..., 0, 1], scale[..., 0, 0]
-    A2, B2, C2 = A / s**2, B / s**2, C / s**2
-    D2 = D / s - 2 * A2 * mx - B2 * my
-    E2 = E / s - 2 * C2 * my - B2 * mx
-    F2 = F + A2 * mx * mx + B2 * mx * my + C2 * my * my - D / s * mx - E / s * my
-    c = np.stack([A2, B2, C2, D2, E2, F2], axis=-1)
-    c = np.where((good & (s > 0))[..., None], c / np.linalg.norm(c, axis=-1, keepdims=True), np.nan)
-    return c
+    ok = good & (scale[..., 0, 0] > 0)
+    return np.where(ok[..., None], t1, np.nan), np.where(ok, F, np.nan), mean, scale
 
 
 @numba.njit(cache=True, inline="always")
@@ -803,13 +822,19 @@ def fit_ellipse(points, robust: bool = False, max_iter: int = 50, initial=None,
     p = p[np.isfinite(p).all(axis=1)]
     if len(p) < MIN_POINTS:
         return EllipseFit(n_points=len(p), reason=f"need at least {MIN_POINTS} points, got {len(p)}")
+    distinct = len(np.unique(p, axis=0))
+    if distinct < MIN_POINTS:  # (three points ten times over were "fitted", to nothing)
+        return EllipseFit(n_points=len(p), reason=f"need at least {MIN_POINTS} distinct points, got {distinct}")
     if initial is not None:
         q = np.asarray(initial, dtype=float).copy()
+        if q.shape != (5,) or not np.isfinite(q).all():
+            raise ValueError(f"initial must be 5 finite numbers (xc, yc, a, b, angle_rad), got {initial!r}")
     else:
-        try:
-            q = _from_conic(taubin_conic(p))
-        except (np.linalg.LinAlgError, ValueError):
-            return EllipseFit(n_points=len(p), reason="the points do not determine a conic (collinear or coincident)")
+        q = taubin_start(p)
+        if not np.isfinite(q).all():
+            return EllipseFit(n_points=len(p), reason="the points do not determine a conic (collinear or coincident)"
+                              if not np.isfinite(_taubin(p)[0]).all() else
+                              "the points do not lie on an ellipse (algebraic fit is not one)")
     return _fit_from(p, q, robust, max_iter, correlation_px)
 
 
@@ -829,10 +854,10 @@ def fit_ellipses(points, robust: bool = False, max_iter: int = 50) -> list[Ellip
         raise ValueError(f"points must have shape (M, N, 2), got {p.shape}")
     if p.shape[1] < MIN_POINTS:
         return [fit_ellipse(r, robust, max_iter) for r in p]
-    conics = taubin_conic(np.where(np.isfinite(p).all(axis=(1, 2))[:, None, None], p, np.nan))
-    # (A set with non-finite points, or none that determine a conic, has a NaN conic: fitted alone, it says why.)
-    return [_fit_from(r, q, robust, max_iter, 0.0) if np.isfinite(c).all() else fit_ellipse(r, robust, max_iter)
-            for r, q, c in zip(p, _from_conic(conics), conics)]
+    starts = taubin_start(np.where(np.isfinite(p).all(axis=(1, 2))[:, None, None], p, np.nan))
+    # (A set with non-finite points, or none that determine an ellipse, has a NaN start: fitted alone, it says why.)
+    return [_fit_from(r, q, robust, max_iter, 0.0) if np.isfinite(q).all() and len(np.unique(r, axis=0)) >= MIN_POINTS
+            else fit_ellipse(r, robust, max_iter) for r, q in zip(p, starts)]
 
 
 @numba.njit(cache=True)
