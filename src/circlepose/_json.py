@@ -1,8 +1,9 @@
-"""JSON: reading a file (scene, target, sensor) with one clear error line for each way it can fail, and
-writing numbers that JSON can hold."""
+"""JSON: reading a file (scene, target, sensor) with one clear error line for each way it can fail, refusing
+the keys it has not got, and writing numbers that JSON can hold."""
 
 from __future__ import annotations
 
+import difflib
 import json
 import math
 import os
@@ -23,3 +24,13 @@ def read_json(path, what: str, error: type[Exception]):
         raise error(f"cannot read {what} {path}: {e.strerror}") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise error(f"{what} {path} is not valid JSON: {e}") from None
+
+
+def refuse_unknown_keys(d: dict, keys, where: str, error: type[Exception]):
+    """``error`` for a key of ``d`` that is not one of ``keys``, naming the likely one (a misspelt key would
+    be ignored, and its default taken silently); keys that start with ``_`` are notes."""
+    for key in d:
+        if key not in keys and not str(key).startswith("_"):
+            near = difflib.get_close_matches(str(key), keys, 1)
+            raise error(f"{where}unknown key {key!r}" + (f" (did you mean {near[0]!r}?)" if near else "") +
+                        "; keys starting with '_' are notes")

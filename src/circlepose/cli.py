@@ -98,7 +98,6 @@ def _detect_params(args):
         raise UsageError(str(e).replace("_", "-")) from None
 
 
-
 def _number(text):
     try:
         v = float(text)

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import functools
 import math
+import numbers
 
 import cv2
 import numba
@@ -51,7 +52,7 @@ class DetectParams:
 
         def number(name, ok, what, integer=False):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not ok(v) or (
+            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v) or not ok(v) or (
                     integer and v != int(v)):
                 raise ValueError(f"{name} must be {what}, got {v!r}")
 

@@ -822,7 +822,7 @@ def fit_ellipse(points, robust: bool = False, max_iter: int = 50, initial=None,
     p = p[np.isfinite(p).all(axis=1)]
     if len(p) < MIN_POINTS:
         return EllipseFit(n_points=len(p), reason=f"need at least {MIN_POINTS} points, got {len(p)}")
-    distinct = len(np.unique(p, axis=0))
+    distinct = int(_distinct(p))
     if distinct < MIN_POINTS:  # (three points ten times over were "fitted", to nothing)
         return EllipseFit(n_points=len(p), reason=f"need at least {MIN_POINTS} distinct points, got {distinct}")
     if initial is not None:
@@ -856,8 +856,16 @@ def fit_ellipses(points, robust: bool = False, max_iter: int = 50) -> list[Ellip
         return [fit_ellipse(r, robust, max_iter) for r in p]
     starts = taubin_start(np.where(np.isfinite(p).all(axis=(1, 2))[:, None, None], p, np.nan))
     # (A set with non-finite points, or none that determine an ellipse, has a NaN start: fitted alone, it says why.)
-    return [_fit_from(r, q, robust, max_iter, 0.0) if np.isfinite(q).all() and len(np.unique(r, axis=0)) >= MIN_POINTS
-            else fit_ellipse(r, robust, max_iter) for r, q in zip(p, starts)]
+    ok = np.isfinite(starts).all(axis=1) & (_distinct(p) >= MIN_POINTS)
+    return [_fit_from(r, q, robust, max_iter, 0.0) if good else fit_ellipse(r, robust, max_iter)
+            for r, q, good in zip(p, starts, ok)]
+
+
+def _distinct(p):
+    """How many distinct points each set ``(..., N, 2)`` holds (sorted as complex numbers: one batched sort,
+    where `numpy.unique` a set at a time doubled `fit_ellipses`' time)."""
+    z = np.sort(p[..., 0] + 1j * p[..., 1], axis=-1)
+    return 1 + np.count_nonzero(z[..., 1:] != z[..., :-1], axis=-1)
 
 
 @numba.njit(cache=True)

@@ -43,14 +43,13 @@ of the circles and spheres (their index) that the image does not show.
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import json
 import os
 
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
-from ._json import read_json
+from ._json import read_json, refuse_unknown_keys
 from .camera import CameraError, OpenCVCamera, TsaiCamera, check_rotation
 from .camera_file import CameraFileError, camera_from_dict, load_camera
 from .conics import conic_to_ellipse, transform_conic
@@ -201,11 +200,7 @@ def render(scene: dict, base_dir: str = "."):
         raise SceneError("a scene must be a JSON object")
     if "camera" not in scene:
         raise SceneError("scene: missing key 'camera'")
-    for key in scene:
-        if key not in SCENE_KEYS and not str(key).startswith("_"):
-            near = difflib.get_close_matches(str(key), SCENE_KEYS, 1)
-            raise SceneError(f"scene: unknown key {key!r}" + (f" (did you mean {near[0]!r}?)" if near else "") +
-                             "; keys starting with '_' are notes")
+    refuse_unknown_keys(scene, SCENE_KEYS, "scene: ", SceneError)
     try:
         camera = _load(scene["camera"], load_camera, camera_from_dict, base_dir, "camera", (TsaiCamera, OpenCVCamera))
         target = (_load(scene["target"], load_target, target_from_dict, base_dir, "target", Target)

@@ -15,13 +15,12 @@ silently); keys that start with ``_`` are notes, and ignored.
 
 from __future__ import annotations
 
-import difflib
 import os
 from dataclasses import dataclass
 
 import numpy as np
 
-from ._json import read_json
+from ._json import read_json, refuse_unknown_keys
 
 __all__ = ["Target", "TargetError", "as_target", "grid_shape", "load_target", "target_from_dict"]
 
@@ -59,14 +58,6 @@ def _vector(v, n, what):
     return a
 
 
-def _known_keys(d, keys, where):
-    for key in d:
-        if key not in keys and not str(key).startswith("_"):
-            near = difflib.get_close_matches(str(key), keys, 1)
-            raise TargetError(f"{where}unknown key {key!r}" + (f" (did you mean {near[0]!r}?)" if near else "") +
-                              "; keys starting with '_' are notes")
-
-
 def _positive(v, what):
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v <= 0:
         raise TargetError(f"{what} must be a number > 0, got {v!r}")
@@ -96,12 +87,12 @@ def grid_shape(target: Target) -> tuple[int, int, bool]:
 def target_from_dict(d) -> Target:
     if not isinstance(d, dict) or ("grid" in d) == ("circles" in d):
         raise TargetError("a target holds either 'grid' or 'circles'")
-    _known_keys(d, ("grid", "circles"), "")
+    refuse_unknown_keys(d, ("grid", "circles"), "", TargetError)
     if "grid" in d:
         g = d["grid"]
         if not isinstance(g, dict):
             raise TargetError("'grid' must be an object")
-        _known_keys(g, ("rows", "cols", "pitch", "radius", "origin", "asymmetric"), "grid: ")
+        refuse_unknown_keys(g, ("rows", "cols", "pitch", "radius", "origin", "asymmetric"), "grid: ", TargetError)
         for k in ("rows", "cols", "pitch", "radius"):
             if k not in g:
                 raise TargetError(f"grid: missing key '{k}'")
@@ -130,7 +121,7 @@ def target_from_dict(d) -> Target:
     for k, c in enumerate(circles):
         if not isinstance(c, dict) or "center" not in c or "radius" not in c:
             raise TargetError(f"circle {k}: needs 'center' and 'radius'")
-        _known_keys(c, ("id", "center", "radius", "normal"), f"circle {k}: ")
+        refuse_unknown_keys(c, ("id", "center", "radius", "normal"), f"circle {k}: ", TargetError)
         i = c.get("id", k)
         if isinstance(i, bool) or not isinstance(i, (int, float)) or i != int(i):
             raise TargetError(f"circle {k}: 'id' must be an integer, got {i!r}")

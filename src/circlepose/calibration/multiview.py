@@ -241,8 +241,9 @@ def calibrate_images(images, target, passes: int = 3, handedness: str = "front",
         raise ValueError(f"handedness must be 'front' or 'back', got {handedness!r}")
     if isinstance(passes, bool) or not isinstance(passes, int) or passes < 1:
         raise ValueError(f"passes must be an integer >= 1, got {passes!r}")
+    # (Else every image was skipped for it, one by one.)
     if not (isinstance(gamma, str) and gamma == "fit" or isinstance(gamma, numbers.Real)
-            and not isinstance(gamma, bool) and gamma > 0 and math.isfinite(gamma)):  # (else every image was skipped for it, one by one)
+            and not isinstance(gamma, bool) and gamma > 0 and math.isfinite(gamma)):
         raise ValueError(f"gamma must be a finite number > 0 or 'fit', got {gamma!r}")
     # One term may come as a string, not as its letters.
     distortion = (distortion,) if isinstance(distortion, str) else tuple(distortion)
