@@ -304,11 +304,14 @@ def _check_size(camera, img, name="image"):
 
 
 def _picture_path(path):
-    """Refuse, before the work, a picture path that OpenCV has no format for (its extension)."""
-    import cv2
+    """Refuse, before the work, a picture path that OpenCV has no format for (`ellipses.check_picture_path`)."""
+    from .ellipses import check_picture_path
 
-    if path and not cv2.haveImageWriter(path):
-        raise UsageError(f"cannot write the picture {path}: no picture format for its extension (.png or .jpg, say)")
+    if path:
+        try:
+            check_picture_path(path)
+        except OSError as e:
+            raise UsageError(str(e)) from None
 
 
 def _each_image(args, one):

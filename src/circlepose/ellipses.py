@@ -613,13 +613,19 @@ def overlay(image, found, path) -> None:
     save_picture(canvas, path)
 
 
+def check_picture_path(path) -> None:
+    """An OSError where OpenCV has no picture format for ``path``'s extension (its `imwrite` raises there):
+    `save_picture`'s check, which the command line makes before the work."""
+    import cv2
+
+    if not cv2.haveImageWriter(str(path)):
+        raise OSError(f"cannot write {path}: no picture format for its extension (.png or .jpg, say)")
+
+
 def save_picture(canvas, path) -> None:
     """Write a drawing to ``path`` (its extension says the format); raises OSError when it cannot."""
     import cv2
 
-    try:
-        written = cv2.imwrite(str(path), canvas)
-    except cv2.error:  # (an extension that OpenCV writes no format for)
-        raise OSError(f"cannot write {path}: no picture format for its extension (.png or .jpg, say)") from None
-    if not written:
+    check_picture_path(path)
+    if not cv2.imwrite(str(path), canvas):
         raise OSError(f"cannot write {path}")

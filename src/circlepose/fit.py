@@ -43,7 +43,7 @@ import math
 import numba
 import numpy as np
 
-from .conics import conic_to_ellipse, ellipse_params_to_conic
+from .conics import conic_to_ellipse, ellipse_params_to_conic, transform_conic
 
 __all__ = ["EllipseFit", "correlated_covariance", "fit_ellipse", "fit_ellipses", "taubin_conic"]
 
@@ -78,15 +78,16 @@ def taubin_conic(points) -> np.ndarray:
     conic (coincident or collinear), and in a batch such a set's row is NaN."""
     with np.errstate(divide="ignore", invalid="ignore"):  # (degenerate sets come out NaN)
         t1, F, mean, scale = _taubin(np.asarray(points, dtype=float))
-        # Undo the normalisation: x_n = (x - mx)/s.
-        A, B, C, D, E = np.moveaxis(t1, -1, 0)
-        mx, my, s = mean[..., 0, 0], mean[..., 0, 1], scale[..., 0, 0]
-        A2, B2, C2 = A / s**2, B / s**2, C / s**2
-        D2 = D / s - 2 * A2 * mx - B2 * my
-        E2 = E / s - 2 * C2 * my - B2 * mx
-        F2 = F + A2 * mx * mx + B2 * mx * my + C2 * my * my - D / s * mx - E / s * my
-        c = np.stack([A2, B2, C2, D2, E2, F2], axis=-1)
-        c = c / np.linalg.norm(c, axis=-1, keepdims=True)
+        # Undo the normalisation x_n = (x - mean) / scale: x = scale x_n + mean (finite where the set has no conic,
+        # whose row is NaN anyway).
+        ok = np.isfinite(F) & (scale[..., 0, 0] > 0)
+        s = np.where(ok, scale[..., 0, 0], 1.0)
+        m = np.where(ok[..., None], mean[..., 0, :], 0.0)
+        H = np.zeros((*s.shape, 3, 3))
+        H[..., 0, 0] = H[..., 1, 1] = s
+        H[..., :2, 2] = m
+        H[..., 2, 2] = 1.0
+        c = transform_conic(np.concatenate([t1, F[..., None]], axis=-1), H)
     if c.ndim == 1 and not np.isfinite(c).all():
         raise np.linalg.LinAlgError("the points determine no conic (coincident or collinear)")
     return c
@@ -101,8 +102,12 @@ def taubin_start(points) -> np.ndarray:
     those of a 5 px ellipse 10^8 px from the origin hold it to eps (10^8 / 5)^2,
     which classified it as no ellipse.
     """
+    return _start(*_taubin(np.asarray(points, dtype=float)))
+
+
+def _start(t1, F, mean, scale):
+    """`taubin_start` from `_taubin`'s output."""
     with np.errstate(divide="ignore", invalid="ignore"):
-        t1, F, mean, scale = _taubin(np.asarray(points, dtype=float))
         q = _from_conic(np.concatenate([t1, F[..., None]], axis=-1))
     s = scale[..., 0, 0, None]
     return np.concatenate([mean[..., 0, :] + s * q[..., :2], s * q[..., 2:4], q[..., 4:]], axis=-1)
@@ -830,10 +835,12 @@ def fit_ellipse(points, robust: bool = False, max_iter: int = 50, initial=None,
         if q.shape != (5,) or not np.isfinite(q).all():
             raise ValueError(f"initial must be 5 finite numbers (xc, yc, a, b, angle_rad), got {initial!r}")
     else:
-        q = taubin_start(p)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            taubin = _taubin(p)
+        q = _start(*taubin)
         if not np.isfinite(q).all():
             return EllipseFit(n_points=len(p), reason="the points do not determine a conic (collinear or coincident)"
-                              if not np.isfinite(_taubin(p)[0]).all() else
+                              if not np.isfinite(taubin[0]).all() else
                               "the points do not lie on an ellipse (algebraic fit is not one)")
     return _fit_from(p, q, robust, max_iter, correlation_px)
 

@@ -530,10 +530,7 @@ def locate(image, camera, radius=None, *, coplanar=False, second=None, shift=Non
                      "normal_world": _vec(camera.R.T @ n_plane)}
     for i, f in enumerate(found):
         rec = _ellipse_part(f)
-        sols = [{"center": _vec(pose.center[i, j]), "normal": _vec(pose.normal[i, j]),
-                 "center_std": std[0][i][j], "normal_std_deg": std[1][i][j]}
-                for j in range(2) if pose.valid[i, j]]
-        rec["solutions"] = sols
+        rec["solutions"] = sols = _solutions(pose, i, std)
         k = chosen[i]
         if len(sols) == 1 and not coplanar:
             k = 0  # head-on: nothing to choose
@@ -570,6 +567,14 @@ def _pose_std(found, camera, radius, pose):
     n_std = angle_std_deg(nc)
     return ([[_vec(c_std[i, j]) if known[i] else None for j in range(2)] for i in range(len(found))],
             [[float(n_std[i, j]) if known[i] else None for j in range(2)] for i in range(len(found))])
+
+
+def _solutions(pose, i, std, scale=1.0):
+    """Circle ``i``'s valid solutions with their deviations (`_pose_std`'s ``std``), its centres and their
+    deviations scaled by ``scale`` (a target circle's radius over the one the poses were solved for)."""
+    return [{"center": _vec(scale * pose.center[i, j]), "normal": _vec(pose.normal[i, j]),
+             "center_std": None if std[0][i][j] is None else [scale * s for s in std[0][i][j]],
+             "normal_std_deg": std[1][i][j]} for j in range(2) if pose.valid[i, j]]
 
 
 def _ellipse_part(f):
@@ -698,7 +703,7 @@ def _with_target(found, conics, camera, target, radius, facing):
     ids, chosen, R, t, ambiguous = _match_target(target, pose.center, pose.normal, pose.valid,
                                                  prefer=prefer if has_pose else None, sizes=sizes, facing=facing)
     row_of = {int(k): i for i, k in enumerate(target.ids)}
-    c_std, n_std = _pose_std(found, camera, r, pose)
+    std = _pose_std(found, camera, r, pose)
     out, matched = [], []  # matched: (target row, chosen centre) per matched circle
     for i, f in enumerate(found):
         rec = _ellipse_part(f)
@@ -706,9 +711,7 @@ def _with_target(found, conics, camera, target, radius, facing):
         k = chosen[i]
         # A matched circle's poses scale with its own radius from the layout.
         scale = float(target.radius[row_of[ids[i]]]) / r if k is not None and ids[i] >= 0 else 1.0
-        rec["solutions"] = [{"center": _vec(scale * pose.center[i, j]), "normal": _vec(pose.normal[i, j]),
-                             "center_std": None if c_std[i][j] is None else [scale * s for s in c_std[i][j]],
-                             "normal_std_deg": n_std[i][j]} for j in range(2) if pose.valid[i, j]]
+        rec["solutions"] = _solutions(pose, i, std, scale)
         if k is not None and ids[i] >= 0:
             rec["chosen"] = int(pose.valid[i, :k].sum())  # its place among the valid solutions listed
             matched.append((row_of[ids[i]], scale * pose.center[i, k]))
