@@ -88,13 +88,15 @@ def test_coplanar_with_one_circle_chooses_nothing_and_says_why():
     ({"shift": 5.0}, "second and shift go together"), ({"second": "img"}, "second and shift go together"),
     ({"second": "img", "shift": 0.0}, "shift must be a finite number other than 0"),
     ({"second": "img", "shift": 5.0, "coplanar": True}, "second does not combine"),
+    ({"second": "img", "shift": 5.0}, "radius does not combine with second"),  # (it was ignored)
+    ({"target": {"grid": {"rows": 5, "cols": 6, "pitch": 37.0, "radius": 12.5}}, "radius": -1.0}, "radius must be"),
 ])
 def test_options_that_do_not_combine_are_refused(kw, msg):
     # Each was taken, the one ignored (sphere=True kept no plane, coplanar gave way to the second view).
     img, truth = seed_plate()
-    kw = {k: img if v == "img" else v for k, v in kw.items()}
+    kw = {"radius": 12.5, **{k: img if v == "img" else v for k, v in kw.items()}}
     with pytest.raises(ValueError, match=msg):
-        locate(img, truth["camera"], 12.5, **kw)
+        locate(img, truth["camera"], **kw)
 
 
 def test_the_target_may_be_its_files_dict():
@@ -102,6 +104,28 @@ def test_the_target_may_be_its_files_dict():
     grid = {"grid": {"rows": 5, "cols": 6, "pitch": 37.0, "radius": 12.5}}
     cam = camera_from_dict(truth["camera"])
     assert locate(img, cam, target=grid) == locate(img, cam, target=target_from_dict(grid))
+
+
+def test_with_a_target_the_radius_sizes_only_the_circles_it_does_not_have():
+    """The call's radius sized the layout's hypotheses: a diameter given for the radius matched no circle."""
+    circles = [{"id": i, "center": [37.0 * (i % 6), 37.0 * (i // 6), 0.0], "radius": 12.5} for i in range(29)]
+    img, truth = seed_plate(target={"circles": circles + [{"id": 29, "center": [185.0, 148.0, 0.0], "radius": 9.0}]})
+    cam = camera_from_dict(truth["camera"])
+    alone = locate(img, cam, target={"circles": circles})
+    res = locate(img, cam, 25.0, target={"circles": circles})
+    assert res["target_pose"]["matched"] == alone["target_pose"]["matched"] == 29
+    assert [c["id"] for c in res["circles"]] == [c["id"] for c in alone["circles"]]
+    stray, = [c for c in res["circles"] if c["id"] is None]
+    stray_alone, = [c for c in alone["circles"] if c["id"] is None]
+    # the circle the layout lacks is sized by the call's radius (poses scale with it)
+    np.testing.assert_allclose(np.array(stray["solutions"][0]["center"]) / 25.0,
+                               np.array(stray_alone["solutions"][0]["center"]) / 12.5, rtol=1e-12)
+    true_stray = next(c for c in truth["circles"] if c["radius"] == 9.0)
+    for r, want in ((9.0, 0.5), (12.5, 30.0)):  # the true radius puts it where it is
+        s = locate(img, cam, r, target={"circles": circles})
+        c, = [c for c in s["circles"] if c["id"] is None]
+        err = min(np.linalg.norm(np.subtract(x["center"], true_stray["center_cam"])) for x in c["solutions"])
+        assert (err < want) if r == 9.0 else (err > 10.0), (r, err)
 
 
 def test_a_target_that_matches_nothing_says_so():
@@ -268,6 +292,7 @@ def test_cli_no_circles(tmp_path, capsys):
     ("corrupt_image", "corrupt"), ("missing_camera", "cannot read camera file"), ("bad_camera", "camera file"),
     ("shift_alone", "--shift goes with"), ("wrong_size", "camera file says"),
     ("second_coplanar", "--second does not combine with --coplanar"),
+    ("second_radius", "--radius does not combine with --second"),
 ])
 def test_cli_locate_errors(tmp_path, capsys, case, msg):
     img, truth = seed_plate()
@@ -291,6 +316,8 @@ def test_cli_locate_errors(tmp_path, capsys, case, msg):
         args += ["--shift", "10"]
     elif case == "second_coplanar":
         args += ["--second", p, "--shift", "10", "--coplanar"]
+    elif case == "second_radius":  # (the radius was ignored)
+        args += ["--second", p, "--shift", "10"]
     elif case == "wrong_size":
         d = dict(truth["camera"], width=320)
         (tmp_path / "c.json").write_text(json.dumps(d))

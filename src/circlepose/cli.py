@@ -398,6 +398,8 @@ def cmd_locate(args):
         raise UsageError("--second does not combine with --coplanar: the two views choose the solutions")
     if args.second is not None and len(args.image) > 1:
         raise UsageError("--second goes with one IMAGE")
+    if args.second is not None and args.radius is not None:  # (it was ignored)
+        raise UsageError("--radius does not combine with --second: the two views measure each circle's radius")
     img2 = _read_image_arg(args.second) if args.second is not None else None
     _check_size(camera, img2, "second image")
 
@@ -562,7 +564,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="one image, or several: then {\"results\": [...]}, one per image (CSV: an image column), "
                          "and --overlay is a DIR")
     sp.add_argument("--camera", metavar="CAM.json", required=True)
-    sp.add_argument("--radius", type=_positive("radius"), help="circle (or sphere) radius, in the world's unit")
+    sp.add_argument("--radius", type=_positive("radius"), help="circle (or sphere) radius, in the world's unit; with --target, that of the "
+                                                          "circles the target does not have")
     sp.add_argument("--coplanar", action="store_true", help="all circles on one plane: resolves the two-fold ambiguity")
     sp.add_argument("--target", metavar="T.json", help="the circles' known layout: ids, solutions and the target's pose")
     sp.add_argument("--handedness", choices=("front", "back"), default="back",

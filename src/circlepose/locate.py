@@ -468,7 +468,8 @@ def locate(image, camera, radius=None, *, coplanar=False, second=None, shift=Non
     one's solution from the layout, and adds the target's pose
     (``R_cam_from_target``, ``t_cam_from_target``; with the camera's pose also
     ``R_world_from_target``, ``t_world_from_target``). Each circle's own radius
-    from the target is used (``radius`` may be None). ``handedness``: whether
+    from the target is used; ``radius`` (which may be None) is then the size of the circles that the layout
+    does not have. ``handedness``: whether
     the target's normals (its +z) point toward the camera (``"front"``, as
     `calibrate images` has it by default) or away (``"back"``, the default);
     it decides how a mirror-symmetric layout is labelled. ``threads`` and ``params`` (the blob detection's
@@ -486,11 +487,13 @@ def locate(image, camera, radius=None, *, coplanar=False, second=None, shift=Non
         raise ValueError(f"shift must be a finite number other than 0, got {shift!r}")
     if second is not None and (target is not None or coplanar):
         raise ValueError("second does not combine with target or coplanar: the two views choose the solutions")
+    if second is not None and radius is not None:  # (it was ignored)
+        raise ValueError("radius does not combine with second: the two views measure each circle's radius")
     if camera is None:  # (without one no ellipse has an image-plane conic: the result would be empty)
         raise TypeError("locate needs the camera (a TsaiCamera or OpenCVCamera, a camera file's dict or its path)")
     camera = as_camera(camera)
     target = None if target is None else as_target(target)
-    if target is None and (second is None or sphere) and not _positive(radius):
+    if (radius is not None or target is None and (second is None or sphere)) and not _positive(radius):
         # (Every circle's pose would carry the same error: the call's, not theirs. Two views measure the radius.)
         raise ValueError(f"radius must be a finite number > 0 (or give a target, whose circles have theirs), "
                          f"got {radius!r}")
@@ -691,7 +694,9 @@ def _csv_rows(result):
 
 
 def _with_target(found, conics, camera, target, radius, facing):
-    r = float(np.median(target.radius)) if radius is None else radius
+    # The layout's own radii size the hypotheses: a call's radius that differs (a diameter given for a radius)
+    # matched nothing. It sizes only the circles that the layout does not have.
+    r = float(np.median(target.radius))
     pose = circle_pose(conics, camera.focal, r)
     has_pose = not (np.allclose(camera.R, np.eye(3)) and np.allclose(camera.T, 0))
 
@@ -710,7 +715,7 @@ def _with_target(found, conics, camera, target, radius, facing):
         rec["id"] = ids[i] if ids[i] >= 0 else None
         k = chosen[i]
         # A matched circle's poses scale with its own radius from the layout.
-        scale = float(target.radius[row_of[ids[i]]]) / r if k is not None and ids[i] >= 0 else 1.0
+        scale = (float(target.radius[row_of[ids[i]]]) if k is not None and ids[i] >= 0 else radius or r) / r
         rec["solutions"] = _solutions(pose, i, std, scale)
         if k is not None and ids[i] >= 0:
             rec["chosen"] = int(pose.valid[i, :k].sum())  # its place among the valid solutions listed

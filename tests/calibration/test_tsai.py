@@ -172,3 +172,15 @@ def test_single_view_coplanar_from_a_real_image():
     assert cal.rms_px < 0.8
     assert 600 < cal.camera.Cx < 1300 and 150 < cal.camera.Cy < 400
     assert cal.stage_rms_px["linear"] > cal.stage_rms_px["full"]
+
+
+def test_read_willson_points_takes_a_spreadsheets_csv(tmp_path):
+    # Commas were "expected 5 numbers, got 1"; Excel's byte-order mark was "not a number".
+    world, pixels = read_willson_points(shared_path("tsai-noncoplanar-reference/data.txt"))
+    rows = np.hstack([world, pixels])
+    for sep, bom in ((",", "\ufeff"), (";", ""), (", ", "")):
+        p = tmp_path / "pts.csv"
+        p.write_text(bom + "\n".join(sep.join(repr(float(x)) for x in r) for r in rows) + "\n", encoding="utf-8")
+        w, px = read_willson_points(p)
+        np.testing.assert_array_equal(w, world)
+        np.testing.assert_array_equal(px, pixels)

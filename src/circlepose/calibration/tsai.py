@@ -116,12 +116,13 @@ class TsaiCalibration:
 
 
 def read_willson_points(path):
-    """World ``(N, 3)`` and pixel ``(N, 2)`` points of a ``xw yw zw Xf Yf`` text file."""
+    """World ``(N, 3)`` and pixel ``(N, 2)`` points of a ``xw yw zw Xf Yf`` text file (or the same columns
+    between commas or semicolons)."""
     try:
         rows = []
-        with open(path) as fh:
+        with open(path, encoding="utf-8-sig") as fh:  # (a spreadsheet's byte-order mark)
             for line_no, line in enumerate(fh, start=1):
-                parts = line.split("#")[0].split()
+                parts = line.split("#")[0].replace(",", " ").replace(";", " ").split()  # (or a CSV's)
                 if not parts:
                     continue
                 if len(parts) != 5:
