@@ -50,7 +50,7 @@ from circlepose.calibration.multiview import (GRID_PARAMS, calibrate_images, def
                                              jackknife_std, released_bundle, shaped_bundle)
 from circlepose.ellipses import find_ellipses  # noqa: E402
 from circlepose.grid import find_grid  # noqa: E402
-from circlepose.locate import locate  # noqa: E402
+from circlepose.location import locate  # noqa: E402
 from circlepose.target import load_target  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "rct-10x10" / "images"

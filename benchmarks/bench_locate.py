@@ -33,7 +33,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from circlepose.camera_file import camera_from_dict  # noqa: E402
 from circlepose.ellipses import find_ellipses  # noqa: E402
-from circlepose.locate import locate  # noqa: E402
+from circlepose.location import locate  # noqa: E402
 from circlepose.target import load_target, target_from_dict  # noqa: E402
 from tests.scenes import seed_plate  # noqa: E402
 
@@ -83,12 +83,12 @@ def main():
 
 def real_photographs():
     """`locate --target` on the 15 rct photographs (10 x 10 dots, 9 px across, clutter), with the camera that
-    `calibrate images` gives them (tests/test_locate.py's), beside the image stage alone."""
+    `calibrate images` gives them (tests/test_location.py's), beside the image stage alone."""
     import glob
 
     import cv2
 
-    from tests.test_locate import RCT_CAMERA
+    from tests.test_location import RCT_CAMERA
 
     data = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "rct-10x10", "images")
     paths = sorted(glob.glob(os.path.join(data, "*.png")))
@@ -109,7 +109,7 @@ def real_photographs():
 
 
 def big_grids():
-    """`locate --target` on grids of 120 to 1200 dots (`locate.SAMPLE_CIRCLES`: the pose hypotheses of a target
+    """`locate --target` on grids of 120 to 1200 dots (`location.SAMPLE_CIRCLES`: the pose hypotheses of a target
     of more than 100 circles are scored first on a sample of them)."""
     import tracemalloc
 

@@ -261,6 +261,11 @@ def test_bad_images(image, msg):
         find_ellipses(image)
 
 
+def test_a_one_channel_image_is_its_grey_levels():
+    img, _ = seed_plate(noise=1.0)
+    assert find_ellipses(img[..., None]) == find_ellipses(img)  # (was "must be 2-D")
+
+
 def test_the_calls_polarity_goes_into_the_params():
     """A call with both took the params' "auto": asked for dark dots, it gave the plate's bright holes."""
     from circlepose.detect import DetectParams

@@ -19,11 +19,10 @@ _NAMES = {
     "load_camera": ".camera_file", "save_camera": ".camera_file", "camera_from_dict": ".camera_file",
     "as_camera": ".camera_file", "load_target": ".target", "target_from_dict": ".target",
     "as_target": ".target",
-    "find_ellipses": ".ellipses", "calibrate_images": ".calibration.multiview",
+    "find_ellipses": ".ellipses", "calibrate_images": ".calibration.multiview", "locate": ".location",
 }
-# (`locate` is `circlepose.locate.locate`: a package attribute of that name is the module once it is imported.)
 _MODULES = {"conics", "forward", "camera", "camera_file", "ellipses", "simulate", "seed", "pose", "calibration",
-            "fit", "edges", "detect", "refine", "target", "eig3", "locate", "grid"}
+            "fit", "edges", "detect", "refine", "target", "eig3", "location", "grid"}
 
 __all__ = sorted(_NAMES) + ["conics", "forward"]
 

@@ -373,7 +373,7 @@ def cmd_ellipses(args):
 
 def cmd_locate(args):
     from .ellipses import ImageError
-    from .locate import locate, overlay, to_csv
+    from .location import locate, overlay, to_csv
 
     camera = _load_camera_arg(args.camera)
     params = _detect_params(args)

@@ -242,6 +242,8 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
     records are the same whatever the number.
     """
     stored = np.asarray(image)
+    if stored.ndim == 3 and stored.shape[2] == 1:  # (one channel, as OpenCV's and others' pipelines hand it on)
+        stored = stored[..., 0]
     img = as_grey_image(stored)
     camera = None if camera is None else as_camera(camera)
     if camera is not None and img.shape != (camera.height, camera.width):

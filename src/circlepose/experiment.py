@@ -27,7 +27,7 @@ from .calibration.tsai import Sensor, calibrate_tsai
 from .camera import TsaiCamera
 from .ellipses import find_ellipses
 from .forward import ellipse_center_shift
-from .locate import locate
+from .location import locate
 from .simulate import render
 
 ROWS, COLS, PITCH, RADIUS = 5, 6, 37.0, 12.5
@@ -114,7 +114,7 @@ def run(overlay_path=None, log=print) -> dict:
     for i, c in by_id.items():
         c["id"] = i
     if overlay_path:
-        from .locate import overlay
+        from .location import overlay
 
         overlay(img, cam, {"circles": [by_id[i] for i in range(ROWS * COLS)]}, overlay_path)
 

@@ -4,7 +4,7 @@ import numpy as np
 
 from circlepose.camera_file import camera_from_dict
 from circlepose.conics import ellipse_to_conic, transform_conic
-from circlepose.locate import locate
+from circlepose.location import locate
 from circlepose.pose import circle_pose
 from circlepose.pose.uncertainty import angle_std_deg, pose_covariance
 from tests.scenes import seed_plate

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from circlepose.camera_file import camera_from_dict
 from circlepose.cli import main
-from circlepose.locate import locate
+from circlepose.location import locate
 from circlepose.simulate import render
 from circlepose.target import target_from_dict
 from tests.scenes import seed_plate
@@ -441,7 +441,7 @@ def test_the_grid_lookup_is_the_nearest_neighbour(n, spread, reach_scale, seed):
     within the reach, none elsewhere; coincident points, zero reach, queries far off or NaN."""
     from scipy.spatial import cKDTree
 
-    from circlepose.locate import _nearest_within
+    from circlepose.location import _nearest_within
 
     rng = np.random.default_rng(seed)
     pts = rng.normal(0, spread, (n, 2)) + rng.choice([0.0, 5.0])
@@ -468,7 +468,7 @@ def test_pose_scores_count_each_detected_circle_once(m, k, n, spread, sizes, see
     -1 for a pose with a circle behind the camera. Rays clustered, poses some of them behind."""
     import cv2
 
-    from circlepose.locate import SIZE_TOL, _score_poses
+    from circlepose.location import SIZE_TOL, _score_poses
 
     rng = np.random.default_rng(seed)
     X = rng.uniform(-100, 100, (k, 3)) * [1, 1, rng.choice([0.0, 0.3])]
@@ -499,12 +499,12 @@ def test_pose_scores_count_each_detected_circle_once(m, k, n, spread, sizes, see
 
 
 def test_the_target_pose_fit_reaches_its_minimum():
-    """`locate._pnp` (cv2.solvePnP on the circles' directions) lands on the least-squares minimum of its cost,
+    """`location._pnp` (cv2.solvePnP on the circles' directions) lands on the least-squares minimum of its cost,
     scipy's to 1e-5 mm: on the rays themselves solvePnP stopped 0.46 mm short at 864 mm."""
     import cv2
     from scipy.optimize import least_squares
 
-    from circlepose.locate import _pnp
+    from circlepose.location import _pnp
 
     rng = np.random.default_rng(1)
     X = np.array([[37.0 * c, 37.0 * r, 0.0] for r in range(5) for c in range(6)])
@@ -525,13 +525,13 @@ def test_the_target_pose_fit_reaches_its_minimum():
 
 
 def test_a_big_grid_is_labelled_from_a_sample_of_its_circles():
-    """A target of more circles than `locate.SAMPLE_CIRCLES`: each pose hypothesis is scored first on a sample
+    """A target of more circles than `location.SAMPLE_CIRCLES`: each pose hypothesis is scored first on a sample
     spread over the target, then the best in full (all in full, 30 x 40 dots took 32 s and 9.7 GB;
     `benchmarks/bench_locate.py`). On a periodic grid a hypothesis shifted by a step differs from the right
     one only at the grid's edges, which a sample round the hypothesis' pair does not see: every id right."""
     import cv2
 
-    from circlepose.locate import SAMPLE_CIRCLES
+    from circlepose.location import SAMPLE_CIRCLES
 
     rows, cols, pitch = 12, 14, 10.0
     R = cv2.Rodrigues(np.array([0.35, -0.25, 0.1]))[0]
