@@ -71,6 +71,8 @@ GRID = {"grid": {"rows": 2, "cols": 2, "pitch": 10, "radius": 3}}
     ({"target": GRID, "target_pose": [0, 0, 1]}, "'target_pose' must be"),
     # A misspelt key was ignored: the image had the default noise.
     ({"noize": 3}, "unknown key 'noize' \\(did you mean 'noise'\\?\\)"),
+    ({"target": GRID, "target_pose": {"t": [0, 0, 500]}}, "target_pose: unknown key 't' \\(did you mean 'T'\\?\\)"),
+    ({"spheres": [{"center": [0, 0, 50], "radius": 5, "colour": 30}]}, "sphere 0: unknown key 'colour'"),
     # Refused before numpy's allocation failed (a traceback), or the machine ran out of memory.
     ({"camera": {**SMALL_CAMERA, "width": 100000, "height": 100000}}, "needs about 3.58e\\+03 GiB"),
 ])
@@ -79,6 +81,18 @@ def test_bad_scenes(scene, msg):
         scene = {"camera": SMALL_CAMERA, **scene}
     with pytest.raises(SceneError, match=msg):
         render(scene)
+
+
+def test_supersamples_are_tested_in_batches_with_the_same_image(monkeypatch):
+    # All at once, a supersample of 1000 took 50 GB (the process was killed); the batches change no pixel.
+    import circlepose.simulate as simulate
+
+    scene = {"camera": SMALL_CAMERA, "target": {"circles": [{"id": 0, "center": [0, 0, 100], "radius": 10}]},
+             "spheres": [{"center": [5, 0, 60], "radius": 2}], "noise": 0.0, "bit_depth": 16}
+    whole, truth = render(scene)
+    monkeypatch.setattr(simulate, "SAMPLES_AT_ONCE", 16 * 16 * 7)  # 7 pixels a batch
+    batched, truth2 = render(scene)
+    assert np.array_equal(batched, whole) and truth2 == truth and (whole != whole[0, 0]).any()
 
 
 def test_the_camera_and_target_may_be_objects():

@@ -31,6 +31,6 @@ def refuse_unknown_keys(d: dict, keys, where: str, error: type[Exception]):
     be ignored, and its default taken silently); keys that start with ``_`` are notes."""
     for key in d:
         if key not in keys and not str(key).startswith("_"):
-            near = difflib.get_close_matches(str(key), keys, 1)
+            near = [k for k in keys if k.lower() == str(key).lower()] or difflib.get_close_matches(str(key), keys, 1)
             raise error(f"{where}unknown key {key!r}" + (f" (did you mean {near[0]!r}?)" if near else "") +
                         "; keys starting with '_' are notes")

@@ -83,6 +83,9 @@ def _inside_sphere(rays, center, radius):
         return (along > 0) & (center @ center - along * along <= radius * radius)
 
 
+SAMPLES_AT_ONCE = 2**20  # sub-pixel samples tested in one batch (about 100 MB of rays)
+
+
 def _coverage(camera, inside, boundary_cam, S, shape, k=1):
     """Area coverage of one shape on a grid ``k`` times finer than the pixels (shape is the fine grid's).
 
@@ -123,12 +126,13 @@ def _coverage(camera, inside, boundary_cam, S, shape, k=1):
     grown[:, :-1] |= mixed[:, 1:]
     block = (n_in == 4).astype(float)
     rows, cols = np.nonzero(grown)
-    if len(rows):
-        offs = (np.arange(S) + 0.5) / S - 0.5
-        ou, ov = np.meshgrid(offs, offs)
-        su = to_px((cols + u0)[:, None] + ou.ravel()[None, :])
-        sv = to_px((rows + v0)[:, None] + ov.ravel()[None, :])
-        block[rows, cols] = inside(_rays(camera, np.stack([su, sv], axis=-1))).mean(axis=1)
+    offs = (np.arange(S) + 0.5) / S - 0.5
+    ou, ov = (o.ravel()[None, :] for o in np.meshgrid(offs, offs))
+    step = max(1, SAMPLES_AT_ONCE // (S * S))  # (all at once, a supersample of 1000 took 50 GB)
+    for a in range(0, len(rows), step):
+        r, c = rows[a:a + step], cols[a:a + step]
+        su, sv = to_px((c + u0)[:, None] + ou), to_px((r + v0)[:, None] + ov)
+        block[r, c] = inside(_rays(camera, np.stack([su, sv], axis=-1))).mean(axis=1)
     return (slice(v0, v1 + 1), slice(u0, u1 + 1)), block
 
 
@@ -162,6 +166,7 @@ def _spheres(scene):
     for i, sp in enumerate(spheres):
         if not isinstance(sp, dict) or "center" not in sp or "radius" not in sp:
             raise SceneError(f"scene: sphere {i} must be {{\"center\": [x, y, z], \"radius\": r}}")
+        refuse_unknown_keys(sp, ("center", "radius"), f"scene: sphere {i}: ", SceneError)
         out.append((_vector(sp["center"], (3,), f"sphere {i}'s 'center'"),
                     _number(sp, "radius", None, lambda v: v > 0, "a number > 0", name=f"sphere {i}'s 'radius'")))
     return out
@@ -232,6 +237,7 @@ def render(scene: dict, base_dir: str = "."):
     pose = scene.get("target_pose", {})
     if not isinstance(pose, dict):
         raise SceneError("scene: 'target_pose' must be {\"R\": 3 x 3, \"T\": [3]}")
+    refuse_unknown_keys(pose, ("R", "T"), "scene: target_pose: ", SceneError)  # (a "t" left the target at 0)
     R_w_t = _vector(pose.get("R", np.eye(3)), (3, 3), "target_pose 'R'")
     T_w_t = _vector(pose.get("T", np.zeros(3)), (3,), "target_pose 'T'")
     try:  # the truth's camera is the one that stored the image
