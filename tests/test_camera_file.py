@@ -193,7 +193,15 @@ BAD = [
     ([1, 2, 3], "mapping"),
     ({"model": "opencv", "width": 640, "height": 480, "K": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "dist": [0] * 6},
      "has 6 terms; OpenCV's models have 4, 5, 8, 12 or 14"),
+    # An optional key in other letters was ignored: the camera at the world's origin, or the default gamma.
+    ({**{k: v for k, v in DESIGN_EXAMPLE.items() if k != "T"}, "t": [0, 0, 500]}, "key 't' should be 'T'"),
+    ({**DESIGN_EXAMPLE, "gama": 2.2}, "key 'gama' should be 'gamma'"),
+    ({**{k: v for k, v in DESIGN_EXAMPLE.items() if k != "Cx"}, "cx": 320}, "key 'cx' should be 'Cx'"),
 ]
+
+
+def test_the_models_name_in_any_case():
+    assert camera_from_dict({**DESIGN_EXAMPLE, "model": "Tsai"}).to_dict() == camera_from_dict(DESIGN_EXAMPLE).to_dict()
 
 
 @pytest.mark.parametrize("d,msg", BAD)

@@ -22,6 +22,7 @@ distortion, as OpenCV takes an empty ``distCoeffs``.
 
 from __future__ import annotations
 
+import difflib
 import json
 import os
 
@@ -79,14 +80,28 @@ def _size(d, default=None):
     return out
 
 
+def _refuse_slips(d, keys):
+    """A file's other keys are allowed (a calibration's figures, OpenCV's and ROS's own), but an optional key in
+    other letters, or gamma misspelt, is a slip: a "t" for "T" put the camera at the world's origin."""
+    keys = (*keys, "R", "T", "gamma", "width", "height")
+    for k in d:
+        like = [known for known in keys if known not in d and (str(k).lower() == known.lower() or (
+            known == "gamma" and difflib.get_close_matches(str(k).lower(), [known], 1, 0.75)))]
+        if like:
+            raise CameraFileError(f"key {k!r} should be {like[0]!r}")
+
+
 def camera_from_dict(d: dict):
     """A `TsaiCamera` or `OpenCVCamera` from a parsed camera file (any supported layout)."""
     if not isinstance(d, dict):
         raise CameraFileError("a camera file must hold a JSON/YAML mapping")
     try:
         model = d.get("model")
+        model = model.lower() if isinstance(model, str) else model  # ("OpenCV", as its docs spell it)
         if model is None and "camera_matrix" in d:
             model = "opencv"
+        if model in ("tsai", "opencv"):
+            _refuse_slips(d, _TSAI_KEYS if model == "tsai" else ("K", "dist"))
         if model == "tsai":
             missing = [k for k in _TSAI_KEYS if k not in d]
             if missing:
