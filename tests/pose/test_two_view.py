@@ -82,8 +82,11 @@ def test_a_long_motion_scales_the_pose_exactly_until_it_overflows():
 
 
 def test_bad_motion():
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="other than 0"):  # (was "no common circle ... check the direction")
         two_view_pose(seed.PRINTED_CONIC1, seed.PRINTED_CONIC2, 1.0, shift=0.0)
+    with pytest.raises(ValueError, match="motion must not be zero"):
+        two_view_pose(seed.PRINTED_CONIC1, seed.PRINTED_CONIC2, 1.0, R_cam2_from_cam1=np.eye(3),
+                      t_cam2_from_cam1=[0, 0, 0.0])
     with pytest.raises(ValueError):
         two_view_pose(seed.PRINTED_CONIC1, seed.PRINTED_CONIC2, 1.0)
     with pytest.raises(ValueError, match="rotation"):

@@ -103,8 +103,9 @@ def two_view_pose(conics1, conics2, focal, *, shift=None, R_cam2_from_cam1=None,
         raise ValueError("give either shift or t_cam2_from_cam1 (with R_cam2_from_cam1)")
     if shift is not None:
         shift = float(shift)
-        if not np.isfinite(shift):
-            raise ValueError("shift must be a finite number")
+        if not np.isfinite(shift) or shift == 0:  # (zero: "no common circle", which sent users to the direction)
+            raise ValueError(f"shift must be a finite number other than 0 (the camera moves between the views), "
+                             f"got {shift!r}")
         R = np.eye(3)
         t = np.array([0.0, 0.0, -shift])
     else:
@@ -116,6 +117,8 @@ def two_view_pose(conics1, conics2, focal, *, shift=None, R_cam2_from_cam1=None,
             raise ValueError("camera motion must be finite")
         if np.abs(R.T @ R - np.eye(3)).max() > 1e-9 or np.linalg.det(R) < 0:
             raise ValueError("R_cam2_from_cam1 is not a rotation matrix")
+        if not np.any(t):  # (a turn about the lens centre shows no depth)
+            raise ValueError("the camera motion must not be zero: t_cam2_from_cam1 is [0, 0, 0]")
     c1, single1 = conic_rows(conics1)
     c2, single2 = conic_rows(conics2)
     if c1.shape != c2.shape:
@@ -125,7 +128,7 @@ def two_view_pose(conics1, conics2, focal, *, shift=None, R_cam2_from_cam1=None,
     p2 = circle_pose(c2, focal if focal2 is None else focal2, 1.0)
     # The pose scales with the motion: solved for a motion of length about 1 and scaled back by a power of two
     # (exact), so that a long one overflows only where its pose does.
-    scale = math.ldexp(1.0, math.frexp(float(np.max(np.abs(t))))[1] - 1) if np.any(t) else 1.0
+    scale = math.ldexp(1.0, math.frexp(float(np.max(np.abs(t))))[1] - 1)
     t = t / scale
     t_norm = float(np.linalg.norm(t))
 
