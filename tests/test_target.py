@@ -21,9 +21,11 @@ def test_grid_to_circles_and_back():
     ({"circles": [{"id": 0, "center": [0, 0, 0], "radius": 1}, {"id": 0, "center": [5, 0, 0], "radius": 1}]},
      "ids must be unique"),
     # An id that is no integer was cut (2.7 -> 2) or raised a bare ValueError ("a").
-    ({"circles": [{"id": "a", "center": [0, 0, 0], "radius": 1}]}, "circle 0: 'id' must be an integer, got 'a'"),
+    ({"circles": [{"id": "a", "center": [0, 0, 0], "radius": 1}]}, "circle 0: 'id' must be an integer >= 0, got 'a'"),
     ({"circles": [{"id": 2.7, "center": [0, 0, 0], "radius": 1}]}, "'id' must be an integer"),
     ({"circles": [{"id": True, "center": [0, 0, 0], "radius": 1}]}, "'id' must be an integer"),
+    # (A negative id is the matching's "no circle": circle -1 came out an outlier.)
+    ({"circles": [{"id": -1, "center": [0, 0, 0], "radius": 1}]}, "'id' must be an integer >= 0, got -1"),
     ({"circles": [{"center": [0, float("nan"), 0], "radius": 1}]}, "'center' must be 3 finite numbers"),
     ({"circles": [{"center": [0, 0, 0], "radius": 1, "normal": [0, 0, 0]}]}, "'normal' must not be zero"),
     ({"grid": {"rows": 2, "cols": 3, "pitch": 1, "radius": 0.7}}, "circles overlap"),

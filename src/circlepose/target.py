@@ -15,6 +15,7 @@ silently); keys that start with ``_`` are notes, and ignored.
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
 
@@ -123,8 +124,9 @@ def target_from_dict(d) -> Target:
             raise TargetError(f"circle {k}: needs 'center' and 'radius'")
         refuse_unknown_keys(c, ("id", "center", "radius", "normal"), f"circle {k}: ", TargetError)
         i = c.get("id", k)
-        if isinstance(i, bool) or not isinstance(i, (int, float)) or i != int(i):
-            raise TargetError(f"circle {k}: 'id' must be an integer, got {i!r}")
+        if isinstance(i, bool) or not isinstance(i, (int, float)) or not math.isfinite(i) or i != int(i) or i < 0:
+            # (A negative id is the matching's "no circle": circle -1 came out an outlier.)
+            raise TargetError(f"circle {k}: 'id' must be an integer >= 0, got {i!r}")
         ids.append(int(i))
         centers.append(_vector(c["center"], 3, f"circle {k}: 'center'"))
         n = _vector(c.get("normal", [0, 0, 1]), 3, f"circle {k}: 'normal'")
