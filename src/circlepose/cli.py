@@ -486,6 +486,8 @@ def cmd_calibrate_images(args) -> dict:
                 json.dump(cal.fitted_target(target).to_dict(), fh)
         except OSError as e:
             raise UsageError(f"cannot write the target to {args.target_out}: {e.strerror}") from None
+    for why in cal.warnings:  # (also in the camera file, which nobody reads for them)
+        print(f"circlepose: warning: {why}", file=sys.stderr)
     out = cal.to_dict()
     out["images_used"] = [readable[i] for i in cal.used]
     out["images_skipped"] = {**{readable[int(i)]: why for i, why in out["images_skipped"].items()}, **unreadable}

@@ -47,6 +47,23 @@ def test_rct_photographs():
     for k in ("fx", "fy", "cx", "cy", "k1", "k2"):
         assert cal.std_jackknife[k] > 3 * cal.std_formal[k], k
         assert cal.std[k] == max(cal.std_formal[k], cal.std_jackknife[k])
+    assert cal.warnings == []
+
+
+def test_what_the_deviations_do_not_show_is_said(capsys):
+    """rct photographs 1-3 face the camera within a few degrees of each other: their calibration (as
+    OpenCV's, fx 1512) trades the focal length for the distortion terms, fx 1761 +- 141 px (formal) for the
+    542 of all fifteen, and nothing was said. Photographs 0, 4, 5 turn by 23 degrees and fix it (506 +- 17)."""
+    imgs = {k: cv2.imread(str(shared_path(f"rct-10x10/images/{k}.png")), cv2.IMREAD_GRAYSCALE) for k in range(7)}
+    weak = calibrate_images([imgs[k] for k in (1, 2, 3)], load_target(TARGET))
+    assert abs(weak.camera.K[0, 0] / 542.5 - 1) > 0.5 > 0.1 > weak.std["fx"] / weak.camera.K[0, 0]  # (the defect)
+    assert len(weak.warnings) == 2 and "poorly fixed" in weak.warnings[0] and "formal" in weak.warnings[1]
+    fixed = calibrate_images([imgs[k] for k in (0, 4, 5)], load_target(TARGET))
+    assert abs(fixed.camera.K[0, 0] / 542.5 - 1) < 0.1
+    assert len(fixed.warnings) == 1 and "the deviations are the formal ones" in fixed.warnings[0]
+    assert fixed.to_dict()["warnings"] == fixed.warnings
+    six = calibrate_images([imgs[k] for k in range(1, 7)], load_target(TARGET))  # (the jackknife's)
+    assert six.warnings == [] and "warnings" not in six.to_dict()
 
 
 @functools.lru_cache(maxsize=1)
@@ -105,7 +122,9 @@ def test_cli_calibrate_images_skips_an_unreadable_photograph(tmp_path, capsys):
     assert main(["calibrate", "images", *paths, "--target", TARGET, "--out", str(tmp_path / "alone.json")]) == 0
     assert main(["calibrate", "images", paths[0], str(bad), *paths[1:], "--target", TARGET,
                  "--out", str(tmp_path / "cam.json")]) == 2
-    assert capsys.readouterr().err.strip() == f"circlepose: error: cannot read image {bad}: not an image file or corrupt"
+    err = capsys.readouterr().err.strip().splitlines()  # (and, with 3 images, that the deviations are formal)
+    assert [e for e in err if not e.startswith("circlepose: warning: with 3 images")] == [
+        f"circlepose: error: cannot read image {bad}: not an image file or corrupt"]
     cam, alone = (json.loads((tmp_path / f"{name}.json").read_text()) for name in ("cam", "alone"))
     assert cam["images_used"] == paths and list(cam["images_skipped"]) == [str(bad)]
     assert cam["K"] == alone["K"] and cam["rms_px"] == alone["rms_px"]

@@ -119,6 +119,7 @@ class MultiViewCalibration:
     std_formal: dict = field(default_factory=dict)  # the bundle adjustment's, for white noise on each dot
     std_jackknife: dict = field(default_factory=dict)  # over the images left out (`jackknife_std`; >= 5 images)
     target_points: np.ndarray | None = None  # with the dots fitted (`released_bundle`): (N, 3), the target's order
+    warnings: list = field(default_factory=list)  # what the figures do not show (`_warnings`)
 
     def fitted_target(self, target):
         """``target`` with the fitted shape (`deformed`; the dots' normals left +z, within 0.5 degrees on a
@@ -137,7 +138,7 @@ class MultiViewCalibration:
                 "poses": self.poses, "std": self.std, "std_formal": self.std_formal,
                 "std_jackknife": self.std_jackknife, "images_used": self.used,
                 "images_skipped": {str(k): v for k, v in self.skipped.items()}, "n_dots": self.n_dots,
-                **(self.target_shape or {})}
+                **(self.target_shape or {}), **({"warnings": self.warnings} if self.warnings else {})}
 
 
 def _projector(K, dist, rvec, tvec):
@@ -555,8 +556,8 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
         if p == 0 and (spread := attitude_spread_deg(rvecs)) < MIN_ATTITUDE_SPREAD_DEG:  # (the first poses tell)
             raise ValueError(f"the photographs show the target at one attitude (its normal turns by {spread:.2g} "
                              "degrees across them): the focal lengths and principal point need views tilted "
-                             "differently, by 10 degrees or more (the same photograph twice, or a camera that only "
-                             "moved sideways?)")
+                             f"differently, by {WEAK_ATTITUDE_SPREAD_DEG:g} degrees or more (the same photograph "
+                             "twice, or a camera that only moved sideways?)")
         if log:
             detail = (f", dots moved {_moved(card, obj_all):.3f} RMS" if dots else
                       f", target shear {shape[0]:+.5f}, warp ({shape[1]:+.3f}, {shape[2]:+.3f})" if shape_terms else "")
@@ -589,8 +590,25 @@ def _calibrate(found, skipped, size, target, passes, handedness, log, gamma, fla
                                image_points=points, projected=projected, object_points=flat,
                                target_shape=({"target_dots_moved": _moved(card, obj_all)} if dots else
                                              {n: float(shape[_SHAPE_NAMES.index(n)]) for n in shape_std} or None),
-                               target_points=None if card is None else card[np.argsort(order)])
+                               target_points=None if card is None else card[np.argsort(order)],
+                               warnings=_warnings(spread, len(used), bool(between) or not jackknife))
     return cal, (K, dist, rvecs, tvecs, measured, objects, radii)
+
+
+def _warnings(spread_deg, n_images, spread_measured):
+    """What a calibration's figures do not show: a weak spread of attitudes (its fit trades the focal length
+    for the distortion terms along a valley that the formal deviations do not see), and deviations that are
+    only the formal ones."""
+    out = []
+    if spread_deg < WEAK_ATTITUDE_SPREAD_DEG:
+        out.append(f"the target's normal turns by only {spread_deg:.2g} degrees across the images: the focal "
+                   f"lengths and principal point are poorly fixed, whatever their deviations say (views tilted "
+                   f"{WEAK_ATTITUDE_SPREAD_DEG:g} degrees or more apart fix them)")
+    if not spread_measured:
+        out.append(f"with {n_images} images the deviations are the formal ones, for white noise on each dot, which "
+                   f"understate real photographs' errors (5-13x on the rct set); {JACKKNIFE_MIN_IMAGES} images or "
+                   "more give their spread over the images too")
+    return out
 
 
 JACKKNIFE_MIN_IMAGES = 5  # each calibration left with 4 images at least
@@ -598,6 +616,9 @@ JACKKNIFE_MIN_IMAGES = 5  # each calibration left with 4 images at least
 # them coincide), though the distortion terms can still pull the fit to a minimum with a small formal deviation:
 # three copies of one rendered view gave fx 241 +- 0.2 px for a true 620.
 MIN_ATTITUDE_SPREAD_DEG = 2.0
+# Below this the calibration goes on, said: rct photographs 1-3, whose normals turn by 6.7 degrees in their
+# own fit (2.2 in all fifteen's), gave fx 1761 +- 141 px (formal), OpenCV's calibrateCamera 1512, for 542.
+WEAK_ATTITUDE_SPREAD_DEG = 10.0
 
 
 def attitude_spread_deg(rvecs) -> float:
