@@ -223,8 +223,8 @@ def cmd_calibrate_tsai(args) -> dict:
         raise UsageError(f"sensor file {args.sensor} must hold a JSON object")
     if (args.points is None) == (args.image is None) or (args.image is not None) != (args.target is not None):
         raise UsageError("give either POINTS.txt, or --image IMAGE with --target T.json")
-    if (args.fit_plates or args.overlay) and args.image is None:
-        raise UsageError("--fit-plates and --overlay need --image and --target")
+    if (args.fit_plates or args.overlay or args.gamma is not None) and args.image is None:  # (--gamma was ignored)
+        raise UsageError("--fit-plates, --overlay and --gamma need --image and --target")
     _picture_path(args.overlay)
     try:
         sensor = Sensor.from_dict(sensor_dict)
@@ -234,8 +234,8 @@ def cmd_calibrate_tsai(args) -> dict:
         from .calibration.from_image import calibrate_tsai_image
 
         img = _read_image_arg(args.image)
-        res = calibrate_tsai_image(img, _load_target_arg(args.target), sensor, method=args.method, gamma=args.gamma,
-                                   fit_plates=args.fit_plates)
+        res = calibrate_tsai_image(img, _load_target_arg(args.target), sensor, method=args.method,
+                                   gamma=1.0 if args.gamma is None else args.gamma, fit_plates=args.fit_plates)
     except CalibrationError as e:
         raise UsageError(str(e)) from None
     if args.overlay:
@@ -599,7 +599,7 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--target", metavar="T.json", help="the target's dots (DESIGN.md target file, normals per plane)")
     cp.add_argument("--sensor", metavar="SENSOR.json", required=True,
                     help="width, height, dx, dy, Ncx, Nfx (optional Cx, Cy nominal centre; sx for coplanar)")
-    cp.add_argument("--gamma", type=_positive("gamma"), default=1.0,
+    cp.add_argument("--gamma", type=_positive("gamma"),
                     help="with --image: the image's tone curve, light = (stored / top)^gamma (default 1, linear)")
     cp.add_argument("--fit-plates", action="store_true",
                     help="with --image: a folded target's fold is not known; fit each plate's pose (but the one of the "

@@ -100,8 +100,9 @@ def test_cli_calibrate_tsai_from_an_image(tmp_path, capsys):
     (tmp_path / "flat.json").write_text(json.dumps({"circles": flat}))
     assert main(args[:5] + [str(tmp_path / "flat.json")] + args[6:] + ["--fit-plates"]) == 2
     assert "two plates" in capsys.readouterr().err
-    assert main(["calibrate", "tsai", "p.txt", "--sensor", str(tmp_path / "s.json"), "--fit-plates"]) == 2
-    assert "need --image" in capsys.readouterr().err
+    for extra in (["--fit-plates"], ["--gamma", "2.2"]):  # (--gamma was ignored)
+        assert main(["calibrate", "tsai", "p.txt", "--sensor", str(tmp_path / "s.json"), *extra]) == 2
+        assert "need --image" in capsys.readouterr().err
     assert main(args + ["--overlay", str(tmp_path / "fold.overlay.png")]) == 0  # the dots, ids, residuals
     drawn = cv2.imread(str(tmp_path / "fold.overlay.png"))
     assert drawn.shape == (*img.shape, 3) and (np.abs(drawn.astype(int) - img[..., None]).max(axis=2) > 60).sum() > 1000
