@@ -89,6 +89,8 @@ def test_coplanar_with_one_circle_chooses_nothing_and_says_why():
     ({"second": "img", "shift": 0.0}, "shift must be a finite number other than 0"),
     ({"second": "img", "shift": 5.0, "coplanar": True}, "second does not combine"),
     ({"second": "img", "shift": 5.0}, "radius does not combine with second"),  # (it was ignored)
+    ({"target": {"grid": {"rows": 5, "cols": 6, "pitch": 37.0, "radius": 12.5}}, "coplanar": True},
+     "target does not combine with coplanar"),  # (coplanar was ignored)
     ({"target": {"grid": {"rows": 5, "cols": 6, "pitch": 37.0, "radius": 12.5}}, "radius": -1.0}, "radius must be"),
 ])
 def test_options_that_do_not_combine_are_refused(kw, msg):
@@ -293,6 +295,8 @@ def test_cli_no_circles(tmp_path, capsys):
     ("shift_alone", "--shift goes with"), ("wrong_size", "camera file says"),
     ("second_coplanar", "--second does not combine with --coplanar"),
     ("second_radius", "--radius does not combine with --second"),
+    ("target_coplanar", "--target does not combine with --second, --sphere or --coplanar"),
+    ("handedness_alone", "--handedness goes with --target"),
 ])
 def test_cli_locate_errors(tmp_path, capsys, case, msg):
     img, truth = seed_plate()
@@ -316,6 +320,11 @@ def test_cli_locate_errors(tmp_path, capsys, case, msg):
         args += ["--shift", "10"]
     elif case == "second_coplanar":
         args += ["--second", p, "--shift", "10", "--coplanar"]
+    elif case == "target_coplanar":  # (--coplanar was ignored)
+        (tmp_path / "t.json").write_text(json.dumps({"grid": {"rows": 5, "cols": 6, "pitch": 37.0, "radius": 12.5}}))
+        args += ["--target", str(tmp_path / "t.json"), "--coplanar"]
+    elif case == "handedness_alone":  # (it was ignored)
+        args += ["--handedness", "front"]
     elif case == "second_radius":  # (the radius was ignored)
         args += ["--second", p, "--shift", "10"]
     elif case == "wrong_size":

@@ -389,8 +389,11 @@ def cmd_locate(args):
         raise UsageError("--shift must not be 0: the camera moves between the two images")
     if args.radius is None and args.second is None and args.target is None:
         raise UsageError("give --radius R (or --target T.json, or --second IMAGE2 --shift H for an unknown radius)")
-    if args.target is not None and (args.second is not None or args.sphere):
-        raise UsageError("--target does not combine with --second or --sphere")
+    if args.target is not None and (args.second is not None or args.sphere or args.coplanar):
+        raise UsageError("--target does not combine with --second, --sphere or --coplanar (the layout chooses the "
+                         "solutions)")
+    if args.handedness is not None and args.target is None:  # (it was ignored)
+        raise UsageError("--handedness goes with --target")
     target = _load_target_arg(args.target) if args.target is not None else None
     if args.sphere and (args.second is not None or args.coplanar):
         raise UsageError("--sphere does not combine with --second or --coplanar")
@@ -408,7 +411,7 @@ def cmd_locate(args):
         _check_size(camera, img)
         try:
             result = locate(img, camera, args.radius, coplanar=args.coplanar, second=img2, shift=args.shift,
-                            sphere=args.sphere, params=params, target=target, handedness=args.handedness,
+                            sphere=args.sphere, params=params, target=target, handedness=args.handedness or "back",
                             threads=args.threads)
         except ImageError as e:
             raise UsageError(str(e)) from None
@@ -570,7 +573,7 @@ def build_parser() -> argparse.ArgumentParser:
                                                           "circles the target does not have")
     sp.add_argument("--coplanar", action="store_true", help="all circles on one plane: resolves the two-fold ambiguity")
     sp.add_argument("--target", metavar="T.json", help="the circles' known layout: ids, solutions and the target's pose")
-    sp.add_argument("--handedness", choices=("front", "back"), default="back",
+    sp.add_argument("--handedness", choices=("front", "back"),
                     help="with --target: its +z points toward the camera (front, as calibrate images has it) or "
                          "away (back, default)")
     sp.add_argument("--second", metavar="IMAGE2", help="a second image, camera moved --shift along its +z")

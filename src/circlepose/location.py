@@ -485,6 +485,8 @@ def locate(image, camera, radius=None, *, coplanar=False, second=None, shift=Non
         raise ValueError("second and shift go together: the second image, and the camera's move along its +z")
     if shift is not None and not (isinstance(shift, numbers.Real) and math.isfinite(shift) and shift != 0):
         raise ValueError(f"shift must be a finite number other than 0, got {shift!r}")
+    if target is not None and coplanar:  # (coplanar was ignored)
+        raise ValueError("target does not combine with coplanar: the layout chooses the solutions")
     if second is not None and (target is not None or coplanar):
         raise ValueError("second does not combine with target or coplanar: the two views choose the solutions")
     if second is not None and radius is not None:  # (it was ignored)
