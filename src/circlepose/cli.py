@@ -569,8 +569,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="one image, or several: then {\"results\": [...]}, one per image (CSV: an image column), "
                          "and --overlay is a DIR")
     sp.add_argument("--camera", metavar="CAM.json", required=True)
-    sp.add_argument("--radius", type=_positive("radius"), help="circle (or sphere) radius, in the world's unit; with --target, that of the "
-                                                          "circles the target does not have")
+    sp.add_argument("--radius", type=_positive("radius"),
+                    help="circle (or sphere) radius, in the world's unit; with --target, that of the circles the "
+                         "target does not have")
     sp.add_argument("--coplanar", action="store_true", help="all circles on one plane: resolves the two-fold ambiguity")
     sp.add_argument("--target", metavar="T.json", help="the circles' known layout: ids, solutions and the target's pose")
     sp.add_argument("--handedness", choices=("front", "back"),
