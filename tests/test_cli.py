@@ -34,8 +34,11 @@ def test_pose_batch_csv(tmp_path, capsys):
     f.write_text("A,B,C,D,E,F\n" + ",".join(map(str, seed.PRINTED_CONIC1)) + "\n1,0,-1,0,0,-1\n1,2,x,4,5,6\n1,2\n"
                  + "1,0,1,0,0,-0.01\n")
     assert main(["pose", "--conics", str(f), "--focal", "1", "--radius", "4"]) == 0
-    res = json.loads(capsys.readouterr().out)["results"]
+    out = capsys.readouterr().out
+    res = json.loads(out)["results"]
     assert len(res) == 5
+    # one row's result a line (json's indented output, its pure-Python encoder, was 70% of a long batch)
+    assert [json.loads(line.strip().rstrip(",")) for line in out.splitlines()[2:-2]] == res
     assert len(res[0]["solutions"]) == 2
     assert "not an ellipse" in res[1]["error"]
     assert "line 4" in res[2]["error"] and "line 5" in res[3]["error"]

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import gc
 import json
 import math
 import re
@@ -112,11 +113,6 @@ def _vec(a) -> list[float]:
     return [float(x) for x in a]
 
 
-def _solutions(pose, k) -> list[dict]:
-    return [{"center": _vec(pose.center[k, j]), "normal": _vec(pose.normal[k, j])} for j in range(2)
-            if pose.valid[k, j]]
-
-
 def _read_conics_csv(path: str):
     """Rows of a CSV whose header names the columns A, B, C, D, E, F (in any order and case; other columns,
     an id say, are left out): a list of 6-lists or error strings. Spreadsheets' habits are taken: a UTF-8
@@ -154,7 +150,9 @@ def cmd_pose(args) -> dict:
 
     def solve(conics):
         pose = circle_pose(conics, args.focal, args.radius)
-        return pose.status, lambda k: {"solutions": _solutions(pose, k)}
+        center, normal, valid = pose.center.tolist(), pose.normal.tolist(), pose.valid.tolist()  # (at once: 5x)
+        return pose.status, lambda k: {"solutions": [{"center": center[k][j], "normal": normal[k][j]}
+                                                     for j in range(2) if valid[k][j]]}
 
     return _one_or_batch(args, solve)
 
@@ -164,7 +162,8 @@ def cmd_sphere(args) -> dict:
 
     def solve(conics):
         centers, status = sphere_center(conics, args.focal, args.radius, return_status=True)
-        return status, lambda k: {"center": _vec(centers[k])}
+        centers = centers.tolist()
+        return status, lambda k: {"center": centers[k]}
 
     return _one_or_batch(args, solve)
 
@@ -185,16 +184,25 @@ def _one_or_batch(args, solve):
         if status[0] != 0:
             raise UsageError(status_message(status[0]))
         return result(0)
-    rows = _read_conics_csv(args.conics)
-    status, result = solve(np.array([r for r in rows if not isinstance(r, str)]).reshape(-1, 6))
-    results, k = [], 0
-    for r in rows:
-        if isinstance(r, str):
-            results.append({"error": r})
-            continue
-        results.append(result(k) if status[k] == 0 else {"error": status_message(status[k])})
-        k += 1
-    return {"results": results}
+    # The batch makes millions of lists and dicts, none in a cycle: the cyclic collector's passes over them were
+    # 90% of their making (200 000 rows: numpy's tolist 0.59 s an array, 0.05 s without them).
+    collecting = gc.isenabled()
+    gc.disable()
+    try:
+        rows = _read_conics_csv(args.conics)
+        status, result = solve(np.array([r for r in rows if not isinstance(r, str)]).reshape(-1, 6))
+        results, k = [], 0
+        for r in rows:
+            if isinstance(r, str):
+                results.append({"error": r})
+                continue
+            results.append(result(k) if status[k] == 0 else {"error": status_message(status[k])})
+            k += 1
+        # One row's result a line: json's indented output is its pure-Python encoder (70% of the run).
+        return "{\n  \"results\": [" + ",".join("\n    " + json.dumps(r) for r in results) + "\n  ]\n}"
+    finally:
+        if collecting:
+            gc.enable()
 
 
 def cmd_pose2(args) -> dict:
