@@ -23,8 +23,11 @@ Method
    and, since ``t_i`` is optimal, ``dd_i/dparam = -n_i . dx/dparam`` (the
    envelope theorem). This is the maximum-likelihood fit for isotropic point
    noise: accurate on arcs of 90 degrees and more.
-3. ``robust=True``: iteratively reweighted with Huber weights (scale from the
-   median absolute residual), which discounts outlying edge points.
+3. ``robust=True``: started from the least-median-of-squares choice among
+   Taubin's ellipses of random 6-point subsets (`_least_median_start`: gross
+   outliers turn Taubin's fit of all the points into a hyperbola), then
+   iteratively reweighted with Tukey's biweight (scale from the median
+   absolute residual), which gives outlying edge points no weight.
 4. On short arcs, where the objective has several local minima along a flat
    valley, restarts along its worst-determined direction (`fit_core`).
 
@@ -402,6 +405,11 @@ def cholesky_solve(L, b):
     return x
 
 
+# Tukey's biweight: 95% efficient for Gaussian residuals, and points beyond TUKEY_C sigma weigh nothing. Huber's
+# weights, which never reach 0, let 30% of gross outliers pull the fit off a right start (to a = 2e9).
+TUKEY_C = 4.685
+
+
 VALLEY = 0.02  # centre std / minor semi-axis beyond which the fit searches along its valley
 _VALLEY_STEPS = (0.5, -0.5, 1.0, -1.0, 2.0, -2.0, 3.0, -3.0, 4.0, -4.0, 6.0, -6.0)  # in standard deviations along the weakest direction
 
@@ -580,11 +588,11 @@ def _lm(px, py, q, robust, max_iter):
     tiny = 1.0 / (400.0 * max(n - 5, 1))
     lam = 1e-3
     for it in range(max_iter):
-        if robust and it > 0:
-            sigma = 1.4826 * np.median(np.abs(d)) + 1e-12
-            k = 1.345 * sigma
+        if robust:  # (from the start's residuals too: unit weights took a first step toward the outliers)
+            k = TUKEY_C * (1.4826 * np.median(np.abs(d)) + 1e-12)
             for i in range(n):
-                w[i] = 1.0 if abs(d[i]) <= k else k / abs(d[i])
+                z = d[i] / k
+                w[i] = (1.0 - z * z) ** 2 if abs(z) < 1.0 else 0.0
         cost = _weighted_normal(J, w, d, H, g)
         if not robust:  # (the weights would move with the step)
             step, std, std_max = newton_step(H, g, cost, max(n - 5, 1))
@@ -624,11 +632,11 @@ def _lm(px, py, q, robust, max_iter):
 
 @numba.njit(cache=True)
 def _loss(d, k):
-    """The fit's objective at residuals ``d``: ``sum d^2``, or Huber's with threshold ``k`` (robust fits)."""
+    """The fit's objective at residuals ``d``: ``sum d^2``, or Tukey's biweight with cut ``k`` (robust fits)."""
     out = 0.0
     for x in d:
-        a = abs(x)
-        out += a * a if a <= k else 2.0 * k * a - k * k
+        z2 = min((x / k) ** 2, 1.0) if k < np.inf else 0.0
+        out += x * x if k == np.inf else k * k / 6.0 * (1.0 - (1.0 - z2) ** 3)
     return out
 
 
@@ -656,7 +664,7 @@ def fit_core(px, py, q0, robust, max_iter, smoothing_px=0.0):
     cost = _weighted_normal(J, w, d, H, g)
     cov = covariance(H, cost / max(n - 5, 1))
     if np.isfinite(cov[0, 0]) and math.sqrt(cov[0, 0] + cov[1, 1]) > VALLEY * min(q[2], q[3]):
-        k = 1.345 * 1.4826 * np.median(np.abs(d)) if robust else np.inf
+        k = TUKEY_C * (1.4826 * np.median(np.abs(d)) + 1e-12) if robust else np.inf
         best = _loss(d, k)
         ev, V = np.linalg.eigh(cov)
         step = math.sqrt(ev[-1]) * V[:, -1]
@@ -838,11 +846,40 @@ def fit_ellipse(points, robust: bool = False, max_iter: int = 50, initial=None,
         with np.errstate(divide="ignore", invalid="ignore"):
             taubin = _taubin(p)
         q = _start(*taubin)
+        if robust:
+            q = _least_median_start(p, q)
         if not np.isfinite(q).all():
             return EllipseFit(n_points=len(p), reason="the points do not determine a conic (collinear or coincident)"
                               if not np.isfinite(taubin[0]).all() else
                               "the points do not lie on an ellipse (algebraic fit is not one)")
     return _fit_from(p, q, robust, max_iter, correlation_px)
+
+
+ROBUST_SUBSETS = 200  # 6-point sets: all inliers in at least one with 99.9% odds up to 45% outliers
+
+
+def _least_median_start(p, q_all):
+    """The robust fit's start: of Taubin's ellipse through all the points (``q_all``) and through random
+    6-point subsets of them, the one whose median Sampson distance to the points is least (Rousseeuw's least
+    median of squares). Two gross outliers among 50 points made Taubin's fit of them all a hyperbola, and
+    the Huber weights, which start from it, had nothing to start from. Seeded: the same points, the same fit."""
+    n = len(p)
+    rng = np.random.default_rng(0)
+    sets = p[np.argpartition(rng.random((ROBUST_SUBSETS, n)), MIN_POINTS - 1, axis=1)[:, :MIN_POINTS]]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        starts = np.concatenate([q_all[None], taubin_start(sets)])
+    starts = starts[np.isfinite(starts).all(axis=1) & (starts[:, 2] > 0) & (starts[:, 3] > 0)]
+    if not len(starts):
+        return q_all
+    # Sampson distances in each ellipse's own frame, scaled to its size (well conditioned wherever it lies).
+    xc, yc, a, b, th = (starts[:, k, None] for k in range(5))
+    c, s = np.cos(th), np.sin(th)
+    u = (c * (p[None, :, 0] - xc) + s * (p[None, :, 1] - yc)) / a
+    v = (-s * (p[None, :, 0] - xc) + c * (p[None, :, 1] - yc)) / b
+    grad = 2 * np.hypot(u / a, v / b)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d = np.abs(u * u + v * v - 1) / np.where(grad > 0, grad, np.nan)
+    return starts[np.argmin(np.nanmedian(np.where(np.isfinite(d), d, np.inf), axis=1))]
 
 
 def _fit_from(p, q, robust, max_iter, correlation_px):
@@ -859,7 +896,7 @@ def fit_ellipses(points, robust: bool = False, max_iter: int = 50) -> list[Ellip
     p = np.asarray(points, dtype=float)
     if p.ndim != 3 or p.shape[2] != 2:
         raise ValueError(f"points must have shape (M, N, 2), got {p.shape}")
-    if p.shape[1] < MIN_POINTS:
+    if p.shape[1] < MIN_POINTS or robust:  # (robust: each its own least-median start)
         return [fit_ellipse(r, robust, max_iter) for r in p]
     starts = taubin_start(np.where(np.isfinite(p).all(axis=(1, 2))[:, None, None], p, np.nan))
     # (A set with non-finite points, or none that determine an ellipse, has a NaN start: fitted alone, it says why.)
