@@ -120,6 +120,15 @@ def test_robust_fit_ignores_outliers():
     assert robust.weights.min() < 0.5
 
 
+def test_the_angle_is_in_0_180():
+    """An axis-aligned ellipse's angle, -1e-17 rad say, was taken mod pi to pi itself: 180.0 degrees."""
+    t = np.linspace(0, 2 * np.pi, 50, endpoint=False)
+    for dy in (0.0, 1e-13, -1e-13):
+        fit = fit_ellipse(np.c_[10 + 5 * np.cos(t), 20 + 3 * np.sin(t) + dy * np.cos(t)])
+        assert 0.0 <= fit.angle_deg < 180.0 and 0.0 <= fit.params[4] < np.pi
+        assert min(fit.angle_deg, 180 - fit.angle_deg) < 1e-9
+
+
 @given(st.floats(-500, 500), st.floats(3, 100), st.one_of(st.floats(0.2, 1.0), st.floats(0.99, 1.0)),
        st.floats(0, np.pi), st.floats(0.0, 0.35), st.floats(0.3, 3.0), st.integers(0, 2**32 - 1))
 def test_robust_fit_of_exact_points_among_gross_outliers_is_exact(xc, a, ratio, th, frac, spread, seed):

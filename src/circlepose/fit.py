@@ -502,6 +502,8 @@ def canonical(q, cov):
         for k in range(cov.shape[0]):
             cov[k, 2], cov[k, 3] = cov[k, 3], cov[k, 2]
     q[4] = q[4] % np.pi
+    if q[4] * (180.0 / np.pi) >= 180.0:  # (-1e-17 % pi is pi in floats: an axis-aligned ellipse came out 180.0)
+        q[4] = 0.0
     return q, cov
 
 
