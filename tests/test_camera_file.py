@@ -149,6 +149,30 @@ def test_files_that_opencv_itself_writes(tmp_path, ext):
     np.testing.assert_array_equal(cam.dist, D.ravel())
 
 
+@pytest.mark.parametrize("ext", ["yml", "xml", "json"])
+def test_files_that_opencvs_interactive_calibration_writes(tmp_path, ext):
+    """opencv_interactive-calibration's layout, written by OpenCV itself: ``cameraResolution`` (a cv::Size),
+    ``cameraMatrix`` and ``dist_coeffs``. It was "unknown camera model None"."""
+    import cv2
+
+    K = np.array([[612.5, 0, 318.25], [0, 611.75, 243.5], [0, 0, 1]])
+    D = np.array([[-0.2875, 0.0921, 1.25e-3, -6.5e-4, 0.0137]])
+    p = str(tmp_path / f"cameraParameters.{ext}")
+    fs = cv2.FileStorage(p, cv2.FILE_STORAGE_WRITE)
+    fs.write("framesCount", 12)
+    fs.startWriteStruct("cameraResolution", cv2.FileNode_SEQ | cv2.FileNode_FLOW)  # (as C++ writes a cv::Size)
+    fs.write("", 640)
+    fs.write("", 480)
+    fs.endWriteStruct()
+    for key, value in (("cameraMatrix", K), ("dist_coeffs", D), ("avg_reprojection_error", 0.42)):
+        fs.write(key, value)
+    fs.release()
+    cam = load_camera(p)
+    assert isinstance(cam, OpenCVCamera) and (cam.width, cam.height) == (640, 480)
+    np.testing.assert_array_equal(cam.K, K)
+    np.testing.assert_array_equal(cam.dist, D.ravel())
+
+
 def test_no_distortion_terms_is_no_distortion(tmp_path):
     # ROS's D: [] (simulators, rectified cameras); OpenCV takes an empty distCoeffs the same way.
     p = tmp_path / "ost.yaml"

@@ -10,7 +10,9 @@
 - OpenCV FileStorage, YAML (``%YAML:1.0``, ``!!opencv-matrix``), XML or JSON,
   as written by ``cv::FileStorage`` after ``calibrateCamera`` (OpenCV's
   calibration sample's ``out_camera_data.xml`` too): ``camera_matrix`` and
-  ``distortion_coefficients`` (also ``image_width``, ``image_height``).
+  ``distortion_coefficients`` (also ``image_width``, ``image_height``); OpenCV's
+  interactive calibration app's ``cameraMatrix``, ``dist_coeffs`` and
+  ``cameraResolution``.
 - ROS ``camera_info`` YAML (``camera_calibration``'s output): ``camera_matrix``
   and ``distortion_coefficients`` as ``{rows, cols, data}``, ``image_width``,
   ``image_height``, ``distortion_model: plumb_bob`` or ``rational_polynomial``.
@@ -69,6 +71,11 @@ def _pose(d):
 
 
 def _size(d, default=None):
+    res = d.get("cameraResolution")  # (OpenCV's interactive calibration app: a cv::Size, [width, height])
+    if isinstance(res, dict) and "data" in res:  # (written as a matrix)
+        res = res["data"]
+    if isinstance(res, (list, tuple)) and len(res) == 2 and "width" not in d:
+        d = {**d, "width": _number_or_text(str(res[0])), "height": _number_or_text(str(res[1]))}
     out = []
     for key in ("width", "height"):
         v = d.get(key, d.get(f"image_{key}", default))
@@ -98,7 +105,7 @@ def camera_from_dict(d: dict):
     try:
         model = d.get("model")
         model = model.lower() if isinstance(model, str) else model  # ("OpenCV", as its docs spell it)
-        if model is None and "camera_matrix" in d:
+        if model is None and ("camera_matrix" in d or "cameraMatrix" in d):
             model = "opencv"
         if model in ("tsai", "opencv"):
             _refuse_slips(d, _TSAI_KEYS if model == "tsai" else ("K", "dist"))
@@ -116,14 +123,15 @@ def camera_from_dict(d: dict):
             R, T = _pose(d)
             return TsaiCamera(width=width, height=height, R=R, T=T, gamma=d.get("gamma", 1.0), **vals)
         if model == "opencv":
-            Kkey = "K" if "K" in d else "camera_matrix"
-            Dkey = "dist" if "dist" in d else "distortion_coefficients"
+            # (Ours; OpenCV's calibration sample's and ROS's; OpenCV's interactive calibration app's.)
+            Kkey = next((k for k in ("K", "camera_matrix", "cameraMatrix") if k in d), "K")
+            Dkey = next((k for k in ("dist", "distortion_coefficients", "dist_coeffs") if k in d), "dist")
             if Kkey not in d:
-                raise CameraFileError("missing key 'K' (or 'camera_matrix')")
+                raise CameraFileError("missing key 'K' (or 'camera_matrix', 'cameraMatrix')")
             if Dkey not in d:
-                raise CameraFileError("missing key 'dist' (or 'distortion_coefficients')")
+                raise CameraFileError("missing key 'dist' (or 'distortion_coefficients', 'dist_coeffs')")
             dm = d.get("distortion_model", "plumb_bob")
-            if dm not in ("plumb_bob", "rational_polynomial") and Kkey == "camera_matrix":
+            if dm not in ("plumb_bob", "rational_polynomial") and Kkey != "K":
                 raise CameraFileError(f"distortion_model {dm!r} is not supported (plumb_bob and "
                                       "rational_polynomial are)")
             K = _matrix(d[Kkey], (3, 3), Kkey)
@@ -143,7 +151,7 @@ def camera_from_dict(d: dict):
             raise
         raise CameraFileError(str(e)) from None
     raise CameraFileError(f"unknown camera model {d.get('model')!r} (expected 'tsai' or 'opencv', "
-                          "or an OpenCV/ROS file with 'camera_matrix')")
+                          "or an OpenCV/ROS file with 'camera_matrix' or 'cameraMatrix')")
 
 
 def _opencv_yaml(text: str):
@@ -162,6 +170,16 @@ def _opencv_yaml(text: str):
     return yaml.load("\n".join(lines), Loader=Loader)
 
 
+def _number_or_text(text):
+    try:
+        return int(text)
+    except ValueError:
+        try:
+            return float(text)
+        except ValueError:
+            return text
+
+
 def _opencv_xml(text: str):
     """Parse OpenCV FileStorage XML: ``<opencv_storage>``'s top-level nodes, a matrix (``type_id="opencv-matrix"``)
     as ``{rows, cols, data}``, any other node's text as a number where it is one."""
@@ -175,13 +193,10 @@ def _opencv_xml(text: str):
         if node.get("type_id") == "opencv-matrix":
             return {k: (node.findtext(k) or "").split() for k in ("rows", "cols", "data")}
         text = (node.text or "").strip()
-        try:
-            return int(text)
-        except ValueError:
-            try:
-                return float(text)
-            except ValueError:
-                return text
+        words = [_number_or_text(w) for w in text.split()]
+        if len(words) > 1 and all(not isinstance(w, str) for w in words):
+            return words  # (a cv::Size or a short vector: "640 480")
+        return _number_or_text(text)
 
     return {node.tag: value(node) for node in root}
 
