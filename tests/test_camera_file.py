@@ -129,48 +129,36 @@ def test_opencv_filestorage_json(tmp_path):
     assert load_camera(p).dist[0] == 0.1
 
 
+K_WRITTEN = np.array([[612.5, 0, 318.25], [0, 611.75, 243.5], [0, 0, 1]])
+D_WRITTEN = np.array([[-0.2875, 0.0921, 1.25e-3, -6.5e-4, 0.0137]])
+
+
 @pytest.mark.parametrize("ext", ["yml", "xml", "json"])
-def test_files_that_opencv_itself_writes(tmp_path, ext):
-    """What ``cv::FileStorage`` writes after ``calibrateCamera`` (OpenCV's calibration sample writes
-    ``out_camera_data.xml``), in each of its formats, by OpenCV itself."""
+@pytest.mark.parametrize("layout", ["sample", "interactive"])
+def test_files_that_opencv_itself_writes(tmp_path, ext, layout):
+    """What ``cv::FileStorage`` writes after ``calibrateCamera``, in each of its formats, by OpenCV itself:
+    the calibration sample's ``out_camera_data.xml``, and opencv_interactive-calibration's layout
+    (``cameraResolution``, a cv::Size; ``cameraMatrix``, ``dist_coeffs``: it was "unknown camera model None")."""
     import cv2
 
-    K = np.array([[612.5, 0, 318.25], [0, 611.75, 243.5], [0, 0, 1]])
-    D = np.array([[-0.2875, 0.0921, 1.25e-3, -6.5e-4, 0.0137]])
-    p = str(tmp_path / f"out_camera_data.{ext}")
+    p = str(tmp_path / f"camera.{ext}")
     fs = cv2.FileStorage(p, cv2.FILE_STORAGE_WRITE)
-    for key, value in (("image_width", 640), ("image_height", 480), ("camera_matrix", K),
-                       ("distortion_coefficients", D), ("avg_reprojection_error", 0.21)):
+    if layout == "sample":
+        items = (("image_width", 640), ("image_height", 480), ("camera_matrix", K_WRITTEN),
+                 ("distortion_coefficients", D_WRITTEN))
+    else:
+        fs.startWriteStruct("cameraResolution", cv2.FileNode_SEQ | cv2.FileNode_FLOW)  # (as C++ writes a cv::Size)
+        fs.write("", 640)
+        fs.write("", 480)
+        fs.endWriteStruct()
+        items = (("cameraMatrix", K_WRITTEN), ("dist_coeffs", D_WRITTEN))
+    for key, value in (*items, ("avg_reprojection_error", 0.21)):
         fs.write(key, value)
     fs.release()
     cam = load_camera(p)
     assert isinstance(cam, OpenCVCamera) and (cam.width, cam.height) == (640, 480)
-    np.testing.assert_array_equal(cam.K, K)
-    np.testing.assert_array_equal(cam.dist, D.ravel())
-
-
-@pytest.mark.parametrize("ext", ["yml", "xml", "json"])
-def test_files_that_opencvs_interactive_calibration_writes(tmp_path, ext):
-    """opencv_interactive-calibration's layout, written by OpenCV itself: ``cameraResolution`` (a cv::Size),
-    ``cameraMatrix`` and ``dist_coeffs``. It was "unknown camera model None"."""
-    import cv2
-
-    K = np.array([[612.5, 0, 318.25], [0, 611.75, 243.5], [0, 0, 1]])
-    D = np.array([[-0.2875, 0.0921, 1.25e-3, -6.5e-4, 0.0137]])
-    p = str(tmp_path / f"cameraParameters.{ext}")
-    fs = cv2.FileStorage(p, cv2.FILE_STORAGE_WRITE)
-    fs.write("framesCount", 12)
-    fs.startWriteStruct("cameraResolution", cv2.FileNode_SEQ | cv2.FileNode_FLOW)  # (as C++ writes a cv::Size)
-    fs.write("", 640)
-    fs.write("", 480)
-    fs.endWriteStruct()
-    for key, value in (("cameraMatrix", K), ("dist_coeffs", D), ("avg_reprojection_error", 0.42)):
-        fs.write(key, value)
-    fs.release()
-    cam = load_camera(p)
-    assert isinstance(cam, OpenCVCamera) and (cam.width, cam.height) == (640, 480)
-    np.testing.assert_array_equal(cam.K, K)
-    np.testing.assert_array_equal(cam.dist, D.ravel())
+    np.testing.assert_array_equal(cam.K, K_WRITTEN)
+    np.testing.assert_array_equal(cam.dist, D_WRITTEN.ravel())
 
 
 def test_no_distortion_terms_is_no_distortion(tmp_path):
