@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
+import os
 
 import numba
 import numpy as np
@@ -84,8 +85,6 @@ def linear_image(img, gamma, clip):
 
 def read_image(path) -> np.ndarray:
     """Read an image file as grey levels (colour is converted); raises `ImageError`."""
-    import os
-
     import cv2
 
     if not os.path.isfile(path):
@@ -622,6 +621,9 @@ def check_picture_path(path) -> None:
 
     if not cv2.haveImageWriter(str(path)):
         raise OSError(f"cannot write {path}: no picture format for its extension (.png or .jpg, say)")
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):  # (imwrite says only False, after the work)
+        raise OSError(f"cannot write {path}: no folder {folder}")
 
 
 def save_picture(canvas, path) -> None:
