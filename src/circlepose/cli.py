@@ -12,6 +12,7 @@ import csv
 import gc
 import json
 import math
+import os
 import re
 import sys
 
@@ -328,8 +329,6 @@ def _each_image(args, one):
     failed image's entry ``{"image": path, "error": why}`` (also said on stderr, and ``args._failed`` makes
     the exit code 2 once all are done), its overlay ``DIR/STEM.overlay.png`` in the directory
     ``args.overlay``; progress on a terminal."""
-    import os
-
     paths, overlay = args.image, args.overlay
     if len(paths) == 1:
         _picture_path(overlay)
@@ -478,8 +477,6 @@ def cmd_calibrate_images(args) -> dict:
     except ValueError as e:
         raise UsageError(str(e)) from None
     if args.overlay:
-        import os
-
         from .calibration.multiview import overlay_calibration, overlay_card
 
         try:
@@ -722,6 +719,12 @@ def main(argv=None) -> int:
             return 0
         if args.command is None:
             raise UsageError("no command given (see 'circlepose --help')")
+        for out in filter(None, (getattr(args, "out", None), getattr(args, "target_out", None))):
+            folder = os.path.dirname(os.path.abspath(out))
+            if not os.path.isdir(folder):  # (it was refused after the work, a calibration's minutes in)
+                raise UsageError(f"cannot write {out}: no folder {folder}")
+            if os.path.isdir(out):
+                raise UsageError(f"cannot write {out}: it is a folder")
         notice = say_when_compiling()
         try:
             result = args.func(args)
