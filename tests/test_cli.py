@@ -132,6 +132,7 @@ def test_a_picture_that_cannot_be_written_is_refused_before_the_work(tmp_path, c
                  ["locate", str(img), "--camera", str(cam), "--radius", "1", "--overlay", str(tmp_path / "o.foo")],
                  ["demo", "--overlay", str(tmp_path / "o.foo")],  # (the replica takes 20 s: refused first)
                  ["demo", "--quick", "--overlay", str(tmp_path / "o.png")],  # (--quick draws nothing)
+                 ["demo", "--no-overlay", "--overlay", str(tmp_path / "o.png")],  # (--overlay was ignored)
                  ["locate", str(img), "--camera", str(cam), "--radius", "1", "--second", str(img), "--shift", "0"],
                  ["ellipses", str(img), "--overlay", str(tmp_path / "no" / "o.png")],  # (was "cannot write", after)
                  ["ellipses", str(img), "--out", str(tmp_path / "no" / "o.json")],
@@ -140,7 +141,7 @@ def test_a_picture_that_cannot_be_written_is_refused_before_the_work(tmp_path, c
         err = capsys.readouterr().err
         assert len(err.strip().splitlines()) == 1 and ("no picture format" in err or "--quick" in err
                                                        or "must not be 0" in err or "no folder" in err
-                                                       or "it is a folder" in err), err
+                                                       or "it is a folder" in err or "not both" in err), err
     assert not list(tmp_path.glob("o.*"))
 
 

@@ -507,6 +507,8 @@ def cmd_demo(args):
 
     if args.quick and args.overlay is not None:
         raise UsageError("--overlay pictures the Section V-B replica, which --quick skips")
+    if args.no_overlay and args.overlay is not None:  # (--overlay was ignored)
+        raise UsageError("give --overlay OUT.png or --no-overlay, not both")
     overlay = None if args.no_overlay or args.quick else args.overlay or DEMO_OVERLAY
     _picture_path(overlay)
     try:
