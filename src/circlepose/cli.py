@@ -448,6 +448,9 @@ def cmd_simulate(args) -> dict:
 def cmd_calibrate_images(args) -> dict:
     from .calibration.multiview import TooFewImagesError, calibrate_images
 
+    if args.target_out and not (args.target_shear or args.target_warp or args.target_dots):  # (a copy of T.json)
+        raise UsageError("--target-out writes the target's fitted shape: give --target-shear, --target-warp or "
+                         "--target-dots")
     target = _load_target_arg(args.target)
     # An unreadable photograph is skipped like one without the grid (a batch never dies on one bad item),
     # said on stderr, and the exit code is 2 (as `_each_image`'s).

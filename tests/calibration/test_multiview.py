@@ -109,6 +109,8 @@ def test_cli_calibrate_images(tmp_path, capsys):
     fitted, specified = load_target(tmp_path / "t.json"), load_target(TARGET)
     np.testing.assert_allclose(fitted.center[:, 0], specified.center[:, 0] + cam["target_shear"] * specified.center[:, 1])
     assert np.array_equal(fitted.ids, specified.ids) and np.array_equal(fitted.radius, specified.radius)
+    assert main(["calibrate", "images", *paths, "--target", TARGET, "--target-out", str(tmp_path / "t2.json")]) == 2
+    assert "--target-out writes the target's fitted shape" in capsys.readouterr().err  # (it wrote T.json's copy)
     assert main(["calibrate", "images", paths[0], "--target", str(tmp_path / "none.json")]) == 2
     assert "cannot read target" in capsys.readouterr().err
 
