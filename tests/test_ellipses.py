@@ -261,6 +261,19 @@ def test_bad_images(image, msg):
         find_ellipses(image)
 
 
+def test_an_image_may_be_its_files_path(tmp_path):
+    import cv2
+
+    from circlepose.location import locate
+
+    img, truth = seed_plate(noise=1.0)
+    cv2.imwrite(str(tmp_path / "plate.png"), img)
+    assert find_ellipses(str(tmp_path / "plate.png")) == find_ellipses(tmp_path / "plate.png") == find_ellipses(img)
+    assert locate(tmp_path / "plate.png", truth["camera"], 12.5) == locate(img, truth["camera"], 12.5)
+    with pytest.raises(ImageError, match="no such file"):  # (was "image must be numeric, got dtype <U")
+        find_ellipses(str(tmp_path / "nope.png"))
+
+
 def test_a_one_channel_image_is_its_grey_levels():
     img, _ = seed_plate(noise=1.0)
     assert find_ellipses(img[..., None]) == find_ellipses(img)  # (was "must be 2-D")

@@ -238,9 +238,9 @@ def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectPara
     the light; ``contrast`` is then in light units.
 
     ``threads``: how many threads fit the blobs (0: one per CPU core); the
-    records are the same whatever the number.
+    records are the same whatever the number. ``image`` may also be an image file's path (`read_image`).
     """
-    stored = np.asarray(image)
+    stored = read_image(image) if isinstance(image, (str, os.PathLike)) else np.asarray(image)
     if stored.ndim == 3 and stored.shape[2] == 1:  # (one channel, as OpenCV's and others' pipelines hand it on)
         stored = stored[..., 0]
     img = as_grey_image(stored)

@@ -474,7 +474,8 @@ def locate(image, camera, radius=None, *, coplanar=False, second=None, shift=Non
     `calibrate images` has it by default) or away (``"back"``, the default);
     it decides how a mirror-symmetric layout is labelled. ``threads`` and ``params`` (the blob detection's
     `detect.DetectParams`, whose polarity then holds): `ellipses.find_ellipses`'.
-    ``camera``: a camera, or a camera file's dict or path (`camera_file.as_camera`).
+    ``camera``: a camera, or a camera file's dict or path (`camera_file.as_camera`); ``image`` and ``second``:
+    arrays, or image files' paths.
     """
     if handedness not in ("front", "back"):
         raise ValueError(f"handedness must be 'front' or 'back', got {handedness!r}")
