@@ -858,21 +858,25 @@ def fit_ellipse(points, robust: bool = False, max_iter: int = 50, initial=None,
 
 
 ROBUST_SUBSETS = 200  # 6-point sets: all inliers in at least one with 99.9% odds up to 45% outliers
+ROBUST_SCORED = 500  # points (a seeded sample) over which each start's median distance is taken
 
 
 def _least_median_start(p, q_all):
     """The robust fit's start: of Taubin's ellipse through all the points (``q_all``) and through random
     6-point subsets of them, the one whose median Sampson distance to the points is least (Rousseeuw's least
     median of squares). Two gross outliers among 50 points made Taubin's fit of them all a hyperbola, and
-    the Huber weights, which start from it, had nothing to start from. Seeded: the same points, the same fit."""
+    the robust weights, which start from it, had nothing to start from. Seeded: the same points, the same fit.
+    The medians are taken over at most `ROBUST_SCORED` of the points (memory: 201 x N distances)."""
     n = len(p)
     rng = np.random.default_rng(0)
-    sets = p[np.argpartition(rng.random((ROBUST_SUBSETS, n)), MIN_POINTS - 1, axis=1)[:, :MIN_POINTS]]
+    sets = p[np.array([rng.choice(n, MIN_POINTS, replace=False) for _ in range(ROBUST_SUBSETS)])]
     with np.errstate(divide="ignore", invalid="ignore"):
         starts = np.concatenate([q_all[None], taubin_start(sets)])
     starts = starts[np.isfinite(starts).all(axis=1) & (starts[:, 2] > 0) & (starts[:, 3] > 0)]
     if not len(starts):
         return q_all
+    if n > ROBUST_SCORED:
+        p = p[rng.choice(n, ROBUST_SCORED, replace=False)]
     # Sampson distances in each ellipse's own frame, scaled to its size (well conditioned wherever it lies).
     xc, yc, a, b, th = (starts[:, k, None] for k in range(5))
     c, s = np.cos(th), np.sin(th)
@@ -881,7 +885,7 @@ def _least_median_start(p, q_all):
     grad = 2 * np.hypot(u / a, v / b)
     with np.errstate(divide="ignore", invalid="ignore"):
         d = np.abs(u * u + v * v - 1) / np.where(grad > 0, grad, np.nan)
-    return starts[np.argmin(np.nanmedian(np.where(np.isfinite(d), d, np.inf), axis=1))]
+    return starts[np.argmin(np.median(np.where(np.isfinite(d), d, np.inf), axis=1))]
 
 
 def _fit_from(p, q, robust, max_iter, correlation_px):

@@ -108,7 +108,7 @@ def test_cli_calibrate_tsai_from_an_image(tmp_path, capsys):
     assert drawn.shape == (*img.shape, 3) and (np.abs(drawn.astype(int) - img[..., None]).max(axis=2) > 60).sum() > 1000
     capsys.readouterr()
     assert main(args + ["--overlay", str(tmp_path / "no" / "such" / "dir.png")]) == 2
-    assert "cannot write the overlay" in capsys.readouterr().err
+    assert "no folder" in capsys.readouterr().err  # (refused before the work; it was said after it)
     refolded, _, _, _ = render_refolded(6.0)  # a card folded otherwise than its file says: the CLI says so
     cv2.imwrite(str(tmp_path / "refolded.png"), refolded)
     assert main([*args[:3], str(tmp_path / "refolded.png"), *args[4:]]) == 0
