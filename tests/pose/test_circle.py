@@ -207,6 +207,12 @@ def test_bad_shapes():
         circle_pose(np.zeros((3, 6)), np.ones(4), 1.0)
     with pytest.raises(ValueError):
         circle_pose(np.array([["a"] * 6]), 1.0, 1.0)
+    # numpy's own words ("inhomogeneous shape", "could not convert string"), and "2" taken as 2:
+    with pytest.raises(ValueError, match="rows of unequal length"):
+        circle_pose([[1, 0, 1, 0, 0, -0.01], [1, 0, 1]], 1.0, 1.0)
+    for focal, radius in (("x", 1.0), (1.0, "2"), (1.0, [1.0, "a"])):
+        with pytest.raises(ValueError, match=r"(focal|radius) must be a number or an array of them"):
+            circle_pose([[1, 0, 1, 0, 0, -0.01]] * 2, focal, radius)
 
 
 def test_ellipse_far_off_axis_in_pixel_like_units():

@@ -9,7 +9,10 @@ from ..conics import as_conic_coefficients
 
 def conic_rows(conics):
     """``(N, 6)`` contiguous coefficients and whether the input was a single conic."""
-    c = np.asarray(conics)
+    try:
+        c = np.asarray(conics)
+    except ValueError:  # (numpy's "inhomogeneous shape")
+        raise ValueError("conics must be an (N, 6) or (N, 3, 3) array of numbers: rows of unequal length") from None
     if c.dtype.kind not in "fiub":
         raise ValueError(f"conics must be numeric, got dtype {c.dtype}")
     single = c.shape in ((6,), (3, 3))
@@ -21,7 +24,12 @@ def conic_rows(conics):
 
 def per_row(value, n: int, name: str) -> np.ndarray:
     """A scalar or ``(N,)`` parameter as a float array of length 1 or N."""
-    v = np.asarray(value, dtype=float)
+    if isinstance(value, (str, bytes)):  # ("2" was taken as 2, "x" said numpy's "could not convert")
+        raise ValueError(f"{name} must be a number or an array of them, got {value!r}")
+    try:
+        v = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number or an array of them, got {value!r}") from None
     if v.ndim == 0:
         return v.reshape(1)
     if v.shape != (n,):
