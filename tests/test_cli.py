@@ -87,7 +87,7 @@ def test_negative_numbers_in_scientific_notation_are_numbers(capsys):
 
 
 def test_demo_runs(tmp_path):
-    ov = tmp_path / "ov.png"
+    ov = tmp_path / "demo-out" / "ov.png"  # (the demo makes its picture's folder: demo-out/ on a fresh clone)
     code, out, err = run("demo", "--overlay", str(ov))
     assert code == 0, err
     assert "274.281" in out and "43.875" in out and "(20.000, 25.000, 30.000)" in out

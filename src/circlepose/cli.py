@@ -312,13 +312,14 @@ def _check_size(camera, img, name="image"):
                          f"{camera.width} x {camera.height}")
 
 
-def _picture_path(path):
-    """Refuse, before the work, a picture path that OpenCV has no format for (`ellipses.check_picture_path`)."""
+def _picture_path(path, folder_made=False):
+    """Refuse, before the work, a picture path that OpenCV has no format for, or in a folder that does not exist
+    and that the command does not make (`ellipses.check_picture_path`)."""
     from .ellipses import check_picture_path
 
     if path:
         try:
-            check_picture_path(path)
+            check_picture_path(path, folder_made)
         except OSError as e:
             raise UsageError(str(e)) from None
 
@@ -513,7 +514,7 @@ def cmd_demo(args):
     if args.no_overlay and args.overlay is not None:  # (--overlay was ignored)
         raise UsageError("give --overlay OUT.png or --no-overlay, not both")
     overlay = None if args.no_overlay or args.quick else args.overlay or DEMO_OVERLAY
-    _picture_path(overlay)
+    _picture_path(overlay, folder_made=True)  # (`run_demo` makes its folder: demo-out/ on a fresh clone)
     try:
         return run_demo(as_json=args.json, overlay_path=overlay, experiment=not args.quick)
     except OSError as e:  # (the picture's folder cannot be made or written)

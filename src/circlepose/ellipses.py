@@ -614,15 +614,16 @@ def overlay(image, found, path) -> None:
     save_picture(canvas, path)
 
 
-def check_picture_path(path) -> None:
-    """An OSError where OpenCV has no picture format for ``path``'s extension (its `imwrite` raises there):
-    `save_picture`'s check, which the command line makes before the work."""
+def check_picture_path(path, folder_made=False) -> None:
+    """An OSError where OpenCV has no picture format for ``path``'s extension (its `imwrite` raises there), or
+    its folder does not exist (unless the caller makes it: ``folder_made``): `save_picture`'s check, which the
+    command line makes before the work."""
     import cv2
 
     if not cv2.haveImageWriter(str(path)):
         raise OSError(f"cannot write {path}: no picture format for its extension (.png or .jpg, say)")
     folder = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(folder):  # (imwrite says only False, after the work)
+    if not folder_made and not os.path.isdir(folder):  # (imwrite says only False, after the work)
         raise OSError(f"cannot write {path}: no folder {folder}")
 
 
