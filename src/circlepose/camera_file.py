@@ -75,7 +75,7 @@ def _size(d, default=None):
     if isinstance(res, dict) and "data" in res:  # (written as a matrix)
         res = res["data"]
     if isinstance(res, (list, tuple)) and len(res) == 2 and "width" not in d:
-        d = {**d, "width": _number_or_text(str(res[0])), "height": _number_or_text(str(res[1]))}
+        d = {**d, **{k: _number_or_text(x) if isinstance(x, str) else x for k, x in zip(("width", "height"), res)}}
     out = []
     for key in ("width", "height"):
         v = d.get(key, d.get(f"image_{key}", default))

@@ -146,7 +146,7 @@ def _read_conics_csv(path: str):
     return out
 
 
-def cmd_pose(args) -> dict:
+def cmd_pose(args) -> dict | str:
     from .pose import circle_pose
 
     def solve(conics):
@@ -158,7 +158,7 @@ def cmd_pose(args) -> dict:
     return _one_or_batch(args, solve)
 
 
-def cmd_sphere(args) -> dict:
+def cmd_sphere(args) -> dict | str:
     from .pose import sphere_center
 
     def solve(conics):
@@ -170,7 +170,8 @@ def cmd_sphere(args) -> dict:
 
 
 def _one_or_batch(args, solve):
-    """``--conic``'s result, or for ``--conics FILE.csv`` ``{"results": [...]}``, one per row in order.
+    """``--conic``'s result, or for ``--conics FILE.csv`` the text of ``{"results": [...]}``, one per row in order
+    and one a line.
     ``solve`` (conics (n, 6)) gives their statuses and the result of the k-th. One conic without a result is a
     `UsageError` that says why; in a batch, such a row, or one that could not be read, gets ``{"error": why}``."""
     import numpy as np

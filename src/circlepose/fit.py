@@ -866,7 +866,7 @@ def _least_median_start(p, q_all):
     6-point subsets of them, the one whose median Sampson distance to the points is least (Rousseeuw's least
     median of squares). Two gross outliers among 50 points made Taubin's fit of them all a hyperbola, and
     the robust weights, which start from it, had nothing to start from. Seeded: the same points, the same fit.
-    The medians are taken over at most `ROBUST_SCORED` of the points (memory: 201 x N distances)."""
+    The medians are taken over at most `ROBUST_SCORED` of the points."""
     n = len(p)
     rng = np.random.default_rng(0)
     sets = p[np.array([rng.choice(n, MIN_POINTS, replace=False) for _ in range(ROBUST_SUBSETS)])]
@@ -877,15 +877,24 @@ def _least_median_start(p, q_all):
         return q_all
     if n > ROBUST_SCORED:
         p = p[rng.choice(n, ROBUST_SCORED, replace=False)]
-    # Sampson distances in each ellipse's own frame, scaled to its size (well conditioned wherever it lies).
-    xc, yc, a, b, th = (starts[:, k, None] for k in range(5))
-    c, s = np.cos(th), np.sin(th)
-    u = (c * (p[None, :, 0] - xc) + s * (p[None, :, 1] - yc)) / a
-    v = (-s * (p[None, :, 0] - xc) + c * (p[None, :, 1] - yc)) / b
-    grad = 2 * np.hypot(u / a, v / b)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        d = np.abs(u * u + v * v - 1) / np.where(grad > 0, grad, np.nan)
-    return starts[np.argmin(np.median(np.where(np.isfinite(d), d, np.inf), axis=1))]
+    return starts[np.argmin(_median_sampson(np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1]), starts))]
+
+
+@numba.njit(cache=True)
+def _median_sampson(px, py, starts):
+    """For each ellipse ``starts[h]`` (xc, yc, a, b, angle), the median over the points of their Sampson
+    distance to it, ``|f| / |grad f|`` of ``f = u^2 / a^2 + v^2 / b^2 - 1`` in its own frame (`to_frame`)."""
+    d = np.empty(px.shape[0])
+    out = np.empty(starts.shape[0])
+    for h in range(starts.shape[0]):
+        xc, yc, a, b, th = starts[h, 0], starts[h, 1], starts[h, 2], starts[h, 3], starts[h, 4]
+        ct, st = math.cos(th), math.sin(th)
+        for i in range(px.shape[0]):
+            u, v = to_frame(px[i], py[i], xc, yc, ct, st)
+            gu, gv = u / (a * a), v / (b * b)
+            d[i] = abs(u * gu + v * gv - 1.0) / (2.0 * math.sqrt(gu * gu + gv * gv) + 1e-300)
+        out[h] = np.median(d)
+    return out
 
 
 def _fit_from(p, q, robust, max_iter, correlation_px):
