@@ -1,5 +1,7 @@
 """`locate` end to end on rendered images with known poses; the command line's contract and errors."""
 
+import csv
+import io
 import json
 import math
 
@@ -202,6 +204,7 @@ def test_known_target_layout_ids_and_pose(tmp_path, capsys, tilt):
     for i, r in chosen.items():
         np.testing.assert_allclose([float(r[k]) for k in ("xw", "yw", "zw")], by_id[i]["center_world"], atol=1e-9)
         assert res["circles"][int(r["circle"])]["id"] == i
+    assert {r["outlier"] for r in rows} == {"0"}
 
 
 def test_spheres():
@@ -258,8 +261,23 @@ def test_cli_locate_json_csv_overlay(tmp_path, capsys):
     tfile = tmp_path / "t.json"
     tfile.write_text(json.dumps({"grid": {"rows": 5, "cols": 6, "pitch": 37.0, "radius": 4.0}}))
     assert main(["locate", p, "--camera", cam, "--target", str(tfile), "--format", "csv"]) == 0
-    err = capsys.readouterr().err  # (the CSV has no place for the result's warning)
+    out, err = capsys.readouterr()  # (the CSV has no place for the result's warning)
     assert err.startswith("circlepose: warning: ") and "matches none of the circles" in err
+    rows = list(csv.DictReader(io.StringIO(out)))
+    assert len(rows) == 60 and {r["outlier"] for r in rows} == {"1"} and {r["id"] for r in rows} == {""}
+
+
+def test_csv_notes_say_each_circles_error_and_warning():
+    from circlepose.location import to_csv
+
+    img, truth = seed_plate()
+    res = locate(img, camera_from_dict(truth["camera"]), radius=12.5)
+    res["circles"][0]["warning"] = "w0"
+    res["circles"][1].update(solutions=[], chosen=None, error="e1", warning="w1")
+    rows = list(csv.DictReader(io.StringIO(to_csv(res))))
+    notes = {int(r["circle"]): r["note"] for r in rows}
+    assert notes[0] == "w0" and notes[1] == "e1; w1" and set(notes.values()) == {"w0", "e1; w1", ""}
+    assert sum(r["circle"] == "1" for r in rows) == 1  # (no solutions: one empty row)
 
 
 def test_cli_locate_decodes_the_camera_files_gamma(tmp_path, capsys):

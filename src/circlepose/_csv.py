@@ -16,5 +16,5 @@ def table(result, columns, rows) -> str:
     for r in result["results"] if batch else [result]:
         if "error" not in r:
             for row in rows(r):
-                w.writerow([r["image"]] * batch + row)
+                w.writerow(([r["image"]] if batch else []) + row)
     return buf.getvalue().rstrip("\n")

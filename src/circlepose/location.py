@@ -665,9 +665,11 @@ def overlay(image, camera, result, path) -> None:
 
 
 # ``id``: the target's id with --target (empty where a circle matched none), else the circle's place in the list;
-# ``circle``: always that place.
+# ``circle``: always that place; ``outlier``: 1 where --target or --coplanar left the circle out; ``note``: the
+# circle's warning or error (a CSV has no other place for them).
 CSV_COLUMNS = ["id", "u", "v", "a", "b", "angle_deg", "solution", "chosen", "x", "y", "z", "nx", "ny", "nz",
-               "xw", "yw", "zw", "nxw", "nyw", "nzw", "radius", "x_std", "y_std", "z_std", "normal_std_deg", "circle"]
+               "xw", "yw", "zw", "nxw", "nyw", "nzw", "radius", "x_std", "y_std", "z_std", "normal_std_deg", "circle",
+               "outlier", "note"]
 
 
 def to_csv(result) -> str:
@@ -683,17 +685,18 @@ def _csv_rows(result):
         # (With a target the id is its, which the list's order is not: the rows used to give the place.)
         head = [("" if c["id"] is None else c["id"]) if "id" in c else k, *e["center"], *e["semi_axes"],
                 e["angle_deg"]]
+        tail = [k, int(c.get("outlier", False)), "; ".join(c[n] for n in ("error", "warning") if c.get(n))]
         if "solutions" not in c:  # a sphere
             yield (head + [0, 1] + (c["center"] or [""] * 3) + [""] * 3 + (c["center_world"] or [""] * 3)
-                   + [""] * 8 + [k])
+                   + [""] * 8 + tail)
             continue
         if not c["solutions"]:
-            yield head + [""] * (len(CSV_COLUMNS) - len(head) - 1) + [k]
+            yield head + [""] * (len(CSV_COLUMNS) - len(head) - len(tail)) + tail
         for j, sol in enumerate(c["solutions"]):
             chosen = c["chosen"] == j
             world = (c["center_world"] or [""] * 3) + (c["normal_world"] or [""] * 3) if chosen else [""] * 6
             std = (sol.get("center_std") or [""] * 3) + [sol.get("normal_std_deg", "") or ""]
-            yield head + [j, int(chosen)] + sol["center"] + sol["normal"] + world + [c.get("radius", "")] + std + [k]
+            yield head + [j, int(chosen)] + sol["center"] + sol["normal"] + world + [c.get("radius", "")] + std + tail
 
 
 def _with_target(found, conics, camera, target, radius, facing):
