@@ -601,7 +601,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp.set_defaults(func=cmd_locate)
 
     sp = sub.add_parser("simulate", help="render a synthetic image of circles and spheres, with its ground truth")
-    sp.add_argument("scene", metavar="SCENE.json")
+    sp.add_argument("scene", metavar="SCENE.json", help="camera, target, pose, levels, blur and noise (the keys: "
+                    "'python -m pydoc circlepose.simulate'; an example: examples/seed-plate-scene.json)")
     sp.add_argument("--out", metavar="IMAGE.png", required=True,
                     help="the image; the truth goes to IMAGE.truth.json beside it")
     sp.set_defaults(func=cmd_simulate, _out_is_image=True)

@@ -23,7 +23,8 @@ Scene (JSON or dict)::
      "gamma": 1.0,                         # stored = top (light / top)^(1 / gamma) (default: the camera's)
      "supersample": 16, "psf_oversample": 4, "seed": 0}
 
-From Python, ``camera`` and ``target`` may also be the objects themselves
+Paths in a scene file are taken from the scene file's folder. From Python,
+``camera`` and ``target`` may also be the objects themselves
 (`camera.OpenCVCamera`, `target.Target`).
 
 Levels, noise and blur are the light's; ``gamma`` encodes the noisy light
