@@ -213,6 +213,10 @@ def test_bad_shapes():
     for focal, radius in (("x", 1.0), (1.0, "2"), (1.0, [1.0, "a"])):
         with pytest.raises(ValueError, match=r"(focal|radius) must be a number or an array of them"):
             circle_pose([[1, 0, 1, 0, 0, -0.01]] * 2, focal, radius)
+    # A batch of batches was six rows, flat (and (2, 2, 3, 3) refused): its shape was lost without a word.
+    for bad in ((2, 3, 6), (3, 1, 6), (2, 2, 3, 3)):
+        with pytest.raises(ValueError, match=r"must have shape \(N, 6\) or \(N, 3, 3\)"):
+            circle_pose(np.ones(bad), 1.0, 1.0)
 
 
 def test_ellipse_far_off_axis_in_pixel_like_units():
