@@ -144,3 +144,25 @@ def test_simulate_writes_image_and_truth(tmp_path):
     assert cv2.imread(out["image"], cv2.IMREAD_UNCHANGED).shape == (90, 120)
     truth = json.loads(open(out["truth"]).read())
     assert truth["circles"][0]["radius"] == 10
+
+
+def test_a_circle_reaching_behind_the_lens_plane_is_drawn_and_its_truth_is_json(tmp_path):
+    # A floor ring of 200 mm under the camera, its plane y = 50: one centred 40 mm behind the camera, one 100 mm
+    # in front. Both reach in front of the lens into view; their images are hyperbolas' branches, whose near
+    # edge is where the disc's far rim (z = 160, 300) images: v = Cy + f y / z.
+    cam = {"model": "opencv", "width": 320, "height": 240, "K": [[300, 0, 160], [0, 300, 120], [0, 0, 1]],
+           "dist": [0, 0, 0, 0, 0]}
+    floor = {"R": [[1, 0, 0], [0, 0, -1], [0, 1, 0]], "T": [0, 50, 0]}
+    for z, v_edge in ((-40.0, 120 + 300 * 50 / 160), (100.0, 120 + 300 * 50 / 300)):
+        scene = {"camera": cam, "target": {"circles": [{"id": 0, "center": [0, z, 0], "radius": 200}]},
+                 "target_pose": floor, "noise": 0, "blur_px": 0}
+        json.dump(scene, open(tmp_path / "s.json", "w"))
+        out = simulate(tmp_path / "s.json", tmp_path / "s.png")
+        assert out["circles"] == 1 and "not_in_view" not in out  # (the first was left out, as not in view)
+        with open(tmp_path / "s.truth.json") as fh:
+            truth = json.load(fh, parse_constant=lambda c: pytest.fail(f"{c} in the truth"))
+        c = truth["circles"][0]
+        assert c["ellipse_px"] is None and (c["projected_center_px"] is None) == (z < 0)
+        img, _ = render(scene)
+        covered = (img[0, 160] - img[:, 160].astype(float)) / (img[0, 160] - float(img[-1, 160]))
+        assert abs((img.shape[0] - 0.5 - covered.sum()) - v_edge) < 0.02  # the middle column's edge

@@ -675,7 +675,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _emit(result, out_path):
-    text = result if isinstance(result, str) else json.dumps(result, indent=2)
+    # (A NaN is a bug, not an answer: a traceback, where Python's "NaN" would be JSON that strict parsers refuse.)
+    text = result if isinstance(result, str) else json.dumps(result, indent=2, allow_nan=False)
     if out_path:
         try:
             with open(out_path, "w") as fh:

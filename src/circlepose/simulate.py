@@ -266,8 +266,9 @@ def render(scene: dict, base_dir: str = "."):
             if n_c @ c_c > 0:  # face the camera
                 n_c, n_w = -n_c, -n_w
             r = float(target.radius[i])
-            box = None if c_c[2] <= 0 else _coverage(camera, lambda rays: _inside_circle(rays, c_c, n_c, r),
-                                                     circle_rim(c_c, n_c, r, 720)[0], S, fine, k)
+            # (A circle whose centre is behind the camera may still reach in front of it, into view.)
+            box = _coverage(camera, lambda rays: _inside_circle(rays, c_c, n_c, r), circle_rim(c_c, n_c, r, 720)[0],
+                            S, fine, k)
             if box is None or not box[1].any():
                 truth["not_in_view"]["circles"].append(int(target.ids[i]))
                 continue
@@ -278,12 +279,16 @@ def render(scene: dict, base_dir: str = "."):
             k_img = circle_conic(c_c, n_c, r, camera.focal)
             k_px = transform_conic(k_img, H_px)
             e = conic_to_ellipse(k_px)
+            center_px = camera.project(c_w)
             truth["circles"].append({
                 "id": int(target.ids[i]), "radius": r, "center_cam": c_c.tolist(), "normal_cam": n_c.tolist(),
                 "center_world": c_w.tolist(), "normal_world": n_w.tolist(), "conic_image": k_img.tolist(),
-                "conic_px": k_px.tolist(), "ellipse_px": {"center": e.center.tolist(), "semi_axes": e.semi_axes.tolist(),
-                                                          "angle_deg": float(e.angle_deg)},
-                "projected_center_px": camera.project(c_w).tolist(),
+                "conic_px": k_px.tolist(),
+                # (None where the circle reaches behind the lens's plane: its image is a hyperbola's branch, and
+                # its centre may be behind the camera. They were NaN, which JSON has not got.)
+                "ellipse_px": {"center": e.center.tolist(), "semi_axes": e.semi_axes.tolist(),
+                               "angle_deg": float(e.angle_deg)} if np.isfinite(e.semi_axes).all() else None,
+                "projected_center_px": center_px.tolist() if np.isfinite(center_px).all() else None,
                 "touches_border": bool(touches),
             })
     for sphere_id, (c_w, r) in enumerate(spheres):
@@ -331,7 +336,7 @@ def simulate(scene_path, out_path) -> dict:
     truth_path = os.path.splitext(os.fspath(out_path))[0] + ".truth.json"
     truth["image"] = os.fspath(out_path)
     with open(truth_path, "w", encoding="utf-8") as fh:
-        json.dump(truth, fh, indent=1)
+        json.dump(truth, fh, indent=1, allow_nan=False)
     out = {"image": os.fspath(out_path), "truth": truth_path, "circles": len(truth["circles"]),
            "spheres": len(truth["spheres"])}
     if truth["not_in_view"]["circles"] or truth["not_in_view"]["spheres"]:
