@@ -503,7 +503,10 @@ def cmd_calibrate_images(args) -> dict:
         print(f"circlepose: warning: {why}", file=sys.stderr)
     out = cal.to_dict()
     out["images_used"] = [readable[i] for i in cal.used]
-    out["images_skipped"] = {**{readable[int(i)]: why for i, why in out["images_skipped"].items()}, **unreadable}
+    skipped = {readable[int(i)]: why for i, why in out["images_skipped"].items()}
+    for path, why in skipped.items():  # (the unreadable ones are said above; these were only in the JSON)
+        print(f"circlepose: warning: {path} left out: {why}", file=sys.stderr)
+    out["images_skipped"] = {**skipped, **unreadable}
     return out
 
 

@@ -143,8 +143,11 @@ def test_cli_calibrate_images_skips_a_blank_frame_and_says_why_too_few(tmp_path,
     small = tmp_path / "small.png"
     cv2.imwrite(str(small), np.zeros((240, 320), np.uint8))
     assert main(["calibrate", "images", *paths, "--target", TARGET, "--out", str(tmp_path / "alone.json")]) == 0
+    capsys.readouterr()
     assert main(["calibrate", "images", paths[0], str(blank), *paths[1:], "--target", TARGET,
                  "--out", str(tmp_path / "cam.json")]) == 0
+    # (With --out, the camera file was the only place that said so.)
+    assert f"circlepose: warning: {blank} left out: image is constant" in capsys.readouterr().err
     cam, alone = (json.loads((tmp_path / f"{name}.json").read_text()) for name in ("cam", "alone"))
     assert cam["images_skipped"] == {str(blank): "image is constant: nothing to detect"}
     assert cam["K"] == alone["K"] and cam["rms_px"] == alone["rms_px"]
@@ -152,7 +155,7 @@ def test_cli_calibrate_images_skips_a_blank_frame_and_says_why_too_few(tmp_path,
     assert main(["calibrate", "images", paths[0], str(blank), str(small), paths[1], "--target", TARGET]) == 2
     assert capsys.readouterr().err == (
         "circlepose: error: calibration needs at least 3 images in which the whole grid is found, got 2 (skipped: "
-        f"{blank}: image is constant: nothing to detect; {small}: image size differs from the first image's)\n")
+        f"{blank}: image is constant: nothing to detect; {small}: image is 320 x 240, the first image 640 x 480)\n")
 
 
 def test_a_camera_the_views_without_one_cannot_fix_has_no_std(monkeypatch):
