@@ -86,6 +86,7 @@ def grid_shape(target: Target) -> tuple[int, int, bool]:
 
 
 def target_from_dict(d) -> Target:
+    """A `Target` from a parsed target file (the module's two forms); a `TargetError` that names what is wrong."""
     if not isinstance(d, dict) or ("grid" in d) == ("circles" in d):
         raise TargetError("a target holds either 'grid' or 'circles'")
     refuse_unknown_keys(d, ("grid", "circles"), "", TargetError)
@@ -140,6 +141,7 @@ def target_from_dict(d) -> Target:
 
 
 def load_target(path) -> Target:
+    """Read a target file (JSON, `target_from_dict`); a `TargetError` naming the file and what is wrong."""
     d = read_json(path, "target file", TargetError)
     try:
         return target_from_dict(d)
