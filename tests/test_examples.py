@@ -25,3 +25,22 @@ def test_the_seed_plate_scene_renders_and_is_located(tmp_path, capsys):
     for c in truth["circles"]:
         assert np.dot(by_id[c["id"]]["normal_world"], c["normal_world"]) > np.cos(np.radians(0.2))
     assert (tmp_path / "found.png").stat().st_size > 1000
+
+
+def test_the_readme_recipe_from_your_own_edge_points():
+    # README, "Your own edge points": pixels -> undistorted image plane -> fit -> both poses. The edge points
+    # are a known circle's rim projected through the paper's distorted camera, with 0.05 px of noise.
+    import circlepose
+    from circlepose.forward import circle_rim
+
+    cam = circlepose.load_camera(f"{EXAMPLES}/seed-camera.json")
+    center_w, normal_w = np.array([74.0, 37.0, 0.0]), np.array([0.0, 0.0, 1.0])
+    rim_w = circle_rim(center_w, normal_w, 12.5, 200)[0]
+    edge_uv = cam.project(rim_w) + np.random.default_rng(0).normal(0, 0.05, (200, 2))
+
+    fit = circlepose.fit.fit_ellipse(cam.pixel_to_image(edge_uv))
+    pose = circlepose.circle_pose(fit.conic, cam.focal, radius=12.5)
+    centers_w = [cam.camera_to_world(c) for c in pose.center]
+    k = int(np.argmax([abs(np.dot(cam.R.T @ n, normal_w)) for n in pose.normal]))
+    assert np.linalg.norm(centers_w[k] - center_w) < 0.1
+    assert abs(np.dot(cam.R.T @ pose.normal[k], normal_w)) > np.cos(np.radians(0.5))
