@@ -16,7 +16,9 @@ a window `FALLBACK_SCALE` times wider gives the threshold. Connected
 components (8-connected) of each polarity are kept when their area, their
 moments ellipse (axis ratio, fill ratio ``area / (pi a b)``, close to 1 for
 an ellipse) and their contrast (to a ring around them) pass the limits;
-blobs touching the image border are left out unless asked.
+blobs touching the image border are left out unless asked. A ring (a rim,
+a washer, a marker's band; `_ring_filled`) is taken with its hole filled,
+so that its outer edge is a blob as its hole is.
 """
 
 from __future__ import annotations
@@ -375,6 +377,103 @@ def _median(x, levels):
     return lo if n % 2 else 0.5 * (lo + _kth(x, n // 2, levels))
 
 
+@numba.njit(cache=True)
+def _flood(free, seen, y0, x0, stack):
+    """Marks in ``seen`` the pixels of ``free`` 4-connected to ``(y0, x0)``; their count and coordinate sums."""
+    h, w = free.shape
+    stack[0, 0], stack[0, 1] = y0, x0
+    seen[y0, x0] = True
+    top, n, sy, sx = 1, 0, 0.0, 0.0
+    while top:
+        top -= 1
+        y, x = stack[top, 0], stack[top, 1]
+        n += 1
+        sy += y
+        sx += x
+        for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+            Y, X = y + dy, x + dx
+            if 0 <= Y < h and 0 <= X < w and free[Y, X] and not seen[Y, X]:
+                seen[Y, X] = True
+                stack[top, 0], stack[top, 1] = Y, X
+                top += 1
+    return n, sy, sx
+
+
+RING_OFFSET = 0.25  # a ring's hole: its centroid within this many of the filled blob's minor semi-axes of it
+RING_MISMATCH = 0.1  # a filled ring: the share of its area that its moments ellipse does not share, at most
+
+
+@numba.njit(cache=True)
+def _ring_filled(mine):
+    """Whether ``mine`` is a ring, and then its hole filled: ``(ring, filled, n, cu, cv, cuu, cuv, cvv)``,
+    the filled blob's area and moments (centroid in the box's coordinates).
+
+    A ring has one hole (the pixels not in it that no 4-connected path of such pixels joins to the box's
+    border), about its centre (`RING_OFFSET`), and filled it is an ellipse (`RING_MISMATCH`): a rim's image
+    (a washer, a pipe's end, a marker's band), whose outer ellipse is then a blob; its hole is one of the
+    other polarity. A card with dots printed on it has many holes, and one dot is seldom at its centre;
+    filled, a card passes the fill test (a rectangle has 3 / pi of its moments ellipse's area), but the
+    pixels that it and its moments ellipse do not share are a fifth of it, a digitised ellipse's a few
+    hundredths: left as they are.
+    """
+    h, w = mine.shape
+    free = np.ones((h + 2, w + 2), np.bool_)  # not the blob's; a frame of nothing round the box
+    free[1:h + 1, 1:w + 1] = ~mine
+    seen = np.zeros((h + 2, w + 2), np.bool_)
+    stack = np.empty(((h + 2) * (w + 2), 2), np.int64)
+    _flood(free, seen, 0, 0, stack)
+    outside = seen.copy()
+    holes, n_hole, hy, hx = 0, 0, 0.0, 0.0
+    for y in range(1, h + 1):
+        for x in range(1, w + 1):
+            if free[y, x] and not seen[y, x]:
+                holes += 1
+                if holes > 1:
+                    return False, mine, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+                n_hole, hy, hx = _flood(free, seen, y, x, stack)
+    if holes == 0:
+        return False, mine, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    filled = np.empty((h, w), np.bool_)
+    n, su, sv, suu, suv, svv = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    for y in range(h):
+        for x in range(w):
+            f = not outside[y + 1, x + 1]
+            filled[y, x] = f
+            if f:
+                n += 1.0
+                su += x
+                sv += y
+                suu += x * x
+                suv += x * y
+                svv += y * y
+    cu, cv = su / n, sv / n
+    cuu, cuv, cvv = suu / n - cu * cu, suv / n - cu * cv, svv / n - cv * cv
+    a, b, angle = _moments_ellipse(cuu, cuv, cvv)
+    if math.hypot(hx / n_hole - 1.0 - cu, hy / n_hole - 1.0 - cv) > RING_OFFSET * b:
+        return False, mine, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    # The fill test passes a rectangle (3 / pi of its moments ellipse): the pixels that the filled blob and its
+    # moments ellipse do not share are a fifth of its area, a digitised ellipse's a few hundredths.
+    ct, st = math.cos(angle), math.sin(angle)
+    apart = 0.0
+    for y in range(h):
+        for x in range(w):
+            du, dv = x - cu, y - cv
+            inside = ((ct * du + st * dv) / a) ** 2 + ((ct * dv - st * du) / b) ** 2 <= 1.0
+            apart += inside != filled[y, x]
+    return apart <= RING_MISMATCH * n, filled, n, cu, cv, cuu, cuv, cvv
+
+
+@numba.njit(cache=True, inline="always")
+def _moments_ellipse(cuu, cuv, cvv):
+    """Semi-axes and angle of the moments ellipse (a pixel's own extent adds 1/12), by the closed-form 2 x 2
+    eigenvalues."""
+    cuu += 1.0 / 12.0
+    cvv += 1.0 / 12.0
+    mean, half = 0.5 * (cuu + cvv), math.hypot(0.5 * (cuu - cvv), cuv)
+    return 2.0 * math.sqrt(mean + half), 2.0 * math.sqrt(max(mean - half, 1e-12)), 0.5 * math.atan2(2.0 * cuv,
+                                                                                                    cuu - cvv)
+
+
 @numba.njit(cache=True, nogil=True)
 def _select(img, mask, labels, n, p):
     """The components that pass the limits ``p`` (see `detect_blobs`): rows of
@@ -396,17 +495,17 @@ def _select(img, mask, labels, n, p):
         cu, cv, cuu, cuv, cvv, inside, outside, mine = _blob_stats(img, labels, k, V0, V1, U0, U1, levels)
         if not np.isfinite(inside + outside):  # no core or no ring
             continue
-        # The moments ellipse (a pixel's own extent adds 1/12), by the closed-form 2 x 2 eigenvalues.
-        cuu += 1.0 / 12.0
-        cvv += 1.0 / 12.0
-        mean, half = 0.5 * (cuu + cvv), math.hypot(0.5 * (cuu - cvv), cuv)
-        a, b = 2.0 * math.sqrt(mean + half), 2.0 * math.sqrt(max(mean - half, 1e-12))
+        a, b, angle = _moments_ellipse(cuu, cuv, cvv)
+        if area / (math.pi * a * b) < 1 - fill_tolerance:  # a ring? Its hole filled, the outer ellipse's
+            ring, filled, n_f, fu, fv, fuu, fuv, fvv = _ring_filled(mine)
+            if ring:  # (the levels stay the ring's own: its core, and the pixels round it)
+                mine, area, cu, cv = filled, n_f, fu + U0, fv + V0
+                a, b, angle = _moments_ellipse(fuu, fuv, fvv)
         if b / a < min_axis_ratio or abs(area / (math.pi * a * b) - 1) > fill_tolerance:
             continue
         if abs(outside - inside) < min_contrast:
             continue
-        out[m] = np.array([k, V0, V1, U0, U1, area, cu, cv, a, b, 0.5 * math.atan2(2.0 * cuv, cuu - cvv), inside,
-                           outside], dtype=np.float64)
+        out[m] = np.array([k, V0, V1, U0, U1, area, cu, cv, a, b, angle, inside, outside], dtype=np.float64)
         masks.append(mine)
         m += 1
     return out[:m], masks[1:]
