@@ -104,3 +104,27 @@ def test_pooling_is_opencvs_subsampled_filters(H, W, f, dtype, seed):
     assert hi.dtype == img.dtype
     np.testing.assert_array_equal(hi, cv2.dilate(img, k)[::f, ::f])
     np.testing.assert_array_equal(lo, cv2.erode(img, k)[::f, ::f])
+
+
+def test_a_ring_is_a_blob_with_its_hole_and_a_card_with_one_dot_is_not():
+    def blobs(draw):
+        img = np.full((240, 320), 30, np.uint8)
+        draw(img)
+        return sorted((c.polarity, *np.round(c.axes).tolist()) for c in detect_blobs(cv2.GaussianBlur(img, (0, 0), 0.8)))
+
+    def ring(img):
+        cv2.circle(img, (160, 120), 60, 200, -1)
+        cv2.circle(img, (160, 120), 40, 30, -1)
+
+    def card(img):  # filled, a card's rectangle passes the fill test (3 / pi): it is not a ring
+        cv2.rectangle(img, (60, 50), (260, 190), 200, -1)
+        cv2.circle(img, (160, 120), 40, 30, -1)
+
+    def two_holes(img):
+        cv2.circle(img, (160, 120), 60, 200, -1)
+        cv2.circle(img, (140, 120), 12, 30, -1)
+        cv2.circle(img, (180, 120), 12, 30, -1)
+
+    assert blobs(ring) == [("bright", 60, 60), ("dark", 40, 40)]
+    assert blobs(card) == [("dark", 40, 40)]
+    assert blobs(two_holes) == [("dark", 12, 12), ("dark", 12, 12)]
