@@ -572,3 +572,23 @@ def test_a_big_grid_is_labelled_from_a_sample_of_its_circles():
     assert len(true) > SAMPLE_CIRCLES and len(res["circles"]) >= 0.9 * len(true)
     for c in res["circles"]:
         assert c["id"] is not None and np.linalg.norm(np.subtract(c["ellipse"]["center"], true[c["id"]])) < 0.5
+
+
+def test_a_target_too_small_to_match_is_refused_and_too_few_circles_said(tmp_path, capsys):
+    # Both said "the target's layout matches none of the circles: check its pitch and radii" (the command
+    # line, a traceback once the library refused it).
+    img, truth = seed_plate()
+    cam = camera_from_dict(truth["camera"])
+    washer = {"circles": [{"id": 0, "center": [0, 0, 0], "radius": 12.5}, {"id": 1, "center": [0, 0, 0], "radius": 6}]}
+    rings = {"circles": [{"id": k, "center": [0, 0, 0], "radius": 12.5 - 3 * k} for k in range(4)]}
+    for t, has in ((washer, "2 circles"), (rings, "4 circles, all at one centre"),
+                   ({"circles": washer["circles"][:1]}, "1 circle")):
+        with pytest.raises(ValueError, match=f"matched by 3 or more of its circles, .*this one has {has}"):
+            locate(img, cam, target=t)
+    p, cam_file = _files(tmp_path, img, truth)
+    (tmp_path / "washer.json").write_text(json.dumps(washer))
+    assert main(["locate", p, "--camera", cam_file, "--target", str(tmp_path / "washer.json")]) == 2
+    assert capsys.readouterr().err.startswith(f"circlepose: error: {tmp_path / 'washer.json'}: a target is matched by 3")
+    grid = {"grid": {"rows": 5, "cols": 6, "pitch": 37.0, "radius": 12.5}}
+    crop = locate(img[:150, :250], camera_from_dict({**truth["camera"], "width": 250, "height": 150}), target=grid)
+    assert len(crop["circles"]) == 2 and crop["warning"] == "2 circles found: the target's layout is matched by 3 or more"

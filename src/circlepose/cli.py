@@ -382,7 +382,7 @@ def cmd_ellipses(args):
 
 def cmd_locate(args):
     from .ellipses import ImageError
-    from .location import locate, overlay, to_csv
+    from .location import check_matchable, locate, overlay, to_csv
 
     camera = _load_camera_arg(args.camera)
     params = _detect_params(args)
@@ -404,6 +404,11 @@ def cmd_locate(args):
     if args.handedness is not None and args.target is None:  # (it was ignored)
         raise UsageError("--handedness goes with --target")
     target = _load_target_arg(args.target) if args.target is not None else None
+    if target is not None:
+        try:
+            check_matchable(target)
+        except ValueError as e:
+            raise UsageError(f"{args.target}: {e}") from None
     if args.sphere and (args.second is not None or args.coplanar):
         raise UsageError("--sphere does not combine with --second or --coplanar")
     if args.second is not None and args.coplanar:

@@ -321,6 +321,16 @@ def _spread(points, k):
     return np.array(chosen)
 
 
+def check_matchable(target):
+    """``target``, or a ValueError where `_match_target` cannot match it: it needs 3 of the layout's circles,
+    and pairs of them apart. (Such a target said "matches none of the circles: check its pitch and radii".)"""
+    if len(target) < 3 or np.ptp(target.center, axis=0).max() == 0:
+        kind = "circles, all at one centre" if len(target) >= 3 else "circle" if len(target) == 1 else "circles"
+        raise ValueError(f"a target is matched by 3 or more of its circles, not all at one centre (this one has "
+                         f"{len(target)} {kind}): locate such circles with their radius instead")
+    return target
+
+
 def _match_target(target, centers, normals, valid, prefer=None, sizes=None, facing=-1.0):
     """Ids of the detected circles from the target's layout, with no pose known.
 
@@ -495,7 +505,7 @@ def locate(image, camera, radius=None, *, coplanar=False, second=None, shift=Non
     if camera is None:  # (without one no ellipse has an image-plane conic: the result would be empty)
         raise TypeError("locate needs the camera (a TsaiCamera or OpenCVCamera, a camera file's dict or its path)")
     camera = as_camera(camera)
-    target = None if target is None else as_target(target)
+    target = None if target is None else check_matchable(as_target(target))
     if (radius is not None or target is None and (second is None or sphere)) and not _positive(radius):
         # (Every circle's pose would carry the same error: the call's, not theirs. Two views measure the radius.)
         raise ValueError(f"radius must be a finite number > 0 (or give a target, whose circles have theirs), "
@@ -740,7 +750,10 @@ def _with_target(found, conics, camera, target, radius, facing):
                                  "t_world_from_target": _vec(camera.R.T @ (t - camera.T)),
                                  "matched": len(matched),
                                  "ids_ambiguous": bool(ambiguous)}
-    elif out:  # (every circle an outlier, and nothing said why)
+    elif len(out) < 3:
+        result["warning"] = (f"{len(out)} circle{'s' * (len(out) != 1)} found: the target's layout is matched by 3 "
+                             "or more")
+    else:  # (every circle an outlier, and nothing said why)
         result["warning"] = ("the target's layout matches none of the circles found: check its pitch and radii "
                              "against the printed target (and --handedness)")
     return result
