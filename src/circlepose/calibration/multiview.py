@@ -268,7 +268,8 @@ def calibrate_images(images, target, passes: int = 3, handedness: str = "front",
     shapes = [None if img is None else np.shape(img)[:2][::-1] for img in images]
     size = next((s for s in shapes if s is not None), (0, 0))
     sized = [i for i, s in enumerate(shapes) if s == size]
-    skipped = {i: unreadable.get(i, f"image is {shapes[i][0]} x {shapes[i][1]}, the first image {size[0]} x {size[1]}")
+    skipped = {i: unreadable[i] if i in unreadable else
+               f"image is {shapes[i][0]} x {shapes[i][1]}, the first image {size[0]} x {size[1]}"
                for i in sorted(set(range(len(images))) - set(sized))}
 
     def ellipses(i):
