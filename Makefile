@@ -35,6 +35,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_tsai_image.py
 	$(BIN)/python benchmarks/bench_locate.py
 	$(BIN)/python benchmarks/bench_fit.py
+	$(BIN)/python benchmarks/bench_concentric.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis

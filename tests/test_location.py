@@ -579,16 +579,91 @@ def test_a_target_too_small_to_match_is_refused_and_too_few_circles_said(tmp_pat
     # line, a traceback once the library refused it).
     img, truth = seed_plate()
     cam = camera_from_dict(truth["camera"])
-    washer = {"circles": [{"id": 0, "center": [0, 0, 0], "radius": 12.5}, {"id": 1, "center": [0, 0, 0], "radius": 6}]}
-    rings = {"circles": [{"id": k, "center": [0, 0, 0], "radius": 12.5 - 3 * k} for k in range(4)]}
-    for t, has in ((washer, "2 circles"), (rings, "4 circles, all at one centre"),
-                   ({"circles": washer["circles"][:1]}, "1 circle")):
-        with pytest.raises(ValueError, match=f"matched by 3 or more of its circles, .*this one has {has}"):
+    pair = {"circles": [{"id": 0, "center": [0, 0, 0], "radius": 12.5},
+                        {"id": 1, "center": [37, 0, 0], "radius": 12.5}]}
+    for t, msg in ((pair, "matched by 3 or more of its circles, or by 2 or more about one centre .this one has 2 "
+                          "circles apart"),
+                   ({"circles": pair["circles"][:1]}, "this one has 1 circle apart"),
+                   ({"circles": [pair["circles"][0], {**pair["circles"][0], "id": 1}]}, "radii of their own"),
+                   ({"circles": [pair["circles"][0], {"id": 1, "center": [0, 0, 0], "radius": 6, "normal": [0, 1, 0]}]},
+                    "must share the normal")):
+        with pytest.raises(ValueError, match=msg):
             locate(img, cam, target=t)
     p, cam_file = _files(tmp_path, img, truth)
-    (tmp_path / "washer.json").write_text(json.dumps(washer))
-    assert main(["locate", p, "--camera", cam_file, "--target", str(tmp_path / "washer.json")]) == 2
-    assert capsys.readouterr().err.startswith(f"circlepose: error: {tmp_path / 'washer.json'}: a target is matched by 3")
+    (tmp_path / "pair.json").write_text(json.dumps(pair))
+    assert main(["locate", p, "--camera", cam_file, "--target", str(tmp_path / "pair.json")]) == 2
+    assert capsys.readouterr().err.startswith(f"circlepose: error: {tmp_path / 'pair.json'}: a target is matched by 3")
     grid = {"grid": {"rows": 5, "cols": 6, "pitch": 37.0, "radius": 12.5}}
     crop = locate(img[:150, :250], camera_from_dict({**truth["camera"], "width": 250, "height": 150}), target=grid)
-    assert len(crop["circles"]) == 2 and crop["warning"] == "2 circles found: the target's layout is matched by 3 or more"
+    assert len(crop["circles"]) == 2
+    assert crop["warning"] == "2 circles found: the target's layout is matched by 3 or more"
+
+
+def _washer(R_world_from_target, T, radii=(40.0, 30.0), noise=1.0, seed=1):
+    """A bright ring (a washer) rendered exactly: the outer disc's coverage less the inner one's."""
+    cam = {"model": "opencv", "width": 320, "height": 240, "K": [[400, 0, 160], [0, 400, 120], [0, 0, 1]],
+           "dist": [0] * 5}
+    cover = []
+    for r in radii:
+        img, truth = render({"camera": cam, "target": {"circles": [{"id": 0, "center": [0, 0, 0], "radius": r}]},
+                             "target_pose": {"R": R_world_from_target, "T": T}, "noise": 0, "blur_px": 0.7,
+                             "bit_depth": 16, "polarity": "bright", "background": 0, "foreground": 65535})
+        cover.append(img / 65535.0)
+    img = 20 + 170 * (cover[0] - cover[1]) + np.random.default_rng(seed).normal(0, noise, cover[0].shape)
+    return img, camera_from_dict(cam), truth["circles"][0]
+
+
+def test_a_washers_two_edges_choose_its_pose(tmp_path, capsys):
+    # Concentric circles' false solutions do not share a centre: 2 mm apart here, their errors 0.01 mm.
+    from tests.scenes import rot_x
+
+    img, cam, truth = _washer(rot_x(35.0), [3.0, -2.0, 300.0])
+    washer = {"circles": [{"id": 7, "center": [0, 0, 0], "radius": 40.0},
+                          {"id": 8, "center": [0, 0, 0], "radius": 30.0}]}
+    res = locate(img, cam, target=washer)
+    assert "warning" not in res and sorted(c["id"] for c in res["circles"]) == [7, 8]
+    for c in res["circles"]:
+        assert np.linalg.norm(np.subtract(c["center_world"], truth["center_world"])) < 0.05  # measured 0.014
+        assert np.dot(c["normal_world"], truth["normal_world"]) > np.cos(np.radians(0.1))
+        assert c["solutions"][c["chosen"]]["normal"] == c["normal_world"]  # (the camera is the world)
+    tp = res["target_pose"]
+    np.testing.assert_allclose(tp["t_cam_from_target"], truth["center_cam"], atol=0.05)
+    # The target's +z faces away from the camera (handedness "back"); its turn about it is not known.
+    assert np.dot(np.array(tp["R_cam_from_target"])[:, 2], truth["normal_cam"]) < -np.cos(np.radians(0.1))
+    assert tp["turn_about_normal"] is None and tp["matched"] == 2
+    # A layout with a third edge that is not in the image: the two found take the radii that fit them.
+    three = {"circles": [{"id": k, "center": [0, 0, 0], "radius": r} for k, r in enumerate((50.0, 40.0, 30.0))]}
+    assert sorted(c["id"] for c in locate(img, cam, target=three)["circles"]) == [1, 2]
+    # Radii in another ratio put the two centres at depths apart: no circle of the layout is found.
+    wrong = locate(img, cam, target={"circles": [{**washer["circles"][0]}, {**washer["circles"][1], "radius": 35.0}]})
+    assert "check the radii" in wrong["warning"] and all(c["outlier"] for c in wrong["circles"])
+    # From the command line, with its CSV.
+    p, cam_file = tmp_path / "w.png", tmp_path / "cam.json"
+    import cv2
+
+    cv2.imwrite(str(p), np.clip(np.rint(img), 0, 255).astype(np.uint8))
+    cam_file.write_text(json.dumps(cam.to_dict()))
+    (tmp_path / "washer.json").write_text(json.dumps(washer))
+    capsys.readouterr()
+    assert main(["locate", str(p), "--camera", str(cam_file), "--target", str(tmp_path / "washer.json"),
+                 "--format", "csv"]) == 0
+    rows = list(csv.DictReader(io.StringIO(capsys.readouterr().out)))
+    assert sorted((r["id"], r["chosen"], r["outlier"]) for r in rows) == [("7", "0", "0"), ("7", "1", "0"),
+                                                                          ("8", "0", "0"), ("8", "1", "0")]
+    assert sum(r["chosen"] == "1" for r in rows) == 2
+
+
+def test_a_washer_whose_views_do_not_tell_is_left_unchosen_not_guessed():
+    # Nearly head-on at 1000 mm the two poses fit alike; turned 20 degrees at 1500 mm they do not.
+    from tests.scenes import rot_x
+
+    washer = {"circles": [{"id": 0, "center": [0, 0, 0], "radius": 40.0},
+                          {"id": 1, "center": [0, 0, 0], "radius": 30.0}]}
+    img, cam, truth = _washer(rot_x(5.0), [3.0, -2.0, 1000.0])
+    res = locate(img, cam, target=washer)
+    assert "no solution is chosen" in res["warning"] and "target_pose" not in res
+    assert sorted(c["id"] for c in res["circles"]) == [0, 1] and all(c["chosen"] is None for c in res["circles"])
+    img, cam, truth = _washer(rot_x(20.0), [3.0, -2.0, 1500.0])
+    res = locate(img, cam, target=washer)
+    for c in res["circles"]:
+        assert np.dot(c["normal_world"], truth["normal_world"]) > np.cos(np.radians(1.0))

@@ -593,7 +593,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="circle (or sphere) radius, in the world's unit; with --target, that of the circles the "
                          "target does not have")
     sp.add_argument("--coplanar", action="store_true", help="all circles on one plane: resolves the two-fold ambiguity")
-    sp.add_argument("--target", metavar="T.json", help="the circles' known layout: ids, solutions and the target's pose")
+    sp.add_argument("--target", metavar="T.json",
+                    help="the circles' known layout: ids, solutions and the target's pose (or circles about one "
+                         "centre: a washer's, a rim's or a ring marker's edges)")
     sp.add_argument("--handedness", choices=("front", "back"),
                     help="with --target: its +z points toward the camera (front, as calibrate images has it) or "
                          "away (back, default)")

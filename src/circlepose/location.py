@@ -21,6 +21,11 @@ ambiguity resolved when there is information to resolve it:
   solution from the target's plane, and the target's pose, matched in the
   image, where small dots' own depths (a few percent off) do not enter. The
   target's normals face away from the camera unless ``handedness="front"``.
+  A target of circles about one centre (a washer's or a rim's edges, a ring
+  marker) is matched to nested ellipses instead (`_with_concentric`): the
+  true solutions of concentric circles share the centre and the normal, the
+  false ones do not quite (`pose.concentric`); its turn about the normal is
+  not known.
 - nothing: both solutions, ``chosen: null``.
 
 Each single-view solution also carries how well the image fixes it:
@@ -321,13 +326,21 @@ def _spread(points, k):
     return np.array(chosen)
 
 
+def _concentric(target) -> bool:
+    return len(target) > 1 and np.ptp(target.center, axis=0).max() == 0
+
+
 def check_matchable(target):
-    """``target``, or a ValueError where `_match_target` cannot match it: it needs 3 of the layout's circles,
-    and pairs of them apart. (Such a target said "matches none of the circles: check its pitch and radii".)"""
-    if len(target) < 3 or np.ptp(target.center, axis=0).max() == 0:
-        kind = "circles, all at one centre" if len(target) >= 3 else "circle" if len(target) == 1 else "circles"
-        raise ValueError(f"a target is matched by 3 or more of its circles, not all at one centre (this one has "
-                         f"{len(target)} {kind}): locate such circles with their radius instead")
+    """``target``, or a ValueError where it cannot be matched: `_match_target` needs 3 of the layout's circles,
+    and pairs of them apart; `_with_concentric`, 2 or more about one centre, on one plane, of other radii.
+    (Such targets said "matches none of the circles: check its pitch and radii".)"""
+    if _concentric(target):
+        if np.ptp(target.normal, axis=0).max() > 1e-9 or len(np.unique(target.radius)) < len(target):
+            raise ValueError("a target's concentric circles must share the normal and have radii of their own")
+    elif len(target) < 3:
+        raise ValueError(f"a target is matched by 3 or more of its circles, or by 2 or more about one centre (this "
+                         f"one has {len(target)} circle{'s' * (len(target) > 1)} apart): locate such circles with "
+                         "their radius instead")
     return target
 
 
@@ -531,7 +544,10 @@ def locate(image, camera, radius=None, *, coplanar=False, second=None, shift=Non
         return {"circles": []}
     conics = np.array([f["conic_image"] for f in found])
     if target is not None:
-        return _with_target(found, conics, camera, target, radius, 1.0 if handedness == "front" else -1.0)
+        facing = 1.0 if handedness == "front" else -1.0
+        if _concentric(target):
+            return _with_concentric(found, conics, camera, target, radius, facing)
+        return _with_target(found, conics, camera, target, radius, facing)
     if second is not None:
         return {"circles": _two_view(found, conics, camera, second, shift, polarity, params, threads)}
     pose = circle_pose(conics, camera.focal, radius)
@@ -756,4 +772,93 @@ def _with_target(found, conics, camera, target, radius, facing):
     else:  # (every circle an outlier, and nothing said why)
         result["warning"] = ("the target's layout matches none of the circles found: check its pitch and radii "
                              "against the printed target (and --handedness)")
+    return result
+
+
+CONCENTRIC_OFFSET = 0.6  # nested ellipses about one centre: theirs within this many of the inner's minor semi-axis
+CONCENTRIC_MISFIT = 1000.0  # chi2 per degree of freedom beyond which nested circles are not the target's
+
+
+def _nested_groups(found):
+    """Each detected ellipse with those nested in it about its centre (`CONCENTRIC_OFFSET` of the inner one's
+    minor semi-axis, + 1 px: perspective moves concentric circles' image centres apart, to half of it at
+    80 degrees from 150 mm), as lists of indices, largest first, of two or more."""
+    c = np.array([f["center"] for f in found])
+    ab = np.array([f["semi_axes"] for f in found])
+    t = np.radians([f["angle_deg"] for f in found])
+    groups = []
+    for o in range(len(found)):
+        d = c - c[o]
+        u, v = d[:, 0] * np.cos(t[o]) + d[:, 1] * np.sin(t[o]), d[:, 1] * np.cos(t[o]) - d[:, 0] * np.sin(t[o])
+        inside = (u / ab[o, 0]) ** 2 + (v / ab[o, 1]) ** 2 < 1
+        near = np.linalg.norm(d, axis=1) <= CONCENTRIC_OFFSET * ab[:, 1] + 1.0
+        members = [o] + [j for j in np.argsort(-ab[:, 0]) if j != o and ab[j, 0] < ab[o, 0] and inside[j] and near[j]]
+        if len(members) > 1:
+            groups.append(members)
+    return groups
+
+
+def _with_concentric(found, conics, camera, target, radius, facing):
+    """A target of circles about one centre (`pose.concentric`): the nested ellipses that, given the layout's
+    radii in order of size, agree best on one pose; its turn about the normal is not known."""
+    from itertools import combinations
+
+    from .pose.concentric import concentric_choice, shared_pose
+
+    pose = circle_pose(conics, camera.focal, 1.0)  # (a circle's poses scale with its radius)
+    std = _pose_std(found, camera, 1.0, pose)
+    known = [std[0][i][0] is not None for i in range(len(found))]  # (deviations unknown: no chi2)
+    c_std = np.maximum([[[1.0] * 3 if s is None else s for s in row] for row in std[0]], 1e-12)
+    n_std = np.maximum([[1.0 if s is None else s for s in row] for row in std[1]], 1e-12)
+    rows = np.argsort(-target.radius)  # the layout's circles, largest first
+    best = None  # (members, their target rows, choice, chi2): the most circles, then the least chi2
+    for group in _nested_groups(found):
+        group = [i for i in group if known[i]]
+        for s in range(min(len(group), len(target)), 1, -1):
+            if best is not None and s < len(best[0]):
+                break
+            for members in combinations(group, s):
+                for picked in combinations(rows, s):
+                    m, r = list(members), target.radius[list(picked)]
+                    choice, chi2, _ = concentric_choice(pose.center[m], pose.normal[m], pose.valid[m], c_std[m],
+                                                        n_std[m], r)
+                    if chi2 <= CONCENTRIC_MISFIT * 5 * (s - 1) and (best is None or s > len(best[0]) or chi2 < best[3]):
+                        best = (m, list(picked), choice, chi2)
+    members, picked, choice = best[:3] if best is not None else ([], [], None)
+    out = []
+    for i, f in enumerate(found):
+        rec = _ellipse_part(f)
+        k = members.index(i) if i in members else None
+        row = None if k is None else picked[k]
+        rec["id"] = None if row is None else int(target.ids[row])
+        r = float(target.radius[row]) if row is not None else radius or float(np.median(target.radius))
+        rec["solutions"] = _solutions(pose, i, std, r)
+        s = None if k is None or choice is None else choice[k]
+        rec["chosen"] = None if s is None else int(pose.valid[i, :s].sum())
+        rec["center_world"] = None if s is None else _vec(camera.camera_to_world(r * pose.center[i, s]))
+        rec["normal_world"] = None if s is None else _vec(camera.R.T @ pose.normal[i, s])
+        if row is None:
+            rec["outlier"] = True
+        out.append(rec)
+    result = {"circles": out}
+    if best is None:
+        result["warning"] = (f"no nested circles found that agree on one pose with the target's radii (its "
+                             f"{len(target)} circles about one centre choose their pose together): check the radii")
+    elif choice is None:
+        result["warning"] = ("the concentric circles' two poses fit them alike (too far or too head-on for "
+                             "perspective to tell them apart): no solution is chosen")
+    else:
+        r = target.radius[picked][:, None]
+        center, normal = shared_pose(r * pose.center[members, choice], pose.normal[members, choice],
+                                     r * c_std[members, choice], n_std[members, choice])
+        z = facing * normal
+        # Its turn about the normal is not known: x is the camera's x (y, where the normal is nearly x) on its plane.
+        x = np.eye(3)[int(abs(z[0]) > 0.9)]
+        x = (x - (x @ z) * z) / np.linalg.norm(x - (x @ z) * z)
+        R = np.stack([x, np.cross(z, x), z], axis=1)
+        t = center - R @ target.center[0]
+        result["target_pose"] = {"R_cam_from_target": R.tolist(), "t_cam_from_target": _vec(t),
+                                 "R_world_from_target": (camera.R.T @ R).tolist(),
+                                 "t_world_from_target": _vec(camera.R.T @ (t - camera.T)), "matched": len(members),
+                                 "ids_ambiguous": False, "turn_about_normal": None}
     return result
