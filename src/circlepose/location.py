@@ -792,9 +792,9 @@ def _nested_groups(found):
         u, v = d[:, 0] * np.cos(t[o]) + d[:, 1] * np.sin(t[o]), d[:, 1] * np.cos(t[o]) - d[:, 0] * np.sin(t[o])
         inside = (u / ab[o, 0]) ** 2 + (v / ab[o, 1]) ** 2 < 1
         near = np.linalg.norm(d, axis=1) <= CONCENTRIC_OFFSET * ab[:, 1] + 1.0
-        members = [o] + [j for j in np.argsort(-ab[:, 0]) if j != o and ab[j, 0] < ab[o, 0] and inside[j] and near[j]]
-        if len(members) > 1:
-            groups.append(members)
+        nested = np.nonzero((ab[:, 0] < ab[o, 0]) & inside & near)[0]
+        if len(nested):
+            groups.append([o, *nested[np.argsort(-ab[nested, 0], kind="stable")].tolist()])
     return groups
 
 
