@@ -451,8 +451,6 @@ def _ring_filled(mine):
     a, b, angle = _moments_ellipse(cuu, cuv, cvv)
     if math.hypot(hx / n_hole - 1.0 - cu, hy / n_hole - 1.0 - cv) > RING_OFFSET * b:
         return False, mine, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
-    # The fill test passes a rectangle (3 / pi of its moments ellipse): the pixels that the filled blob and its
-    # moments ellipse do not share are a fifth of its area, a digitised ellipse's a few hundredths.
     ct, st = math.cos(angle), math.sin(angle)
     apart = 0.0
     for y in range(h):

@@ -725,6 +725,13 @@ def _csv_rows(result):
             yield head + [j, int(chosen)] + sol["center"] + sol["normal"] + world + [c.get("radius", "")] + std + tail
 
 
+def _target_pose(camera, R, t, matched, ambiguous):
+    """The result's ``target_pose`` of ``X_cam = R X_target + t``, in the camera's and the world's frames."""
+    return {"R_cam_from_target": R.tolist(), "t_cam_from_target": _vec(t),
+            "R_world_from_target": (camera.R.T @ R).tolist(), "t_world_from_target": _vec(camera.R.T @ (t - camera.T)),
+            "matched": matched, "ids_ambiguous": bool(ambiguous)}
+
+
 def _with_target(found, conics, camera, target, radius, facing):
     # The layout's own radii size the hypotheses: a call's radius that differs (a diameter given for a radius)
     # matched nothing. It sizes only the circles that the layout does not have.
@@ -761,11 +768,7 @@ def _with_target(found, conics, camera, target, radius, facing):
     if R is not None:
         if len(matched) >= 4:  # refit on every matched circle's chosen centre
             R, t = _refit_pose(target.center[[a for a, _ in matched]], np.array([b for _, b in matched]), R, t)
-        result["target_pose"] = {"R_cam_from_target": R.tolist(), "t_cam_from_target": _vec(t),
-                                 "R_world_from_target": (camera.R.T @ R).tolist(),
-                                 "t_world_from_target": _vec(camera.R.T @ (t - camera.T)),
-                                 "matched": len(matched),
-                                 "ids_ambiguous": bool(ambiguous)}
+        result["target_pose"] = _target_pose(camera, R, t, len(matched), ambiguous)
     elif len(out) < 3:
         result["warning"] = (f"{len(out)} circle{'s' * (len(out) != 1)} found: the target's layout is matched by 3 "
                              "or more")
@@ -857,8 +860,5 @@ def _with_concentric(found, conics, camera, target, radius, facing):
         x = (x - (x @ z) * z) / np.linalg.norm(x - (x @ z) * z)
         R = np.stack([x, np.cross(z, x), z], axis=1)
         t = center - R @ target.center[0]
-        result["target_pose"] = {"R_cam_from_target": R.tolist(), "t_cam_from_target": _vec(t),
-                                 "R_world_from_target": (camera.R.T @ R).tolist(),
-                                 "t_world_from_target": _vec(camera.R.T @ (t - camera.T)), "matched": len(members),
-                                 "ids_ambiguous": False, "turn_about_normal": None}
+        result["target_pose"] = {**_target_pose(camera, R, t, len(members), False), "turn_about_normal": None}
     return result

@@ -18,7 +18,7 @@ def conic_rows(conics):
     single = c.shape in ((6,), (3, 3))
     # ((2, 3, 6) was taken as six rows: a batch of batches comes back flat, so its shape is the caller's to undo.)
     if not (single or (c.ndim == 2 and c.shape[1] == 6) or (c.ndim == 3 and c.shape[1:] == (3, 3))):
-        hint = f" (a batch of batches: reshape it to (-1, {c.shape[-1]}) first)" if c.ndim > 2 and c.shape[-1] == 6 else ""
+        hint = " (a batch of batches: reshape it to (-1, 6) first)" if c.ndim > 2 and c.shape[-1] == 6 else ""
         raise ValueError(f"conics must have shape (N, 6) or (N, 3, 3), got {c.shape}{hint}")
     coeffs = as_conic_coefficients(c.astype(float, copy=False))
     return np.ascontiguousarray(coeffs.reshape(-1, 6)), single
