@@ -2,8 +2,8 @@
 
     .venv/bin/python benchmarks/bench_concentric.py [--trials N] [--seed S]
 
-A bright ring of 40 and 30 mm radius (its outer disc's exact coverage less
-the inner one's, blur 0.7 px, noise 1 grey level) 250, 500 or 1000 mm from a
+A bright ring of 40 and 30 mm radius (rendered exactly: `simulate`'s nested
+circles alternate; blur 0.7 px, noise 1 grey level) 250, 500 or 1000 mm from a
 320 x 240 camera of focal length 400 px, turned 2-70 degrees from head-on
 about a random direction, off the axis by up to a tenth of its distance;
 located with a concentric target (`circlepose.locate`, `pose/concentric.py`).
@@ -45,13 +45,10 @@ def main():
         Rz = np.array([[np.cos(spin), -np.sin(spin), 0], [np.sin(spin), np.cos(spin), 0], [0, 0, 1]])
         pose = {"R": (Rz @ np.array(rot_x(tilt))).tolist(),
                 "T": [rng.uniform(-0.1, 0.1) * dist, rng.uniform(-0.08, 0.08) * dist, dist]}
-        cover = []
-        for c in WASHER["circles"]:
-            img, truth = render({"camera": CAMERA, "target": {"circles": [{**c, "id": 0}]}, "target_pose": pose,
-                                 "noise": 0, "blur_px": 0.7, "bit_depth": 16, "polarity": "bright", "background": 0,
-                                 "foreground": 65535, "supersample": 8})
-            cover.append(img / 65535.0)
-        img = 20 + 170 * (cover[0] - cover[1]) + rng.normal(0, 1.0, cover[0].shape)
+        img, truth = render({"camera": CAMERA, "target": WASHER, "target_pose": pose, "noise": 0, "blur_px": 0.7,
+                             "bit_depth": 16, "polarity": "bright", "background": 0, "foreground": 65535,
+                             "supersample": 8})
+        img = 20 + 170.0 * (img / 65535.0) + rng.normal(0, 1.0, img.shape)
         t = time.perf_counter()
         res = locate(img, camera, target=WASHER)
         seconds.append(time.perf_counter() - t)

@@ -505,25 +505,20 @@ def test_a_misfitting_edge_is_said_not_hidden(tmp_path):
 @pytest.mark.parametrize("width", [6.0, 20.0])
 def test_a_rims_ring_gives_both_its_ellipses(polarity, width):
     # A ring (a washer, a pipe's end) on a plane turned 35 degrees: its outer edge was no blob (the ring's
-    # pixels fill a third of their moments ellipse), so only the hole was found. Rendered as the outer
-    # disc's coverage less the inner one's, exact, then 1 grey level of noise.
+    # pixels fill a third of their moments ellipse), so only the hole was found. Rendered exactly (the
+    # target's nested circles alternate), then 1 grey level of noise.
     cam = {"model": "opencv", "width": 320, "height": 240, "K": [[400, 0, 160], [0, 400, 120], [0, 0, 1]],
            "dist": [0] * 5}
-    pose = {"R": rot_x(35.0), "T": [3.0, -2.0, 300.0]}
-    cover, truths = [], []
-    for r in (40.0, 40.0 - width):
-        img, truth = render({"camera": cam, "target": {"circles": [{"id": 0, "center": [0, 0, 0], "radius": r}]},
-                             "target_pose": pose, "noise": 0, "blur_px": 0.7, "bit_depth": 16, "polarity": "bright",
-                             "background": 0, "foreground": 65535})
-        cover.append(img / 65535.0)
-        truths.append(truth["circles"][0]["ellipse_px"])
-    ring = cover[0] - cover[1]
+    ring, truth = render({"camera": cam, "target": {"circles": [{"id": 0, "center": [0, 0, 0], "radius": 40.0},
+                                                                {"id": 1, "center": [0, 0, 0], "radius": 40.0 - width}]},
+                          "target_pose": {"R": rot_x(35.0), "T": [3.0, -2.0, 300.0]}, "noise": 0, "blur_px": 0.7,
+                          "bit_depth": 16, "polarity": "bright", "background": 0, "foreground": 65535})
     bg, fg = (20.0, 190.0) if polarity == "bright" else (190.0, 20.0)
-    img = bg + (fg - bg) * ring + np.random.default_rng(1).normal(0, 1.0, ring.shape)
+    img = bg + (fg - bg) * ring / 65535.0 + np.random.default_rng(1).normal(0, 1.0, ring.shape)
     found = find_ellipses(img)
     assert len(found) == 2 and all("error" not in f and "warning" not in f for f in found)
-    for f, t, pol in zip(sorted(found, key=lambda f: -f["semi_axes"][0]), truths,
+    for f, t, pol in zip(sorted(found, key=lambda f: -f["semi_axes"][0]), truth["circles"],
                          (polarity, "dark" if polarity == "bright" else "bright")):
         assert f["polarity"] == pol
-        assert np.hypot(*np.subtract(f["center"], t["center"])) < 0.01
-        np.testing.assert_allclose(f["semi_axes"], t["semi_axes"], atol=0.01)
+        assert np.hypot(*np.subtract(f["center"], t["ellipse_px"]["center"])) < 0.01
+        np.testing.assert_allclose(f["semi_axes"], t["ellipse_px"]["semi_axes"], atol=0.01)

@@ -44,3 +44,17 @@ def test_the_readme_recipe_from_your_own_edge_points():
     k = int(np.argmax([abs(np.dot(cam.R.T @ n, normal_w)) for n in pose.normal]))
     assert np.linalg.norm(centers_w[k] - center_w) < 0.1
     assert abs(np.dot(cam.R.T @ pose.normal[k], normal_w)) > np.cos(np.radians(0.5))
+
+
+def test_the_washer_scene_renders_and_its_two_edges_choose_its_pose(tmp_path, capsys):
+    image = tmp_path / "washer.png"
+    assert main(["simulate", f"{EXAMPLES}/washer-scene.json", "--out", str(image)]) == 0
+    truth = json.loads((tmp_path / "washer.truth.json").read_text())["circles"][0]
+    capsys.readouterr()
+    assert main(["locate", str(image), "--camera", f"{EXAMPLES}/seed-camera.json",
+                 "--target", f"{EXAMPLES}/washer-target.json"]) == 0
+    found = json.loads(capsys.readouterr().out)
+    assert sorted(c["id"] for c in found["circles"]) == [0, 1] and "warning" not in found
+    for c in found["circles"]:  # measured 0.034 mm and 0.003 degrees at worst
+        assert np.linalg.norm(np.subtract(c["center_world"], truth["center_world"])) < 0.1
+        assert np.dot(c["normal_world"], truth["normal_world"]) > np.cos(np.radians(0.05))

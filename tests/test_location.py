@@ -600,16 +600,14 @@ def test_a_target_too_small_to_match_is_refused_and_too_few_circles_said(tmp_pat
 
 
 def _washer(R_world_from_target, T, radii=(40.0, 30.0), noise=1.0, seed=1):
-    """A bright ring (a washer) rendered exactly: the outer disc's coverage less the inner one's."""
+    """A bright washer: its two edges nested, rendered as a ring (`simulate`), and the truth of its outer one."""
     cam = {"model": "opencv", "width": 320, "height": 240, "K": [[400, 0, 160], [0, 400, 120], [0, 0, 1]],
            "dist": [0] * 5}
-    cover = []
-    for r in radii:
-        img, truth = render({"camera": cam, "target": {"circles": [{"id": 0, "center": [0, 0, 0], "radius": r}]},
-                             "target_pose": {"R": R_world_from_target, "T": T}, "noise": 0, "blur_px": 0.7,
-                             "bit_depth": 16, "polarity": "bright", "background": 0, "foreground": 65535})
-        cover.append(img / 65535.0)
-    img = 20 + 170 * (cover[0] - cover[1]) + np.random.default_rng(seed).normal(0, noise, cover[0].shape)
+    img, truth = render({"camera": cam, "target": {"circles": [{"id": k, "center": [0, 0, 0], "radius": r}
+                                                               for k, r in enumerate(radii)]},
+                         "target_pose": {"R": R_world_from_target, "T": T}, "noise": 0, "blur_px": 0.7, "bit_depth": 16,
+                         "polarity": "bright", "background": 0, "foreground": 65535})
+    img = 20 + 170.0 * (img / 65535.0) + np.random.default_rng(seed).normal(0, noise, img.shape)
     return img, camera_from_dict(cam), truth["circles"][0]
 
 

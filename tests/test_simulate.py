@@ -166,3 +166,22 @@ def test_a_circle_reaching_behind_the_lens_plane_is_drawn_and_its_truth_is_json(
         img, _ = render(scene)
         covered = (img[0, 160] - img[:, 160].astype(float)) / (img[0, 160] - float(img[-1, 160]))
         assert abs((img.shape[0] - 0.5 - covered.sum()) - v_edge) < 0.02  # the middle column's edge
+
+
+def test_nested_circles_alternate_as_a_ring_markers_bands_do():
+    # Three circles about one centre, head-on: a disc, a ring of background, a dot. The image's light is their
+    # areas' alternating sum, to the supersampling's precision; circles side by side stay each a disc.
+    cam = {"model": "opencv", "width": 200, "height": 200, "K": [[500, 0, 99.5], [0, 500, 99.5], [0, 0, 1]],
+           "dist": [0] * 5}
+    marker = [{"id": k, "center": [0, 0, 0], "radius": r} for k, r in enumerate((30.0, 20.0, 10.0))]
+    scene = {"camera": cam, "target": {"circles": marker}, "target_pose": {"T": [0, 0, 250]}, "noise": 0,
+             "blur_px": 0.5, "bit_depth": 16, "polarity": "bright", "background": 0, "foreground": 65535}
+    img, truth = render(scene)
+    scale = (500 / 250) ** 2
+    np.testing.assert_allclose(img.sum() / 65535, np.pi * scale * (30 ** 2 - 20 ** 2 + 10 ** 2), rtol=2e-4)
+    assert img[100, 100] > 65000 and img[100, 100 + 30] < 500 and img[100, 100 + 50] > 65000  # dot, gap, disc
+    assert [c["id"] for c in truth["circles"]] == [0, 1, 2]
+    apart = {**scene, "target": {"circles": [{"id": 0, "center": [-20, 0, 0], "radius": 8.0},
+                                             {"id": 1, "center": [20, 0, 0], "radius": 4.0}]}}
+    img, _ = render(apart)
+    np.testing.assert_allclose(img.sum() / 65535, np.pi * scale * (8 ** 2 + 4 ** 2), rtol=2e-4)

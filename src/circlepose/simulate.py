@@ -27,6 +27,11 @@ Paths in a scene file are taken from the scene file's folder. From Python,
 ``camera`` and ``target`` may also be the objects themselves
 (`camera.OpenCVCamera`, `target.Target`).
 
+A target's circles nested in one another (on one plane: a washer's two
+edges, a ring marker's bands) alternate between the foreground and the
+background, each ring's coverage exact; circles side by side are each the
+foreground.
+
 Levels, noise and blur are the light's; ``gamma`` encodes the noisy light
 last, before quantisation, as a camera's tone curve does.
 
@@ -187,6 +192,29 @@ SCENE_KEYS = ("camera", "target", "target_pose", "spheres", "polarity", "backgro
               "poisson_gain", "bit_depth", "gamma", "supersample", "psf_oversample", "seed")
 
 
+def _nesting(target) -> np.ndarray:
+    """Per circle, how many of the target's circles of a larger radius hold it: on their plane, and within
+    them. Circles nested in one another alternate between the foreground and the background, as a washer's
+    two edges or a ring marker's bands do; circles side by side are each the foreground."""
+    depth = np.zeros(len(target), np.int64)
+    r_min = target.radius.min()
+    holders = np.nonzero(target.radius > r_min)[0]
+    if not len(holders):  # (a grid of one size: nothing nested)
+        return depth
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(target.center)
+    tol = 1e-9 * max(np.abs(target.center).max(), target.radius.max())
+    for j in holders:
+        near = np.array(tree.query_ball_point(target.center[j], target.radius[j] - r_min + tol), dtype=np.int64)
+        d = target.center[near] - target.center[j]
+        held = ((target.radius[near] < target.radius[j])
+                & (np.linalg.norm(d, axis=1) + target.radius[near] <= target.radius[j] + tol)
+                & (np.abs(d @ target.normal[j]) <= tol) & (np.abs(target.normal[near] @ target.normal[j]) > 1 - 1e-9))
+        depth[near[held]] += 1
+    return depth
+
+
 def _check_memory(fine, k):
     """Refuse, before the work, a render whose fine grid (three float64 copies of it) exceeds the machine's memory."""
     need = 3 * 8 * fine[0] * fine[1]
@@ -258,6 +286,8 @@ def render(scene: dict, base_dir: str = "."):
              "not_in_view": {"circles": [], "spheres": []}}
 
     if target is not None:
+        depth = _nesting(target)
+        nested = []  # (slices, block, sign): taken off (or put back) once the outermost circles are all in
         for i in range(len(target)):
             c_w = R_w_t @ target.center[i] + T_w_t
             n_w = R_w_t @ target.normal[i]
@@ -273,7 +303,10 @@ def render(scene: dict, base_dir: str = "."):
                 truth["not_in_view"]["circles"].append(int(target.ids[i]))
                 continue
             (sv, su), block = box
-            coverage[sv, su] = np.maximum(coverage[sv, su], block)
+            if depth[i]:
+                nested.append((sv, su, block, (-1.0) ** depth[i]))
+            else:
+                coverage[sv, su] = np.maximum(coverage[sv, su], block)
             touches = sv.start < k and block[:k].any() or sv.stop > fine[0] - k and block[-k:].any() or \
                 su.start < k and block[:, :k].any() or su.stop > fine[1] - k and block[:, -k:].any()
             k_img = circle_conic(c_c, n_c, r, camera.focal)
@@ -291,6 +324,8 @@ def render(scene: dict, base_dir: str = "."):
                 "projected_center_px": center_px.tolist() if np.isfinite(center_px).all() else None,
                 "touches_border": bool(touches),
             })
+        for sv, su, block, sign in nested:  # exact within the circle round each: the ring's coverage
+            coverage[sv, su] += sign * block
     for sphere_id, (c_w, r) in enumerate(spheres):
         c_c = camera.world_to_camera(c_w)
         d = np.linalg.norm(c_c)
