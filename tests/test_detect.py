@@ -110,7 +110,8 @@ def test_a_ring_is_a_blob_with_its_hole_and_a_card_with_one_dot_is_not():
     def blobs(draw):
         img = np.full((240, 320), 30, np.uint8)
         draw(img)
-        return sorted((c.polarity, *np.round(c.axes).tolist()) for c in detect_blobs(cv2.GaussianBlur(img, (0, 0), 0.8)))
+        found = detect_blobs(cv2.GaussianBlur(img, (0, 0), 0.8))
+        return sorted((c.polarity, *np.round(c.axes).tolist()) for c in found)
 
     def ring(img):
         cv2.circle(img, (160, 120), 60, 200, -1)
@@ -125,6 +126,12 @@ def test_a_ring_is_a_blob_with_its_hole_and_a_card_with_one_dot_is_not():
         cv2.circle(img, (140, 120), 12, 30, -1)
         cv2.circle(img, (180, 120), 12, 30, -1)
 
+    def specked(img):  # two specks of dust in the band: they were two more holes, so no ring
+        ring(img)
+        img[120, 210:212] = 30
+        img[70:72, 160] = 30
+
     assert blobs(ring) == [("bright", 60, 60), ("dark", 40, 40)]
+    assert blobs(specked) == [("bright", 60, 60), ("dark", 40, 40)]
     assert blobs(card) == [("dark", 40, 40)]
     assert blobs(two_holes) == [("dark", 12, 12), ("dark", 12, 12)]

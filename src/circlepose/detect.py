@@ -401,6 +401,7 @@ def _flood(free, seen, y0, x0, stack):
 
 RING_OFFSET = 0.25  # a ring's hole: its centroid within this many of the filled blob's minor semi-axes of it
 RING_MISMATCH = 0.1  # a filled ring: the share of its area that its moments ellipse does not share, at most
+RING_SPECK = 0.02  # a hole under this share of a ring's own area is a speck in it (noise, dust): filled, not counted
 
 
 @numba.njit(cache=True)
@@ -409,12 +410,13 @@ def _ring_filled(mine):
     the filled blob's area and moments (centroid in the box's coordinates).
 
     A ring has one hole (the pixels not in it that no 4-connected path of such pixels joins to the box's
-    border), about its centre (`RING_OFFSET`), and filled it is an ellipse (`RING_MISMATCH`): a rim's image
-    (a washer, a pipe's end, a marker's band), whose outer ellipse is then a blob; its hole is one of the
-    other polarity. A card with dots printed on it has many holes, and one dot is seldom at its centre;
-    filled, a card passes the fill test (a rectangle has 3 / pi of its moments ellipse's area), but the
-    pixels that it and its moments ellipse do not share are a fifth of it, a digitised ellipse's a few
-    hundredths: left as they are.
+    border; specks, `RING_SPECK`, are filled and not counted), about its centre (`RING_OFFSET`), and
+    filled it is an ellipse (`RING_MISMATCH`): a rim's image (a washer, a pipe's end, a marker's band),
+    whose outer ellipse is then a blob; its hole is one of the other polarity. A card with dots printed
+    on it has many holes (or only specks), and one dot is seldom at its centre; filled, a card passes the
+    fill test (a rectangle has 3 / pi of its moments ellipse's area), but the pixels that it and its
+    moments ellipse do not share are a fifth of it, a digitised ellipse's a few hundredths: left as they
+    are.
     """
     h, w = mine.shape
     free = np.ones((h + 2, w + 2), np.bool_)  # not the blob's; a frame of nothing round the box
@@ -424,13 +426,17 @@ def _ring_filled(mine):
     _flood(free, seen, 0, 0, stack)
     outside = seen.copy()
     holes, n_hole, hy, hx = 0, 0, 0.0, 0.0
+    speck = RING_SPECK * mine.sum()
     for y in range(1, h + 1):
         for x in range(1, w + 1):
             if free[y, x] and not seen[y, x]:
+                n, sy, sx = _flood(free, seen, y, x, stack)
+                if n < speck:  # (filled, and not counted)
+                    continue
                 holes += 1
                 if holes > 1:
                     return False, mine, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
-                n_hole, hy, hx = _flood(free, seen, y, x, stack)
+                n_hole, hy, hx = n, sy, sx
     if holes == 0:
         return False, mine, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
     filled = np.empty((h, w), np.bool_)
