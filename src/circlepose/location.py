@@ -492,7 +492,9 @@ def locate(image, camera, radius=None, *, coplanar=False, second=None, shift=Non
     (``R_cam_from_target``, ``t_cam_from_target``; with the camera's pose also
     ``R_world_from_target``, ``t_world_from_target``). Each circle's own radius
     from the target is used; ``radius`` (which may be None) is then the size of the circles that the layout
-    does not have. ``handedness``: whether
+    does not have. A target of circles about one centre (a washer's edges) is matched to nested ellipses
+    (`_with_concentric`); its pose's turn about the normal is not known (``turn_about_normal: None``).
+    ``handedness``: whether
     the target's normals (its +z) point toward the camera (``"front"``, as
     `calibrate images` has it by default) or away (``"back"``, the default);
     it decides how a mirror-symmetric layout is labelled. ``threads`` and ``params`` (the blob detection's
