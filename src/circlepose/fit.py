@@ -153,6 +153,14 @@ def to_frame(x, y, xc, yc, ct, st):
 
 
 @numba.njit(cache=True, inline="always")
+def sampson_terms(x, y, xc, yc, ia2, ib2, ct, st):
+    """``F = u^2 / a^2 + v^2 / b^2 - 1`` at ``(x, y)`` (``ia2 = 1 / a^2``, ``ib2 = 1 / b^2``) and a quarter of
+    ``|grad F|^2``: Sampson's distance is ``|F| / (2 sqrt(g2))``."""
+    u, v = to_frame(x, y, xc, yc, ct, st)
+    return u * u * ia2 + v * v * ib2 - 1.0, u * u * ia2 * ia2 + v * v * ib2 * ib2
+
+
+@numba.njit(cache=True, inline="always")
 def _sampson_foot(u, v, a, b):
     """The first-order foot of ``(u, v)`` on ``(a cos t, b sin t)``: within ~(d / rho)^2 rad of the true one."""
     gu, gv = u / (a * a), v / (b * b)
@@ -410,6 +418,12 @@ def cholesky_solve(L, b):
 TUKEY_C = 4.685
 
 
+@numba.njit(cache=True)
+def _tukey_cut(d):
+    """Tukey's cut for residuals ``d``: `TUKEY_C` robust sigmas (from the median absolute residual)."""
+    return TUKEY_C * (1.4826 * np.median(np.abs(d)) + 1e-12)
+
+
 VALLEY = 0.02  # centre std / minor semi-axis beyond which the fit searches along its valley
 _VALLEY_STEPS = (0.5, -0.5, 1.0, -1.0, 2.0, -2.0, 3.0, -3.0, 4.0, -4.0, 6.0, -6.0)  # in standard deviations along the weakest direction
 
@@ -591,7 +605,7 @@ def _lm(px, py, q, robust, max_iter):
     lam = 1e-3
     for it in range(max_iter):
         if robust:  # (from the start's residuals too: unit weights took a first step toward the outliers)
-            k = TUKEY_C * (1.4826 * np.median(np.abs(d)) + 1e-12)
+            k = _tukey_cut(d)
             for i in range(n):
                 z = d[i] / k
                 w[i] = (1.0 - z * z) ** 2 if abs(z) < 1.0 else 0.0
@@ -635,10 +649,11 @@ def _lm(px, py, q, robust, max_iter):
 @numba.njit(cache=True)
 def _loss(d, k):
     """The fit's objective at residuals ``d``: ``sum d^2``, or Tukey's biweight with cut ``k`` (robust fits)."""
+    if k == np.inf:
+        return d @ d
     out = 0.0
     for x in d:
-        z2 = min((x / k) ** 2, 1.0) if k < np.inf else 0.0
-        out += x * x if k == np.inf else k * k / 6.0 * (1.0 - (1.0 - z2) ** 3)
+        out += k * k / 6.0 * (1.0 - (1.0 - min((x / k) ** 2, 1.0)) ** 3)
     return out
 
 
@@ -666,7 +681,7 @@ def fit_core(px, py, q0, robust, max_iter, smoothing_px=0.0):
     cost = _weighted_normal(J, w, d, H, g)
     cov = covariance(H, cost / max(n - 5, 1))
     if np.isfinite(cov[0, 0]) and math.sqrt(cov[0, 0] + cov[1, 1]) > VALLEY * min(q[2], q[3]):
-        k = TUKEY_C * (1.4826 * np.median(np.abs(d)) + 1e-12) if robust else np.inf
+        k = _tukey_cut(d) if robust else np.inf
         best = _loss(d, k)
         ev, V = np.linalg.eigh(cov)
         step = math.sqrt(ev[-1]) * V[:, -1]
@@ -883,16 +898,15 @@ def _least_median_start(p, q_all):
 @numba.njit(cache=True)
 def _median_sampson(px, py, starts):
     """For each ellipse ``starts[h]`` (xc, yc, a, b, angle), the median over the points of their Sampson
-    distance to it, ``|f| / |grad f|`` of ``f = u^2 / a^2 + v^2 / b^2 - 1`` in its own frame (`to_frame`)."""
+    distance to it (`sampson_terms`)."""
     d = np.empty(px.shape[0])
     out = np.empty(starts.shape[0])
     for h in range(starts.shape[0]):
         xc, yc, a, b, th = starts[h, 0], starts[h, 1], starts[h, 2], starts[h, 3], starts[h, 4]
         ct, st = math.cos(th), math.sin(th)
         for i in range(px.shape[0]):
-            u, v = to_frame(px[i], py[i], xc, yc, ct, st)
-            gu, gv = u / (a * a), v / (b * b)
-            d[i] = abs(u * gu + v * gv - 1.0) / (2.0 * math.sqrt(gu * gu + gv * gv) + 1e-300)
+            F, g2 = sampson_terms(px[i], py[i], xc, yc, 1.0 / (a * a), 1.0 / (b * b), ct, st)
+            d[i] = abs(F) / (2.0 * math.sqrt(g2) + 1e-300)
         out[h] = np.median(d)
     return out
 

@@ -61,7 +61,7 @@ import numpy as np
 
 from .camera import ideal_pixels
 from .fit import (FAST, EllipseFit, at_foot, canonical, covariance, damped_step, ellipse_move, exp_neg_half, feet,
-                  fit_result, newton_step, settled, to_frame)
+                  fit_result, newton_step, sampson_terms, settled)
 
 __all__ = ["clip_levels", "refine_grey"]
 
@@ -333,16 +333,8 @@ def _in_band(x, y, xc, yc, ia2, ib2, ct, st, half):
     By the first-order (Sampson) distance ``|F| / |grad F|``, squared: exact
     enough to choose pixels; the exact foot points are then needed for those alone.
     """
-    F, g2 = _sampson_terms(x, y, xc, yc, ia2, ib2, ct, st)
+    F, g2 = sampson_terms(x, y, xc, yc, ia2, ib2, ct, st)
     return F * F <= 4.0 * half * half * g2
-
-
-@numba.njit(cache=True, inline="always")
-def _sampson_terms(x, y, xc, yc, ia2, ib2, ct, st):
-    """``F = u^2 / a^2 + v^2 / b^2 - 1`` at ``(x, y)`` and a quarter of ``|grad F|^2``: Sampson's distance
-    is ``|F| / (2 sqrt(g2))``."""
-    u, v = to_frame(x, y, xc, yc, ct, st)
-    return u * u * ia2 + v * v * ib2 - 1.0, u * u * ia2 * ia2 + v * v * ib2 * ib2
 
 
 @numba.njit(cache=True)
@@ -359,7 +351,7 @@ def _band_pixels(px, py, vals, q, half):
 def _near_or_inside(x, y, xc, yc, ia2, ib2, ct, st, reach):
     """Whether ``(x, y)`` is inside the ellipse or within ``reach`` of it (Sampson's distance, which is
     short of the true one outside: it errs toward "near")."""
-    F, g2 = _sampson_terms(x, y, xc, yc, ia2, ib2, ct, st)
+    F, g2 = sampson_terms(x, y, xc, yc, ia2, ib2, ct, st)
     return F <= 0.0 or F * F <= 4.0 * reach * reach * g2
 
 
