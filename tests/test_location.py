@@ -14,8 +14,8 @@ from circlepose.camera_file import camera_from_dict
 from circlepose.cli import main
 from circlepose.location import locate
 from circlepose.simulate import render
-from circlepose.target import target_from_dict
-from tests.scenes import seed_plate
+from circlepose.target import load_target, target_from_dict
+from tests.scenes import halcon_descr, rot_x, seed_plate
 
 
 def world_errors(res, truth, key="circles"):
@@ -205,6 +205,36 @@ def test_known_target_layout_ids_and_pose(tmp_path, capsys, tilt):
         np.testing.assert_allclose([float(r[k]) for k in ("xw", "yw", "zw")], by_id[i]["center_world"], atol=1e-9)
         assert res["circles"][int(r["circle"])]["id"] == i
     assert {r["outlier"] for r in rows} == {"0"}
+
+
+def test_halcons_plate_by_its_description_file(tmp_path, capsys):
+    """A HALCON plate (gen_caltab's 7 x 7 marks, 12.5 mm apart, a description file in metres) seen 30 degrees
+    off at 0.45 m: every mark's id and centre, and the plate's pose in metres."""
+    descr = tmp_path / "caltab.descr"
+    descr.write_text(halcon_descr())
+    cam = {"model": "tsai", "width": 640, "height": 480, "f": 25.0, "kappa1": 0.0, "sx": 1.0, "Cx": 321.0,
+           "Cy": 238.0, "dx": 0.017255, "dy": 0.013415, "Ncx": 510, "Nfx": 640, "R": rot_x(30.0), "T": [0, 0, 0.45]}
+    img, truth = render({"camera": cam, "target": load_target(descr).to_dict(), "polarity": "dark", "noise": 1.0,
+                         "background": 210, "foreground": 25, "blur_px": 0.7, "seed": 3})
+    p, cam_file = _files(tmp_path, img, truth)
+    # HALCON's plate frame has +z into the plate: locate's default handedness.
+    assert main(["locate", p, "--camera", cam_file, "--target", str(descr)]) == 0
+    res = json.loads(capsys.readouterr().out)
+    tp = res["target_pose"]
+    # A square grid's quarter turns about its centre fit it as well: the ids are one of those four labellings,
+    # the one the pose gives.
+    assert tp["matched"] == 49 and tp["ids_ambiguous"]
+    R, t = np.array(tp["R_world_from_target"]), np.array(tp["t_world_from_target"])
+    turn = R.T  # (the world frame is the plate's)
+    assert any(np.allclose(turn, np.linalg.matrix_power([[0, -1, 0], [1, 0, 0], [0, 0, 1]], k), atol=1e-4)
+               for k in range(4))
+    np.testing.assert_allclose(t, 0, atol=1e-4)
+    marks = load_target(descr).center
+    truth_world = np.array([c["center_world"] for c in truth["circles"]])
+    assert sorted(c["id"] for c in res["circles"]) == list(range(49))
+    for c in res["circles"]:
+        assert np.linalg.norm(R @ marks[c["id"]] + t - c["center_world"]) < 1e-3  # measured 0.19 mm
+        assert np.min(np.linalg.norm(truth_world - c["center_world"], axis=1)) < 1e-3
 
 
 def test_spheres():

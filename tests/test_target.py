@@ -8,6 +8,9 @@ import pytest
 
 from circlepose.target import TargetError, as_target, grid_shape, load_target, target_from_dict
 
+from tests.scenes import halcon_descr
+from tests.shared_data import shared_path
+
 
 def test_grid_to_circles_and_back():
     grid = target_from_dict({"grid": {"rows": 3, "cols": 4, "pitch": 10.0, "radius": 2.5, "origin": [1, 2, 0]}})
@@ -95,3 +98,54 @@ def test_as_target_takes_a_target_its_dict_or_its_path(tmp_path):
         np.testing.assert_array_equal(as_target(given).center, t.center)
     with pytest.raises(TypeError, match="target must be"):
         as_target(3)
+
+
+def test_halcons_plate_description(tmp_path):
+    p = tmp_path / "caltab.descr"
+    p.write_text(halcon_descr(rows=7, cols=9, mark_dist=0.015))
+    t = load_target(p)
+    assert len(t) == 63 and grid_shape(t) == (7, 9, False)
+    np.testing.assert_array_equal(t.ids, np.arange(63))
+    # Row by row from the top, x to the right, y down, in metres, as the file has them.
+    np.testing.assert_allclose(t.center[0], [-0.06, -0.045, 0.0])
+    np.testing.assert_allclose(t.center[10], [-0.045, -0.03, 0.0])
+    np.testing.assert_allclose(t.radius, 0.00375)
+    np.testing.assert_array_equal(t.normal, np.tile([0.0, 0.0, 1.0], (63, 1)))
+    # Known by its first line whatever its name.
+    q = tmp_path / "plate.txt"
+    q.write_text(p.read_text())
+    np.testing.assert_array_equal(load_target(q).center, t.center)
+
+
+@pytest.mark.parametrize("edit,msg", [
+    (lambda s: s.replace("r 7\n", "r 6\n"), "49 marks, but the plate has 6 rows x 7 columns"),
+    (lambda s: s.replace("z 0\n", "z 0.002\n"), "line 13: the plate's z offset 0.002 is not taken"),
+    (lambda s: s + "0.1 0.1 -0.003\n", "a mark's radius must be > 0"),
+    (lambda s: s + "0.1 nan 0.003\n", "'0.1 nan 0.003' is not a plate description's line"),
+    (lambda s: s + "0.1 0.1\n", "'0.1 0.1' is not a plate description's line"),
+    (lambda s: s + "h 0.1 0.1 0.003\n", "'h 0.1 0.1 0.003' is not"),
+    (lambda s: s.replace("c 7\n", "c seven\n"), "line 10: 'c seven' is not"),
+    (lambda s: s[:s.index("# calibration marks")], "no calibration marks"),
+])
+def test_bad_plate_descriptions(tmp_path, edit, msg):
+    p = tmp_path / "caltab.descr"
+    p.write_text(edit(halcon_descr()))
+    with pytest.raises(TargetError, match=f"target file {p}: (line [0-9]+: )?{msg}"):
+        load_target(p)
+
+
+def test_a_target_file_in_yaml(tmp_path):
+    p = tmp_path / "t.yaml"
+    p.write_text("grid:\n  rows: 2\n  cols: 3\n  pitch: 10\n  radius: 2\n")
+    np.testing.assert_array_equal(load_target(p).center,
+                                  target_from_dict({"grid": {"rows": 2, "cols": 3, "pitch": 10, "radius": 2}}).center)
+    p.write_text("grid: [rows: 2\n")
+    with pytest.raises(TargetError, match="not valid JSON or YAML"):
+        load_target(p)
+
+
+def test_robot_cal_tools_target_says_what_it_lacks():
+    """rct's own target.yaml has the grid but no dot radius: it was "not valid JSON"."""
+    with pytest.raises(TargetError, match=r"robot_cal_tools target \(10 x 10 dots 0.0254 apart\) gives no dot "
+                                          r"radius.*\"pitch\": 0.0254, \"radius\": R"):
+        load_target(shared_path("rct-10x10/target.yaml"))

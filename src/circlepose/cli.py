@@ -639,7 +639,8 @@ def build_parser() -> argparse.ArgumentParser:
     cp.set_defaults(func=cmd_calibrate_tsai)
     cp = csub.add_parser("images", help="multi-view calibration from photographs of a planar circle grid")
     cp.add_argument("images", metavar="IMAGE", nargs="+")
-    cp.add_argument("--target", metavar="T.json", required=True, help="the grid (DESIGN.md target file)")
+    cp.add_argument("--target", metavar="T.json", required=True,
+                    help="the grid (DESIGN.md target file, JSON or YAML, or HALCON's plate .descr)")
     cp.add_argument("--gamma", type=_gamma, default=1.0,
                     help="the images' tone curve (light = (stored / top)^gamma; default 1, linear), or 'fit': "
                          "estimated from the dots' known size and written to the camera file")

@@ -10,20 +10,23 @@ dots a row ``pitch`` apart, rows ``pitch / 2`` apart, every odd row shifted by
 OpenCV's object points with ``pitch`` twice its ``squareSize``.
 
 Other keys are refused (a misspelt ``"orgin"`` would move every circle
-silently); keys that start with ``_`` are notes, and ignored.
+silently); keys that start with ``_`` are notes, and ignored. The same may be
+written in YAML. HALCON's plate description files (``.descr``, `halcon_descr`)
+are target files too.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import os
 from dataclasses import dataclass
 
 import numpy as np
 
-from ._json import read_json, refuse_unknown_keys
+from ._json import refuse_unknown_keys
 
-__all__ = ["Target", "TargetError", "as_target", "grid_shape", "load_target", "target_from_dict"]
+__all__ = ["Target", "TargetError", "as_target", "grid_shape", "halcon_descr", "load_target", "target_from_dict"]
 
 
 MAX_GRID = 10**6  # circles: beyond, a grid's arrays (and every search over them) outgrow a machine's memory
@@ -140,10 +143,88 @@ def target_from_dict(d) -> Target:
     return Target(np.array(ids), np.array(centers), np.array(normals), np.array(radii))
 
 
+def halcon_descr(text: str) -> Target:
+    """A `Target` from a HALCON calibration plate description (``gen_caltab``'s ``.descr``, "Plate Description
+    Version 2"): its marks, lines of ``x y radius``, ids in the file's order (row by row from the top, x to the
+    right, y down: the grid files' order), in the file's unit, metres. HALCON's plate frame has its +z into
+    the plate, away from a camera that sees the marks: ``--handedness back``.
+
+    The plate's other lines (``r``, ``c``: rows and columns, checked against the marks; ``o``, ``i``, ``t``,
+    ``w``: its rim, frame and corner triangle) place no circle. A ``z`` offset other than 0 is refused rather
+    than guessed at (give the marks' z in a target file's circles), and so is any line not of that form (a
+    hexagonal plate's, whose file this is not)."""
+    keys = {"r", "c", "o", "i", "t", "w", "z"}
+    counts, marks = {}, []
+    for n, line in enumerate(text.splitlines(), 1):
+        words = line.split()
+        if not words or words[0].startswith("#"):
+            continue
+        try:
+            values = [float(w) for w in words[1:]] if words[0] in keys else [float(w) for w in words]
+        except ValueError:
+            values = None
+        if values is None or not np.isfinite(values).all():
+            raise TargetError(f"line {n}: {line.strip()!r} is not a plate description's line")
+        key = words[0]
+        if key in ("r", "c") and len(values) == 1 and values[0] == int(values[0]) and values[0] > 0:
+            counts[key] = int(values[0])
+        elif key == "z" and len(values) == 1:
+            if values[0] != 0:
+                raise TargetError(f"line {n}: the plate's z offset {values[0]:g} is not taken: give the marks' "
+                                  "z in a target file's circles instead")
+        elif (key in ("o", "i", "t") and len(values) == 4) or (key == "w" and len(values) == 1):
+            pass  # (the rim, the frame and its triangle: no circles)
+        elif key not in keys and len(values) == 3:
+            if values[2] <= 0:
+                raise TargetError(f"line {n}: a mark's radius must be > 0, got {words[2]}")
+            marks.append(values)
+        else:
+            raise TargetError(f"line {n}: {line.strip()!r} is not a plate description's line")
+    if not marks:
+        raise TargetError("no calibration marks (lines of 'x y radius')")
+    if len(counts) == 2 and counts["r"] * counts["c"] != len(marks):
+        raise TargetError(f"{len(marks)} marks, but the plate has {counts['r']} rows x {counts['c']} columns")
+    m = np.array(marks)
+    return Target(np.arange(len(m)), np.column_stack([m[:, :2], np.zeros(len(m))]),
+                  np.tile([0.0, 0.0, 1.0], (len(m), 1)), m[:, 2].copy())
+
+
+def _parsed(text: str) -> dict:
+    """A JSON or YAML target file's contents; robot_cal_tools' ``target.yaml`` refused with what it lacks."""
+    import yaml
+
+    if text.lstrip().startswith("{"):
+        return json.loads(text)
+    d = yaml.safe_load(text)
+    if isinstance(d, dict) and "target_finder" in d:
+        finder = d["target_finder"] if isinstance(d["target_finder"], dict) else {}
+        rows, cols, spacing = (finder.get(k, "?") for k in ("rows", "cols", "spacing"))
+        raise TargetError(f"a robot_cal_tools target ({rows} x {cols} dots {spacing} apart) gives no dot radius, "
+                          "which the circle pose needs: write a target file, "
+                          f'{{"grid": {{"rows": {rows}, "cols": {cols}, "pitch": {spacing}, "radius": R}}}} '
+                          "(examples/rct-10x10-target.json is that of ../shared/data/rct-10x10)")
+    return d
+
+
 def load_target(path) -> Target:
-    """Read a target file (JSON, `target_from_dict`); a `TargetError` naming the file and what is wrong."""
-    d = read_json(path, "target file", TargetError)
+    """Read a target file: JSON or YAML (`target_from_dict`), or HALCON's ``.descr`` (`halcon_descr`); a
+    `TargetError` naming the file and what is wrong."""
     try:
+        with open(os.fspath(path), encoding="utf-8") as fh:
+            text = fh.read()
+    except OSError as e:
+        raise TargetError(f"cannot read target file {path}: {e.strerror}") from None
+    except UnicodeDecodeError:
+        raise TargetError(f"target file {path} is not text") from None
+    try:
+        if os.fspath(path).lower().endswith(".descr") or text.lstrip().startswith("# Plate Description"):
+            return halcon_descr(text)
+        try:
+            d = _parsed(text)
+        except TargetError:
+            raise
+        except Exception as e:  # json and yaml raise several unrelated types
+            raise TargetError(f"not valid JSON or YAML: {str(e).splitlines()[0]}") from None
         return target_from_dict(d)
     except TargetError as e:
         raise TargetError(f"target file {path}: {e}") from None
