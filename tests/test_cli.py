@@ -357,10 +357,17 @@ def test_ellipses_and_locate_on_several_images(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("setup,msg", [("missing", "no such file"), ("corrupt", "corrupt"), ("badcam", "camera file"),
-                                       ("directory", "not a file")])
+                                       ("directory", "not a file"),
+                                       # (only the first page was read, and nothing said)
+                                       ("pages", "x.tif has 3 pages: give one page a file")])
 def test_ellipses_bad_input(tmp_path, capsys, setup, msg):
-    img = tmp_path / "x.png"
+    img = tmp_path / ("x.tif" if setup == "pages" else "x.png")
     args = ["ellipses", str(img)]
+    if setup == "pages":
+        import cv2
+
+        cv2.imwritemulti(str(img), [(np.arange(100 * 100) % (k + 100)).reshape(100, 100).astype(np.uint8)
+                                    for k in range(3)])
     if setup == "directory":
         img.mkdir()
     if setup == "corrupt":

@@ -92,6 +92,13 @@ def read_image(path) -> np.ndarray:
     img = cv2.imread(os.fspath(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise ImageError(f"cannot read image {path}: not an image file or corrupt")
+    try:
+        pages = cv2.imcount(os.fspath(path))
+    except cv2.error:
+        pages = 1
+    if pages > 1:  # (imread gives the first page alone, and a stack's other frames would be left out unsaid)
+        raise ImageError(f"image {path} has {pages} pages: give one page a file (e.g. cv2.imreadmulti, then "
+                         "cv2.imwrite each)")
     if img.ndim == 3:
         img = cv2.cvtColor(img[..., :3], cv2.COLOR_BGR2GRAY)
     return img
