@@ -185,3 +185,18 @@ def test_nested_circles_alternate_as_a_ring_markers_bands_do():
                                              {"id": 1, "center": [20, 0, 0], "radius": 4.0}]}}
     img, _ = render(apart)
     np.testing.assert_allclose(img.sum() / 65535, np.pi * scale * (8 ** 2 + 4 ** 2), rtol=2e-4)
+
+
+def test_levels_beyond_the_bit_depth_are_counted(tmp_path):
+    """A foreground of 300 in 8 bits was clipped to 255 without a word."""
+    cam = {**SMALL_CAMERA, "width": 40, "height": 40, "K": [[40, 0, 20], [0, 40, 20], [0, 0, 1]]}
+    scene = {"camera": cam, "target": {"circles": [{"center": [0, 0, 100], "radius": 30}]}, "noise": 0.0,
+             "background": 20, "foreground": 300, "bit_depth": 8}
+    img, truth = render(scene)
+    assert img.max() == 255 and truth["clipped_pixels"] == np.count_nonzero(img == 255) > 100
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps(scene))
+    assert simulate(path, tmp_path / "s.png")["clipped_pixels"] == truth["clipped_pixels"]
+    # In 16 bits nothing clips, and nothing is said.
+    path.write_text(json.dumps({**scene, "bit_depth": 16}))
+    assert "clipped_pixels" not in simulate(path, tmp_path / "s.png")

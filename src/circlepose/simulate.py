@@ -33,7 +33,9 @@ background, each ring's coverage exact; circles side by side are each the
 foreground.
 
 Levels, noise and blur are the light's; ``gamma`` encodes the noisy light
-last, before quantisation, as a camera's tone curve does.
+last, before quantisation, as a camera's tone curve does. Levels beyond the
+bit depth are clipped, as a camera saturates; the truth's ``clipped_pixels``
+counts them.
 
 Other keys are refused (a misspelt one would be ignored); keys that start with
 ``_`` are notes, and ignored.
@@ -353,6 +355,8 @@ def render(scene: dict, base_dir: str = "."):
         image = rng.poisson(np.clip(image, 0, None) * gain) / gain
     if noise > 0:
         image = image + rng.normal(0.0, noise, shape)
+    # What a camera saturates (`refine.clip_levels` models it): said, since a scene's levels may not mean it.
+    truth["clipped_pixels"] = int(np.count_nonzero((image < 0) | (image > full)))
     image = np.clip(image, 0, full)
     if gamma != 1:
         image = full * (image / full) ** (1.0 / gamma)
@@ -376,4 +380,6 @@ def simulate(scene_path, out_path) -> dict:
            "spheres": len(truth["spheres"])}
     if truth["not_in_view"]["circles"] or truth["not_in_view"]["spheres"]:
         out["not_in_view"] = truth["not_in_view"]
+    if truth["clipped_pixels"]:
+        out["clipped_pixels"] = truth["clipped_pixels"]
     return out
