@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from circlepose.camera_file import camera_from_dict
 from circlepose.cli import main
-from circlepose.location import locate
+from circlepose.location import locate, to_csv
 from circlepose.simulate import render
 from circlepose.target import load_target, target_from_dict
 from tests.scenes import halcon_descr, rot_x, seed_plate
@@ -679,6 +679,40 @@ def test_a_washers_two_edges_choose_its_pose(tmp_path, capsys):
     assert sorted((r["id"], r["chosen"], r["outlier"]) for r in rows) == [("7", "0", "0"), ("7", "1", "0"),
                                                                           ("8", "0", "0"), ("8", "1", "0")]
     assert sum(r["chosen"] == "1" for r in rows) == 2
+
+
+def test_several_washers_in_one_image_each_get_their_pose():
+    """Three washers on a table: the target is one washer, and each copy in view is matched (only the best one
+    was: the others' circles came out outliers)."""
+    cam = {"model": "opencv", "width": 640, "height": 480, "K": [[800, 0, 320], [0, 800, 240], [0, 0, 1]],
+           "dist": [0] * 5}
+    circles = []
+    for k, (x, y) in enumerate([(-110, 0), (0, 30), (110, -10)]):
+        circles += [{"id": 2 * k, "center": [x, y, 0], "radius": 40.0},
+                    {"id": 2 * k + 1, "center": [x, y, 0], "radius": 30.0}]
+    img, truth = render({"camera": cam, "target": {"circles": circles}, "noise": 1.0, "blur_px": 0.7,
+                         "target_pose": {"R": rot_x(35.0), "T": [0, 0, 500.0]}, "polarity": "bright",
+                         "background": 20, "foreground": 200})
+    washer = {"circles": [{"id": 0, "center": [0, 0, 0], "radius": 40.0},
+                          {"id": 1, "center": [0, 0, 0], "radius": 30.0}]}
+    res = locate(img, camera_from_dict(cam), target=washer)
+    assert "warning" not in res and len(res["target_poses"]) == 3 and res["target_pose"] == res["target_poses"][0]
+    truth_by_id = {c["id"]: c for c in truth["circles"]}
+    seen = set()
+    for c in res["circles"]:
+        # Each circle's copy and id: the rendered washer whose centre its pose gives.
+        copy = min(range(3), key=lambda k: np.linalg.norm(np.subtract(truth_by_id[2 * k]["center_world"],
+                                                                      c["center_world"])))
+        t = truth_by_id[2 * copy + c["id"]]
+        assert np.linalg.norm(np.subtract(c["center_world"], t["center_world"])) < 0.1  # measured 0.03
+        assert np.dot(c["normal_world"], t["normal_world"]) > np.cos(np.radians(0.2))
+        pose = res["target_poses"][c["instance"]]
+        np.testing.assert_allclose(pose["t_cam_from_target"], t["center_cam"], atol=0.1)
+        seen.add((c["instance"], c["id"]))
+    assert seen == {(k, i) for k in range(3) for i in range(2)}
+    rows = list(csv.DictReader(io.StringIO(to_csv(res))))
+    assert sorted({(r["instance"], r["id"]) for r in rows if r["chosen"] == "1"}) == sorted(
+        (str(k), str(i)) for k, i in seen)
 
 
 def test_a_washer_whose_views_do_not_tell_is_left_unchosen_not_guessed():

@@ -493,7 +493,8 @@ def locate(image, camera, radius=None, *, coplanar=False, second=None, shift=Non
     ``R_world_from_target``, ``t_world_from_target``). Each circle's own radius
     from the target is used; ``radius`` (which may be None) is then the size of the circles that the layout
     does not have. A target of circles about one centre (a washer's edges) is matched to nested ellipses
-    (`_with_concentric`); its pose's turn about the normal is not known (``turn_about_normal: None``).
+    (`_with_concentric`), each copy of it in view (``target_poses``, and each circle's ``instance``); a pose's
+    turn about the normal is not known (``turn_about_normal: None``).
     ``handedness``: whether
     the target's normals (its +z) point toward the camera (``"front"``, as
     `calibrate images` has it by default) or away (``"back"``, the default);
@@ -697,7 +698,7 @@ def overlay(image, camera, result, path) -> None:
 # circle's warning or error (a CSV has no other place for them).
 CSV_COLUMNS = ["id", "u", "v", "a", "b", "angle_deg", "solution", "chosen", "x", "y", "z", "nx", "ny", "nz",
                "xw", "yw", "zw", "nxw", "nyw", "nzw", "radius", "x_std", "y_std", "z_std", "normal_std_deg", "circle",
-               "outlier", "note"]
+               "outlier", "note", "instance"]
 
 
 def to_csv(result) -> str:
@@ -713,7 +714,8 @@ def _csv_rows(result):
         # (With a target the id is its, which the list's order is not: the rows used to give the place.)
         head = [("" if c["id"] is None else c["id"]) if "id" in c else k, *e["center"], *e["semi_axes"],
                 e["angle_deg"]]
-        tail = [k, int(c.get("outlier", False)), "; ".join(c[n] for n in ("error", "warning") if c.get(n))]
+        tail = [k, int(c.get("outlier", False)), "; ".join(c[n] for n in ("error", "warning") if c.get(n)),
+                "" if c.get("instance") is None else c["instance"]]
         if "solutions" not in c:  # a sphere
             yield (head + [0, 1] + (c["center"] or [""] * 3) + [""] * 3 + (c["center_world"] or [""] * 3)
                    + [""] * 8 + tail)
@@ -804,8 +806,12 @@ def _nested_groups(found):
 
 
 def _with_concentric(found, conics, camera, target, radius, facing):
-    """A target of circles about one centre (`pose.concentric`): the nested ellipses that, given the layout's
-    radii in order of size, agree best on one pose; its turn about the normal is not known."""
+    """A target of circles about one centre (`pose.concentric`): in each set of nested ellipses, those that,
+    given the layout's radii in order of size, agree best on one pose. Each set is one of the target's copies
+    in view (several washers, several ring markers), in order of the most circles, then the least chi2, none
+    sharing an ellipse: ``target_poses`` (None for a copy whose two poses fit alike), ``target_pose`` the
+    first's, and each matched circle's ``instance`` its place there. A pose's turn about the normal is not
+    known."""
     from itertools import combinations
 
     from .pose.concentric import concentric_choice, shared_pose
@@ -816,9 +822,9 @@ def _with_concentric(found, conics, camera, target, radius, facing):
     c_std = np.maximum([[[1.0] * 3 if s is None else s for s in row] for row in std[0]], 1e-12)
     n_std = np.maximum([[1.0 if s is None else s for s in row] for row in std[1]], 1e-12)
     rows = np.argsort(-target.radius)  # the layout's circles, largest first
-    best = None  # (members, their target rows, choice, chi2): the most circles, then the least chi2
+    sets = []  # each nested group's best (members, their target rows, choice, chi2): the most circles, least chi2
     for group in _nested_groups(found):
-        group = [i for i in group if known[i]]
+        group, best = [i for i in group if known[i]], None
         for s in range(min(len(group), len(target)), 1, -1):
             if best is not None and s < len(best[0]):
                 break
@@ -829,30 +835,36 @@ def _with_concentric(found, conics, camera, target, radius, facing):
                                                         n_std[m], r)
                     if chi2 <= CONCENTRIC_MISFIT * 5 * (s - 1) and (best is None or s > len(best[0]) or chi2 < best[3]):
                         best = (m, list(picked), choice, chi2)
-    members, picked, choice = best[:3] if best is not None else ([], [], None)
+        if best is not None:
+            sets.append(best)
+    copies, taken = [], set()  # (nested groups overlap: a three-band marker's inner pair is one under its outer)
+    for c in sorted(sets, key=lambda b: (-len(b[0]), b[3])):
+        if taken.isdisjoint(c[0]):
+            copies.append(c)
+            taken.update(c[0])
+    where = {i: (k, j) for k, c in enumerate(copies) for j, i in enumerate(c[0])}  # circle -> (copy, member)
     out = []
     for i, f in enumerate(found):
         rec = _ellipse_part(f)
-        k = members.index(i) if i in members else None
-        row = None if k is None else picked[k]
+        k, j = where.get(i, (None, None))
+        row = None if k is None else copies[k][1][j]
         rec["id"] = None if row is None else int(target.ids[row])
         r = float(target.radius[row]) if row is not None else radius or float(np.median(target.radius))
         rec["solutions"] = _solutions(pose, i, std, r)
-        s = None if k is None or choice is None else choice[k]
+        s = None if k is None or copies[k][2] is None else copies[k][2][j]
         rec["chosen"] = None if s is None else int(pose.valid[i, :s].sum())
         rec["center_world"] = None if s is None else _vec(camera.camera_to_world(r * pose.center[i, s]))
         rec["normal_world"] = None if s is None else _vec(camera.R.T @ pose.normal[i, s])
+        rec["instance"] = k
         if row is None:
             rec["outlier"] = True
         out.append(rec)
     result = {"circles": out}
-    if best is None:
-        result["warning"] = (f"no nested circles found that agree on one pose with the target's radii (its "
-                             f"{len(target)} circles about one centre choose their pose together): check the radii")
-    elif choice is None:
-        result["warning"] = ("the concentric circles' two poses fit them alike (too far or too head-on for "
-                             "perspective to tell them apart): no solution is chosen")
-    else:
+    poses = []
+    for members, picked, choice, _ in copies:
+        if choice is None:
+            poses.append(None)
+            continue
         r = target.radius[picked][:, None]
         center, normal = shared_pose(r * pose.center[members, choice], pose.normal[members, choice],
                                      r * c_std[members, choice], n_std[members, choice])
@@ -862,5 +874,15 @@ def _with_concentric(found, conics, camera, target, radius, facing):
         x = (x - (x @ z) * z) / np.linalg.norm(x - (x @ z) * z)
         R = np.stack([x, np.cross(z, x), z], axis=1)
         t = center - R @ target.center[0]
-        result["target_pose"] = {**_target_pose(camera, R, t, len(members), False), "turn_about_normal": None}
+        poses.append({**_target_pose(camera, R, t, len(members), False), "turn_about_normal": None})
+    result["target_poses"] = poses
+    if poses and poses[0] is not None:
+        result["target_pose"] = poses[0]
+    if not copies:
+        result["warning"] = (f"no nested circles found that agree on one pose with the target's radii (its "
+                             f"{len(target)} circles about one centre choose their pose together): check the radii")
+    elif None in poses:
+        which = "" if len(poses) == 1 else f" (copies {', '.join(str(k) for k, p in enumerate(poses) if p is None)})"
+        result["warning"] = ("the concentric circles' two poses fit them alike (too far or too head-on for "
+                             f"perspective to tell them apart){which}: no solution is chosen")
     return result
