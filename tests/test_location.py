@@ -297,6 +297,24 @@ def test_cli_locate_json_csv_overlay(tmp_path, capsys):
     assert len(rows) == 60 and {r["outlier"] for r in rows} == {"1"} and {r["id"] for r in rows} == {""}
 
 
+def test_the_overlay_draws_the_targets_axes(tmp_path):
+    """As cv2.drawFrameAxes does: x red, y green, z blue, from the target's origin, a tenth of its distance."""
+    import cv2
+
+    from circlepose.location import overlay
+
+    img, truth = seed_plate(tilt_deg=25.0)
+    cam = camera_from_dict(truth["camera"])
+    res = locate(img, cam, target={"grid": {"rows": 5, "cols": 6, "pitch": 37.0, "radius": 12.5}})
+    overlay(img, cam, res, tmp_path / "o.png")
+    drawn = cv2.imread(str(tmp_path / "o.png"))
+    R, t = np.array(res["target_pose"]["R_cam_from_target"]), np.array(res["target_pose"]["t_cam_from_target"])
+    for axis, bgr in enumerate(((0, 0, 255), (0, 200, 0), (255, 0, 0))):
+        mid = t + 0.05 * np.linalg.norm(t) * R[:, axis]
+        u, v = np.rint(cam.image_to_pixel(cam.focal * mid[:2] / mid[2])).astype(int)
+        np.testing.assert_allclose(drawn[v, u], bgr, atol=40)
+
+
 def test_csv_notes_say_each_circles_error_and_warning():
     from circlepose.location import to_csv
 

@@ -667,7 +667,7 @@ def _two_view(found, conics, camera, second, shift, polarity, params, threads):
 
 def overlay(image, camera, result, path) -> None:
     """Draw what `locate` found: ellipses (magenta where a record has a ``warning``), centres, chosen normals
-    as arrows, ids."""
+    as arrows, ids, and each target pose's axes."""
     canvas = grey_canvas(image)
     S = 16  # subpixel drawing: coordinates in 1/16 px
 
@@ -690,12 +690,26 @@ def overlay(image, camera, result, path) -> None:
             tip = ctr + 2.0 * np.linalg.norm(ctr) * 0.02 * np.array(sol["normal"])
             if tip[2] > 0:
                 cv2.arrowedLine(canvas, px(ctr), px(tip), colour, 1, cv2.LINE_AA, 4, 0.2)
+    poses = result.get("target_poses", [result["target_pose"]] if "target_pose" in result else [])
+    for pose in filter(None, poses):
+        # Its axes as cv2.drawFrameAxes draws them (x red, y green, z blue), a tenth of its distance long; only
+        # z where its turn about the normal is not known.
+        R, t = np.array(pose["R_cam_from_target"]), np.array(pose["t_cam_from_target"])
+        axes = [2] if "turn_about_normal" in pose else [0, 1, 2]
+        for a in axes:
+            tip = t + 0.1 * np.linalg.norm(t) * R[:, a]
+            if t[2] > 0 and tip[2] > 0:
+                cv2.arrowedLine(canvas, px(t), px(tip), AXIS_COLOURS[a], 2, cv2.LINE_AA, 4, 0.1)
     save_picture(canvas, path)
+
+
+AXIS_COLOURS = ((0, 0, 255), (0, 200, 0), (255, 0, 0))  # BGR: x red, y green, z blue
 
 
 # ``id``: the target's id with --target (empty where a circle matched none), else the circle's place in the list;
 # ``circle``: always that place; ``outlier``: 1 where --target or --coplanar left the circle out; ``note``: the
-# circle's warning or error (a CSV has no other place for them).
+# circle's warning or error (a CSV has no other place for them); ``instance``: which copy of a concentric target
+# in view (`_with_concentric`).
 CSV_COLUMNS = ["id", "u", "v", "a", "b", "angle_deg", "solution", "chosen", "x", "y", "z", "nx", "ny", "nz",
                "xw", "yw", "zw", "nxw", "nyw", "nzw", "radius", "x_std", "y_std", "z_std", "normal_std_deg", "circle",
                "outlier", "note", "instance"]
