@@ -193,9 +193,10 @@ def _parsed(text: str) -> dict:
     """A JSON or YAML target file's contents; robot_cal_tools' ``target.yaml`` refused with what it lacks."""
     import yaml
 
-    if text.lstrip().startswith("{"):
-        return json.loads(text)
-    d = yaml.safe_load(text)
+    try:
+        d = json.loads(text) if text.lstrip().startswith("{") else yaml.safe_load(text)
+    except Exception as e:  # json and yaml raise several unrelated types
+        raise TargetError(f"not valid JSON or YAML: {str(e).splitlines()[0]}") from None
     if isinstance(d, dict) and "target_finder" in d:
         finder = d["target_finder"] if isinstance(d["target_finder"], dict) else {}
         rows, cols, spacing = (finder.get(k, "?") for k in ("rows", "cols", "spacing"))
@@ -219,13 +220,7 @@ def load_target(path) -> Target:
     try:
         if os.fspath(path).lower().endswith(".descr") or text.lstrip().startswith("# Plate Description"):
             return halcon_descr(text)
-        try:
-            d = _parsed(text)
-        except TargetError:
-            raise
-        except Exception as e:  # json and yaml raise several unrelated types
-            raise TargetError(f"not valid JSON or YAML: {str(e).splitlines()[0]}") from None
-        return target_from_dict(d)
+        return target_from_dict(_parsed(text))
     except TargetError as e:
         raise TargetError(f"target file {path}: {e}") from None
 
