@@ -903,9 +903,9 @@ def _median_sampson(px, py, starts):
     out = np.empty(starts.shape[0])
     for h in range(starts.shape[0]):
         xc, yc, a, b, th = starts[h, 0], starts[h, 1], starts[h, 2], starts[h, 3], starts[h, 4]
-        ct, st = math.cos(th), math.sin(th)
+        ct, st, ia2, ib2 = math.cos(th), math.sin(th), 1.0 / (a * a), 1.0 / (b * b)
         for i in range(px.shape[0]):
-            F, g2 = sampson_terms(px[i], py[i], xc, yc, 1.0 / (a * a), 1.0 / (b * b), ct, st)
+            F, g2 = sampson_terms(px[i], py[i], xc, yc, ia2, ib2, ct, st)
             d[i] = abs(F) / (2.0 * math.sqrt(g2) + 1e-300)
         out[h] = np.median(d)
     return out

@@ -828,7 +828,7 @@ def _with_concentric(found, conics, camera, target, radius, facing):
     known."""
     from itertools import combinations
 
-    from .pose.concentric import concentric_choice, shared_pose
+    from .pose.concentric import concentric_choice, degrees_of_freedom, shared_pose
 
     pose = circle_pose(conics, camera.focal, 1.0)  # (a circle's poses scale with its radius)
     std = _pose_std(found, camera, 1.0, pose)
@@ -847,7 +847,8 @@ def _with_concentric(found, conics, camera, target, radius, facing):
                     m, r = list(members), target.radius[list(picked)]
                     choice, chi2, _ = concentric_choice(pose.center[m], pose.normal[m], pose.valid[m], c_std[m],
                                                         n_std[m], r)
-                    if chi2 <= CONCENTRIC_MISFIT * 5 * (s - 1) and (best is None or s > len(best[0]) or chi2 < best[3]):
+                    fits = chi2 <= CONCENTRIC_MISFIT * degrees_of_freedom(s)
+                    if fits and (best is None or s > len(best[0]) or chi2 < best[3]):
                         best = (m, list(picked), choice, chi2)
         if best is not None:
             sets.append(best)

@@ -35,9 +35,14 @@ import math
 
 import numpy as np
 
-__all__ = ["CHI2_MARGIN", "concentric_choice", "shared_pose"]
+__all__ = ["CHI2_MARGIN", "concentric_choice", "degrees_of_freedom", "shared_pose"]
 
 CHI2_MARGIN = 9.0  # the runner-up's chi2 over the winner's, at least, for a choice (a likelihood ratio of 90)
+
+
+def degrees_of_freedom(k: int) -> int:
+    """``chi2``'s degrees of freedom for ``k`` circles: each beyond the first adds a centre (3) and a normal (2)."""
+    return 5 * (k - 1)
 
 
 def shared_pose(c, n, sc, sn):
@@ -61,7 +66,7 @@ def concentric_choice(centers, normals, valid, center_std, normal_std_deg, radii
 
     ``choice`` is None where no combination has every solution valid, or where the runner-up's ``chi2``
     is within ``CHI2_MARGIN`` of the winner's, the margin scaled by the winner's ``chi2`` per degree of
-    freedom (``5 (k - 1)``) where that is above 1: deviations that understate the errors (a real
+    freedom (`degrees_of_freedom`) where that is above 1: deviations that understate the errors (a real
     photograph's, 5-13x) make every ``chi2`` as much larger, differences included.
 
     ``centers``, ``normals`` ``(k, 2, 3)`` for unit radius; ``center_std`` ``(k, 2, 3)`` for unit radius,
@@ -78,5 +83,5 @@ def concentric_choice(centers, normals, valid, center_std, normal_std_deg, radii
     scored.sort()
     best, choice = scored[0]
     runner_up = scored[1][0] if len(scored) > 1 else math.inf
-    sure = runner_up - best >= CHI2_MARGIN * max(1.0, best / (5 * (len(r) - 1)))
+    sure = runner_up - best >= CHI2_MARGIN * max(1.0, best / degrees_of_freedom(len(r)))
     return (list(choice) if sure else None), best, runner_up
