@@ -31,6 +31,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_ellipses.py
 	$(BIN)/python benchmarks/bench_edges.py
 	$(BIN)/python benchmarks/bench_calibration.py
+	$(BIN)/python benchmarks/bench_edge_noise.py
 	$(BIN)/python benchmarks/bench_asymmetric.py
 	$(BIN)/python benchmarks/bench_tsai_image.py
 	$(BIN)/python benchmarks/bench_locate.py
