@@ -52,3 +52,18 @@ def halcon_descr(rows=7, cols=7, mark_dist=0.0125, diameter_ratio=0.5, z="z 0"):
         lines += ["", f"# calibration marks at y = {y:g} m"]
         lines += [f"{(j - (cols - 1) / 2) * mark_dist:g} {y:g} {r:g}" for j in range(cols)]
     return "\n".join(lines) + "\n"
+
+
+HALCON_SEED_LIKE = {"Focus": 0.025, "Kappa": -1500.0, "Sx": 1.375e-5, "Sy": 1.3415e-5, "Cx": 321.0, "Cy": 238.0,
+                    "ImageWidth": 640, "ImageHeight": 480}  # the seed's camera as HALCON's division model (metres)
+
+
+def halcon_cam_par(**params):
+    """A HALCON camera parameter file as write_cam_par writes one: each parameter's line, its type line and its
+    description (``params`` name the parameters, HALCON_SEED_LIKE's by default, in their order)."""
+    params = {**HALCON_SEED_LIKE, **params}
+    lines = ["# INTERNAL CAMERA PARAMETERS", "", "ParGroup: Camera: Parameter;", '\t"Internal camera parameters";', ""]
+    for name, value in params.items():
+        kind = "INT:1:32768;" if name.startswith("Image") else "DOUBLE::;"
+        lines += [f"{name}:{name.lower()[:5]}:\t{value};", f"\t{kind}", f'\t"{name} of the camera";', ""]
+    return "\n".join(lines)

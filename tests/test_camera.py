@@ -5,10 +5,11 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from circlepose.camera import CameraError, OpenCVCamera, TsaiCamera
+from circlepose.camera import CameraError, DivisionCamera, OpenCVCamera, TsaiCamera
 
 SEED_LIKE = dict(width=640, height=480, f=25.0, sx=1.02, Cx=321.3, Cy=238.7, dx=0.017255, dy=0.013415, Ncx=510,
                  Nfx=640)
+HALCON_LIKE = dict(width=640, height=480, Focus=0.025, Sx=1.375e-5, Sy=1.3415e-5, Cx=321.3, Cy=238.7)
 
 
 def frame_grid(cam, n=120):
@@ -29,6 +30,8 @@ def test_tsai_round_trip_whole_frame(kappa1):
 
 
 @pytest.mark.parametrize("cam", [TsaiCamera(kappa1=4e-4, **SEED_LIKE), TsaiCamera(kappa1=-1.5e-3, **SEED_LIKE),
+                                 DivisionCamera(Kappa=-3000.0, **HALCON_LIKE),
+                                 DivisionCamera(Kappa=2000.0, **HALCON_LIKE),
                                  OpenCVCamera(K=np.array([[530.0, 0.3, 320.0], [0, 528.0, 240.0], [0, 0, 1]]),
                                               dist=np.array([-0.2, 0.05, 0.001, -0.001, 0.01])),
                                  OpenCVCamera(K=np.array([[530.0, 0.3, 320.0], [0, 528.0, 240.0], [0, 0, 1]]),
@@ -55,6 +58,36 @@ def test_tsai_beyond_fold_is_nan():
     cam = TsaiCamera(kappa1=-0.05, **SEED_LIKE)
     out = cam.image_to_pixel(np.array([[0.1, 0.0], [100.0, 0.0]]))
     assert np.isfinite(out[0]).all() and np.isnan(out[1]).all()
+
+
+# The frame's corner at 5.5 mm from the centre: Kappa rd^2 there from -0.27 (barrel) to +0.24 (pincushion).
+@pytest.mark.parametrize("kappa", [0.0, -1500.0, 1500.0, -9000.0, 8000.0])
+def test_division_round_trip_whole_frame(kappa):
+    cam = DivisionCamera(Kappa=kappa, **HALCON_LIKE)
+    uv = frame_grid(cam)
+    assert np.abs(cam.image_to_pixel(cam.pixel_to_image(uv)) - uv).max() < 1e-9
+    xy = cam.pixel_to_image(uv)
+    assert np.all(np.abs(cam.pixel_to_image(cam.image_to_pixel(xy)) - xy) <= 1e-12 * np.maximum(np.abs(xy), 1e-6))
+
+
+def test_division_equations_as_halcon_documents():
+    cam = DivisionCamera(Kappa=-1500.0, **HALCON_LIKE)
+    u, v = 100.0, 50.0
+    Xd, Yd = 1.375e-5 * (u - 321.3), 1.3415e-5 * (v - 238.7)
+    g = 1 / (1 - 1500.0 * (Xd * Xd + Yd * Yd))
+    np.testing.assert_allclose(cam.pixel_to_image([u, v]), [Xd * g, Yd * g], rtol=1e-15)
+
+
+def test_division_beyond_the_fold_and_the_pole_is_nan():
+    pincushion = DivisionCamera(Kappa=1e5, **HALCON_LIKE)  # the fold at rd = 1 / sqrt(Kappa) = 3.2 mm, ru = 1.6 mm
+    out = pincushion.image_to_pixel(np.array([[1.5e-3, 0.0], [1.7e-3, 0.0]]))
+    assert np.isfinite(out[0]).all() and np.isnan(out[1]).all()
+    past_fold = [321.3 + 3.3e-3 / 1.375e-5, 238.7]
+    assert np.isnan(pincushion.pixel_to_image([[321.3 + 3.1e-3 / 1.375e-5, 238.7], past_fold])[1]).all()
+    barrel = DivisionCamera(Kappa=-1e5, **HALCON_LIKE)  # the pole at rd = 3.2 mm: beyond it, no ray
+    xy = barrel.pixel_to_image([[321.3 + 3.1e-3 / 1.375e-5, 238.7], past_fold])
+    assert np.isfinite(xy[0]).all() and np.isnan(xy[1]).all()
+    np.testing.assert_allclose(barrel.image_to_pixel(xy[:1]), [[321.3 + 3.1e-3 / 1.375e-5, 238.7]], rtol=1e-12)
 
 
 @given(st.floats(-0.4, 0.4), st.floats(-0.2, 0.2), st.floats(-2e-3, 2e-3), st.floats(-2e-3, 2e-3), st.floats(-0.05, 0.05))
@@ -174,6 +207,14 @@ def test_projection_and_pose():
 def test_tsai_validation(kw, msg):
     with pytest.raises(CameraError, match=msg):
         TsaiCamera(**{**SEED_LIKE, **kw})
+
+
+@pytest.mark.parametrize("kw,msg", [(dict(Focus=0.0), "Focus must be > 0"),
+                                    (dict(Kappa=np.inf), "Kappa must be finite"),
+                                    (dict(Sy=-1e-5), "Sy must be > 0"), (dict(height=1.5), "height")])
+def test_division_validation(kw, msg):
+    with pytest.raises(CameraError, match=msg):
+        DivisionCamera(**{**HALCON_LIKE, **kw})
 
 
 def test_opencv_validation():

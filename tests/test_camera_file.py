@@ -1,12 +1,14 @@
-"""Camera files: DESIGN.md JSON both ways, OpenCV FileStorage YAML/XML/JSON, ROS camera_info, errors."""
+"""Camera files: DESIGN.md JSON both ways, OpenCV FileStorage YAML/XML/JSON, ROS camera_info, HALCON, errors."""
 
 import json
+import re
 
 import numpy as np
 import pytest
 
-from circlepose.camera import OpenCVCamera, TsaiCamera
+from circlepose.camera import DivisionCamera, OpenCVCamera, TsaiCamera
 from circlepose.camera_file import CameraFileError, as_camera, camera_from_dict, load_camera, save_camera
+from tests.scenes import HALCON_SEED_LIKE, halcon_cam_par
 
 DESIGN_EXAMPLE = {"model": "tsai", "width": 640, "height": 480, "f": 25.0, "kappa1": 4e-4, "sx": 1.02, "Cx": 320.0,
                   "Cy": 240.0, "dx": 0.017255, "dy": 0.013415, "Ncx": 510, "Nfx": 640,
@@ -210,6 +212,39 @@ BAD = [
     ({**DESIGN_EXAMPLE, "gama": 2.2}, "key 'gama' should be 'gamma'"),
     ({**{k: v for k, v in DESIGN_EXAMPLE.items() if k != "Cx"}, "cx": 320}, "key 'cx' should be 'Cx'"),
 ]
+
+
+def test_halcons_camera_parameter_file(tmp_path):
+    p = tmp_path / "campar.dat"
+    p.write_text(halcon_cam_par())
+    cam = load_camera(p)
+    assert isinstance(cam, DivisionCamera) and (cam.width, cam.height) == (640, 480)
+    assert [cam.Focus, cam.Kappa, cam.Sx, cam.Sy, cam.Cx, cam.Cy] == [HALCON_SEED_LIKE[k] for k in
+                                                                     ("Focus", "Kappa", "Sx", "Sy", "Cx", "Cy")]
+    q = tmp_path / "cam.json"  # and as circlepose's JSON, both ways
+    save_camera(cam, q)
+    assert json.loads(q.read_text())["model"] == "halcon_division" and load_camera(q).to_dict() == cam.to_dict()
+
+
+@pytest.mark.parametrize("params,msg", [
+    ({"Poly1": 0.1}, "Poly1 is HALCON's parameter of the polynomial model"),
+    ({"Magnification": 0.5}, "telecentric"), ({"Tilt": 0.0}, "tilt lens"), ({"Vx": 0.0}, "line-scan"),
+    ({"Focus": 0}, "Focus 0 is HALCON's telecentric lens"), ({"Kappa": "x"}, "line 10: Kappa must be a number"),
+    ({"Speed": 1}, "unknown HALCON camera parameter 'Speed'"),
+    ({"Type": '"area_scan_polynomial"'}, "camera type 'area_scan_polynomial' is not read"),
+    ({"Sx": -1e-5}, "Sx must be > 0"),
+])
+def test_halcons_other_models_and_bad_files_are_refused(tmp_path, params, msg):
+    p = tmp_path / "campar.dat"
+    p.write_text(halcon_cam_par(**params))
+    with pytest.raises(CameraFileError, match=f"camera file {re.escape(str(p))}: .*{msg}"):
+        load_camera(p)
+    p.write_text(halcon_cam_par().replace("Cy:cy:", "Cyy:cy:").replace("Kappa:kappa:", "Kappa_:kappa:"))
+    with pytest.raises(CameraFileError, match="unknown HALCON camera parameter 'Kappa_'"):
+        load_camera(p)
+    p.write_text("\n".join(line for line in halcon_cam_par().splitlines() if not line.startswith(("Kappa", "Cy"))))
+    with pytest.raises(CameraFileError, match="missing HALCON camera parameters Kappa, Cy"):
+        load_camera(p)
 
 
 def test_the_models_name_in_any_case():

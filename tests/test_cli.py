@@ -357,6 +357,7 @@ def test_ellipses_and_locate_on_several_images(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("setup,msg", [("missing", "no such file"), ("corrupt", "corrupt"), ("badcam", "camera file"),
+                                       ("halcon", "Poly1 is HALCON's parameter of the polynomial model"),
                                        ("directory", "not a file"),
                                        # (only the first page was read, and nothing said)
                                        ("pages", "x.tif has 3 pages: give one page a file")])
@@ -372,12 +373,14 @@ def test_ellipses_bad_input(tmp_path, capsys, setup, msg):
         img.mkdir()
     if setup == "corrupt":
         img.write_bytes(b"not a png")
-    if setup == "badcam":
+    if setup in ("badcam", "halcon"):
         import cv2
 
+        from tests.scenes import halcon_cam_par
+
         cv2.imwrite(str(img), (np.arange(100 * 100) % 255).reshape(100, 100).astype(np.uint8))
-        cam = tmp_path / "cam.json"
-        cam.write_text('{"model": "tsai"}')
+        cam = tmp_path / ("cam.json" if setup == "badcam" else "campar.dat")
+        cam.write_text('{"model": "tsai"}' if setup == "badcam" else halcon_cam_par(Poly1=0.1))
         args += ["--camera", str(cam)]
     assert main(args) == 2
     err = capsys.readouterr().err

@@ -15,7 +15,7 @@ from circlepose.cli import main
 from circlepose.location import locate, to_csv
 from circlepose.simulate import render
 from circlepose.target import load_target, target_from_dict
-from tests.scenes import halcon_descr, rot_x, seed_plate
+from tests.scenes import HALCON_SEED_LIKE, halcon_cam_par, halcon_descr, rot_x, seed_plate
 
 
 def world_errors(res, truth, key="circles"):
@@ -38,6 +38,33 @@ def test_coplanar_plate_with_distortion_and_sx(polarity):
     # Measured: 0.03 mm and 0.023 degrees on average at 864 mm.
     assert dc.mean() < 0.06 and ang.mean() < 0.04
     np.testing.assert_allclose(res["plane"]["normal_world"], [0, 0, -1], atol=1e-3)
+
+
+def test_plate_through_a_halcon_camera_file(tmp_path, capsys):
+    # The seed's plate through HALCON's division model (barrel: 4.5%, 19 px, at the frame's corners), its camera
+    # given as HALCON writes it: the poses are as good as through Tsai's (test_coplanar_plate_with_distortion_and_sx).
+    import cv2
+
+    cam = tmp_path / "campar.dat"
+    cam.write_text(halcon_cam_par())
+    camera = {"model": "halcon_division", "width": 640, "height": 480,
+              **{k: HALCON_SEED_LIKE[k] for k in ("Focus", "Kappa", "Sx", "Sy", "Cx", "Cy")},
+              "R": rot_x(13.0), "T": [-92.5, -74.0, 864.0]}
+    img, truth = seed_plate(camera=camera, noise=1.0, blur=0.6)
+    p = tmp_path / "plate.png"
+    cv2.imwrite(str(p), img)
+    assert main(["locate", str(p), "--camera", str(cam), "--radius", "12.5", "--coplanar"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert len(res["circles"]) == 30 and all(c["chosen"] is not None for c in res["circles"])
+    # (The camera file has no pose: the world frame is the camera's.)
+    fc = np.array([c["solutions"][c["chosen"]]["center"] for c in res["circles"]])
+    tc = np.array([c["center_cam"] for c in truth["circles"]])
+    k = np.argmin(np.linalg.norm(fc[:, None] - tc[None], axis=2), axis=1)
+    nc = np.array([c["solutions"][c["chosen"]]["normal"] for c in res["circles"]])
+    tn = np.array([truth["circles"][i]["normal_cam"] for i in k])
+    ang = np.degrees(np.arccos(np.clip(np.sum(nc * tn, axis=1), -1, 1)))
+    dc = np.linalg.norm(fc - tc[k], axis=1)
+    assert dc.mean() < 0.06 and ang.mean() < 0.04, (dc.mean(), ang.mean())  # measured 0.034 mm, 0.022 deg
 
 
 def test_without_constraint_both_solutions_and_none_chosen():

@@ -15,7 +15,7 @@ __version__ = "0.1.0"
 _NAMES = {
     "CirclePose": ".pose", "PoseStatus": ".pose", "TwoViewPose": ".pose", "circle_pose": ".pose",
     "sphere_center": ".pose", "two_view_pose": ".pose",
-    "OpenCVCamera": ".camera", "TsaiCamera": ".camera",
+    "OpenCVCamera": ".camera", "TsaiCamera": ".camera", "DivisionCamera": ".camera",
     "load_camera": ".camera_file", "save_camera": ".camera_file", "camera_from_dict": ".camera_file",
     "as_camera": ".camera_file", "load_target": ".target", "target_from_dict": ".target",
     "as_target": ".target",

@@ -1,6 +1,6 @@
 """Camera models: pixels <-> undistorted image plane, world <-> camera, projection.
 
-Two models, both with a pose ``X_cam = R X_world + T`` (``docs/conventions.md``):
+Three models, each with a pose ``X_cam = R X_world + T`` (``docs/conventions.md``):
 
 - `TsaiCamera`: Tsai's model with R. Willson's names (DESIGN.md). Pixels
   ``(u, v)`` to undistorted sensor millimetres on the image plane ``z = f``::
@@ -23,6 +23,19 @@ Two models, both with a pose ``X_cam = R X_world + T`` (``docs/conventions.md``)
   ``undistortPoints`` stops after a few fixed-point steps); points that do
   not converge (beyond the model's fold) are NaN.
 
+- `DivisionCamera`: HALCON's area-scan camera with the division model
+  (``area_scan_division``, its names): pixels to the image plane ``z = Focus``::
+
+      Xd = Sx (u - Cx),   Yd = Sy (v - Cy),   rd2 = Xd^2 + Yd^2
+      Xu = Xd / (1 + Kappa rd2),  Yu = Yd / (1 + Kappa rd2)
+
+  with the inverse in closed form, ``rd = 2 ru / (1 + sqrt(1 - 4 Kappa
+  ru^2))``. Beyond the fold of a pincushion lens (``Kappa > 0``: ``ru >
+  1 / (2 sqrt(Kappa))``, pixels past ``rd = 1 / sqrt(Kappa)``) and past the
+  pole of a barrel one (``Kappa < 0``: ``rd >= 1 / sqrt(-Kappa)``) nothing
+  maps: NaN. HALCON's pixel coordinates are these (the first pixel's centre
+  at (0, 0), ``Cx`` a column).
+
 Arrays are batched over a leading axis: ``(N, 2)`` image points, ``(N, 3)``
 3-D points.
 """
@@ -37,8 +50,8 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["CameraError", "DIST_NAMES", "OpenCVCamera", "TsaiCamera", "check_rotation", "ideal_pixels",
-           "tilt_matrix"]
+__all__ = ["CAMERAS", "CameraError", "DIST_NAMES", "DivisionCamera", "OpenCVCamera", "TsaiCamera", "check_rotation",
+           "ideal_pixels", "tilt_matrix"]
 
 
 class CameraError(ValueError):
@@ -240,7 +253,7 @@ def _opencv_distort(xy, d, out):
             out[i, 0], out[i, 1], _, _, _, _ = _residual_jacobian(xy[i, 0], xy[i, 1], 0.0, 0.0, d, False)
 
 
-_TSAI, _OPENCV = 0.0, 1.0  # `ideal_map`'s first number
+_TSAI, _OPENCV, _DIVISION = 0.0, 1.0, 2.0  # `ideal_map`'s first number
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -255,6 +268,17 @@ def ideal_pixels(m, u, v):
             du, dv = u[i] - cx, v[i] - cy
             xd, yd = du * sx, dv * sy
             g = 1.0 + k * (xd * xd + yd * yd)
+            x[i], y[i] = cx + du * g, cy + dv * g
+        return x, y
+    if m[0] == _DIVISION:
+        cx, cy, sx, sy, k = m[1], m[2], m[3], m[4], m[5]
+        for i in range(n):
+            du, dv = u[i] - cx, v[i] - cy
+            k_r2 = k * ((du * sx) ** 2 + (dv * sy) ** 2)
+            if not (-1.0 < k_r2 <= 1.0):  # past the fold (Kappa > 0) or the pole (Kappa < 0), or NaN
+                x[i] = y[i] = math.nan
+                continue
+            g = 1.0 / (1.0 + k_r2)
             x[i], y[i] = cx + du * g, cy + dv * g
         return x, y
     _opencv_pixels_to_image(m, u, v, x, y)
@@ -352,6 +376,26 @@ class _Posed:
     # ideal_map, distortion_free (no distortion: ideal pixels are the pixels).
 
 
+def _finite_fields(cam, names, positive):
+    """The camera's ``names`` as floats, refused unless finite (and, for ``positive``, > 0); ``width`` and
+    ``height`` positive integers."""
+    for name in names:
+        v = getattr(cam, name)
+        try:
+            v = float(v)
+        except (TypeError, ValueError):
+            raise CameraError(f"{name} must be a number, got {v!r}") from None
+        if not np.isfinite(v):
+            raise CameraError(f"{name} must be finite, got {v!r}")
+        object.__setattr__(cam, name, v)
+    for name in positive:
+        if getattr(cam, name) <= 0:
+            raise CameraError(f"{name} must be > 0, got {getattr(cam, name)!r}")
+    for name in ("width", "height"):
+        if int(getattr(cam, name)) != getattr(cam, name) or getattr(cam, name) <= 0:
+            raise CameraError(f"{name} must be a positive integer, got {getattr(cam, name)!r}")
+
+
 @dataclass(frozen=True, eq=False)  # arrays inside: compare to_dict() instead
 class TsaiCamera(_Posed):
     """Tsai's camera model (DESIGN.md's camera file, ``"model": "tsai"``)."""
@@ -369,21 +413,8 @@ class TsaiCamera(_Posed):
     Nfx: float = 640.0
 
     def __post_init__(self):
-        for name in ("f", "kappa1", "sx", "Cx", "Cy", "dx", "dy", "Ncx", "Nfx"):
-            v = getattr(self, name)
-            try:
-                v = float(v)
-            except (TypeError, ValueError):
-                raise CameraError(f"{name} must be a number, got {v!r}") from None
-            if not np.isfinite(v):
-                raise CameraError(f"{name} must be finite, got {v!r}")
-            object.__setattr__(self, name, v)
-        for name in ("f", "sx", "dx", "dy", "Ncx", "Nfx"):
-            if getattr(self, name) <= 0:
-                raise CameraError(f"{name} must be > 0, got {getattr(self, name)!r}")
-        for name in ("width", "height"):
-            if int(getattr(self, name)) != getattr(self, name) or getattr(self, name) <= 0:
-                raise CameraError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
+        _finite_fields(self, ("f", "kappa1", "sx", "Cx", "Cy", "dx", "dy", "Ncx", "Nfx"),
+                       ("f", "sx", "dx", "dy", "Ncx", "Nfx"))
         self._check_pose()
 
     @property
@@ -443,6 +474,61 @@ class TsaiCamera(_Posed):
         return {"model": "tsai", "width": int(self.width), "height": int(self.height), "f": self.f,
                 "kappa1": self.kappa1, "sx": self.sx, "Cx": self.Cx, "Cy": self.Cy, "dx": self.dx, "dy": self.dy,
                 "Ncx": self.Ncx, "Nfx": self.Nfx, "R": self.R.tolist(), "T": self.T.tolist(), **self._tone()}
+
+
+@dataclass(frozen=True, eq=False)  # arrays inside: compare to_dict() instead
+class DivisionCamera(_Posed):
+    """HALCON's area-scan camera with the division model (``"model": "halcon_division"``; HALCON's
+    ``read_cam_par`` files: `camera_file.load_camera`). Lengths in HALCON's unit, metres: ``Focus``,
+    ``Sx``, ``Sy`` (a pixel's width and height on the sensor), ``Kappa`` per square metre."""
+
+    width: int = 640
+    height: int = 480
+    Focus: float = 0.008
+    Kappa: float = 0.0
+    Sx: float = 1e-5
+    Sy: float = 1e-5
+    Cx: float = 320.0
+    Cy: float = 240.0
+
+    def __post_init__(self):
+        _finite_fields(self, ("Focus", "Kappa", "Sx", "Sy", "Cx", "Cy"), ("Focus", "Sx", "Sy"))
+        self._check_pose()
+
+    @property
+    def focal(self) -> float:
+        return self.Focus
+
+    @property
+    def distortion_free(self) -> bool:
+        return self.Kappa == 0.0
+
+    @property
+    def H_px_from_image(self) -> np.ndarray:
+        """The distortion-free part of the pixel map: ``[u, v, 1] ~ H [Xu, Yu, 1]``."""
+        return np.array([[1.0 / self.Sx, 0.0, self.Cx], [0.0, 1.0 / self.Sy, self.Cy], [0.0, 0.0, 1.0]])
+
+    @functools.cached_property
+    def ideal_map(self) -> np.ndarray:
+        """`ideal_pixels`' parameters: the ideal pixel is ``C + (uv - C) / (1 + Kappa rd^2)``."""
+        return np.array([_DIVISION, self.Cx, self.Cy, self.Sx, self.Sy, self.Kappa])
+
+    def pixel_to_image(self, uv) -> np.ndarray:
+        """Undistorted image-plane coordinates (plane ``z = Focus``) of pixels; NaN where nothing maps."""
+        return (self.pixel_to_ideal(uv) - [self.Cx, self.Cy]) * [self.Sx, self.Sy]
+
+    def image_to_pixel(self, XYu) -> np.ndarray:
+        """Pixels of undistorted image-plane points; NaN beyond a pincushion lens's fold."""
+        XYu = _points(XYu, 2, "image points")
+        disc = 1.0 - 4.0 * self.Kappa * np.sum(XYu * XYu, axis=-1, keepdims=True)
+        with np.errstate(invalid="ignore"):
+            d = 2.0 * XYu / (1.0 + np.sqrt(disc))  # (no cancellation: the root is near 1)
+        return np.stack([d[..., 0] / self.Sx + self.Cx, d[..., 1] / self.Sy + self.Cy], axis=-1)
+
+    def to_dict(self) -> dict:
+        return {"model": "halcon_division", "width": int(self.width), "height": int(self.height),
+                "Focus": self.Focus, "Kappa": self.Kappa, "Sx": self.Sx, "Sy": self.Sy, "Cx": self.Cx, "Cy": self.Cy,
+                "R": self.R.tolist(), "T": self.T.tolist(), **self._tone()}
 
 
 _DIST_SIZES = (4, 5, 8, 12, 14)
@@ -583,3 +669,6 @@ class OpenCVCamera(_Posed):
     def to_dict(self) -> dict:
         return {"model": "opencv", "width": int(self.width), "height": int(self.height), "K": self.K.tolist(),
                 "dist": self.dist.tolist(), "R": self.R.tolist(), "T": self.T.tolist(), **self._tone()}
+
+
+CAMERAS = (TsaiCamera, OpenCVCamera, DivisionCamera)  # what a camera may be

@@ -1,4 +1,4 @@
-"""Camera files: DESIGN.md's JSON (read and write), OpenCV FileStorage and ROS camera_info (read).
+"""Camera files: DESIGN.md's JSON (read and write), OpenCV FileStorage, ROS camera_info and HALCON (read).
 
 - circlepose JSON: ``{"model": "tsai", "f": ..., "kappa1": ..., ...}`` or
   ``{"model": "opencv", "K": 3x3, "dist": [k1, k2, p1, p2, k3], ...}`` (``dist``
@@ -17,6 +17,12 @@
   and ``distortion_coefficients`` as ``{rows, cols, data}``, ``image_width``,
   ``image_height``, ``distortion_model: plumb_bob`` or ``rational_polynomial``.
 
+- HALCON's camera parameter file (``write_cam_par``'s ``.dat``) of an
+  area-scan camera with the division model (`camera.DivisionCamera`: Focus,
+  Kappa, Sx, Sy, Cx, Cy, ImageWidth, ImageHeight); the same as circlepose
+  JSON: ``{"model": "halcon_division", "Focus": ..., "Kappa": ..., ...}``.
+  HALCON's other models (polynomial, telecentric, tilt, line scan) are refused by name.
+
 Every problem is a `CameraFileError` (a ``ValueError``) naming the file and
 the key. No distortion terms at all (ROS's ``D: []``) is a camera without
 distortion, as OpenCV takes an empty ``distCoeffs``.
@@ -30,11 +36,12 @@ import os
 
 import numpy as np
 
-from .camera import CameraError, OpenCVCamera, TsaiCamera
+from .camera import CAMERAS, CameraError, DivisionCamera, OpenCVCamera, TsaiCamera
 
 __all__ = ["CameraFileError", "as_camera", "camera_from_dict", "load_camera", "save_camera"]
 
 _TSAI_KEYS = ("f", "kappa1", "sx", "Cx", "Cy", "dx", "dy", "Ncx", "Nfx")
+_DIVISION_KEYS = ("Focus", "Kappa", "Sx", "Sy", "Cx", "Cy")
 
 
 class CameraFileError(ValueError):
@@ -107,21 +114,23 @@ def camera_from_dict(d: dict):
         model = model.lower() if isinstance(model, str) else model  # ("OpenCV", as its docs spell it)
         if model is None and ("camera_matrix" in d or "cameraMatrix" in d):
             model = "opencv"
-        if model in ("tsai", "opencv"):
-            _refuse_slips(d, _TSAI_KEYS if model == "tsai" else ("K", "dist"))
-        if model == "tsai":
-            missing = [k for k in _TSAI_KEYS if k not in d]
+        keys = {"tsai": _TSAI_KEYS, "halcon_division": _DIVISION_KEYS, "opencv": ("K", "dist")}.get(model)
+        if keys:
+            _refuse_slips(d, keys)
+        if model in ("tsai", "halcon_division"):
+            missing = [k for k in keys if k not in d]
             if missing:
                 raise CameraFileError(f"missing key{'s' if len(missing) > 1 else ''} {', '.join(map(repr, missing))}")
             vals = {}
-            for k in _TSAI_KEYS:
+            for k in keys:
                 v = d[k]
                 if isinstance(v, bool) or not isinstance(v, (int, float)):
                     raise CameraFileError(f"'{k}' must be a number, got {v!r}")
                 vals[k] = float(v)
             width, height = _size(d)
             R, T = _pose(d)
-            return TsaiCamera(width=width, height=height, R=R, T=T, gamma=d.get("gamma", 1.0), **vals)
+            return (TsaiCamera if model == "tsai" else DivisionCamera)(width=width, height=height, R=R, T=T,
+                                                                        gamma=d.get("gamma", 1.0), **vals)
         if model == "opencv":
             # (Ours; OpenCV's calibration sample's and ROS's; OpenCV's interactive calibration app's.)
             Kkey = next((k for k in ("K", "camera_matrix", "cameraMatrix") if k in d), "K")
@@ -150,8 +159,53 @@ def camera_from_dict(d: dict):
         if isinstance(e, CameraFileError):
             raise
         raise CameraFileError(str(e)) from None
-    raise CameraFileError(f"unknown camera model {d.get('model')!r} (expected 'tsai' or 'opencv', "
+    raise CameraFileError(f"unknown camera model {d.get('model')!r} (expected 'tsai', 'opencv' or 'halcon_division', "
                           "or an OpenCV/ROS file with 'camera_matrix' or 'cameraMatrix')")
+
+
+_HALCON_NAMES = {"Focus": "Focus", "Kappa": "Kappa", "Sx": "Sx", "Sy": "Sy", "Cx": "Cx", "Cy": "Cy",
+                 "ImageWidth": "width", "ImageHeight": "height"}
+_HALCON_OTHER_MODELS = {"Poly1": "the polynomial model (area_scan_polynomial)",
+                        "Magnification": "a telecentric lens", "Tilt": "a tilt lens", "Rot": "a tilt lens",
+                        "ImagePlaneDist": "a tilt lens", "Vx": "a line-scan camera"}
+
+
+def _halcon_dat(text: str) -> dict:
+    """HALCON's camera parameter file (``write_cam_par``: ``Name:short: value;`` lines, each followed by its
+    type and its description) of the division model as our dict. Other models are refused by name: they
+    need camera models of their own."""
+    import re
+
+    d = {"model": "halcon_division"}
+    for n, line in enumerate(text.splitlines(), 1):
+        m = re.match(r"\s*([A-Za-z]\w*):([a-z]\w*):\s*([^;]*);", line)
+        if m is None or line.lstrip().startswith("ParGroup:"):
+            continue  # (comments, the parameter group, each parameter's type line and its quoted description)
+        name, value = m.group(1), m.group(3).strip().strip('"')
+        if name in ("Type", "CameraType"):
+            if value != "area_scan_division":
+                raise CameraFileError(f"line {n}: HALCON camera type {value!r} is not read (area_scan_division is)")
+            continue
+        if name in _HALCON_OTHER_MODELS:
+            raise CameraFileError(f"line {n}: {name} is HALCON's parameter of {_HALCON_OTHER_MODELS[name]}, "
+                                  "which is not read (the division model, with Kappa, is)")
+        if name not in _HALCON_NAMES:
+            raise CameraFileError(f"line {n}: unknown HALCON camera parameter {name!r}")
+        try:
+            d[_HALCON_NAMES[name]] = int(value) if name.startswith("Image") else float(value)
+        except ValueError:
+            raise CameraFileError(f"line {n}: {name} must be a number, got {value!r}") from None
+    missing = [k for k, v in _HALCON_NAMES.items() if v not in d]
+    if missing:
+        raise CameraFileError(f"missing HALCON camera parameter{'s' if len(missing) > 1 else ''} "
+                              f"{', '.join(missing)}")
+    if d["Focus"] == 0:  # (HALCON's older files say a telecentric lens so)
+        raise CameraFileError("Focus 0 is HALCON's telecentric lens, which is not read (a focal length > 0 is)")
+    return d
+
+
+def _is_halcon(text: str) -> bool:
+    return text.lstrip().startswith("# INTERNAL CAMERA PARAMETERS") or "ParGroup:" in text
 
 
 def _opencv_yaml(text: str):
@@ -212,13 +266,17 @@ def load_camera(path):
     except UnicodeDecodeError:
         raise CameraFileError(f"camera file {path} is not text") from None
     try:
-        if text.lstrip().startswith("{"):
+        if _is_halcon(text):
+            d = _halcon_dat(text)
+        elif text.lstrip().startswith("{"):
             d = json.loads(text)
             d = d.get("opencv_storage", d) if isinstance(d, dict) else d
         elif text.lstrip().startswith("<"):
             d = _opencv_xml(text)
         else:
             d = _opencv_yaml(text)
+    except CameraFileError as e:
+        raise CameraFileError(f"camera file {path}: {e}") from None
     except Exception as e:  # json and yaml raise several unrelated types
         raise CameraFileError(f"camera file {path} is not valid JSON, YAML or XML: {str(e).splitlines()[0]}") from None
     try:
@@ -230,14 +288,14 @@ def load_camera(path):
 def as_camera(camera):
     """A camera from a camera (returned as it is), a parsed camera file (a dict) or a camera file's path;
     a `CameraFileError` for a bad file, a ``TypeError`` for anything else."""
-    if isinstance(camera, (TsaiCamera, OpenCVCamera)):
+    if isinstance(camera, CAMERAS):
         return camera
     if isinstance(camera, dict):
         return camera_from_dict(camera)
     if isinstance(camera, (str, os.PathLike)):
         return load_camera(camera)
-    raise TypeError(f"camera must be a TsaiCamera or OpenCVCamera, a camera file's dict or its path, got "
-                    f"{type(camera).__name__}")
+    raise TypeError("camera must be a TsaiCamera, OpenCVCamera or DivisionCamera, a camera file's dict or its path, "
+                    f"got {type(camera).__name__}")
 
 
 def save_camera(camera, path, **extra) -> None:

@@ -519,7 +519,8 @@ def locate(image, camera, radius=None, *, coplanar=False, second=None, shift=Non
     if second is not None and radius is not None:  # (it was ignored)
         raise ValueError("radius does not combine with second: the two views measure each circle's radius")
     if camera is None:  # (without one no ellipse has an image-plane conic: the result would be empty)
-        raise TypeError("locate needs the camera (a TsaiCamera or OpenCVCamera, a camera file's dict or its path)")
+        raise TypeError("locate needs the camera (a TsaiCamera, OpenCVCamera or DivisionCamera, a camera file's dict "
+                        "or its path)")
     camera = as_camera(camera)
     target = None if target is None else check_matchable(as_target(target))
     if (radius is not None or target is None and (second is None or sphere)) and not _positive(radius):

@@ -58,7 +58,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter
 
 from ._json import read_json, refuse_unknown_keys
-from .camera import CameraError, OpenCVCamera, TsaiCamera, check_rotation
+from .camera import CAMERAS, CameraError, check_rotation
 from .camera_file import CameraFileError, camera_from_dict, load_camera
 from .conics import conic_to_ellipse, transform_conic
 from .forward import circle_conic, circle_rim, sphere_conic
@@ -238,7 +238,7 @@ def render(scene: dict, base_dir: str = "."):
         raise SceneError("scene: missing key 'camera'")
     refuse_unknown_keys(scene, SCENE_KEYS, "scene: ", SceneError)
     try:
-        camera = _load(scene["camera"], load_camera, camera_from_dict, base_dir, "camera", (TsaiCamera, OpenCVCamera))
+        camera = _load(scene["camera"], load_camera, camera_from_dict, base_dir, "camera", CAMERAS)
         target = (_load(scene["target"], load_target, target_from_dict, base_dir, "target", Target)
                   if "target" in scene else None)
     except (CameraFileError, TargetError) as e:
