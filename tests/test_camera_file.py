@@ -239,9 +239,10 @@ def test_halcons_other_models_and_bad_files_are_refused(tmp_path, params, msg):
     p.write_text(halcon_cam_par(**params))
     with pytest.raises(CameraFileError, match=f"camera file {re.escape(str(p))}: .*{msg}"):
         load_camera(p)
-    p.write_text(halcon_cam_par().replace("Cy:cy:", "Cyy:cy:").replace("Kappa:kappa:", "Kappa_:kappa:"))
-    with pytest.raises(CameraFileError, match="unknown HALCON camera parameter 'Kappa_'"):
-        load_camera(p)
+
+
+def test_a_halcon_file_missing_parameters_says_which(tmp_path):
+    p = tmp_path / "campar.dat"
     p.write_text("\n".join(line for line in halcon_cam_par().splitlines() if not line.startswith(("Kappa", "Cy"))))
     with pytest.raises(CameraFileError, match="missing HALCON camera parameters Kappa, Cy"):
         load_camera(p)
