@@ -24,11 +24,8 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from circlepose import camera_from_dict, locate  # noqa: E402
-from circlepose.simulate import render  # noqa: E402
-from tests.scenes import rot_x  # noqa: E402
+from tests.scenes import WASHER_CAMERA, rot_x, washer  # noqa: E402
 
-CAMERA = {"model": "opencv", "width": 320, "height": 240, "K": [[400, 0, 160], [0, 400, 120], [0, 0, 1]],
-          "dist": [0] * 5}
 WASHER = {"circles": [{"id": 0, "center": [0, 0, 0], "radius": 40.0}, {"id": 1, "center": [0, 0, 0], "radius": 30.0}]}
 
 
@@ -38,17 +35,14 @@ def main():
     ap.add_argument("--seed", type=int, default=2)
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
-    camera = camera_from_dict(CAMERA)
+    camera = camera_from_dict(WASHER_CAMERA)
     tally, worst, seconds = {}, {}, []
     for _ in range(args.trials):
         dist, tilt, spin = float(rng.choice([250, 500, 1000])), rng.uniform(2, 70), np.radians(rng.uniform(0, 360))
         Rz = np.array([[np.cos(spin), -np.sin(spin), 0], [np.sin(spin), np.cos(spin), 0], [0, 0, 1]])
         pose = {"R": (Rz @ np.array(rot_x(tilt))).tolist(),
                 "T": [rng.uniform(-0.1, 0.1) * dist, rng.uniform(-0.08, 0.08) * dist, dist]}
-        img, truth = render({"camera": CAMERA, "target": WASHER, "target_pose": pose, "noise": 0, "blur_px": 0.7,
-                             "bit_depth": 16, "polarity": "bright", "background": 0, "foreground": 65535,
-                             "supersample": 8})
-        img = 20 + 170.0 * (img / 65535.0) + rng.normal(0, 1.0, img.shape)
+        img, truth = washer(pose["R"], pose["T"], rng=rng, supersample=8)
         t = time.perf_counter()
         res = locate(img, camera, target=WASHER)
         seconds.append(time.perf_counter() - t)

@@ -23,6 +23,21 @@ def seed_plate(tilt_deg=13.0, kappa1=0.0, sx=1.0, polarity="bright", noise=1.0, 
     return render(scene)
 
 
+WASHER_CAMERA = {"model": "opencv", "width": 320, "height": 240, "K": [[400, 0, 160], [0, 400, 120], [0, 0, 1]],
+                 "dist": [0] * 5}
+
+
+def washer(R_world_from_target, T, radii=(40.0, 30.0), noise=1.0, rng=None, supersample=16):
+    """A bright washer seen by `WASHER_CAMERA`: its edges (``radii``) nested, rendered as a ring (16 bits, then
+    levels 20 to 190 and white noise ``noise`` from ``rng``): ``(image, truth)``."""
+    rng = np.random.default_rng(1) if rng is None else rng
+    img, truth = render({"camera": WASHER_CAMERA, "target": {"circles": [{"id": k, "center": [0, 0, 0], "radius": r}
+                                                                         for k, r in enumerate(radii)]},
+                         "target_pose": {"R": R_world_from_target, "T": T}, "noise": 0, "blur_px": 0.7, "bit_depth": 16,
+                         "polarity": "bright", "background": 0, "foreground": 65535, "supersample": supersample})
+    return 20 + 170.0 * (img / 65535.0) + rng.normal(0, noise, img.shape), truth
+
+
 def match(found_centers, truth_centers):
     """Index of the nearest truth centre for each found one."""
     f = np.asarray(found_centers, dtype=float)

@@ -15,7 +15,7 @@ from circlepose.cli import main
 from circlepose.location import locate, to_csv
 from circlepose.simulate import render
 from circlepose.target import load_target, target_from_dict
-from tests.scenes import HALCON_SEED_LIKE, halcon_cam_par, halcon_descr, rot_x, seed_plate
+from tests.scenes import HALCON_SEED_LIKE, WASHER_CAMERA, halcon_cam_par, halcon_descr, rot_x, seed_plate, washer
 
 
 def world_errors(res, truth, key="circles"):
@@ -675,15 +675,9 @@ def test_a_target_too_small_to_match_is_refused_and_too_few_circles_said(tmp_pat
 
 
 def _washer(R_world_from_target, T, radii=(40.0, 30.0), noise=1.0, seed=1):
-    """A bright washer: its two edges nested, rendered as a ring (`simulate`), and the truth of its outer one."""
-    cam = {"model": "opencv", "width": 320, "height": 240, "K": [[400, 0, 160], [0, 400, 120], [0, 0, 1]],
-           "dist": [0] * 5}
-    img, truth = render({"camera": cam, "target": {"circles": [{"id": k, "center": [0, 0, 0], "radius": r}
-                                                               for k, r in enumerate(radii)]},
-                         "target_pose": {"R": R_world_from_target, "T": T}, "noise": 0, "blur_px": 0.7, "bit_depth": 16,
-                         "polarity": "bright", "background": 0, "foreground": 65535})
-    img = 20 + 170.0 * (img / 65535.0) + np.random.default_rng(seed).normal(0, noise, img.shape)
-    return img, camera_from_dict(cam), truth["circles"][0]
+    """`scenes.washer`, its camera and the truth of its outer edge."""
+    img, truth = washer(R_world_from_target, T, radii, noise, np.random.default_rng(seed))
+    return img, camera_from_dict(WASHER_CAMERA), truth["circles"][0]
 
 
 def test_a_washers_two_edges_choose_its_pose(tmp_path, capsys):

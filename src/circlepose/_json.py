@@ -15,14 +15,23 @@ def finite_or_none(x):
     return float(x) if math.isfinite(x) else None
 
 
-def read_json(path, what: str, error: type[Exception]):
-    """The parsed contents of ``path``; ``error`` (a ValueError subclass) saying which ``what`` file and why."""
+def read_text(path, what: str, error: type[Exception]) -> str:
+    """The text of ``path`` (UTF-8); ``error`` (a ValueError subclass) saying which ``what`` file and why not."""
     try:
         with open(os.fspath(path), encoding="utf-8") as fh:
-            return json.load(fh)
+            return fh.read()
     except OSError as e:
         raise error(f"cannot read {what} {path}: {e.strerror}") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+    except UnicodeDecodeError:
+        raise error(f"{what} {path} is not text") from None
+
+
+def read_json(path, what: str, error: type[Exception]):
+    """The parsed contents of ``path``; ``error`` (a ValueError subclass) saying which ``what`` file and why."""
+    text = read_text(path, what, error)
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
         raise error(f"{what} {path} is not valid JSON: {e}") from None
 
 

@@ -33,9 +33,11 @@ from __future__ import annotations
 import difflib
 import json
 import os
+import re
 
 import numpy as np
 
+from ._json import read_text
 from .camera import CAMERAS, CameraError, DivisionCamera, OpenCVCamera, TsaiCamera
 
 __all__ = ["CameraFileError", "as_camera", "camera_from_dict", "load_camera", "save_camera"]
@@ -163,8 +165,7 @@ def camera_from_dict(d: dict):
                           "or an OpenCV/ROS file with 'camera_matrix' or 'cameraMatrix')")
 
 
-_HALCON_NAMES = {"Focus": "Focus", "Kappa": "Kappa", "Sx": "Sx", "Sy": "Sy", "Cx": "Cx", "Cy": "Cy",
-                 "ImageWidth": "width", "ImageHeight": "height"}
+_HALCON_NAMES = {**{k: k for k in _DIVISION_KEYS}, "ImageWidth": "width", "ImageHeight": "height"}  # -> our keys
 _HALCON_OTHER_MODELS = {"Poly1": "the polynomial model (area_scan_polynomial)",
                         "Magnification": "a telecentric lens", "Tilt": "a tilt lens", "Rot": "a tilt lens",
                         "ImagePlaneDist": "a tilt lens", "Vx": "a line-scan camera"}
@@ -174,8 +175,6 @@ def _halcon_dat(text: str) -> dict:
     """HALCON's camera parameter file (``write_cam_par``: ``Name:short: value;`` lines, each followed by its
     type and its description) of the division model as our dict. Other models are refused by name: they
     need camera models of their own."""
-    import re
-
     d = {"model": "halcon_division"}
     for n, line in enumerate(text.splitlines(), 1):
         m = re.match(r"\s*([A-Za-z]\w*):([a-z]\w*):\s*([^;]*);", line)
@@ -256,15 +255,9 @@ def _opencv_xml(text: str):
 
 
 def load_camera(path):
-    """Read a camera file (JSON, YAML or OpenCV's XML, any supported layout)."""
+    """Read a camera file (JSON, YAML or OpenCV's XML, HALCON's .dat, any supported layout)."""
     path = os.fspath(path)
-    try:
-        with open(path, encoding="utf-8") as fh:
-            text = fh.read()
-    except OSError as e:
-        raise CameraFileError(f"cannot read camera file {path}: {e.strerror}") from None
-    except UnicodeDecodeError:
-        raise CameraFileError(f"camera file {path} is not text") from None
+    text = read_text(path, "camera file", CameraFileError)
     try:
         if _is_halcon(text):
             d = _halcon_dat(text)

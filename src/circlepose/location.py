@@ -887,7 +887,8 @@ def _with_concentric(found, conics, camera, target, radius, facing):
         z = facing * normal
         # Its turn about the normal is not known: x is the camera's x (y, where the normal is nearly x) on its plane.
         x = np.eye(3)[int(abs(z[0]) > 0.9)]
-        x = (x - (x @ z) * z) / np.linalg.norm(x - (x @ z) * z)
+        x = x - (x @ z) * z
+        x /= np.linalg.norm(x)
         R = np.stack([x, np.cross(z, x), z], axis=1)
         t = center - R @ target.center[0]
         poses.append({**_target_pose(camera, R, t, len(members), False), "turn_about_normal": None})

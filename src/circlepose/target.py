@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._json import refuse_unknown_keys
+from ._json import read_text, refuse_unknown_keys
 
 __all__ = ["Target", "TargetError", "as_target", "grid_shape", "halcon_descr", "load_target", "target_from_dict"]
 
@@ -210,13 +210,7 @@ def _parsed(text: str) -> dict:
 def load_target(path) -> Target:
     """Read a target file: JSON or YAML (`target_from_dict`), or HALCON's ``.descr`` (`halcon_descr`); a
     `TargetError` naming the file and what is wrong."""
-    try:
-        with open(os.fspath(path), encoding="utf-8") as fh:
-            text = fh.read()
-    except OSError as e:
-        raise TargetError(f"cannot read target file {path}: {e.strerror}") from None
-    except UnicodeDecodeError:
-        raise TargetError(f"target file {path} is not text") from None
+    text = read_text(path, "target file", TargetError)
     try:
         if os.fspath(path).lower().endswith(".descr") or text.lstrip().startswith("# Plate Description"):
             return halcon_descr(text)
