@@ -356,3 +356,41 @@ def test_full_ellipses_do_not_search_the_valley():
     p = ellipse_points(100, 50, 30, 20, 0.3, np.linspace(0, 2 * np.pi, 150, endpoint=False))
     fit = fit_ellipse(p + rng.normal(0, 0.5, p.shape))
     assert np.sqrt(fit.cov[0, 0] + fit.cov[1, 1]) < 0.5 * VALLEY * fit.semi_axes[1]
+
+
+def test_noisy_points_all_round_do_not_search_the_valley():
+    """A small dot's few, noisy edge points (the rct photographs' clutter) can put the centre's std beyond the
+    trigger; with no gap round the ellipse (`fit.VALLEY_GAP`) there is no arc's valley: the fit is the plain
+    Levenberg-Marquardt one. An arc's points (and a robust fit's, less its outliers) leave the gap."""
+    from circlepose.fit import VALLEY, VALLEY_GAP, _lm, _widest_gap, fit_core
+
+    rng = np.random.default_rng(9)
+    q0 = np.array([50.0, 40.0, 4.0, 2.5, 0.4])
+    p = ellipse_points(*q0, np.sort(rng.uniform(0, 2 * np.pi, 20))) + rng.normal(0, 0.4, (20, 2))
+    px, py = p[:, 0].copy(), p[:, 1].copy()
+    q, cov, _, _ = fit_core(px, py, q0, False, 50)
+    assert np.sqrt(cov[0, 0] + cov[1, 1]) > VALLEY * q[3]  # the trigger is passed ...
+    assert _widest_gap(px, py, np.ones(20), q) < VALLEY_GAP  # ... but nothing is missing round it
+    q_plain = _lm(px, py, q0.copy(), False, 50)[0]
+    assert np.allclose(q[:2], q_plain[:2], rtol=0, atol=1e-12)
+    arc = ellipse_points(*q0, np.linspace(0, np.radians(230), 20))
+    assert _widest_gap(arc[:, 0].copy(), arc[:, 1].copy(), np.ones(20), q0) == pytest.approx(np.radians(130))
+    w = np.ones(20)
+    w[::4] = 0.0  # (the first point gone: the gap grows by a step)
+    gap = _widest_gap(arc[:, 0].copy(), arc[:, 1].copy(), w, q0)
+    assert gap == pytest.approx(np.radians(360 - 230 * 18 / 19))
+
+
+def test_undetermined_fits_do_not_search_the_valley():
+    """Points that leave the centre's std beyond the ellipse's own size (a sliver of clutter, a few tens of
+    degrees of arc) fix no ellipse a search could find: the fit is the plain one (searching, it walked 200 px
+    to a lower minimum 7 times the size)."""
+    from circlepose.fit import _lm, fit_core
+
+    rng = np.random.default_rng(10)
+    q0 = np.array([100.0, 50.0, 30.0, 20.0, 0.3])
+    p = ellipse_points(*q0, np.radians(np.linspace(80, 120, 30))) + rng.normal(0, 0.3, (30, 2))
+    px, py = p[:, 0].copy(), p[:, 1].copy()
+    q, cov, _, _ = fit_core(px, py, q0, False, 50)
+    assert np.sqrt(cov[0, 0] + cov[1, 1]) > max(q[2], q[3])
+    assert np.allclose(q[:2], _lm(px, py, q0.copy(), False, 50)[0][:2], rtol=0, atol=1e-12)

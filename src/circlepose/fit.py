@@ -425,6 +425,9 @@ def _tukey_cut(d):
 
 
 VALLEY = 0.02  # centre std / minor semi-axis beyond which the fit searches along its valley
+# ... and its points leave a gap round the ellipse wider than this (an arc under 240 degrees): the valley is an
+# arc's. Noisy points all round have none (8 of the 10 searches on rct photograph 1, all on clutter).
+VALLEY_GAP = math.radians(120.0)
 _VALLEY_STEPS = (0.5, -0.5, 1.0, -1.0, 2.0, -2.0, 3.0, -3.0, 4.0, -4.0, 6.0, -6.0)  # in standard deviations along the weakest direction
 
 
@@ -657,6 +660,27 @@ def _loss(d, k):
     return out
 
 
+@numba.njit(cache=True)
+def _widest_gap(px, py, w, q):
+    """The widest gap between the points ``(px, py)`` of weight ``w > 0`` round the ellipse ``q``, in its
+    eccentric angle."""
+    ct, st = math.cos(q[4]), math.sin(q[4])
+    t = np.empty(px.shape[0])
+    m = 0
+    for i in range(px.shape[0]):
+        if w[i] > 0:
+            u, v = to_frame(px[i], py[i], q[0], q[1], ct, st)
+            t[m] = math.atan2(v / q[3], u / q[2])
+            m += 1
+    if m < 2:
+        return 2.0 * math.pi
+    t = np.sort(t[:m])
+    gap = t[0] + 2.0 * math.pi - t[-1]
+    for i in range(1, t.shape[0]):
+        gap = max(gap, t[i] - t[i - 1])
+    return gap
+
+
 @numba.njit(cache=True, nogil=True)
 def fit_core(px, py, q0, robust, max_iter, smoothing_px=0.0):
     """Compiled `fit_ellipse` from a start ``q0``: ``(q, cov, d, w)``, canonical, ``cov = s^2 (J^T W J)^-1``,
@@ -667,7 +691,9 @@ def fit_core(px, py, q0, robust, max_iter, smoothing_px=0.0):
     arc at 0.2 px of noise, a third of the fits stop in one that is not the
     lowest (started at the true ellipse, they find lower ones). So where the
     centre is that poorly determined (its std beyond `VALLEY` of the minor
-    semi-axis: arcs under about 150 degrees), the fit starts again at 0.5,
+    semi-axis: arcs under about 150 degrees) and its points leave a gap
+    (`VALLEY_GAP`), but it is within the ellipse's size (beyond, the points
+    fix no ellipse to search for), the fit starts again at 0.5,
     1, 2, 3, 4 and 6 standard deviations either way along its
     worst-determined direction and keeps the lowest minimum
     (`benchmarks/bench_fit.py`: the centre's RMS on 90-degree arcs at 0.2 px
@@ -680,7 +706,9 @@ def fit_core(px, py, q0, robust, max_iter, smoothing_px=0.0):
     n = px.shape[0]
     cost = _weighted_normal(J, w, d, H, g)
     cov = covariance(H, cost / max(n - 5, 1))
-    if np.isfinite(cov[0, 0]) and math.sqrt(cov[0, 0] + cov[1, 1]) > VALLEY * min(q[2], q[3]):
+    c_std = math.sqrt(max(cov[0, 0] + cov[1, 1], 0.0))  # (NaN: no search)
+    if (VALLEY * min(q[2], q[3]) < c_std < max(q[2], q[3]) and np.all(np.isfinite(cov))
+            and _widest_gap(px, py, w, q) > VALLEY_GAP):
         k = _tukey_cut(d) if robust else np.inf
         best = _loss(d, k)
         ev, V = np.linalg.eigh(cov)
