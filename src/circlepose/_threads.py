@@ -31,7 +31,13 @@ def thread_map(f, items, threads=1) -> list:
     items = list(items)
     if n == 1 or len(items) < 2:
         return [f(x) for x in items]
-    return list(_pool(n).map(f, items))
+    # A task a few items long: one per item, the pool's hand-offs cost as much as a small blob's fit.
+    size = -(-len(items) // (CHUNKS_PER_THREAD * n))
+    chunks = [items[i:i + size] for i in range(0, len(items), size)]
+    return [y for ys in _pool(n).map(lambda chunk: [f(x) for x in chunk], chunks) for y in ys]
+
+
+CHUNKS_PER_THREAD = 4  # (uneven items, a clutter blob's fit 50 times a dot's, still spread over the threads)
 
 
 @functools.lru_cache(maxsize=None)
