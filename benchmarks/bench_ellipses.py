@@ -14,7 +14,9 @@ scene's camera (`circlepose locate`'s path) and with it distorted (Tsai's
 model and OpenCV's), on every core (``threads=0``: the one-core figures are
 the goal's; this one is what a user with more cores gets), and on the same
 frames padded to 4x the area (the same circles: only the per-frame detection
-should grow).
+should grow). Last, the real photographs of ../shared/data (rct-10x10,
+niftycal-laparoscope): median time a frame on one thread and on every core,
+beside OpenCV's pipeline on the same images.
 Methods:
 - circlepose.find_ellipses (detection + subpixel edges + fit);
 - OpenCV: Otsu threshold, findContours, fitEllipse (pixel-level contours);
@@ -28,6 +30,7 @@ import os
 import statistics
 import sys
 import time
+from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
@@ -39,7 +42,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from circlepose._threads import thread_count  # noqa: E402
 from circlepose.camera_file import camera_from_dict  # noqa: E402
 from circlepose.detect import DetectParams, detect_blobs  # noqa: E402
-from circlepose.ellipses import find_ellipses  # noqa: E402
+from circlepose.ellipses import find_ellipses, read_image  # noqa: E402
 from tests.scenes import match, seed_plate  # noqa: E402
 
 cv2.setNumThreads(1)
@@ -135,6 +138,7 @@ def main():
               f"{1e3 * t:>9.2f} {t / t_cv:>9.1f}x")
     std_honesty(frames, truths)
     stage_times(frames, [t["camera"] for t in truths], t_cv)
+    photograph_times()
 
 
 def std_honesty(frames, truths):
@@ -196,6 +200,32 @@ def stage_times(frames, cameras, t_cv):
     for name, ts in rows.items():
         t = statistics.median(ts)
         print(f"{name:<38} {1e3 * t:>9.2f} {t / t_cv:>9.1f}x")
+
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def photograph_times():
+    """The default pipeline's time on the real photographs of ../shared/data (their dots dark, clutter round
+    them), on one thread and on every core, beside OpenCV's pipeline on the same images."""
+    sets = {"rct-10x10 (640 x 480)": sorted((DATA / "rct-10x10" / "images").glob("*.png")),
+            "niftycal-laparoscope (1920 x 540)": sorted((DATA / "niftycal-laparoscope").glob("*/*.png"))}
+    if not any(sets.values()):
+        print(f"\n(no real photographs at {DATA}: their timings left out)")
+        return
+    cores = thread_count(0)
+    print(f"\n{'real photographs':<34} {'frames':>6} {'blobs':>6} {'ms/frame':>9} {f'{cores} threads':>10} "
+          f"{'opencv':>7} {'vs opencv':>10}")
+    for name, files in sets.items():
+        if not files:
+            continue
+        imgs = [read_image(str(f)) for f in files]
+        blobs = statistics.median(len(find_ellipses(img)) for img in imgs)
+        one = statistics.median(_best(lambda: find_ellipses(img), 3) for img in imgs)
+        every = statistics.median(_best(lambda: find_ellipses(img, threads=0), 3) for img in imgs)
+        cv = statistics.median(_best(lambda: opencv_pipeline(img, "dark"), 3) for img in imgs)
+        print(f"{name:<34} {len(imgs):>6} {blobs:>6.0f} {1e3 * one:>9.2f} {1e3 * every:>10.2f} {1e3 * cv:>7.2f} "
+              f"{one / cv:>9.1f}x")
 
 
 if __name__ == "__main__":
