@@ -660,7 +660,7 @@ def _loss(d, k):
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _widest_gap(px, py, w, q):
     """The widest gap between the points ``(px, py)`` of weight ``w > 0`` round the ellipse ``q``, in its
     eccentric angle."""
