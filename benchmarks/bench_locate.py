@@ -110,7 +110,7 @@ def real_photographs():
 
 def big_grids():
     """`locate --target` on grids of 120 to 1200 dots (`location.SAMPLE_CIRCLES`: the pose hypotheses of a target
-    of more than 100 circles are scored first on a sample of them)."""
+    of more circles than that are scored first on a sample of them)."""
     import tracemalloc
 
     import cv2

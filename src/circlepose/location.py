@@ -310,8 +310,11 @@ def _score_poses(R, t, spacing, pts, radius, rays, sizes):
     return out
 
 
-SAMPLE_CIRCLES = 100  # targets with more circles score each pose hypothesis first on this many of them,
-SAMPLE_BEST = 1000  # then this many best in full
+# Targets with more circles score each pose hypothesis first on this many of them, then the `SAMPLE_BEST` best
+# in full. 20 (was 100): the rct photographs' 8640 hypotheses a 10 x 10 card took 18 ms to score in full, 7 ms
+# so; the same ids and poses on all 15, every id right on the big grids of bench_locate.py, in half the time.
+SAMPLE_CIRCLES = 20
+SAMPLE_BEST = 1000
 
 
 def _spread(points, k):
