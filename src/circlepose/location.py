@@ -427,7 +427,7 @@ def _match_target(target, centers, normals, valid, prefer=None, sizes=None, faci
         R_all, t_all = _triple_pose(np.concatenate(srcs), np.concatenate(dsts))
         dist_all = np.concatenate(spacings)
         if len(tc) > SAMPLE_CIRCLES:
-            # A big target: every hypothesis scored first on circles spread over the whole target (on a
+            # Many circles: every hypothesis scored first on circles spread over the whole target (on a
             # periodic grid, a hypothesis shifted by a step differs from the right one only at the target's
             # edges: a sample of the circles round its pair cannot tell them apart), and the best in full.
             first = scores(R_all, t_all, dist_all, _spread(tc, SAMPLE_CIRCLES))
