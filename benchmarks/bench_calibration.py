@@ -45,6 +45,7 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from circlepose.calibration.dot_bundle import dot_bundle  # noqa: E402
 from circlepose.calibration.multiview import (GRID_PARAMS, calibrate_images, deformed, grid_extent,  # noqa: E402
                                              jackknife_std, released_bundle, shaped_bundle)
@@ -52,8 +53,9 @@ from circlepose.ellipses import find_ellipses  # noqa: E402
 from circlepose.grid import find_grid  # noqa: E402
 from circlepose.location import locate  # noqa: E402
 from circlepose.target import load_target  # noqa: E402
+from tests.shared_data import find_shared  # noqa: E402
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "rct-10x10" / "images"
+DATA = find_shared("rct-10x10/images")
 TARGET = Path(__file__).resolve().parents[1] / "examples" / "rct-10x10-target.json"
 GRID = np.zeros((100, 3))  # the target's dots row by row, in OpenCV's order of a symmetric 10 x 10 grid
 GRID[:, :2] = np.stack(np.divmod(np.arange(100), 10)[::-1], axis=1) * 25.4

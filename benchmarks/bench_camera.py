@@ -12,13 +12,14 @@ import os
 import statistics
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from circlepose.calibration.tsai import Sensor, calibrate_tsai, read_willson_points  # noqa: E402
 from circlepose.camera import OpenCVCamera, TsaiCamera  # noqa: E402
+from tests.shared_data import find_shared  # noqa: E402
 
 
 def median_time(fn, repeats=5):
@@ -53,7 +54,7 @@ def main():
     except ImportError:
         print("(OpenCV not installed: pip install opencv-python-headless to compare undistortPoints)")
 
-    data = Path(__file__).resolve().parents[2] / "shared" / "data" / "tsai-noncoplanar-reference" / "data.txt"
+    data = find_shared("tsai-noncoplanar-reference/data.txt")
     if data.exists():
         world, pixels = read_willson_points(data)
         sensor = Sensor(width=576, height=576, dx=0.023, dy=0.023, Ncx=576, Nfx=576, Cx=258.0, Cy=204.0)

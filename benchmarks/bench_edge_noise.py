@@ -37,6 +37,7 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from circlepose.calibration.multiview import calibrate_images  # noqa: E402
 from circlepose.ellipses import find_ellipses  # noqa: E402
 from circlepose.fit import _residuals_jacobian  # noqa: E402
@@ -44,8 +45,9 @@ from circlepose.refine import (BAND_SIGMAS, _band_box, _image_band, _reaching, c
                                grey_solve, neighbour_reach)
 from circlepose.simulate import render  # noqa: E402
 from circlepose.target import load_target  # noqa: E402
+from tests.shared_data import find_shared  # noqa: E402
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "rct-10x10" / "images"
+DATA = find_shared("rct-10x10/images")
 TARGET = Path(__file__).resolve().parents[1] / "examples" / "rct-10x10-target.json"
 EDGE, FLAT = 1.5, (3.0, 5.0)  # blur sigmas from the edge: "at the edge", "flat"
 D_BIN, DIRECTIONS = 0.25, 12  # the profile's bins: sigmas of distance, edge directions round the circle

@@ -30,7 +30,6 @@ import os
 import statistics
 import sys
 import time
-from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
@@ -44,6 +43,7 @@ from circlepose.camera_file import camera_from_dict  # noqa: E402
 from circlepose.detect import DetectParams, detect_blobs  # noqa: E402
 from circlepose.ellipses import find_ellipses, read_image  # noqa: E402
 from tests.scenes import match, seed_plate  # noqa: E402
+from tests.shared_data import find_shared  # noqa: E402
 
 cv2.setNumThreads(1)
 
@@ -202,16 +202,13 @@ def stage_times(frames, cameras, t_cv):
         print(f"{name:<38} {1e3 * t:>9.2f} {t / t_cv:>9.1f}x")
 
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-
-
 def photograph_times():
     """The default pipeline's time on the real photographs of ../shared/data (their dots dark, clutter round
     them), on one thread and on every core, beside OpenCV's pipeline on the same images."""
-    sets = {"rct-10x10 (640 x 480)": sorted((DATA / "rct-10x10" / "images").glob("*.png")),
-            "niftycal-laparoscope (1920 x 540)": sorted((DATA / "niftycal-laparoscope").glob("*/*.png"))}
+    sets = {"rct-10x10 (640 x 480)": sorted(find_shared("rct-10x10/images").glob("*.png")),
+            "niftycal-laparoscope (1920 x 540)": sorted(find_shared("niftycal-laparoscope").glob("*/*.png"))}
     if not any(sets.values()):
-        print(f"\n(no real photographs at {DATA}: their timings left out)")
+        print(f"\n(no real photographs at {find_shared('')}: their timings left out)")
         return
     cores = thread_count(0)
     print(f"\n{'real photographs':<34} {'frames':>6} {'blobs':>6} {'ms/frame':>9} {f'{cores} threads':>10} "

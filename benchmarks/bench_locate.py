@@ -36,6 +36,7 @@ from circlepose.ellipses import find_ellipses  # noqa: E402
 from circlepose.location import locate  # noqa: E402
 from circlepose.target import load_target, target_from_dict  # noqa: E402
 from tests.scenes import seed_plate  # noqa: E402
+from tests.shared_data import find_shared  # noqa: E402
 
 
 def main():
@@ -90,7 +91,7 @@ def real_photographs():
 
     from tests.test_location import RCT_CAMERA
 
-    data = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "rct-10x10", "images")
+    data = find_shared("rct-10x10/images")
     paths = sorted(glob.glob(os.path.join(data, "*.png")))
     if not paths:
         print(f"\n(no rct photographs at {data}: skipped)")

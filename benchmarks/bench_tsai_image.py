@@ -21,17 +21,18 @@ from __future__ import annotations
 
 import os
 import sys
-from pathlib import Path
 
 import cv2
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from circlepose.calibration.from_image import calibrate_tsai_image  # noqa: E402
 from circlepose.calibration.tsai import Sensor  # noqa: E402
 from circlepose.target import target_from_dict  # noqa: E402
+from tests.shared_data import find_shared  # noqa: E402
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "niftycal-laparoscope"
+DATA = find_shared("niftycal-laparoscope")
 SENSOR = Sensor(width=1920, height=540, dx=0.003, dy=0.006, Ncx=1920, Nfx=1920)
 ONE_TERM = cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST
 
