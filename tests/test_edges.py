@@ -61,3 +61,112 @@ def test_unique_pixels_is_numpys_unique_rows(points, spread, copies):
     expected = np.unique(np.rint(p).astype(int), axis=0) if len(p) else np.zeros((0, 2), int)
     got = unique_pixels(p)
     assert got.shape == expected.shape and (got == expected).all()
+
+
+def _step(theta, offset, s, size=60, dark=40.0, contrast=160.0):
+    """A straight edge through the image's middle, normal ``(cos theta, sin theta)`` (dark to bright) and
+    ``offset`` px along it, blurred by a Gaussian of ``s`` (point-sampled: the gradient of a Gaussian profile,
+    which the log-parabola fits exactly); the dark side is the blob."""
+    n = np.array([np.cos(theta), np.sin(theta)])
+    y, x = np.mgrid[0:size, 0:size].astype(float)
+    t = (x - size / 2) * n[0] + (y - size / 2) * n[1] - offset
+    from scipy.special import ndtr
+
+    return (dark + contrast * ndtr(t / s)).astype(np.float32), t < 0, n
+
+
+# Angles pushed to the axes and diagonals, offsets to pixel centres and half-pixels: where ties and
+# rounding decide which pixels are maxima.
+ANGLES = st.one_of(st.sampled_from([0.0, 0.5, 1.0, 1.5]).map(lambda k: k * np.pi), st.floats(0, 2 * np.pi))
+OFFSETS = st.one_of(st.sampled_from([0.0, 0.5, -0.5]), st.floats(-1, 1))
+
+
+@settings(max_examples=150, deadline=None)
+@given(ANGLES, OFFSETS, st.floats(0.7, 1.5))
+def test_gradient_edges_on_a_straight_step(theta, offset, s):
+    """Every edge point on the step's line within 0.005 px (the issue's bias limit; 0.003 measured, s >= 0.7),
+    at least one a pixel of its length, the direction its normal, the blur the profile's and the
+    gradient filter's in quadrature within 1%."""
+    from circlepose.edges import SIGMA_GRAD, gradient_edges
+
+    img, mask, n = _step(theta, offset, s)
+    e = gradient_edges(img, mask, "dark")
+    inner = np.all((e.points > 8) & (e.points < 52), axis=1)  # clear of the ROI's replicated border
+    p = e.points[inner]
+    assert len(p) >= 40  # the line's length in the inner square is 44 px or more
+    np.testing.assert_array_less(np.abs((p - 30) @ n - offset), 0.005)
+    np.testing.assert_allclose(e.direction[inner] @ n, 1, atol=1e-6)
+    assert abs(e.sigma_px / np.hypot(s, SIGMA_GRAD) - 1) < 0.01
+    assert len(gradient_edges(img, mask, "bright").points) == 0  # the wrong polarity's gradient points inward
+
+
+def test_a_tie_between_two_pixels_gives_one_point_between_them():
+    """An axis-aligned edge halfway between pixel centres: the two pixels astride it have the same
+    magnitude, and the spline's sample at the other one differs from it by rounding only. One of them is
+    the maximum (the rule's ``>=`` on one side, ``>`` on the other), and the peak is halfway; rounding
+    once left neither."""
+    from circlepose.edges import gradient_edges
+
+    for theta in (0.0, np.pi / 2, np.pi, 1.5 * np.pi):
+        for s in (0.65, 0.8, 1.2):
+            img, mask, n = _step(theta, 0.5, s)
+            e = gradient_edges(img, mask, "dark")
+            inner = np.all((e.points > 8) & (e.points < 52), axis=1)
+            np.testing.assert_allclose((e.points[inner] - 30) @ n, 0.5, atol=1e-6)  # (a float32 image)
+            along = np.rint(e.points[inner] @ [-n[1], n[0]])
+            assert len(along) == 43 and len(np.unique(along)) == 43  # one point a row (or column)
+
+
+def _head_on(radius, polarity, seed):
+    from circlepose.simulate import render
+
+    rng = np.random.default_rng(seed)
+    cu, cv = 80 + rng.uniform(-0.5, 0.5), 60 + rng.uniform(-0.5, 0.5)
+    levels = (200, 30) if polarity == "dark" else (30, 200)
+    scene = {"camera": {"model": "opencv", "width": 160, "height": 120,
+                        "K": [[1000.0, 0, cu], [0, 1000.0, cv], [0, 0, 1]], "dist": [0] * 5},
+             "target": {"circles": [{"center": [0, 0, 1000.0], "radius": float(radius)}]},
+             "polarity": polarity, "background": levels[0], "foreground": levels[1], "blur_px": 0.7, "noise": 0}
+    img, truth = render(scene)
+    return img.astype(np.float32), (cu, cv), truth["circles"][0]["ellipse_px"]["semi_axes"][0]
+
+
+@pytest.mark.parametrize("polarity", ["dark", "bright"])
+@pytest.mark.parametrize("radius", [8, 15, 40])
+def test_the_curvature_shift_and_its_correction(radius, polarity):
+    """On a rendered circle (exact area coverage, PSF 0.7 px), the gradient maxima lie ``sigma^2 / (2 rho)``
+    inside the edge whatever the polarity (within 15% of it), and `curvature_correction` brings them back
+    to within 0.005 px on average (0.003 measured at 8 px, 0.0003 from 15 px on); the blur estimate is
+    the PSF's, the pixel's and the filter's in quadrature within 1%."""
+    from circlepose.detect import detect_blobs
+    from circlepose.edges import SIGMA_GRAD, curvature_correction, gradient_edges
+    from circlepose.fit import fit_ellipse
+
+    img, (cu, cv), r_true = _head_on(radius, polarity, radius)
+    (cand,) = detect_blobs(img)
+    v0, v1, u0, u1 = cand.roi
+    e = gradient_edges(img[v0:v1, u0:u1], cand.label_mask, cand.polarity)
+    pts = e.points + [u0, v0]
+    raw = np.hypot(pts[:, 0] - cu, pts[:, 1] - cv) - r_true
+    shift = e.sigma_px**2 / (2 * r_true)
+    assert abs(raw.mean() + shift) < 0.15 * shift
+    fixed = curvature_correction(pts, fit_ellipse(pts), e.sigma_px)
+    assert abs(np.mean(np.hypot(fixed[:, 0] - cu, fixed[:, 1] - cv) - r_true)) < 0.005
+    assert abs(e.sigma_px / np.hypot(np.hypot(0.7, 12**-0.5), SIGMA_GRAD) - 1) < 0.01
+    assert len(gradient_edges(img[v0:v1, u0:u1], cand.label_mask,
+                              "bright" if polarity == "dark" else "dark").points) == 0
+
+
+def test_only_the_blobs_own_boundary_gives_points():
+    """A neighbour 4 px beyond the blob's band: its edge, though inside the ROI, gives no point; every point
+    is on the blob's own circle."""
+    from circlepose.edges import BAND, gradient_edges
+    from scipy.ndimage import gaussian_filter
+
+    y, x = np.mgrid[0:80, 0:120].astype(float)
+    a = np.hypot(x - 40, y - 40) < 15
+    b = np.hypot(x - 40 - 15 - BAND - 4 - 10, y - 40) < 10
+    img = gaussian_filter(np.where(a | b, 30.0, 200.0), 0.8).astype(np.float32)
+    e = gradient_edges(img, a, "dark")
+    r = np.hypot(e.points[:, 0] - 40, e.points[:, 1] - 40)  # (a digital disc's edge: 14.5-15 px)
+    assert len(r) > 80 and np.all(np.abs(r - 15) < 1)

@@ -323,6 +323,9 @@ def _magnitude(gx, gy, mask):
     return mag, su / n_in, sv / n_in
 
 
+TIE = 1e-9  # `_edge_kernel`'s margin for rounding, relative to the magnitude
+
+
 @numba.njit(cache=True)
 def _edge_kernel(gx, gy, zone, mask, sign, min_fraction):
     """Gradient maxima in the zone: points, unit directions, magnitudes and the log-parabolas' widths.
@@ -330,8 +333,9 @@ def _edge_kernel(gx, gy, zone, mask, sign, min_fraction):
     Pixels whose gradient points the wrong way for the polarity (``sign`` 1:
     brightness grows outward) or is below ``min_fraction`` of the strongest
     are left out; a pixel is a maximum when its magnitude is not below the
-    cubic-spline samples one pixel along the gradient either way; the peak
-    is the vertex of the parabola through their logarithms.
+    cubic-spline samples one pixel along the gradient either way (and above
+    the one behind, so that of two tied pixels one is kept); the peak is the
+    vertex of the parabola through their logarithms.
     """
     H, W = gx.shape
     mag, cu, cv = _magnitude(gx, gy, mask)
@@ -355,6 +359,10 @@ def _edge_kernel(gx, gy, zone, mask, sign, min_fraction):
             if sign * (gx[y, x] * (x - cu) + gy[y, x] * (y - cv)) <= 0:
                 continue
             dx, dy = gx[y, x] / m0, gy[y, x] / m0
+            # The spline passes through the pixels' magnitudes only to rounding: where two pixels tie (an
+            # edge halfway between them), its sample of the other could beat both. A margin below float32's
+            # resolution (the gradient's) separates rounding from any real difference.
+            tie = TIE * m0
             # A pixel is a maximum only if it passes both samples: the side where the nearest pixel along
             # the gradient is higher goes first, since it fails more often (23% fewer samples on
             # bench_ellipses.py's frames; the same result whatever the order).
@@ -363,17 +371,17 @@ def _edge_kernel(gx, gy, zone, mask, sign, min_fraction):
             behind = mag[min(max(y - iy, 0), H - 1), min(max(x - ix, 0), W - 1)]
             if ahead >= behind:
                 mp = _spline_at(coef, x + dx, y + dy)
-                if not m0 >= mp:
+                if not m0 + tie >= mp:
                     continue
                 mm = _spline_at(coef, x - dx, y - dy)
-                if not m0 > mm:
+                if not m0 > mm + tie:
                     continue
             else:
                 mm = _spline_at(coef, x - dx, y - dy)
-                if not m0 > mm:
+                if not m0 > mm + tie:
                     continue
                 mp = _spline_at(coef, x + dx, y + dy)
-                if not m0 >= mp:
+                if not m0 + tie >= mp:
                     continue
             lm, l0, lp = math.log(max(mm, 1e-300)), math.log(m0), math.log(max(mp, 1e-300))
             den = lm - 2 * l0 + lp
