@@ -2,7 +2,7 @@
 
     make bench        # or: .venv/bin/python benchmarks/bench_edges.py
 
-Head-on circles of 8-40 px radius through a distortion-free camera (the image
+Head-on circles of 4-40 px radius through a distortion-free camera (the image
 is an exact circle), PSF sigma 0.7 px, contrast 170, noise sigma 1. Each
 edge point's error is its distance to the true centre minus the true
 radius, after the detector's own bias correction. The bound is the
@@ -33,7 +33,7 @@ def main():
     bound = sigma_n * np.sqrt(2 * np.sqrt(np.pi) * s_total) / C
     print(f"bound per point (one pixel of edge): {bound:.4f} px")
     print(f"{'radius px':>9} {'detector':<10} {'points':>7} {'bias px':>9} {'scatter px':>11} {'scatter/bound':>14}")
-    for radius_px in (8, 15, 25, 40):
+    for radius_px in (4, 8, 15, 25, 40):
         rng = np.random.default_rng(radius_px)
         errs = {"gradient": [], "moment": []}
         for trial in range(6):

@@ -49,6 +49,7 @@ def _against_converged(img, polarity, grow):
     semi-axes in (white-noise) standard deviations, and of their reported (sandwich) standard
     deviations, relative."""
     from circlepose.detect import DetectParams, detect_blobs
+    from circlepose.edges import SIGMA_GRAD, disc_shift
     from circlepose.refine import _band_box, _grey_eval, _image_band, grey_solve, robust_covariance
 
     light = img.astype(np.float32)
@@ -60,7 +61,8 @@ def _against_converged(img, polarity, grow):
             continue
         q5 = np.array([*f["center"], *f["semi_axes"], np.radians(f["angle_deg"])])
         if grow:  # the image stage's seed (`ellipses._gradient_chain`); the edges' blur adds the gradient filter's
-            q5[2:4] += 0.5 * (f["blur_px"] ** 2 + 1.0) * q5[2:4] / q5[3:1:-1] ** 2
+            sigma = np.hypot(f["blur_px"], SIGMA_GRAD)
+            q5[2:4] += [disc_shift(sigma, q5[3] ** 2 / q5[2]), disc_shift(sigma, q5[2] ** 2 / q5[3])]
         box, half, s0, _ = _band_box(q5, *img.shape, f["blur_px"], 4.0)
         q0 = np.array([*q5, cand.outside_level, cand.inside_level - cand.outside_level, s0])
         px, py, vals = _image_band(light, box, q5, half, np.zeros((0, 5)), 0.0)
@@ -108,9 +110,11 @@ def test_the_settled_first_step_stops_within_the_tolerance(tilt, blur, noise, gr
 
 
 def test_real_photographs_fits_end_near_the_converged_fit():
-    """The rct webcam's oblique photograph: its white paper clips, so no step settles there (`refine._grey_lm`),
-    and with residuals far from white the fit ends within 0.06 standard deviations of the converged one
-    (measured), its covariance within 2%."""
+    """The rct webcam's oblique photograph: its white paper clips, so few steps settle there
+    (`refine._grey_lm`), and with residuals far from white the fit ends within 0.08 standard deviations of
+    the converged one (measured), its covariance within 2%, but for a settled first step's, which is the
+    seed's: on a dot 3 x 2 px across, whose sandwich changes fast with the pixels that clip, 9% off
+    (measured, at 0.016 std from the converged fit)."""
     import cv2
 
     from tests.shared_data import shared_path
@@ -119,33 +123,59 @@ def test_real_photographs_fits_end_near_the_converged_fit():
     worst, worst_std, compared = _against_converged(img, "dark", True)
     assert compared >= 95  # the grid's 100 dots, less those at the border
     assert worst <= 0.1, worst
-    assert worst_std <= 0.03, worst_std
+    assert worst_std <= 0.12, worst_std
 
 
 def test_a_flat_minimum_ends_the_fit_and_the_cap_is_said():
     """rct image 11's far dots, 7 px across, whose black cores clip at 0: two end at a flat minimum (a step
     leaves the cost unchanged to the last bit; they used to take such steps up to the cap, and were
-    then taken as converged); the third crawls to the cap along the valley that the clipped core leaves
-    (contrast and blur grow together: 335 levels against the blob's 221), and its record says so and
-    gives the edge fit."""
+    then taken as converged). rct image 10's dot at (418.2, 280.5) crawls to the cap along the valley
+    that its clipped core leaves (contrast and blur grow together: past 900 levels of 255), and its
+    record says so and gives the edge fit. (Image 11's dot at (507.4, 174.2) crawled so from a seed
+    grown by the first-order shift; from `edges.disc_shift`'s it reaches the valley's end within the cap,
+    at a contrast of 335 against the blob's 221 and semi-axes 0.25 px over the edge fit's.)"""
     import cv2
 
     from circlepose.ellipses import UNCONVERGED
     from tests.shared_data import shared_path
 
-    img = cv2.imread(str(shared_path("rct-10x10/images/11.png")), cv2.IMREAD_GRAYSCALE)
-    found, edge_fits = find_ellipses(img), find_ellipses(img, refine="none", correct_bias=False)
-
-    def at(uv):
+    def at(found, uv):
         (k,) = [k for k, f in enumerate(found) if "center" in f and np.hypot(*np.subtract(f["center"], uv)) < 1]
-        return found[k], edge_fits[k]
+        return k
 
+    img = cv2.imread(str(shared_path("rct-10x10/images/11.png")), cv2.IMREAD_GRAYSCALE)
+    found = find_ellipses(img)
     for uv in ((484.0, 58.0), (496.3, 145.1)):
-        f, _ = at(uv)
+        f = found[at(found, uv)]
         assert f["grey_rms"] is not None and "warning" not in f
-    f, edge = at((507.4, 174.2))
+    img = cv2.imread(str(shared_path("rct-10x10/images/10.png")), cv2.IMREAD_GRAYSCALE)
+    found, edge_fits = find_ellipses(img), find_ellipses(img, refine="none")
+    k = at(edge_fits, (418.2, 280.5))
+    f, edge = found[k], edge_fits[k]
     assert f["warning"] == UNCONVERGED and f["grey_rms"] is None
     assert f["center"] == edge["center"] and f["semi_axes"] == edge["semi_axes"]
+
+
+def test_a_blob_level_extrapolated_past_the_clip_is_said():
+    """rct images 11 and 12's far dots whose black cores clip: two grey-level fits walk the valley that the
+    clip leaves until the dot's own level is 120-150 levels under the black, with minor semi-axes 0.4-0.6 px
+    under the edge fit's. Their records say so and give the edge fit; a dot beside them keeps its
+    grey-level fit."""
+    import cv2
+
+    from circlepose.ellipses import EXTRAPOLATED_LEVEL
+    from tests.shared_data import shared_path
+
+    for name, uv, beside in (("11.png", (517.1, 63.9), (506.2, 61.9)), ("12.png", (474.2, 345.7), (485.6, 344.6))):
+        img = cv2.imread(str(shared_path(f"rct-10x10/images/{name}")), cv2.IMREAD_GRAYSCALE)
+        found, edge_fits = find_ellipses(img), find_ellipses(img, refine="none")
+        near = [k for k, f in enumerate(edge_fits) if "center" in f and np.hypot(*np.subtract(f["center"], uv)) < 1]
+        (k,) = near
+        f, edge = found[k], edge_fits[k]
+        assert f.get("warning") == EXTRAPOLATED_LEVEL and f["grey_rms"] is None, (name, f)
+        assert f["center"] == edge["center"] and f["semi_axes"] == edge["semi_axes"] and f["semi_axes"][1] > 2.2
+        (g,) = [g for g in found if "center" in g and np.hypot(*np.subtract(g["center"], beside)) < 1]
+        assert g["grey_rms"] is not None and "warning" not in g
 
 
 @given(st.floats(1, 60), st.one_of(st.floats(0.05, 1), st.just(1.0)), st.one_of(st.floats(0, np.pi), st.just(0.0),
@@ -186,7 +216,8 @@ def test_a_fit_that_leaves_its_band_is_not_used():
     is off its data. The laparoscope's folded card (a background clipped white, a glow inside each dot's
     edge): contrast and blur grow together and the dot at (651, 265) came out 25.6 x 19.3 px, contrast
     1373 levels of 255; it is 19.1 x 14.5 px. rct image 2's clutter (124 x 83 px) walked to semi-axes of
-    thousands of pixels in 136 steps and was refused. Both records now give the edge fit, with a warning."""
+    thousands of pixels in 136 steps and was refused. Both records now give the edge fit (corrected for the
+    blur, as ``refine="none"`` gives it), with a warning."""
     import cv2
 
     from circlepose.ellipses import UNCONVERGED
@@ -195,7 +226,7 @@ def test_a_fit_that_leaves_its_band_is_not_used():
     for name, uv, a_max in (("niftycal-laparoscope/noncoplanar/left.png", (651.1, 265.5), 20.0),
                             ("rct-10x10/images/2.png", (467.4, 231.1), 130.0)):
         img = cv2.imread(str(shared_path(name)), cv2.IMREAD_GRAYSCALE)
-        found, edge_fits = find_ellipses(img), find_ellipses(img, refine="none", correct_bias=False)
+        found, edge_fits = find_ellipses(img), find_ellipses(img, refine="none")
         (k,) = [k for k, f in enumerate(edge_fits) if "center" in f and np.hypot(*np.subtract(f["center"], uv)) < 1]
         f, edge = found[k], edge_fits[k]
         assert f.get("warning") == UNCONVERGED and f["grey_rms"] is None, (name, f)
@@ -206,14 +237,15 @@ def test_an_edge_where_the_camera_clipped_is_not_placed_by_the_grey_levels():
     """rct image 12's far dots, 7 px across with black cores clipped at 0: where the fit lets contrast and
     blur grow together, its edge's mid-level sinks under the black and the edge is extrapolated. The dot
     at (474.4, 361.2) came out with a minor semi-axis of 1.54 px at a contrast of 655 levels of 255; its
-    edge fit's is 2.41 px, its neighbours' 2.0-2.9. The record gives the edge fit, with a warning."""
+    edge fit's is 2.56 px (2.41 uncorrected), its neighbours' 2.0-2.9. The record gives the edge fit, with a
+    warning."""
     import cv2
 
     from circlepose.ellipses import CLIPPED
     from tests.shared_data import shared_path
 
     img = cv2.imread(str(shared_path("rct-10x10/images/12.png")), cv2.IMREAD_GRAYSCALE)
-    found, edge_fits = find_ellipses(img), find_ellipses(img, refine="none", correct_bias=False)
+    found, edge_fits = find_ellipses(img), find_ellipses(img, refine="none")
     uv = (474.4, 361.2)
     (k,) = [k for k, f in enumerate(edge_fits) if "center" in f and np.hypot(*np.subtract(f["center"], uv)) < 1]
     f, edge = found[k], edge_fits[k]

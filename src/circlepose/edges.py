@@ -19,15 +19,19 @@ plain parabola of Devernay's detector has a phase-dependent bias of a few
 hundredths of a pixel). Only pixels in a band around the blob's own
 boundary with a gradient of the right sign count, so neighbours' edges stay out.
 
-A blurred curved edge's gradient maximum lies ``sigma^2 / (2 rho)`` inside
-the true edge (toward the centre of curvature, ``rho`` the local radius),
-whatever the polarity: the image stage shifts the points back once an
-ellipse gives ``rho`` (`curvature_correction`). ``sigma`` comes from the
-data: the gradient of a blurred step is a Gaussian of that sigma, so its
-logarithm's second difference across the edge is ``-1 / sigma^2``; the
-median over the edge is within 1% of the truth on rendered edges (the peak
-height ``C / (sqrt(2 pi) sigma)`` would need the contrast, which the blob's
-medians underestimate by 5-10%).
+A blurred curved edge's gradient maximum lies inside the true edge (toward
+the centre of curvature, ``rho`` the local radius), whatever the polarity,
+by ``sigma^2 / (2 rho)`` to first order and by the blurred disc's exact
+shift in all (`disc_shift`: 5% less at ``rho = 3 sigma``): the image stage
+shifts the points back once an ellipse gives ``rho``
+(`curvature_correction`). ``sigma`` comes from the data: the gradient of a
+blurred step is a Gaussian of that sigma, so its logarithm's second
+difference across the edge is ``-1 / sigma^2``, less ``1 / (2 rho^2)`` on a
+curve (`blur_on_curve`); the median over the edge is within 1% of the truth
+on rendered edges (the peak height ``C / (sqrt(2 pi) sigma)`` would need the
+contrast, which the blob's medians underestimate by 5-10%). On rendered
+circles 3-10 px in radius the corrected edge fit is within 0.007 px; with the
+first-order shift and the straight edge's width it was up to 0.15 px large.
 
 Two detectors, and why the gradient one is the default (measured by
 ``benchmarks/bench_ellipses.py``: 300 circles on 12 rendered frames, PSF
@@ -210,6 +214,25 @@ def blur_from_widths(widths):
     of a Gaussian gradient profile (independent of the contrast, which the blob's medians underestimate)."""
     w = widths[np.isfinite(widths)]
     return math.sqrt(np.median(w)) if w.shape[0] else np.nan
+
+
+@numba.njit(cache=True)
+def blur_on_curve(widths, px, py, q):
+    """`blur_from_widths` for the points ``(px, py)`` (whose log-parabolas' widths are ``widths``) on the
+    ellipse ``q``: each width less its edge's curvature.
+
+    Across a blurred edge of radius of curvature ``rho`` the gradient's
+    profile is not the straight edge's Gaussian: its logarithm's curvature
+    is ``-1 / s^2 + 1 / (2 rho^2)`` (the blurred disc's, `_disc_shift_ratios`,
+    to second order in ``s / rho``), so the widths overstate ``s`` by
+    ``s^2 / (4 rho^2)``: 2.6% on a circle of 4 px through a PSF of 0.8 px.
+    """
+    _, _, rho = normal_and_curvature(px, py, q)
+    s2 = np.empty(widths.shape[0])
+    for i in range(widths.shape[0]):
+        w = widths[i]
+        s2[i] = 1.0 / (1.0 / w + 0.5 / (rho[i] * rho[i])) if w > 0 else np.nan
+    return blur_from_widths(s2)
 
 
 @numba.njit(cache=True, inline="always")
@@ -416,12 +439,47 @@ def normal_and_curvature(px, py, q):
     return nx, ny, rho
 
 
+def _disc_shift_ratios(n, u_max):
+    """The gradient maximum's shift inside a Gaussian-blurred disc over its first-order value ``s^2 / (2 R)``,
+    at ``u = s / R`` on ``n`` points of ``[0, u_max]``.
+
+    In units of ``s``, a disc of radius ``k = 1 / u`` blurred by a unit Gaussian has the gradient magnitude
+    ``exp(-r^2 / 2) I1(k r)`` (times a constant) at radius ``r``; its maximum solves
+    ``r = k (I0(k r) / I1(k r) - 1 / (k r))``, by bisection (unique: the left side minus the right grows
+    from below 0). Its series, ``s^2 / (2 R) - 3 s^4 / (8 R^3) + ...``, is 4% off at ``R = 3 s`` already.
+    """
+    from scipy.special import i0e, i1e
+
+    u = np.linspace(0.0, u_max, n)[1:]
+    k = 1.0 / u
+    lo, hi = np.full_like(k, 1e-9), k + 10.0
+    for _ in range(64):
+        r = 0.5 * (lo + hi)
+        up = k * (i0e(k * r) / i1e(k * r) - 1.0 / (k * r)) > r
+        lo, hi = np.where(up, r, lo), np.where(up, hi, r)
+    return np.concatenate([[1.0], (k - 0.5 * (lo + hi)) / (0.5 * u)])
+
+
+DISC_U_MAX = 0.5  # blur over radius of curvature beyond which the shift's ratio is held (see `curvature_shift`)
+_DISC_RATIOS = _disc_shift_ratios(1025, DISC_U_MAX)
+
+
+@numba.njit(cache=True, inline="always")
+def disc_shift(sigma_px, rho):
+    """How far inside a blurred edge of radius of curvature ``rho`` its gradient maximum lies: the blurred
+    disc's (`_disc_shift_ratios`), by linear interpolation in ``sigma / rho``."""
+    u = min(sigma_px / rho, DISC_U_MAX) * ((_DISC_RATIOS.shape[0] - 1) / DISC_U_MAX)
+    j = min(int(u), _DISC_RATIOS.shape[0] - 2)
+    t = u - j
+    return sigma_px * sigma_px / (2.0 * rho) * ((1.0 - t) * _DISC_RATIOS[j] + t * _DISC_RATIOS[j + 1])
+
+
 @numba.njit(cache=True)
 def curvature_shift(px, py, q, sigma_px):
     """In place: `curvature_correction` of the points ``(px, py)`` for the ellipse ``q``."""
     nx, ny, rho = normal_and_curvature(px, py, q)
     for i in range(px.shape[0]):
-        k = sigma_px * sigma_px / (2.0 * rho[i])
+        k = disc_shift(sigma_px, rho[i])
         px[i] += k * nx[i]
         py[i] += k * ny[i]
 

@@ -19,9 +19,9 @@ import numba
 import numpy as np
 
 from .detect import DetectParams, detect_blobs
-from .edges import (BAND, CORRELATION_PX, MIN_FRACTION, SIGMA_GRAD, blur_from_widths, curvature_shift,
-                    gaussian_kernels, gradient_edge_core, gradient_edges, gradient_roi, image_blur, image_gradient,
-                    moment_arc_correction, moment_edges, unique_pixels)
+from .edges import (BAND, CORRELATION_PX, MIN_FRACTION, SIGMA_GRAD, blur_from_widths, blur_on_curve, curvature_shift,
+                    disc_shift, gaussian_kernels, gradient_edge_core, gradient_edges, gradient_roi, image_blur,
+                    image_gradient, moment_arc_correction, moment_edges, unique_pixels)
 from .conics import ellipse_params_to_conic, ellipse_to_conic, transform_conic
 from ._json import finite_or_none
 from ._csv import table
@@ -29,7 +29,7 @@ from ._threads import thread_count, thread_map
 from .camera import ideal_pixels
 from .camera_file import as_camera
 from .fit import MIN_POINTS, correlated_covariance, fit_core, fit_ellipse, fit_ok
-from .refine import (BAND_SIGMAS, CLIPPED_EDGE, NEIGHBOUR_SIGMAS, NO_START, NOT_CONVERGED, clip_levels,
+from .refine import (BAND_SIGMAS, CLIPPED_EDGE, EXTRAPOLATED, NEIGHBOUR_SIGMAS, NO_START, NOT_CONVERGED, clip_levels,
                      grey_fit_ideal, grey_fit_image, refine_grey)
 
 __all__ = ["ImageError", "as_grey_image", "draw_ellipse", "find_ellipses", "grey_canvas", "linear_image", "overlay",
@@ -389,7 +389,8 @@ def _like_the_blob(q, blob):
 @numba.njit(cache=True, nogil=True)
 def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, correct, grey, lo, hi, others):
     """One blob's gradient (`edges.gradient_roi` over ``roi`` with the kernels ``g0, g1``), gradient edges,
-    edge fit, curvature correction and refit (``correct``) and grey-level fit (``grey``), compiled, since
+    edge fit, curvature correction and refit (``correct``; with ``grey``, only where the grey-level fit fails)
+    and grey-level fit (``grey``), compiled, since
     per-blob Python calls cost more than their arithmetic: `edges.gradient_edges`,
     `fit.fit_ellipse` from the blob's moments ellipse ``start``, `edges.curvature_correction`,
     `refine.refine_grey`.
@@ -399,9 +400,10 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
     ``status`` 0, or 1 (too few edge points) or 2 (the edge fit diverged); ``q, cov`` the final fit's (the
     grey-level fit's unless it failed, and then ``q_grey`` and ``grey_rms`` are NaN, and ``grey_status``
     says why: `refine._REASONS`) and ``conic`` its (`conics.ellipse_params_to_conic`); ``(px, py)`` the
-    edge points in the image; ``blur_px`` the edges' (`edges.EdgePoints.image_blur_px`); ``apart``
-    `_fits_apart`'s (NaN without a grey-level fit); ``sigma`` the edges' total blur, the gradient filter's
-    with it (`edges.blur_from_widths`); ``seed`` the grey-level fit's start (NaN: none was tried).
+    edge points in the image (corrected only without ``grey``); ``blur_px`` the edges'
+    (`edges.EdgePoints.image_blur_px`); ``apart`` `_fits_apart`'s (NaN without a grey-level fit);
+    ``sigma`` the edges' total blur, the gradient filter's with it (`edges.blur_on_curve`, once an edge
+    fit gives the curvature); ``seed`` the grey-level fit's start (NaN: none was tried).
     """
     v0, v1, u0, u1 = roi
     gx, gy = gradient_roi(light, v0, v1, u0, u1, g0, g1)
@@ -414,8 +416,12 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
     if px.shape[0] < MIN_POINTS:
         return 1, start, np.full((5, 5), np.nan), nan[:6], px, py, blur, np.nan, nan, np.nan, apart, 0, sigma, nan5
     smoothing = 0.0 if grey else CORRELATION_PX  # (the edge fit's covariance is only needed without the grey one)
-    refit = correct and math.isfinite(sigma)
+    # The grey-level fit models the blur itself: with it, the edges are corrected only where it fails.
+    refit = correct and not grey and math.isfinite(sigma)
     q, cov, d, _ = fit_core(px, py, start, False, 50, 0.0 if refit else smoothing)
+    if fit_ok(q) and math.isfinite(sigma):  # (with an ellipse, the widths' curvature is known)
+        sigma = blur_on_curve(widths, px, py, q)
+        blur = image_blur(sigma, SIGMA_GRAD)
     if refit and fit_ok(q):
         curvature_shift(px, py, q, sigma)
         q, cov, d, _ = fit_core(px, py, q, False, 50, smoothing)
@@ -428,19 +434,27 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
     seed = nan5
     if grey and _like_the_blob(q, start):
         seed = q.copy()
-        if not correct and math.isfinite(sigma):
-            # The uncorrected edges lie sigma^2 / (2 rho) inside: grow the seed by that much at the vertices
-            # (rho = b^2 / a, a^2 / b), which brings it close enough for the grey-level fit's first step to
-            # settle (`refine._settled_step`; every circle of bench_ellipses.py's frames): one model
-            # evaluation, where a seed at the uncorrected edges, or grown by a mean rho, needs two.
-            a2, b2 = q[2] * q[2], q[3] * q[3]
-            seed[2] += 0.5 * sigma * sigma * q[2] / b2
-            seed[3] += 0.5 * sigma * sigma * q[3] / a2
+        if math.isfinite(sigma):
+            # The uncorrected edges lie about sigma^2 / (2 rho) inside (`edges.disc_shift`): grow the seed by that
+            # much at the vertices (rho = b^2 / a, a^2 / b), which brings it close enough for the grey-level fit's
+            # first step to settle (`refine._settled_step`; every circle of bench_ellipses.py's frames): one
+            # model evaluation, where a seed at the uncorrected edges, or grown by a mean rho, needs two.
+            seed[2] += disc_shift(sigma, q[3] * q[3] / q[2])
+            seed[3] += disc_shift(sigma, q[2] * q[2] / q[3])
         g, g_cov, r, grey_status = grey_fit_image(light, seed, inside, outside, blur, BAND_SIGMAS, lo, hi, others)
         if grey_status == 0:
             return (0, g[:5].copy(), g_cov, ellipse_params_to_conic(g), px, py, blur, edge_rms, g,
                     math.sqrt(r @ r / r.shape[0]), _fits_apart(px, py, q, cov, d, g, g_cov), 0, sigma, seed)
-        cov = correlated_covariance(px, py, q, d, np.ones(d.shape[0]), CORRELATION_PX)
+        if correct and math.isfinite(sigma):  # the edge fit stands in: corrected, as without the grey-level fit
+            # (on copies: the points returned stay as found, which `_ideal_chain` corrects itself)
+            cx, cy = px.copy(), py.copy()
+            curvature_shift(cx, cy, q, sigma)
+            q_fixed, cov, d, _ = fit_core(cx, cy, q, False, 50, CORRELATION_PX)
+            if not fit_ok(q_fixed):
+                return 2, q_fixed, cov, nan[:6], px, py, blur, np.nan, nan, np.nan, apart, 0, sigma, nan5
+            q, edge_rms = q_fixed, math.sqrt(d @ d / d.shape[0])
+        else:
+            cov = correlated_covariance(px, py, q, d, np.ones(d.shape[0]), CORRELATION_PX)
     return (0, q, cov, ellipse_params_to_conic(q), px, py, blur, edge_rms, nan, np.nan, apart, grey_status, sigma,
             seed)
 
@@ -450,7 +464,11 @@ UNCONVERGED = ("the grey-level fit did not converge (clutter, or a circle under 
                "center_std_px are the edge fit's")
 CLIPPED = ("the grey-level fit put the edge at a level where the camera clipped, so it did not see it (a "
            "background clipped white, a dot's black core?): the geometry and center_std_px are the edge fit's")
-GREY_WARNINGS = {NOT_CONVERGED: UNCONVERGED, CLIPPED_EDGE: CLIPPED}  # the grey-level fits' statuses that are said
+EXTRAPOLATED_LEVEL = ("the grey-level fit put the blob's own level far past where the camera clipped (a dot's core "
+                      "clipped black: contrast, blur and size trade off there): the geometry and center_std_px are "
+                      "the edge fit's")
+GREY_WARNINGS = {NOT_CONVERGED: UNCONVERGED, CLIPPED_EDGE: CLIPPED,  # the grey-level fits' statuses that are said
+                 EXTRAPOLATED: EXTRAPOLATED_LEVEL}
 # A grey-level fit's RMS residual over its contrast beyond which the record has a warning. Measured: rendered
 # frames (noise 0.3-4 levels) at most 0.023; the rct dots 0.043 median, 0.08 at 99%; the laparoscope's dots,
 # under glare, at most 0.18. Beyond 0.25 on those photographs: 27 blobs, all clutter (text, carpet, the card).
@@ -509,16 +527,15 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
             px, py, q_px = pts[:, 0], pts[:, 1], fit.params
         seed, sigma, correct_ideal = np.full(5, np.nan), np.nan, False  # (its points are corrected)
     else:
-        # The grey-level fit models the blur itself: the corrected edge fit is only needed without it (in ideal
-        # pixels too, where `_ideal_chain` starts its grey-level fit where this one started, and corrects the
-        # edges itself where it falls back to them).
-        correct = correct_bias and refine == "none"
+        # The grey-level fit models the blur itself: the corrected edge fit is only needed without it, or where
+        # it fails (in ideal pixels too, where `_ideal_chain` starts its grey-level fit where this one started,
+        # and corrects the edges itself where it falls back to them).
         correct_ideal = correct_bias and refine == "grey"
         (status, q, cov, conic, px, py, edge_blur, edge_rms, g, g_rms, (apart_px, apart_std), grey_status, sigma,
          seed) = (
             _gradient_chain(img, cand.roi, *gaussian_kernels(SIGMA_GRAD), cand.label_mask,
                             1.0 if cand.polarity == "dark" else -1.0, start, cand.inside_level, cand.outside_level,
-                            correct, refine == "grey", *clip, others))
+                            correct_bias, refine == "grey", *clip, others))
         n_edges = len(px)
         # No `EllipseFit` unless the camera's fit needs one: it costs more than the record.
         reason = ("" if status == 0 else f"need at least {MIN_POINTS} points, got {n_edges}" if status == 1

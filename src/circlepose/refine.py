@@ -432,10 +432,13 @@ def _image_band(img, box, q, half, others, reach):
 
 _REASONS = ("", "too few pixels around the ellipse for the grey-level fit", "grey-level fit did not converge",
             "the edge fit is not a usable start for the grey-level fit", "the ellipse is outside the image",
-            "the grey-level fit's edge is at a level where the camera clipped")
+            "the grey-level fit's edge is at a level where the camera clipped",
+            "the grey-level fit put the blob's own level far past where the camera clipped")
 NOT_CONVERGED = 2  # the status (`_REASONS`) of a fit that diverged, left its band or ran to the cap
 NO_START = 3  # the status of a fit with no usable start (a non-finite ellipse, or the map failing there)
 CLIPPED_EDGE = 5  # the status of a fit whose edge's mid-level is beyond a clip level (`grey_solve`)
+EXTRAPOLATED = 6  # the status of a fit whose blob level is beyond a clip by more than `EXTRAPOLATION` (`grey_solve`)
+EXTRAPOLATION = 0.4  # of the contrast that the pixels show
 
 
 @numba.njit(cache=True)
@@ -456,7 +459,14 @@ def grey_solve(px, py, vals, q0, lo=-np.inf, hi=np.inf, reach=np.inf):
     far dots, black cores clipped, contrasts of 460-960 levels of 255 and
     minor semi-axes of 1.3-1.7 px against the edge fit's 2.3-2.7 (their
     neighbours' 2.0-2.9); on the laparoscope's folded card, 32 dots 1.2-4.8
-    px too wide.
+    px too wide. Where the blob's own level (``B + C``) lies beyond the clip
+    by more than `EXTRAPOLATION` of the contrast the pixels show, the fit
+    has walked that valley too, with its edge still in sight (`EXTRAPOLATED`):
+    on the rct photographs, 2 dots of 1509 (images 11 and 12, 7 px across,
+    cores clipped black: their levels 120 and 150 under the black, minor
+    semi-axes 0.4 and 0.6 px under the edge fit's and their neighbours'),
+    where the next is 0.32 and the 99th percentile 0.09; the laparoscope's
+    at most 0.12.
     """
     n = px.shape[0]
     if n < 20:
@@ -468,6 +478,10 @@ def grey_solve(px, py, vals, q0, lo=-np.inf, hi=np.inf, reach=np.inf):
         return q0, np.full((5, 5), np.inf), r, NOT_CONVERGED
     if not lo < q[5] + 0.5 * q[6] < hi:
         return q0, np.full((5, 5), np.inf), r, CLIPPED_EDGE
+    level = q[5] + q[6]
+    shown = abs(min(max(q[5], lo), hi) - min(max(level, lo), hi))
+    if max(lo - level, level - hi) > EXTRAPOLATION * shown:
+        return q0, np.full((5, 5), np.inf), r, EXTRAPOLATED
     q, cov = canonical(q, robust_covariance(J, H, r, max(n - 8, 1)))
     return q, cov, r, 0
 
