@@ -97,7 +97,9 @@ def test_gradient_edges_on_a_straight_step(theta, offset, s):
     np.testing.assert_array_less(np.abs((p - 30) @ n - offset), 0.005)
     np.testing.assert_allclose(e.direction[inner] @ n, 1, atol=1e-6)
     assert abs(e.sigma_px / np.hypot(s, SIGMA_GRAD) - 1) < 0.01
-    assert len(gradient_edges(img, mask, "bright").points) == 0  # the wrong polarity's gradient points inward
+    # The wrong polarity's gradient points inward (the half-plane "blob" is no blob at the ROI's corners).
+    wrong = gradient_edges(img, mask, "bright").points
+    assert not np.any(np.all((wrong > 8) & (wrong < 52), axis=1))
 
 
 def test_a_tie_between_two_pixels_gives_one_point_between_them():
@@ -117,7 +119,7 @@ def test_a_tie_between_two_pixels_gives_one_point_between_them():
             assert len(along) == 43 and len(np.unique(along)) == 43  # one point a row (or column)
 
 
-def _head_on(radius, polarity, seed):
+def _head_on(radius, polarity, seed, blur=0.7):
     from circlepose.simulate import render
 
     rng = np.random.default_rng(seed)
@@ -126,7 +128,7 @@ def _head_on(radius, polarity, seed):
     scene = {"camera": {"model": "opencv", "width": 160, "height": 120,
                         "K": [[1000.0, 0, cu], [0, 1000.0, cv], [0, 0, 1]], "dist": [0] * 5},
              "target": {"circles": [{"center": [0, 0, 1000.0], "radius": float(radius)}]},
-             "polarity": polarity, "background": levels[0], "foreground": levels[1], "blur_px": 0.7, "noise": 0}
+             "polarity": polarity, "background": levels[0], "foreground": levels[1], "blur_px": blur, "noise": 0}
     img, truth = render(scene)
     return img.astype(np.float32), (cu, cv), truth["circles"][0]["ellipse_px"]["semi_axes"][0]
 
@@ -170,3 +172,36 @@ def test_only_the_blobs_own_boundary_gives_points():
     e = gradient_edges(img, a, "dark")
     r = np.hypot(e.points[:, 0] - 40, e.points[:, 1] - 40)  # (a digital disc's edge: 14.5-15 px)
     assert len(r) > 80 and np.all(np.abs(r - 15) < 1)
+
+
+def test_the_disc_shift_is_the_blurred_discs_gradient_maximum():
+    """`edges.disc_shift` at the radius of the maxima themselves against a blurred disc's gradient maximum
+    found by brute force along a radius; and its first-order limit ``s^2 / (2 rho)`` far from the centre
+    of curvature."""
+    from scipy.special import i1e
+
+    from circlepose.edges import DISC_V_MAX, disc_shift
+
+    for R in (2.0, 2.5, 3.0, 5.0, 12.0):  # s = 1
+        r = np.linspace(0.2 * R, R + 1, 200001)
+        peak = r[np.argmax(np.exp(-0.5 * (r - R) ** 2) * i1e(R * r))]  # (i1e: I1 scaled by exp(-R r))
+        if 1.0 / peak <= DISC_V_MAX:
+            assert abs(disc_shift(1.0, peak) - (R - peak)) < 2e-5, R
+    assert abs(disc_shift(0.1, 1000.0) / (0.01 / 2000.0) - 1) < 1e-6
+    # Beyond the table the ratio to the first order is held: the shift still grows as 1 / rho.
+    assert disc_shift(1.0, 1.0) == pytest.approx(disc_shift(1.0, 1.0 / DISC_V_MAX) / DISC_V_MAX, rel=1e-12)
+
+
+@pytest.mark.parametrize("psf", [0.5, 1.1])
+@pytest.mark.parametrize("radius", [3, 4, 6])
+def test_small_circles_edge_fit(radius, psf):
+    """The image stage's edge fit (``refine="none"``) of circles a few pixels in radius: within 0.015 px of
+    the true radius (0.010 at most, measured; with the first-order shift and the straight edge's width,
+    0.02-0.15 px large), the blur within 2%."""
+    from circlepose.ellipses import find_ellipses
+
+    img, (cu, cv), r_true = _head_on(radius, "dark", radius, blur=psf)
+    (f,) = find_ellipses(img, refine="none")
+    assert abs(np.mean(f["semi_axes"]) - r_true) < 0.015
+    assert np.hypot(f["center"][0] - cu, f["center"][1] - cv) < 0.005
+    assert abs(f["blur_px"] / np.hypot(psf, 12**-0.5) - 1) < 0.02

@@ -110,11 +110,11 @@ def test_the_settled_first_step_stops_within_the_tolerance(tilt, blur, noise, gr
 
 
 def test_real_photographs_fits_end_near_the_converged_fit():
-    """The rct webcam's oblique photograph: its white paper clips, so few steps settle there
+    """The rct webcam's oblique photograph: its white paper clips, so no step settles there
     (`refine._grey_lm`), and with residuals far from white the fit ends within 0.08 standard deviations of
-    the converged one (measured), its covariance within 2%, but for a settled first step's, which is the
-    seed's: on a dot 3 x 2 px across, whose sandwich changes fast with the pixels that clip, 9% off
-    (measured, at 0.016 std from the converged fit)."""
+    the converged one (measured), its covariance within 3% (it is the last evaluated point's), but on a dot
+    3 x 2 px across, whose sandwich changes fast with the pixels that clip: 9% off at 0.016 std from the
+    converged fit (measured)."""
     import cv2
 
     from tests.shared_data import shared_path
@@ -126,34 +126,50 @@ def test_real_photographs_fits_end_near_the_converged_fit():
     assert worst_std <= 0.12, worst_std
 
 
-def test_a_flat_minimum_ends_the_fit_and_the_cap_is_said():
+def test_a_flat_minimum_ends_the_fit():
     """rct image 11's far dots, 7 px across, whose black cores clip at 0: two end at a flat minimum (a step
     leaves the cost unchanged to the last bit; they used to take such steps up to the cap, and were
-    then taken as converged). rct image 10's dot at (418.2, 280.5) crawls to the cap along the valley
-    that its clipped core leaves (contrast and blur grow together: past 900 levels of 255), and its
-    record says so and gives the edge fit. (Image 11's dot at (507.4, 174.2) crawled so from a seed
-    grown by the first-order shift; from `edges.disc_shift`'s it reaches the valley's end within the cap,
-    at a contrast of 335 against the blob's 221 and semi-axes 0.25 px over the edge fit's.)"""
+    then taken as converged)."""
     import cv2
 
-    from circlepose.ellipses import UNCONVERGED
     from tests.shared_data import shared_path
-
-    def at(found, uv):
-        (k,) = [k for k, f in enumerate(found) if "center" in f and np.hypot(*np.subtract(f["center"], uv)) < 1]
-        return k
 
     img = cv2.imread(str(shared_path("rct-10x10/images/11.png")), cv2.IMREAD_GRAYSCALE)
     found = find_ellipses(img)
     for uv in ((484.0, 58.0), (496.3, 145.1)):
-        f = found[at(found, uv)]
+        (f,) = [f for f in found if "center" in f and np.hypot(*np.subtract(f["center"], uv)) < 1]
         assert f["grey_rms"] is not None and "warning" not in f
+
+
+def test_the_cap_ends_a_fit_unconverged():
+    """A fit still stepping at its cap is not converged (`grey_solve` then gives `NOT_CONVERGED`, which the
+    record says, and the edge fit). rct image 10's dot at (418.2, 280.5), whose black core clips, crawled
+    past the cap of 100 along the valley that the clip leaves (contrast and blur growing together, past
+    900 levels of 255) from a seed grown by the first-order shift; from `edges.disc_shift`'s it converges
+    in 5 steps, at its neighbours' contrast. Capped at 3 it is not converged."""
+    import cv2
+
+    from circlepose.detect import DetectParams, detect_blobs
+    from circlepose.edges import SIGMA_GRAD, gaussian_kernels
+    from circlepose.ellipses import _gradient_chain, _neighbours
+    from circlepose.refine import BAND_SIGMAS, _band_box, _grey_lm, _image_band, _reaching, neighbour_reach
+    from tests.shared_data import shared_path
+
     img = cv2.imread(str(shared_path("rct-10x10/images/10.png")), cv2.IMREAD_GRAYSCALE)
-    found, edge_fits = find_ellipses(img), find_ellipses(img, refine="none")
-    k = at(edge_fits, (418.2, 280.5))
-    f, edge = found[k], edge_fits[k]
-    assert f["warning"] == UNCONVERGED and f["grey_rms"] is None
-    assert f["center"] == edge["center"] and f["semi_axes"] == edge["semi_axes"]
+    light = img.astype(np.float32)
+    cands = detect_blobs(img, DetectParams())
+    ((cand, others),) = [(c, o) for c, o in zip(cands, _neighbours(cands))
+                         if np.hypot(*(c.centroid - [418.2, 280.5])) < 1.5]
+    out = _gradient_chain(light, cand.roi, *gaussian_kernels(SIGMA_GRAD), cand.label_mask, 1.0, cand.ellipse,
+                          cand.inside_level, cand.outside_level, True, True, 0.0, 255.0, others)
+    seed, blur = out[13], out[6]
+    box, half, s0, _ = _band_box(seed, *light.shape, blur, BAND_SIGMAS)
+    q0 = np.array([*seed, cand.outside_level, cand.inside_level - cand.outside_level, s0])
+    px, py, vals = _image_band(light, box, seed, half, _reaching(others, seed, half, s0), neighbour_reach(s0))
+    assert vals.min() <= 0  # (the core clips)
+    assert not _grey_lm(px, py, vals, q0, 3, 0.0, 255.0, half)[4]
+    q, *_, converged = _grey_lm(px, py, vals, q0, 100, 0.0, 255.0, half)
+    assert converged and 200 < -q[6] < 300
 
 
 def test_a_blob_level_extrapolated_past_the_clip_is_said():

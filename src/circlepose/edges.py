@@ -26,11 +26,11 @@ shift in all (`disc_shift`: 5% less at ``rho = 3 sigma``): the image stage
 shifts the points back once an ellipse gives ``rho``
 (`curvature_correction`). ``sigma`` comes from the data: the gradient of a
 blurred step is a Gaussian of that sigma, so its logarithm's second
-difference across the edge is ``-1 / sigma^2``, less ``1 / (2 rho^2)`` on a
-curve (`blur_on_curve`); the median over the edge is within 1% of the truth
+difference across the edge is ``-1 / sigma^2`` (on a curve, the blurred
+disc's: `blur_on_curve`); the median over the edge is within 1% of the truth
 on rendered edges (the peak height ``C / (sqrt(2 pi) sigma)`` would need the
 contrast, which the blob's medians underestimate by 5-10%). On rendered
-circles 3-10 px in radius the corrected edge fit is within 0.007 px; with the
+circles 3-10 px in radius the corrected edge fit is within 0.01 px; with the
 first-order shift and the straight edge's width it was up to 0.15 px large.
 
 Two detectors, and why the gradient one is the default (measured by
@@ -42,8 +42,8 @@ the seed's kind, `moment_edges` (Tabatabai-Mitchell moments in a
 3.5 px circular window) with its circular-arc correction, 0.0026 / 0.0080
 px (bias -0.008 px: the two-level step model ignores the blur), at 2.7x
 the time. Per edge point (``benchmarks/bench_edges.py``) the gradient
-detector's bias is -0.0005 to +0.003 px (radius 40 to 8 px), the moment
-detector's -0.006 to -0.018 px. The grey-level fit (`refine`), seeded by
+detector's bias is -0.0005 to +0.003 px (radius 40 to 4 px), the moment
+detector's -0.006 to -0.018 px (40 to 8 px). The grey-level fit (`refine`), seeded by
 the gradient edges, reaches 0.0014 / 0.0011 px with no bias and is the
 image stage's default.
 
@@ -222,16 +222,22 @@ def blur_on_curve(widths, px, py, q):
     ellipse ``q``: each width less its edge's curvature.
 
     Across a blurred edge of radius of curvature ``rho`` the gradient's
-    profile is not the straight edge's Gaussian: its logarithm's curvature
-    is ``-1 / s^2 + 1 / (2 rho^2)`` (the blurred disc's, `_disc_shift_ratios`,
-    to second order in ``s / rho``), so the widths overstate ``s`` by
-    ``s^2 / (4 rho^2)``: 2.6% on a circle of 4 px through a PSF of 0.8 px.
+    profile is not the straight edge's Gaussian: its width overstates ``s``
+    by the blurred disc's ratio (`_disc_tables`; ``1 + s^2 / (4 rho^2)``
+    far out, 2.6% on a circle of 4 px through a PSF of 0.8 px, less again
+    below ``rho = 2.5 s``), which two fixed-point steps take out.
     """
     _, _, rho = normal_and_curvature(px, py, q)
     s2 = np.empty(widths.shape[0])
     for i in range(widths.shape[0]):
         w = widths[i]
-        s2[i] = 1.0 / (1.0 / w + 0.5 / (rho[i] * rho[i])) if w > 0 else np.nan
+        if not w > 0:
+            s2[i] = np.nan
+            continue
+        s = math.sqrt(w)
+        for _ in range(2):
+            s = math.sqrt(w) / _disc_lookup(_DISC_WIDTHS, s / rho[i])
+        s2[i] = s * s
     return blur_from_widths(s2)
 
 
@@ -439,39 +445,53 @@ def normal_and_curvature(px, py, q):
     return nx, ny, rho
 
 
-def _disc_shift_ratios(n, u_max):
-    """The gradient maximum's shift inside a Gaussian-blurred disc over its first-order value ``s^2 / (2 R)``,
-    at ``u = s / R`` on ``n`` points of ``[0, u_max]``.
+def _disc_tables(n, v_max):
+    """A Gaussian-blurred disc's gradient maximum: its shift inside the disc over the first-order
+    ``s^2 / (2 r)``, and the width of the log-parabola there over ``s`` (its logarithm's curvature is
+    ``-1 / width^2``), at ``v = s / r`` on ``n`` points of ``[0, v_max]``, ``r`` the maxima's own radius
+    (what an ellipse fitted to them gives; the disc's is ``r`` plus the shift).
 
-    In units of ``s``, a disc of radius ``k = 1 / u`` blurred by a unit Gaussian has the gradient magnitude
+    In units of ``s``, a disc of radius ``k`` blurred by a unit Gaussian has the gradient magnitude
     ``exp(-r^2 / 2) I1(k r)`` (times a constant) at radius ``r``; its maximum solves
     ``r = k (I0(k r) / I1(k r) - 1 / (k r))``, by bisection (unique: the left side minus the right grows
-    from below 0). Its series, ``s^2 / (2 R) - 3 s^4 / (8 R^3) + ...``, is 4% off at ``R = 3 s`` already.
+    from below 0), and the logarithm's second derivative there is ``-1 + k^2 (log I1)''(k r)``. Their series,
+    ``s^2 / (2 k) - 3 s^4 / (8 k^3)`` and ``1 + s^2 / (4 k^2)``, are 4% and 1% off at ``k = 3 s`` already.
     """
     from scipy.special import i0e, i1e
 
-    u = np.linspace(0.0, u_max, n)[1:]
-    k = 1.0 / u
+    k = 1.0 / np.linspace(1.0 / 1e4, 0.8, 8000)
     lo, hi = np.full_like(k, 1e-9), k + 10.0
     for _ in range(64):
         r = 0.5 * (lo + hi)
         up = k * (i0e(k * r) / i1e(k * r) - 1.0 / (k * r)) > r
         lo, hi = np.where(up, r, lo), np.where(up, hi, r)
-    return np.concatenate([[1.0], (k - 0.5 * (lo + hi)) / (0.5 * u)])
+    r = 0.5 * (lo + hi)
+    x = k * r
+    t = i0e(x) / i1e(x) - 1.0 / x  # I1' / I1
+    width = np.sqrt(-1.0 / (-1.0 + k * k * (1.0 + 1.0 / (x * x) - t / x - t * t)))
+    v = np.linspace(0.0, v_max, n)
+    shift = np.interp(v, np.append(0.0, 1.0 / r), np.append(1.0, (k - r) * 2.0 * r))  # (1 / r grows along k's grid)
+    return shift, np.interp(v, np.append(0.0, 1.0 / r), np.append(1.0, width))
 
 
-DISC_U_MAX = 0.5  # blur over radius of curvature beyond which the shift's ratio is held (see `curvature_shift`)
-_DISC_RATIOS = _disc_shift_ratios(1025, DISC_U_MAX)
+DISC_V_MAX = 0.55  # blur over the maxima's radius of curvature beyond which the tables' last values hold
+_DISC_SHIFTS, _DISC_WIDTHS = _disc_tables(1025, DISC_V_MAX)
+
+
+@numba.njit(cache=True, inline="always")
+def _disc_lookup(table, u):
+    """``table`` (`_disc_tables`') at ``u``, linearly interpolated, held beyond `DISC_V_MAX`."""
+    x = min(u, DISC_V_MAX) * ((table.shape[0] - 1) / DISC_V_MAX)
+    j = min(int(x), table.shape[0] - 2)
+    t = x - j
+    return (1.0 - t) * table[j] + t * table[j + 1]
 
 
 @numba.njit(cache=True, inline="always")
 def disc_shift(sigma_px, rho):
-    """How far inside a blurred edge of radius of curvature ``rho`` its gradient maximum lies: the blurred
-    disc's (`_disc_shift_ratios`), by linear interpolation in ``sigma / rho``."""
-    u = min(sigma_px / rho, DISC_U_MAX) * ((_DISC_RATIOS.shape[0] - 1) / DISC_U_MAX)
-    j = min(int(u), _DISC_RATIOS.shape[0] - 2)
-    t = u - j
-    return sigma_px * sigma_px / (2.0 * rho) * ((1.0 - t) * _DISC_RATIOS[j] + t * _DISC_RATIOS[j + 1])
+    """How far inside a blurred edge its gradient maxima lie, where their own curve's radius of curvature is
+    ``rho``: the blurred disc's (`_disc_tables`)."""
+    return sigma_px * sigma_px / (2.0 * rho) * _disc_lookup(_DISC_SHIFTS, sigma_px / rho)
 
 
 @numba.njit(cache=True)

@@ -166,8 +166,11 @@ def _ideal_chain(light, m, px, py, q_px, seed, inside, outside, blur_px, sigma, 
             if grey_status == 0:
                 return 0, px.shape[0], g[:5].copy(), g_cov, 0
     if correct and math.isfinite(sigma) and fit_ok(q_px):
+        # (the shift's curvature is the points' own curve's, `edges.disc_shift`: ``q_px`` may be the grey-level
+        # fit's, at the edge itself)
+        q_raw, _, _, _ = fit_core(px, py, q_px, False, 50, 0.0)
         px, py = px.copy(), py.copy()
-        curvature_shift(px, py, q_px, sigma)
+        curvature_shift(px, py, q_raw if fit_ok(q_raw) else q_px, sigma)
         q_px, _, _, _ = fit_core(px, py, q_px, False, 50, 0.0)
         if not fit_ok(q_px):
             return 2, px.shape[0], q_px, np.full((5, 5), np.nan), 0

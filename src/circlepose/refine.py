@@ -465,7 +465,7 @@ def grey_solve(px, py, vals, q0, lo=-np.inf, hi=np.inf, reach=np.inf):
     on the rct photographs, 2 dots of 1509 (images 11 and 12, 7 px across,
     cores clipped black: their levels 120 and 150 under the black, minor
     semi-axes 0.4 and 0.6 px under the edge fit's and their neighbours'),
-    where the next is 0.32 and the 99th percentile 0.09; the laparoscope's
+    where the next is 0.31 and the 99th percentile 0.07; the laparoscope's
     at most 0.12.
     """
     n = px.shape[0]
