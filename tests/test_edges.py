@@ -137,9 +137,10 @@ def _head_on(radius, polarity, seed, blur=0.7):
 @pytest.mark.parametrize("radius", [8, 15, 40])
 def test_the_curvature_shift_and_its_correction(radius, polarity):
     """On a rendered circle (exact area coverage, PSF 0.7 px), the gradient maxima lie ``sigma^2 / (2 rho)``
-    inside the edge whatever the polarity (within 15% of it), and `curvature_correction` brings them back
-    to within 0.005 px on average (0.003 measured at 8 px, 0.0003 from 15 px on); the blur estimate is
-    the PSF's, the pixel's and the filter's in quadrature within 1%."""
+    inside the edge whatever the polarity (within 15% of it; 1.4% measured), and `curvature_correction`
+    brings them back to within 0.002 px on average (0.0007 measured at 8 px, 0.0001 from 15 px on; the
+    first-order shift left 0.0026 at 8 px); the blur estimate is the PSF's, the pixel's and the filter's
+    in quadrature within 1%."""
     from circlepose.detect import detect_blobs
     from circlepose.edges import SIGMA_GRAD, curvature_correction, gradient_edges
     from circlepose.fit import fit_ellipse
@@ -153,7 +154,7 @@ def test_the_curvature_shift_and_its_correction(radius, polarity):
     shift = e.sigma_px**2 / (2 * r_true)
     assert abs(raw.mean() + shift) < 0.15 * shift
     fixed = curvature_correction(pts, fit_ellipse(pts), e.sigma_px)
-    assert abs(np.mean(np.hypot(fixed[:, 0] - cu, fixed[:, 1] - cv) - r_true)) < 0.005
+    assert abs(np.mean(np.hypot(fixed[:, 0] - cu, fixed[:, 1] - cv) - r_true)) < 0.002
     assert abs(e.sigma_px / np.hypot(np.hypot(0.7, 12**-0.5), SIGMA_GRAD) - 1) < 0.01
     assert len(gradient_edges(img[v0:v1, u0:u1], cand.label_mask,
                               "bright" if polarity == "dark" else "dark").points) == 0
