@@ -24,7 +24,8 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
 from circlepose.detect import detect_blobs  # noqa: E402
 from circlepose.edges import curvature_correction, gradient_edges, moment_arc_correction, moment_edges  # noqa: E402
 from circlepose.fit import fit_ellipse  # noqa: E402
-from circlepose.simulate import render  # noqa: E402
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+from tests.scenes import head_on_circle  # noqa: E402
 
 
 def main():
@@ -38,12 +39,7 @@ def main():
         errs = {"gradient": [], "moment": []}
         for trial in range(6):
             cu, cv = 80 + rng.uniform(-0.5, 0.5), 60 + rng.uniform(-0.5, 0.5)
-            scene = {"camera": {"model": "opencv", "width": 160, "height": 120,
-                                "K": [[1000.0, 0, cu], [0, 1000.0, cv], [0, 0, 1]], "dist": [0] * 5},
-                     "target": {"circles": [{"center": [0, 0, 1000.0], "radius": float(radius_px)}]},
-                     "polarity": "dark", "background": 200, "foreground": 200 - C, "blur_px": psf,
-                     "noise": sigma_n, "seed": trial}
-            img, truth = render(scene)
+            img, truth = head_on_circle(radius_px, (cu, cv), "dark", 200, 200 - C, blur=psf, noise=sigma_n, seed=trial)
             img = img.astype(np.float32)
             (cand,) = detect_blobs(img)
             v0, v1, u0, u1 = cand.roi

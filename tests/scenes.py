@@ -5,6 +5,18 @@ import numpy as np
 from circlepose.simulate import render
 
 
+def head_on_circle(radius_px, center_px, polarity="dark", background=200.0, foreground=30.0, blur=0.7, noise=0.0,
+                   seed=0):
+    """A circle ``radius_px`` pixels in radius seen head-on (an exact circle in the image, no distortion) with
+    its centre at ``center_px`` in a 160 x 120 frame: `render`'s ``(image, truth)``."""
+    cu, cv = center_px
+    return render({"camera": {"model": "opencv", "width": 160, "height": 120,
+                              "K": [[1000.0, 0, cu], [0, 1000.0, cv], [0, 0, 1]], "dist": [0] * 5},
+                   "target": {"circles": [{"center": [0, 0, 1000.0], "radius": float(radius_px)}]},
+                   "polarity": polarity, "background": background, "foreground": foreground, "blur_px": blur,
+                   "noise": noise, "seed": seed})
+
+
 def rot_x(deg):
     a = np.radians(deg)
     return [[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]]

@@ -120,16 +120,14 @@ def test_a_tie_between_two_pixels_gives_one_point_between_them():
 
 
 def _head_on(radius, polarity, seed, blur=0.7):
-    from circlepose.simulate import render
+    """`tests.scenes.head_on_circle` of either polarity at a random subpixel centre, noise-free: the float
+    image, the centre and the true radius in pixels."""
+    from tests.scenes import head_on_circle
 
     rng = np.random.default_rng(seed)
     cu, cv = 80 + rng.uniform(-0.5, 0.5), 60 + rng.uniform(-0.5, 0.5)
     levels = (200, 30) if polarity == "dark" else (30, 200)
-    scene = {"camera": {"model": "opencv", "width": 160, "height": 120,
-                        "K": [[1000.0, 0, cu], [0, 1000.0, cv], [0, 0, 1]], "dist": [0] * 5},
-             "target": {"circles": [{"center": [0, 0, 1000.0], "radius": float(radius)}]},
-             "polarity": polarity, "background": levels[0], "foreground": levels[1], "blur_px": blur, "noise": 0}
-    img, truth = render(scene)
+    img, truth = head_on_circle(radius, (cu, cv), polarity, *levels, blur=blur)
     return img.astype(np.float32), (cu, cv), truth["circles"][0]["ellipse_px"]["semi_axes"][0]
 
 

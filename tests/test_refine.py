@@ -50,7 +50,7 @@ def _against_converged(img, polarity, grow):
     deviations, relative."""
     from circlepose.detect import DetectParams, detect_blobs
     from circlepose.edges import SIGMA_GRAD, disc_shift
-    from circlepose.refine import _band_box, _grey_eval, _image_band, grey_solve, robust_covariance
+    from circlepose.refine import _grey_eval, grey_band, grey_solve, robust_covariance
 
     light = img.astype(np.float32)
     found = find_ellipses(img, polarity=polarity, refine="none", correct_bias=False)
@@ -63,9 +63,8 @@ def _against_converged(img, polarity, grow):
         if grow:  # the image stage's seed (`ellipses._gradient_chain`); the edges' blur adds the gradient filter's
             sigma = np.hypot(f["blur_px"], SIGMA_GRAD)
             q5[2:4] += [disc_shift(sigma, q5[3] ** 2 / q5[2]), disc_shift(sigma, q5[2] ** 2 / q5[3])]
-        box, half, s0, _ = _band_box(q5, *img.shape, f["blur_px"], 4.0)
-        q0 = np.array([*q5, cand.outside_level, cand.inside_level - cand.outside_level, s0])
-        px, py, vals = _image_band(light, box, q5, half, np.zeros((0, 5)), 0.0)
+        px, py, vals, q0, half, _ = grey_band(light, q5, cand.inside_level, cand.outside_level, f["blur_px"], 4.0,
+                                              np.zeros((0, 5)))
         q, cov, _, status = grey_solve(px, py, vals, q0, 0.0, 255.0)
         if status:
             continue
@@ -152,7 +151,7 @@ def test_the_cap_ends_a_fit_unconverged():
     from circlepose.detect import DetectParams, detect_blobs
     from circlepose.edges import SIGMA_GRAD, gaussian_kernels
     from circlepose.ellipses import _gradient_chain, _neighbours
-    from circlepose.refine import BAND_SIGMAS, _band_box, _grey_lm, _image_band, _reaching, neighbour_reach
+    from circlepose.refine import BAND_SIGMAS, _grey_lm, grey_band
     from tests.shared_data import shared_path
 
     img = cv2.imread(str(shared_path("rct-10x10/images/10.png")), cv2.IMREAD_GRAYSCALE)
@@ -163,9 +162,8 @@ def test_the_cap_ends_a_fit_unconverged():
     out = _gradient_chain(light, cand.roi, *gaussian_kernels(SIGMA_GRAD), cand.label_mask, 1.0, cand.ellipse,
                           cand.inside_level, cand.outside_level, True, True, 0.0, 255.0, others)
     seed, blur = out[13], out[6]
-    box, half, s0, _ = _band_box(seed, *light.shape, blur, BAND_SIGMAS)
-    q0 = np.array([*seed, cand.outside_level, cand.inside_level - cand.outside_level, s0])
-    px, py, vals = _image_band(light, box, seed, half, _reaching(others, seed, half, s0), neighbour_reach(s0))
+    px, py, vals, q0, half, _ = grey_band(light, seed, cand.inside_level, cand.outside_level, blur, BAND_SIGMAS,
+                                          others)
     assert vals.min() <= 0  # (the core clips)
     assert not _grey_lm(px, py, vals, q0, 3, 0.0, 255.0, half)[4]
     q, *_, converged = _grey_lm(px, py, vals, q0, 100, 0.0, 255.0, half)

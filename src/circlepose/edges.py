@@ -217,9 +217,9 @@ def blur_from_widths(widths):
 
 
 @numba.njit(cache=True)
-def blur_on_curve(widths, px, py, q):
-    """`blur_from_widths` for the points ``(px, py)`` (whose log-parabolas' widths are ``widths``) on the
-    ellipse ``q``: each width less its edge's curvature.
+def blur_on_curve(widths, rho):
+    """`blur_from_widths` for points whose log-parabolas' widths are ``widths`` where their curve's radius of
+    curvature is ``rho`` (`normal_and_curvature`'s): each width less its edge's curvature.
 
     Across a blurred edge of radius of curvature ``rho`` the gradient's
     profile is not the straight edge's Gaussian: its width overstates ``s``
@@ -227,7 +227,6 @@ def blur_on_curve(widths, px, py, q):
     far out, 2.6% on a circle of 4 px through a PSF of 0.8 px, less again
     below ``rho = 2.5 s``), which two fixed-point steps take out.
     """
-    _, _, rho = normal_and_curvature(px, py, q)
     s2 = np.empty(widths.shape[0])
     for i in range(widths.shape[0]):
         w = widths[i]
@@ -495,13 +494,20 @@ def disc_shift(sigma_px, rho):
 
 
 @numba.njit(cache=True)
-def curvature_shift(px, py, q, sigma_px):
-    """In place: `curvature_correction` of the points ``(px, py)`` for the ellipse ``q``."""
-    nx, ny, rho = normal_and_curvature(px, py, q)
+def shift_out(px, py, nx, ny, rho, sigma_px):
+    """In place: the points ``(px, py)`` moved out along their normals ``(nx, ny)`` by `disc_shift` at their
+    curve's radii of curvature ``rho`` (`normal_and_curvature`'s)."""
     for i in range(px.shape[0]):
         k = disc_shift(sigma_px, rho[i])
         px[i] += k * nx[i]
         py[i] += k * ny[i]
+
+
+@numba.njit(cache=True)
+def curvature_shift(px, py, q, sigma_px):
+    """In place: `curvature_correction` of the points ``(px, py)`` for the ellipse ``q``."""
+    nx, ny, rho = normal_and_curvature(px, py, q)
+    shift_out(px, py, nx, ny, rho, sigma_px)
 
 
 def curvature_correction(points, fit, sigma_px):

@@ -21,7 +21,8 @@ import numpy as np
 from .detect import DetectParams, detect_blobs
 from .edges import (BAND, CORRELATION_PX, MIN_FRACTION, SIGMA_GRAD, blur_from_widths, blur_on_curve, curvature_shift,
                     disc_shift, gaussian_kernels, gradient_edge_core, gradient_edges, gradient_roi, image_blur,
-                    image_gradient, moment_arc_correction, moment_edges, unique_pixels)
+                    image_gradient, moment_arc_correction, moment_edges, normal_and_curvature, shift_out,
+                    unique_pixels)
 from .conics import ellipse_params_to_conic, ellipse_to_conic, transform_conic
 from ._json import finite_or_none
 from ._csv import table
@@ -112,8 +113,8 @@ def _std_or_none(variances):
 def _image_plane_fit(img, camera, px, py, q_px, seed, cand, blur_px, sigma, refine, correct, clip, others,
                      correlation_px):
     """The conic on the image plane, in the seed's order: undistort, then fit (`_ideal_chain`), from the edge
-    points ``(px, py)``, their fit ``q_px`` in pixels and the grey-level fit's start there, ``seed`` (NaN:
-    none).
+    points ``(px, py)``, their own fit ``q_px`` in pixels (not the grey-level fit's: `edges.disc_shift`
+    wants the points' curve) and the grey-level fit's start there, ``seed`` (NaN: none).
 
     The fit happens in "ideal pixels", ``H_px_from_image`` applied to the
     undistorted image plane, where the image of a circle is an exact ellipse
@@ -166,11 +167,8 @@ def _ideal_chain(light, m, px, py, q_px, seed, inside, outside, blur_px, sigma, 
             if grey_status == 0:
                 return 0, px.shape[0], g[:5].copy(), g_cov, 0
     if correct and math.isfinite(sigma) and fit_ok(q_px):
-        # (the shift's curvature is the points' own curve's, `edges.disc_shift`: ``q_px`` may be the grey-level
-        # fit's, at the edge itself)
-        q_raw, _, _, _ = fit_core(px, py, q_px, False, 50, 0.0)
         px, py = px.copy(), py.copy()
-        curvature_shift(px, py, q_raw if fit_ok(q_raw) else q_px, sigma)
+        curvature_shift(px, py, q_px, sigma)
         q_px, _, _, _ = fit_core(px, py, q_px, False, 50, 0.0)
         if not fit_ok(q_px):
             return 2, px.shape[0], q_px, np.full((5, 5), np.nan), 0
@@ -399,14 +397,15 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
     `refine.refine_grey`.
 
     Returns ``(status, q, cov, conic, px, py, blur_px, edge_rms, q_grey, grey_rms, apart, grey_status,
-    sigma, seed)``:
+    sigma, seed, q_points)``:
     ``status`` 0, or 1 (too few edge points) or 2 (the edge fit diverged); ``q, cov`` the final fit's (the
     grey-level fit's unless it failed, and then ``q_grey`` and ``grey_rms`` are NaN, and ``grey_status``
     says why: `refine._REASONS`) and ``conic`` its (`conics.ellipse_params_to_conic`); ``(px, py)`` the
     edge points in the image (corrected only without ``grey``); ``blur_px`` the edges'
     (`edges.EdgePoints.image_blur_px`); ``apart`` `_fits_apart`'s (NaN without a grey-level fit);
     ``sigma`` the edges' total blur, the gradient filter's with it (`edges.blur_on_curve`, once an edge
-    fit gives the curvature); ``seed`` the grey-level fit's start (NaN: none was tried).
+    fit gives the curvature); ``seed`` the grey-level fit's start (NaN: none was tried); ``q_points`` the
+    edge fit of ``(px, py)`` as returned (whose curve `edges.disc_shift` wants).
     """
     v0, v1, u0, u1 = roi
     gx, gy = gradient_roi(light, v0, v1, u0, u1, g0, g1)
@@ -417,19 +416,22 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
     nan, nan5 = np.full(8, np.nan), np.full(5, np.nan)
     apart = (np.nan, np.nan)
     if px.shape[0] < MIN_POINTS:
-        return 1, start, np.full((5, 5), np.nan), nan[:6], px, py, blur, np.nan, nan, np.nan, apart, 0, sigma, nan5
+        return (1, start, np.full((5, 5), np.nan), nan[:6], px, py, blur, np.nan, nan, np.nan, apart, 0, sigma, nan5,
+                nan5)
     smoothing = 0.0 if grey else CORRELATION_PX  # (the edge fit's covariance is only needed without the grey one)
     # The grey-level fit models the blur itself: with it, the edges are corrected only where it fails.
     refit = correct and not grey and math.isfinite(sigma)
     q, cov, d, _ = fit_core(px, py, start, False, 50, 0.0 if refit else smoothing)
+    nx, ny, rho = np.empty(0), np.empty(0), np.empty(0)
     if fit_ok(q) and math.isfinite(sigma):  # (with an ellipse, the widths' curvature is known)
-        sigma = blur_on_curve(widths, px, py, q)
+        nx, ny, rho = normal_and_curvature(px, py, q)
+        sigma = blur_on_curve(widths, rho)
         blur = image_blur(sigma, SIGMA_GRAD)
     if refit and fit_ok(q):
-        curvature_shift(px, py, q, sigma)
-        q, cov, d, _ = fit_core(px, py, q, False, 50, smoothing)
+        q, cov, d = _refit_shifted(px, py, nx, ny, rho, sigma, q, smoothing)
     if not fit_ok(q):
-        return 2, q, cov, nan[:6], px, py, blur, np.nan, nan, np.nan, apart, 0, sigma, nan5
+        return 2, q, cov, nan[:6], px, py, blur, np.nan, nan, np.nan, apart, 0, sigma, nan5, nan5
+    q_points = q
     edge_rms = math.sqrt(d @ d / d.shape[0])
     # An edge fit unlike the blob is refused (`_one_candidate`), so no grey-level fit on its band: on the rct
     # photographs' clutter such fits are hundreds of pixels across, and their bands cost two thirds of the stage.
@@ -447,19 +449,26 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
         g, g_cov, r, grey_status = grey_fit_image(light, seed, inside, outside, blur, BAND_SIGMAS, lo, hi, others)
         if grey_status == 0:
             return (0, g[:5].copy(), g_cov, ellipse_params_to_conic(g), px, py, blur, edge_rms, g,
-                    math.sqrt(r @ r / r.shape[0]), _fits_apart(px, py, q, cov, d, g, g_cov), 0, sigma, seed)
+                    math.sqrt(r @ r / r.shape[0]), _fits_apart(px, py, q, cov, d, g, g_cov), 0, sigma, seed, q_points)
         if correct and math.isfinite(sigma):  # the edge fit stands in: corrected, as without the grey-level fit
             # (on copies: the points returned stay as found, which `_ideal_chain` corrects itself)
-            cx, cy = px.copy(), py.copy()
-            curvature_shift(cx, cy, q, sigma)
-            q_fixed, cov, d, _ = fit_core(cx, cy, q, False, 50, CORRELATION_PX)
-            if not fit_ok(q_fixed):
-                return 2, q_fixed, cov, nan[:6], px, py, blur, np.nan, nan, np.nan, apart, 0, sigma, nan5
-            q, edge_rms = q_fixed, math.sqrt(d @ d / d.shape[0])
+            q, cov, d = _refit_shifted(px.copy(), py.copy(), nx, ny, rho, sigma, q, CORRELATION_PX)
+            if not fit_ok(q):
+                return 2, q, cov, nan[:6], px, py, blur, np.nan, nan, np.nan, apart, 0, sigma, nan5, q_points
+            edge_rms = math.sqrt(d @ d / d.shape[0])
         else:
             cov = correlated_covariance(px, py, q, d, np.ones(d.shape[0]), CORRELATION_PX)
     return (0, q, cov, ellipse_params_to_conic(q), px, py, blur, edge_rms, nan, np.nan, apart, grey_status, sigma,
-            seed)
+            seed, q_points)
+
+
+@numba.njit(cache=True)
+def _refit_shifted(px, py, nx, ny, rho, sigma, q, smoothing):
+    """The edge points ``(px, py)`` of the fit ``q`` corrected in place for the blur (`edges.shift_out`, with
+    their normals and radii of curvature there) and fitted again from ``q``: ``(q, cov, d)``."""
+    shift_out(px, py, nx, ny, rho, sigma)
+    q, cov, d, _ = fit_core(px, py, q, False, 50, smoothing)
+    return q, cov, d
 
 
 FITS_APART_STD = 4.0  # `_fits_apart`'s limit for a warning
@@ -528,6 +537,7 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
             q = [*fit.center.tolist(), *fit.semi_axes.tolist()]
             geometry = (q[:2], q[2:], fit.angle_deg, fit.conic.tolist())
             px, py, q_px = pts[:, 0], pts[:, 1], fit.params
+            q_points = q_px
         seed, sigma, correct_ideal = np.full(5, np.nan), np.nan, False  # (its points are corrected)
     else:
         # The grey-level fit models the blur itself: the corrected edge fit is only needed without it, or where
@@ -535,7 +545,7 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
         # and corrects the edges itself where it falls back to them).
         correct_ideal = correct_bias and refine == "grey"
         (status, q, cov, conic, px, py, edge_blur, edge_rms, g, g_rms, (apart_px, apart_std), grey_status, sigma,
-         seed) = (
+         seed, q_points) = (
             _gradient_chain(img, cand.roi, *gaussian_kernels(SIGMA_GRAD), cand.label_mask,
                             1.0 if cand.polarity == "dark" else -1.0, start, cand.inside_level, cand.outside_level,
                             correct_bias, refine == "grey", *clip, others))
@@ -571,8 +581,8 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
     rec.update({"fit_rms_px": edge_rms, "grey_rms": grey_rms, "center_std_px": _std_or_none((cov[0, 0], cov[1, 1])),
                 "blur_px": finite_or_none(blur)})
     if undistort:
-        ideal = _image_plane_fit(img, camera, np.ascontiguousarray(px), np.ascontiguousarray(py), q_px, seed, cand,
-                                 edge_blur, sigma, refine, correct_ideal, clip, others,
+        ideal = _image_plane_fit(img, camera, np.ascontiguousarray(px), np.ascontiguousarray(py), q_points, seed,
+                                 cand, edge_blur, sigma, refine, correct_ideal, clip, others,
                                  0.0 if edges == "moment" else CORRELATION_PX)
         if "warning" in rec:  # (the first one found stands)
             ideal.pop("warning", None)

@@ -519,15 +519,25 @@ def neighbour_reach(s0):
 
 
 @numba.njit(cache=True, nogil=True)
+def grey_band(img, q5, inside_level, outside_level, blur_px, band_sigmas, others):
+    """What `grey_fit_image` fits: ``(px, py, vals, q0, half, status)``, the band's pixels and levels round
+    the ellipse ``q5``, the 8 parameters to start from, the band's half width and a status (`_band_box`'s)."""
+    box, half, s0, status = _band_box(q5, img.shape[0], img.shape[1], blur_px, band_sigmas)
+    q0 = np.array([q5[0], q5[1], q5[2], q5[3], q5[4], outside_level, inside_level - outside_level, s0])
+    if status:
+        return np.zeros(0), np.zeros(0), np.zeros(0), q0, half, status
+    px, py, vals = _image_band(img, box, q5, half, _reaching(others, q5, half, s0), neighbour_reach(s0))
+    return px, py, vals, q0, half, status
+
+
+@numba.njit(cache=True, nogil=True)
 def grey_fit_image(img, q5, inside_level, outside_level, blur_px, band_sigmas, lo, hi, others):
     """The grey-level fit of the ellipse ``q5`` on the image's own pixels (`refine_grey`'s),
     compiled for the image stage's chain: ``(q, cov, residuals, status)`` as `grey_solve`; ``others``:
     the neighbouring blobs' ellipses (m, 5), whose pixels stay out."""
-    box, half, s0, status = _band_box(q5, img.shape[0], img.shape[1], blur_px, band_sigmas)
-    q0 = np.array([q5[0], q5[1], q5[2], q5[3], q5[4], outside_level, inside_level - outside_level, s0])
+    px, py, vals, q0, half, status = grey_band(img, q5, inside_level, outside_level, blur_px, band_sigmas, others)
     if status:
         return q0, np.full((5, 5), np.inf), np.zeros(0), status
-    px, py, vals = _image_band(img, box, q5, half, _reaching(others, q5, half, s0), neighbour_reach(s0))
     return grey_solve(px, py, vals, q0, lo, hi, half)
 
 
