@@ -452,24 +452,22 @@ def _disc_tables(n, v_max):
 
     In units of ``s``, a disc of radius ``k`` blurred by a unit Gaussian has the gradient magnitude
     ``exp(-r^2 / 2) I1(k r)`` (times a constant) at radius ``r``; its maximum solves
-    ``r = k (I0(k r) / I1(k r) - 1 / (k r))``, by bisection (unique: the left side minus the right grows
-    from below 0), and the logarithm's second derivative there is ``-1 + k^2 (log I1)''(k r)``. Their series,
-    ``s^2 / (2 k) - 3 s^4 / (8 k^3)`` and ``1 + s^2 / (4 k^2)``, are 4% and 1% off at ``k = 3 s`` already.
+    ``r = k (I0(k r) / I1(k r) - 1 / (k r))``, which in the Bessel functions' argument ``x = k r`` is explicit:
+    ``r^2 = x I0(x) / I1(x) - 1``, ``k = x / r`` (no root-finding: an import costs 1 ms, not 40). The
+    logarithm's second derivative there is ``-1 + k^2 (log I1)''(x)``. Their series, ``s^2 / (2 k) -
+    3 s^4 / (8 k^3)`` and ``1 + s^2 / (4 k^2)``, are 4% and 1% off at ``k = 3 s`` already.
     """
     from scipy.special import i0e, i1e
 
-    k = 1.0 / np.linspace(1.0 / 1e4, 0.8, 8000)
-    lo, hi = np.full_like(k, 1e-9), k + 10.0
-    for _ in range(64):
-        r = 0.5 * (lo + hi)
-        up = k * (i0e(k * r) / i1e(k * r) - 1.0 / (k * r)) > r
-        lo, hi = np.where(up, r, lo), np.where(up, hi, r)
-    r = 0.5 * (lo + hi)
-    x = k * r
-    t = i0e(x) / i1e(x) - 1.0 / x  # I1' / I1
+    w = np.linspace(1e-4, 0.8, 4000)  # about s / r, which r^2 = x - 1/2 + ... makes of x
+    x = 1.0 / (w * w) + 0.5
+    ratio = i0e(x) / i1e(x)  # I0 / I1
+    r = np.sqrt(x * ratio - 1.0)  # (1 / r grows along the grid)
+    k = x / r
+    t = ratio - 1.0 / x  # I1' / I1
     width = np.sqrt(-1.0 / (-1.0 + k * k * (1.0 + 1.0 / (x * x) - t / x - t * t)))
     v = np.linspace(0.0, v_max, n)
-    shift = np.interp(v, np.append(0.0, 1.0 / r), np.append(1.0, (k - r) * 2.0 * r))  # (1 / r grows along k's grid)
+    shift = np.interp(v, np.append(0.0, 1.0 / r), np.append(1.0, (k - r) * 2.0 * r))
     return shift, np.interp(v, np.append(0.0, 1.0 / r), np.append(1.0, width))
 
 
