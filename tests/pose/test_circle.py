@@ -99,6 +99,8 @@ def test_near_head_on(tilt, field):
         assert p.valid.tolist() == [True, False]
         np.testing.assert_allclose(p.normal[0], [0, 0, -1], atol=1e-15)
         np.testing.assert_array_equal(p.center[1], 0.0)
+        # +0.0, not -0.0, which JSON would print as "-0.0"
+        assert np.copysign(1.0, p.normal[0][:2]).tolist() == [1.0, 1.0]
 
 
 @pytest.mark.parametrize("tilt", [89.0, 89.9, 89.99, 89.999])

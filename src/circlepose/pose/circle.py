@@ -120,7 +120,8 @@ def circle_from_cone(q00, q01, q02, q11, q12, q22, r):
     s0, s1 = good, count == 2
     c0 = (cx * e1[0] + cz * e3[0], cx * e1[1] + cz * e3[1], cx * e1[2] + cz * e3[2])
     c1 = (cz * e3[0] - cx * e1[0], cz * e3[1] - cx * e1[1], cz * e3[2] - cx * e1[2])
-    n0 = (-(nx * e1[0] + nz * e3[0]), -(nx * e1[1] + nz * e3[1]), -(nx * e1[2] + nz * e3[2]))
+    # (0 - x, not -x: a head-on normal's zero components come out +0.0, not the -0.0 that JSON prints.)
+    n0 = (0.0 - (nx * e1[0] + nz * e3[0]), 0.0 - (nx * e1[1] + nz * e3[1]), 0.0 - (nx * e1[2] + nz * e3[2]))
     n1 = (nx * e1[0] - nz * e3[0], nx * e1[1] - nz * e3[1], nx * e1[2] - nz * e3[2])
     z = (0.0, 0.0, 0.0)
     return st, count, c0 if s0 else z, n0 if s0 else z, c1 if s1 else z, n1 if s1 else z
