@@ -30,6 +30,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_camera.py
 	$(BIN)/python benchmarks/bench_ellipses.py
 	$(BIN)/python benchmarks/bench_edges.py
+	$(BIN)/python benchmarks/bench_small_dots.py
 	$(BIN)/python benchmarks/bench_calibration.py
 	$(BIN)/python benchmarks/bench_edge_noise.py
 	$(BIN)/python benchmarks/bench_asymmetric.py

@@ -17,6 +17,25 @@ def head_on_circle(radius_px, center_px, polarity="dark", background=200.0, fore
                    "noise": noise, "seed": seed})
 
 
+def oblique_dot(radius, tilt_deg, blur, offset=(0.0, 0.0), noise=0.0, seed=0, background=200 * 256.0,
+                foreground=30 * 256.0):
+    """A dark dot ``radius`` px in radius tilted ``tilt_deg`` about an oblique axis (near-orthographic: 1000 px
+    focal length, 1000 px away), at a frame's centre plus ``offset``, 16 bits (no rounding shows):
+    ``(image, true ellipse (xc, yc, a, b))``."""
+    t, w = np.radians(tilt_deg), 0.4
+    size = int(2 * radius + 12 * blur + 24)
+    img, truth = render({"camera": {"model": "opencv", "width": size, "height": size,
+                                    "K": [[1000.0, 0, size / 2 - offset[0]], [0, 1000.0, size / 2 - offset[1]],
+                                          [0, 0, 1]], "dist": [0] * 5},
+                         "target": {"circles": [{"center": [0, 0, 1000.0], "radius": float(radius),
+                                                 "normal": [np.sin(t) * np.cos(w), np.sin(t) * np.sin(w),
+                                                            -np.cos(t)]}]},
+                         "polarity": "dark", "background": background, "foreground": foreground, "blur_px": blur,
+                         "noise": noise, "bit_depth": 16, "seed": seed})
+    e = truth["circles"][0]["ellipse_px"]
+    return img, np.array([*e["center"], *e["semi_axes"]])
+
+
 def rot_x(deg):
     a = np.radians(deg)
     return [[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]]

@@ -50,7 +50,7 @@ def _against_converged(img, polarity, grow):
     deviations, relative."""
     from circlepose.detect import DetectParams, detect_blobs
     from circlepose.edges import SIGMA_GRAD, disc_shift
-    from circlepose.refine import _grey_eval, grey_band, grey_solve, robust_covariance
+    from circlepose.refine import _grey_eval, _grey_eval_exact, grey_band, grey_solve, needs_exact, robust_covariance
 
     light = img.astype(np.float32)
     found = find_ellipses(img, polarity=polarity, refine="none", correct_bias=False)
@@ -70,17 +70,31 @@ def _against_converged(img, polarity, grow):
             continue
         n = len(px)
         r, fc, fs, J = np.empty(n), np.empty(n), np.empty(n), np.empty((8, n))
-        ref = q0.copy()
-        for _ in range(30):
-            cost = _grey_eval(px, py, vals, ref, fc, fs, True, r, J, fc, fs, 0.0, 255.0)
-            H = J @ J.T
-            step = np.linalg.lstsq(H, -J @ r, rcond=None)[0]
-            ref += step
-            if step @ H @ step < 1e-8 * cost / (n - 8):
+
+        def evaluate(ref, exact):
+            if exact:
+                return _grey_eval_exact(px, py, vals, ref, r, J, 0.0, 255.0)
+            return _grey_eval(px, py, vals, ref, fc, fs, True, r, J, fc, fs, 0.0, 255.0)
+
+        # Gauss-Newton on the local model, then, where grey_solve goes on with the exact one, on that.
+        ref, exact = q0.copy(), False
+        for exact in (False, True):
+            if exact and not needs_exact(ref, n):
+                exact = False
                 break
-        else:  # no reference (clutter, text: no ellipse to converge to)
+            for _ in range(30):
+                cost = evaluate(ref, exact)
+                H = J @ J.T
+                step = np.linalg.lstsq(H, -J @ r, rcond=None)[0]
+                ref += step
+                if step @ H @ step < 1e-8 * cost / (n - 8):
+                    break
+            else:  # no reference (clutter, text: no ellipse to converge to)
+                ref = None
+                break
+        if ref is None:
             continue
-        cost = _grey_eval(px, py, vals, ref, fc, fs, True, r, J, fc, fs, 0.0, 255.0)
+        cost = evaluate(ref, exact)
         H = J @ J.T
         white = np.sqrt(np.diag(np.linalg.pinv(H))[:5] * cost / (n - 8))  # the stopping rules' unit
         std = np.sqrt(np.diag(robust_covariance(J, H, r, n - 8)))  # what grey_solve reports
@@ -269,3 +283,87 @@ def test_an_edge_where_the_camera_clipped_is_not_placed_by_the_grey_levels():
     fitted = [g for g in found if "center" in g and g["grey_rms"] is not None and g["polarity"] == "dark"
               and np.hypot(*np.subtract(g["center"], uv)) < 40]
     assert len(fitted) >= 20 and all(2.0 < g["semi_axes"][1] < 3.0 for g in fitted)
+
+
+def _exact(px, py, q):
+    from circlepose.refine import _grey_eval_exact
+
+    px, py = np.atleast_1d(np.asarray(px, float)), np.atleast_1d(np.asarray(py, float))
+    r, J = np.empty(len(px)), np.empty((8, len(px)))
+    _grey_eval_exact(px, py, np.zeros(len(px)), np.asarray(q, float), r, J, -np.inf, np.inf)
+    return r, J
+
+
+def test_the_exact_model_is_the_gaussian_integral_over_the_ellipse():
+    """`refine._grey_eval_exact` against the blurred ellipse's light integrated directly (scipy's dblquad over
+    the ellipse), on a dot 4 x 1.5 px at blur 1.3 (the local model is 0.1 px off on such dots): within 1e-7 of
+    the contrast (2e-8 measured: the normal CDF's polynomial); its Jacobian against central differences."""
+    from scipy import integrate
+
+    q = np.array([10.3, 7.1, 4.0, 1.5, 0.4, 20.0, 150.0, 1.3])
+    pts = np.array([[10.3, 7.1], [13.0, 9.0], [6.0, 6.0], [10.0, 9.5], [15.5, 9.0], [12.0, 5.0]])
+    r, J = _exact(pts[:, 0], pts[:, 1], q)
+    xc, yc, a, b, th, _, _, s = q
+    for (u, v), model in zip(pts, r):
+        def density(rho, t):
+            x, y = a * rho * np.cos(t), b * rho * np.sin(t)
+            dx = xc + np.cos(th) * x - np.sin(th) * y - u
+            dy = yc + np.sin(th) * x + np.cos(th) * y - v
+            return np.exp(-(dx * dx + dy * dy) / (2 * s * s)) / (2 * np.pi * s * s) * a * b * rho
+
+        light = integrate.dblquad(density, 0, 2 * np.pi, 0, 1, epsabs=1e-12, epsrel=1e-11)[0]
+        assert abs(model - (q[5] + q[6] * light)) < 1e-7 * q[6]
+    for k in range(8):
+        h = 1e-6 * max(1.0, abs(q[k]))
+        dq = np.eye(8)[k] * h
+        fd = (_exact(pts[:, 0], pts[:, 1], q + dq)[0] - _exact(pts[:, 0], pts[:, 1], q - dq)[0]) / (2 * h)
+        np.testing.assert_allclose(J[k], fd, atol=2e-6 * np.abs(fd).max() + 1e-9)
+
+
+@given(st.floats(15, 60), st.floats(0.3, 1.0),
+       st.one_of(st.floats(0, np.pi), st.sampled_from([0.0, np.pi / 4, np.pi / 2])), st.floats(0.5, 2.0),
+       st.floats(-1, 1), st.floats(-1, 1))
+def test_the_exact_model_meets_the_local_one_on_gentle_curves(a, ratio, angle, s, du, dv):
+    """Where the radius of curvature is many blurs (at least 8 here), the local model (`refine._grey_eval`,
+    exact to first order in ``s / rho``) and the exact one agree to within ``0.1 (s / rho)^2`` of the
+    contrast, at any angle (0.067 measured over 3000 draws; the geometric rows of the Jacobians within 0.019
+    of their largest): the exact model's orientation and parametrisation are the
+    ellipse's, and its light the local model's limit."""
+    from circlepose.refine import _grey_eval
+
+    b = a * ratio
+    rho_min = b * b / a
+    if rho_min < 8 * s:
+        return
+    q = np.array([50.0 + du, 40.0 + dv, a, b, angle, 20.0, 150.0, s])
+    t = np.linspace(0, 2 * np.pi, 60, endpoint=False)
+    d = np.tile(np.linspace(-4 * s, 4 * s, 6), 10)  # pixels across the edge all round it
+    u, v = (a + d) * np.cos(t), (b + d) * np.sin(t)
+    px, py = q[0] + np.cos(angle) * u - np.sin(angle) * v, q[1] + np.sin(angle) * u + np.cos(angle) * v
+    r_exact, J_exact = _exact(px, py, q)
+    n = len(px)
+    r, J, fc, fs = np.empty(n), np.empty((8, n)), np.empty(n), np.empty(n)
+    _grey_eval(px, py, np.zeros(n), q, fc, fs, True, r, J, fc, fs, -np.inf, np.inf)
+    assert np.abs(r_exact - r).max() <= 0.1 * (s / rho_min) ** 2 * q[6]
+    np.testing.assert_allclose(J_exact[:5], J[:5], atol=0.05 * np.abs(J[:5]).max())
+
+
+# (radius px, tilt degrees, PSF px): the local model's largest semi-axis error there, measured, 0.51, 0.096, 0.04,
+# 0.21 and 0.04 px (benchmarks/bench_small_dots.py)
+@pytest.mark.parametrize("radius,tilt,blur", [(3.5, 60.0, 1.6), (4.5, 60.0, 1.2), (4.7, 0.0, 1.5), (10.0, 75.0, 1.6),
+                                              (3.5, 45.0, 1.2)])
+def test_small_oblique_dots_come_out_their_true_size(radius, tilt, blur):
+    """Dots a few blur sigmas across, or oblique enough that their sharpest curvature is (`refine.needs_exact`):
+    the grey-level fit goes on with the exact blurred ellipse, and their semi-axes come out within 0.01 px
+    (0.004 measured; the local model's, above) and the tilt read
+    from them within 0.2 degrees when oblique (7.7 degrees with the local model on the first)."""
+    from tests.scenes import oblique_dot
+
+    for off in ((0.0, 0.0), (0.5, 0.25), (0.3, 0.7)):
+        img, true = oblique_dot(radius, tilt, blur, off)
+        (f,) = [f for f in find_ellipses(img) if "error" not in f]
+        assert np.abs(np.array(f["semi_axes"]) - true[2:4]).max() < 0.01
+        assert np.hypot(*(np.array(f["center"]) - true[:2])) < 0.005
+        if tilt:  # (head-on, acos(b / a) turns a 1e-4 px difference into half a degree)
+            tilt_from = [np.degrees(np.arccos(min(ax[1] / ax[0], 1.0))) for ax in (f["semi_axes"], true[2:4])]
+            assert abs(tilt_from[0] - tilt_from[1]) < 0.2

@@ -27,6 +27,18 @@ C, s)`` are found by Levenberg-Marquardt with the analytic Jacobian
 interpolated, so there is no sampling-phase bias; every pixel of the band
 weighs in, so the estimate is the maximum-likelihood one under white noise.
 
+The shift is first-order in ``s / rho``: on small dots, and at the ends of
+oblique ones, the model's edge is no longer the light's. Where the minor
+semi-axis is under `EXACT_MINOR` blur sigmas or the sharpest radius of
+curvature ``b^2 / a`` under `EXACT_RHO`, the fit goes on from its result
+with the exact light of the Gaussian-blurred ellipse
+(`_grey_eval_exact`, a line integral round the ellipse, 3x the
+evaluation's cost there): `benchmarks/bench_small_dots.py`, noise-free dots
+3.5-10 px in radius, PSF 0.8-1.6 px, to 75 degrees oblique, semi-axes
+within 0.002 px, where the local model was up to 1.05 px off (15 degrees of
+tilt read from the axes) on the most oblique and 0.08 px on head-on dots
+2.2 blur sigmas in radius.
+
 Where the camera clipped (an 8-bit image's 255: a white background often
 is; or its 0, crushed blacks), the model is clipped too,
 ``clip(I(p), 0, 255)``: such pixels only say the light was at least (at
@@ -128,6 +140,82 @@ def _grey_eval(px, py, vals, q, fc, fs, cold, r, J, fc_out, fs_out, lo, hi):
     return cost
 
 
+EXACT_NODE_SPACING = 0.8  # `_grey_eval_exact`'s nodes, at most this many blur sigmas apart along the ellipse
+
+
+@numba.njit(cache=True, error_model="numpy", fastmath=FAST)
+def _grey_eval_exact(px, py, vals, q, r, J, lo, hi):
+    """`_grey_eval` with the blurred ellipse's exact light, for ellipses too small or too sharply curved for
+    the local model (`needs_exact`); returns the cost.
+
+    The light at ``p`` is the ellipse's indicator convolved with the isotropic
+    Gaussian ``G_s``. By Green's theorem (``dQ/dX = G_s(X - p)`` for ``Q = Phi((X
+    - px) / s) phi((Y - py) / s) / s``) it is a line integral round the
+    boundary ``X(t)`` (counterclockwise, ``t`` the eccentric angle)::
+
+        F(p) = int Phi((X - px) / s) phi((Y - py) / s) / s  Y'(t) dt
+
+    and its derivatives are integrals of ``G_s(X - p)`` against the
+    boundary's normal velocity, ``dF/dq = int G_s(X - p) (X_q Y' - Y_q X') dt``,
+    and for the blur (``dG_s/ds = s lap G_s``, then the divergence theorem)
+    ``dF/ds = -int G_s(X - p) ((X - px) Y' - (Y - py) X') dt / s``. The
+    integrands are periodic and smooth in ``t``, so the trapezoid rule
+    converges geometrically: nodes at most `EXACT_NODE_SPACING` sigmas apart
+    along the arc leave an error of ``exp(-2 pi^2 / 0.8^2) ~ 4e-14``. Written by hand:
+    no library integrates a Gaussian over an ellipse, and the local model's
+    shift ``s^2 / (2 rho)`` is only its first order in ``s / rho`` (0.1-0.5 px
+    large on dots 7 px across at blur 1.2-1.6 px, 60 degrees oblique).
+    Each pixel costs one pass over the nodes (two exponentials a node), so
+    this is kept to the ellipses that need it.
+    """
+    xc, yc, a, b, th, B, C, sg = q[0], q[1], q[2], q[3], q[4], q[5], q[6], q[7]
+    ct, st = math.cos(th), math.sin(th)
+    m = max(16, int(math.ceil(2.0 * math.pi * max(a, b) / (EXACT_NODE_SPACING * sg))))
+    dt = 2.0 * math.pi / m
+    X, Y, Xp, Yp = np.empty(m), np.empty(m), np.empty(m), np.empty(m)
+    W = np.empty((5, m))  # each parameter's normal velocity times the arc's speed: X_q Y' - Y_q X'
+    for j in range(m):
+        c, s = math.cos(j * dt), math.sin(j * dt)
+        u, v, du, dv = a * c, b * s, -a * s, b * c
+        X[j], Y[j] = xc + ct * u - st * v, yc + st * u + ct * v
+        Xp[j], Yp[j] = ct * du - st * dv, st * du + ct * dv
+        W[0, j] = Yp[j]
+        W[1, j] = -Xp[j]
+        W[2, j] = c * (ct * Yp[j] - st * Xp[j])
+        W[3, j] = -s * (st * Yp[j] + ct * Xp[j])
+        W[4, j] = (-st * u - ct * v) * Yp[j] - (ct * u - st * v) * Xp[j]
+    inv_sg = 1.0 / sg
+    f_scale = dt * inv_sg * _INV_SQRT_2PI
+    g_scale = dt * inv_sg * inv_sg / (2.0 * math.pi)
+    cost = 0.0
+    for i in range(px.shape[0]):
+        F = g0 = g1 = g2 = g3 = g4 = gs = 0.0
+        for j in range(m):
+            dx, dy = X[j] - px[i], Y[j] - py[i]
+            zx, zy = dx * inv_sg, dy * inv_sg
+            ex, ey = exp_neg_half(zx * zx), exp_neg_half(zy * zy)
+            F += _normal_cdf(zx, ex) * ey * Yp[j]
+            G = ex * ey
+            g0 += G * W[0, j]
+            g1 += G * W[1, j]
+            g2 += G * W[2, j]
+            g3 += G * W[3, j]
+            g4 += G * W[4, j]
+            gs += G * (dx * Yp[j] - dy * Xp[j])
+        F *= f_scale
+        model = B + C * F
+        live = 1.0 if lo < model < hi else 0.0
+        ri = min(max(model, lo), hi) - vals[i]
+        r[i] = ri
+        cost += ri * ri
+        k = live * C * g_scale
+        J[0, i], J[1, i], J[2, i], J[3, i], J[4, i] = k * g0, k * g1, k * g2, k * g3, k * g4
+        J[5, i] = live
+        J[6, i] = live * F
+        J[7, i] = -k * gs * inv_sg
+    return cost
+
+
 @numba.njit(cache=True, error_model="numpy", fastmath=FAST)
 def _gram(A, G):
     """``G = A A^T`` for the (m, n) ``A``, in place: a row's products with the others as loops over the
@@ -207,10 +295,10 @@ def _move_residuals(J, r, step):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _grey_lm(px, py, vals, q, max_iter, lo, hi, reach):
+def _grey_lm(px, py, vals, q, max_iter, lo, hi, reach, exact=False):
     """Levenberg-Marquardt on the grey-level model; returns ``(q, residuals, J, J J^T, converged)`` (the
     middle three at the last evaluated parameters; ``converged`` False after ``max_iter`` steps or
-    out of its band).
+    out of its band); ``exact``: the model is `_grey_eval_exact`, not `_grey_eval`.
 
     It stops once a step moves the parameters by less than 1/20 of their
     standard deviation (``step^T H step <= s^2 / 400``; the estimate's
@@ -236,7 +324,10 @@ def _grey_lm(px, py, vals, q, max_iter, lo, hi, reach):
     r, fc, fs, J = np.empty(n), np.empty(n), np.empty(n), np.empty((8, n))
     # The second set, for trial steps, only when the first step does not settle.
     r2, fc2, fs2, J2 = np.empty(0), np.empty(0), np.empty(0), np.empty((8, 0))
-    _grey_eval(px, py, vals, q, fc, fs, True, r, J, fc, fs, lo, hi)
+    if exact:
+        _grey_eval_exact(px, py, vals, q, r, J, lo, hi)
+    else:
+        _grey_eval(px, py, vals, q, fc, fs, True, r, J, fc, fs, lo, hi)
     dB, dC, cost = _solve_levels(J, r)
     for k in (0, 1, 2, 3, 4, 7):  # the rows proportional to C
         J[k] *= (q[6] + dC) / q[6]
@@ -265,7 +356,8 @@ def _grey_lm(px, py, vals, q, max_iter, lo, hi, reach):
                 continue
             if lam <= 1e-3 and step @ (H @ step) <= tiny * cost:
                 return q2, r, J, H, True
-            c2 = _grey_eval(px, py, vals, q2, fc, fs, False, r2, J2, fc2, fs2, lo, hi)
+            c2 = (_grey_eval_exact(px, py, vals, q2, r2, J2, lo, hi) if exact else
+                  _grey_eval(px, py, vals, q2, fc, fs, False, r2, J2, fc2, fs2, lo, hi))
             if c2 == cost:
                 return q, r, J, H, True
             if c2 < cost:
@@ -440,6 +532,23 @@ CLIPPED_EDGE = 5  # the status of a fit whose edge's mid-level is beyond a clip 
 EXTRAPOLATED = 6  # the status of a fit whose blob level is beyond a clip by more than `EXTRAPOLATION` (`grey_solve`)
 EXTRAPOLATION = 0.4  # of the contrast that the pixels show
 
+# Where the local model's shift, first-order in s / rho, is off (`_grey_eval_exact`): the minor semi-axis under
+# EXACT_MINOR blur sigmas, or the sharpest curvature's radius b^2 / a under EXACT_RHO. Measured on rendered dots
+# (a sweep: noise-free, b 2.5-8 s, a / b 1-4, blur 1.2 px; and benchmarks/bench_small_dots.py): beyond both,
+# the local model's semi-axes are within 0.004 s; inside, up to 0.024 s large on circles of radius 2.5 s,
+# 0.054 s short on the major axis at a = 4 b, and on dots 7 px across, 60 degrees oblique, blur 1.6 px, 0.5 px
+# (6 degrees of tilt).
+EXACT_MINOR, EXACT_RHO = 4.0, 2.0
+EXACT_WORK = 1e6  # pixels x nodes a model evaluation at most (about 4 ms): a long thin ellipse keeps the local model
+
+
+@numba.njit(cache=True)
+def needs_exact(q, n_pixels):
+    """Whether the grey-level fit ``q`` (8 parameters) on ``n_pixels`` goes on with the exact model."""
+    a, b, s = max(q[2], q[3]), min(q[2], q[3]), q[7]
+    nodes = 2.0 * math.pi * a / (EXACT_NODE_SPACING * s)
+    return (b < EXACT_MINOR * s or b * b / a < EXACT_RHO * s) and nodes * n_pixels <= EXACT_WORK
+
 
 @numba.njit(cache=True)
 def grey_solve(px, py, vals, q0, lo=-np.inf, hi=np.inf, reach=np.inf):
@@ -476,6 +585,11 @@ def grey_solve(px, py, vals, q0, lo=-np.inf, hi=np.inf, reach=np.inf):
     q, r, J, H, converged = _grey_lm(px, py, vals, q0, 100, lo, hi, reach)
     if not (converged and np.all(np.isfinite(q)) and q[2] > 0 and q[3] > 0 and q[7] > 0):
         return q0, np.full((5, 5), np.inf), r, NOT_CONVERGED
+    if needs_exact(q, n):  # from the local model's fit, which is close: a step or two
+        qe, re, Je, He, converged = _grey_lm(px, py, vals, q, 100, lo, hi, reach, True)
+        if not (converged and np.all(np.isfinite(qe)) and qe[2] > 0 and qe[3] > 0 and qe[7] > 0):
+            return q0, np.full((5, 5), np.inf), re, NOT_CONVERGED
+        q, r, J, H = qe, re, Je, He
     if not lo < q[5] + 0.5 * q[6] < hi:
         return q0, np.full((5, 5), np.inf), r, CLIPPED_EDGE
     level = q[5] + q[6]
