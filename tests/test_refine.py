@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from circlepose.ellipses import find_ellipses
@@ -367,3 +367,22 @@ def test_small_oblique_dots_come_out_their_true_size(radius, tilt, blur):
         if tilt:  # (head-on, acos(b / a) turns a 1e-4 px difference into half a degree)
             tilt_from = [np.degrees(np.arccos(min(ax[1] / ax[0], 1.0))) for ax in (f["semi_axes"], true[2:4])]
             assert abs(tilt_from[0] - tilt_from[1]) < 0.2
+
+
+@settings(max_examples=40)
+@given(st.floats(np.log10(3.0), np.log10(30.0)).map(lambda e: 10.0 ** e),
+       st.one_of(st.floats(0.0, 75.0), st.sampled_from([0.0, 60.0, 75.0])), st.floats(0.5, 1.8),
+       st.one_of(st.floats(0.0, 1.0), st.sampled_from([0.0, 0.5])), st.floats(0.0, 1.0))
+def test_any_dot_comes_out_its_true_size(radius, tilt, blur, du, dv):
+    """Noise-free dots of any size (3-30 px in radius), obliquity (to 75 degrees), blur and subpixel place, each
+    fitted by whichever grey-level model `refine.needs_exact` picks: within 0.01 px on the semi-axes and
+    0.005 px on the centre (0.005 and 0.0013 px at most over 300 such dots, measured), no warning; minor
+    semi-axes of 2 px or more (a 3 x 1.5 px dot is not detected)."""
+    from tests.scenes import oblique_dot
+
+    img, true = oblique_dot(radius, tilt, blur, (du, dv))
+    assume(true[3] >= 2.0)
+    (f,) = [f for f in find_ellipses(img) if "error" not in f]
+    assert np.abs(np.array(f["semi_axes"]) - true[2:4]).max() < 0.01
+    assert np.hypot(*(np.array(f["center"]) - true[:2])) < 0.005
+    assert "warning" not in f
