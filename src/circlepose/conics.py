@@ -223,6 +223,27 @@ def ellipse_params_to_conic(q) -> np.ndarray:
     return np.array(c) / norm
 
 
+NODE_SPACING = 0.8  # `blur_nodes`' spacing along the ellipse, in blur sigmas
+MAX_NODES = 4096  # `blur_nodes`' most: a trial step of a fit to an absurd ellipse is not worth the memory
+
+
+@numba.njit(cache=True)
+def blur_nodes(q, sigma):
+    """Trapezoid nodes round the ellipse ``q = (xc, yc, a, b, angle_rad)`` for integrals of a Gaussian of
+    ``sigma`` over it (`refine._grey_eval_exact`, `edges.exact_shift`): ``(X, Y, Xp, Yp, c, s)``, the points
+    at equal steps of the eccentric angle ``t`` (counterclockwise), their derivatives in ``t``, and ``cos t,
+    sin t``. At most `NODE_SPACING` sigmas apart along the arc (at least 16, at most `MAX_NODES`): the
+    integrands are periodic and smooth, so the trapezoid rule's error falls geometrically, to
+    ``exp(-2 pi^2 / 0.8^2) ~ 4e-14`` there."""
+    xc, yc, a, b = q[0], q[1], q[2], q[3]
+    ct, st = math.cos(q[4]), math.sin(q[4])
+    m = int(min(max(16.0, math.ceil(2.0 * math.pi * max(a, b) / (NODE_SPACING * sigma))), MAX_NODES))
+    t = np.arange(m) * (2.0 * math.pi / m)
+    c, s = np.cos(t), np.sin(t)
+    u, v, du, dv = a * c, b * s, -a * s, b * c
+    return (xc + ct * u - st * v, yc + st * u + ct * v, ct * du - st * dv, st * du + ct * dv, c, s)
+
+
 def transform_conic(coeffs, H_new_from_old) -> np.ndarray:
     """The conic in new coordinates, where points map as ``p_new ~ H p_old``.
 

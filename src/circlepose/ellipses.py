@@ -20,16 +20,16 @@ import numpy as np
 
 from .detect import DetectParams, detect_blobs
 from .edges import (BAND, CORRELATION_PX, MIN_FRACTION, SIGMA_GRAD, blur_from_widths, blur_on_curve, curvature_shift,
-                    disc_shift, gaussian_kernels, gradient_edge_core, gradient_edges, gradient_roi, image_blur,
-                    image_gradient, moment_arc_correction, moment_edges, normal_and_curvature, shift_out,
-                    unique_pixels)
-from .conics import ellipse_params_to_conic, ellipse_to_conic, transform_conic
+                    disc_shift, exact_shift, gaussian_kernels, gradient_edge_core, gradient_edges, gradient_roi,
+                    image_blur, image_gradient, moment_arc_correction, moment_edges, normal_and_curvature,
+                    shift_out, unique_pixels)
+from .conics import NODE_SPACING, ellipse_params_to_conic, ellipse_to_conic, transform_conic
 from ._json import finite_or_none
 from ._csv import table
 from ._threads import thread_count, thread_map
 from .camera import ideal_pixels
 from .camera_file import as_camera
-from .fit import MIN_POINTS, correlated_covariance, fit_core, fit_ellipse, fit_ok
+from .fit import MIN_POINTS, correlated_covariance, ellipse_move, fit_core, fit_ellipse, fit_ok
 from .refine import (BAND_SIGMAS, CLIPPED_EDGE, EXTRAPOLATED, NEIGHBOUR_SIGMAS, NO_START, NOT_CONVERGED, clip_levels,
                      grey_fit_ideal, grey_fit_image, refine_grey)
 
@@ -462,12 +462,39 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
             seed, q_points)
 
 
+EDGE_EXACT_RHO = 4.0  # `_refit_shifted` goes on with `edges.exact_shift` where b^2 / a is under this many blurs
+EDGE_EXACT_STEPS = 4  # at most, each a shift and a refit; they stop once the ellipse moves less than 1e-4 px
+# Points x nodes (`conics.blur_nodes`) at most, about 0.4 ms a shift: a dot 40 blurs across with 200 points; a
+# clutter blob's edge fit, thousands of pixels across, keeps the disc's shift.
+EDGE_EXACT_WORK = 1e5
+
+
 @numba.njit(cache=True)
 def _refit_shifted(px, py, nx, ny, rho, sigma, q, smoothing):
     """The edge points ``(px, py)`` of the fit ``q`` corrected in place for the blur (`edges.shift_out`, with
-    their normals and radii of curvature there) and fitted again from ``q``: ``(q, cov, d)``."""
+    their normals and radii of curvature there) and fitted again from ``q``: ``(q, cov, d)``. Where the
+    corrected ellipse's sharpest radius of curvature is under `EDGE_EXACT_RHO` blurs, the disc's shift
+    misses its ends: the points are then shifted by the exact blurred ellipse's (`edges.exact_shift`) at the
+    last fit, and fitted again, until the fit settles. Measured on 200 rendered dots 3-30 px in radius, 0-75
+    degrees oblique, PSF 0.5-1.8 px: the semi-axes' error 0.031 px on average, 0.065 at 90%, where the
+    disc's shift left 0.054 and 0.18 (45-60 degrees, 6-10 px in radius: within 0.008 px, was 0.015-0.048).
+    What is left is mostly the blur's estimate (`edges.blur_on_curve`), which the profiles' widths
+    understate on dots under two blurs wide (0.88 px for 1.23 on a 12 x 3 px dot)."""
+    raw_x, raw_y = px.copy(), py.copy()
     shift_out(px, py, nx, ny, rho, sigma)
     q, cov, d, _ = fit_core(px, py, q, False, 50, smoothing)
+    for _ in range(EDGE_EXACT_STEPS):
+        a, b = max(q[2], q[3]), min(q[2], q[3])
+        nodes = 2.0 * math.pi * a / (NODE_SPACING * sigma)
+        if not (fit_ok(q) and b * b < EDGE_EXACT_RHO * sigma * a and nodes * px.shape[0] <= EDGE_EXACT_WORK):
+            break
+        px[:], py[:] = raw_x, raw_y
+        exact_shift(px, py, q, sigma)
+        q_new, cov, d, _ = fit_core(px, py, q, False, 50, smoothing)
+        moved = ellipse_move(q, q_new - q) if fit_ok(q_new) else 0.0
+        q = q_new
+        if moved < 1e-4:
+            break
     return q, cov, d
 
 

@@ -72,6 +72,7 @@ import numba
 import numpy as np
 
 from .camera import ideal_pixels
+from .conics import NODE_SPACING, blur_nodes
 from .fit import (FAST, EllipseFit, at_foot, canonical, covariance, damped_step, ellipse_move, exp_neg_half, feet,
                   fit_result, newton_step, sampson_terms, settled)
 
@@ -140,9 +141,6 @@ def _grey_eval(px, py, vals, q, fc, fs, cold, r, J, fc_out, fs_out, lo, hi):
     return cost
 
 
-EXACT_NODE_SPACING = 0.8  # `_grey_eval_exact`'s nodes, at most this many blur sigmas apart along the ellipse
-
-
 @numba.njit(cache=True, error_model="numpy", fastmath=FAST)
 def _grey_eval_exact(px, py, vals, q, r, J, lo, hi):
     """`_grey_eval` with the blurred ellipse's exact light, for ellipses too small or too sharply curved for
@@ -159,31 +157,25 @@ def _grey_eval_exact(px, py, vals, q, r, J, lo, hi):
     boundary's normal velocity, ``dF/dq = int G_s(X - p) (X_q Y' - Y_q X') dt``,
     and for the blur (``dG_s/ds = s lap G_s``, then the divergence theorem)
     ``dF/ds = -int G_s(X - p) ((X - px) Y' - (Y - py) X') dt / s``. The
-    integrands are periodic and smooth in ``t``, so the trapezoid rule
-    converges geometrically: nodes at most `EXACT_NODE_SPACING` sigmas apart
-    along the arc leave an error of ``exp(-2 pi^2 / 0.8^2) ~ 4e-14``. Written by hand:
+    integrands are periodic and smooth in ``t``: the trapezoid rule on
+    `conics.blur_nodes` converges geometrically. Written by hand:
     no library integrates a Gaussian over an ellipse, and the local model's
     shift ``s^2 / (2 rho)`` is only its first order in ``s / rho`` (0.1-0.5 px
     large on dots 7 px across at blur 1.2-1.6 px, 60 degrees oblique).
     Each pixel costs one pass over the nodes (two exponentials a node), so
     this is kept to the ellipses that need it.
     """
-    xc, yc, a, b, th, B, C, sg = q[0], q[1], q[2], q[3], q[4], q[5], q[6], q[7]
-    ct, st = math.cos(th), math.sin(th)
-    m = max(16, int(math.ceil(2.0 * math.pi * max(a, b) / (EXACT_NODE_SPACING * sg))))
+    xc, yc, B, C, sg = q[0], q[1], q[5], q[6], q[7]
+    ct, st = math.cos(q[4]), math.sin(q[4])
+    X, Y, Xp, Yp, c, s = blur_nodes(q, sg)
+    m = X.shape[0]
     dt = 2.0 * math.pi / m
-    X, Y, Xp, Yp = np.empty(m), np.empty(m), np.empty(m), np.empty(m)
     W = np.empty((5, m))  # each parameter's normal velocity times the arc's speed: X_q Y' - Y_q X'
-    for j in range(m):
-        c, s = math.cos(j * dt), math.sin(j * dt)
-        u, v, du, dv = a * c, b * s, -a * s, b * c
-        X[j], Y[j] = xc + ct * u - st * v, yc + st * u + ct * v
-        Xp[j], Yp[j] = ct * du - st * dv, st * du + ct * dv
-        W[0, j] = Yp[j]
-        W[1, j] = -Xp[j]
-        W[2, j] = c * (ct * Yp[j] - st * Xp[j])
-        W[3, j] = -s * (st * Yp[j] + ct * Xp[j])
-        W[4, j] = (-st * u - ct * v) * Yp[j] - (ct * u - st * v) * Xp[j]
+    W[0] = Yp
+    W[1] = -Xp
+    W[2] = c * (ct * Yp - st * Xp)
+    W[3] = -s * (st * Yp + ct * Xp)
+    W[4] = -(Y - yc) * Yp - (X - xc) * Xp
     inv_sg = 1.0 / sg
     f_scale = dt * inv_sg * _INV_SQRT_2PI
     g_scale = dt * inv_sg * inv_sg / (2.0 * math.pi)
@@ -546,7 +538,7 @@ EXACT_WORK = 1e6  # pixels x nodes a model evaluation at most (about 4 ms): a lo
 def needs_exact(q, n_pixels):
     """Whether the grey-level fit ``q`` (8 parameters) on ``n_pixels`` goes on with the exact model."""
     a, b, s = max(q[2], q[3]), min(q[2], q[3]), q[7]
-    nodes = 2.0 * math.pi * a / (EXACT_NODE_SPACING * s)
+    nodes = 2.0 * math.pi * a / (NODE_SPACING * s)
     return (b < EXACT_MINOR * s or b * b / a < EXACT_RHO * s) and nodes * n_pixels <= EXACT_WORK
 
 
