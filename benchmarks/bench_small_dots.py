@@ -75,13 +75,13 @@ def main():
                     for k, g in got.items():
                         errs[k][0] = max(errs[k][0], np.max(np.abs(g[2:4] - true[2:4])))
                         errs[k][1] = max(errs[k][1], abs(tilt_deg(g[2:4]) - tilt_deg(true[2:4])))
-                for k in worst:
-                    worst[k] = [max(worst[k][i], errs[k][i]) for i in range(2)]
+                for k in worst:  # (the tilt's only where oblique: head-on, acos(b / a) is ill-conditioned)
+                    worst[k] = [max(worst[k][0], errs[k][0]), max(worst[k][1], errs[k][1] if tilt else 0.0)]
                 cells.append(f"{errs['local'][0]:.3f}/{errs['local'][1]:.2f} -> {errs['default'][0]:.3f}/"
                              f"{errs['default'][1]:.2f}{'*' if exact else ' '}" if found else "not found ")
             print(f"{tilt:>5.0f} " + " ".join(f"{c:>30}" for c in cells))
-    print(f"\nworst over all: local {worst['local'][0]:.3f} px / {worst['local'][1]:.2f} deg, default "
-          f"{worst['default'][0]:.3f} px / {worst['default'][1]:.2f} deg")
+    print(f"\nworst over all (the tilt's where oblique): local {worst['local'][0]:.3f} px / {worst['local'][1]:.2f} deg, "
+          f"default {worst['default'][0]:.3f} px / {worst['default'][1]:.2f} deg")
     honesty_and_time()
 
 

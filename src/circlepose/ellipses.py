@@ -463,10 +463,18 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
 
 
 EDGE_EXACT_RHO = 4.0  # `_refit_shifted` goes on with `edges.exact_shift` where b^2 / a is under this many blurs
-EDGE_EXACT_STEPS = 4  # at most, each a shift and a refit; they stop once the ellipse moves less than 1e-4 px
+EDGE_EXACT_STEPS = 2  # at most, each a shift and a refit (4: 3% closer on average, at 1.5x the time)
 # Points x nodes (`conics.blur_nodes`) at most, about 0.4 ms a shift: a dot 40 blurs across with 200 points; a
 # clutter blob's edge fit, thousands of pixels across, keeps the disc's shift.
 EDGE_EXACT_WORK = 1e5
+
+
+@numba.njit(cache=True)
+def _exact_edges(q, sigma, n):
+    """Whether `_refit_shifted` shifts the ``n`` points of the fit ``q`` by `edges.exact_shift`."""
+    a, b = max(q[2], q[3]), min(q[2], q[3])
+    nodes = 2.0 * math.pi * a / (NODE_SPACING * sigma)
+    return fit_ok(q) and b * b < EDGE_EXACT_RHO * sigma * a and nodes * n <= EDGE_EXACT_WORK
 
 
 @numba.njit(cache=True)
@@ -476,25 +484,30 @@ def _refit_shifted(px, py, nx, ny, rho, sigma, q, smoothing):
     corrected ellipse's sharpest radius of curvature is under `EDGE_EXACT_RHO` blurs, the disc's shift
     misses its ends: the points are then shifted by the exact blurred ellipse's (`edges.exact_shift`) at the
     last fit, and fitted again, until the fit settles. Measured on 200 rendered dots 3-30 px in radius, 0-75
-    degrees oblique, PSF 0.5-1.8 px: the semi-axes' error 0.031 px on average, 0.065 at 90%, where the
-    disc's shift left 0.054 and 0.18 (45-60 degrees, 6-10 px in radius: within 0.008 px, was 0.015-0.048).
+    degrees oblique, PSF 0.5-1.8 px, noise-free: the semi-axes' error 0.032 px on average, 0.069 at 90%,
+    where the disc's shift left 0.054 and 0.18 (45-60 degrees, 6-10 px in radius: within 0.008 px, was
+    0.015-0.048; one step: 0.037 and 0.10). On the rct photographs, whose dots all take it, ``refine="none"``
+    takes 1.3x as long.
     What is left is mostly the blur's estimate (`edges.blur_on_curve`), which the profiles' widths
     understate on dots under two blurs wide (0.88 px for 1.23 on a 12 x 3 px dot)."""
     raw_x, raw_y = px.copy(), py.copy()
     shift_out(px, py, nx, ny, rho, sigma)
-    q, cov, d, _ = fit_core(px, py, q, False, 50, smoothing)
+    # (The correlated covariance, `smoothing`, costs more than the fit: once, at the end.)
+    exact = _exact_edges(q, sigma, px.shape[0])
+    q, cov, d, w = fit_core(px, py, q, False, 50, 0.0 if exact else smoothing)
     for _ in range(EDGE_EXACT_STEPS):
-        a, b = max(q[2], q[3]), min(q[2], q[3])
-        nodes = 2.0 * math.pi * a / (NODE_SPACING * sigma)
-        if not (fit_ok(q) and b * b < EDGE_EXACT_RHO * sigma * a and nodes * px.shape[0] <= EDGE_EXACT_WORK):
+        if not _exact_edges(q, sigma, px.shape[0]):
             break
+        exact = True
         px[:], py[:] = raw_x, raw_y
         exact_shift(px, py, q, sigma)
-        q_new, cov, d, _ = fit_core(px, py, q, False, 50, smoothing)
+        q_new, cov, d, w = fit_core(px, py, q, False, 50, 0.0)
         moved = ellipse_move(q, q_new - q) if fit_ok(q_new) else 0.0
         q = q_new
         if moved < 1e-4:
             break
+    if exact and smoothing > 0 and fit_ok(q):
+        cov = correlated_covariance(px, py, q, d, w, smoothing)
     return q, cov, d
 
 
