@@ -613,8 +613,12 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
         return rec
     if grey_status in GREY_WARNINGS:  # (the first warning found stands)
         rec["warning"] = GREY_WARNINGS[grey_status]
-    if grey_rms is not None and grey_rms > MISFIT_RMS * rec["contrast"] and "warning" not in rec:
-        share = grey_rms / rec["contrast"]
+    # Over the contrast the fit found, or the blob's levels show, whichever is less: on a sliver under a blur
+    # wide, contrast and width trade off, and a fit that makes it thinner and darker also makes its misfit look
+    # smaller (rct photograph 1's bright 3.6 x 0.8 px carpet fibre: 0.27 of the levels' 62, 0.15 of the fit's 114).
+    shown = min(rec["contrast"], abs(cand.outside_level - cand.inside_level))
+    if grey_rms is not None and grey_rms > MISFIT_RMS * shown and "warning" not in rec:
+        share = grey_rms / shown
         rec["warning"] = (f"the grey levels misfit a blurred ellipse's edge (RMS residual {share:.2g} of the "
                           "contrast): clutter, or a circle under glare; center_std_px understates the error")
     rec.update(zip(("center", "semi_axes", "angle_deg", "conic_px"), geometry))
