@@ -464,8 +464,8 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
 
 EDGE_EXACT_RHO = 4.0  # `_refit_shifted` goes on with `edges.exact_shift` where b^2 / a is under this many blurs
 EDGE_EXACT_STEPS = 2  # at most, each a shift and a refit (4: 3% closer on average, at 1.5x the time)
-# Points x nodes (`conics.blur_nodes`) at most, about 0.4 ms a shift: a dot 40 blurs across with 200 points; a
-# clutter blob's edge fit, thousands of pixels across, keeps the disc's shift.
+# Points x nodes (`conics.blur_nodes`) at most, about 2.5 ms a shift (a dot 40 blurs across with 200 points is a
+# third of it); a clutter blob's edge fit, thousands of pixels across, keeps the disc's shift.
 EDGE_EXACT_WORK = 1e5
 
 
@@ -483,7 +483,7 @@ def _refit_shifted(px, py, nx, ny, rho, sigma, q, smoothing):
     their normals and radii of curvature there) and fitted again from ``q``: ``(q, cov, d)``. Where the
     corrected ellipse's sharpest radius of curvature is under `EDGE_EXACT_RHO` blurs, the disc's shift
     misses its ends: the points are then shifted by the exact blurred ellipse's (`edges.exact_shift`) at the
-    last fit, and fitted again, until the fit settles. Measured on 200 rendered dots 3-30 px in radius, 0-75
+    last fit, and fitted again, `EDGE_EXACT_STEPS` times at most. Measured on 200 rendered dots 3-30 px in radius, 0-75
     degrees oblique, PSF 0.5-1.8 px, noise-free: the semi-axes' error 0.032 px on average, 0.069 at 90%,
     where the disc's shift left 0.054 and 0.18 (45-60 degrees, 6-10 px in radius: within 0.008 px, was
     0.015-0.048; one step: 0.037 and 0.10). On the rct photographs, whose dots all take it, ``refine="none"``
@@ -521,9 +521,10 @@ EXTRAPOLATED_LEVEL = ("the grey-level fit put the blob's own level far past wher
                       "the edge fit's")
 GREY_WARNINGS = {NOT_CONVERGED: UNCONVERGED, CLIPPED_EDGE: CLIPPED,  # the grey-level fits' statuses that are said
                  EXTRAPOLATED: EXTRAPOLATED_LEVEL}
-# A grey-level fit's RMS residual over its contrast beyond which the record has a warning. Measured: rendered
-# frames (noise 0.3-4 levels) at most 0.023; the rct dots 0.043 median, 0.08 at 99%; the laparoscope's dots,
-# under glare, at most 0.18. Beyond 0.25 on those photographs: 27 blobs, all clutter (text, carpet, the card).
+# A grey-level fit's RMS residual over its contrast (or the blob's levels', if less) beyond which the record has
+# a warning. Measured: rendered frames (noise 0.3-4 levels) at most 0.023; the rct dots 0.043 median, 0.08 at
+# 99%; the laparoscope's dots, under glare, at most 0.18. Beyond 0.25 on those photographs: 27 blobs, all
+# clutter (text, carpet, the card); over the levels' contrast, three more, all bright clutter.
 MISFIT_RMS = 0.25
 
 
