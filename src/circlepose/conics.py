@@ -227,6 +227,13 @@ NODE_SPACING = 0.8  # `blur_nodes`' spacing along the ellipse, in blur sigmas
 MAX_NODES = 4096  # `blur_nodes`' most: a trial step of a fit to an absurd ellipse is not worth the memory
 
 
+@numba.njit(cache=True, inline="always")
+def node_count(a, sigma):
+    """How many `blur_nodes` an ellipse of major semi-axis ``a`` takes for a blur ``sigma`` (what the exact models'
+    cost goes as)."""
+    return int(min(max(16.0, math.ceil(2.0 * math.pi * a / (NODE_SPACING * sigma))), MAX_NODES))
+
+
 @numba.njit(cache=True)
 def blur_nodes(q, sigma):
     """Trapezoid nodes round the ellipse ``q = (xc, yc, a, b, angle_rad)`` for integrals of a Gaussian of
@@ -237,7 +244,7 @@ def blur_nodes(q, sigma):
     ``exp(-2 pi^2 / 0.8^2) ~ 4e-14`` there."""
     xc, yc, a, b = q[0], q[1], q[2], q[3]
     ct, st = math.cos(q[4]), math.sin(q[4])
-    m = int(min(max(16.0, math.ceil(2.0 * math.pi * max(a, b) / (NODE_SPACING * sigma))), MAX_NODES))
+    m = node_count(max(a, b), sigma)
     t = np.arange(m) * (2.0 * math.pi / m)
     c, s = np.cos(t), np.sin(t)
     u, v, du, dv = a * c, b * s, -a * s, b * c

@@ -23,7 +23,7 @@ from .edges import (BAND, CORRELATION_PX, MIN_FRACTION, SIGMA_GRAD, blur_from_wi
                     disc_shift, exact_shift, gaussian_kernels, gradient_edge_core, gradient_edges, gradient_roi,
                     image_blur, image_gradient, moment_arc_correction, moment_edges, normal_and_curvature,
                     shift_out, unique_pixels)
-from .conics import NODE_SPACING, ellipse_params_to_conic, ellipse_to_conic, transform_conic
+from .conics import ellipse_params_to_conic, ellipse_to_conic, node_count, transform_conic
 from ._json import finite_or_none
 from ._csv import table
 from ._threads import thread_count, thread_map
@@ -473,8 +473,7 @@ EDGE_EXACT_WORK = 1e5
 def _exact_edges(q, sigma, n):
     """Whether `_refit_shifted` shifts the ``n`` points of the fit ``q`` by `edges.exact_shift`."""
     a, b = max(q[2], q[3]), min(q[2], q[3])
-    nodes = 2.0 * math.pi * a / (NODE_SPACING * sigma)
-    return fit_ok(q) and b * b < EDGE_EXACT_RHO * sigma * a and nodes * n <= EDGE_EXACT_WORK
+    return fit_ok(q) and b * b < EDGE_EXACT_RHO * sigma * a and node_count(a, sigma) * n <= EDGE_EXACT_WORK
 
 
 @numba.njit(cache=True)

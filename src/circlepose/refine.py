@@ -72,7 +72,7 @@ import numba
 import numpy as np
 
 from .camera import ideal_pixels
-from .conics import NODE_SPACING, blur_nodes
+from .conics import blur_nodes, node_count
 from .fit import (FAST, EllipseFit, at_foot, canonical, covariance, damped_step, ellipse_move, exp_neg_half, feet,
                   fit_result, newton_step, sampson_terms, settled)
 
@@ -538,8 +538,7 @@ EXACT_WORK = 1e6  # pixels x nodes a model evaluation at most (about 4 ms): a lo
 def needs_exact(q, n_pixels):
     """Whether the grey-level fit ``q`` (8 parameters) on ``n_pixels`` goes on with the exact model."""
     a, b, s = max(q[2], q[3]), min(q[2], q[3]), q[7]
-    nodes = 2.0 * math.pi * a / (NODE_SPACING * s)
-    return (b < EXACT_MINOR * s or b * b / a < EXACT_RHO * s) and nodes * n_pixels <= EXACT_WORK
+    return (b < EXACT_MINOR * s or b * b / a < EXACT_RHO * s) and node_count(a, s) * n_pixels <= EXACT_WORK
 
 
 @numba.njit(cache=True)
@@ -575,13 +574,10 @@ def grey_solve(px, py, vals, q0, lo=-np.inf, hi=np.inf, reach=np.inf):
     lo = lo if vals.min() <= lo else -np.inf
     hi = hi if vals.max() >= hi else np.inf
     q, r, J, H, converged = _grey_lm(px, py, vals, q0, 100, lo, hi, reach)
+    if converged and needs_exact(q, n):  # from the local model's fit, which is close: a step or two
+        q, r, J, H, converged = _grey_lm(px, py, vals, q, 100, lo, hi, reach, True)
     if not (converged and np.all(np.isfinite(q)) and q[2] > 0 and q[3] > 0 and q[7] > 0):
         return q0, np.full((5, 5), np.inf), r, NOT_CONVERGED
-    if needs_exact(q, n):  # from the local model's fit, which is close: a step or two
-        qe, re, Je, He, converged = _grey_lm(px, py, vals, q, 100, lo, hi, reach, True)
-        if not (converged and np.all(np.isfinite(qe)) and qe[2] > 0 and qe[3] > 0 and qe[7] > 0):
-            return q0, np.full((5, 5), np.inf), re, NOT_CONVERGED
-        q, r, J, H = qe, re, Je, He
     if not lo < q[5] + 0.5 * q[6] < hi:
         return q0, np.full((5, 5), np.inf), r, CLIPPED_EDGE
     level = q[5] + q[6]
