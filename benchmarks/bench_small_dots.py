@@ -13,7 +13,12 @@ largest semi-axis error (px) and the error of the tilt read from the axes,
   (`refine._grey_eval_exact`) where `refine.needs_exact` says so (marked *).
 Then, on one small oblique dot with noise, whether ``center_std_px`` is
 honest (RMS of error / std: 1 if so), and the time of one model evaluation
-of each kind on its band.
+of each kind on its band. Last, the edge fit (``refine="none"``, also what a
+record falls back to where the grey-level fit fails) over 200 random dots,
+3-30 px in radius, 0-75 degrees oblique, PSF 0.5-1.8 px, half of them with
+noise: the largest semi-axis error's mean, 90th percentile and maximum, and
+on the noisy dot above its semi-axes' bias and the honesty of its
+``center_std_px``.
 """
 
 from __future__ import annotations
@@ -83,6 +88,36 @@ def main():
     print(f"\nworst over all (the tilt's where oblique): local {worst['local'][0]:.3f} px / {worst['local'][1]:.2f} deg, "
           f"default {worst['default'][0]:.3f} px / {worst['default'][1]:.2f} deg")
     honesty_and_time()
+    edge_fit_sweep()
+
+
+def edge_fit_sweep():
+    """`find_ellipses(refine="none")` on random dots (`ellipses._refit_shifted`: on those under a few blurs
+    across, `detector_fit`)."""
+    rng = np.random.default_rng(7)
+    errs = {0: [], 1: []}
+    for k in range(200):
+        radius, tilt, blur = rng.uniform(3, 30), rng.uniform(0, 75), rng.uniform(0.5, 1.8)
+        img, true = dot(radius, tilt, blur, tuple(rng.uniform(0, 1, 2)), noise=256.0 * (k % 2), seed=k)
+        recs = [f for f in find_ellipses(img, refine="none") if "error" not in f]
+        if len(recs) == 1:
+            errs[k % 2].append(np.abs(np.array(recs[0]["semi_axes"]) - true[2:4]).max())
+    print("\nedge fit (refine=\"none\"), 200 random dots 3-30 px, 0-75 degrees, PSF 0.5-1.8 px: largest semi-axis "
+          "error px")
+    for noisy, e in errs.items():
+        e = np.array(e)
+        print(f"{'noise 1/170 of the contrast' if noisy else 'noise-free':<28} {len(e):>4} dots  mean {e.mean():.4f}  "
+              f"90% {np.percentile(e, 90):.4f}  max {e.max():.4f}")
+    z, errs = [], []
+    for k in range(60):
+        img, true = dot(4.5, 60.0, 1.2, ((k * 0.137) % 1.0, (k * 0.291) % 1.0), noise=256.0, seed=k)
+        (rec,) = [f for f in find_ellipses(img, refine="none") if "error" not in f]
+        z.append((np.array(rec["center"]) - true[:2]) / np.array(rec["center_std_px"]))
+        errs.append(np.array(rec["semi_axes"]) - true[2:4])
+    z, errs = np.array(z), np.array(errs)
+    print(f"noisy 4.5 px dot as above, edge fit: semi-axes bias {errs.mean(axis=0).round(4).tolist()} px (std "
+          f"{errs.std(axis=0).round(4).tolist()}); centre error / center_std_px RMS "
+          f"{np.sqrt(np.mean(z ** 2, axis=0)).round(2).tolist()}")
 
 
 def honesty_and_time():

@@ -21,7 +21,7 @@ def oblique_dot(radius, tilt_deg, blur, offset=(0.0, 0.0), noise=0.0, seed=0, ba
                 foreground=30 * 256.0):
     """A dark dot ``radius`` px in radius tilted ``tilt_deg`` about an oblique axis (near-orthographic: 1000 px
     focal length, 1000 px away), at a frame's centre plus ``offset``, 16 bits (no rounding shows):
-    ``(image, true ellipse (xc, yc, a, b))``."""
+    ``(image, true ellipse (xc, yc, a, b, angle_rad))``."""
     t, w = np.radians(tilt_deg), 0.4
     size = int(2 * radius + 12 * blur + 24)
     img, truth = render({"camera": {"model": "opencv", "width": size, "height": size,
@@ -33,7 +33,7 @@ def oblique_dot(radius, tilt_deg, blur, offset=(0.0, 0.0), noise=0.0, seed=0, ba
                          "polarity": "dark", "background": background, "foreground": foreground, "blur_px": blur,
                          "noise": noise, "bit_depth": 16, "seed": seed})
     e = truth["circles"][0]["ellipse_px"]
-    return img, np.array([*e["center"], *e["semi_axes"]])
+    return img, np.array([*e["center"], *e["semi_axes"], np.radians(e["angle_deg"])])
 
 
 def rot_x(deg):

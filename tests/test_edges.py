@@ -206,64 +206,22 @@ def test_small_circles_edge_fit(radius, psf):
     assert abs(f["blur_px"] / np.hypot(psf, 12**-0.5) - 1) < 0.02
 
 
-def test_the_exact_shift_is_the_blurred_ellipses_gradient_maximum():
-    """`edges.exact_shift` against the blurred light itself: an ellipse 10 x 4 px (its ends' radius of curvature
-    0.8 px, under the blur) rasterised on a grid of 1/20 px, blurred (scipy's gaussian_filter, sigma 1.3),
-    and the edge found along the ellipse's normal where the gradient's magnitude is greatest along the
-    gradient (Canny's, and the gradient detector's, test; at the ends the gradient turns from the
-    normal): within 3e-3 px (2.1e-3 measured: the grid's interpolation), at the ends as on the sides; on
-    a circle, the blurred disc's maximum (`disc_shift`'s, to 1e-5)."""
-    from scipy import ndimage
-
-    from circlepose.edges import disc_shift, exact_shift
-
-    a, b, th, s, h = 5.0, 2.0, 0.3, 1.3, 0.05
-    half = 5.0 + 5 * s
-    g = np.arange(-half, half + h / 2, h)
-    X, Y = np.meshgrid(g, g)
-    u, v = np.cos(th) * X + np.sin(th) * Y, -np.sin(th) * X + np.cos(th) * Y
-    light = ndimage.gaussian_filter(((u / a) ** 2 + (v / b) ** 2 <= 1).astype(float), s / h)
-    gy, gx = np.gradient(light, h)
-    mag = np.hypot(gx, gy)
-    my, mx = np.gradient(mag, h)
-    along = (mx * gx + my * gy) / np.maximum(mag, 1e-300)  # the magnitude's slope along the gradient
-    for t in np.radians([0.0, 20.0, 45.0, 70.0, 90.0, 200.0]):
-        fu, fv = a * np.cos(t), b * np.sin(t)
-        nu, nv = np.cos(t) / a, np.sin(t) / b
-        nu, nv = nu / np.hypot(nu, nv), nv / np.hypot(nu, nv)
-        foot = np.array([np.cos(th) * fu - np.sin(th) * fv, np.sin(th) * fu + np.cos(th) * fv])
-        normal = np.array([np.cos(th) * nu - np.sin(th) * nv, np.sin(th) * nu + np.cos(th) * nv])
-        tau = np.linspace(-2.0, 1.0, 3001)
-        line = foot[:, None] + normal[:, None] * tau
-        at = [(line[1] + half) / h, (line[0] + half) / h]
-        m, slope = ndimage.map_coordinates(mag, at, order=3), ndimage.map_coordinates(along, at, order=3)
-        crossings = np.flatnonzero(np.diff(np.sign(slope)))
-        k = crossings[np.argmin(np.abs(crossings - np.argmax(m)))]  # the one nearest the largest magnitude
-        peak = tau[k] - slope[k] * (tau[k + 1] - tau[k]) / (slope[k + 1] - slope[k])
-        px, py = np.array([foot[0] + peak * normal[0]]), np.array([foot[1] + peak * normal[1]])
-        exact_shift(px, py, np.array([0.0, 0.0, a, b, th]), s)  # the maximum moved back onto the ellipse
-        assert np.hypot(px[0] - foot[0], py[0] - foot[1]) < 3e-3, np.degrees(t)
-    for R in (2.0, 3.0, 8.0):  # a circle: the disc's maximum, also past disc_shift's table (R = 2)
-        r = np.linspace(R - 2, R + 0.5, 250001)
-        from scipy.special import i1e
-
-        peak = r[np.argmax(np.exp(-0.5 * (r - R) ** 2) * i1e(R * r))]
-        px, py = np.array([peak]), np.array([0.0])
-        exact_shift(px, py, np.array([0.0, 0.0, R, R, 0.0]), 1.0)
-        assert abs(px[0] - R) < 1e-5 and abs(py[0]) < 1e-9
-        if R > 2:
-            assert abs(disc_shift(1.0, peak) - (R - peak)) < 2e-5
-
-
-@pytest.mark.parametrize("radius,tilt,blur", [(6.0, 45.0, 1.2), (6.0, 45.0, 1.6), (10.0, 60.0, 0.8), (10.0, 60.0, 1.6)])
-def test_oblique_dots_edge_fit(radius, tilt, blur):
+@pytest.mark.parametrize("radius,tilt,blur,tol", [
+    (6.0, 45.0, 1.2, 0.004), (6.0, 45.0, 1.6, 0.004), (10.0, 60.0, 0.8, 0.004), (10.0, 60.0, 1.6, 0.004),
+    (4.5, 60.0, 1.2, 0.012), (3.5, 40.0, 1.2, 0.012), (5.0, 65.0, 1.0, 0.012),  # under two blurs wide
+])
+def test_oblique_dots_edge_fit(radius, tilt, blur, tol):
     """The edge fit (``refine="none"``) of dots oblique enough that their ends curve within a few blurs
-    (`ellipses._refit_shifted` goes on with `edges.exact_shift`): within 0.012 px on the semi-axes (0.008
-    measured; the disc's shift left 0.015-0.048)."""
+    (`ellipses._refit_shifted` goes on with `detector_fit`), noise-free, at two subpixel places: the semi-axes
+    within 0.004 px (0.0025 measured; the disc's shift left 0.015-0.048), and within 0.012 on dots under two
+    blurs wide (0.010 measured; the exact shift with the widths' blur, as before, 0.03-0.12); the blur within
+    2% (0.9% measured; it was 6-15% low on those)."""
     from circlepose.ellipses import find_ellipses
     from tests.scenes import oblique_dot
 
     for off in ((0.0, 0.0), (0.5, 0.25)):
         img, true = oblique_dot(radius, tilt, blur, off)
         (f,) = [f for f in find_ellipses(img, refine="none") if "error" not in f]
-        assert np.abs(np.array(f["semi_axes"]) - true[2:4]).max() < 0.012
+        assert np.abs(np.array(f["semi_axes"]) - true[2:4]).max() < tol
+        assert np.hypot(*(np.array(f["center"]) - true[:2])) < tol
+        assert abs(f["blur_px"] / np.hypot(blur, 12**-0.5) - 1) < 0.02

@@ -228,23 +228,23 @@ MAX_NODES = 4096  # `blur_nodes`' most: a trial step of a fit to an absurd ellip
 
 
 @numba.njit(cache=True, inline="always")
-def node_count(a, sigma):
+def node_count(a, sigma, spacing=NODE_SPACING):
     """How many `blur_nodes` an ellipse of major semi-axis ``a`` takes for a blur ``sigma`` (what the exact models'
     cost goes as)."""
-    return int(min(max(16.0, math.ceil(2.0 * math.pi * a / (NODE_SPACING * sigma))), MAX_NODES))
+    return int(min(max(16.0, math.ceil(2.0 * math.pi * a / (spacing * sigma))), MAX_NODES))
 
 
 @numba.njit(cache=True)
-def blur_nodes(q, sigma):
+def blur_nodes(q, sigma, spacing=NODE_SPACING):
     """Trapezoid nodes round the ellipse ``q = (xc, yc, a, b, angle_rad)`` for integrals of a Gaussian of
-    ``sigma`` over it (`refine._grey_eval_exact`, `edges.exact_shift`): ``(X, Y, Xp, Yp, c, s)``, the points
-    at equal steps of the eccentric angle ``t`` (counterclockwise), their derivatives in ``t``, and ``cos t,
-    sin t``. At most `NODE_SPACING` sigmas apart along the arc (at least 16, at most `MAX_NODES`): the
-    integrands are periodic and smooth, so the trapezoid rule's error falls geometrically, to
-    ``exp(-2 pi^2 / 0.8^2) ~ 4e-14`` there."""
+    ``sigma`` over it (`refine._grey_eval_exact`, `detector_fit.detector_response`): ``(X, Y, Xp, Yp, c, s)``,
+    the points at equal steps of the eccentric angle ``t`` (counterclockwise), their derivatives in ``t``, and
+    ``cos t, sin t``. At most ``spacing`` sigmas apart along the arc (at least 16, at most `MAX_NODES`): the
+    integrands are periodic and smooth, so the trapezoid rule's error falls geometrically, as ``exp(-2 pi^2 /
+    spacing^2)``: 4e-14 at `NODE_SPACING`."""
     xc, yc, a, b = q[0], q[1], q[2], q[3]
     ct, st = math.cos(q[4]), math.sin(q[4])
-    m = node_count(max(a, b), sigma)
+    m = node_count(max(a, b), sigma, spacing)
     t = np.arange(m) * (2.0 * math.pi / m)
     c, s = np.cos(t), np.sin(t)
     u, v, du, dv = a * c, b * s, -a * s, b * c

@@ -25,8 +25,9 @@ by ``sigma^2 / (2 rho)`` to first order and by the blurred disc's exact
 shift in all (`disc_shift`: 5% less at ``rho = 3 sigma``): the image stage
 shifts the points back once an ellipse gives ``rho``
 (`curvature_correction`); where the sharpest radius of curvature is only a
-few blurs, by the exact blurred ellipse's shift (`exact_shift`), which the
-disc's misses at the ends of oblique dots. ``sigma`` comes from the data: the gradient of a
+few blurs the disc's shift misses the ends of oblique dots, and the image
+stage fits the detector's own response to the exact blurred ellipse
+(`detector_fit`). ``sigma`` comes from the data: the gradient of a
 blurred step is a Gaussian of that sigma, so its logarithm's second
 difference across the edge is ``-1 / sigma^2`` (on a curve, the blurred
 disc's: `blur_on_curve`); the median over the edge is within 1% of the truth
@@ -63,8 +64,7 @@ import math
 import numba
 import numpy as np
 
-from .conics import blur_nodes
-from .fit import FAST, at_foot, exp_neg_half, feet, to_frame
+from .fit import at_foot, to_frame
 
 __all__ = ["EdgePoints", "curvature_correction", "gradient_edges", "moment_edges", "moment_arc_correction",
            "unique_pixels"]
@@ -509,68 +509,6 @@ def curvature_shift(px, py, q, sigma_px):
     """In place: `curvature_correction` of the points ``(px, py)`` for the ellipse ``q``."""
     nx, ny, rho = normal_and_curvature(px, py, q)
     shift_out(px, py, nx, ny, rho, sigma_px)
-
-
-@numba.njit(cache=True, error_model="numpy", fastmath=FAST)
-def _edge_test(x, y, X, Y, Nx, Ny, inv_s2):
-    """``g . H g`` at ``(x, y)`` (to a positive factor) for the light of an ellipse blurred by a Gaussian of
-    variance ``1 / inv_s2``, from its `conics.blur_nodes` ``(X, Y)`` and outward normals times the arc's speed
-    ``(Nx, Ny)``: zero where the gradient's magnitude is greatest along the gradient (Canny's edge, and
-    the gradient maxima's). By the divergence theorem ``g = -int G N dt`` and ``H = int G (p - X) N^T dt /
-    s^2``, ``G`` the Gaussian at ``p - X``."""
-    gx = gy = hxx = hxy = hyx = hyy = 0.0
-    for j in range(X.shape[0]):
-        dx, dy = x - X[j], y - Y[j]
-        G = exp_neg_half((dx * dx + dy * dy) * inv_s2)
-        gx -= G * Nx[j]
-        gy -= G * Ny[j]
-        hxx += G * dx * Nx[j]
-        hxy += G * dx * Ny[j]
-        hyx += G * dy * Nx[j]
-        hyy += G * dy * Ny[j]
-    return gx * (hxx * gx + hxy * gy) + gy * (hyx * gx + hyy * gy)
-
-
-@numba.njit(cache=True)
-def exact_shift(px, py, q, sigma_px):
-    """In place: each gradient maximum ``(px, py)`` moved back by the offset, along the ellipse ``q``'s normal at
-    its foot, of the exact blurred ellipse's edge (`_edge_test`) from ``q``, for a total blur ``sigma_px`` (the
-    gradient filter's with the image's). Where the sharpest radius of curvature is a few blurs, the disc's
-    shift (`disc_shift`, the local curvature's) misses the ellipse's ends: 0.2-1.4 px on dots 7-20 px across
-    45-75 degrees oblique. The secant method from the disc's shift, to 1e-6 blurs; a point whose edge it
-    does not find within 3 blurs keeps the disc's."""
-    X, Y, Xp, Yp, _, _ = blur_nodes(q, sigma_px)
-    Nx, Ny = Yp, -Xp
-    inv_s2 = 1.0 / (sigma_px * sigma_px)
-    xc, yc, a, b = q[0], q[1], q[2], q[3]
-    ct, st = math.cos(q[4]), math.sin(q[4])
-    n = px.shape[0]
-    fc, fs = np.empty(n), np.empty(n)
-    feet(px, py, q, fc, fs, True, fc, fs)
-    for i in range(n):
-        u, v = a * fc[i], b * fs[i]
-        fx, fy = xc + ct * u - st * v, yc + st * u + ct * v
-        nu, nv = fc[i] / a, fs[i] / b
-        k = 1.0 / math.sqrt(nu * nu + nv * nv)
-        nx, ny = (ct * nu - st * nv) * k, (st * nu + ct * nv) * k
-        t_disc = -disc_shift(sigma_px, (a * b) ** 2 / (k * k * k))  # (the radius of curvature at the foot)
-        t0, t1 = t_disc, t_disc + 0.05 * sigma_px
-        c0 = _edge_test(fx + t0 * nx, fy + t0 * ny, X, Y, Nx, Ny, inv_s2)
-        c1 = _edge_test(fx + t1 * nx, fy + t1 * ny, X, Y, Nx, Ny, inv_s2)
-        found = False
-        for _ in range(12):
-            if c1 == c0:
-                break
-            t0, t1 = t1, t1 - c1 * (t1 - t0) / (c1 - c0)
-            if not abs(t1) <= 3.0 * sigma_px:
-                break
-            if abs(t1 - t0) < 1e-6 * sigma_px:
-                found = True
-                break
-            c0, c1 = c1, _edge_test(fx + t1 * nx, fy + t1 * ny, X, Y, Nx, Ny, inv_s2)
-        t = t1 if found else t_disc
-        px[i] -= t * nx
-        py[i] -= t * ny
 
 
 def curvature_correction(points, fit, sigma_px):

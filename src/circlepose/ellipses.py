@@ -20,7 +20,7 @@ import numpy as np
 
 from .detect import DetectParams, detect_blobs
 from .edges import (BAND, CORRELATION_PX, MIN_FRACTION, SIGMA_GRAD, blur_from_widths, blur_on_curve, curvature_shift,
-                    disc_shift, exact_shift, gaussian_kernels, gradient_edge_core, gradient_edges, gradient_roi,
+                    disc_shift, gaussian_kernels, gradient_edge_core, gradient_edges, gradient_roi,
                     image_blur, image_gradient, moment_arc_correction, moment_edges, normal_and_curvature,
                     shift_out, unique_pixels)
 from .conics import ellipse_params_to_conic, ellipse_to_conic, node_count, transform_conic
@@ -29,7 +29,9 @@ from ._csv import table
 from ._threads import thread_count, thread_map
 from .camera import ideal_pixels
 from .camera_file import as_camera
-from .fit import MIN_POINTS, correlated_covariance, ellipse_move, fit_core, fit_ellipse, fit_ok
+from .detector_fit import detected_points, detector_fit
+from .fit import (MIN_POINTS, _sandwich, canonical, correlated_covariance, covariance, ellipse_move, fit_core,
+                  fit_ellipse, fit_ok)
 from .refine import (BAND_SIGMAS, CLIPPED_EDGE, EXTRAPOLATED, NEIGHBOUR_SIGMAS, NO_START, NOT_CONVERGED, clip_levels,
                      grey_fit_ideal, grey_fit_image, refine_grey)
 
@@ -428,7 +430,8 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
         sigma = blur_on_curve(widths, rho)
         blur = image_blur(sigma, SIGMA_GRAD)
     if refit and fit_ok(q):
-        q, cov, d = _refit_shifted(px, py, nx, ny, rho, sigma, q, smoothing)
+        q, cov, d, sigma = _refit_shifted(px, py, nx, ny, rho, sigma, widths, q, smoothing)
+        blur = image_blur(sigma, SIGMA_GRAD)
     if not fit_ok(q):
         return 2, q, cov, nan[:6], px, py, blur, np.nan, nan, np.nan, apart, 0, sigma, nan5, nan5
     q_points = q
@@ -452,7 +455,8 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
                     math.sqrt(r @ r / r.shape[0]), _fits_apart(px, py, q, cov, d, g, g_cov), 0, sigma, seed, q_points)
         if correct and math.isfinite(sigma):  # the edge fit stands in: corrected, as without the grey-level fit
             # (on copies: the points returned stay as found, which `_ideal_chain` corrects itself)
-            q, cov, d = _refit_shifted(px.copy(), py.copy(), nx, ny, rho, sigma, q, CORRELATION_PX)
+            q, cov, d, sigma = _refit_shifted(px.copy(), py.copy(), nx, ny, rho, sigma, widths, q, CORRELATION_PX)
+            blur = image_blur(sigma, SIGMA_GRAD)
             if not fit_ok(q):
                 return 2, q, cov, nan[:6], px, py, blur, np.nan, nan, np.nan, apart, 0, sigma, nan5, q_points
             edge_rms = math.sqrt(d @ d / d.shape[0])
@@ -462,52 +466,50 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
             seed, q_points)
 
 
-EDGE_EXACT_RHO = 4.0  # `_refit_shifted` goes on with `edges.exact_shift` where b^2 / a is under this many blurs
-EDGE_EXACT_STEPS = 2  # at most, each a shift and a refit (4: 3% closer on average, at 1.5x the time)
-# Points x nodes (`conics.blur_nodes`) at most, about 2.5 ms a shift (a dot 40 blurs across with 200 points is a
-# third of it); a clutter blob's edge fit, thousands of pixels across, keeps the disc's shift.
+EDGE_EXACT_RHO = 4.0  # `_refit_shifted` goes on with `detector_fit` where b^2 / a is under this many blurs
+# Points x nodes (`conics.blur_nodes`) at most, about 4 ms a fit (a dot 40 blurs across with 200 points is a third
+# of it); a clutter blob's edge fit, thousands of pixels across, keeps the disc's shift.
 EDGE_EXACT_WORK = 1e5
 
 
 @numba.njit(cache=True)
 def _exact_edges(q, sigma, n):
-    """Whether `_refit_shifted` shifts the ``n`` points of the fit ``q`` by `edges.exact_shift`."""
+    """Whether `_refit_shifted` goes on with `detector_fit` from the fit ``q`` of ``n`` points."""
     a, b = max(q[2], q[3]), min(q[2], q[3])
     return fit_ok(q) and b * b < EDGE_EXACT_RHO * sigma * a and node_count(a, sigma) * n <= EDGE_EXACT_WORK
 
 
 @numba.njit(cache=True)
-def _refit_shifted(px, py, nx, ny, rho, sigma, q, smoothing):
+def _refit_shifted(px, py, nx, ny, rho, sigma, widths, q, smoothing):
     """The edge points ``(px, py)`` of the fit ``q`` corrected in place for the blur (`edges.shift_out`, with
-    their normals and radii of curvature there) and fitted again from ``q``: ``(q, cov, d)``. Where the
-    corrected ellipse's sharpest radius of curvature is under `EDGE_EXACT_RHO` blurs, the disc's shift
-    misses its ends: the points are then shifted by the exact blurred ellipse's (`edges.exact_shift`) at the
-    last fit, and fitted again, `EDGE_EXACT_STEPS` times at most. Measured on 200 rendered dots 3-30 px in radius, 0-75
-    degrees oblique, PSF 0.5-1.8 px, noise-free: the semi-axes' error 0.032 px on average, 0.069 at 90%,
-    where the disc's shift left 0.054 and 0.18 (45-60 degrees, 6-10 px in radius: within 0.008 px, was
-    0.015-0.048; one step: 0.037 and 0.10). On the rct photographs, whose dots all take it, ``refine="none"``
-    takes 1.3x as long.
-    What is left is mostly the blur's estimate (`edges.blur_on_curve`), which the profiles' widths
-    understate on dots under two blurs wide (0.88 px for 1.23 on a 12 x 3 px dot)."""
+    their normals and radii of curvature there) and fitted again from ``q``: ``(q, cov, d, sigma)``. Where the
+    corrected ellipse's sharpest radius of curvature is under `EDGE_EXACT_RHO` blurs, the disc's shift misses
+    its ends, and on dots under two blurs wide the widths' blur (``sigma``) is low: there the ellipse and the
+    blur are the ones whose exact blurred image gives the detector these points and ``widths``
+    (`detector_fit`), and the points are moved onto it by what the detector adds (`detected_points`); ``d``
+    are then that fit's residuals and ``cov`` from its Jacobian. Measured on 200 rendered dots 3-30 px in
+    radius, 0-75 degrees oblique, PSF 0.5-1.8 px (`benchmarks/bench_small_dots.py`'s sweep): see there."""
     raw_x, raw_y = px.copy(), py.copy()
     shift_out(px, py, nx, ny, rho, sigma)
-    # (The correlated covariance, `smoothing`, costs more than the fit: once, at the end.)
+    # (The correlated covariance, `smoothing`, costs more than the fit: not where `detector_fit` gives its own.)
     exact = _exact_edges(q, sigma, px.shape[0])
+    q0 = q
     q, cov, d, w = fit_core(px, py, q, False, 50, 0.0 if exact else smoothing)
-    for _ in range(EDGE_EXACT_STEPS):
-        if not _exact_edges(q, sigma, px.shape[0]):
-            break
-        exact = True
-        px[:], py[:] = raw_x, raw_y
-        exact_shift(px, py, q, sigma)
-        q_new, cov, d, w = fit_core(px, py, q, False, 50, 0.0)
-        moved = ellipse_move(q, q_new - q) if fit_ok(q_new) else 0.0
-        q = q_new
-        if moved < 1e-4:
-            break
-    if exact and smoothing > 0 and fit_ok(q):
-        cov = correlated_covariance(px, py, q, d, w, smoothing)
-    return q, cov, d
+    if not exact:
+        return q, cov, d, sigma
+    q2, s2, r, J, ok = detector_fit(raw_x, raw_y, widths, q, sigma) if _exact_edges(q, sigma, px.shape[0]) else (
+        q, sigma, d, np.empty((0, 5)), False)
+    if not (ok and fit_ok(q2) and ellipse_move(q0, q2 - q0) < 3.0 * sigma):  # (else the disc's shift stands)
+        if smoothing > 0 and fit_ok(q):
+            cov = correlated_covariance(px, py, q, d, w, smoothing)
+        return q, cov, d, sigma
+    px[:], py[:] = detected_points(raw_x, raw_y, q2, s2)
+    H = np.ascontiguousarray(J.T) @ J
+    cost = r @ r
+    cov = (_sandwich(px, py, q2, J, np.ones(r.shape[0]), H, cost, smoothing) if smoothing > 0 else
+           covariance(H, cost / max(r.shape[0] - 5, 1)))
+    q2, cov = canonical(q2, cov)
+    return q2, cov, r, s2
 
 
 FITS_APART_STD = 4.0  # `_fits_apart`'s limit for a warning
