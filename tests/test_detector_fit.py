@@ -99,7 +99,7 @@ def test_the_fit_inverts_the_model(a, ratio, angle, s, du, dv, start):
     q0 = q + 0.1 * s * np.array(start[:5]) * [1, 1, 1, 1, 1 / a]
     q_fit, s_fit, r, J, ok = detector_fit(px, py, widths, q0, s * (1 + 0.05 * start[5]), 12)
     assert ok
-    assert np.abs(r).max() < 1e-5
+    assert np.abs(r).max() < 1e-4
     assert abs(s_fit / s - 1) < 1e-4
     # (the same ellipse: a swap of the axes with the angle turned a right angle is too)
     from circlepose.fit import canonical

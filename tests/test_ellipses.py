@@ -184,6 +184,24 @@ def test_a_camera_without_distortion_takes_the_pixel_fit_as_the_ideal_one(model,
         np.testing.assert_allclose(f["conic_image"], t["conic_image"], rtol=1e-5, atol=1e-12)
 
 
+@pytest.mark.parametrize("radius,tilt,blur", [(4.5, 60.0, 1.2), (6.0, 50.0, 1.0), (10.0, 65.0, 1.5)])
+def test_where_the_grey_level_fit_fails_the_ideal_fallback_is_the_pixel_one(radius, tilt, blur):
+    """Oblique dots whose black core clips (the grey-level fit refuses them, `refine.EXTRAPOLATED`), through a
+    camera whose distortion moves nothing: the ellipse in ideal pixels is the pixel record's edge fit, whose
+    points `detector_fit` corrected, within 0.005 px (0.003 measured: the points refitted, not the detector's
+    fit redone; with the disc's shift redone on the raw points, as before, 0.010-0.026)."""
+    from tests.scenes import oblique_dot
+
+    img, _ = oblique_dot(radius, tilt, blur, (0.3, 0.2), foreground=-30000.0)
+    size = img.shape[0]
+    cam = camera_from_dict({"model": "opencv", "width": size, "height": size, "dist": [1e-20, 0, 0, 0, 0],
+                            "K": [[1000.0, 0, size / 2 - 0.3], [0, 1000.0, size / 2 - 0.2], [0, 0, 1]]})
+    (f,) = [f for f in find_ellipses(img, camera=cam) if "error" not in f]
+    assert "far past where the camera clipped" in f["warning"]
+    e = f["ellipse_ideal"]
+    assert np.abs(np.subtract([*f["center"], *f["semi_axes"]], [*e["center"], *e["semi_axes"]])).max() < 0.005
+
+
 def test_opencvs_whole_distortion_model_gives_the_image_plane_conic():
     """Through OpenCV's rational, thin-prism and tilted-sensor terms, which move the ellipses up to 3.4 px:
     the image-plane conics within 0.003 px (measured: 0.0013 mean, 0.003 at most, in ideal pixels)."""

@@ -151,8 +151,8 @@ def _ideal_chain(light, m, px, py, q_px, seed, inside, outside, blur_px, sigma, 
     With ``grey`` and the grey-level fit's start in pixels (``seed``), `refine.grey_fit_ideal` starts from
     that start carried to ideal pixels (`_ideal_seed`), with the same levels and blur, so that where the
     distortion vanishes it is the fit in pixels. Its fallback, and the result without it: the edge
-    points, corrected for the blur (``correct``: `edges.curvature_shift` with ``sigma`` and a refit in
-    pixels, as the image stage does without the grey-level fit), through the camera's ``m``
+    points (corrected by the pixel chain where its edge fit was the result; else, with ``correct``,
+    `edges.curvature_shift` with ``sigma`` and a refit in pixels), through the camera's ``m``
     (`camera.ideal_pixels`; those where it fails left out), `fit.fit_core` from ``q_px``, then (``grey``
     with no ``seed``) `refine.grey_fit_ideal` from it, or the edge fit's covariance with the points'
     correlation. Returns ``(status, n, q, cov, grey_status)``: ``status`` 0, or 1 (``n`` points, too
@@ -403,7 +403,8 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
     ``status`` 0, or 1 (too few edge points) or 2 (the edge fit diverged); ``q, cov`` the final fit's (the
     grey-level fit's unless it failed, and then ``q_grey`` and ``grey_rms`` are NaN, and ``grey_status``
     says why: `refine._REASONS`) and ``conic`` its (`conics.ellipse_params_to_conic`); ``(px, py)`` the
-    edge points in the image (corrected only without ``grey``); ``blur_px`` the edges'
+    edge points in the image (corrected where the edge fit is the result: without ``grey``, or where the
+    grey-level fit failed); ``blur_px`` the edges'
     (`edges.EdgePoints.image_blur_px`); ``apart`` `_fits_apart`'s (NaN without a grey-level fit);
     ``sigma`` the edges' total blur, the gradient filter's with it (`edges.blur_on_curve`, once an edge
     fit gives the curvature); ``seed`` the grey-level fit's start (NaN: none was tried); ``q_points`` the
@@ -454,12 +455,12 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
             return (0, g[:5].copy(), g_cov, ellipse_params_to_conic(g), px, py, blur, edge_rms, g,
                     math.sqrt(r @ r / r.shape[0]), _fits_apart(px, py, q, cov, d, g, g_cov), 0, sigma, seed, q_points)
         if correct and math.isfinite(sigma):  # the edge fit stands in: corrected, as without the grey-level fit
-            # (on copies: the points returned stay as found, which `_ideal_chain` corrects itself)
-            q, cov, d, sigma = _refit_shifted(px.copy(), py.copy(), nx, ny, rho, sigma, widths, q, CORRELATION_PX)
+            q, cov, d, sigma = _refit_shifted(px, py, nx, ny, rho, sigma, widths, q, CORRELATION_PX)
             blur = image_blur(sigma, SIGMA_GRAD)
             if not fit_ok(q):
                 return 2, q, cov, nan[:6], px, py, blur, np.nan, nan, np.nan, apart, 0, sigma, nan5, q_points
             edge_rms = math.sqrt(d @ d / d.shape[0])
+            q_points = q
         else:
             cov = correlated_covariance(px, py, q, d, np.ones(d.shape[0]), CORRELATION_PX)
     return (0, q, cov, ellipse_params_to_conic(q), px, py, blur, edge_rms, nan, np.nan, apart, grey_status, sigma,
@@ -584,13 +585,14 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
     else:
         # The grey-level fit models the blur itself: the corrected edge fit is only needed without it, or where
         # it fails (in ideal pixels too, where `_ideal_chain` starts its grey-level fit where this one started,
-        # and corrects the edges itself where it falls back to them).
+        # and where it falls back to the edges, corrects them itself unless they came back corrected).
         correct_ideal = correct_bias and refine == "grey"
         (status, q, cov, conic, px, py, edge_blur, edge_rms, g, g_rms, (apart_px, apart_std), grey_status, sigma,
          seed, q_points) = (
             _gradient_chain(img, cand.roi, *gaussian_kernels(SIGMA_GRAD), cand.label_mask,
                             1.0 if cand.polarity == "dark" else -1.0, start, cand.inside_level, cand.outside_level,
                             correct_bias, refine == "grey", *clip, others))
+        correct_ideal = correct_ideal and grey_status == 0  # (where the grey-level fit failed, they came back so)
         n_edges = len(px)
         # No `EllipseFit` unless the camera's fit needs one: it costs more than the record.
         reason = ("" if status == 0 else f"need at least {MIN_POINTS} points, got {n_edges}" if status == 1
