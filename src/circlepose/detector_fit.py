@@ -29,8 +29,8 @@ line integrals' derivatives through the logarithms and the moving samples), then
 Preconditions: ``q`` close (the edge fit with `edges.shift_out`: within a fraction of a blur), ``s > 0``, at
 least six points. One solution; returns ``(q, s, r, J, ok)``: ``r`` the residuals ``o - o^`` and ``J`` their
 Jacobian in ``q`` (``n x 5``, Broyden's at the solution, for the covariance), ``ok`` False where a step left valid
-ellipses or blurs (then ``q`` and ``s`` are the start's). With fewer than six finite widths, ``s`` stays as
-given.
+ellipses or blurs (then ``q`` and ``s`` are the start's, and ``r`` and ``J`` not to be used). With fewer than six
+finite widths, ``s`` stays as given.
 """
 
 from __future__ import annotations
@@ -117,8 +117,7 @@ def _evaluate(px, py, log_w_meas, q, log_s, r, log_w, dx, dy):
     detector_response(px, py, q, math.exp(log_s), r, log_w, dx, dy)
     diff = log_w_meas - log_w
     ok = np.isfinite(diff)
-    h = np.median(diff[ok]) if ok.sum() >= 6 else np.nan
-    return h
+    return np.median(diff[ok]) if ok.sum() >= 6 else np.nan
 
 
 @numba.njit(cache=True)
@@ -138,8 +137,7 @@ def detector_fit(px, py, widths, q0, s0, steps=STEPS):
     m = 5 if not math.isfinite(h) else 6  # (too few widths: the blur as given)
     # The Jacobian by forward differences at the start, then Broyden's rank-one updates after each step (in a
     # norm where the angle counts as its arc at the major axis): superlinear, with no more evaluations than the
-    # steps'. From the disc's shift two steps leave the thinnest dots of tests/test_detector_fit.py within
-    # 0.002 px of their converged fit.
+    # steps'.
     for k in range(m):
         hk = _H_LOG_S if k == 5 else _H_PX / max(theta[2], theta[3]) if k == 4 else _H_PX
         t2 = theta.copy()
