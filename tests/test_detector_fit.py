@@ -21,7 +21,7 @@ def _response(px, py, q, s):
 def test_the_gradient_is_the_blurred_ellipses():
     """The divergence theorem's line integral against the blurred light: an ellipse 10 x 4 px (its ends'
     radius of curvature 0.8 px, under the blur) rasterised on a grid of 1/20 px and blurred (scipy's
-    gaussian_filter, sigma 1.3): the gradient within 0.3% of its peak (0.1% measured: the grid's
+    gaussian_filter, sigma 1.3): the gradient within 0.3% of its peak (0.13% measured: the grid's
     interpolation), at the ends as on the sides, inside and out."""
     from scipy import ndimage
 
