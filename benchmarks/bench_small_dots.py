@@ -108,32 +108,26 @@ def edge_fit_sweep():
         e = np.array(e)
         print(f"{'noise 1/170 of the contrast' if noisy else 'noise-free':<28} {len(e):>4} dots  mean {e.mean():.4f}  "
               f"90% {np.percentile(e, 90):.4f}  max {e.max():.4f}")
+    print(f"noisy 4.5 px dot as above, edge fit: {noisy_dot(refine='none')}")
+
+
+def noisy_dot(**kw):
+    """A 4.5 px dot 60 degrees oblique, PSF 1.2 px, noise 1 grey level at contrast 170 (in 8-bit units), 60
+    renders through `find_ellipses(**kw)`: its semi-axes' bias and the honesty of its ``center_std_px``."""
     z, errs = [], []
     for k in range(60):
         img, true = dot(4.5, 60.0, 1.2, ((k * 0.137) % 1.0, (k * 0.291) % 1.0), noise=256.0, seed=k)
-        (rec,) = [f for f in find_ellipses(img, refine="none") if "error" not in f]
+        (rec,) = [f for f in find_ellipses(img, **kw) if "error" not in f]
         z.append((np.array(rec["center"]) - true[:2]) / np.array(rec["center_std_px"]))
         errs.append(np.array(rec["semi_axes"]) - true[2:4])
     z, errs = np.array(z), np.array(errs)
-    print(f"noisy 4.5 px dot as above, edge fit: semi-axes bias {errs.mean(axis=0).round(4).tolist()} px (std "
-          f"{errs.std(axis=0).round(4).tolist()}); centre error / center_std_px RMS "
-          f"{np.sqrt(np.mean(z ** 2, axis=0)).round(2).tolist()}")
+    return (f"semi-axes bias {errs.mean(axis=0).round(4).tolist()} px (std {errs.std(axis=0).round(4).tolist()}); "
+            f"centre error / center_std_px RMS {np.sqrt(np.mean(z ** 2, axis=0)).round(2).tolist()}")
 
 
 def honesty_and_time():
-    """A 4.5 px dot 60 degrees oblique, PSF 1.2 px, noise 1 grey level at contrast 170 (in 8-bit units)."""
-    z, errs = [], []
-    for k in range(60):
-        off = ((k * 0.137) % 1.0, (k * 0.291) % 1.0)
-        img, true = dot(4.5, 60.0, 1.2, off, noise=256.0, seed=k)
-        (rec,) = [f for f in find_ellipses(img) if "error" not in f]
-        err = np.array(rec["center"]) - true[:2]
-        z.append(err / np.array(rec["center_std_px"]))
-        errs.append(np.array(rec["semi_axes"]) - true[2:4])
-    z, errs = np.array(z), np.array(errs)
-    print(f"\nnoisy 4.5 px dot, 60 degrees, PSF 1.2 px, noise 1/170 of the contrast, 60 renders: semi-axes bias "
-          f"{errs.mean(axis=0).round(4).tolist()} px (std {errs.std(axis=0).round(4).tolist()}); centre error / "
-          f"center_std_px RMS {np.sqrt(np.mean(z ** 2, axis=0)).round(2).tolist()}")
+    """`noisy_dot`'s grey-level fit, and the time of one model evaluation of each kind on its band."""
+    print(f"\nnoisy 4.5 px dot, 60 degrees, PSF 1.2 px, noise 1/170 of the contrast, 60 renders: {noisy_dot()}")
     img, _ = dot(4.5, 60.0, 1.2, (0.3, 0.7))
     (rec,) = [f for f in find_ellipses(img) if "error" not in f]
     _, (px, py, vals, q) = local_fit(img, rec)

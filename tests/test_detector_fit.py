@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from circlepose.conics import blur_nodes
-from circlepose.detector_fit import SPACING, _gradient_at, detected_points, detector_fit, detector_response
+from circlepose.detector_fit import SPACING, _gradient_at, detector_fit, detector_response
 
 
 def _response(px, py, q, s):
@@ -90,14 +90,14 @@ def test_the_fit_inverts_the_model(a, ratio, angle, s, du, dv, start):
     """Law: from points and widths the model gives for an ellipse and blur (thin ones included: b down to 0.15 a
     and to 1.2 blurs, about the thinnest the detection finds), `detector_fit` started 0.1 blur away in each
     parameter (and the blur 5%) finds them again, to 1e-4 px and 1e-4 of the blur, given the steps (12; the
-    image stage takes `detector_fit.STEPS`); `detected_points` then lie on the ellipse."""
+    image stage takes `detector_fit.STEPS`); the points it moves onto the ellipse then lie on it."""
     b = max(ratio * a, 1.2 * s, 1.5)
     q = np.array([20.0 + du, 20.0 + dv, a, b, angle])
     px, py, widths = _model_points(q, s)
     if len(px) < 12:
         return
     q0 = q + 0.1 * s * np.array(start[:5]) * [1, 1, 1, 1, 1 / a]
-    q_fit, s_fit, r, J, ok = detector_fit(px, py, widths, q0, s * (1 + 0.05 * start[5]), 12)
+    q_fit, s_fit, x, y, r, J, ok = detector_fit(px, py, widths, q0, s * (1 + 0.05 * start[5]), 12)
     assert ok
     assert np.abs(r).max() < 1e-4
     assert abs(s_fit / s - 1) < 1e-4
@@ -108,7 +108,6 @@ def test_the_fit_inverts_the_model(a, ratio, angle, s, du, dv, start):
     assert np.abs(qc[:4] - qt[:4]).max() < 1e-4
     if qt[2] - qt[3] > 0.05:
         assert abs((qc[4] - qt[4] + math.pi / 2) % math.pi - math.pi / 2) * qt[2] < 1e-4
-    x, y = detected_points(px, py, q_fit, s_fit)
     ct, st_ = math.cos(q_fit[4]), math.sin(q_fit[4])
     u, v = ct * (x - q_fit[0]) + st_ * (y - q_fit[1]), -st_ * (x - q_fit[0]) + ct * (y - q_fit[1])
     assert np.abs(np.hypot(u / q_fit[2], v / q_fit[3]) - 1).max() * q_fit[3] < 1e-4
@@ -117,8 +116,8 @@ def test_the_fit_inverts_the_model(a, ratio, angle, s, du, dv, start):
 def test_too_few_or_bad_points_fail_cleanly():
     q = np.array([10.0, 10.0, 5.0, 3.0, 0.2])
     px, py, widths = _model_points(q, 1.2)
-    q_fit, s_fit, _, _, ok = detector_fit(px[:4], py[:4], widths[:4], q, 1.2)
+    q_fit, s_fit, _, _, _, _, ok = detector_fit(px[:4], py[:4], widths[:4], q, 1.2)
     assert not ok and np.array_equal(q_fit, q) and s_fit == 1.2
     # No finite widths: the blur stays as given and the ellipse is still found.
-    q_fit, s_fit, r, _, ok = detector_fit(px, py, np.full(len(px), np.nan), q + [0.05, 0, 0.05, 0, 0], 1.2)
+    q_fit, s_fit, _, _, _, _, ok = detector_fit(px, py, np.full(len(px), np.nan), q + [0.05, 0, 0.05, 0, 0], 1.2)
     assert ok and s_fit == 1.2 and np.abs(q_fit - q).max() < 1e-5

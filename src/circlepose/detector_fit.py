@@ -27,10 +27,12 @@ Jacobian is by forward differences at the start (the model is smooth in all six;
 line integrals' derivatives through the logarithms and the moving samples), then Broyden's rank-one updates.
 
 Preconditions: ``q`` close (the edge fit with `edges.shift_out`: within a fraction of a blur), ``s > 0``, at
-least six points. One solution; returns ``(q, s, r, J, ok)``: ``r`` the residuals ``o - o^`` and ``J`` their
-Jacobian in ``q`` (``n x 5``, Broyden's at the solution, for the covariance), ``ok`` False where a step left valid
-ellipses or blurs (then ``q`` and ``s`` are the start's, and ``r`` and ``J`` not to be used). With fewer than six
-finite widths, ``s`` stays as given.
+least six points. One solution; returns ``(q, s, x, y, r, J, ok)``: ``(x, y)`` the points moved onto ``q`` by
+what the detector adds to its edge (each by its pixel's predicted vertex's offset from that vertex's foot on
+``q``), ``r`` the residuals ``o - o^`` and ``J`` their Jacobian in ``q`` (``n x 5``, Broyden's at the solution,
+for the covariance), ``ok`` False where a step left valid ellipses or blurs (then ``q`` and ``s`` are the
+start's, ``(x, y)`` the points as given, and ``r`` and ``J`` not to be used). With fewer than six finite
+widths, ``s`` stays as given.
 """
 
 from __future__ import annotations
@@ -122,16 +124,18 @@ def _evaluate(px, py, log_w_meas, q, log_s, r, log_w, dx, dy):
 
 @numba.njit(cache=True)
 def detector_fit(px, py, widths, q0, s0, steps=STEPS):
-    """The contract's fit from ``(q0, s0)``: ``(q, s, r, J, ok)`` (see the module's opening)."""
+    """The contract's fit from ``(q0, s0)``: ``(q, s, x, y, r, J, ok)`` (see the module's opening)."""
     n = px.shape[0]
     log_w_meas = np.log(np.where(widths > 0, widths, np.nan))
     theta = np.empty(6)
     theta[:5], theta[5] = q0[:5], math.log(s0)
-    r, log_w, dx, dy = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
-    r2, log_w2 = np.empty(n), np.empty(n)
+    # The response at theta, and a scratch set for the Jacobian's and the trial steps' (swapped in when a step
+    # is taken); the widths are only read for the constraint, so one array holds them for all.
+    r, dx, dy = np.empty(n), np.empty(n), np.empty(n)
+    r2, dx2, dy2, log_w = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
     J, g = np.empty((n, 6)), np.empty(6)
     h = _evaluate(px, py, log_w_meas, theta[:5], theta[5], r, log_w, dx, dy)
-    fail = (q0[:5].copy(), s0, r, J[:, :5].copy(), False)
+    fail = (q0[:5].copy(), s0, px, py, r, J[:, :5].copy(), False)
     if not (n >= 6 and np.all(np.isfinite(r))):
         return fail
     m = 5 if not math.isfinite(h) else 6  # (too few widths: the blur as given)
@@ -142,7 +146,7 @@ def detector_fit(px, py, widths, q0, s0, steps=STEPS):
         hk = _H_LOG_S if k == 5 else _H_PX / max(theta[2], theta[3]) if k == 4 else _H_PX
         t2 = theta.copy()
         t2[k] += hk
-        h2 = _evaluate(px, py, log_w_meas, t2[:5], t2[5], r2, log_w2, dx, dy)
+        h2 = _evaluate(px, py, log_w_meas, t2[:5], t2[5], r2, log_w, dx2, dy2)
         J[:, k] = (r2 - r) / hk
         g[k] = (h2 - h) / hk
     scale = np.ones(6)
@@ -170,7 +174,7 @@ def detector_fit(px, py, widths, q0, s0, steps=STEPS):
         for _ in range(6):  # the full step, else halved until it gives a valid ellipse and blur, and a response
             t2 = theta + step
             if np.all(np.isfinite(t2)) and t2[2] > 0.05 and t2[3] > 0.05 and -1.5 < t2[5] < 3.0:
-                h2 = _evaluate(px, py, log_w_meas, t2[:5], t2[5], r2, log_w2, dx, dy)
+                h2 = _evaluate(px, py, log_w_meas, t2[:5], t2[5], r2, log_w, dx2, dy2)
                 if np.all(np.isfinite(r2)) and (m == 5 or math.isfinite(h2)):
                     taken = True
                     break
@@ -183,21 +187,20 @@ def detector_fit(px, py, widths, q0, s0, steps=STEPS):
             J[:, :m] += np.outer(r2 - r - Jm @ step[:m], ds / norm)
             g[:m] += (h2 - h - g[:m] @ step[:m]) * ds / norm
         theta, h = t2, h2
-        r, r2 = r2, r
-        log_w, log_w2 = log_w2, log_w
+        r, r2, dx, dx2, dy, dy2 = r2, r, dx2, dx, dy2, dy
         if ellipse_move(theta[:5] - step[:5], step[:5]) < 1e-5 and abs(step[5]) < 1e-5:
             break
-    return theta[:5].copy(), math.exp(theta[5]), r, J[:, :5].copy(), True
+    q = theta[:5].copy()
+    x, y = _onto_ellipse(px, py, q, r, dx, dy)
+    return q, math.exp(theta[5]), x, y, r, J[:, :5].copy(), True
 
 
 @numba.njit(cache=True)
-def detected_points(px, py, q, s):
-    """The points moved by what the detector adds to the edge of ``q`` blurred by ``s``: each by its pixel's
-    predicted vertex's offset from its foot on ``q``, so that at `detector_fit`'s solution they lie on ``q``
-    to its residuals (``(x, y)``, new arrays)."""
+def _onto_ellipse(px, py, q, r, dx, dy):
+    """The points moved by what the detector adds to the edge of ``q``, from its response there (``r, dx,
+    dy``, `detector_response`'s): each by its pixel's predicted vertex's offset from its foot on ``q``, so
+    that at the fit's solution they lie on ``q`` to its residuals (``(x, y)``, new arrays)."""
     n = px.shape[0]
-    r, log_w, dx, dy = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
-    detector_response(px, py, q, s, r, log_w, dx, dy)
     # The predicted vertex, c + o^ d, with o^ = (m - c) . d - r.
     cx, cy = np.round(px), np.round(py)
     o = (px - cx) * dx + (py - cy) * dy - r

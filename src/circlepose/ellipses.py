@@ -29,7 +29,7 @@ from ._csv import table
 from ._threads import thread_count, thread_map
 from .camera import ideal_pixels
 from .camera_file import as_camera
-from .detector_fit import detected_points, detector_fit
+from .detector_fit import SPACING, detector_fit
 from .fit import (MIN_POINTS, _sandwich, canonical, correlated_covariance, covariance, ellipse_move, fit_core,
                   fit_ellipse, fit_ok)
 from .refine import (BAND_SIGMAS, CLIPPED_EDGE, EXTRAPOLATED, NEIGHBOUR_SIGMAS, NO_START, NOT_CONVERGED, clip_levels,
@@ -468,16 +468,16 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
 
 
 EDGE_EXACT_RHO = 4.0  # `_refit_shifted` goes on with `detector_fit` where b^2 / a is under this many blurs
-# Points x nodes (`conics.blur_nodes`) at most, about 4 ms a fit (a dot 40 blurs across with 200 points is a third
-# of it); a clutter blob's edge fit, thousands of pixels across, keeps the disc's shift.
-EDGE_EXACT_WORK = 1e5
+# Points x `detector_fit`'s nodes at most: about 19 ns each, 1.3 ms at the cap (1.1 ms measured on 225 points of
+# a 120 x 28 px ellipse, 262 nodes); a clutter blob's edge fit, thousands of pixels across, keeps the disc's shift.
+EDGE_EXACT_WORK = 7e4
 
 
 @numba.njit(cache=True)
 def _exact_edges(q, sigma, n):
     """Whether `_refit_shifted` goes on with `detector_fit` from the fit ``q`` of ``n`` points."""
     a, b = max(q[2], q[3]), min(q[2], q[3])
-    return fit_ok(q) and b * b < EDGE_EXACT_RHO * sigma * a and node_count(a, sigma) * n <= EDGE_EXACT_WORK
+    return fit_ok(q) and b * b < EDGE_EXACT_RHO * sigma * a and node_count(a, sigma, SPACING) * n <= EDGE_EXACT_WORK
 
 
 @numba.njit(cache=True)
@@ -487,30 +487,29 @@ def _refit_shifted(px, py, nx, ny, rho, sigma, widths, q, smoothing):
     corrected ellipse's sharpest radius of curvature is under `EDGE_EXACT_RHO` blurs, the disc's shift misses
     its ends, and on dots under two blurs wide the widths' blur (``sigma``) is low: there the ellipse and the
     blur are the ones whose exact blurred image gives the detector these points and ``widths``
-    (`detector_fit`), and the points are moved onto it by what the detector adds (`detected_points`); ``d``
-    are then that fit's residuals and ``cov`` from its Jacobian. Measured on 200 rendered dots 3-30 px in
-    radius, 0-75 degrees oblique, PSF 0.5-1.8 px (`benchmarks/bench_small_dots.py`'s sweep): see there."""
-    raw_x, raw_y = px.copy(), py.copy()
+    (`detector_fit`), and the points are moved onto it by what the detector adds; ``d`` are then that fit's
+    residuals and ``cov`` from its Jacobian. Measured on 200 rendered dots 3-30 px in radius, 0-75 degrees
+    oblique, PSF 0.5-1.8 px (`benchmarks/bench_small_dots.py`'s sweep): see there."""
+    n = px.shape[0]
+    exact = _exact_edges(q, sigma, n)
+    raw_x, raw_y = (px.copy(), py.copy()) if exact else (px, py)
     shift_out(px, py, nx, ny, rho, sigma)
     # (The correlated covariance, `smoothing`, costs more than the fit: not where `detector_fit` gives its own.)
-    exact = _exact_edges(q, sigma, px.shape[0])
     q0 = q
     q, cov, d, w = fit_core(px, py, q, False, 50, 0.0 if exact else smoothing)
-    if not exact:
-        return q, cov, d, sigma
-    q2, s2, r, J, ok = detector_fit(raw_x, raw_y, widths, q, sigma) if _exact_edges(q, sigma, px.shape[0]) else (
-        q, sigma, d, np.empty((0, 5)), False)
-    if not (ok and fit_ok(q2) and ellipse_move(q0, q2 - q0) < 3.0 * sigma):  # (else the disc's shift stands)
-        if smoothing > 0 and fit_ok(q):
-            cov = correlated_covariance(px, py, q, d, w, smoothing)
-        return q, cov, d, sigma
-    px[:], py[:] = detected_points(raw_x, raw_y, q2, s2)
-    H = np.ascontiguousarray(J.T) @ J
-    cost = r @ r
-    cov = (_sandwich(px, py, q2, J, np.ones(r.shape[0]), H, cost, smoothing) if smoothing > 0 else
-           covariance(H, cost / max(r.shape[0] - 5, 1)))
-    q2, cov = canonical(q2, cov)
-    return q2, cov, r, s2
+    if exact and _exact_edges(q, sigma, n):
+        q2, s2, x, y, r, J, ok = detector_fit(raw_x, raw_y, widths, q, sigma)
+        if ok and ellipse_move(q0, q2 - q0) < 3.0 * sigma:  # (else the disc's shift stands)
+            px[:], py[:] = x, y
+            H = np.ascontiguousarray(J.T) @ J
+            cost = r @ r
+            cov = (_sandwich(px, py, q2, J, np.ones(n), H, cost, smoothing) if smoothing > 0 else
+                   covariance(H, cost / max(n - 5, 1)))
+            q2, cov = canonical(q2, cov)
+            return q2, cov, r, s2
+    if exact and smoothing > 0 and fit_ok(q):
+        cov = correlated_covariance(px, py, q, d, w, smoothing)
+    return q, cov, d, sigma
 
 
 FITS_APART_STD = 4.0  # `_fits_apart`'s limit for a warning
@@ -586,13 +585,12 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
         # The grey-level fit models the blur itself: the corrected edge fit is only needed without it, or where
         # it fails (in ideal pixels too, where `_ideal_chain` starts its grey-level fit where this one started,
         # and where it falls back to the edges, corrects them itself unless they came back corrected).
-        correct_ideal = correct_bias and refine == "grey"
         (status, q, cov, conic, px, py, edge_blur, edge_rms, g, g_rms, (apart_px, apart_std), grey_status, sigma,
          seed, q_points) = (
             _gradient_chain(img, cand.roi, *gaussian_kernels(SIGMA_GRAD), cand.label_mask,
                             1.0 if cand.polarity == "dark" else -1.0, start, cand.inside_level, cand.outside_level,
                             correct_bias, refine == "grey", *clip, others))
-        correct_ideal = correct_ideal and grey_status == 0  # (where the grey-level fit failed, they came back so)
+        correct_ideal = correct_bias and refine == "grey" and grey_status == 0
         n_edges = len(px)
         # No `EllipseFit` unless the camera's fit needs one: it costs more than the record.
         reason = ("" if status == 0 else f"need at least {MIN_POINTS} points, got {n_edges}" if status == 1
