@@ -154,6 +154,57 @@ def test_a_flat_minimum_ends_the_fit():
         assert f["grey_rms"] is not None and "warning" not in f
 
 
+def test_a_fit_creeping_along_a_clipped_valley_stops(monkeypatch):
+    """rct image 11's dot at (508.2, 188.6), against paper clipped white: from the image stage's seed its
+    Gauss-Newton steps failed and damped ones crept on by turns, 87 evaluations of the model. A step that
+    lowers the cost by less than a move of 1/20 standard deviation from the minimum would raise it ends
+    the fit (`refine._grey_lm`): 12 evaluations, within 0.012 standard deviations (5e-4 px) of where
+    the crawl ends (measured)."""
+    import cv2
+
+    from circlepose import refine
+    from circlepose.detect import DetectParams, detect_blobs
+    from circlepose.edges import SIGMA_GRAD, gaussian_kernels
+    from circlepose.ellipses import _gradient_chain, _neighbours
+    from circlepose.fit import covariance
+    from tests.shared_data import shared_path
+
+    img = cv2.imread(str(shared_path("rct-10x10/images/11.png")), cv2.IMREAD_GRAYSCALE)
+    light = img.astype(np.float32)
+    cands = detect_blobs(img, DetectParams(polarity="dark"))
+    ((cand, others),) = [(c, o) for c, o in zip(cands, _neighbours(cands))
+                         if np.hypot(*(c.centroid - [508.2, 188.6])) < 1]
+    out = _gradient_chain(light, cand.roi, *gaussian_kernels(SIGMA_GRAD), cand.label_mask, 1.0, cand.ellipse,
+                          cand.inside_level, cand.outside_level, True, True, 0.0, 255.0, others)
+    px, py, vals, q0, half, _ = refine.grey_band(light, out[13], cand.inside_level, cand.outside_level, out[6],
+                                                 refine.BAND_SIGMAS, others)
+    assert vals.max() >= 255  # (the paper clips)
+    evaluations = []
+    compiled = refine._grey_eval
+
+    def counted(*args):
+        evaluations.append(1)
+        return compiled(*args)
+
+    monkeypatch.setattr(refine, "_grey_eval", counted)  # (seen by the uncompiled fit's code only)
+    q, r, J, H, converged = refine._grey_lm.py_func(px, py, vals, q0, 100, 0.0, 255.0, half)
+    assert converged and len(evaluations) <= 20
+    # The crawl's end: the fit run on from here as before, every damped step that lowers the cost taken.
+    end, cost, lam = q, r @ r, 1e-3
+    g = J @ r
+    for _ in range(200):
+        trial = end + refine.damped_step(H, g, lam)
+        r2, J2 = np.empty_like(r), np.empty_like(J)
+        c2 = compiled(px, py, vals, trial, np.empty(len(r)), np.empty(len(r)), True, r2, J2, np.empty(len(r)),
+                      np.empty(len(r)), 0.0, 255.0)
+        if c2 < cost:
+            end, cost, H, g, lam = trial, c2, J2 @ J2.T, J2 @ r2, max(lam / 10, 1e-12)
+        else:
+            lam *= 10
+    std = np.sqrt(np.diag(covariance(H, cost / (len(r) - 8)))[:4])
+    assert np.all(np.abs(q[:4] - end[:4]) <= 0.05 * std), (q[:4] - end[:4]) / std
+
+
 def test_the_cap_ends_a_fit_unconverged():
     """A fit still stepping at its cap is not converged (`grey_solve` then gives `NOT_CONVERGED`, which the
     record says, and the edge fit). rct image 10's dot at (418.2, 280.5), whose black core clips, crawled

@@ -303,7 +303,15 @@ def _grey_lm(px, py, vals, q, max_iter, lo, hi, reach, exact=False):
     the cost, or one leaves it unchanged to the last bit: where pixels clip,
     a minimum can be such a flat point, and taking its steps of 1e-15
     standard deviations used to run to the cap (8 of the rct photographs'
-    1541 fits, with bright clutter's 3-7 ms each). A step that takes the
+    1541 fits, with bright clutter's 3-7 ms each). It stops, too, after a
+    step that lowers the cost by no more than a move of 1/20 standard
+    deviation from the minimum would raise it (``tiny * cost``): where the
+    paper clips white, Gauss-Newton steps failed and damped ones crept on by
+    turns (`tests/test_refine.py`: 87 evaluations, now 12, 5e-4 px from where
+    the crawl ends). Over the rct photographs' 1548 fits, 9333 evaluations
+    of the local model in all, now 7882, at the 99th percentile of a fit 43,
+    now 18; with the laparoscope's, every record's centre within 0.08 of its
+    standard deviation of where it was, 99% within 0.006. A step that takes the
     ellipse (`fit.ellipse_move`) further than ``reach`` from the start, out of the
     band of pixels it is fitted to, ends the fit unconverged: its edge is
     no longer in the data (rct photograph 2's clutter, 124 x 83 px, walked
@@ -355,10 +363,13 @@ def _grey_lm(px, py, vals, q, max_iter, lo, hi, reach, exact=False):
             if c2 < cost:
                 if ellipse_move(q0, q2 - q0) > reach:
                     return q2, r, J, H, False
+                crept = cost - c2 <= tiny * cost
                 q, cost = q2, c2
                 r, r2, J, J2 = r2, r, J2, J
                 _normal_equations(J, r, H, g)
                 fc, fc2, fs, fs2 = fc2, fc, fs2, fs
+                if crept:
+                    return q, r, J, H, True
                 lam = max(lam / 10, 1e-12)
                 improved = True
                 break
