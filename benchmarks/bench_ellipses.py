@@ -137,7 +137,7 @@ def main():
         print(f"{name:<12} {len(dc):>8} {dc.mean():>13.4f} {np.abs(da).mean():>13.4f} {da.mean():>11.4f} "
               f"{1e3 * t:>9.2f} {t / t_cv:>9.1f}x")
     std_honesty(frames, truths)
-    stage_times(frames, [t["camera"] for t in truths], t_cv)
+    stage_times(frames, [t["camera"] for t in truths])
     photograph_times()
 
 
@@ -167,13 +167,16 @@ def _best(f, repeats=5):
     return min(ts)
 
 
-def stage_times(frames, cameras, t_cv):
+def stage_times(frames, cameras):
     """The default pipeline's time by stage; with the scene's camera (`circlepose locate`'s path), which has no
     distortion, so that its ideal pixels are the pixels; with the same camera given a distortion (the fit
     again on the undistorted image plane; only its time is measured), Tsai's (closed-form undistortion) and
-    OpenCV's (Newton per pixel); and its growth with the frame's area."""
+    OpenCV's (Newton per pixel); and its growth with the frame's area. The ratios are to OpenCV's pipeline
+    timed in the same loop, frame by frame beside the rest, not minutes before: this machine's speed drifts
+    (OpenCV's pipeline took 1.0 and 1.5 ms a frame in two runs of this benchmark 40 minutes apart)."""
     cores = thread_count(0)
-    rows = {"detection": [], "+ edges and edge fit": [], "+ grey-level fit (default)": [],
+    unit = "opencv (the ratios' unit)"
+    rows = {unit: [], "detection": [], "+ edges and edge fit": [], "+ grey-level fit (default)": [],
             f"default, {cores} threads (threads=0)": [], "default, with the camera": [],
             "default, with a distorted camera": [], "default, with an OpenCV-model camera": [],
             "default, frame padded to 4x area": [],
@@ -185,6 +188,7 @@ def stage_times(frames, cameras, t_cv):
         opencv_cam = camera_from_dict({"model": "opencv", "width": cam.width, "height": cam.height, "K": K.tolist(),
                                        "dist": [-0.1, 0.05, 1e-4, -1e-4, 0.0]})
         big = np.pad(img, ((0, img.shape[0]), (0, img.shape[1])), mode="edge")
+        rows[unit].append(_best(lambda: opencv_pipeline(img, pol)))
         rows["detection"].append(_best(lambda: detect_blobs(img, DetectParams(polarity=pol))))
         rows["+ edges and edge fit"].append(_best(lambda: find_ellipses(img, polarity=pol, refine="none")))
         rows["+ grey-level fit (default)"].append(_best(lambda: find_ellipses(img, polarity=pol)))
@@ -197,6 +201,7 @@ def stage_times(frames, cameras, t_cv):
         rows["default, frame padded to 4x area"].append(_best(lambda: find_ellipses(big, polarity=pol)))
         rows["opencv, frame padded to 4x area"].append(_best(lambda: opencv_pipeline(big, pol)))
     print(f"\n{'stage (cumulative)':<38} {'ms/frame':>9} {'vs opencv':>10}")
+    t_cv = statistics.median(rows[unit])
     for name, ts in rows.items():
         t = statistics.median(ts)
         print(f"{name:<38} {1e3 * t:>9.2f} {t / t_cv:>9.1f}x")
