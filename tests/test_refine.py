@@ -154,30 +154,39 @@ def test_a_flat_minimum_ends_the_fit():
         assert f["grey_rms"] is not None and "warning" not in f
 
 
+def _rct_dot_band(image, uv, polarity):
+    """The grey-level fit's pixels, levels, start and band's half width ``(px, py, vals, q0, half)`` for the
+    dark dot near ``uv`` in an rct photograph, from the image stage's seed (`ellipses._gradient_chain`), its
+    neighbours found with ``polarity`` kept out."""
+    import cv2
+
+    from circlepose.detect import DetectParams, detect_blobs
+    from circlepose.edges import SIGMA_GRAD, gaussian_kernels
+    from circlepose.ellipses import _gradient_chain, _neighbours
+    from circlepose.refine import BAND_SIGMAS, grey_band
+    from tests.shared_data import shared_path
+
+    img = cv2.imread(str(shared_path(f"rct-10x10/images/{image}")), cv2.IMREAD_GRAYSCALE)
+    light = img.astype(np.float32)
+    cands = detect_blobs(img, DetectParams(polarity=polarity))
+    ((cand, others),) = [(c, o) for c, o in zip(cands, _neighbours(cands)) if np.hypot(*(c.centroid - uv)) < 1.5]
+    out = _gradient_chain(light, cand.roi, *gaussian_kernels(SIGMA_GRAD), cand.label_mask, 1.0, cand.ellipse,
+                          cand.inside_level, cand.outside_level, True, True, 0.0, 255.0, others)
+    px, py, vals, q0, half, _ = grey_band(light, out[13], cand.inside_level, cand.outside_level, out[6], BAND_SIGMAS,
+                                          others)
+    return px, py, vals, q0, half
+
+
 def test_a_fit_creeping_along_a_clipped_valley_stops(monkeypatch):
     """rct image 11's dot at (508.2, 188.6), against paper clipped white: from the image stage's seed its
     Gauss-Newton steps failed and damped ones crept on by turns, 87 evaluations of the model. A step that
     lowers the cost by less than a move of 1/20 standard deviation from the minimum would raise it ends
     the fit (`refine._grey_lm`): 12 evaluations, within 0.012 standard deviations (5e-4 px) of where
     the crawl ends (measured)."""
-    import cv2
-
     from circlepose import refine
-    from circlepose.detect import DetectParams, detect_blobs
-    from circlepose.edges import SIGMA_GRAD, gaussian_kernels
-    from circlepose.ellipses import _gradient_chain, _neighbours
     from circlepose.fit import covariance
-    from tests.shared_data import shared_path
 
-    img = cv2.imread(str(shared_path("rct-10x10/images/11.png")), cv2.IMREAD_GRAYSCALE)
-    light = img.astype(np.float32)
-    cands = detect_blobs(img, DetectParams(polarity="dark"))
-    ((cand, others),) = [(c, o) for c, o in zip(cands, _neighbours(cands))
-                         if np.hypot(*(c.centroid - [508.2, 188.6])) < 1]
-    out = _gradient_chain(light, cand.roi, *gaussian_kernels(SIGMA_GRAD), cand.label_mask, 1.0, cand.ellipse,
-                          cand.inside_level, cand.outside_level, True, True, 0.0, 255.0, others)
-    px, py, vals, q0, half, _ = refine.grey_band(light, out[13], cand.inside_level, cand.outside_level, out[6],
-                                                 refine.BAND_SIGMAS, others)
+    px, py, vals, q0, half = _rct_dot_band("11.png", (508.2, 188.6), "dark")
     assert vals.max() >= 255  # (the paper clips)
     evaluations = []
     compiled = refine._grey_eval
@@ -211,24 +220,9 @@ def test_the_cap_ends_a_fit_unconverged():
     past the cap of 100 along the valley that the clip leaves (contrast and blur growing together, past
     900 levels of 255) from a seed grown by the first-order shift; from `edges.disc_shift`'s it converges
     in 5 steps, at its neighbours' contrast. Capped at 3 it is not converged."""
-    import cv2
+    from circlepose.refine import _grey_lm
 
-    from circlepose.detect import DetectParams, detect_blobs
-    from circlepose.edges import SIGMA_GRAD, gaussian_kernels
-    from circlepose.ellipses import _gradient_chain, _neighbours
-    from circlepose.refine import BAND_SIGMAS, _grey_lm, grey_band
-    from tests.shared_data import shared_path
-
-    img = cv2.imread(str(shared_path("rct-10x10/images/10.png")), cv2.IMREAD_GRAYSCALE)
-    light = img.astype(np.float32)
-    cands = detect_blobs(img, DetectParams())
-    ((cand, others),) = [(c, o) for c, o in zip(cands, _neighbours(cands))
-                         if np.hypot(*(c.centroid - [418.2, 280.5])) < 1.5]
-    out = _gradient_chain(light, cand.roi, *gaussian_kernels(SIGMA_GRAD), cand.label_mask, 1.0, cand.ellipse,
-                          cand.inside_level, cand.outside_level, True, True, 0.0, 255.0, others)
-    seed, blur = out[13], out[6]
-    px, py, vals, q0, half, _ = grey_band(light, seed, cand.inside_level, cand.outside_level, blur, BAND_SIGMAS,
-                                          others)
+    px, py, vals, q0, half = _rct_dot_band("10.png", (418.2, 280.5), "auto")
     assert vals.min() <= 0  # (the core clips)
     assert not _grey_lm(px, py, vals, q0, 3, 0.0, 255.0, half)[4]
     q, *_, converged = _grey_lm(px, py, vals, q0, 100, 0.0, 255.0, half)

@@ -43,7 +43,7 @@ import numba
 import numpy as np
 
 from .conics import blur_nodes
-from .fit import FAST, ellipse_move, exp_neg_half, feet
+from .fit import FAST, at_foot, ellipse_move, exp_neg_half, feet
 
 # Steps at most. From the disc's shift, on benchmarks/bench_small_dots.py's sweep of the edge fit, ten were no
 # closer (0.0018 px on average, noise-free, against 0.0016): on dots a blur wide the last steps follow the
@@ -208,5 +208,8 @@ def _onto_ellipse(px, py, q, r, dx, dy):
     fc, fs = np.empty(n), np.empty(n)
     feet(vx, vy, q, fc, fs, True, fc, fs)
     ct, st = math.cos(q[4]), math.sin(q[4])
-    u, v = q[2] * fc, q[3] * fs
-    return px + (q[0] + ct * u - st * v - vx), py + (q[1] + st * u + ct * v - vy)
+    x, y = np.empty(n), np.empty(n)
+    for i in range(n):  # (the vertex's foot is the vertex less its distance along the normal there)
+        d, g, _ = at_foot(vx[i], vy[i], q[0], q[1], q[2], q[3], ct, st, fc[i], fs[i])
+        x[i], y[i] = px[i] - d * g[0], py[i] - d * g[1]
+    return x, y
