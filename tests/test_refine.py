@@ -156,7 +156,7 @@ def test_a_flat_minimum_ends_the_fit():
 
 def _rct_dot_band(image, uv, polarity):
     """The grey-level fit's pixels, levels, start and band's half width ``(px, py, vals, q0, half)`` for the
-    dark dot near ``uv`` in an rct photograph, from the image stage's seed (`ellipses._gradient_chain`), its
+    blob near ``uv`` in an rct photograph, from the image stage's seed (`ellipses._gradient_chain`), its
     neighbours found with ``polarity`` kept out."""
     import cv2
 
@@ -170,7 +170,8 @@ def _rct_dot_band(image, uv, polarity):
     light = img.astype(np.float32)
     cands = detect_blobs(img, DetectParams(polarity=polarity))
     ((cand, others),) = [(c, o) for c, o in zip(cands, _neighbours(cands)) if np.hypot(*(c.centroid - uv)) < 1.5]
-    out = _gradient_chain(light, cand.roi, *gaussian_kernels(SIGMA_GRAD), cand.label_mask, 1.0, cand.ellipse,
+    out = _gradient_chain(light, cand.roi, *gaussian_kernels(SIGMA_GRAD), cand.label_mask,
+                          1.0 if cand.polarity == "dark" else -1.0, cand.ellipse,
                           cand.inside_level, cand.outside_level, True, True, 0.0, 255.0, others)
     px, py, vals, q0, half, _ = grey_band(light, out[13], cand.inside_level, cand.outside_level, out[6], BAND_SIGMAS,
                                           others)
@@ -212,6 +213,31 @@ def test_a_fit_creeping_along_a_clipped_valley_stops(monkeypatch):
             lam *= 10
     std = np.sqrt(np.diag(covariance(H, cost / (len(r) - 8)))[:4])
     assert np.all(np.abs(q[:4] - end[:4]) <= 0.05 * std), (q[:4] - end[:4]) / std
+
+
+def test_a_fit_thinning_to_a_line_under_the_blur_stops(monkeypatch):
+    """rct image 5's bright streak at (285.0, 52.3), 10 x 3.8 px: from the local model's fit the exact
+    model's steps thinned it to a line under the blur, whose width and contrast show only as their
+    product, and walked that valley to the cap (b from 3.5 to 0.23 px, C from 122 to 2360 levels, 100
+    steps, 199 evaluations). A step to a minor semi-axis under `refine.LINE_SIGMAS` blur sigmas ends the fit
+    unconverged: 69 evaluations (measured)."""
+    from circlepose import refine
+
+    px, py, vals, q0, half = _rct_dot_band("5.png", (285.0, 52.3), "auto")
+    q, *_, converged = refine._grey_lm(px, py, vals, q0, 100, 0.0, 255.0, half)
+    assert converged and refine.needs_exact(q, len(px))  # (the local model's fit)
+    evaluations = []
+    compiled = refine._grey_eval_exact
+
+    def counted(*args):
+        evaluations.append(1)
+        return compiled(*args)
+
+    monkeypatch.setattr(refine, "_grey_eval_exact", counted)  # (seen by the uncompiled fit's code only)
+    q, *_, converged = refine._grey_lm.py_func(px, py, vals, q, 100, 0.0, 255.0, half, True)
+    assert not converged and len(evaluations) <= 80
+    assert min(q[2], q[3]) < refine.LINE_SIGMAS * q[7] < 3.5
+    assert refine.grey_solve(px, py, vals, q0, 0.0, 255.0, half)[3] == refine.NOT_CONVERGED
 
 
 def test_the_cap_ends_a_fit_unconverged():

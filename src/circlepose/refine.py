@@ -317,7 +317,8 @@ def _grey_lm(px, py, vals, q, max_iter, lo, hi, reach, exact=False):
     no longer in the data (rct photograph 2's clutter, 124 x 83 px, walked
     to semi-axes of thousands of pixels in 136 steps, 30 ms; on the
     laparoscope's folded card, against a background clipped white, 16 dots'
-    fits grew 3.6-8.5 px too wide at contrasts of 480-2250 levels of 255).
+    fits grew 3.6-8.5 px too wide at contrasts of 480-2250 levels of 255). So does
+    a step to a minor semi-axis under `LINE_SIGMAS` blur sigmas.
     """
     n = px.shape[0]
     q0 = q
@@ -361,7 +362,7 @@ def _grey_lm(px, py, vals, q, max_iter, lo, hi, reach, exact=False):
             if c2 == cost:
                 return q, r, J, H, True
             if c2 < cost:
-                if ellipse_move(q0, q2 - q0) > reach:
+                if ellipse_move(q0, q2 - q0) > reach or min(q2[2], q2[3]) < LINE_SIGMAS * q2[7]:
                     return q2, r, J, H, False
                 crept = cost - c2 <= tiny * cost
                 q, cost = q2, c2
@@ -542,6 +543,13 @@ EXTRAPOLATION = 0.4  # of the contrast that the pixels show
 # 0.054 s short on the major axis at a = 4 b, and on dots 7 px across, 60 degrees oblique, blur 1.6 px, 0.5 px
 # (6 degrees of tilt).
 EXACT_MINOR, EXACT_RHO = 4.0, 2.0
+# Under LINE_SIGMAS blur sigmas wide, an ellipse's light across its minor axis is a blurred line's, whose
+# width and contrast show only as their product (the next term, which tells them apart, is b^2 / (6 s^2) of
+# the light: 1% at 0.25): a fit that goes there walks that valley. rct photograph 5's bright streak at (285.0, 52.3), 10 x 3.8 px, took
+# the exact model from b = 3.5 px and C = 122 levels (of the 148 its pixels show) to 0.23 px and 2360 in 100
+# steps (199 evaluations, 6.9 ms; now 69, 3.2 ms); benchmarks/bench_small_dots.py's most oblique dots have
+# b / s of about 0.5.
+LINE_SIGMAS = 0.25
 EXACT_WORK = 1e6  # pixels x nodes a model evaluation at most (about 4 ms): a long thin ellipse keeps the local model
 
 
