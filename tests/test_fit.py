@@ -5,8 +5,8 @@ import pytest
 from hypothesis import assume, given
 from hypothesis import strategies as st
 
-from circlepose.fit import (_residuals_jacobian, correlated_covariance, covariance, fit_ellipse, fit_ellipses,
-                            nearest_foot, taubin_conic)
+from circlepose.fit import (_residuals_jacobian, algebraic_start, correlated_covariance, covariance, fit_ellipse,
+                            fit_ellipses, nearest_foot, taubin_conic)
 from circlepose.conics import conic_to_ellipse
 
 
@@ -56,6 +56,29 @@ def test_taubin_is_close_and_centred():
     p = ellipse_points(1000.0, 2000.0, 30, 20, 0.4, np.linspace(0, 2 * np.pi, 30, endpoint=False))
     e = conic_to_ellipse(taubin_conic(p))
     np.testing.assert_allclose(e.center, [1000, 2000], atol=1e-8)
+
+
+@given(st.sampled_from([1e-3, 1.0, 1e3]), st.sampled_from([0.0, 1e4, 1e6]), st.floats(3, 200),
+       st.one_of(st.floats(0.05, 1.0), st.floats(0.999, 1.0), st.just(1.0)), st.floats(0, np.pi),
+       st.floats(np.pi / 2, 2 * np.pi))
+def test_the_algebraic_start_is_exact_on_exact_points(scale, offset, a, ratio, th, arc):
+    """Any conic through exact points is the ellipse, at any scale, far from the origin, circles and
+    slivers included; the angle is the major axis's (a circle's is no parameter)."""
+    a *= scale
+    p = ellipse_points(10 * scale + offset, -20 * scale + offset, a, a * ratio, th, 0.3 + np.linspace(0, arc, 40))
+    q = algebraic_start(p[:, 0].copy(), p[:, 1].copy())
+    tol = 1e-8 + 1e-13 * offset / (a * ratio**2)  # (the points' rounding, offset eps, grown on an arc)
+    np.testing.assert_allclose(q[:4], [10 * scale + offset, -20 * scale + offset, a, a * ratio], rtol=0,
+                               atol=tol * a)
+    if ratio < 0.99:
+        assert abs(np.sin(q[4] - th)) < 1e-6 / (1 - ratio)
+
+
+def test_the_algebraic_start_of_no_ellipse_is_nan():
+    x = np.linspace(0, 10, 20)
+    hyperbola = np.r_[x, -x], np.r_[np.sqrt(1 + x**2), -np.sqrt(1 + x**2)]
+    for px, py in ((x, 2 * x + 1), hyperbola, (np.ones(20), np.ones(20)), (x[:4], x[:4] ** 2)):
+        assert np.isnan(algebraic_start(np.asarray(px, float), np.asarray(py, float))).all()
 
 
 @pytest.mark.parametrize("arc_deg", [180, 360])

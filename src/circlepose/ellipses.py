@@ -30,8 +30,8 @@ from ._threads import thread_count, thread_map
 from .camera import ideal_pixels
 from .camera_file import as_camera
 from .detector_fit import SPACING, detector_fit
-from .fit import (MIN_POINTS, _sandwich, canonical, correlated_covariance, covariance, ellipse_move, fit_core,
-                  fit_ellipse, fit_ok)
+from .fit import (MIN_POINTS, _sandwich, algebraic_start, canonical, correlated_covariance, covariance, ellipse_move,
+                  fit_core, fit_ellipse, fit_ok)
 from .refine import (BAND_SIGMAS, CLIPPED_EDGE, EXTRAPOLATED, NEIGHBOUR_SIGMAS, NO_START, NOT_CONVERGED, clip_levels,
                      grey_fit_ideal, grey_fit_image, refine_grey)
 
@@ -394,8 +394,8 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
     """One blob's gradient (`edges.gradient_roi` over ``roi`` with the kernels ``g0, g1``), gradient edges,
     edge fit, curvature correction and refit (``correct``; with ``grey``, only where the grey-level fit fails)
     and grey-level fit (``grey``), compiled, since
-    per-blob Python calls cost more than their arithmetic: `edges.gradient_edges`,
-    `fit.fit_ellipse` from the blob's moments ellipse ``start``, `edges.curvature_correction`,
+    per-blob Python calls cost more than their arithmetic: `edges.gradient_edges`, `fit.fit_ellipse` from
+    the points' `fit.algebraic_start` (or the blob's moments ellipse ``start``), `edges.curvature_correction`,
     `refine.refine_grey`.
 
     Returns ``(status, q, cov, conic, px, py, blur_px, edge_rms, q_grey, grey_rms, apart, grey_status,
@@ -424,7 +424,11 @@ def _gradient_chain(light, roi, g0, g1, mask, sign, start, inside, outside, corr
     smoothing = 0.0 if grey else CORRELATION_PX  # (the edge fit's covariance is only needed without the grey one)
     # The grey-level fit models the blur itself: with it, the edges are corrected only where it fails.
     refit = correct and not grey and math.isfinite(sigma)
-    q, cov, d, _ = fit_core(px, py, start, False, 50, 0.0 if refit else smoothing)
+    # From the points' own algebraic ellipse, where it is one like the blob's: the fit then settles at its first
+    # step (one evaluation, where the moments ellipse, a few hundredths of a pixel off, takes two).
+    q0 = algebraic_start(px, py)
+    q, cov, d, _ = fit_core(px, py, q0 if fit_ok(q0) and _like_the_blob(q0, start) else start, False, 50,
+                            0.0 if refit else smoothing)
     nx, ny, rho = np.empty(0), np.empty(0), np.empty(0)
     if fit_ok(q) and math.isfinite(sigma):  # (with an ellipse, the widths' curvature is known)
         nx, ny, rho = normal_and_curvature(px, py, q)

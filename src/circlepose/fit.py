@@ -146,6 +146,7 @@ def _taubin(p):
     return np.where(ok[..., None], t1, np.nan), np.where(ok, F, np.nan), mean, scale
 
 
+
 @numba.njit(cache=True, inline="always")
 def to_frame(x, y, xc, yc, ct, st):
     """``(x, y)`` in the frame of an ellipse centred at ``(xc, yc)`` whose major axis is at ``(ct, st)``."""
@@ -285,6 +286,79 @@ def _off_quadrant(c, s, u, v):
 
 # Fast-math without "no infinities / no NaNs", so that the checks for them still hold.
 FAST = {"nsz", "arcp", "contract", "afn", "reassoc"}
+
+
+@numba.njit(cache=True, fastmath=FAST)
+def algebraic_start(px, py):
+    """A start for `fit_core` from the points ``(px, py)``, compiled: ``(xc, yc, a, b, angle)`` of the conic
+    with ``A + C = 1`` nearest them in algebraic distance, on centred and scaled points; NaN where it is no
+    ellipse (or the points fix no conic). ``A + C`` is invariant under rotation and never 0 on an ellipse.
+
+    For the image stage's edge points all round a blob: a start from which the orthogonal-distance fit
+    settles at its first step, where the blob's moments ellipse, a few hundredths of a pixel off, takes a
+    second evaluation (on `benchmarks/bench_ellipses.py`'s frames the edge fit took 18.4 us a blob from the
+    moments, 11.1 from here, this start's 1.7 included; on rct photographs 12.1 and 7.4). Not Taubin's
+    (`taubin_start`: two 5 x 5 eigenproblems in numpy, 0.2 ms a call); on an arc, where algebraic fits are
+    biased, Taubin's is the start to use.
+    """
+    n = px.shape[0]
+    nan = np.full(5, np.nan)
+    if n < 5:
+        return nan
+    mx, my = px.mean(), py.mean()
+    s2 = 0.0
+    for i in range(n):
+        s2 += (px[i] - mx) ** 2 + (py[i] - my) ** 2
+    scale = math.sqrt(s2 / (2.0 * n))
+    if not scale > 0:
+        return nan
+    # (x^2 - y^2) / 2 u + x y B + x D + y E + F = -(x^2 + y^2) / 2, with A = (1 + u) / 2, C = (1 - u) / 2: the
+    # normal equations' sums one by one, so that the loop vectorises.
+    hh = hp = hx = hy = h1 = pp = px_ = py_ = p1 = xx = x1 = yy = y1 = ht = pt = xt = yt = t1 = 0.0
+    inv = 1.0 / scale
+    for i in range(n):
+        x, y = (px[i] - mx) * inv, (py[i] - my) * inv
+        h, p, t = 0.5 * (x * x - y * y), x * y, -0.5 * (x * x + y * y)
+        hh += h * h
+        hp += h * p
+        hx += h * x
+        hy += h * y
+        h1 += h
+        pp += p * p
+        px_ += p * x
+        py_ += p * y
+        p1 += p
+        xx += x * x
+        x1 += x
+        yy += y * y
+        y1 += y
+        ht += h * t
+        pt += p * t
+        xt += x * t
+        yt += y * t
+        t1 += t
+    M = np.array([[hh, hp, hx, hy, h1], [hp, pp, px_, py_, p1], [hx, px_, xx, p1, x1], [hy, py_, p1, yy, y1],
+                  [h1, p1, x1, y1, float(n)]])
+    r = np.array([ht, pt, xt, yt, t1])
+    L = cholesky(M, 1e-12 * n)
+    if L.shape[0] == 0:
+        return nan
+    u, B, D, E, F = cholesky_solve(L, r)
+    A, C = 0.5 * (1.0 + u), 0.5 * (1.0 - u)
+    det = 4.0 * A * C - B * B
+    if not det > 0:
+        return nan
+    x0, y0 = (B * E - 2.0 * C * D) / det, (B * D - 2.0 * A * E) / det
+    value = F + 0.5 * (D * x0 + E * y0)  # the conic at its centre
+    half_gap = math.hypot(0.5 * (A - C), 0.5 * B)
+    big, small = 0.5 + half_gap, 0.5 - half_gap  # the eigenvalues of [[A, B/2], [B/2, C]] (A + C = 1)
+    if not (value < 0 and small > 0):
+        return nan
+    out = np.empty(5)
+    out[0], out[1] = mx + scale * x0, my + scale * y0
+    out[2], out[3] = scale * math.sqrt(-value / small), scale * math.sqrt(-value / big)
+    out[4] = 0.5 * math.atan2(B, A - C) + 0.5 * math.pi  # the major axis: across the larger eigenvalue's vector
+    return out
 
 
 @numba.njit(cache=True, error_model="numpy", fastmath=FAST)
