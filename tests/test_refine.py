@@ -224,7 +224,8 @@ def test_a_fit_thinning_to_a_line_under_the_blur_stops(monkeypatch):
     from circlepose import refine
 
     px, py, vals, q0, half = _rct_dot_band("5.png", (285.0, 52.3), "auto")
-    q, *_, converged = refine._grey_lm(px, py, vals, q0, 100, 0.0, 255.0, half)
+    assert vals.min() <= 0 < 255 > vals.max()  # (the black clips, the top does not: `grey_solve`'s levels)
+    q, *_, converged = refine._grey_lm(px, py, vals, q0, 100, 0.0, np.inf, half)
     assert converged and refine.needs_exact(q, len(px))  # (the local model's fit)
     evaluations = []
     compiled = refine._grey_eval_exact
@@ -234,10 +235,32 @@ def test_a_fit_thinning_to_a_line_under_the_blur_stops(monkeypatch):
         return compiled(*args)
 
     monkeypatch.setattr(refine, "_grey_eval_exact", counted)  # (seen by the uncompiled fit's code only)
-    q, *_, converged = refine._grey_lm.py_func(px, py, vals, q, 100, 0.0, 255.0, half, True)
+    q, *_, converged = refine._grey_lm.py_func(px, py, vals, q, 100, 0.0, np.inf, half, True)
     assert not converged and len(evaluations) <= 80
     assert min(q[2], q[3]) < refine.LINE_SIGMAS * q[7] < 3.5
     assert refine.grey_solve(px, py, vals, q0, 0.0, 255.0, half)[3] == refine.NOT_CONVERGED
+
+
+def test_a_fit_whose_edge_steps_past_the_clip_stops_there(monkeypatch):
+    """rct image 12's far dot at (474.5, 361.2), black core clipped: the fit's edge mid-level (B + C / 2)
+    stepped under the black and the fit walked on along the clip's valley, converging after 52 evaluations
+    with a contrast of 650 levels of 255, to be refused (`refine.CLIPPED_EDGE`). It stops at the step that
+    goes there: 20 evaluations (measured), the same refusal."""
+    from circlepose import refine
+
+    px, py, vals, q0, half = _rct_dot_band("12.png", (474.5, 361.2), "auto")
+    assert vals.min() <= 0 < 255 > vals.max()  # (the black clips)
+    evaluations = []
+    compiled = refine._grey_eval
+
+    def counted(*args):
+        evaluations.append(1)
+        return compiled(*args)
+
+    monkeypatch.setattr(refine, "_grey_eval", counted)  # (seen by the uncompiled fit's code only)
+    q, *_, converged = refine._grey_lm.py_func(px, py, vals, q0, 100, 0.0, np.inf, half)
+    assert not converged and q[5] + 0.5 * q[6] < 0 and len(evaluations) <= 30
+    assert refine.grey_solve(px, py, vals, q0, 0.0, 255.0, half)[3] == refine.CLIPPED_EDGE
 
 
 def test_the_cap_ends_a_fit_unconverged():
@@ -314,21 +337,22 @@ def test_a_fit_that_leaves_its_band_is_not_used():
     """A grey-level fit whose edge moves further from the edge fit than the band of pixels it is fitted to
     is off its data. The laparoscope's folded card (a background clipped white, a glow inside each dot's
     edge): contrast and blur grow together and the dot at (651, 265) came out 25.6 x 19.3 px, contrast
-    1373 levels of 255; it is 19.1 x 14.5 px. rct image 2's clutter (124 x 83 px) walked to semi-axes of
+    1373 levels of 255; it is 19.1 x 14.5 px (now its fit stops sooner, where its edge's mid-level first
+    steps past the white, `refine.CLIPPED_EDGE`). rct image 2's clutter (124 x 83 px) walked to semi-axes of
     thousands of pixels in 136 steps and was refused. Both records now give the edge fit (corrected for the
     blur, as ``refine="none"`` gives it), with a warning."""
     import cv2
 
-    from circlepose.ellipses import UNCONVERGED
+    from circlepose.ellipses import CLIPPED, UNCONVERGED
     from tests.shared_data import shared_path
 
-    for name, uv, a_max in (("niftycal-laparoscope/noncoplanar/left.png", (651.1, 265.5), 20.0),
-                            ("rct-10x10/images/2.png", (467.4, 231.1), 130.0)):
+    for name, uv, a_max, warning in (("niftycal-laparoscope/noncoplanar/left.png", (651.1, 265.5), 20.0, CLIPPED),
+                                     ("rct-10x10/images/2.png", (467.4, 231.1), 130.0, UNCONVERGED)):
         img = cv2.imread(str(shared_path(name)), cv2.IMREAD_GRAYSCALE)
         found, edge_fits = find_ellipses(img), find_ellipses(img, refine="none")
         (k,) = [k for k, f in enumerate(edge_fits) if "center" in f and np.hypot(*np.subtract(f["center"], uv)) < 1]
         f, edge = found[k], edge_fits[k]
-        assert f.get("warning") == UNCONVERGED and f["grey_rms"] is None, (name, f)
+        assert f.get("warning") == warning and f["grey_rms"] is None, (name, f)
         assert f["center"] == edge["center"] and f["semi_axes"] == edge["semi_axes"] and f["semi_axes"][0] < a_max
 
 

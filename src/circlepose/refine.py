@@ -318,7 +318,12 @@ def _grey_lm(px, py, vals, q, max_iter, lo, hi, reach, exact=False):
     to semi-axes of thousands of pixels in 136 steps, 30 ms; on the
     laparoscope's folded card, against a background clipped white, 16 dots'
     fits grew 3.6-8.5 px too wide at contrasts of 480-2250 levels of 255). So does
-    a step to a minor semi-axis under `LINE_SIGMAS` blur sigmas.
+    a step to a minor semi-axis under `LINE_SIGMAS` blur sigmas, and one that puts
+    the edge's mid-level (``B + C / 2``) beyond a clip, which `grey_solve` refuses
+    (`CLIPPED_EDGE`): on the photographs no fit that converged within the clips
+    ever stepped there, and none that did came back (rct and laparoscope, 1320
+    fits where pixels clip; 56 crossed, at their 5th to 11th step, and walked on
+    for up to 42).
     """
     n = px.shape[0]
     q0 = q
@@ -362,7 +367,8 @@ def _grey_lm(px, py, vals, q, max_iter, lo, hi, reach, exact=False):
             if c2 == cost:
                 return q, r, J, H, True
             if c2 < cost:
-                if ellipse_move(q0, q2 - q0) > reach or min(q2[2], q2[3]) < LINE_SIGMAS * q2[7]:
+                if (ellipse_move(q0, q2 - q0) > reach or min(q2[2], q2[3]) < LINE_SIGMAS * q2[7]
+                        or not lo < q2[5] + 0.5 * q2[6] < hi):
                     return q2, r, J, H, False
                 crept = cost - c2 <= tiny * cost
                 q, cost = q2, c2
@@ -595,10 +601,10 @@ def grey_solve(px, py, vals, q0, lo=-np.inf, hi=np.inf, reach=np.inf):
     q, r, J, H, converged = _grey_lm(px, py, vals, q0, 100, lo, hi, reach)
     if converged and needs_exact(q, n):  # from the local model's fit, which is close: a step or two
         q, r, J, H, converged = _grey_lm(px, py, vals, q, 100, lo, hi, reach, True)
+    if not lo < q[5] + 0.5 * q[6] < hi:  # (where `_grey_lm` stops unconverged too)
+        return q0, np.full((5, 5), np.inf), r, CLIPPED_EDGE
     if not (converged and np.all(np.isfinite(q)) and q[2] > 0 and q[3] > 0 and q[7] > 0):
         return q0, np.full((5, 5), np.inf), r, NOT_CONVERGED
-    if not lo < q[5] + 0.5 * q[6] < hi:
-        return q0, np.full((5, 5), np.inf), r, CLIPPED_EDGE
     level = q[5] + q[6]
     shown = abs(min(max(q[5], lo), hi) - min(max(level, lo), hi))
     if max(lo - level, level - hi) > EXTRAPOLATION * shown:
