@@ -33,6 +33,11 @@ def test_component_boxes_are_opencvs_statistics():
     rng = np.random.default_rng(3)
     mask = ((rng.random((200, 333)) < 0.3) * 255).astype(np.uint8)  # many small components, some 32-px gaps
     mask[:, 100:140] = 0
+    mask[20:60, 150:300] = 255  # and runs over many blocks of 32, to the row's end and from its start
+    mask[70:90, 200:] = 255
+    mask[100:110, :90] = 255
+    y, x = np.mgrid[:200, :333]
+    mask[(x - 250) ** 2 + (y - 150) ** 2 < 40**2] = 255
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     np.testing.assert_array_equal(_component_boxes(labels, mask, n)[1:], stats[1:])
 

@@ -232,7 +232,9 @@ def _component_boxes(labels, mask, n):
 
     ``connectedComponentsWithStats`` takes 5x longer than the labelling itself here.
     Run by run, a run's pixels costing one comparison each, and the labels read
-    only where the (8-bit, 1/4 the bytes) ``mask`` has some pixel in a block of 32.
+    only where the (8-bit, 1/4 the bytes) ``mask`` has some pixel in a block of 32;
+    within a run, 32 pixels of the mask at a time where all are set (a row's
+    contiguous mask pixels are one component's) or none are.
     """
     lo_u = np.full(n, labels.shape[1])
     lo_v = np.full(n, labels.shape[0])
@@ -254,6 +256,15 @@ def _component_boxes(labels, mask, n):
                     continue
             k, x0 = row[x], x
             x += 1
+            while x + 32 <= W:
+                block = mrow[x:x + 32]
+                all_set, any_set = block[0], block[0]
+                for j in range(1, 32):
+                    all_set &= block[j]
+                    any_set |= block[j]
+                if not (all_set if k else any_set == 0):
+                    break
+                x += 32
             while x < W and row[x] == k:
                 x += 1
             if k:
