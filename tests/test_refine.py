@@ -178,6 +178,21 @@ def _rct_dot_band(image, uv, polarity):
     return px, py, vals, q0, half
 
 
+def _counted(monkeypatch, model):
+    """A list that gains an item at each evaluation of ``refine``'s ``model`` (``"_grey_eval"`` or
+    ``"_grey_eval_exact"``) by the uncompiled fit's code (``refine._grey_lm.py_func``), and the compiled model."""
+    from circlepose import refine
+
+    evaluations, compiled = [], getattr(refine, model)
+
+    def counted(*args):
+        evaluations.append(1)
+        return compiled(*args)
+
+    monkeypatch.setattr(refine, model, counted)  # (seen by the uncompiled code only)
+    return evaluations, compiled
+
+
 def test_a_fit_creeping_along_a_clipped_valley_stops(monkeypatch):
     """rct image 11's dot at (508.2, 188.6), against paper clipped white: from the image stage's seed its
     Gauss-Newton steps failed and damped ones crept on by turns, 87 evaluations of the model. A step that
@@ -189,14 +204,7 @@ def test_a_fit_creeping_along_a_clipped_valley_stops(monkeypatch):
 
     px, py, vals, q0, half = _rct_dot_band("11.png", (508.2, 188.6), "dark")
     assert vals.max() >= 255  # (the paper clips)
-    evaluations = []
-    compiled = refine._grey_eval
-
-    def counted(*args):
-        evaluations.append(1)
-        return compiled(*args)
-
-    monkeypatch.setattr(refine, "_grey_eval", counted)  # (seen by the uncompiled fit's code only)
+    evaluations, compiled = _counted(monkeypatch, "_grey_eval")
     q, r, J, H, converged = refine._grey_lm.py_func(px, py, vals, q0, 100, 0.0, 255.0, half)
     assert converged and len(evaluations) <= 20
     # The crawl's end: the fit run on from here as before, every damped step that lowers the cost taken.
@@ -227,14 +235,7 @@ def test_a_fit_thinning_to_a_line_under_the_blur_stops(monkeypatch):
     assert vals.min() <= 0 < 255 > vals.max()  # (the black clips, the top does not: `grey_solve`'s levels)
     q, *_, converged = refine._grey_lm(px, py, vals, q0, 100, 0.0, np.inf, half)
     assert converged and refine.needs_exact(q, len(px))  # (the local model's fit)
-    evaluations = []
-    compiled = refine._grey_eval_exact
-
-    def counted(*args):
-        evaluations.append(1)
-        return compiled(*args)
-
-    monkeypatch.setattr(refine, "_grey_eval_exact", counted)  # (seen by the uncompiled fit's code only)
+    evaluations, _ = _counted(monkeypatch, "_grey_eval_exact")
     q, *_, converged = refine._grey_lm.py_func(px, py, vals, q, 100, 0.0, np.inf, half, True)
     assert not converged and len(evaluations) <= 80
     assert min(q[2], q[3]) < refine.LINE_SIGMAS * q[7] < 3.5
@@ -250,14 +251,7 @@ def test_a_fit_whose_edge_steps_past_the_clip_stops_there(monkeypatch):
 
     px, py, vals, q0, half = _rct_dot_band("12.png", (474.5, 361.2), "auto")
     assert vals.min() <= 0 < 255 > vals.max()  # (the black clips)
-    evaluations = []
-    compiled = refine._grey_eval
-
-    def counted(*args):
-        evaluations.append(1)
-        return compiled(*args)
-
-    monkeypatch.setattr(refine, "_grey_eval", counted)  # (seen by the uncompiled fit's code only)
+    evaluations, _ = _counted(monkeypatch, "_grey_eval")
     q, *_, converged = refine._grey_lm.py_func(px, py, vals, q0, 100, 0.0, np.inf, half)
     assert not converged and q[5] + 0.5 * q[6] < 0 and len(evaluations) <= 30
     assert refine.grey_solve(px, py, vals, q0, 0.0, 255.0, half)[3] == refine.CLIPPED_EDGE

@@ -146,7 +146,6 @@ def _taubin(p):
     return np.where(ok[..., None], t1, np.nan), np.where(ok, F, np.nan), mean, scale
 
 
-
 @numba.njit(cache=True, inline="always")
 def to_frame(x, y, xc, yc, ct, st):
     """``(x, y)`` in the frame of an ellipse centred at ``(xc, yc)`` whose major axis is at ``(ct, st)``."""

@@ -551,10 +551,10 @@ EXTRAPOLATION = 0.4  # of the contrast that the pixels show
 EXACT_MINOR, EXACT_RHO = 4.0, 2.0
 # Under LINE_SIGMAS blur sigmas wide, an ellipse's light across its minor axis is a blurred line's, whose
 # width and contrast show only as their product (the next term, which tells them apart, is b^2 / (6 s^2) of
-# the light: 1% at 0.25): a fit that goes there walks that valley. rct photograph 5's bright streak at (285.0, 52.3), 10 x 3.8 px, took
-# the exact model from b = 3.5 px and C = 122 levels (of the 148 its pixels show) to 0.23 px and 2360 in 100
-# steps (199 evaluations, 6.9 ms; now 69, 3.2 ms); benchmarks/bench_small_dots.py's most oblique dots have
-# b / s of about 0.5.
+# the light: 1% at 0.25): a fit that goes there walks that valley. rct photograph 5's bright streak at
+# (285.0, 52.3), 10 x 3.8 px, took the exact model from b = 3.5 px and C = 122 levels (of the 148 its pixels
+# show) to 0.23 px and 2360 in 100 steps (199 evaluations, 6.9 ms; now 69, 3.2 ms);
+# benchmarks/bench_small_dots.py's most oblique dots have b / s of about 0.5.
 LINE_SIGMAS = 0.25
 EXACT_WORK = 1e6  # pixels x nodes a model evaluation at most (about 4 ms): a long thin ellipse keeps the local model
 
@@ -601,7 +601,7 @@ def grey_solve(px, py, vals, q0, lo=-np.inf, hi=np.inf, reach=np.inf):
     q, r, J, H, converged = _grey_lm(px, py, vals, q0, 100, lo, hi, reach)
     if converged and needs_exact(q, n):  # from the local model's fit, which is close: a step or two
         q, r, J, H, converged = _grey_lm(px, py, vals, q, 100, lo, hi, reach, True)
-    if not lo < q[5] + 0.5 * q[6] < hi:  # (where `_grey_lm` stops unconverged too)
+    if math.isfinite(q[5] + q[6]) and not lo < q[5] + 0.5 * q[6] < hi:  # (where `_grey_lm` stops unconverged too)
         return q0, np.full((5, 5), np.inf), r, CLIPPED_EDGE
     if not (converged and np.all(np.isfinite(q)) and q[2] > 0 and q[3] > 0 and q[7] > 0):
         return q0, np.full((5, 5), np.inf), r, NOT_CONVERGED
