@@ -409,6 +409,19 @@ def test_the_exact_model_is_the_gaussian_integral_over_the_ellipse():
         np.testing.assert_allclose(J[k], fd, atol=2e-6 * np.abs(fd).max() + 1e-9)
 
 
+@pytest.mark.parametrize("q", [[10.3, 7.1, 4.0, 1.5, 0.4, 20.0, 150.0, 1.3], [-3.6, 12.2, 9.0, 8.0, 2.0, 200.0, -180.0, 0.6]])
+def test_the_exact_model_on_pixel_centres_is_the_exact_model(q):
+    """On the image's own pixels (integer centres) `refine._grey_eval_exact` forms each column's and row's
+    exponentials once: the same light and Jacobian as node by node and pixel by pixel (forced here by one
+    pixel off the grid), to rounding."""
+    x, y = np.meshgrid(np.arange(-16.0, 25.0), np.arange(0.0, 21.0))
+    px, py = x.ravel(), y.ravel()
+    r, J = _exact(px, py, q)
+    r_any, J_any = _exact(np.r_[px, 0.5], np.r_[py, 0.0], q)
+    np.testing.assert_allclose(r, r_any[:-1], rtol=0, atol=1e-12 * abs(q[6]))
+    np.testing.assert_allclose(J, J_any[:, :-1], rtol=0, atol=1e-12 * np.abs(J).max())
+
+
 @given(st.floats(15, 60), st.floats(0.3, 1.0),
        st.one_of(st.floats(0, np.pi), st.sampled_from([0.0, np.pi / 4, np.pi / 2])), st.floats(0.5, 2.0),
        st.floats(-1, 1), st.floats(-1, 1))

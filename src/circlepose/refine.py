@@ -32,12 +32,13 @@ oblique ones, the model's edge is no longer the light's. Where the minor
 semi-axis is under `EXACT_MINOR` blur sigmas or the sharpest radius of
 curvature ``b^2 / a`` under `EXACT_RHO`, the fit goes on from its result
 with the exact light of the Gaussian-blurred ellipse
-(`_grey_eval_exact`, a line integral round the ellipse, 3x the
-evaluation's cost there): `benchmarks/bench_small_dots.py`, noise-free dots
-3.5-10 px in radius, PSF 0.8-1.6 px, to 75 degrees oblique, semi-axes
-within 0.002 px, where the local model was up to 1.05 px off (15 degrees of
-tilt read from the axes) on the most oblique and 0.08 px on head-on dots
-2.2 blur sigmas in radius.
+(`_grey_eval_exact`, a line integral round the ellipse, 1.1x the
+evaluation's cost there on the image's pixels, 3x off their grid):
+`benchmarks/bench_small_dots.py`, noise-free dots 3.5-10 px in radius,
+PSF 0.8-1.6 px, to 75 degrees oblique, semi-axes within 0.002 px, where
+the local model was up to 1.05 px off (15 degrees of tilt read from the
+axes) on the most oblique and 0.08 px on head-on dots 2.2 blur sigmas in
+radius.
 
 Where the camera clipped (an 8-bit image's 255: a white background often
 is; or its 0, crushed blacks), the model is clipped too,
@@ -141,6 +142,21 @@ def _grey_eval(px, py, vals, q, fc, fs, cold, r, J, fc_out, fs_out, lo, hi):
     return cost
 
 
+@numba.njit(cache=True)
+def _grid_of(px, py):
+    """``(u0, v0, nu, nv)``: the box of integer columns ``u0 .. u0 + nu - 1`` and rows that holds the points
+    ``(px, py)`` where all of them are on the integer grid (pixel centres), else ``nu = nv = 0``."""
+    n = px.shape[0]
+    if n == 0:
+        return 0, 0, 0, 0
+    u_lo, u_hi, v_lo, v_hi = px[0], px[0], py[0], py[0]
+    for i in range(n):
+        if not (px[i] == math.floor(px[i]) and py[i] == math.floor(py[i]) and abs(px[i]) + abs(py[i]) < 1e9):
+            return 0, 0, 0, 0
+        u_lo, u_hi, v_lo, v_hi = min(u_lo, px[i]), max(u_hi, px[i]), min(v_lo, py[i]), max(v_hi, py[i])
+    return int(u_lo), int(v_lo), int(u_hi - u_lo) + 1, int(v_hi - v_lo) + 1
+
+
 @numba.njit(cache=True, error_model="numpy", fastmath=FAST)
 def _grey_eval_exact(px, py, vals, q, r, J, lo, hi):
     """`_grey_eval` with the blurred ellipse's exact light, for ellipses too small or too sharply curved for
@@ -162,8 +178,13 @@ def _grey_eval_exact(px, py, vals, q, r, J, lo, hi):
     no library integrates a Gaussian over an ellipse, and the local model's
     shift ``s^2 / (2 rho)`` is only its first order in ``s / rho`` (0.1-0.5 px
     large on dots 7 px across at blur 1.2-1.6 px, 60 degrees oblique).
-    Each pixel costs one pass over the nodes (two exponentials a node), so
-    this is kept to the ellipses that need it.
+    Each pixel costs one pass over the nodes. The Gaussian factors in x and
+    in y, so on the image's own pixels (integer centres, a few columns and
+    rows) each column's and each row's exponentials are formed once, and a
+    pixel's pass has none (on the rct photographs' dots 8.3 us an evaluation,
+    where two exponentials a node and pixel took 19.0, as they still do off
+    the grid, in a camera's ideal pixels; the laparoscope's, 57 and 177).
+    Even so this is kept to the ellipses that need it.
     """
     xc, yc, B, C, sg = q[0], q[1], q[5], q[6], q[7]
     ct, st = math.cos(q[4]), math.sin(q[4])
@@ -179,21 +200,53 @@ def _grey_eval_exact(px, py, vals, q, r, J, lo, hi):
     inv_sg = 1.0 / sg
     f_scale = dt * inv_sg * _INV_SQRT_2PI
     g_scale = dt * inv_sg * inv_sg / (2.0 * math.pi)
+    u0, v0, nu, nv = _grid_of(px, py)
+    grid = 0 < nu * nv and nu + nv < px.shape[0]
+    # Per column u: exp(-zx^2 / 2), Phi(zx) Y' and (X - u) Y'; per row v: exp(-zy^2 / 2) and (Y - v) X'.
+    EX, PY, DX = np.empty((nu if grid else 0, m)), np.empty((nu if grid else 0, m)), np.empty((nu if grid else 0, m))
+    EY, DY = np.empty((nv if grid else 0, m)), np.empty((nv if grid else 0, m))
+    if grid:
+        for k in range(nu):
+            for j in range(m):
+                dx = X[j] - (u0 + k)
+                zx = dx * inv_sg
+                EX[k, j] = exp_neg_half(zx * zx)
+                PY[k, j] = _normal_cdf(zx, EX[k, j]) * Yp[j]
+                DX[k, j] = dx * Yp[j]
+        for k in range(nv):
+            for j in range(m):
+                dy = Y[j] - (v0 + k)
+                zy = dy * inv_sg
+                EY[k, j] = exp_neg_half(zy * zy)
+                DY[k, j] = dy * Xp[j]
     cost = 0.0
     for i in range(px.shape[0]):
         F = g0 = g1 = g2 = g3 = g4 = gs = 0.0
-        for j in range(m):
-            dx, dy = X[j] - px[i], Y[j] - py[i]
-            zx, zy = dx * inv_sg, dy * inv_sg
-            ex, ey = exp_neg_half(zx * zx), exp_neg_half(zy * zy)
-            F += _normal_cdf(zx, ex) * ey * Yp[j]
-            G = ex * ey
-            g0 += G * W[0, j]
-            g1 += G * W[1, j]
-            g2 += G * W[2, j]
-            g3 += G * W[3, j]
-            g4 += G * W[4, j]
-            gs += G * (dx * Yp[j] - dy * Xp[j])
+        if grid:
+            ex_, py_, dx_ = EX[int(px[i]) - u0], PY[int(px[i]) - u0], DX[int(px[i]) - u0]
+            ey_, dy_ = EY[int(py[i]) - v0], DY[int(py[i]) - v0]
+            for j in range(m):
+                F += py_[j] * ey_[j]
+                G = ex_[j] * ey_[j]
+                g0 += G * W[0, j]
+                g1 += G * W[1, j]
+                g2 += G * W[2, j]
+                g3 += G * W[3, j]
+                g4 += G * W[4, j]
+                gs += G * (dx_[j] - dy_[j])
+        else:
+            for j in range(m):
+                dx, dy = X[j] - px[i], Y[j] - py[i]
+                zx, zy = dx * inv_sg, dy * inv_sg
+                ex, ey = exp_neg_half(zx * zx), exp_neg_half(zy * zy)
+                F += _normal_cdf(zx, ex) * ey * Yp[j]
+                G = ex * ey
+                g0 += G * W[0, j]
+                g1 += G * W[1, j]
+                g2 += G * W[2, j]
+                g3 += G * W[3, j]
+                g4 += G * W[4, j]
+                gs += G * (dx * Yp[j] - dy * Xp[j])
         F *= f_scale
         model = B + C * F
         live = 1.0 if lo < model < hi else 0.0
@@ -556,7 +609,8 @@ EXACT_MINOR, EXACT_RHO = 4.0, 2.0
 # show) to 0.23 px and 2360 in 100 steps (199 evaluations, 6.9 ms; now 69, 3.2 ms);
 # benchmarks/bench_small_dots.py's most oblique dots have b / s of about 0.5.
 LINE_SIGMAS = 0.25
-EXACT_WORK = 1e6  # pixels x nodes a model evaluation at most (about 4 ms): a long thin ellipse keeps the local model
+EXACT_WORK = 1e6  # pixels x nodes a model evaluation at most (about 1.3 ms, 4 off the pixel grid): a long thin
+# ellipse keeps the local model
 
 
 @numba.njit(cache=True)
