@@ -409,7 +409,8 @@ def test_the_exact_model_is_the_gaussian_integral_over_the_ellipse():
         np.testing.assert_allclose(J[k], fd, atol=2e-6 * np.abs(fd).max() + 1e-9)
 
 
-@pytest.mark.parametrize("q", [[10.3, 7.1, 4.0, 1.5, 0.4, 20.0, 150.0, 1.3], [-3.6, 12.2, 9.0, 8.0, 2.0, 200.0, -180.0, 0.6]])
+@pytest.mark.parametrize("q", [[10.3, 7.1, 4.0, 1.5, 0.4, 20.0, 150.0, 1.3],
+                               [-3.6, 12.2, 9.0, 8.0, 2.0, 200.0, -180.0, 0.6]])
 def test_the_exact_model_on_pixel_centres_is_the_exact_model(q):
     """On the image's own pixels (integer centres) `refine._grey_eval_exact` forms each column's and row's
     exponentials once: the same light and Jacobian as node by node and pixel by pixel (forced here by one

@@ -343,15 +343,16 @@ def algebraic_start(px, py):
     if L.shape[0] == 0:
         return nan
     u, B, D, E, F = cholesky_solve(L, r)
+    # `conics.conic_to_ellipse`'s reading (`conics._central_form`: numpy, batched), for one conic, compiled.
     A, C = 0.5 * (1.0 + u), 0.5 * (1.0 - u)
-    det = 4.0 * A * C - B * B
-    if not det > 0:
+    det2 = A * C - 0.25 * B * B
+    if not det2 > 0:
         return nan
-    x0, y0 = (B * E - 2.0 * C * D) / det, (B * D - 2.0 * A * E) / det
+    x0, y0 = (B * E - 2.0 * C * D) / (4.0 * det2), (B * D - 2.0 * A * E) / (4.0 * det2)
     value = F + 0.5 * (D * x0 + E * y0)  # the conic at its centre
-    half_gap = math.hypot(0.5 * (A - C), 0.5 * B)
-    big, small = 0.5 + half_gap, 0.5 - half_gap  # the eigenvalues of [[A, B/2], [B/2, C]] (A + C = 1)
-    if not (value < 0 and small > 0):
+    big = 0.5 + math.hypot(0.5 * (A - C), 0.5 * B)  # the eigenvalues of [[A, B/2], [B/2, C]] (A + C = 1)
+    small = det2 / big  # (not 0.5 - hypot: it cancels)
+    if not value < 0:
         return nan
     out = np.empty(5)
     out[0], out[1] = mx + scale * x0, my + scale * y0

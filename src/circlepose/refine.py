@@ -142,6 +142,28 @@ def _grey_eval(px, py, vals, q, fc, fs, cold, r, J, fc_out, fs_out, lo, hi):
     return cost
 
 
+@numba.njit(cache=True, inline="always", fastmath=FAST)
+def _column_factors(X, Yp, u, inv_s, ex, phi, dx):
+    """Into ``ex, phi, dx``: at each node ``(X, Y)`` (``Y' = Yp``) for the pixel column ``u``, blur ``1 / inv_s``:
+    ``exp(-zx^2 / 2)``, ``Phi(zx) Y'`` and ``(X - u) Y'``, ``zx = (X - u) / s`` (`_grey_eval_exact`'s x factors)."""
+    for j in range(X.shape[0]):
+        d = X[j] - u
+        z = d * inv_s
+        ex[j] = exp_neg_half(z * z)
+        phi[j] = _normal_cdf(z, ex[j]) * Yp[j]
+        dx[j] = d * Yp[j]
+
+
+@numba.njit(cache=True, inline="always", fastmath=FAST)
+def _row_factors(Y, Xp, v, inv_s, ey, dy):
+    """Into ``ey, dy``: at each node for the pixel row ``v``: ``exp(-zy^2 / 2)`` and ``(Y - v) X'``."""
+    for j in range(Y.shape[0]):
+        d = Y[j] - v
+        z = d * inv_s
+        ey[j] = exp_neg_half(z * z)
+        dy[j] = d * Xp[j]
+
+
 @numba.njit(cache=True)
 def _grid_of(px, py):
     """``(u0, v0, nu, nv)``: the box of integer columns ``u0 .. u0 + nu - 1`` and rows that holds the points
@@ -202,51 +224,34 @@ def _grey_eval_exact(px, py, vals, q, r, J, lo, hi):
     g_scale = dt * inv_sg * inv_sg / (2.0 * math.pi)
     u0, v0, nu, nv = _grid_of(px, py)
     grid = 0 < nu * nv and nu + nv < px.shape[0]
-    # Per column u: exp(-zx^2 / 2), Phi(zx) Y' and (X - u) Y'; per row v: exp(-zy^2 / 2) and (Y - v) X'.
-    EX, PY, DX = np.empty((nu if grid else 0, m)), np.empty((nu if grid else 0, m)), np.empty((nu if grid else 0, m))
-    EY, DY = np.empty((nv if grid else 0, m)), np.empty((nv if grid else 0, m))
+    # Per column u: exp(-zx^2 / 2), Phi(zx) Y' and (X - u) Y'; per row v: exp(-zy^2 / 2) and (Y - v) X'. On the
+    # grid, a table of every column's and row's; off it, one row of each, formed again for each pixel.
+    EX, PY, DX = np.empty((nu if grid else 1, m)), np.empty((nu if grid else 1, m)), np.empty((nu if grid else 1, m))
+    EY, DY = np.empty((nv if grid else 1, m)), np.empty((nv if grid else 1, m))
     if grid:
         for k in range(nu):
-            for j in range(m):
-                dx = X[j] - (u0 + k)
-                zx = dx * inv_sg
-                EX[k, j] = exp_neg_half(zx * zx)
-                PY[k, j] = _normal_cdf(zx, EX[k, j]) * Yp[j]
-                DX[k, j] = dx * Yp[j]
+            _column_factors(X, Yp, u0 + k, inv_sg, EX[k], PY[k], DX[k])
         for k in range(nv):
-            for j in range(m):
-                dy = Y[j] - (v0 + k)
-                zy = dy * inv_sg
-                EY[k, j] = exp_neg_half(zy * zy)
-                DY[k, j] = dy * Xp[j]
+            _row_factors(Y, Xp, v0 + k, inv_sg, EY[k], DY[k])
     cost = 0.0
     for i in range(px.shape[0]):
-        F = g0 = g1 = g2 = g3 = g4 = gs = 0.0
+        u, v = 0, 0
         if grid:
-            ex_, py_, dx_ = EX[int(px[i]) - u0], PY[int(px[i]) - u0], DX[int(px[i]) - u0]
-            ey_, dy_ = EY[int(py[i]) - v0], DY[int(py[i]) - v0]
-            for j in range(m):
-                F += py_[j] * ey_[j]
-                G = ex_[j] * ey_[j]
-                g0 += G * W[0, j]
-                g1 += G * W[1, j]
-                g2 += G * W[2, j]
-                g3 += G * W[3, j]
-                g4 += G * W[4, j]
-                gs += G * (dx_[j] - dy_[j])
+            u, v = int(px[i]) - u0, int(py[i]) - v0
         else:
-            for j in range(m):
-                dx, dy = X[j] - px[i], Y[j] - py[i]
-                zx, zy = dx * inv_sg, dy * inv_sg
-                ex, ey = exp_neg_half(zx * zx), exp_neg_half(zy * zy)
-                F += _normal_cdf(zx, ex) * ey * Yp[j]
-                G = ex * ey
-                g0 += G * W[0, j]
-                g1 += G * W[1, j]
-                g2 += G * W[2, j]
-                g3 += G * W[3, j]
-                g4 += G * W[4, j]
-                gs += G * (dx * Yp[j] - dy * Xp[j])
+            _column_factors(X, Yp, px[i], inv_sg, EX[0], PY[0], DX[0])
+            _row_factors(Y, Xp, py[i], inv_sg, EY[0], DY[0])
+        ex, phi, dx, ey, dy = EX[u], PY[u], DX[u], EY[v], DY[v]
+        F = g0 = g1 = g2 = g3 = g4 = gs = 0.0
+        for j in range(m):
+            F += phi[j] * ey[j]
+            G = ex[j] * ey[j]
+            g0 += G * W[0, j]
+            g1 += G * W[1, j]
+            g2 += G * W[2, j]
+            g3 += G * W[3, j]
+            g4 += G * W[4, j]
+            gs += G * (dx[j] - dy[j])
         F *= f_scale
         model = B + C * F
         live = 1.0 if lo < model < hi else 0.0
