@@ -63,6 +63,34 @@ def test_unique_pixels_is_numpys_unique_rows(points, spread, copies):
     assert got.shape == expected.shape and (got == expected).all()
 
 
+@settings(max_examples=300, deadline=None)
+@given(st.integers(1, 40), st.integers(1, 40), st.integers(0, 5), st.sampled_from(["noise", "ellipse", "full", "empty"]),
+       st.floats(0.0, 1.0), st.booleans(), st.integers(0, 2**32 - 1))
+def test_the_edge_zone_is_its_definition(h, w, band, kind, fill, fortran, seed):
+    """`edges._zone` (separable OR and AND over padded bytes) against its definition, window by window:
+    within ``band`` (Chebyshev) of both a mask pixel and a non-mask pixel of the ROI. Masks of noise, of an
+    ellipse (the image stage's), full and empty; bands wider than the ROI; column-major masks."""
+    from circlepose.edges import _zone
+
+    rng = np.random.default_rng(seed)
+    if kind == "noise":
+        mask = rng.random((h, w)) < fill
+    elif kind == "ellipse":
+        y, x = np.mgrid[0:h, 0:w]
+        mask = (x - fill * w) ** 2 / rng.uniform(0.5, 300) + (y - rng.uniform(0, h)) ** 2 / rng.uniform(0.5, 300) < 1
+    else:
+        mask = np.full((h, w), kind == "full")
+    if fortran:
+        mask = np.asfortranarray(mask)
+    expected = np.zeros((h, w), bool)
+    for v in range(h):
+        for u in range(w):
+            window = mask[max(v - band, 0):v + band + 1, max(u - band, 0):u + band + 1]
+            expected[v, u] = window.any() and not window.all()
+    got = _zone(mask, band)
+    assert got.dtype == np.bool_ and got.shape == (h, w) and np.array_equal(got, expected)
+
+
 def _step(theta, offset, s, size=60, dark=40.0, contrast=160.0):
     """A straight edge through the image's middle, normal ``(cos theta, sin theta)`` (dark to bright) and
     ``offset`` px along it, blurred by a Gaussian of ``s`` (point-sampled: the gradient of a Gaussian profile,

@@ -109,49 +109,62 @@ def gradient_roi(I, v0, v1, u0, u1, g0, g1):
 
     Written out (OpenCV's sepFilter2D does this filter well) because a
     blob's box is small: two filter calls on a padded crop cost about 1.4x
-    this one pass, which folds the symmetric and antisymmetric taps and
-    keeps every loop over a row vectorised (rows as slices, so that no index
-    can wrap).
+    this one pass, which folds the symmetric and antisymmetric taps. The
+    box and ``r`` pixels round it are copied into one flat array, a row
+    after another, so that each tap is one long loop over all of them,
+    which vectorises (the last ``2 r`` of each row are filtered across into
+    the next and dropped). Loops a row long cost more in their setting up
+    than in their arithmetic, and a loop that indexes a 2-D array with
+    signed indices runs a pixel at a time: both cost this filter 1.6x on
+    bench_ellipses.py's blobs.
     """
     H, W = I.shape
     r = g0.shape[0] // 2
     h, w = v1 - v0, u1 - u0
-    wp = w + 2 * r
-    row = np.empty(wp, np.float32)
-    S = np.empty((h + 2 * r, w), np.float32)  # along the rows: smoothed, and differentiated
-    D = np.empty((h + 2 * r, w), np.float32)
+    wp, hp = w + 2 * r, h + 2 * r
+    n, m = hp * wp, h * wp
+    P = np.zeros(n + 2 * r, np.float32)  # (2 r past the end: the last row's dropped outputs read there)
     lo, hi = max(u0 - r, 0), min(u1 + r, W)
-    for j in range(h + 2 * r):
-        yy = min(max(v0 - r + j, 0), H - 1)
-        row[lo - (u0 - r):hi - (u0 - r)] = I[yy, lo:hi]
-        for x in range(lo - (u0 - r)):
-            row[x] = I[yy, 0]
-        for x in range(hi - (u0 - r), wp):
-            row[x] = I[yy, W - 1]
-        Sj, Dj, rc = S[j], D[j], row[r:r + w]
-        for x in range(w):
-            Sj[x] = g0[r] * rc[x]
-            Dj[x] = 0.0
-        for k in range(1, r + 1):
-            a, b = g0[r + k], g1[r + k]
-            rp, rm = row[r + k:r + k + w], row[r - k:r - k + w]
-            for x in range(w):
-                Sj[x] += a * (rp[x] + rm[x])
-                Dj[x] += b * (rp[x] - rm[x])
-    gx = np.empty((h, w), np.float32)
-    gy = np.empty((h, w), np.float32)
+    for j in range(hp):
+        row = I[min(max(v0 - r + j, 0), H - 1)]
+        o = j * wp - (u0 - r)  # P's index of the row's pixel 0
+        uo, ulo = np.uint64(o + lo), np.uint64(lo)
+        for x in range(np.uint64(hi - lo)):
+            P[uo + x] = row[ulo + x]
+        for x in range(u0 - r, lo):
+            P[o + x] = row[0]
+        for x in range(hi, u1 + r):
+            P[o + x] = row[W - 1]
+    S, D = np.empty(n, np.float32), np.empty(n, np.float32)  # along the rows: smoothed, and differentiated
+    Pc = P[r:r + n]
+    for i in range(n):
+        S[i] = g0[r] * Pc[i]
+        D[i] = 0.0
+    for k in range(1, r + 1):
+        a, b = g0[r + k], g1[r + k]
+        Pp, Pm = P[r + k:r + k + n], P[r - k:r - k + n]
+        for i in range(n):
+            S[i] += a * (Pp[i] + Pm[i])
+            D[i] += b * (Pp[i] - Pm[i])
+    GX, GY = np.empty(m, np.float32), np.empty(m, np.float32)  # then down the columns
+    Dc = D[r * wp:r * wp + m]
+    for i in range(m):
+        GX[i] = g0[r] * Dc[i]
+        GY[i] = 0.0
+    for k in range(1, r + 1):
+        a, b = g0[r + k], g1[r + k]
+        p, q = (r + k) * wp, (r - k) * wp
+        Dp, Dm, Sp, Sm = D[p:p + m], D[q:q + m], S[p:p + m], S[q:q + m]
+        for i in range(m):
+            GX[i] += a * (Dp[i] + Dm[i])
+            GY[i] += b * (Sp[i] - Sm[i])
+    gx, gy = np.empty(h * w, np.float32), np.empty(h * w, np.float32)
     for y in range(h):
-        gxy, gyy, Dc = gx[y], gy[y], D[y + r]
-        for x in range(w):
-            gxy[x] = g0[r] * Dc[x]
-            gyy[x] = 0.0
-        for k in range(1, r + 1):
-            a, b = g0[r + k], g1[r + k]
-            Dp, Dm, Sp, Sm = D[y + r + k], D[y + r - k], S[y + r + k], S[y + r - k]
-            for x in range(w):
-                gxy[x] += a * (Dp[x] + Dm[x])
-                gyy[x] += b * (Sp[x] - Sm[x])
-    return gx, gy
+        s, o = np.uint64(y * wp), np.uint64(y * w)
+        for x in range(np.uint64(w)):
+            gx[o + x] = GX[s + x]
+            gy[o + x] = GY[s + x]
+    return gx.reshape(h, w), gy.reshape(h, w)
 
 
 def image_gradient(image, sigma_grad=1.0, roi=None):
@@ -165,27 +178,45 @@ def image_gradient(image, sigma_grad=1.0, roi=None):
 
 @numba.njit(cache=True)
 def _zone(mask, band):
-    """Pixels within ``band`` (Chebyshev) of both a mask pixel and a non-mask pixel of the ROI (box sums)."""
+    """Pixels within ``band`` (Chebyshev) of both a mask pixel and a non-mask pixel of the ROI.
+
+    The square window is separable: "some mask pixel" is an OR along the
+    rows, then down the columns; "some non-mask pixel" the negation of an
+    AND. Each is a few long loops over flat bytes, one per offset in the
+    window, which vectorise: rows padded by ``band`` (0 for the OR, 1 for
+    the AND: the ROI's outside is neither) and unsigned offsets, since a
+    loop indexing a 2-D bool array runs a pixel at a time (the box sums this
+    replaced, 2.4x slower on bench_ellipses.py's blobs, did).
+    """
     H, W = mask.shape
-    rows = np.zeros((H + 1, W), np.int32)  # cumulative down the columns of the row-window counts
-    total = np.zeros((H + 1, W), np.int32)
-    prefix = np.zeros(W + 1, np.int32)
+    Wp = W + 2 * band
+    n = H * Wp
+    m8 = np.ascontiguousarray(mask).reshape(H * W).view(np.uint8)
+    uW = np.uint64(W)
+    pa, pl = np.zeros(n + 2 * band, np.uint8), np.ones(n + 2 * band, np.uint8)
     for y in range(H):
-        acc = 0  # in a register: a chain through memory costs several times more
-        for x in range(W):
-            acc += mask[y, x]
-            prefix[x + 1] = acc
-        for x in range(W):
-            x0, x1 = max(x - band, 0), min(x + band + 1, W)
-            rows[y + 1, x] = rows[y, x] + prefix[x1] - prefix[x0]
-            total[y + 1, x] = total[y, x] + x1 - x0
-    zone = np.zeros((H, W), np.bool_)
+        s, o = np.uint64(y * W), np.uint64(y * Wp + band)
+        for x in range(uW):
+            pa[o + x] = pl[o + x] = m8[s + x]
+    ra, rl = np.zeros(n + 2 * band * Wp, np.uint8), np.ones(n + 2 * band * Wp, np.uint8)
+    ua, ul = ra[band * Wp:band * Wp + n], rl[band * Wp:band * Wp + n]  # (the first and last band rows: padding)
+    for k in range(2 * band + 1):
+        sa, sl = pa[k:k + n], pl[k:k + n]
+        for i in range(n):
+            ua[i] |= sa[i]
+            ul[i] &= sl[i]
+    za, zl = np.zeros(n, np.uint8), np.ones(n, np.uint8)
+    for k in range(2 * band + 1):
+        sa, sl = ra[k * Wp:k * Wp + n], rl[k * Wp:k * Wp + n]
+        for i in range(n):
+            za[i] |= sa[i]
+            zl[i] &= sl[i]
+    zone = np.empty(H * W, np.uint8)
     for y in range(H):
-        y0, y1 = max(y - band, 0), min(y + band + 1, H)
-        for x in range(W):
-            c = rows[y1, x] - rows[y0, x]
-            zone[y, x] = 0 < c < total[y1, x] - total[y0, x]
-    return zone
+        s, o = np.uint64(y * Wp), np.uint64(y * W)
+        for x in range(uW):
+            zone[o + x] = za[s + x] & ~zl[s + x]
+    return zone.view(np.bool_).reshape(H, W)
 
 
 @numba.njit(cache=True, nogil=True)
