@@ -297,21 +297,25 @@ def _blob_stats(img, labels, k, V0, V1, U0, U1, levels):
     Compiled: per-blob numpy calls cost more than labelling the frame.
     """
     h, w = V1 - V0, U1 - U0
-    mine = np.empty((h, w), np.bool_)
-    padded = np.zeros((h + 4, w + 4), np.uint8)  # mine, 2 pixels of nothing round it
+    wp = w + 4
+    # Flat bytes and unsigned offsets: an index that may be negative (an offset plus the loop's) takes numba's
+    # wrap-around test at each pixel, which keeps a loop from vectorising (1.4-1.6x on the blobs' statistics).
+    mine = np.empty(h * w, np.uint8)
+    padded = np.zeros((h + 4) * wp + 4, np.uint8)  # mine, 2 pixels of nothing round it (+4: the last reads)
     # The moments' sums in integers: exact, and no chain of dependent float adds to wait on.
     n, su, sv, suu, suv, svv = 0, 0, 0, 0, 0, 0
+    label = np.int32(k)  # (OpenCV's labels)
     for y in range(h):
+        row = labels[V0 + y]
+        o, op = np.uint64(y * w), np.uint64((y + 2) * wp + 2)
         rn, ru, ruu = 0, 0, 0
-        row = padded[y + 2]
-        for x in range(w):
-            m = labels[V0 + y, U0 + x] == k
-            mine[y, x] = m
-            row[x + 2] = m
-            f = np.int64(m)
+        for x in range(np.uint64(w)):
+            m = np.uint8(row[np.uint64(U0) + x] == label)
+            mine[o + x] = padded[op + x] = m
+            f, xi = np.int64(m), np.int64(x)
             rn += f
-            ru += f * x
-            ruu += f * x * x
+            ru += f * xi
+            ruu += f * xi * xi
         n += rn
         su += ru
         sv += rn * y
@@ -320,33 +324,36 @@ def _blob_stats(img, labels, k, V0, V1, U0, U1, levels):
         svv += rn * y * y
     n, su, sv, suu, suv, svv = float(n), float(su), float(sv), float(suu), float(suv), float(svv)
     cu, cv = su / n, sv / n
-    # Along the rows (any of 5, all of 3), then down the columns: branch-free loops, which vectorise.
-    any5, all3 = np.empty((h + 4, w), np.uint8), np.empty((h + 4, w), np.uint8)
-    for y in range(h + 4):
-        p = padded[y]
-        for x in range(w):
-            any5[y, x] = p[x] | p[x + 1] | p[x + 2] | p[x + 3] | p[x + 4]
-            all3[y, x] = p[x + 1] & p[x + 2] & p[x + 3]
-    near, core = np.empty((h, w), np.uint8), np.empty((h, w), np.uint8)
-    for y in range(h):
-        for x in range(w):
-            near[y, x] = any5[y, x] | any5[y + 1, x] | any5[y + 2, x] | any5[y + 3, x] | any5[y + 4, x]
-            core[y, x] = all3[y + 1, x] & all3[y + 2, x] & all3[y + 3, x]
+    # Along the padded rows (any of 5, all of 3) at every position, then down the columns: long loops, which
+    # vectorise (the last 4 of each row are across the row's end, and never read).
+    N, M = (h + 4) * wp, h * wp
+    any5, all3 = np.empty(N, np.uint8), np.empty(N, np.uint8)
+    p0, p1, p2, p3, p4 = padded[:N], padded[1:N + 1], padded[2:N + 2], padded[3:N + 3], padded[4:N + 4]
+    for i in range(N):
+        any5[i] = p0[i] | p1[i] | p2[i] | p3[i] | p4[i]
+        all3[i] = p1[i] & p2[i] & p3[i]
+    near, core = np.empty(M, np.uint8), np.empty(M, np.uint8)
+    a0, a1, a2, a3, a4 = any5[:M], any5[wp:wp + M], any5[2 * wp:2 * wp + M], any5[3 * wp:3 * wp + M], any5[4 * wp:]
+    c1, c2, c3 = all3[wp:wp + M], all3[2 * wp:2 * wp + M], all3[3 * wp:3 * wp + M]
+    for i in range(M):
+        near[i] = a0[i] | a1[i] | a2[i] | a3[i] | a4[i]
+        core[i] = c1[i] & c2[i] & c3[i]
     stride = 2 if n > 400 else 1
     inner = np.empty(h * w)
     ring = np.empty(h * w)
     nc = nr = 0
     for y in range(0, h, stride):
+        irow, lrow = img[V0 + y], labels[V0 + y]
         for x in range(0, w, stride):
-            Y, X = V0 + y, U0 + x
-            if core[y, x]:
-                inner[nc] = img[Y, X]
+            i = y * wp + x
+            if core[i]:
+                inner[nc] = irow[U0 + x]
                 nc += 1
-            elif near[y, x] and not mine[y, x] and labels[Y, X] == 0:
-                ring[nr] = img[Y, X]
+            elif near[i] and not mine[y * w + x] and lrow[U0 + x] == 0:
+                ring[nr] = irow[U0 + x]
                 nr += 1
     return (cu + U0, cv + V0, suu / n - cu * cu, suv / n - cu * cv, svv / n - cv * cv, _median(inner[:nc], levels),
-            _median(ring[:nr], levels), mine)
+            _median(ring[:nr], levels), mine.view(np.bool_).reshape(h, w))
 
 
 @numba.njit(cache=True)

@@ -113,10 +113,10 @@ def gradient_roi(I, v0, v1, u0, u1, g0, g1):
     box and ``r`` pixels round it are copied into one flat array, a row
     after another, so that each tap is one long loop over all of them,
     which vectorises (the last ``2 r`` of each row are filtered across into
-    the next and dropped). Loops a row long cost more in their setting up
-    than in their arithmetic, and a loop that indexes a 2-D array with
-    signed indices runs a pixel at a time: both cost this filter 1.6x on
-    bench_ellipses.py's blobs.
+    the next and dropped); the copy's offsets are unsigned, since an index
+    that may be negative takes numba's wrap-around test at each pixel, which
+    keeps a loop from vectorising. Row-long loops and the copy through
+    signed offsets cost this filter 1.4x on bench_ellipses.py's blobs.
     """
     H, W = I.shape
     r = g0.shape[0] // 2
@@ -183,10 +183,10 @@ def _zone(mask, band):
     The square window is separable: "some mask pixel" is an OR along the
     rows, then down the columns; "some non-mask pixel" the negation of an
     AND. Each is a few long loops over flat bytes, one per offset in the
-    window, which vectorise: rows padded by ``band`` (0 for the OR, 1 for
-    the AND: the ROI's outside is neither) and unsigned offsets, since a
-    loop indexing a 2-D bool array runs a pixel at a time (the box sums this
-    replaced, 2.4x slower on bench_ellipses.py's blobs, did).
+    window, which vectorise 32 pixels at a time: rows padded by ``band`` (0
+    for the OR, 1 for the AND: the ROI's outside is neither). The box sums
+    it replaced, through a running sum along each row, went a pixel at a
+    time: 2.4x slower on bench_ellipses.py's blobs.
     """
     H, W = mask.shape
     Wp = W + 2 * band
