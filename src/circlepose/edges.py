@@ -123,7 +123,8 @@ def gradient_roi(I, v0, v1, u0, u1, g0, g1):
     h, w = v1 - v0, u1 - u0
     wp, hp = w + 2 * r, h + 2 * r
     n, m = hp * wp, h * wp
-    P = np.zeros(n + 2 * r, np.float32)  # (2 r past the end: the last row's dropped outputs read there)
+    P = np.empty(n + 2 * r, np.float32)
+    P[n:] = 0.0  # (2 r past the end: the last row's dropped outputs read there)
     lo, hi = max(u0 - r, 0), min(u1 + r, W)
     for j in range(hp):
         row = I[min(max(v0 - r + j, 0), H - 1)]
