@@ -5,8 +5,8 @@ import pytest
 from hypothesis import assume, given
 from hypothesis import strategies as st
 
-from circlepose.conics import (ConicKind, classify_conic, conic_to_ellipse, conic_to_matrix, ellipse_to_conic,
-                               matrix_to_conic, normalize_conic, transform_conic)
+from circlepose.conics import (ConicKind, classify_conic, conic_to_ellipse, conic_to_ellipse_params, conic_to_matrix,
+                               ellipse_to_conic, matrix_to_conic, normalize_conic, transform_conic)
 
 
 @given(st.floats(-100, 100), st.floats(-100, 100), st.floats(0.1, 50), st.floats(0.01, 1.0), st.floats(0, 179.99))
@@ -48,6 +48,27 @@ def test_a_small_ellipse_far_from_the_origin_is_one(x0, y0, a, ratio, angle):
     rtol = 1e-12 + 64 * np.finfo(float).eps * cond
     np.testing.assert_allclose(e.center, [x0, y0], atol=rtol * (1 + abs(x0) + abs(y0) + a))
     np.testing.assert_allclose(e.semi_axes, [a, b], rtol=rtol)
+
+
+@given(st.floats(-100, 100), st.floats(-100, 100), st.floats(0.1, 50), st.floats(0.01, 1.0), st.floats(0, 179.99))
+def test_the_compiled_reading_of_one_conic_is_conic_to_ellipses(x0, y0, a, ratio, angle):
+    """`conic_to_ellipse_params` (compiled, for one conic) reads an ellipse as `conic_to_ellipse` does, from the
+    same elementwise terms: the same centre and semi-axes, the same axis modulo 180 degrees."""
+    conic = ellipse_to_conic([x0, y0], [a, a * ratio], angle)
+    e, q = conic_to_ellipse(conic), conic_to_ellipse_params(*conic)
+    assume(np.isfinite(e.center).all())  # (beyond the coefficients' precision, `classify_conic` says degenerate)
+    # (`conic_to_ellipse` normalises again, an ulp's change, which the reading grows as the round trip's condition)
+    cond = ((1 + abs(x0) + abs(y0) + a) / (a * ratio)) ** 2 / ratio
+    tol = 64 * np.finfo(float).eps * cond
+    np.testing.assert_allclose(q[:2], e.center, rtol=0, atol=tol * (1 + abs(x0) + abs(y0) + a))
+    np.testing.assert_allclose(q[2:4], e.semi_axes, rtol=tol)
+    if ratio < 0.999:
+        assert abs(np.sin(q[4] - np.radians(e.angle_deg))) < 1e-12 + tol / (1 - ratio)
+
+
+def test_the_compiled_reading_of_no_ellipse_is_nan():
+    for conic in ([1, 0, -1, 0, 0, -1], [1, 0, 1, 0, 0, 1], [1, 2, 1, 3, 4, 5], [1, 0, 1, 0, 0, 0]):
+        assert np.isnan(conic_to_ellipse_params(*map(float, conic))).all(), conic
 
 
 def test_matrix_round_trip_and_batch():

@@ -27,6 +27,7 @@ __all__ = [
     "ellipse_params_to_conic",
     "classify_conic",
     "conic_to_ellipse",
+    "conic_to_ellipse_params",
     "conic_to_matrix",
     "ellipse_to_conic",
     "matrix_to_conic",
@@ -107,22 +108,34 @@ def normalize_conic(coeffs) -> np.ndarray:
     return np.where(ok, c * sign / np.where(ok, norm, 1.0), c)
 
 
+def _ellipse_terms(A, B, C, D, E, F):
+    """For conic coefficients with ``A + C >= 0``, elementwise (floats and arrays alike; compiled for one conic
+    in `conic_to_ellipse_params`): the upper-left 2x2 block's eigenvalues ``(lam_big, lam_small)`` and
+    determinant, the centre ``(x0, y0)``, the conic's value there, and the real ellipse's semi-axes ``(a, b)``
+    and the larger eigenvalue's direction ``0.5 atan2(B, A - C)`` (the major axis is across it). Where there is
+    no centre (``det2 = 0``) or no real ellipse these are inf or NaN: the callers choose."""
+    lam_big = 0.5 * (A + C) + np.hypot(0.5 * (A - C), 0.5 * B)
+    # The 2x2 block's determinant as A C - B^2 / 4, which cancels to 5-10x fewer bits than (mean - mu) lam_big
+    # (measured against exact fractions on 3000 ellipses of axis ratios down to 1e-4).
+    det2 = A * C - 0.25 * B * B
+    lam_small = det2 / lam_big
+    x0 = (B * E - 2 * C * D) / (4 * det2)
+    y0 = (B * D - 2 * A * E) / (4 * det2)
+    value = F + 0.5 * (D * x0 + E * y0)  # (the gradient vanishes at the centre)
+    return (lam_big, lam_small, det2, x0, y0, value, np.sqrt(-value / lam_small), np.sqrt(-value / lam_big),
+            0.5 * np.arctan2(B, A - C))
+
+
 def _central_form(c):
     """For unit-norm conics ``c`` (..., 6) with ``A + C >= 0``: the upper-left 2x2 block's eigenvalues
     ``(lam_big, lam_small)`` and determinant, the centre ``(x0, y0)`` (0 where there is none), the conic's
     value there and that value's rounding (``eps`` of the terms it cancels from)."""
     A, B, C, D, E, F = np.moveaxis(c, -1, 0)
-    mean = 0.5 * (A + C)
-    mu = np.hypot(0.5 * (A - C), 0.5 * B)
-    lam_big = mean + mu
-    # The 2x2 block's determinant as A C - B^2 / 4, which cancels to 5-10x fewer bits than (mean - mu) lam_big
-    # (measured against exact fractions on 3000 ellipses of axis ratios down to 1e-4).
-    det2 = A * C - 0.25 * B * B
     with np.errstate(divide="ignore", invalid="ignore"):
-        lam_small = np.where(lam_big > 0, det2 / lam_big, 0.0)
-        x0 = np.where(det2 != 0, (B * E - 2 * C * D) / (4 * det2), 0.0)
-        y0 = np.where(det2 != 0, (B * D - 2 * A * E) / (4 * det2), 0.0)
-    value = F + 0.5 * (D * x0 + E * y0)  # (the gradient vanishes at the centre)
+        lam_big, lam_small, det2, x0, y0, value, _, _, _ = _ellipse_terms(A, B, C, D, E, F)
+    lam_small = np.where(lam_big > 0, lam_small, 0.0)
+    central = det2 != 0
+    x0, y0, value = np.where(central, x0, 0.0), np.where(central, y0, 0.0), np.where(central, value, F)
     rounding = np.finfo(float).eps * (np.abs(F) + 0.5 * (np.abs(D * x0) + np.abs(E * y0)))
     return lam_big, lam_small, det2, x0, y0, value, rounding
 
@@ -174,13 +187,9 @@ def conic_to_ellipse(coeffs) -> Ellipse:
     c = as_conic_coefficients(coeffs)
     kind = classify_conic(c)
     c = normalize_conic(np.where((kind == ConicKind.REAL_ELLIPSE)[..., None], c, np.array([1, 0, 1, 0, 0, -1.0])))
-    lam_big, lam_small, _, x0, y0, value, _ = _central_form(c)
-    a = np.sqrt(-value / lam_small)
-    b = np.sqrt(-value / lam_big)
     A, B, C = c[..., 0], c[..., 1], c[..., 2]
-    # The eigenvector of the larger eigenvalue is at 0.5 atan2(B, A - C);
-    # the major axis is perpendicular to it.
-    angle = np.degrees(0.5 * np.arctan2(B, A - C)) + 90.0
+    *_, x0, y0, _, a, b, across = _ellipse_terms(*np.moveaxis(c, -1, 0))
+    angle = np.degrees(across) + 90.0  # (the major axis is across the larger eigenvalue's direction)
     angle = np.where((A == C) & (B == 0), 0.0, np.mod(angle, 180.0))
     bad = kind != ConicKind.REAL_ELLIPSE
     nan = np.nan
@@ -221,6 +230,20 @@ def ellipse_params_to_conic(q) -> np.ndarray:
     c = _coefficients(q[0], q[1], q[2], q[3], math.cos(q[4]), math.sin(q[4]))
     norm = math.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2] + c[3] * c[3] + c[4] * c[4] + c[5] * c[5])
     return np.array(c) / norm
+
+
+_ellipse_terms_c = numba.njit(cache=True, inline="always", error_model="numpy")(_ellipse_terms)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def conic_to_ellipse_params(A, B, C, D, E, F) -> np.ndarray:
+    """`conic_to_ellipse` of one conic with ``A + C > 0``, compiled: ``(xc, yc, a, b, angle_rad)`` (the inverse
+    of `ellipse_params_to_conic`), NaN where it is no real ellipse. Its kind is read off the signs alone, not
+    with `classify_conic`'s tolerances: for a fit's start (`fit.algebraic_start`), whose fit has its own tests."""
+    _, _, det2, x0, y0, value, a, b, across = _ellipse_terms_c(A, B, C, D, E, F)
+    if not (det2 > 0 and value < 0):
+        return np.full(5, np.nan)
+    return np.array([x0, y0, a, b, across + 0.5 * math.pi])
 
 
 NODE_SPACING = 0.8  # `blur_nodes`' spacing along the ellipse, in blur sigmas

@@ -46,7 +46,7 @@ import math
 import numba
 import numpy as np
 
-from .conics import conic_to_ellipse, ellipse_params_to_conic, transform_conic
+from .conics import conic_to_ellipse, conic_to_ellipse_params, ellipse_params_to_conic, transform_conic
 
 __all__ = ["EllipseFit", "correlated_covariance", "fit_ellipse", "fit_ellipses", "taubin_conic"]
 
@@ -291,7 +291,8 @@ FAST = {"nsz", "arcp", "contract", "afn", "reassoc"}
 def algebraic_start(px, py):
     """A start for `fit_core` from the points ``(px, py)``, compiled: ``(xc, yc, a, b, angle)`` of the conic
     with ``A + C = 1`` nearest them in algebraic distance, on centred and scaled points; NaN where it is no
-    ellipse (or the points fix no conic). ``A + C`` is invariant under rotation and never 0 on an ellipse.
+    ellipse (or the points fix no conic; read by `conics.conic_to_ellipse_params`). ``A + C`` is invariant
+    under rotation and never 0 on an ellipse.
 
     For the image stage's edge points all round a blob: a start from which the orthogonal-distance fit
     settles at its first step, where the blob's moments ellipse, a few hundredths of a pixel off, takes a
@@ -343,22 +344,8 @@ def algebraic_start(px, py):
     if L.shape[0] == 0:
         return nan
     u, B, D, E, F = cholesky_solve(L, r)
-    # `conics.conic_to_ellipse`'s reading (`conics._central_form`: numpy, batched), for one conic, compiled.
-    A, C = 0.5 * (1.0 + u), 0.5 * (1.0 - u)
-    det2 = A * C - 0.25 * B * B
-    if not det2 > 0:
-        return nan
-    x0, y0 = (B * E - 2.0 * C * D) / (4.0 * det2), (B * D - 2.0 * A * E) / (4.0 * det2)
-    value = F + 0.5 * (D * x0 + E * y0)  # the conic at its centre
-    big = 0.5 + math.hypot(0.5 * (A - C), 0.5 * B)  # the eigenvalues of [[A, B/2], [B/2, C]] (A + C = 1)
-    small = det2 / big  # (not 0.5 - hypot: it cancels)
-    if not value < 0:
-        return nan
-    out = np.empty(5)
-    out[0], out[1] = mx + scale * x0, my + scale * y0
-    out[2], out[3] = scale * math.sqrt(-value / small), scale * math.sqrt(-value / big)
-    out[4] = 0.5 * math.atan2(B, A - C) + 0.5 * math.pi  # the major axis: across the larger eigenvalue's vector
-    return out
+    q = conic_to_ellipse_params(0.5 * (1.0 + u), B, 0.5 * (1.0 - u), D, E, F)
+    return np.array([mx + scale * q[0], my + scale * q[1], scale * q[2], scale * q[3], q[4]])
 
 
 @numba.njit(cache=True, error_model="numpy", fastmath=FAST)

@@ -344,6 +344,14 @@ def _move_residuals(J, r, step):
             r[i] += J[m, i] * t
 
 
+@numba.njit(cache=True, inline="always")
+def _edge_clipped(q, lo, hi):
+    """Whether the fit ``q``'s edge, where the light crosses its mid-level ``B + C / 2``, lies beyond a level
+    where the camera clipped (``lo``, ``hi``); False where the levels are not finite."""
+    mid = q[5] + 0.5 * q[6]
+    return math.isfinite(mid) and not lo < mid < hi
+
+
 @numba.njit(cache=True, error_model="numpy")
 def _grey_lm(px, py, vals, q, max_iter, lo, hi, reach, exact=False):
     """Levenberg-Marquardt on the grey-level model; returns ``(q, residuals, J, J J^T, converged)`` (the
@@ -426,7 +434,7 @@ def _grey_lm(px, py, vals, q, max_iter, lo, hi, reach, exact=False):
                 return q, r, J, H, True
             if c2 < cost:
                 if (ellipse_move(q0, q2 - q0) > reach or min(q2[2], q2[3]) < LINE_SIGMAS * q2[7]
-                        or not lo < q2[5] + 0.5 * q2[6] < hi):
+                        or _edge_clipped(q2, lo, hi)):
                     return q2, r, J, H, False
                 crept = cost - c2 <= tiny * cost
                 q, cost = q2, c2
@@ -660,7 +668,7 @@ def grey_solve(px, py, vals, q0, lo=-np.inf, hi=np.inf, reach=np.inf):
     q, r, J, H, converged = _grey_lm(px, py, vals, q0, 100, lo, hi, reach)
     if converged and needs_exact(q, n):  # from the local model's fit, which is close: a step or two
         q, r, J, H, converged = _grey_lm(px, py, vals, q, 100, lo, hi, reach, True)
-    if math.isfinite(q[5] + q[6]) and not lo < q[5] + 0.5 * q[6] < hi:  # (where `_grey_lm` stops unconverged too)
+    if _edge_clipped(q, lo, hi):  # (where `_grey_lm` stops unconverged too)
         return q0, np.full((5, 5), np.inf), r, CLIPPED_EDGE
     if not (converged and np.all(np.isfinite(q)) and q[2] > 0 and q[3] > 0 and q[7] > 0):
         return q0, np.full((5, 5), np.inf), r, NOT_CONVERGED
