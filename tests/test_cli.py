@@ -356,12 +356,14 @@ def test_ellipses_and_locate_on_several_images(tmp_path, capsys):
     assert "--second goes with one IMAGE" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("setup,msg", [("missing", "no such file"), ("corrupt", "corrupt"), ("badcam", "camera file"),
+@pytest.mark.parametrize("setup,msg", [("missing", "no such file"), ("corrupt", "corrupt"),
+                                       # (a PNG's signature, then rubbish: OpenCV's decoder logs it on stderr)
+                                       ("broken_png", "corrupt"), ("badcam", "camera file"),
                                        ("halcon", "Poly1 is HALCON's parameter of the polynomial model"),
                                        ("directory", "not a file"),
                                        # (only the first page was read, and nothing said)
                                        ("pages", "x.tif has 3 pages: give one page a file")])
-def test_ellipses_bad_input(tmp_path, capsys, setup, msg):
+def test_ellipses_bad_input(tmp_path, capfd, setup, msg):
     img = tmp_path / ("x.tif" if setup == "pages" else "x.png")
     args = ["ellipses", str(img)]
     if setup == "pages":
@@ -373,6 +375,8 @@ def test_ellipses_bad_input(tmp_path, capsys, setup, msg):
         img.mkdir()
     if setup == "corrupt":
         img.write_bytes(b"not a png")
+    if setup == "broken_png":
+        img.write_bytes(b"\x89PNG\r\n\x1a\nrubbish")
     if setup in ("badcam", "halcon"):
         import cv2
 
@@ -383,7 +387,7 @@ def test_ellipses_bad_input(tmp_path, capsys, setup, msg):
         cam.write_text('{"model": "tsai"}' if setup == "badcam" else halcon_cam_par(Poly1=0.1))
         args += ["--camera", str(cam)]
     assert main(args) == 2
-    err = capsys.readouterr().err
+    err = capfd.readouterr().err  # (the file descriptor's: OpenCV's own logging included)
     assert msg in err and len(err.strip().splitlines()) == 1
 
 

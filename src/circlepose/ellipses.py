@@ -92,13 +92,19 @@ def read_image(path) -> np.ndarray:
 
     if not os.path.isfile(path):
         raise ImageError(f"cannot read image {path}: " + ("not a file" if os.path.exists(path) else "no such file"))
-    img = cv2.imread(os.fspath(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise ImageError(f"cannot read image {path}: not an image file or corrupt")
+    # OpenCV logs its decoders' complaints on stderr: the error below says it once, in one line.
+    level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
     try:
-        pages = cv2.imcount(os.fspath(path))
-    except cv2.error:
-        pages = 1
+        img = cv2.imread(os.fspath(path), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise ImageError(f"cannot read image {path}: not an image file or corrupt")
+        try:
+            pages = cv2.imcount(os.fspath(path))
+        except cv2.error:
+            pages = 1
+    finally:
+        cv2.utils.logging.setLogLevel(level)
     if pages > 1:  # (imread gives the first page alone, and a stack's other frames would be left out unsaid)
         raise ImageError(f"image {path} has {pages} pages: give one page a file (e.g. cv2.imreadmulti, then "
                          "cv2.imwrite each)")
