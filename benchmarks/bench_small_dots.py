@@ -111,23 +111,30 @@ def edge_fit_sweep():
     print(f"noisy 4.5 px dot as above, edge fit: {noisy_dot(refine='none')}")
 
 
+NOISY_RENDERS = 300  # the RMS of error / std over n renders has a standard error of 1 / sqrt(2 n): 4% here
+
+
 def noisy_dot(**kw):
-    """A 4.5 px dot 60 degrees oblique, PSF 1.2 px, noise 1 grey level at contrast 170 (in 8-bit units), 60
-    renders through `find_ellipses(**kw)`: its semi-axes' bias and the honesty of its ``center_std_px``."""
+    """A 4.5 px dot 60 degrees oblique, PSF 1.2 px, noise 1 grey level at contrast 170 (in 8-bit units),
+    `NOISY_RENDERS` renders through `find_ellipses(**kw)`: its semi-axes' bias and the honesty of its
+    ``center_std_px``. (With 60 renders, as before, the honesty read 1.16 / 1.19 where 400 others give
+    0.97 / 1.11.)"""
     z, errs = [], []
-    for k in range(60):
+    for k in range(NOISY_RENDERS):
         img, true = dot(4.5, 60.0, 1.2, ((k * 0.137) % 1.0, (k * 0.291) % 1.0), noise=256.0, seed=k)
         (rec,) = [f for f in find_ellipses(img, **kw) if "error" not in f]
         z.append((np.array(rec["center"]) - true[:2]) / np.array(rec["center_std_px"]))
         errs.append(np.array(rec["semi_axes"]) - true[2:4])
     z, errs = np.array(z), np.array(errs)
     return (f"semi-axes bias {errs.mean(axis=0).round(4).tolist()} px (std {errs.std(axis=0).round(4).tolist()}); "
-            f"centre error / center_std_px RMS {np.sqrt(np.mean(z ** 2, axis=0)).round(2).tolist()}")
+            f"centre error / center_std_px RMS {np.sqrt(np.mean(z ** 2, axis=0)).round(2).tolist()} "
+            f"(+- {1 / math.sqrt(2 * len(z)):.2f})")
 
 
 def honesty_and_time():
     """`noisy_dot`'s grey-level fit, and the time of one model evaluation of each kind on its band."""
-    print(f"\nnoisy 4.5 px dot, 60 degrees, PSF 1.2 px, noise 1/170 of the contrast, 60 renders: {noisy_dot()}")
+    print(f"\nnoisy 4.5 px dot, 60 degrees, PSF 1.2 px, noise 1/170 of the contrast, {NOISY_RENDERS} renders: "
+          f"{noisy_dot()}")
     img, _ = dot(4.5, 60.0, 1.2, (0.3, 0.7))
     (rec,) = [f for f in find_ellipses(img) if "error" not in f]
     _, (px, py, vals, q) = local_fit(img, rec)
