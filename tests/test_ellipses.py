@@ -292,6 +292,36 @@ def test_an_image_may_be_its_files_path(tmp_path):
         find_ellipses(str(tmp_path / "nope.png"))
 
 
+def test_reading_images_in_threads_leaves_opencvs_logging_as_it_was(tmp_path):
+    """`ellipses.read_image` silences OpenCV's decoder logs while it reads (a broken file gives one error line,
+    `tests/test_cli.py`), and many threads reading at once, broken files among them, put its level back."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    import cv2
+
+    from circlepose.ellipses import read_image
+
+    good, bad = tmp_path / "good.png", tmp_path / "bad.png"
+    cv2.imwrite(str(good), np.full((20, 30), 128, np.uint8))
+    bad.write_bytes(b"\x89PNG\r\n\x1a\nrubbish")
+
+    def read(k):
+        try:
+            return read_image(good if k % 2 else bad).shape
+        except ImageError as e:
+            return str(e)
+
+    level = cv2.utils.logging.getLogLevel()
+    try:
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_WARNING)
+        with ThreadPoolExecutor(8) as pool:
+            out = list(pool.map(read, range(400)))
+        assert cv2.utils.logging.getLogLevel() == cv2.utils.logging.LOG_LEVEL_WARNING
+    finally:
+        cv2.utils.logging.setLogLevel(level)
+    assert out[1::2] == [(20, 30)] * 200 and all("corrupt" in m for m in out[::2])
+
+
 def test_a_one_channel_image_is_its_grey_levels():
     img, _ = seed_plate(noise=1.0)
     assert find_ellipses(img[..., None]) == find_ellipses(img)  # (was "must be 2-D")

@@ -10,10 +10,12 @@ gives an empty list.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import itertools
 import math
 import os
+import threading
 
 import numba
 import numpy as np
@@ -86,16 +88,37 @@ def linear_image(img, gamma, clip):
     return (top * (img / top) ** gamma).astype(np.float32)
 
 
+_QUIET_LOCK = threading.Lock()
+_quiet = {"readers": 0, "level": None}  # `_opencv_quiet`'s: how many read now, and OpenCV's level before the first
+
+
+@contextlib.contextmanager
+def _opencv_quiet():
+    """OpenCV's logging silenced while images are read, in any number of threads at once, and put back after
+    the last (each reader saving and restoring the level itself could leave it silenced)."""
+    import cv2
+
+    with _QUIET_LOCK:
+        if _quiet["readers"] == 0:
+            _quiet["level"] = cv2.utils.logging.getLogLevel()
+            cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+        _quiet["readers"] += 1
+    try:
+        yield
+    finally:
+        with _QUIET_LOCK:
+            _quiet["readers"] -= 1
+            if _quiet["readers"] == 0:
+                cv2.utils.logging.setLogLevel(_quiet["level"])
+
+
 def read_image(path) -> np.ndarray:
     """Read an image file as grey levels (colour is converted); raises `ImageError`."""
     import cv2
 
     if not os.path.isfile(path):
         raise ImageError(f"cannot read image {path}: " + ("not a file" if os.path.exists(path) else "no such file"))
-    # OpenCV logs its decoders' complaints on stderr: the error below says it once, in one line.
-    level = cv2.utils.logging.getLogLevel()
-    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
-    try:
+    with _opencv_quiet():  # (its decoders' complaints on stderr: the error below says it once, in one line)
         img = cv2.imread(os.fspath(path), cv2.IMREAD_UNCHANGED)
         if img is None:
             raise ImageError(f"cannot read image {path}: not an image file or corrupt")
@@ -103,8 +126,6 @@ def read_image(path) -> np.ndarray:
             pages = cv2.imcount(os.fspath(path))
         except cv2.error:
             pages = 1
-    finally:
-        cv2.utils.logging.setLogLevel(level)
     if pages > 1:  # (imread gives the first page alone, and a stack's other frames would be left out unsaid)
         raise ImageError(f"image {path} has {pages} pages: give one page a file (e.g. cv2.imreadmulti, then "
                          "cv2.imwrite each)")
