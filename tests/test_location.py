@@ -159,6 +159,26 @@ def test_with_a_target_the_radius_sizes_only_the_circles_it_does_not_have():
         assert (err < want) if r == 9.0 else (err > 10.0), (r, err)
 
 
+@given(st.integers(0, 2**32 - 1), st.floats(1e-3, 1e3))
+def test_a_point_triples_pose_is_the_motion_between_congruent_triples(seed, scale):
+    """`location._triple_pose` (compiled) recovers the rigid motion between congruent point triples, of any
+    size and placement, and is NaN for a triple with no plane."""
+    from scipy.spatial.transform import Rotation
+
+    from circlepose.location import _triple_pose
+
+    rng = np.random.default_rng(seed)
+    src = rng.normal(size=(8, 3, 3)) * scale + rng.normal(size=(8, 1, 3)) * 10 * scale
+    R = Rotation.random(8, random_state=seed).as_matrix()
+    t = rng.normal(size=(8, 3)) * 10 * scale
+    dst = np.einsum("mij,mkj->mki", R, src) + t[:, None]
+    src[0, 2] = src[0, 0]  # (p2 on p0: no plane)
+    R_got, t_got = _triple_pose(src, dst)
+    assert np.isnan(R_got[0]).all()
+    np.testing.assert_allclose(R_got[1:], R[1:], atol=1e-7)
+    np.testing.assert_allclose(t_got[1:], t[1:], atol=1e-6 * scale * 100)
+
+
 def test_a_target_that_matches_nothing_says_so():
     img, truth = seed_plate()
     res = locate(img, camera_from_dict(truth["camera"]), target=target_from_dict(

@@ -106,22 +106,43 @@ def _kabsch(src, dst):
     return R, (cd - cs @ np.swapaxes(R, -1, -2))[..., 0, :]
 
 
+@numba.njit(cache=True, error_model="numpy")
 def _triple_pose(src, dst):
     """R, t carrying each point triple ``src`` (m, 3, 3) (rows ``p0, p1, p2``) onto ``dst``'s: ``p0`` onto
     ``p0``, the direction to ``p1`` onto its, and the triple's plane onto its. Where the triples are
     congruent (a hypothesis of `_match_target` on a plane of the target) that is `_kabsch`'s exact fit,
-    without a batched SVD's 3 us a triple; NaN where ``p0, p1, p2`` are collinear."""
-    def frames(p):  # columns: e1 toward p1, e2, e3 toward p2, orthonormal and right-handed
-        e1 = p[:, 1] - p[:, 0]
-        e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
-        e3 = p[:, 2] - p[:, 0]
-        e3 -= np.sum(e3 * e1, axis=1, keepdims=True) * e1
-        e3 /= np.linalg.norm(e3, axis=1, keepdims=True)
-        return np.stack([e1, np.cross(e3, e1), e3], axis=-1)
+    without a batched SVD's 3 us a triple; NaN where ``p0, p1, p2`` are collinear. Compiled: numpy's calls
+    for the 8640 triples of an rct photograph took 2.8 ms, this 0.5."""
+    m = src.shape[0]
+    R, t = np.empty((m, 3, 3)), np.empty((m, 3))
+    Fs, Fd = np.empty((3, 3)), np.empty((3, 3))
+    for h in range(m):
+        _triple_frame(src[h], Fs)
+        _triple_frame(dst[h], Fd)
+        for i in range(3):
+            for j in range(3):
+                R[h, i, j] = Fd[i, 0] * Fs[j, 0] + Fd[i, 1] * Fs[j, 1] + Fd[i, 2] * Fs[j, 2]
+        for i in range(3):
+            t[h, i] = dst[h, 0, i] - (R[h, i, 0] * src[h, 0, 0] + R[h, i, 1] * src[h, 0, 1]
+                                      + R[h, i, 2] * src[h, 0, 2])
+    return R, t
 
-    with np.errstate(invalid="ignore", divide="ignore"):
-        R = frames(dst) @ np.swapaxes(frames(src), -1, -2)
-    return R, dst[:, 0] - np.einsum("mij,mj->mi", R, src[:, 0])
+
+@numba.njit(cache=True, error_model="numpy", inline="always")
+def _triple_frame(p, F):
+    """Into ``F``'s columns: ``e1`` toward ``p[1]`` from ``p[0]``, ``e2``, ``e3`` toward ``p[2]``, orthonormal
+    and right-handed."""
+    e1x, e1y, e1z = p[1, 0] - p[0, 0], p[1, 1] - p[0, 1], p[1, 2] - p[0, 2]
+    k = math.sqrt(e1x * e1x + e1y * e1y + e1z * e1z)
+    e1x, e1y, e1z = e1x / k, e1y / k, e1z / k
+    e3x, e3y, e3z = p[2, 0] - p[0, 0], p[2, 1] - p[0, 1], p[2, 2] - p[0, 2]
+    d = e3x * e1x + e3y * e1y + e3z * e1z
+    e3x, e3y, e3z = e3x - d * e1x, e3y - d * e1y, e3z - d * e1z
+    k = math.sqrt(e3x * e3x + e3y * e3y + e3z * e3z)
+    e3x, e3y, e3z = e3x / k, e3y / k, e3z / k
+    F[0, 0], F[1, 0], F[2, 0] = e1x, e1y, e1z
+    F[0, 1], F[1, 1], F[2, 1] = e3y * e1z - e3z * e1y, e3z * e1x - e3x * e1z, e3x * e1y - e3y * e1x
+    F[0, 2], F[1, 2], F[2, 2] = e3x, e3y, e3z
 
 
 _PNP_SCALE = np.diag([1000.0, 1000.0, 1.0])
@@ -375,9 +396,12 @@ def _match_target(target, centers, normals, valid, prefer=None, sizes=None, faci
         return [-1] * n, [None] * n, None, None, False
     # Each detected circle's ray: its solutions' centres differ along it by a few percent at most.
     ok = valid.any(axis=1)
-    rays = np.full((n, 2), 1e9)  # far from everything where no solution is valid
-    for i in np.nonzero(ok)[0]:
-        rays[i] = np.mean([centers[i, s, :2] / centers[i, s, 2] for s in range(2) if valid[i, s]], axis=0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ray = centers[:, :, :2] / centers[:, :, 2:]  # (n, 2 solutions, 2)
+    # The valid solutions' mean; far from everything where none is valid.
+    rays = np.where(valid.all(axis=1)[:, None], (ray[:, 0] + ray[:, 1]) / 2,
+                    np.where(valid[:, :1], ray[:, 0], ray[:, 1]))
+    rays[~ok] = 1e9
     rays_ok = np.ascontiguousarray(rays[ok])
     size_ok = np.zeros(0) if sizes is None else np.ascontiguousarray(np.asarray(sizes, dtype=float)[ok])
 
@@ -438,15 +462,15 @@ def _match_target(target, centers, normals, valid, prefer=None, sizes=None, faci
             full = scores(R_all, t_all, dist_all)
     # The best dozen distinct hypotheses, each grown to all it explains and scored again: a hypothesis
     # from one pair sees only the circles near it, where a symmetric grid's turns look alike.
-    grown, seen = [], []
+    grown, seen = [], np.empty((12, len(tc), 3))  # (the layouts of those grown, as their hypotheses put them)
     for h in np.argsort(-full, kind="stable").tolist():
         if full[h] < 3 or len(grown) == 12:
             break
         R, t, dist = R_all[h], t_all[h], float(dist_all[h])
         pred = tc @ R.T + t
-        if seen and np.min(np.mean(np.linalg.norm(pred - np.array(seen), axis=2), axis=1)) < 0.5 * dist:
+        if grown and np.min(np.mean(np.linalg.norm(pred - seen[:len(grown)], axis=2), axis=1)) < 0.5 * dist:
             continue
-        seen.append(pred)
+        seen[len(grown)] = pred
         R, t = _grow(tc, rays_ok, R, t, dist)
         grown.append((int(scores(R[None], t[None], [dist])[0]), R, t, dist))
     if not grown:
@@ -459,25 +483,28 @@ def _match_target(target, centers, normals, valid, prefer=None, sizes=None, faci
     pred = tc @ R.T + t
     # Another labelling as good (a symmetric target whose odd circles were not seen): the ids are a guess.
     ambiguous = any(np.mean(np.linalg.norm(tc @ g[1].T + g[2] - pred, axis=1)) > 0.5 * dist for g in best[1:])
-    tn_cam = tn @ R.T
     ids, chosen = [-1] * n, [None] * n
+    if not np.all(pred[:, 2] > 0):
+        return ids, chosen, R, t, ambiguous
+    # Each detected circle's nearest projected target circle, taken within its own projected radius (the
+    # nearer of two detected circles keeps it); of the circle's two solutions, the one whose normal is
+    # nearer the target's there.
+    d = np.linalg.norm(pred[None, :, :2] / pred[None, :, 2:] - rays[:, None], axis=2)  # (n, target circles)
+    near = np.argmin(d, axis=1)
+    d_near = d[np.arange(n), near]
+    alignment = np.abs(np.einsum("nsa,na->ns", normals, tn[near] @ R.T))  # (n, 2 solutions)
     taken = {}
-    for i in range(n):
-        if not valid[i].any() or not np.all(pred[:, 2] > 0):
-            continue
-        # The nearest projected target circle, within its own projected radius; of the circle's two
-        # solutions, the one whose normal is nearer the target's there.
-        d = np.linalg.norm(pred[:, :2] / pred[:, 2:] - rays[i], axis=1)
-        k = int(np.argmin(d))
-        if d[k] * pred[k, 2] >= target.radius[k] or (k in taken and taken[k][0] <= d[k]):
+    for i in np.nonzero(ok)[0].tolist():
+        k = int(near[i])
+        if d_near[i] * pred[k, 2] >= target.radius[k] or (k in taken and taken[k][0] <= d_near[i]):
             continue
         if sizes is not None and abs(np.log(sizes[i] * pred[k, 2] / target.radius[k])) >= np.log(1.5):
             continue
         if k in taken:
             ids[taken[k][1]], chosen[taken[k][1]] = -1, None
-        taken[k] = (d[k], i)
-        s_best = max((s for s in range(2) if valid[i, s]), key=lambda s: abs(normals[i, s] @ tn_cam[k]))
-        ids[i], chosen[i] = int(target.ids[k]), s_best
+        taken[k] = (d_near[i], i)
+        ids[i], chosen[i] = int(target.ids[k]), max((s for s in range(2) if valid[i, s]),
+                                                     key=lambda s: alignment[i, s])
     return ids, chosen, R, t, ambiguous
 
 
