@@ -224,22 +224,27 @@ def _refit_pose(X_target, c_cam, R, t):
 def _cell_grid(pts, reach):
     """The points ``pts`` (n, 2), n > 0, sorted into square cells twice a typical query's ``reach`` wide (so that
     such a query looks in 1 to 2 x 2 of them; at most a million cells), row by row:
-    ``(x0, y0, cell, nx, ny, order, start)``, cell ``c`` holding ``order[start[c]:start[c + 1]]``."""
+    ``(x0, y0, per_cell, nx, ny, order, start)``, cell ``c`` holding ``order[start[c]:start[c + 1]]``; a
+    point's cell is ``int((x - x0) * per_cell)`` across (rows alike).
+
+    By multiplication, here and in `_nearest_in`: the target search's million queries an image spent an
+    eighth of their time in divisions. Both sides round the same monotone way, so a query's cells still
+    hold every point within its reach."""
     n = pts.shape[0]
     x0, y0 = pts[:, 0].min(), pts[:, 1].min()
     span = max(pts[:, 0].max() - x0, pts[:, 1].max() - y0)
-    cell = max(2.0 * reach, span / 1000.0, 1e-300)
-    nx, ny = int((pts[:, 0].max() - x0) / cell) + 1, int((pts[:, 1].max() - y0) / cell) + 1
+    per_cell = 1.0 / max(2.0 * reach, span / 1000.0, 1e-300)
+    nx, ny = int((pts[:, 0].max() - x0) * per_cell) + 1, int((pts[:, 1].max() - y0) * per_cell) + 1
     cid = np.empty(n, np.int64)
     for i in range(n):
-        cid[i] = int((pts[i, 1] - y0) / cell) * nx + int((pts[i, 0] - x0) / cell)
+        cid[i] = int((pts[i, 1] - y0) * per_cell) * nx + int((pts[i, 0] - x0) * per_cell)
     order = np.argsort(cid, kind="mergesort")
     start = np.zeros(nx * ny + 1, np.int64)
     for i in range(n):
         start[cid[i] + 1] += 1
     for c in range(nx * ny):
         start[c + 1] += start[c]
-    return x0, y0, cell, nx, ny, order, start
+    return x0, y0, per_cell, nx, ny, order, start
 
 
 @numba.njit(cache=True, inline="always")
@@ -247,10 +252,10 @@ def _nearest_in(grid, pts, x, y, reach):
     """The nearest of ``pts`` to ``(x, y)`` if within ``reach``: ``(squared distance, index)``, or
     ``(reach^2, n)``; from the cells of ``grid`` (`_cell_grid`) that the square of side ``2 reach`` round it
     meets."""
-    x0, y0, cell, nx, ny, order, start = grid
+    x0, y0, per_cell, nx, ny, order, start = grid
     best, bi = reach * reach, pts.shape[0]
-    lo_x, hi_x = (x - reach - x0) / cell, (x + reach - x0) / cell
-    lo_y, hi_y = (y - reach - y0) / cell, (y + reach - y0) / cell
+    lo_x, hi_x = (x - reach - x0) * per_cell, (x + reach - x0) * per_cell
+    lo_y, hi_y = (y - reach - y0) * per_cell, (y + reach - y0) * per_cell
     if not (hi_x >= 0 and lo_x < nx and hi_y >= 0 and lo_y < ny):  # off the grid (NaN too)
         return best, bi
     gx0, gx1 = int(lo_x) if lo_x > 0 else 0, int(hi_x) if hi_x < nx else nx - 1
