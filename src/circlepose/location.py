@@ -341,6 +341,7 @@ def _score_poses(R, t, spacing, pts, radius, rays, sizes):
 # so; the same ids and poses on all 15, every id right on the big grids of bench_locate.py, in half the time.
 SAMPLE_CIRCLES = 20
 SAMPLE_BEST = 1000
+BLOCK = 2**18  # distances between detected and projected target circles formed at a time (`_match_target`)
 
 
 def _spread(points, k):
@@ -494,9 +495,15 @@ def _match_target(target, centers, normals, valid, prefer=None, sizes=None, faci
     # Each detected circle's nearest projected target circle, taken within its own projected radius (the
     # nearer of two detected circles keeps it); of the circle's two solutions, the one whose normal is
     # nearer the target's there.
-    d = np.linalg.norm(pred[None, :, :2] / pred[None, :, 2:] - rays[:, None], axis=2)  # (n, target circles)
-    near = np.argmin(d, axis=1)
-    d_near = d[np.arange(n), near]
+    proj = pred[:, :2] / pred[:, 2:]
+    near, d_near = np.empty(n, np.int64), np.empty(n)
+    # Rays a block at a time: all n x k distances at once raised bench_locate.py's 30 x 40 grid's peak from 92 to
+    # 108 MB, and grow as n k.
+    step = max(1, BLOCK // len(tc))
+    for i0 in range(0, n, step):
+        d = np.linalg.norm(proj - rays[i0:i0 + step, None], axis=2)
+        near[i0:i0 + step] = np.argmin(d, axis=1)
+        d_near[i0:i0 + step] = d[np.arange(len(d)), near[i0:i0 + step]]
     alignment = np.abs(np.einsum("nsa,na->ns", normals, tn[near] @ R.T))  # (n, 2 solutions)
     taken = {}
     for i in np.nonzero(ok)[0].tolist():
