@@ -111,14 +111,15 @@ def edge_fit_sweep():
     print(f"noisy 4.5 px dot as above, edge fit: {noisy_dot(refine='none')}")
 
 
-NOISY_RENDERS = 300  # the RMS of error / std over n renders has a standard error of 1 / sqrt(2 n): 4% here
+# The RMS of error / std over n renders has a standard error of 1 / sqrt(2 n): 4% here (60 renders, 9%, read
+# 1.16 / 1.19 on this dot where 300 read 1.01 / 1.06).
+NOISY_RENDERS = 300
 
 
 def noisy_dot(**kw):
     """A 4.5 px dot 60 degrees oblique, PSF 1.2 px, noise 1 grey level at contrast 170 (in 8-bit units),
     `NOISY_RENDERS` renders through `find_ellipses(**kw)`: its semi-axes' bias and the honesty of its
-    ``center_std_px``. (With 60 renders, as before, the honesty read 1.16 / 1.19 where 400 others give
-    0.97 / 1.11.)"""
+    ``center_std_px``."""
     z, errs = [], []
     for k in range(NOISY_RENDERS):
         img, true = dot(4.5, 60.0, 1.2, ((k * 0.137) % 1.0, (k * 0.291) % 1.0), noise=256.0, seed=k)

@@ -342,6 +342,7 @@ def _score_poses(R, t, spacing, pts, radius, rays, sizes):
 SAMPLE_CIRCLES = 20
 SAMPLE_BEST = 1000
 BLOCK = 2**18  # distances between detected and projected target circles formed at a time (`_match_target`)
+GROWN = 12  # `_match_target`'s distinct best hypotheses, each grown to all it explains
 
 
 def _spread(points, k):
@@ -468,9 +469,9 @@ def _match_target(target, centers, normals, valid, prefer=None, sizes=None, faci
             full = scores(R_all, t_all, dist_all)
     # The best dozen distinct hypotheses, each grown to all it explains and scored again: a hypothesis
     # from one pair sees only the circles near it, where a symmetric grid's turns look alike.
-    grown, seen = [], np.empty((12, len(tc), 3))  # (the layouts of those grown, as their hypotheses put them)
+    grown, seen = [], np.empty((GROWN, len(tc), 3))  # (the layouts of those grown, as their hypotheses put them)
     for h in np.argsort(-full, kind="stable").tolist():
-        if full[h] < 3 or len(grown) == 12:
+        if full[h] < 3 or len(grown) == GROWN:
             break
         R, t, dist = R_all[h], t_all[h], float(dist_all[h])
         pred = tc @ R.T + t

@@ -347,7 +347,8 @@ def _move_residuals(J, r, step):
 @numba.njit(cache=True, inline="always")
 def _edge_clipped(q, lo, hi):
     """Whether the fit ``q``'s edge, where the light crosses its mid-level ``B + C / 2``, lies beyond a level
-    where the camera clipped (``lo``, ``hi``); False where the levels are not finite."""
+    where the camera clipped (``lo``, ``hi``); False where that level is NaN (a step that broke the fit, which
+    its own tests refuse)."""
     mid = q[5] + 0.5 * q[6]
     return math.isfinite(mid) and not lo < mid < hi
 
