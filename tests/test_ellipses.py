@@ -161,8 +161,10 @@ def test_distortion_and_camera_give_the_image_plane_conic():
 @pytest.mark.parametrize("settings", [{}, {"refine": "none"}, {"edges": "moment"}])
 def test_a_camera_without_distortion_takes_the_pixel_fit_as_the_ideal_one(model, settings):
     # Its ideal pixels are its pixels: no second fit, and the same ellipses as through the undistortion with
-    # a distortion too small to move anything (1e-18 px at the frame's corner), which starts each fit where
-    # the pixels' started (measured: 1e-11 std apart; the edge fit alone, 0.02 std).
+    # a distortion too small to move anything (1e-18 px at the frame's corner), within the fits' stopping
+    # tolerance, 1/20 std: that fit starts where the pixels' ended, which took a step unevaluated
+    # (`fit.settled`), and so did its covariance (measured: 0.018 std apart, the std 1.7%; the edge fit
+    # alone, 0.02 std).
     opencv = {"camera": {"model": "opencv", "width": 640, "height": 480, "R": rot_x(13.0), "T": [-92.5, -74.0, 1200.0],
                          "K": [[1000.0, 0, 320.0], [0, 1000.0, 240.0], [0, 0, 1]], "dist": [0, 0, 0, 0]}}
     img, truth = seed_plate(**({} if model == "tsai" else opencv))
@@ -178,10 +180,15 @@ def test_a_camera_without_distortion_takes_the_pixel_fit_as_the_ideal_one(model,
         e, et = f["ellipse_ideal"], t["ellipse_ideal"]
         assert e["center"] == f["center"] and e["semi_axes"] == f["semi_axes"]
         std = np.sqrt(np.diag(et["cov"]))
-        np.testing.assert_allclose(np.sqrt(np.diag(e["cov"])), std, rtol=0.01 if settings else 1e-6)
+        np.testing.assert_allclose(np.sqrt(np.diag(e["cov"])), std, rtol=0.01 if settings else 0.03)
         apart = np.abs(np.subtract([*e["center"], *e["semi_axes"]], [*et["center"], *et["semi_axes"]])) / std[:4]
-        assert apart.max() < (0.02 if settings else 1e-6)
-        np.testing.assert_allclose(f["conic_image"], t["conic_image"], rtol=1e-5, atol=1e-12)
+        assert apart.max() < (0.02 if settings else 0.05)
+        if settings:
+            np.testing.assert_allclose(f["conic_image"], t["conic_image"], rtol=1e-5, atol=1e-12)
+        else:  # the same tolerance on the image plane
+            ei, ti = (conic_to_ellipse(np.array(r["conic_image"])) for r in (f, t))
+            scale = ti.semi_axes.mean() / np.mean(et["semi_axes"])  # image-plane units a pixel
+            assert (np.abs(np.r_[ei.center - ti.center, ei.semi_axes - ti.semi_axes]) / (scale * std[:4])).max() < 0.05
 
 
 @pytest.mark.parametrize("radius,tilt,blur", [(4.5, 60.0, 1.2), (6.0, 50.0, 1.0), (10.0, 65.0, 1.5)])

@@ -139,18 +139,19 @@ def _std_or_none(variances):
     return [math.sqrt(v) if math.isfinite(v) and v >= 0 else None for v in map(float, variances)]
 
 
-def _image_plane_fit(img, camera, px, py, q_px, seed, cand, blur_px, sigma, refine, correct, clip, others,
+def _image_plane_fit(img, camera, px, py, q_px, seed, end, cand, blur_px, sigma, refine, correct, clip, others,
                      correlation_px):
     """The conic on the image plane, in the seed's order: undistort, then fit (`_ideal_chain`), from the edge
     points ``(px, py)``, their own fit ``q_px`` in pixels (not the grey-level fit's: `edges.disc_shift`
-    wants the points' curve) and the grey-level fit's start there, ``seed`` (NaN: none).
+    wants the points' curve), the grey-level fit's start there, ``seed`` (NaN: none), and its end, ``end``
+    (8 parameters; NaN: none).
 
     The fit happens in "ideal pixels", ``H_px_from_image`` applied to the
     undistorted image plane, where the image of a circle is an exact ellipse
     and the pixel-sized noise and blur of the grey-level model still hold;
     ``H^-1`` carries the result to the image plane.
     """
-    status, n, q, cov, grey_status = _ideal_chain(img, camera.ideal_map, px, py, q_px, seed, cand.inside_level,
+    status, n, q, cov, grey_status = _ideal_chain(img, camera.ideal_map, px, py, q_px, seed, end, cand.inside_level,
                                                   cand.outside_level, blur_px, sigma, refine == "grey", correct,
                                                   *clip, others, correlation_px)
     if status:
@@ -171,13 +172,14 @@ SEED_SAMPLES = 24  # points of an ellipse in pixels that `_ideal_seed` undistort
 
 
 @numba.njit(cache=True, nogil=True)
-def _ideal_chain(light, m, px, py, q_px, seed, inside, outside, blur_px, sigma, grey, correct, lo, hi, others,
+def _ideal_chain(light, m, px, py, q_px, seed, end, inside, outside, blur_px, sigma, grey, correct, lo, hi, others,
                  correlation_px):
     """`_image_plane_fit`'s arithmetic, compiled (as numpy calls it cost twice the fits).
 
-    With ``grey`` and the grey-level fit's start in pixels (``seed``), `refine.grey_fit_ideal` starts from
-    that start carried to ideal pixels (`_ideal_seed`), with the same levels and blur, so that where the
-    distortion vanishes it is the fit in pixels. Its fallback, and the result without it: the edge
+    With ``grey`` and the grey-level fit's start in pixels (``seed``), `refine.grey_fit_ideal` fits the band
+    round that start carried to ideal pixels (`_ideal_seed`), with the same levels and blur, from where that
+    fit ended (``end``, where it converged), so that where the distortion vanishes it is the fit in pixels.
+    Its fallback, and the result without it: the edge
     points (corrected by the pixel chain where its edge fit was the result; else, with ``correct``,
     `edges.curvature_shift` with ``sigma`` and a refit in pixels), through the camera's ``m``
     (`camera.ideal_pixels`; those where it fails left out), `fit.fit_core` from ``q_px``, then (``grey``
@@ -192,7 +194,7 @@ def _ideal_chain(light, m, px, py, q_px, seed, inside, outside, blur_px, sigma, 
         grey_status = NO_START
         if fit_ok(q5):
             g, g_cov, _, grey_status = grey_fit_ideal(light, m, q5, seed, inside, outside, blur_px, BAND_SIGMAS, lo,
-                                                      hi, others)
+                                                      hi, others, end)
             if grey_status == 0:
                 return 0, px.shape[0], g[:5].copy(), g_cov, 0
     if correct and math.isfinite(sigma) and fit_ok(q_px):
@@ -211,7 +213,7 @@ def _ideal_chain(light, m, px, py, q_px, seed, inside, outside, blur_px, sigma, 
         return 2, x.shape[0], q, cov, 0
     if grey and not seeded:
         g, g_cov, _, grey_status = grey_fit_ideal(light, m, q, q_px, inside, outside, blur_px, BAND_SIGMAS, lo, hi,
-                                                  others)
+                                                  others, np.empty(0))
         if grey_status == 0:
             return 0, x.shape[0], g[:5].copy(), g_cov, 0
     if correlation_px > 0:  # (at the final ellipse: `fit_core`'s own is at its last step's start)
@@ -611,7 +613,7 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
             geometry = (q[:2], q[2:], fit.angle_deg, fit.conic.tolist())
             px, py, q_px = pts[:, 0], pts[:, 1], fit.params
             q_points = q_px
-        seed, sigma, correct_ideal = np.full(5, np.nan), np.nan, False  # (its points are corrected)
+        seed, g, sigma, correct_ideal = np.full(5, np.nan), np.full(8, np.nan), np.nan, False  # (points corrected)
     else:
         # The grey-level fit models the blur itself: the corrected edge fit is only needed without it, or where
         # it fails (in ideal pixels too, where `_ideal_chain` starts its grey-level fit where this one started,
@@ -658,7 +660,7 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
     rec.update({"fit_rms_px": edge_rms, "grey_rms": grey_rms, "center_std_px": _std_or_none((cov[0, 0], cov[1, 1])),
                 "blur_px": finite_or_none(blur)})
     if undistort:
-        ideal = _image_plane_fit(img, camera, np.ascontiguousarray(px), np.ascontiguousarray(py), q_points, seed,
+        ideal = _image_plane_fit(img, camera, np.ascontiguousarray(px), np.ascontiguousarray(py), q_points, seed, g,
                                  cand, edge_blur, sigma, refine, correct_ideal, clip, others,
                                  0.0 if edges == "moment" else CORRELATION_PX)
         if "warning" in rec:  # (the first one found stands)

@@ -635,7 +635,7 @@ def needs_exact(q, n_pixels):
 
 
 @numba.njit(cache=True)
-def grey_solve(px, py, vals, q0, lo=-np.inf, hi=np.inf, reach=np.inf):
+def grey_solve(px, py, vals, q0, lo=-np.inf, hi=np.inf, reach=np.inf, from_end=False):
     """The grey-level fit on chosen pixels from ``q0`` (8 parameters): ``(q, cov, residuals, status)``, canonical.
 
     ``lo, hi``: the levels where the camera clips (-inf, inf: never); they
@@ -643,7 +643,10 @@ def grey_solve(px, py, vals, q0, lo=-np.inf, hi=np.inf, reach=np.inf):
     width (the pixels' greatest distance from ``q0``'s ellipse): a fit whose
     edge moves beyond it has left its data, and has not converged. ``cov``:
     `robust_covariance` of the ellipse's five parameters. ``status`` indexes
-    `_REASONS` (0: success).
+    `_REASONS` (0: success). ``from_end``: ``q0`` is where another fit of
+    nearly these pixels ended (`grey_fit_ideal`'s): where that needs the exact
+    model, the fit starts on it, not on the local model's walk to its own
+    minimum and back.
 
     The edge is where the light crosses ``B + C / 2``. A fit that puts that
     level beyond a clip has not seen its edge, only the edge's tail, and
@@ -666,8 +669,9 @@ def grey_solve(px, py, vals, q0, lo=-np.inf, hi=np.inf, reach=np.inf):
         return q0, np.full((5, 5), np.inf), np.zeros(n), 1
     lo = lo if vals.min() <= lo else -np.inf
     hi = hi if vals.max() >= hi else np.inf
-    q, r, J, H, converged = _grey_lm(px, py, vals, q0, 100, lo, hi, reach)
-    if converged and needs_exact(q, n):  # from the local model's fit, which is close: a step or two
+    exact = from_end and needs_exact(q0, n)
+    q, r, J, H, converged = _grey_lm(px, py, vals, q0, 100, lo, hi, reach, exact)
+    if converged and not exact and needs_exact(q, n):  # from the local model's fit, which is close: a step or two
         q, r, J, H, converged = _grey_lm(px, py, vals, q, 100, lo, hi, reach, True)
     if _edge_clipped(q, lo, hi):  # (where `_grey_lm` stops unconverged too)
         return q0, np.full((5, 5), np.inf), r, CLIPPED_EDGE
@@ -737,12 +741,20 @@ def grey_fit_image(img, q5, inside_level, outside_level, blur_px, band_sigmas, l
 
 
 @numba.njit(cache=True)
-def grey_fit_ideal(img, m, q5, q_box, inside_level, outside_level, blur_px, band_sigmas, lo, hi, others):
+def grey_fit_ideal(img, m, q5, q_box, inside_level, outside_level, blur_px, band_sigmas, lo, hi, others, end):
     """The grey-level fit of the ellipse ``q5`` in a camera's ideal pixels (``m``: its `camera.ideal_map`) on
     the image pixels near ``q_box``, the ellipse in pixels: ``(q, cov, residuals, status)`` as `grey_solve`.
 
     Only pixels near the band go through the undistortion, the costly part: ``half`` over the map's smallest
-    local scale, and a pixel for the two ellipses' difference."""
+    local scale, and a pixel for the two ellipses' difference.
+
+    ``end``: where the fit in pixels from ``q_box`` (with these levels and blur) ended, 8 parameters, or
+    none (an empty array, or NaN). The band is still round ``q5``, but the fit starts where that one ended,
+    moved as it moved in pixels (its centre through the map's local linear part): a start that close settles
+    at once, where ``q5`` walked the whole way again. On the rct photographs (OpenCV's model, pixels
+    clipped, so no first step settles) that took 1.6x the time (107 -> 66 us a dot); each fit's end within
+    0.06 of its standard deviation of where it was, 99% of them, and of the 4 of 595 more than 0.1 away
+    all 4 at a lower cost."""
     box, half, s0, status = _band_box(q_box, img.shape[0], img.shape[1], blur_px, band_sigmas)
     q0 = np.array([q5[0], q5[1], q5[2], q5[3], q5[4], outside_level, inside_level - outside_level, s0])
     fail = np.full((5, 5), np.inf)
@@ -763,7 +775,24 @@ def grey_fit_ideal(img, m, q5, q_box, inside_level, outside_level, blur_px, band
     u, v, vals = _image_band(img, box, q_box, half_px, _reaching(others, q_box, half_px, s0), neighbour_reach(s0))
     x, y = ideal_pixels(m, u, v)
     px, py, vals = _band_pixels(x, y, vals, q5, half)
-    return grey_solve(px, py, vals, q0, lo, hi, half)
+    from_end = end.shape[0] == 8 and np.all(np.isfinite(end))
+    if from_end:
+        move = _move(q_box, end)
+        du, dv = move[0], move[1]
+        q0 = np.array([q5[0] + a * du + e * dv, q5[1] + b * du + d * dv, q5[2] + move[2], q5[3] + move[3],
+                       q5[4] + move[4], end[5], end[6], end[7]])
+    return grey_solve(px, py, vals, q0, lo, hi, half, from_end)
+
+
+@numba.njit(cache=True)
+def _move(q, end):
+    """The move from the ellipse ``q`` to ``end``, ``(dxc, dyc, da, db, dangle)``, with ``end``'s axes taken
+    in ``q``'s order (a canonical fit, `fit.canonical`, may have swapped them, near a circle, and turned its
+    angle by pi / 2) and the turn the smallest."""
+    a, b, turn = end[2], end[3], (end[4] - q[4] + 0.5 * math.pi) % math.pi - 0.5 * math.pi
+    if abs(turn) > 0.25 * math.pi:
+        a, b, turn = b, a, turn - math.copysign(0.5 * math.pi, turn)
+    return np.array([end[0] - q[0], end[1] - q[1], a - q[2], b - q[3], turn])
 
 
 @numba.njit(cache=True)
