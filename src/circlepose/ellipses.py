@@ -224,19 +224,19 @@ def _ideal_chain(light, m, px, py, q_px, seed, end, inside, outside, blur_px, si
 @numba.njit(cache=True, nogil=True)
 def _ideal_seed(m, q):
     """The ellipse ``q`` in pixels carried to ideal pixels: the ellipse through `SEED_SAMPLES` of its points
-    undistorted (`camera.ideal_pixels`), started at its centre's image (NaN where a point's undistortion
-    fails). The image of an ellipse is an ellipse only to second order in its size; it is a start."""
+    undistorted (`camera.ideal_pixels`; NaN where one's undistortion fails). The image of an ellipse is an
+    ellipse only to second order in its size; it is a start, and where the grey-level fit's band lies.
+
+    The algebraic fit (`fit.algebraic_start`), not the orthogonal-distance one, which it is within 1.4e-4
+    px of on an rct photograph's dots through their camera (median 1e-6), at 1/5 of the cost (2 us, not 11).
+    """
     t = np.arange(SEED_SAMPLES) * (2.0 * math.pi / SEED_SAMPLES)
     ct, st = math.cos(q[4]), math.sin(q[4])
     cu, su = q[2] * np.cos(t), q[3] * np.sin(t)
-    x, y = ideal_pixels(m, np.append(q[0] + cu * ct - su * st, q[0]),
-                        np.append(q[1] + cu * st + su * ct, q[1]))
-    q0 = q[:5].copy()
-    q0[0], q0[1] = x[-1], y[-1]
-    x, y = x[:-1], y[:-1]
-    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y)) and math.isfinite(q0[0])):
+    x, y = ideal_pixels(m, q[0] + cu * ct - su * st, q[1] + cu * st + su * ct)
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
         return np.full(5, np.nan)
-    return fit_core(x, y, q0, False, 50, 0.0)[0]
+    return algebraic_start(x, y)
 
 
 def find_ellipses(image, camera=None, polarity: str = "auto", params: DetectParams | None = None,
