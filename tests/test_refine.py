@@ -139,6 +139,69 @@ def test_real_photographs_fits_end_near_the_converged_fit():
     assert worst_std <= 0.12, worst_std
 
 
+
+@settings(deadline=None)
+@given(st.floats(2.0, 80.0), st.floats(0.05, 1.0), st.floats(-7.0, 7.0), st.floats(-0.05, 0.05),
+       st.floats(-0.05, 0.05), st.floats(-0.05, 0.05), st.booleans())
+def test_a_fits_move_is_read_in_its_starts_axes(a, ratio, angle, da, db, turn, swapped_start):
+    """`refine._move` gives the small move from a start to a canonical end (`fit.canonical`: a >= b, the
+    angle in [0, pi)), which may have swapped the axes (near a circle) and turned the angle by pi / 2 or
+    wrapped it by pi: in the start's own order of axes, whatever that is."""
+    from circlepose.fit import canonical
+    from circlepose.refine import _move
+
+    q = np.array([10.0, -3.0, a, a * ratio, angle])
+    if swapped_start:  # the same ellipse, axes the other way round
+        q = np.array([10.0, -3.0, a * ratio, a, angle + np.pi / 2])
+    move = np.array([0.01, -0.02, da, db, turn])
+    end, _ = canonical(np.r_[q + move, 0.0, 1.0, 1.0], np.zeros((5, 5)))
+    np.testing.assert_allclose(_move(q, end), move, atol=1e-9)
+
+
+def test_the_ideal_fit_from_the_pixel_fits_end_ends_where_from_its_start():
+    """`refine.grey_fit_ideal` from where the fit in pixels ended (``end``), on the rct webcam's oblique
+    photograph through its calibrated camera (OpenCV's model): on the same band, each of the card's dots
+    ends where the fit from the start does, as the stopping rules see it: at a cost no higher than a move
+    of 1/10 standard deviation from there would raise it (``s^2 / 100``, ``s^2`` the cost per degree of
+    freedom; measured: 0.008). On all 15 photographs, 99% of the ellipses within 0.06 std of the others, 12
+    of the 15 of 1504 further at a lower cost; the clutter's, poorly determined, up to 0.15 s^2 higher or
+    0.47 lower."""
+    import cv2
+
+    from circlepose import ellipses
+    from circlepose.camera_file import camera_from_dict
+    from circlepose.detect import DetectParams, detect_blobs
+    from circlepose.edges import SIGMA_GRAD, gaussian_kernels
+    from circlepose.refine import BAND_SIGMAS, clip_levels, grey_fit_ideal
+    from tests.shared_data import shared_path
+    from tests.test_location import RCT_CAMERA
+
+    img = cv2.imread(str(shared_path("rct-10x10/images/6.png")), cv2.IMREAD_GRAYSCALE)
+    m = camera_from_dict(RCT_CAMERA).ideal_map
+    lo, hi = clip_levels(img)
+    light = img.astype(np.float32)
+    cands = detect_blobs(img, DetectParams())
+    compared, worst = 0, -np.inf
+    for cand, others in zip(cands, ellipses._neighbours(cands)):
+        out = ellipses._gradient_chain(light, cand.roi, *gaussian_kernels(SIGMA_GRAD), cand.label_mask,
+                                       1.0 if cand.polarity == "dark" else -1.0, cand.ellipse, cand.inside_level,
+                                       cand.outside_level, True, True, lo, hi, others)
+        blur, g, seed = out[6], out[8], out[13]
+        q5 = ellipses._ideal_seed(m, seed)
+        if out[0] or out[11] or not np.all(np.isfinite(q5)):
+            continue
+        fits = [grey_fit_ideal(light, m, q5, seed, cand.inside_level, cand.outside_level, blur, BAND_SIGMAS, lo, hi,
+                               others, end) for end in (np.empty(0), g)]
+        (q_start, cov, r_start, status_start), (q_end, _, r_end, status_end) = fits
+        if status_start or status_end or abs(q_start[6]) < 100:  # (clutter in the dark corners: 12-40 levels)
+            continue
+        compared += 1
+        s2 = r_start @ r_start / (len(r_start) - 8)
+        worst = max(worst, (r_end @ r_end - r_start @ r_start) / s2)
+    assert compared >= 95  # the grid's 100 dots, less those at the border
+    assert worst <= 0.01, worst
+
+
 def test_a_flat_minimum_ends_the_fit():
     """rct image 11's far dots, 7 px across, whose black cores clip at 0: two end at a flat minimum (a step
     leaves the cost unchanged to the last bit; they used to take such steps up to the cap, and were
