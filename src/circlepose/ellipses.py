@@ -177,9 +177,10 @@ def _ideal_chain(light, m, px, py, q_px, seed, end, inside, outside, blur_px, si
     """`_image_plane_fit`'s arithmetic, compiled (as numpy calls it cost twice the fits).
 
     With ``grey`` and the grey-level fit's start in pixels (``seed``), `refine.grey_fit_ideal` fits the band
-    round that start carried to ideal pixels (`_ideal_seed`), with the same levels and blur, from where that
-    fit ended (``end``, where it converged), so that where the distortion vanishes it is the fit in pixels.
-    Its fallback, and the result without it: the edge
+    round that start carried to ideal pixels (`_ideal_seed`; the same blur sets its width), starting where
+    the fit in pixels ended (``end``; NaN where it failed: then from the start, its levels and blur), so
+    that where the distortion vanishes it ends where the fit in pixels did (within the fits' stopping
+    tolerance, 1/20 std). Its fallback, and the result without it: the edge
     points (corrected by the pixel chain where its edge fit was the result; else, with ``correct``,
     `edges.curvature_shift` with ``sigma`` and a refit in pixels), through the camera's ``m``
     (`camera.ideal_pixels`; those where it fails left out), `fit.fit_core` from ``q_px``, then (``grey``
