@@ -163,9 +163,9 @@ def test_the_ideal_fit_from_the_pixel_fits_end_ends_where_from_its_start():
     photograph through its calibrated camera (OpenCV's model): on the same band, each of the card's dots
     ends where the fit from the start does, as the stopping rules see it: at a cost no higher than a move
     of 1/10 standard deviation from there would raise it (``s^2 / 100``, ``s^2`` the cost per degree of
-    freedom; measured: 0.008). On all 15 photographs, 99% of the ellipses within 0.06 std of the others, 12
-    of the 15 of 1504 further at a lower cost; the clutter's, poorly determined, up to 0.15 s^2 higher or
-    0.47 lower."""
+    freedom; measured: 0.008). On all 15 photographs, 99% of the ellipses within 0.1 std of the others, 12
+    of the 15 of 1504 further at a lower cost; here the clutter's, poorly determined, up to 0.15 s^2 higher
+    or 0.47 lower."""
     import cv2
 
     from circlepose import ellipses

@@ -617,7 +617,7 @@ def _one_candidate(img, cand, camera, correct_bias, refine, edges, clip, others)
         seed, g, sigma, correct_ideal = np.full(5, np.nan), np.full(8, np.nan), np.nan, False  # (points corrected)
     else:
         # The grey-level fit models the blur itself: the corrected edge fit is only needed without it, or where
-        # it fails (in ideal pixels too, where `_ideal_chain` starts its grey-level fit where this one started,
+        # it fails (in ideal pixels too, where `_ideal_chain` fits the band round this one's start, from its end,
         # and where it falls back to the edges, corrects them itself unless they came back corrected).
         (status, q, cov, conic, px, py, edge_blur, edge_rms, g, g_rms, (apart_px, apart_std), grey_status, sigma,
          seed, q_points) = (

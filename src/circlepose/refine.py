@@ -752,9 +752,9 @@ def grey_fit_ideal(img, m, q5, q_box, inside_level, outside_level, blur_px, band
     none (an empty array, or NaN). The band is still round ``q5``, but the fit starts where that one ended,
     moved as it moved in pixels (its centre through the map's local linear part): a start that close settles
     at once, where ``q5`` walked the whole way again. On the rct photographs (OpenCV's model, pixels
-    clipped, so no first step settles) that took 1.6x the time (107 -> 66 us a dot); each fit's end within
-    0.06 of its standard deviation of where it was, 99% of them, and of the 4 of 595 more than 0.1 away
-    all 4 at a lower cost."""
+    clipped, so no first step settles) that took 1.6x the time (107 -> 66 us a dot); 99% of the fits end
+    within 0.1 of their standard deviation of where they did (median 0.003), and of the 15 of 1504 further,
+    12 at a lower cost."""
     box, half, s0, status = _band_box(q_box, img.shape[0], img.shape[1], blur_px, band_sigmas)
     q0 = np.array([q5[0], q5[1], q5[2], q5[3], q5[4], outside_level, inside_level - outside_level, s0])
     fail = np.full((5, 5), np.inf)
