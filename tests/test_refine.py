@@ -202,6 +202,79 @@ def test_the_ideal_fit_from_the_pixel_fits_end_ends_where_from_its_start():
     assert worst <= 0.01, worst
 
 
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_the_ideal_fit_from_the_pixel_fits_end_converges_where_the_background_clips(seed):
+    """A plate against a background clipped white, through Tsai's distortion: each fit in ideal pixels from
+    where the fit in pixels ended (`refine.grey_fit_ideal`'s ``end``) stops where Gauss-Newton run on from
+    there converges, within 1/20 (white-noise) std (measured: 0.007), not short of it. (Where pixels clip,
+    the cost has kinks, and such points of one fit lie up to 0.5 std apart at costs within 0.3 s^2 of each
+    other: the start picks one.)"""
+    import math
+
+    from circlepose import ellipses
+    from circlepose.camera import ideal_pixels
+    from circlepose.camera_file import camera_from_dict
+    from circlepose.detect import DetectParams, detect_blobs
+    from circlepose.edges import SIGMA_GRAD, gaussian_kernels
+    from circlepose.fit import canonical
+    from circlepose.refine import (BAND_SIGMAS, _band_box, _band_pixels, _box_around, _grey_eval, _grey_eval_exact,
+                                   _image_band, _reaching, clip_levels, grey_fit_ideal, needs_exact, neighbour_reach)
+
+    img, truth = seed_plate(polarity="dark", noise=1.0, blur=0.8, seed=seed, background=320, foreground=40,
+                            tilt_deg=30)
+    m = camera_from_dict({**truth["camera"], "kappa1": 4e-4}).ideal_map
+    lo, hi = clip_levels(img)
+    light = img.astype(np.float32)
+    cands = detect_blobs(img, DetectParams(polarity="dark"))
+    compared, worst = 0, 0.0
+    for cand, others in zip(cands, ellipses._neighbours(cands)):
+        out = ellipses._gradient_chain(light, cand.roi, *gaussian_kernels(SIGMA_GRAD), cand.label_mask, 1.0,
+                                       cand.ellipse, cand.inside_level, cand.outside_level, True, True, lo, hi, others)
+        blur, g, start = out[6], out[8], out[13]
+        q5 = ellipses._ideal_seed(m, start)
+        q, _, _, status = grey_fit_ideal(light, m, q5, start, cand.inside_level, cand.outside_level, blur,
+                                         BAND_SIGMAS, lo, hi, others, g)
+        assert out[0] == out[11] == status == 0
+        # Its pixels, as grey_fit_ideal takes them.
+        _, half, s0, _ = _band_box(start, *light.shape, blur, BAND_SIGMAS)
+        x, y = ideal_pixels(m, start[0] + np.array([0.0, 1.0, 0.0]), start[1] + np.array([0.0, 0.0, 1.0]))
+        J2 = np.array([[x[1] - x[0], x[2] - x[0]], [y[1] - y[0], y[2] - y[0]]])
+        half_px = half / np.linalg.svd(J2, compute_uv=False).min() + 1.0
+        box, _ = _box_around(start, *light.shape, half_px)
+        u, v, vals = _image_band(light, box, start, half_px, _reaching(others, start, half_px, s0),
+                                 neighbour_reach(s0))
+        px, py, vals = _band_pixels(*ideal_pixels(m, u, v), vals, q5, half)
+        n = len(px)
+        r, fc, fs, J = np.empty(n), np.empty(n), np.empty(n), np.empty((8, n))
+        exact = needs_exact(q, n)
+
+        def evaluate(p):
+            if exact:
+                return _grey_eval_exact(px, py, vals, p, r, J, lo, hi)
+            return _grey_eval(px, py, vals, p, fc, fs, True, r, J, fc, fs, lo, hi)
+
+        ref = q.copy()
+        for _ in range(60):  # Gauss-Newton, halving a step that raises the cost
+            cost = evaluate(ref)
+            H = J @ J.T
+            step = np.linalg.lstsq(H, -J @ r, rcond=None)[0]
+            for _ in range(30):
+                if evaluate(ref + step) <= cost:
+                    break
+                step /= 2
+            ref = ref + step
+            if step @ H @ step < 1e-10 * cost / (n - 8):
+                break
+        cost = evaluate(ref)
+        white = np.sqrt(np.diag(np.linalg.pinv(J @ J.T))[:4] * cost / (n - 8))
+        ref, _ = canonical(ref, np.zeros((5, 5)))
+        compared += 1
+        worst = max(worst, np.max(np.abs(q[:4] - ref[:4]) / white))
+    assert compared == 30
+    assert worst <= 0.05 and math.isfinite(worst), worst
+
+
 def test_a_flat_minimum_ends_the_fit():
     """rct image 11's far dots, 7 px across, whose black cores clip at 0: two end at a flat minimum (a step
     leaves the cost unchanged to the last bit; they used to take such steps up to the cap, and were

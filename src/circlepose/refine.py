@@ -750,8 +750,10 @@ def grey_fit_ideal(img, m, q5, q_box, inside_level, outside_level, blur_px, band
 
     ``end``: where the fit in pixels from ``q_box`` (with these levels and blur) ended, 8 parameters, or
     none (an empty array, or NaN). The band is still round ``q5``, but the fit starts where that one ended,
-    moved as it moved in pixels (its centre through the map's local linear part): a start that close settles
-    at once, where ``q5`` walked the whole way again. On the rct photographs (OpenCV's model, pixels
+    moved as it moved in pixels (its centre through the map's local linear part, its axes and its blur by
+    the map's local scale: on the rct photographs' dots 0.93-1.00, and there, with it, 109 of 400 fits
+    ended after one evaluation, 35 without): a start that close settles at once, where ``q5`` walked the
+    whole way again. On the rct photographs (OpenCV's model, pixels
     clipped, so no first step settles) that took 1.6x the time (107 -> 66 us a dot); 99% of the fits end
     within 0.1 of their standard deviation of where they did (median 0.003), and of the 15 of 1504 further,
     12 at a lower cost."""
@@ -779,8 +781,9 @@ def grey_fit_ideal(img, m, q5, q_box, inside_level, outside_level, blur_px, band
     if from_end:
         move = _move(q_box, end)
         du, dv = move[0], move[1]
-        q0 = np.array([q5[0] + a * du + e * dv, q5[1] + b * du + d * dv, q5[2] + move[2], q5[3] + move[3],
-                       q5[4] + move[4], end[5], end[6], end[7]])
+        k = math.sqrt(abs(a * d - b * e))  # ideal pixels a pixel, for lengths
+        q0 = np.array([q5[0] + a * du + e * dv, q5[1] + b * du + d * dv, q5[2] + k * move[2], q5[3] + k * move[3],
+                       q5[4] + move[4], end[5], end[6], k * end[7]])
     return grey_solve(px, py, vals, q0, lo, hi, half, from_end)
 
 
