@@ -750,13 +750,12 @@ def grey_fit_ideal(img, m, q5, q_box, inside_level, outside_level, blur_px, band
 
     ``end``: where the fit in pixels from ``q_box`` (with these levels and blur) ended, 8 parameters, or
     none (an empty array, or NaN). The band is still round ``q5``, but the fit starts where that one ended,
-    moved as it moved in pixels (its centre through the map's local linear part, its axes and its blur by
-    the map's local scale: on the rct photographs' dots 0.93-1.00, and there, with it, 109 of 400 fits
-    ended after one evaluation, 35 without): a start that close settles at once, where ``q5`` walked the
-    whole way again. On the rct photographs (OpenCV's model, pixels
-    clipped, so no first step settles) that took 1.6x the time (107 -> 66 us a dot); 99% of the fits end
-    within 0.1 of their standard deviation of where they did (median 0.003), and of the 15 of 1504 further,
-    12 at a lower cost."""
+    moved as it moved in pixels: its centre through the map's local linear part, its axes' move and its blur
+    times the map's local scale (0.93-1.00 on the rct photographs' dots). From ``q5`` it walked the whole
+    way again: on the rct photographs (OpenCV's model; pixels clipped, so no first step settles) 1.6x the
+    time (107 -> 66 us a dot, before the scale; with it 109 of 400 fits end after one evaluation, 35
+    without). 99% of those fits end within 0.1 std of where they did from ``q5`` (median 0.003); of the 15
+    of 1504 further, 12 at a lower cost."""
     box, half, s0, status = _band_box(q_box, img.shape[0], img.shape[1], blur_px, band_sigmas)
     q0 = np.array([q5[0], q5[1], q5[2], q5[3], q5[4], outside_level, inside_level - outside_level, s0])
     fail = np.full((5, 5), np.inf)
