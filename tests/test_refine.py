@@ -139,7 +139,6 @@ def test_real_photographs_fits_end_near_the_converged_fit():
     assert worst_std <= 0.12, worst_std
 
 
-
 @settings(deadline=None)
 @given(st.floats(2.0, 80.0), st.floats(0.05, 1.0), st.floats(-7.0, 7.0), st.floats(-0.05, 0.05),
        st.floats(-0.05, 0.05), st.floats(-0.05, 0.05), st.booleans())
@@ -202,7 +201,6 @@ def test_the_ideal_fit_from_the_pixel_fits_end_ends_where_from_its_start():
     assert worst <= 0.01, worst
 
 
-
 @pytest.mark.parametrize("seed", [0, 3])
 def test_the_ideal_fit_from_the_pixel_fits_end_converges_where_the_background_clips(seed):
     """A plate against a background clipped white, through Tsai's distortion: each fit in ideal pixels from
@@ -213,13 +211,12 @@ def test_the_ideal_fit_from_the_pixel_fits_end_converges_where_the_background_cl
     import math
 
     from circlepose import ellipses
-    from circlepose.camera import ideal_pixels
     from circlepose.camera_file import camera_from_dict
     from circlepose.detect import DetectParams, detect_blobs
     from circlepose.edges import SIGMA_GRAD, gaussian_kernels
     from circlepose.fit import canonical
-    from circlepose.refine import (BAND_SIGMAS, _band_box, _band_pixels, _box_around, _grey_eval, _grey_eval_exact,
-                                   _image_band, _reaching, clip_levels, grey_fit_ideal, needs_exact, neighbour_reach)
+    from circlepose.refine import (BAND_SIGMAS, _grey_eval, _grey_eval_exact, clip_levels, grey_fit_ideal, ideal_band,
+                                   needs_exact)
 
     img, truth = seed_plate(polarity="dark", noise=1.0, blur=0.8, seed=seed, background=320, foreground=40,
                             tilt_deg=30)
@@ -236,15 +233,7 @@ def test_the_ideal_fit_from_the_pixel_fits_end_converges_where_the_background_cl
         q, _, _, status = grey_fit_ideal(light, m, q5, start, cand.inside_level, cand.outside_level, blur,
                                          BAND_SIGMAS, lo, hi, others, g)
         assert out[0] == out[11] == status == 0
-        # Its pixels, as grey_fit_ideal takes them.
-        _, half, s0, _ = _band_box(start, *light.shape, blur, BAND_SIGMAS)
-        x, y = ideal_pixels(m, start[0] + np.array([0.0, 1.0, 0.0]), start[1] + np.array([0.0, 0.0, 1.0]))
-        J2 = np.array([[x[1] - x[0], x[2] - x[0]], [y[1] - y[0], y[2] - y[0]]])
-        half_px = half / np.linalg.svd(J2, compute_uv=False).min() + 1.0
-        box, _ = _box_around(start, *light.shape, half_px)
-        u, v, vals = _image_band(light, box, start, half_px, _reaching(others, start, half_px, s0),
-                                 neighbour_reach(s0))
-        px, py, vals = _band_pixels(*ideal_pixels(m, u, v), vals, q5, half)
+        px, py, vals, *_ = ideal_band(light, m, q5, start, blur, BAND_SIGMAS, others)  # (its pixels)
         n = len(px)
         r, fc, fs, J = np.empty(n), np.empty(n), np.empty(n), np.empty((8, n))
         exact = needs_exact(q, n)

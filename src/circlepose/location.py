@@ -228,8 +228,8 @@ def _cell_grid(pts, reach):
     point's cell is ``int((x - x0) * per_cell)`` across (rows alike).
 
     By multiplication, here and in `_nearest_in`: the target search's queries (270 000 on an rct photograph)
-    spent about a sixth of their time in divisions (0.77-0.95 of it without them). Both sides round the same monotone way, so a query's cells still
-    hold every point within its reach."""
+    spent about a sixth of their time in divisions (0.77-0.95 of it without them). Both sides round the same
+    monotone way, so a query's cells still hold every point within its reach."""
     n = pts.shape[0]
     x0, y0 = pts[:, 0].min(), pts[:, 1].min()
     span = max(pts[:, 0].max() - x0, pts[:, 1].max() - y0)

@@ -743,10 +743,8 @@ def grey_fit_image(img, q5, inside_level, outside_level, blur_px, band_sigmas, l
 @numba.njit(cache=True)
 def grey_fit_ideal(img, m, q5, q_box, inside_level, outside_level, blur_px, band_sigmas, lo, hi, others, end):
     """The grey-level fit of the ellipse ``q5`` in a camera's ideal pixels (``m``: its `camera.ideal_map`) on
-    the image pixels near ``q_box``, the ellipse in pixels: ``(q, cov, residuals, status)`` as `grey_solve`.
-
-    Only pixels near the band go through the undistortion, the costly part: ``half`` over the map's smallest
-    local scale, and a pixel for the two ellipses' difference.
+    the image pixels near ``q_box``, the ellipse in pixels (`ideal_band`): ``(q, cov, residuals, status)`` as
+    `grey_solve`.
 
     ``end``: where the fit in pixels from ``q_box`` (with these levels and blur) ended, 8 parameters, or
     none (an empty array, or NaN). The band is still round ``q5``, but the fit starts where that one ended,
@@ -756,11 +754,35 @@ def grey_fit_ideal(img, m, q5, q_box, inside_level, outside_level, blur_px, band
     time (107 -> 66 us a dot, before the scale; with it 109 of 400 fits end after one evaluation, 35
     without). 99% of those fits end within 0.1 std of where they did from ``q5`` (median 0.003); of the 15
     of 1504 further, 12 at a lower cost."""
+    px, py, vals, half, s0, (a, b, e, d), status = ideal_band(img, m, q5, q_box, blur_px, band_sigmas, others)
+    from_end = status == 0 and end.shape[0] == 8 and np.all(np.isfinite(end))
+    if from_end:
+        move = _move(q_box, end)
+        du, dv = move[0], move[1]
+        k = math.sqrt(abs(a * d - b * e))  # ideal pixels a pixel, for lengths
+        q0 = np.array([q5[0] + a * du + e * dv, q5[1] + b * du + d * dv, q5[2] + k * move[2], q5[3] + k * move[3],
+                       q5[4] + move[4], end[5], end[6], k * end[7]])
+    else:
+        q0 = np.array([q5[0], q5[1], q5[2], q5[3], q5[4], outside_level, inside_level - outside_level, s0])
+    if status:
+        return q0, np.full((5, 5), np.inf), np.zeros(0), status
+    return grey_solve(px, py, vals, q0, lo, hi, half, from_end)
+
+
+@numba.njit(cache=True)
+def ideal_band(img, m, q5, q_box, blur_px, band_sigmas, others):
+    """What `grey_fit_ideal` fits: ``(px, py, vals, half, s0, (a, b, e, d), status)``, the band's pixels in
+    ideal pixels (``m``: the camera's `camera.ideal_map`) and their levels round the ellipse ``q5`` there,
+    ``q_box`` in pixels, the band's half width, the blur to start from, the map's local linear part at
+    ``q_box``'s centre (``(x, y)`` moves by ``(a du + e dv, b du + d dv)``) and a status (`_band_box`'s, or
+    `NO_START` where ``q5`` is no ellipse or the map fails there).
+
+    Only pixels near the band go through the undistortion, the costly part: ``half`` over the map's smallest
+    local scale, and a pixel for the two ellipses' difference."""
+    none = np.zeros(0)
     box, half, s0, status = _band_box(q_box, img.shape[0], img.shape[1], blur_px, band_sigmas)
-    q0 = np.array([q5[0], q5[1], q5[2], q5[3], q5[4], outside_level, inside_level - outside_level, s0])
-    fail = np.full((5, 5), np.inf)
     if status or not np.all(np.isfinite(q5)):
-        return q0, fail, np.zeros(0), status or NO_START
+        return none, none, none, half, s0, (np.nan, np.nan, np.nan, np.nan), status or NO_START
     cu, cv = np.array([q_box[0], q_box[0] + 1.0, q_box[0]]), np.array([q_box[1], q_box[1], q_box[1] + 1.0])
     x, y = ideal_pixels(m, cu, cv)
     a, b, e, d = x[1] - x[0], y[1] - y[0], x[2] - x[0], y[2] - y[0]
@@ -768,22 +790,15 @@ def grey_fit_ideal(img, m, q5, q_box, inside_level, outside_level, blur_px, band
                                                                         2 * (a * e + b * d))))
     scale = abs(a * d - b * e) / big if big > 0 else 0.0  # the smallest singular value: det / the largest
     if not scale > 0:  # (NaN too: the map fails at the centre)
-        return q0, fail, np.zeros(0), NO_START
+        return none, none, none, half, s0, (a, b, e, d), NO_START
     half_px = min(half / scale + 1.0, max(img.shape[0], img.shape[1]))
     box, status = _box_around(q_box, img.shape[0], img.shape[1], half_px)
     if status:
-        return q0, fail, np.zeros(0), status
+        return none, none, none, half, s0, (a, b, e, d), status
     u, v, vals = _image_band(img, box, q_box, half_px, _reaching(others, q_box, half_px, s0), neighbour_reach(s0))
     x, y = ideal_pixels(m, u, v)
     px, py, vals = _band_pixels(x, y, vals, q5, half)
-    from_end = end.shape[0] == 8 and np.all(np.isfinite(end))
-    if from_end:
-        move = _move(q_box, end)
-        du, dv = move[0], move[1]
-        k = math.sqrt(abs(a * d - b * e))  # ideal pixels a pixel, for lengths
-        q0 = np.array([q5[0] + a * du + e * dv, q5[1] + b * du + d * dv, q5[2] + k * move[2], q5[3] + k * move[3],
-                       q5[4] + move[4], end[5], end[6], k * end[7]])
-    return grey_solve(px, py, vals, q0, lo, hi, half, from_end)
+    return px, py, vals, half, s0, (a, b, e, d), 0
 
 
 @numba.njit(cache=True)
